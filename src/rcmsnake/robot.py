@@ -1,0 +1,203 @@
+"""The coupled 7-DoF robot: a D-H arm, a rigid actuation unit and the SDM (paper eq. 5-6).
+
+Configuration ``q = [theta_1 .. theta_6, cable]``: six arm joints in [rad] and the SDM
+cable pull in [m]. Frames:
+
+- flange: the arm's last D-H frame;
+- shaft: the actuation unit is a straight rigid tube along the flange z axis; its axis
+  is the line through the flange origin with direction flange z (the RCM acts on it);
+- snake base: ``T_flange @ Tz(tool_length) @ Rz(roll)``; the SDM bends in its x-z plane;
+- tip: ``p_base + R_base @ sdm.tip(cable)`` (eq. 5).
+
+Angular velocity convention (paper eq. 5): the tip's angular velocity is the snake
+base's, so the cable column of the 6x7 Jacobian has a zero angular part. Only the linear
+rows are used for position control.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .arm import DHArm
+from .exceptions import InputError
+from .sdm import SDM
+from .validation import as_vector, finite_scalar
+
+__all__ = ["CoupledRobot", "RobotState", "skew"]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix of a 3-vector: ``skew(a) @ b == a x b``."""
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+class RobotState:
+    """Kinematic quantities of one configuration, computed once and shared by all users.
+
+    Attributes (world frame, SI units):
+        q: The 7-vector configuration.
+        flange: Flange pose (4, 4).
+        arm_jacobian: Arm geometric Jacobian at the flange (6, 6), rows [linear; angular].
+        axis_point: Flange origin, a point of the shaft axis [m].
+        axis: Unit direction of the shaft axis (flange z), pointing towards the snake.
+        snake_base: Snake base position [m].
+        tip: SDM tip position [m].
+        tip_jacobian: Linear tip Jacobian (3, 7).
+    """
+
+    __slots__ = (
+        "q", "flange", "arm_jacobian", "axis_point", "axis", "snake_base", "tip",
+        "tip_jacobian", "_axis_jacobian",
+    )
+
+    def __init__(self, robot: "CoupledRobot", q: np.ndarray) -> None:
+        self.q = q
+        flange, jac = robot.arm.fk_jacobian(q[:6])
+        rot = flange[:3, :3]
+        self.flange = flange
+        self.arm_jacobian = jac
+        self.axis_point = flange[:3, 3]
+        self.axis = rot[:, 2]
+        tip_local, dtip_local = robot.sdm.tip_and_derivative(float(q[6]))
+        # SDM tip in flange coordinates: roll about the shaft, then the tool offset.
+        cr, sr = robot._roll_cs
+        tx, tz = float(tip_local[0]), float(tip_local[2])
+        dx, dz = float(dtip_local[0]), float(dtip_local[2])
+        tip_flange = np.array([cr * tx, sr * tx, robot.tool_length + tz])
+        dtip_flange = np.array([cr * dx, sr * dx, dz])
+        offset = rot @ tip_flange
+        self.snake_base = self.axis_point + robot.tool_length * self.axis
+        self.tip = self.axis_point + offset
+        tip_jac = np.empty((3, 7))
+        tip_jac[:, :6] = jac[:3] - skew(offset) @ jac[3:]
+        tip_jac[:, 6] = rot @ dtip_flange
+        self.tip_jacobian = tip_jac
+        self._axis_jacobian: np.ndarray | None = None
+
+    def point_jacobian(self, offset: np.ndarray) -> np.ndarray:
+        """Linear Jacobian (3, 7) of a point rigidly attached to the flange.
+
+        ``offset`` is the point minus the flange origin, in world coordinates [m].
+        The cable column is zero.
+        """
+        jac = self.arm_jacobian
+        out = np.zeros((3, 7))
+        out[:, :6] = jac[:3] - skew(offset) @ jac[3:]
+        return out
+
+    def axis_jacobian(self) -> np.ndarray:
+        """Jacobian (3, 7) of the shaft direction: d(axis) = omega x axis (cached)."""
+        if self._axis_jacobian is None:
+            out = np.zeros((3, 7))
+            out[:, :6] = -skew(self.axis) @ self.arm_jacobian[3:]
+            self._axis_jacobian = out
+        return self._axis_jacobian
+
+    def closest_point(self, point: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+        """Closest point of the shaft axis to ``point``, its arc length from the flange, and
+        the (3, 7) Jacobian of that closest point (``point`` fixed in the world)."""
+        d = self.axis
+        w = self.axis_point - point
+        s = -float(d @ w)
+        closest = self.axis_point + s * d
+        jv = self.arm_jacobian[:3]
+        jd = self.axis_jacobian()[:, :6]
+        # closest = point + (I - d d^T) w  =>  dc = (I - d d^T) Jv - (Jd d^T w + d w^T Jd)
+        jac = np.zeros((3, 7))
+        jac[:, :6] = jv - np.outer(d, d @ jv) + s * jd - np.outer(d, w @ jd)
+        return closest, s, jac
+
+
+class CoupledRobot:
+    """A D-H arm carrying the SDM on a rigid actuation unit (paper Fig. 3).
+
+    Args:
+        arm: The serial arm (e.g. ``UR5()``).
+        sdm: The SDM model (``SDMModel`` or ``ConstantCurvatureSDM``).
+        tool_length: Flange to snake base along the flange z axis in [m] (the paper's
+            30 cm actuation unit).
+        roll: Rotation of the SDM bending plane about the shaft axis in [rad].
+    """
+
+    dof = 7
+
+    def __init__(self, arm: DHArm, sdm: SDM, tool_length: float = 0.30, roll: float = 0.0) -> None:
+        if arm.dof != 6:
+            raise InputError(f"the coupled robot needs a 6-joint arm, {arm.name} has {arm.dof}")
+        tool_length = finite_scalar(tool_length, "tool_length", lo=0.0, lo_open=True, unit="m")
+        roll = finite_scalar(roll, "roll", unit="rad")
+        self.arm = arm
+        self.sdm = sdm
+        self.tool_length = float(tool_length)
+        self.roll = float(roll)
+        self._roll_cs = (math.cos(self.roll), math.sin(self.roll))
+
+    def check_q(self, q: object) -> np.ndarray:
+        """Validate a configuration: shape (7,), finite, cable inside the SDM's range."""
+        qv = as_vector(q, 7, "configuration q")
+        lo, hi = self.sdm.cable_range
+        cable = float(qv[6])
+        if not lo - 1e-9 <= cable <= hi + 1e-9:
+            # Delegate the message to the SDM so there is one wording for the range.
+            self.sdm.tip(cable)
+        return qv
+
+    @property
+    def q_min(self) -> np.ndarray:
+        """Lower position limits of all 7 joints ([rad] x6, [m])."""
+        return np.append(self.arm.q_min, self.sdm.cable_range[0])
+
+    @property
+    def q_max(self) -> np.ndarray:
+        """Upper position limits of all 7 joints ([rad] x6, [m])."""
+        return np.append(self.arm.q_max, self.sdm.cable_range[1])
+
+    def state(self, q: object) -> RobotState:
+        """All kinematic quantities at ``q``, computed once."""
+        return RobotState(self, self.check_q(q))
+
+    def snake_base_pose(self, q: object) -> np.ndarray:
+        """Pose (4, 4) of the snake base frame in the world."""
+        qv = self.check_q(q)
+        flange = self.arm.fk(qv[:6])
+        cr, sr = self._roll_cs
+        tool = np.array(
+            [[cr, -sr, 0.0, 0.0], [sr, cr, 0.0, 0.0], [0.0, 0.0, 1.0, self.tool_length], [0, 0, 0, 1.0]]
+        )
+        return flange @ tool
+
+    def tip_position(self, q: object) -> np.ndarray:
+        """SDM tip position in the world [m] (eq. 5)."""
+        return self.state(q).tip
+
+    def position_jacobian(self, q: object) -> np.ndarray:
+        """Linear tip Jacobian (3, 7): d tip / d q."""
+        return self.state(q).tip_jacobian
+
+    def jacobian(self, q: object) -> np.ndarray:
+        """Combined Jacobian (6, 7) of eq. 6, rows [linear; angular] of the tip.
+
+        The angular rows are the arm's (omega_tip = omega_base, paper eq. 5): the cable
+        column's angular part is zero.
+        """
+        st = self.state(q)
+        out = np.zeros((6, 7))
+        out[:3] = st.tip_jacobian
+        out[3:, :6] = st.arm_jacobian[3:]
+        return out
+
+    def shaft_axis(self, q: object) -> tuple[np.ndarray, np.ndarray]:
+        """The shaft axis as (point, unit direction): the flange origin and flange z."""
+        st = self.state(q)
+        return st.axis_point.copy(), st.axis.copy()
+
+    def closest_point_on_shaft(self, q: object, point: object) -> np.ndarray:
+        """Closest point of the (infinite) shaft axis to ``point`` [m]."""
+        return self.state(q).closest_point(as_vector(point, 3, "point"))[0]
+
+    def closest_point_jacobian(self, q: object, point: object) -> np.ndarray:
+        """Jacobian (3, 6) of the shaft's closest point to a fixed ``point`` w.r.t. the arm joints."""
+        return self.state(q).closest_point(as_vector(point, 3, "point"))[2][:, :6]

@@ -1,0 +1,44 @@
+"""Input checks shared by every module: shapes, finiteness, ranges, with clear messages."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .exceptions import InputError
+
+__all__ = ["as_vector", "finite_scalar"]
+
+
+def as_vector(value: object, size: int, name: str) -> np.ndarray:
+    """Return ``value`` as a finite float vector of length ``size`` or raise InputError."""
+    if type(value) is np.ndarray and value.shape == (size,) and value.dtype == np.float64:
+        # Fast path for the control loop: one list conversion, scalar finiteness checks.
+        if all(map(math.isfinite, value.tolist())):
+            return value
+        raise InputError(f"{name} must be finite, got {value.tolist()}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{name} must be a numeric vector of length {size}: {err}") from None
+    if arr.shape != (size,):
+        raise InputError(f"{name} must have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def finite_scalar(value: object, name: str, *, lo: float | None = None, hi: float | None = None,
+                  lo_open: bool = False, unit: str = "") -> float:
+    """Return ``value`` as a finite float inside [lo, hi] (``lo`` open if ``lo_open``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InputError(f"{name} must be a number{f' [{unit}]' if unit else ''}, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise InputError(f"{name} must be finite, got {x}")
+    if lo is not None and (x <= lo if lo_open else x < lo):
+        raise InputError(f"{name} must be {'>' if lo_open else '>='} {lo}{f' {unit}' if unit else ''}, got {x}")
+    if hi is not None and x > hi:
+        raise InputError(f"{name} must be <= {hi}{f' {unit}' if unit else ''}, got {x}")
+    return x
