@@ -146,7 +146,10 @@ class Controller:
         dt: Control period [s].
         weights: Diagonal of W (7,): arm joints [m/rad], cable [m/m].
         max_tip_step: Largest tip displacement one step asks for [m] (None: unbounded).
-        solver: QP backend name (see :func:`rcmsnake.solvers.available_solvers`).
+        solver: QP backend name (see :func:`rcmsnake.solvers.available_solvers`). The
+            resolved backend is the public attribute ``backend``, a callable
+            ``(P, c, G, h, lb, ub) -> QPSolution`` that may be replaced (fault injection,
+            a custom solver).
         max_backtracks: How often the exact check may halve a step before holding.
         tasks: Secondary objectives with ``residual(state) -> (R, s)``, e.g.
             :class:`~rcmsnake.tasks.ShaftCenteringTask`; weighted by their own gains.
@@ -170,7 +173,7 @@ class Controller:
         self._w2 = np.diag(self.weights**2)
         self.task = TipPositionTask(max_tip_step)
         self.solver_name = solver
-        self._solve = get_solver(solver)
+        self.backend = get_solver(solver)
         if not isinstance(max_backtracks, int) or max_backtracks < 0:
             raise InputError(f"max_backtracks must be a non-negative integer, got {max_backtracks!r}")
         self.max_backtracks = max_backtracks
@@ -248,7 +251,7 @@ class Controller:
             return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0,
                               self._conflicts(problem),
                               "position boxes of several fixtures do not intersect")
-        sol = self._solve(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
+        sol = self.backend(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
         if not sol.found:
             if problem.mode == "recovery":
                 return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, sol.solve_time,
@@ -342,7 +345,7 @@ class Controller:
             if np.any(lb > ub):
                 continue
             G, h = _stack([r for r in problem.constraints if r.label != skip])
-            if self._solve(problem.P, problem.c, G, np.maximum(h, 0.0), lb, ub).found:
+            if self.backend(problem.P, problem.c, G, np.maximum(h, 0.0), lb, ub).found:
                 conflicts.append(skip)
         return tuple(conflicts) if conflicts else problem.violated or tuple(labels)
 

@@ -1,0 +1,132 @@
+"""The ``rcmsnake`` command line: ``simulate``, ``fit`` and ``scenario``.
+
+Every error of the package (bad file, bad value, unreachable target) is printed as one
+line ``rcmsnake: error: ...`` and the command exits with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from .exceptions import RcmSnakeError
+
+__all__ = ["main"]
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from .scenario import load_scenario
+    from .simulation import simulate, summary
+
+    scenario = load_scenario(args.scenario)
+    path: dict[str, object] = {}
+    if args.path is not None:
+        path.update(kind="csv", file=str(Path(args.path).resolve()))
+    if args.path_kind is not None:
+        path["kind"] = args.path_kind
+    if args.path_frame is not None:
+        path["frame"] = args.path_frame
+    if args.speed is not None:
+        path["speed_mm_s"] = args.speed
+    overrides: dict[str, dict[str, object]] = {}
+    if path:
+        overrides["path"] = path
+    if args.plant is not None:
+        overrides["plant"] = {"model": args.plant}
+    if args.tip_sensor:
+        overrides["sensing"] = {"tip_sensor": True}
+    if overrides:
+        scenario = scenario.with_overrides(**overrides)
+    progress = not args.quiet and sys.stderr.isatty()
+    result = simulate(scenario, out_dir=args.out, plots=not args.no_plots, progress=progress)
+    if not args.quiet:
+        print(summary(result))
+        print(f"outputs written to {result.out_dir}/")
+    return 0
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .calibration import calibrate_file, fit_constant_curvature, read_calibration_csv
+
+    fit = calibrate_file(args.data, args.out)
+    data = read_calibration_csv(args.data)
+    cc, cc_x, cc_z = fit_constant_curvature(data)
+    print(fit.summary())
+    print(f"constant-curvature model (35 mm arc) for comparison: rms x {cc_x:.4f} mm, z {cc_z:.4f} mm")
+    print(f"calibration written to {args.out}")
+    if args.plot:
+        from .plots_calibration import plot_fig4
+
+        plot_fig4(fit, data, args.plot, constant_curvature=cc)
+        print(f"figure written to {args.plot}")
+    return 0
+
+
+def _cmd_scenario(args: argparse.Namespace) -> int:
+    from .scenario import default_scenario_text, load_scenario
+
+    if args.check:
+        load_scenario(args.check).build()
+        print(f"{args.check}: ok")
+        return 0
+    sys.stdout.write(default_scenario_text())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rcmsnake",
+        description="Control of a UR5 + snake-like manipulator through a remote center of motion.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="run a scenario (default: the paper's set-up)")
+    sim.add_argument("scenario", nargs="?", help="scenario TOML file (default: embedded)")
+    sim.add_argument("--path", help="path CSV with columns x_mm,y_mm,z_mm")
+    sim.add_argument("--path-kind", choices=["lesion", "smooth", "raster"],
+                     help="built-in path instead of the scenario's")
+    sim.add_argument("--path-frame", choices=["hole", "world"], help="frame of the path points")
+    sim.add_argument("--speed", type=float, metavar="MM_S", help="tip reference speed [mm/s]")
+    sim.add_argument("--plant", choices=["controller", "data"],
+                     help="plant SDM: the controller's model or the raw-data interpolant")
+    sim.add_argument("--tip-sensor", action="store_true", help="close the loop on a measured tip")
+    sim.add_argument("--out", default="results", help="output directory (default: results)")
+    sim.add_argument("--no-plots", action="store_true", help="skip the figures")
+    sim.add_argument("--quiet", action="store_true", help="print nothing on success")
+    sim.set_defaults(func=_cmd_simulate)
+
+    fit = sub.add_parser("fit", help="fit the SDM model (paper eq. 3) to calibration data")
+    fit.add_argument("data", help="CSV with columns cable_mm,tip_x_mm,tip_z_mm")
+    fit.add_argument("--out", required=True, help="calibration JSON to write")
+    fit.add_argument("--plot", help="write the paper's Fig. 4 to this PNG")
+    fit.set_defaults(func=_cmd_fit)
+
+    scen = sub.add_parser("scenario", help="print the default scenario or check a file")
+    group = scen.add_mutually_exclusive_group(required=True)
+    group.add_argument("--dump", action="store_true", help="print the embedded default scenario")
+    group.add_argument("--check", metavar="FILE", help="validate a scenario file and its set-up")
+    scen.set_defaults(func=_cmd_scenario)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``rcmsnake`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except RcmSnakeError as err:
+        print(f"rcmsnake: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"rcmsnake: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rcmsnake: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""Streaming run statistics and the comparison with the paper's figures.
+
+Everything here keeps constant memory, so a run of any length can be summarised while
+its log streams to disk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["PAPER", "RunningStats", "TimeHistogram", "comparison_table"]
+
+# The paper's reported tracking errors [mm] (section IV and V).
+PAPER = {
+    "lesion": {"mean": 4.2, "std": 2.1, "max": 10.0},
+    "smooth": {"mean": 1.5, "std": 1.03, "max": None},
+}
+
+
+class RunningStats:
+    """Mean, standard deviation, min and max of a stream (Welford), with the time of the max."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self._mean = 0.0
+        self._m2 = 0.0
+        self.min = math.inf
+        self.max = -math.inf
+        self.max_at = math.nan
+
+    def add(self, x: float, at: float = math.nan) -> None:
+        self.n += 1
+        delta = x - self._mean
+        self._mean += delta / self.n
+        self._m2 += delta * (x - self._mean)
+        self.min = min(self.min, x)
+        if x > self.max:
+            self.max = x
+            self.max_at = at
+
+    @property
+    def mean(self) -> float:
+        return self._mean if self.n else math.nan
+
+    @property
+    def std(self) -> float:
+        """Population standard deviation."""
+        return math.sqrt(self._m2 / self.n) if self.n else math.nan
+
+
+class TimeHistogram:
+    """Quantiles of durations from a fixed log-spaced histogram (1 ns .. 10 s, 0.5 % bins)."""
+
+    _LO, _HI, _RATIO = 1e-9, 10.0, 1.005
+
+    def __init__(self) -> None:
+        nbins = int(math.log(self._HI / self._LO) / math.log(self._RATIO)) + 1
+        self.counts = np.zeros(nbins, dtype=np.int64)
+        self.n = 0
+
+    def add(self, seconds: float) -> None:
+        s = min(max(seconds, self._LO), self._HI)
+        self.counts[int(math.log(s / self._LO) / math.log(self._RATIO))] += 1
+        self.n += 1
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile [s] (bin centre), NaN when empty."""
+        if not self.n:
+            return math.nan
+        k = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
+        return self._LO * self._RATIO ** (k + 0.5)
+
+
+def comparison_table(metrics: dict, path_kind: str) -> str:
+    """A text table of this run's figures beside the paper's."""
+    paper = PAPER.get(path_kind)
+
+    def fmt(x: float | None, nd: int = 3) -> str:
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+    rows = [
+        ("tip error mean [mm]", metrics["tip_error_mean_mm"], paper and paper["mean"]),
+        ("tip error std [mm]", metrics["tip_error_std_mm"], paper and paper["std"]),
+        ("tip error max [mm]", metrics["tip_error_max_mm"], paper and paper["max"]),
+        ("RCM distance max [mm]", metrics["rcm_dist_max_mm"], None),
+        ("RCM radius eps [mm]", metrics["rcm_radius_mm"], 5.0),
+        ("cable range [mm]", None, None),
+        ("infeasible ticks", float(metrics["infeasible_ticks"]), None),
+        ("step time median [us]", metrics["step_time_median_us"], None),
+    ]
+    width = max(len(r[0]) for r in rows)
+    lines = [f"{'':<{width}}  {'rcmsnake':>12}  {'paper':>8}", "-" * (width + 24)]
+    for name, ours, theirs in rows:
+        if name.startswith("cable"):
+            ours_s = f"{metrics['cable_min_mm']:.2f}-{metrics['cable_max_mm']:.2f}"
+            lines.append(f"{name:<{width}}  {ours_s:>12}  {'0-9':>8}")
+            continue
+        nd = 0 if name.startswith("infeasible") else (1 if "us" in name else 3)
+        lines.append(f"{name:<{width}}  {fmt(ours, nd):>12}  {fmt(theirs, 2):>8}")
+    if paper is None:
+        lines.append(f"(the paper reports no figures for a '{path_kind}' path)")
+    return "\n".join(lines)

@@ -1,0 +1,312 @@
+"""Scenario files (TOML) -> the objects of a run; the embedded default scenario.
+
+A scenario names the robot, the screw hole (RCM), the fixtures, the controller's
+settings, the speed limits, the path and the plant, all with units in the key names.
+A user file is read over the embedded default (``rcmsnake scenario --dump`` prints it):
+keys left out keep their default, an unknown key, a wrong type or a wrong length is an
+error naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .arm import ARM_PRESETS, DHArm
+from .controller import Controller
+from .exceptions import DataFileError, RcmSnakeError, ScenarioError
+from .fixtures import (
+    CableLimits,
+    Fixture,
+    InsertionLimits,
+    JointPositionLimits,
+    JointVelocityLimits,
+    PlaneFixture,
+    ShaftConeFixture,
+    VirtualRCM,
+)
+from .paths import BUILTIN_PATHS, HoleFrame, read_path_csv
+from .robot import CoupledRobot
+from .sdm import SDMModel
+from .tasks import ShaftCenteringTask
+
+__all__ = ["Scenario", "Setup", "default_scenario_text", "initial_configuration", "load_scenario"]
+
+SCHEMA_VERSION = 1
+_PLANE_KEYS = {"point_mm": list, "normal": list, "body": str}
+
+
+def default_scenario_text() -> str:
+    """The embedded default scenario, as TOML text."""
+    return resources.files("rcmsnake").joinpath("data/default_scenario.toml").read_text("utf-8")
+
+
+def _default_data() -> dict[str, Any]:
+    return tomllib.loads(default_scenario_text())
+
+
+def _merge(default: dict[str, Any], user: dict[str, Any], where: str, origin: str) -> dict[str, Any]:
+    """``user`` over ``default``, with the default's keys and types as the schema."""
+    out = copy.deepcopy(default)
+    for key, value in user.items():
+        name = f"{where}.{key}" if where else key
+        if key not in default:
+            known = ", ".join(sorted(default))
+            raise ScenarioError(f"{origin}: unknown key '{name}' (known here: {known})")
+        ref = default[key]
+        if isinstance(ref, dict):
+            if not isinstance(value, dict):
+                raise ScenarioError(f"{origin}: '{name}' must be a table [{name}]")
+            out[key] = _merge(ref, value, name, origin)
+        else:
+            out[key] = _check_value(ref, value, name, origin)
+    return out
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_value(ref: object, value: object, name: str, origin: str) -> object:
+    if isinstance(ref, bool):
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{origin}: '{name}' must be true or false, got {value!r}")
+        return value
+    if isinstance(ref, (int, float)):
+        if not _is_number(value):
+            raise ScenarioError(f"{origin}: '{name}' must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ScenarioError(f"{origin}: '{name}' must be finite, got {value!r}")
+        if isinstance(ref, int) and not isinstance(ref, bool) and not float(value).is_integer():
+            raise ScenarioError(f"{origin}: '{name}' must be a whole number, got {value!r}")
+        return type(ref)(value)
+    if isinstance(ref, str):
+        if not isinstance(value, str):
+            raise ScenarioError(f"{origin}: '{name}' must be a string, got {value!r}")
+        return value
+    if isinstance(ref, list):
+        if not isinstance(value, list):
+            raise ScenarioError(f"{origin}: '{name}' must be a list, got {value!r}")
+        if ref and all(_is_number(x) for x in ref):
+            if len(value) != len(ref) or not all(_is_number(x) and math.isfinite(x) for x in value):
+                raise ScenarioError(
+                    f"{origin}: '{name}' must be a list of {len(ref)} finite numbers, got {value!r}"
+                )
+            return [float(x) for x in value]
+        return copy.deepcopy(value)  # open lists (planes, tick lists) are checked on use
+    raise ScenarioError(f"{origin}: '{name}' has an unsupported type")  # pragma: no cover
+
+
+def load_scenario(path: str | Path | None = None) -> "Scenario":
+    """Read a scenario TOML file over the embedded default (``None``: the default)."""
+    default = _default_data()
+    if path is None:
+        return Scenario(default, None)
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as err:
+        raise DataFileError(f"{p}: cannot read scenario file: {err.strerror or err}") from None
+    try:
+        user = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise DataFileError(f"{p}: not a text (UTF-8) TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise DataFileError(f"{p}: malformed TOML: {err}") from None
+    version = user.get("schema_version", SCHEMA_VERSION)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ScenarioError(f"{p}: 'schema_version' must be an integer, got {version!r}")
+    if version > SCHEMA_VERSION:
+        raise ScenarioError(
+            f"{p}: scenario schema_version {version} is newer than this rcmsnake supports "
+            f"({SCHEMA_VERSION}); upgrade rcmsnake"
+        )
+    return Scenario(_merge(default, user, "", str(p)), p)
+
+
+def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray, depth: float,
+                          seed: np.ndarray, cable: float) -> np.ndarray:
+    """Arm joints that put the shaft through ``rcm`` along ``axis`` at insertion ``depth``.
+
+    Solved by nonlinear least squares from ``seed`` (the joint vector's redundancy, a
+    roll about the shaft, is settled near the seed). Raises ScenarioError if the arm
+    cannot reach the pose within its joint limits.
+    """
+    flange_target = rcm - (robot.tool_length - depth) * axis
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        pose = robot.arm.fk(x)
+        return np.concatenate([pose[:3, 3] - flange_target, 0.3 * (pose[:3, 2] - axis)])
+
+    sol = least_squares(residual, seed, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000,
+                        bounds=(robot.arm.q_min, robot.arm.q_max))
+    err = float(np.max(np.abs(residual(sol.x))))
+    if err > 1e-9:
+        raise ScenarioError(
+            f"the {robot.arm.name} cannot put the shaft through the RCM at "
+            f"{np.round(rcm * 1e3, 1).tolist()} mm along the hole axis at {depth * 1e3:.1f} mm "
+            f"insertion (closest pose misses by {err * 1e3:.2f} mm): move the hole or the seed joints"
+        )
+    return np.append(sol.x, cable)
+
+
+@dataclass(frozen=True, eq=False)
+class Setup:
+    """Everything a run needs, built from a scenario.
+
+    Attributes:
+        robot: The controller's coupled robot model.
+        controller: The per-step controller with its fixtures.
+        hole: The screw-hole frame (origin = RCM).
+        q0: Initial configuration: shaft through the RCM at the initial depth, SDM straight.
+        path_world: The path to follow, world frame [m] (N, 3).
+        speed: Tip reference speed [m/s].
+    """
+
+    robot: CoupledRobot
+    controller: Controller
+    hole: HoleFrame
+    q0: np.ndarray
+    path_world: np.ndarray
+    speed: float
+    radius: float
+
+
+class Scenario:
+    """A resolved scenario: ``data`` holds every key (the default where not given)."""
+
+    def __init__(self, data: dict[str, Any], path: Path | None) -> None:
+        self.data = data
+        self.path = path
+
+    # -- helpers -------------------------------------------------------------------
+    def _origin(self) -> str:
+        return str(self.path) if self.path else "default scenario"
+
+    def _resolve_file(self, name: str) -> Path:
+        p = Path(name)
+        if not p.is_absolute() and self.path is not None:
+            p = self.path.parent / p
+        return p
+
+    def with_overrides(self, **sections: dict[str, Any]) -> "Scenario":
+        """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
+        return Scenario(_merge(self.data, sections, "", self._origin()), self.path)
+
+    # -- building ------------------------------------------------------------------
+    def arm(self) -> DHArm:
+        name = self.data["robot"]["arm"]
+        if name not in ARM_PRESETS:
+            raise ScenarioError(
+                f"{self._origin()}: robot.arm {name!r} is not a preset ({', '.join(ARM_PRESETS)})"
+            )
+        return ARM_PRESETS[name]()
+
+    def sdm(self) -> SDMModel:
+        name = self.data["robot"]["sdm_calibration"]
+        if name == "default":
+            return SDMModel.default()
+        return SDMModel.load(self._resolve_file(name))
+
+    def robot(self) -> CoupledRobot:
+        r = self.data["robot"]
+        return CoupledRobot(self.arm(), self.sdm(), tool_length=r["tool_length_mm"] * 1e-3,
+                            roll=math.radians(r["roll_deg"]))
+
+    def hole(self) -> HoleFrame:
+        h = self.data["hole"]
+        return HoleFrame(np.array(h["rcm_mm"]) * 1e-3, np.array(h["axis"], dtype=float))
+
+    def fixtures(self, robot: CoupledRobot, hole: HoleFrame) -> list[Fixture]:
+        d = self.data
+        h, ins, fx, lim = d["hole"], d["insertion"], d["fixtures"], d["limits"]
+        rcm = hole.origin
+        out: list[Fixture] = [
+            VirtualRCM(rcm, h["radius_mm"] * 1e-3, sides=h["polygon_sides"],
+                       safety_margin=h["safety_margin_mm"] * 1e-3),
+            InsertionLimits(rcm, ins["min_depth_mm"] * 1e-3, ins["max_depth_mm"] * 1e-3),
+            CableLimits(robot, fx["cable_min_mm"] * 1e-3, fx["cable_max_mm"] * 1e-3),
+            JointPositionLimits(robot),
+            JointVelocityLimits(robot, cable_speed=lim["cable_speed_mm_s"] * 1e-3,
+                                arm_speeds=np.radians(lim["joint_speed_deg_s"]),
+                                scale=lim["speed_scale"]),
+            ShaftConeFixture(hole.axis, math.radians(fx["cone_max_deg"])),
+        ]
+        for k, plane in enumerate(fx["planes"]):
+            where = f"fixtures.planes[{k}]"
+            if not isinstance(plane, dict) or set(plane) - set(_PLANE_KEYS) or "point_mm" not in plane \
+                    or "normal" not in plane:
+                raise ScenarioError(
+                    f"{self._origin()}: {where} must be a table with point_mm, normal and "
+                    f"optionally body, got {plane!r}"
+                )
+            out.append(PlaneFixture(np.array(plane["point_mm"], dtype=float) * 1e-3,
+                                    np.array(plane["normal"], dtype=float),
+                                    body=plane.get("body", "tip"), name=f"plane{k}"))
+        return out
+
+    def controller(self, robot: CoupledRobot, hole: HoleFrame) -> Controller:
+        c = self.data["control"]
+        if c["rate_hz"] <= 0:
+            raise ScenarioError(f"{self._origin()}: control.rate_hz must be positive")
+        weights = [c["weight_arm_mm_per_rad"] * 1e-3] * 6 + [c["weight_cable"]]
+        tasks = [ShaftCenteringTask(hole.origin, c["centering_gain"])] if c["centering_gain"] > 0 else []
+        return Controller(robot, self.fixtures(robot, hole), dt=1.0 / c["rate_hz"], weights=weights,
+                          max_tip_step=c["max_tip_step_mm"] * 1e-3, solver=c["solver"],
+                          max_backtracks=c["max_backtracks"], tasks=tasks)
+
+    def path_points(self, hole: HoleFrame) -> np.ndarray:
+        """The path in the world frame [m], (N, 3)."""
+        p = self.data["path"]
+        kind = p["kind"]
+        if kind == "csv":
+            if not p["file"]:
+                raise ScenarioError(f"{self._origin()}: path.kind = 'csv' needs path.file")
+            points = read_path_csv(self._resolve_file(p["file"]))
+        elif kind in BUILTIN_PATHS:
+            points = BUILTIN_PATHS[kind]()
+        else:
+            raise ScenarioError(
+                f"{self._origin()}: path.kind {kind!r} is not one of csv, {', '.join(BUILTIN_PATHS)}"
+            )
+        frame = p["frame"]
+        if frame == "hole":
+            return hole.to_world(points)
+        if frame == "world":
+            return points
+        raise ScenarioError(f"{self._origin()}: path.frame must be 'hole' or 'world', got {frame!r}")
+
+    def build(self) -> Setup:
+        """Build robot, fixtures, controller, initial configuration and path."""
+        try:
+            robot = self.robot()
+            hole = self.hole()
+            controller = self.controller(robot, hole)
+        except ScenarioError:
+            raise
+        except RcmSnakeError as err:
+            raise ScenarioError(f"{self._origin()}: {err}") from None
+        d = self.data
+        cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
+        seed = np.radians(d["robot"]["seed_joints_deg"])
+        depth = d["insertion"]["initial_depth_mm"] * 1e-3
+        ins = d["insertion"]
+        if not ins["min_depth_mm"] <= ins["initial_depth_mm"] <= ins["max_depth_mm"]:
+            raise ScenarioError(
+                f"{self._origin()}: insertion.initial_depth_mm must lie in "
+                f"[min_depth_mm, max_depth_mm], got {ins['initial_depth_mm']}"
+            )
+        q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0)
+        speed = d["path"]["speed_mm_s"] * 1e-3
+        if speed <= 0:
+            raise ScenarioError(f"{self._origin()}: path.speed_mm_s must be positive")
+        return Setup(robot, controller, hole, q0, self.path_points(hole), speed,
+                     d["hole"]["radius_mm"] * 1e-3)
