@@ -247,7 +247,7 @@ class Controller:
         tip_v = state.tip if tip is None else np.asarray(tip, dtype=float)
         err = float(np.linalg.norm(problem.target - tip_v))
 
-        if np.any(problem.lb > problem.ub):
+        if (problem.lb > problem.ub).any():
             return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0,
                               self._conflicts(problem),
                               "position boxes of several fixtures do not intersect")
@@ -313,12 +313,17 @@ class Controller:
 
     @staticmethod
     def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
+        """Fixtures with a constraint active (within 1 nm / 1 nrad) at ``dq``."""
         active = []
+        slack = (problem.h - problem.G @ dq).tolist()
+        start = 0
         for r in problem.constraints:
-            if np.any(r.G @ dq >= r.h - 1e-9):
+            stop = start + r.h.shape[0]
+            if min(slack[start:stop]) <= 1e-9:
                 active.append(r.label)
+            start = stop
         for b in problem.bounds:
-            if np.any(dq <= b.lb + 1e-12) or np.any(dq >= b.ub - 1e-12):
+            if (dq <= b.lb + 1e-12).any() or (dq >= b.ub - 1e-12).any():
                 active.append(b.label)
         return tuple(active)
 

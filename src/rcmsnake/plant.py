@@ -44,40 +44,42 @@ class DataSDM:
     def __post_init__(self) -> None:
         from scipy.interpolate import make_smoothing_spline
 
-        cable = np.round(self.data.cable, 9)
+        # Splines are fitted in mm: the GCV penalty search is not scale-free in practice
+        # (in metres it over-smooths to a straight line).
+        cable = np.round(self.data.cable * 1e3, 6)
         levels, inverse = np.unique(cable, return_inverse=True)
         if levels.shape[0] < 8:
             raise CalibrationError("a data-driven SDM needs samples at 8 or more cable values")
         counts = np.bincount(inverse)
-        mean_x = np.bincount(inverse, self.data.tip_x) / counts
-        mean_z = np.bincount(inverse, self.data.tip_z) / counts
+        mean_x = np.bincount(inverse, self.data.tip_x * 1e3) / counts
+        mean_z = np.bincount(inverse, self.data.tip_z * 1e3) / counts
         sx = make_smoothing_spline(levels, mean_x)
         sz = make_smoothing_spline(levels, mean_z)
         object.__setattr__(self, "_x", sx)
         object.__setattr__(self, "_z", sz)
         object.__setattr__(self, "_dx", sx.derivative())
         object.__setattr__(self, "_dz", sz.derivative())
-        object.__setattr__(self, "_range", (float(levels[0]), float(levels[-1])))
+        object.__setattr__(self, "_range", (float(levels[0]) * 1e-3, float(levels[-1]) * 1e-3))
 
     @property
     def cable_range(self) -> tuple[float, float]:
         """Calibrated cable range (lo, hi) [m]."""
         return self._range
 
-    def _clamped(self, cable: float) -> float:
+    def _clamped_mm(self, cable: float) -> float:
         c = finite_scalar(cable, "cable", unit="m")
         lo, hi = self._range
-        return min(max(c, lo), hi)
+        return min(max(c, lo), hi) * 1e3
 
     def tip(self, cable: float) -> np.ndarray:
         """Tip position [m]; cables outside the data range are held at its ends (a real
         cable cannot be pushed below slack nor pulled past its stop)."""
-        c = self._clamped(cable)
-        return np.array([float(self._x(c)), 0.0, float(self._z(c))])
+        c = self._clamped_mm(cable)
+        return np.array([float(self._x(c)), 0.0, float(self._z(c))]) * 1e-3
 
     def tip_derivative(self, cable: float) -> np.ndarray:
         """d tip / d cable [m/m]."""
-        c = self._clamped(cable)
+        c = self._clamped_mm(cable)
         return np.array([float(self._dx(c)), 0.0, float(self._dz(c))])
 
     def tip_and_derivative(self, cable: float) -> tuple[np.ndarray, np.ndarray]:

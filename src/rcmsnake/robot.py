@@ -50,7 +50,7 @@ class RobotState:
 
     __slots__ = (
         "q", "flange", "arm_jacobian", "axis_point", "axis", "snake_base", "tip",
-        "tip_jacobian", "_axis_jacobian",
+        "tip_jacobian", "_axis_jacobian", "_closest",
     )
 
     def __init__(self, robot: "CoupledRobot", q: np.ndarray) -> None:
@@ -76,6 +76,7 @@ class RobotState:
         tip_jac[:, 6] = rot @ dtip_flange
         self.tip_jacobian = tip_jac
         self._axis_jacobian: np.ndarray | None = None
+        self._closest: tuple[list[float], tuple[np.ndarray, float, np.ndarray]] | None = None
 
     def point_jacobian(self, offset: np.ndarray) -> np.ndarray:
         """Linear Jacobian (3, 7) of a point rigidly attached to the flange.
@@ -98,7 +99,13 @@ class RobotState:
 
     def closest_point(self, point: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """Closest point of the shaft axis to ``point``, its arc length from the flange, and
-        the (3, 7) Jacobian of that closest point (``point`` fixed in the world)."""
+        the (3, 7) Jacobian of that closest point (``point`` fixed in the world).
+
+        The last result is cached: the RCM fixture and the centering task ask for the same.
+        """
+        key = point.tolist()
+        if self._closest is not None and self._closest[0] == key:
+            return self._closest[1]
         d = self.axis
         w = self.axis_point - point
         s = -float(d @ w)
@@ -107,7 +114,8 @@ class RobotState:
         jd = self.axis_jacobian()[:, :6]
         # closest = point + (I - d d^T) w  =>  dc = (I - d d^T) Jv - (Jd d^T w + d w^T Jd)
         jac = np.zeros((3, 7))
-        jac[:, :6] = jv - np.outer(d, d @ jv) + s * jd - np.outer(d, w @ jd)
+        jac[:, :6] = jv + s * jd - d[:, None] * (d @ jv + w @ jd)
+        self._closest = (key, (closest, s, jac))
         return closest, s, jac
 
 

@@ -1,0 +1,107 @@
+"""Time `Controller.step` on the default set-up: per backend, per polygon size, per phase.
+
+Run: ``python benchmarks/bench_step.py`` (add ``--quick`` for a short run). Each timed step
+is a real tracking step along the default lesion path (kinematics + fixtures + solve +
+exact check). Prints median and p95 per backend (m = 16), the growth with the number of
+polygon sides m, and where the time of one step goes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from rcmsnake.controller import Controller
+from rcmsnake.fixtures import VirtualRCM
+from rcmsnake.paths import Reference
+from rcmsnake.scenario import load_scenario
+from rcmsnake.solvers import available_solvers
+
+
+def _controller(setup, solver: str, sides: int) -> Controller:
+    base = setup.controller
+    fixtures = [
+        VirtualRCM(f.point, f.radius, sides=sides, safety_margin=f.safety_margin) if isinstance(f, VirtualRCM) else f
+        for f in base.fixtures
+    ]
+    return Controller(base.robot, fixtures, dt=base.dt, weights=base.weights,
+                      max_tip_step=base.task.max_step, solver=solver,
+                      max_backtracks=base.max_backtracks, tasks=base.tasks)
+
+
+def _targets(setup, n: int) -> list[np.ndarray]:
+    ref = Reference(setup.path_world, setup.speed)
+    dt = setup.controller.dt
+    return [ref.at((k + 1) * dt) for k in range(n)]
+
+
+def _settled(setup, controller: Controller):
+    state = setup.robot.state(setup.q0)
+    for _ in range(200):
+        state = controller.step(state, setup.path_world[0]).state
+    return state
+
+
+def time_steps(setup, controller: Controller, targets) -> np.ndarray:
+    state = _settled(setup, controller)
+    times = np.empty(len(targets))
+    for k, target in enumerate(targets):
+        t0 = time.perf_counter()
+        result = controller.step(state, target)
+        times[k] = time.perf_counter() - t0
+        state = result.state
+    return times
+
+
+def breakdown(setup, controller: Controller, targets) -> dict[str, float]:
+    """Median time of each phase of one step [s], measured separately."""
+    state = _settled(setup, controller)
+    parts: dict[str, list[float]] = {"kinematics": [], "build (fixtures + objective)": [],
+                                     "solve": [], "exact check": []}
+    for target in targets:
+        t0 = time.perf_counter()
+        st = setup.robot.state(state.q)
+        t1 = time.perf_counter()
+        problem = controller.build(st, target)
+        t2 = time.perf_counter()
+        sol = controller.backend(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
+        t3 = time.perf_counter()
+        new_state = setup.robot.state(st.q + sol.x)
+        _ = [f.margin(new_state) for f in controller.fixtures]
+        t4 = time.perf_counter()
+        parts["kinematics"].append(t1 - t0)
+        parts["build (fixtures + objective)"].append(t2 - t1)
+        parts["solve"].append(t3 - t2)
+        parts["exact check"].append(t4 - t3)
+        state = new_state
+    return {k: float(np.median(v)) for k, v in parts.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps")
+    args = parser.parse_args()
+    n = 300 if args.quick else 2000
+    setup = load_scenario().build()
+    targets = _targets(setup, n)
+
+    print(f"Controller.step on the default set-up, {n} tracking steps each\n")
+    print(f"{'backend':<16} {'m':>3} {'median [us]':>12} {'p95 [us]':>10}")
+    for solver in available_solvers():
+        times = time_steps(setup, _controller(setup, solver, 16), targets)
+        print(f"{solver:<16} {16:>3} {np.median(times) * 1e6:>12.1f} {np.percentile(times, 95) * 1e6:>10.1f}")
+
+    print(f"\n{'backend':<16} {'m':>3} {'median [us]':>12} {'p95 [us]':>10}")
+    for sides in (4, 8, 16, 32, 64):
+        times = time_steps(setup, _controller(setup, "daqp", sides), targets)
+        print(f"{'daqp':<16} {sides:>3} {np.median(times) * 1e6:>12.1f} {np.percentile(times, 95) * 1e6:>10.1f}")
+
+    print("\nwhere one step's time goes (daqp, m = 16, medians):")
+    for name, seconds in breakdown(setup, _controller(setup, "daqp", 16), targets).items():
+        print(f"  {name:<30} {seconds * 1e6:8.1f} us")
+
+
+if __name__ == "__main__":
+    main()
