@@ -48,10 +48,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from .calibration import calibrate_file, fit_constant_curvature, read_calibration_csv
+    from .calibration import calibrate_file, fit_constant_curvature
 
     fit = calibrate_file(args.data, args.out)
-    data = read_calibration_csv(args.data)
+    data = fit.data
     cc, cc_x, cc_z = fit_constant_curvature(data)
     print(fit.summary())
     print(f"constant-curvature model (35 mm arc) for comparison: rms x {cc_x:.4f} mm, z {cc_z:.4f} mm")

@@ -145,7 +145,7 @@ class CoupledRobot:
 
     def check_q(self, q: object) -> np.ndarray:
         """Validate a configuration: shape (7,), finite, cable inside the SDM's range."""
-        qv = as_vector(q, 7, "configuration q")
+        qv = as_vector(q, 7, "configuration q").copy()  # never alias the caller's array
         lo, hi = self.sdm.cable_range
         cable = float(qv[6])
         if not lo - 1e-9 <= cable <= hi + 1e-9:

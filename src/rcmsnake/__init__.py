@@ -1,0 +1,51 @@
+"""rcmsnake: constrained control of a UR5 + snake-like manipulator through a remote center of motion.
+
+Implements Alambeigi et al., "Control of the Coupled Motion of a 6 DoF Robotic Arm and a
+Continuum Manipulator for the Treatment of Pelvis Osteolysis", and extends it. The API is
+SI (m, rad, s); the world frame is the arm's base frame.
+"""
+
+from .arm import UR3, UR5, UR10, DHArm, UR5e
+from .controller import Controller, QPProblem, StepResult, StepStatus
+from .exceptions import (
+    CableRangeError,
+    CalibrationError,
+    DataFileError,
+    InputError,
+    NoSolutionFound,
+    RcmSnakeError,
+    ScenarioError,
+    SolverError,
+    UnreachableError,
+)
+from .fixtures import (
+    Bounds,
+    CableLimits,
+    Constraint,
+    Fixture,
+    InsertionLimits,
+    JointPositionLimits,
+    JointVelocityLimits,
+    PlaneFixture,
+    ShaftConeFixture,
+    VirtualRCM,
+    rcm_distance,
+)
+from .robot import CoupledRobot, RobotState
+from .scenario import Scenario, Setup, load_scenario
+from .sdm import ConstantCurvatureSDM, SDMModel
+from .simulation import SimulationResult, simulate
+from .tasks import ShaftCenteringTask, TipPositionTask
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Bounds", "CableLimits", "CableRangeError", "CalibrationError", "ConstantCurvatureSDM",
+    "Constraint", "Controller", "CoupledRobot", "DHArm", "DataFileError", "Fixture",
+    "InputError", "InsertionLimits", "JointPositionLimits", "JointVelocityLimits",
+    "NoSolutionFound", "PlaneFixture", "QPProblem", "RcmSnakeError", "RobotState", "SDMModel",
+    "Scenario", "ScenarioError", "Setup", "ShaftCenteringTask", "ShaftConeFixture",
+    "SimulationResult", "SolverError", "StepResult", "StepStatus", "TipPositionTask", "UR3",
+    "UR5", "UR10", "UR5e", "UnreachableError", "VirtualRCM", "__version__", "load_scenario",
+    "rcm_distance", "simulate",
+]
