@@ -78,7 +78,9 @@ def comparison_table(metrics: dict, path_kind: str) -> str:
     paper = PAPER.get(path_kind)
 
     def fmt(x: float | None, nd: int = 3) -> str:
-        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+        if x is None or (isinstance(x, float) and math.isnan(x)):
+            return "-"
+        return f"{x:.{nd}g}" if 0 < abs(x) < 0.01 else f"{x:.{nd}f}"
 
     rows = [
         ("tip error mean [mm]", metrics["tip_error_mean_mm"], paper and paper["mean"]),
@@ -97,7 +99,7 @@ def comparison_table(metrics: dict, path_kind: str) -> str:
             ours_s = f"{metrics['cable_min_mm']:.2f}-{metrics['cable_max_mm']:.2f}"
             lines.append(f"{name:<{width}}  {ours_s:>12}  {'0-9':>8}")
             continue
-        nd = 0 if name.startswith("infeasible") else (1 if "us" in name else 3)
+        nd = 0 if name.startswith("infeasible") else (1 if "us" in name else 4)
         lines.append(f"{name:<{width}}  {fmt(ours, nd):>12}  {fmt(theirs, 2):>8}")
     if paper is None:
         lines.append(f"(the paper reports no figures for a '{path_kind}' path)")

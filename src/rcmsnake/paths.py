@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 from array import array
 from bisect import bisect_right
 from collections.abc import Callable, Iterator
@@ -29,6 +28,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from .fileio import atomic_file
 from .exceptions import DataFileError, InputError
 from .validation import as_vector, finite_scalar
 
@@ -474,23 +474,8 @@ def write_path_csv(path: str | os.PathLike[str], points_m: object) -> Path:
     p = Path(path)
     lines = ["x_mm,y_mm,z_mm\n"]
     lines += [f"{x:.6f},{y:.6f},{z:.6f}\n" for x, y, z in (pts * 1000.0).tolist()]
-    fd, tmp = -1, ""
-    try:
-        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fd = -1
-            fh.writelines(lines)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-        tmp = ""
-    except OSError as err:
-        raise DataFileError(f"{p}: cannot write path file: {err}") from err
-    finally:
-        if fd >= 0:
-            os.close(fd)
-        if tmp:
-            Path(tmp).unlink(missing_ok=True)
+    with atomic_file(p, what="path file") as fh:
+        fh.writelines(lines)
     return p
 
 

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .fileio import atomic_file
 from .exceptions import DataFileError, InputError, RcmSnakeError
 from .paths import HoleFrame
 from .validation import as_vector, finite_scalar
@@ -68,23 +68,8 @@ def _out_path(out_png: str | os.PathLike[str]) -> Path:
 
 def _save(fig: Any, out: Path) -> Path:
     """Render ``fig`` to ``out`` through a temporary file + os.replace."""
-    fd, tmp = -1, ""
-    try:
-        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=".png.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            fd = -1
-            fig.savefig(fh, format="png", dpi=_DPI)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
-        tmp = ""
-    except OSError as err:
-        raise DataFileError(f"{out}: cannot write figure: {err}") from err
-    finally:
-        if fd >= 0:
-            os.close(fd)
-        if tmp:
-            Path(tmp).unlink(missing_ok=True)
+    with atomic_file(out, what="figure", binary=True) as fh:
+        fig.savefig(fh, format="png", dpi=_DPI)
     return out
 
 

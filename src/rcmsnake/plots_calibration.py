@@ -8,13 +8,13 @@ own canvas, so no global pyplot state is touched.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from rcmsnake.calibration import CalibrationData, FitResult
-from rcmsnake.exceptions import DataFileError, InputError
+from rcmsnake.fileio import atomic_file
+from rcmsnake.exceptions import InputError
 from rcmsnake.sdm import ConstantCurvatureSDM, SDMModel, normalised_length
 
 __all__ = ["plot_fig4"]
@@ -145,16 +145,6 @@ def plot_fig4(
 def _save_atomic(fig: object, path: Path, dpi: int) -> Path:
     """Save through a temporary file in the target directory, then os.replace."""
     fmt = path.suffix.lstrip(".").lower() or "png"
-    tmp = ""
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".{fmt}")
-        os.close(fd)
-        fig.savefig(tmp, format=fmt, dpi=dpi)  # type: ignore[attr-defined]
-        os.replace(tmp, path)
-        tmp = ""
-    except OSError as err:
-        raise DataFileError(f"{path}: cannot write figure: {err}") from err
-    finally:
-        if tmp:
-            Path(tmp).unlink(missing_ok=True)
+    with atomic_file(path, what="figure", binary=True) as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi)  # type: ignore[attr-defined]
     return path

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
@@ -36,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rcmsnake.exceptions import CableRangeError, DataFileError, InputError
+from rcmsnake.fileio import atomic_file
 
 __all__ = [
     "CABLE_TOLERANCE",
@@ -572,24 +572,8 @@ def _decimal_text(d: Decimal) -> str:
 
 def _atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same directory + os.replace."""
-    fd = -1
-    tmp = ""
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fd = -1
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        tmp = ""
-    except OSError as err:
-        raise DataFileError(f"{path}: cannot write calibration file: {err}") from err
-    finally:
-        if fd >= 0:
-            os.close(fd)
-        if tmp:
-            Path(tmp).unlink(missing_ok=True)
+    with atomic_file(path, what="calibration file") as fh:
+        fh.write(text)
 
 
 class _Constant(float):
