@@ -77,8 +77,11 @@ class DHArm:
     def _check_q(self, q: object) -> list[float]:
         return as_vector(q, self.dof, f"{self.name} joint vector q").tolist()
 
-    def _chain(self, q: list[float]) -> list[tuple[list[float], list[float]]]:
-        """Frames 0..n as (R row-major 9 floats, p 3 floats), frame 0 the base; q checked."""
+    def chain(self, q: list[float]) -> list[tuple[list[float], list[float]]]:
+        """Frames 0..n as (R row-major 9 floats, p 3 floats), frame 0 the base.
+
+        For hot loops: ``q`` must be an already-checked list of floats.
+        """
         r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         px = py = pz = 0.0
         frames = [(r, [px, py, pz])]
@@ -100,7 +103,7 @@ class DHArm:
 
     def frames(self, q: object) -> np.ndarray:
         """All joint frames in the base frame, shape (n+1, 4, 4): base, joint 1, ..., flange."""
-        chain = self._chain(self._check_q(q))
+        chain = self.chain(self._check_q(q))
         out = np.zeros((len(chain), 4, 4))
         for k, (r, p) in enumerate(chain):
             out[k, :3, :3] = np.reshape(r, (3, 3))
@@ -117,7 +120,7 @@ class DHArm:
 
         Jacobian rows are [linear; angular] velocity in the base (world) frame.
         """
-        chain = self._chain(self._check_q(q))
+        chain = self.chain(self._check_q(q))
         r, p = chain[-1]
         ex, ey, ez = p
         rows = [[], [], [], [], [], []]

@@ -10,13 +10,17 @@ block labelled by the fixture that made it) so it can be inspected without solvi
 
 Safety is never traded for tracking:
 
-- **track** mode: the state satisfies every fixture, so ``dq = 0`` is feasible and the
-  QP always has a solution; a backend that still fails is reported (``solver_failed``)
-  and the robot holds.
-- **recovery** mode: the state is outside some fixture (e.g. after a disturbance). The
-  tracking term is dropped; the step minimises the remaining violation, may not worsen
-  any violated fixture nor leave any satisfied one. If it cannot reduce the violation,
-  the status is ``infeasible`` and names the conflicting fixtures; the robot holds.
+- **track** mode: the state satisfies every fixture. A linearised row the state is
+  slightly outside (a polygon corner, one step's linearisation error) asks for a part
+  (``pull_back``) of its excess back; should that be infeasible, the row only may not get
+  worse, so ``dq = 0`` is always feasible. A backend that still fails is reported
+  (``solver_failed``) and the robot holds.
+- **recovery** mode: the state is outside some fixture's exact limit (e.g. after a
+  disturbance). The tracking term is dropped; the step minimises the remaining
+  violation, may not worsen any violated fixture nor leave any satisfied one. If it
+  cannot reduce the violation, the status is ``infeasible``, ``conflicting`` names the
+  violated fixtures and those whose removal would let the violation shrink, and the
+  robot holds.
 - **exact check**: the QP is a linearisation, so the new state is evaluated exactly and
   every fixture's true margin must hold (or, for one already violated, not worsen). A
   step that fails is halved, up to ``max_backtracks`` times, then dropped (hold).
@@ -31,17 +35,22 @@ from typing import Sequence
 
 import numpy as np
 
-from .exceptions import InputError, RcmSnakeError
+from .exceptions import InputError, RcmSnakeError, SolverError
 from .fixtures.base import Bounds, Constraint, Fixture, StepContext
 from .robot import CoupledRobot, RobotState
-from .solvers import get_solver
+from .solvers import QPSolution, get_solver
 from .tasks import DEFAULT_WEIGHTS, ShaftCenteringTask, TipPositionTask, check_weights
 from .validation import as_vector, finite_scalar
 
 __all__ = ["Controller", "QPProblem", "StepResult", "StepStatus"]
 
-# Rounding allowance of the exact margin check [m or rad].
+# A fixture counts as violated when its exact margin is below -EXACT_TOLERANCE [m or rad]
+# (rounding allowance); the exact check uses the same threshold.
 EXACT_TOLERANCE = 1e-12
+# Weight of the violation rows in a recovery step's objective, against W's 2e-3..2e-2:
+# high enough that a step asks back all but ~1e-6 of the excess, low enough that P stays
+# well conditioned for every backend.
+RECOVERY_GAIN = 10.0
 
 
 class StepStatus(str, Enum):
@@ -70,6 +79,9 @@ class QPProblem:
         violated: Labels of fixtures the state already violates (exact margin < 0).
         margins: Exact margin of every fixture at ``state``, in fixture order.
         P, c, G, h, lb, ub: The assembled problem handed to the backend.
+        h_hold: Row bounds of the fallback in which no row may get worse (dq = 0 feasible).
+        recovery_G, recovery_h: Rows whose excess a recovery step reduces (``G dq <= h``
+            with ``h < 0``); empty in track mode.
     """
 
     mode: str
@@ -89,6 +101,9 @@ class QPProblem:
     h: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
+    h_hold: np.ndarray
+    recovery_G: np.ndarray
+    recovery_h: np.ndarray
 
     def block(self, label: str) -> Constraint | Bounds:
         """The constraint or bounds block made by the fixture named ``label``."""
@@ -151,6 +166,9 @@ class Controller:
             ``(P, c, G, h, lb, ub) -> QPSolution`` that may be replaced (fault injection,
             a custom solver).
         max_backtracks: How often the exact check may halve a step before holding.
+        pull_back: Fraction of a linearised row's excess to remove per step when the
+            state is slightly outside the row but inside the fixture's exact limit
+            (a polygon corner, or a step's linearisation error), in (0, 1].
         tasks: Secondary objectives with ``residual(state) -> (R, s)``, e.g.
             :class:`~rcmsnake.tasks.ShaftCenteringTask`; weighted by their own gains.
     """
@@ -158,13 +176,13 @@ class Controller:
     def __init__(self, robot: CoupledRobot, fixtures: Sequence[Fixture] = (), *, dt: float = 1 / 125,
                  weights: object = DEFAULT_WEIGHTS, max_tip_step: float | None = 0.002,
                  solver: str = "daqp", max_backtracks: int = 8,
-                 tasks: Sequence[ShaftCenteringTask] = ()) -> None:
+                 tasks: Sequence[ShaftCenteringTask] = (), pull_back: float = 0.5) -> None:
         self.robot = robot
         self.fixtures = tuple(fixtures)
-        names = [f.name for f in self.fixtures]
         for f in self.fixtures:
             if not isinstance(f, Fixture):
                 raise InputError(f"fixtures must be Fixture objects, got {f!r}")
+        names = [f.name for f in self.fixtures]
         if len(set(names)) != len(names):
             raise InputError(f"fixture names must be unique, got {names}")
         self.dt = finite_scalar(dt, "dt", lo=0.0, lo_open=True, unit="s")
@@ -178,6 +196,7 @@ class Controller:
             raise InputError(f"max_backtracks must be a non-negative integer, got {max_backtracks!r}")
         self.max_backtracks = max_backtracks
         self.tasks = tuple(tasks)
+        self.pull_back = finite_scalar(pull_back, "pull_back", lo=0.0, lo_open=True, hi=1.0)
         self._ctx = StepContext(self.dt)
 
     # ------------------------------------------------------------------ build
@@ -198,35 +217,43 @@ class Controller:
         target_v = as_vector(target, 3, "target")
         tip_v = state.tip if tip is None else as_vector(tip, 3, "measured tip")
         dx = self.task.error(tip_v, target_v)
-        R = state.tip_jacobian
-
         rows: list[Constraint] = []
         boxes: list[Bounds] = []
         for fixture in self.fixtures:
             block = fixture.constraint(state, self._ctx)
             (rows if isinstance(block, Constraint) else boxes).append(block)
-
-        lb, ub = _intersect(boxes)
         margins = tuple(f.margin(state) for f in self.fixtures)
-        violated = tuple(f.name for f, m in zip(self.fixtures, margins) if m < 0.0)
-        G, h_raw = _stack(rows)
-        # A row outside its bound may not get worse (bound 0), so dq = 0 is always
-        # feasible. Where the fixture's exact margin still holds (linearisation error, a
-        # polygon corner) that is all, and tracking goes on.
-        h = np.maximum(h_raw, 0.0)
+        violated = tuple(f.name for f, m in zip(self.fixtures, margins) if m < -EXACT_TOLERANCE)
+        return self._assemble(state, target_v, dx, tuple(rows), tuple(boxes), violated, margins)
 
+    def _assemble(self, state: RobotState, target: np.ndarray, dx: np.ndarray,
+                  rows: tuple[Constraint, ...], boxes: tuple[Bounds, ...],
+                  violated: tuple[str, ...], margins: tuple[float, ...]) -> QPProblem:
+        lb, ub, box_G, box_h = _intersect(boxes, violated)
+        G, h_raw = _stack(rows)
         if violated:
-            mode = "recovery"
-            # No tracking term: reduce the excess of the violated fixtures' rows.
             owner = np.concatenate([np.full(r.h.shape[0], r.label in violated) for r in rows]) \
                 if rows else np.zeros(0, dtype=bool)
-            bad = owner & (h_raw < 0.0)
-            Gv = G[bad]
-            hv = h_raw[bad]
-            P = Gv.T @ Gv + self._w2
-            c = -(Gv.T @ hv)
+        else:
+            owner = np.zeros(h_raw.shape[0], dtype=bool)
+        outside = h_raw < 0.0
+        # Rows of violated fixtures may not get worse; rows the state is only slightly
+        # outside ask for part of the excess back; the fallback lets neither get worse.
+        h_hold = np.where(outside, 0.0, h_raw)
+        h = np.where(outside & ~owner, self.pull_back * h_raw, h_hold)
+        R = state.tip_jacobian
+        if violated:
+            mode = "recovery"
+            bad = owner & outside
+            rec_G = np.vstack((G[bad], box_G))
+            rec_h = np.concatenate((h_raw[bad], box_h))
+            # A high gain makes the regularisation negligible: the whole excess is asked
+            # back, as far as the speed and the other fixtures allow.
+            P = RECOVERY_GAIN**2 * (rec_G.T @ rec_G) + self._w2
+            c = -RECOVERY_GAIN**2 * (rec_G.T @ rec_h)
         else:
             mode = "track"
+            rec_G, rec_h = _NO_ROWS, _NO_VALUES
             R_all, s_all = R, dx
             if self.tasks:
                 extra = [t.residual(state) for t in self.tasks]
@@ -234,10 +261,16 @@ class Controller:
                 s_all = np.concatenate([dx] + [e[1] for e in extra])
             P = R_all.T @ R_all + self._w2
             c = -(R_all.T @ s_all)
-        return QPProblem(mode, state, target_v, dx, R, dx, self.weights, tuple(rows), tuple(boxes),
-                         violated, margins, P, c, G, h, lb, ub)
+        return QPProblem(mode, state, target, dx, R, dx, self.weights, rows, boxes, violated,
+                         margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
     # ------------------------------------------------------------------ step
+    def _solve(self, problem: QPProblem, h: np.ndarray) -> QPSolution:
+        try:
+            return self.backend(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
+        except SolverError as err:
+            return QPSolution(None, False, f"backend error: {err}", 0.0)
+
     def step(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """One control step from ``q`` towards ``target``; see the module docstring."""
         t0 = time.perf_counter()
@@ -251,42 +284,32 @@ class Controller:
             return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0,
                               self._conflicts(problem),
                               "position boxes of several fixtures do not intersect")
-        sol = self.backend(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
+        sol = self._solve(problem, problem.h)
+        solve_time = sol.solve_time
+        if not sol.found and problem.h is not problem.h_hold and (problem.h < problem.h_hold).any():
+            sol = self._solve(problem, problem.h_hold)  # no pull-back: dq = 0 is feasible
+            solve_time += sol.solve_time
         if not sol.found:
-            if problem.mode == "recovery":
-                return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, sol.solve_time,
-                                  self._conflicts(problem), f"no recovery step exists ({sol.status})")
-            return self._hold(problem, StepStatus.SOLVER_FAILED, err, t0, t1, sol.solve_time, (),
-                              f"QP backend {self.solver_name!r} failed on a feasible problem: {sol.status}")
+            return self._hold(problem, StepStatus.SOLVER_FAILED, err, t0, t1, solve_time, (),
+                              f"QP backend {self.solver_name!r} failed on a feasible problem: "
+                              f"{sol.status}")
         dq = np.minimum(np.maximum(sol.x, problem.lb), problem.ub)
 
-        if problem.mode == "recovery":
-            Gv_reduction = self._violation_reduction(problem, dq)
-            if Gv_reduction <= 1e-12 and not self._boxes_violated(problem):
-                return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, sol.solve_time,
-                                  self._conflicts(problem),
-                                  "the violated fixtures cannot be relieved without leaving others")
+        if problem.mode == "recovery" and not _reduces(problem, dq):
+            return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, solve_time,
+                              self._conflicts(problem),
+                              "the violated fixtures cannot be relieved without leaving others")
 
-        old_margins = problem.margins
         backtracks = 0
-        failing: list[str] = []
         while True:
             q_new = state.q + dq
-            try:
-                new_state = self.robot.state(q_new)
-            except RcmSnakeError as err_state:  # e.g. the cable left the calibrated range
-                failing = [f"model: {err_state}"]
-                new_state = None
-            if new_state is not None:
-                failing = [
-                    f.name for f, m0 in zip(self.fixtures, old_margins)
-                    if f.margin(new_state) < min(0.0, m0) - EXACT_TOLERANCE
-                ]
-                if not failing:
-                    break
+            failing = self._exact_failures(problem.margins, q_new)
+            if isinstance(failing, RobotState):
+                new_state = failing
+                break
             if backtracks == self.max_backtracks:
-                return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, sol.solve_time,
-                                  tuple(failing),
+                return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, solve_time,
+                                  failing,
                                   f"the step failed the exact check of {', '.join(failing)} "
                                   f"after {backtracks} halvings")
             dq = 0.5 * dq
@@ -294,15 +317,29 @@ class Controller:
 
         if problem.mode == "recovery":
             status = StepStatus.RECOVERY
+            message = f"recovering from {', '.join(problem.violated)}"
+        elif backtracks:
+            status = StepStatus.SCALED
+            message = f"step halved {backtracks} time(s) by the exact check"
         else:
-            status = StepStatus.SCALED if backtracks else StepStatus.OK
-        message = {
-            StepStatus.OK: "",
-            StepStatus.SCALED: f"step halved {backtracks} time(s) by the exact check",
-            StepStatus.RECOVERY: f"recovering from {', '.join(problem.violated)}",
-        }[status]
-        return StepResult(dq, q_new, status, new_state, err, self._active(problem, dq), problem.violated,
-                          (), backtracks, message, t1 - t0, sol.solve_time, time.perf_counter() - t0)
+            status, message = StepStatus.OK, ""
+        return StepResult(dq, q_new, status, new_state, err, self._active(problem, dq),
+                          problem.violated, (), backtracks, message, t1 - t0, solve_time,
+                          time.perf_counter() - t0)
+
+    def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray
+                        ) -> RobotState | tuple[str, ...]:
+        """The new state if every fixture's exact margin holds (or, where it was violated,
+        does not worsen); else the names of the fixtures that fail."""
+        try:
+            new_state = self.robot.state(q_new)
+        except RcmSnakeError as err:  # e.g. the cable left the model's calibrated range
+            return (f"model: {err}",)
+        failing = tuple(
+            f.name for f, m0 in zip(self.fixtures, old_margins)
+            if f.margin(new_state) < min(-EXACT_TOLERANCE, m0)
+        )
+        return failing or new_state
 
     # ------------------------------------------------------------------ helpers
     def _hold(self, problem: QPProblem, status: StepStatus, err: float, t0: float, t1: float,
@@ -327,44 +364,62 @@ class Controller:
                 active.append(b.label)
         return tuple(active)
 
-    @staticmethod
-    def _violation_reduction(problem: QPProblem, dq: np.ndarray) -> float:
-        """How much the step reduces the violated fixtures' rows' excess [m or rad]."""
-        reduction = 0.0
-        for r in problem.constraints:
-            if r.label in problem.violated:
-                bad = r.h < 0.0
-                reduction += float(-np.sum((r.G @ dq)[bad]))
-        return reduction
-
-    @staticmethod
-    def _boxes_violated(problem: QPProblem) -> bool:
-        return any(b.recoverable and b.label in problem.violated for b in problem.bounds)
-
     def _conflicts(self, problem: QPProblem) -> tuple[str, ...]:
-        """Fixtures whose removal alone makes the problem solvable (else all violated)."""
-        labels = [b.label for b in (*problem.constraints, *problem.bounds)]
-        conflicts = []
-        for skip in labels:
-            lb, ub = _intersect([b for b in problem.bounds if b.label != skip])
-            if np.any(lb > ub):
+        """The violated fixtures, and each other fixture whose removal alone would let the
+        step reduce the violation (or, for disjoint boxes, make them intersect)."""
+        blockers = []
+        for f in self.fixtures:
+            if f.name in problem.violated:
                 continue
-            G, h = _stack([r for r in problem.constraints if r.label != skip])
-            if self.backend(problem.P, problem.c, G, np.maximum(h, 0.0), lb, ub).found:
-                conflicts.append(skip)
-        return tuple(conflicts) if conflicts else problem.violated or tuple(labels)
+            rows = tuple(r for r in problem.constraints if r.label != f.name)
+            boxes = tuple(b for b in problem.bounds if b.label != f.name)
+            if len(rows) + len(boxes) == len(problem.constraints) + len(problem.bounds):
+                continue  # this fixture contributed nothing
+            trial = self._assemble(problem.state, problem.target, problem.dx, rows, boxes,
+                                   problem.violated, problem.margins)
+            if (trial.lb > trial.ub).any():
+                continue
+            if (problem.lb > problem.ub).any():
+                blockers.append(f.name)
+                continue
+            sol = self._solve(trial, trial.h_hold)
+            if sol.found and _reduces(trial, np.minimum(np.maximum(sol.x, trial.lb), trial.ub)):
+                blockers.append(f.name)
+        return problem.violated + tuple(blockers)
+
+
+_NO_ROWS = np.zeros((0, 7))
+_NO_VALUES = np.zeros(0)
+_NO_ROWS.setflags(write=False)
+_NO_VALUES.setflags(write=False)
+
+
+def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
+    """Does ``dq`` reduce the recovery rows' total excess by a meaningful amount?"""
+    if problem.recovery_h.shape[0] == 0:
+        return False
+    excess = float(-problem.recovery_h.sum())
+    reduction = float(-(problem.recovery_G @ dq).sum())
+    return reduction > max(1e-12, 1e-6 * excess)
 
 
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:
     """All rows as one (G, h); h as the fixtures gave it."""
     if not rows:
-        return np.zeros((0, 7)), np.zeros(0)
+        return _NO_ROWS, _NO_VALUES
+    if len(rows) == 1:
+        return rows[0].G, rows[0].h
     return np.vstack([r.G for r in rows]), np.concatenate([r.h for r in rows])
 
 
-def _intersect(boxes: Sequence[Bounds]) -> tuple[np.ndarray, np.ndarray]:
-    """Intersection of the boxes. Position-type (recoverable) boxes are clamped into the
-    speed boxes, so a state outside one moves back inside as fast as allowed."""
+def _intersect(boxes: Sequence[Bounds], violated: tuple[str, ...]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Intersect the boxes into (lb, ub), and the recovery rows of violated ones.
+
+    Speed boxes bound the step. A position-type (recoverable) box the state lies outside
+    only forbids moving further out; the recovery rows ``G dq <= h`` (h < 0) ask to move
+    back inside, as far as the speed and the other fixtures allow.
+    """
     speed_lb = np.full(7, -np.inf)
     speed_ub = np.full(7, np.inf)
     pos_lb = np.full(7, -np.inf)
@@ -376,5 +431,13 @@ def _intersect(boxes: Sequence[Bounds]) -> tuple[np.ndarray, np.ndarray]:
         else:
             np.maximum(speed_lb, b.lb, out=speed_lb)
             np.minimum(speed_ub, b.ub, out=speed_ub)
-    return (np.maximum(speed_lb, np.minimum(pos_lb, speed_ub)),
-            np.minimum(speed_ub, np.maximum(pos_ub, speed_lb)))
+    lb = np.maximum(speed_lb, np.minimum(pos_lb, 0.0))
+    ub = np.minimum(speed_ub, np.maximum(pos_ub, 0.0))
+    if not violated:
+        return lb, ub, _NO_ROWS, _NO_VALUES
+    below = pos_lb > EXACT_TOLERANCE
+    above = pos_ub < -EXACT_TOLERANCE
+    eye = np.eye(7)
+    G = np.vstack((-eye[below], eye[above]))
+    h = np.concatenate((-pos_lb[below], pos_ub[above]))
+    return lb, ub, G, h

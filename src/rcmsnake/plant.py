@@ -78,8 +78,12 @@ class DataSDM:
         return np.array([float(self._x(c)), 0.0, float(self._z(c))]) * 1e-3
 
     def tip_derivative(self, cable: float) -> np.ndarray:
-        """d tip / d cable [m/m]."""
-        c = self._clamped_mm(cable)
+        """d tip / d cable [m/m]; zero outside the data range, where the tip is held."""
+        c = finite_scalar(cable, "cable", unit="m")
+        lo, hi = self._range
+        if not lo <= c <= hi:
+            return np.zeros(3)
+        c *= 1e3
         return np.array([float(self._dx(c)), 0.0, float(self._dz(c))])
 
     def tip_and_derivative(self, cable: float) -> tuple[np.ndarray, np.ndarray]:

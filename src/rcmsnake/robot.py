@@ -39,7 +39,7 @@ class RobotState:
 
     Attributes (world frame, SI units):
         q: The 7-vector configuration.
-        flange: Flange pose (4, 4).
+        flange: Flange pose (4, 4) (a property, built on request).
         arm_jacobian: Arm geometric Jacobian at the flange (6, 6), rows [linear; angular].
         axis_point: Flange origin, a point of the shaft axis [m].
         axis: Unit direction of the shaft axis (flange z), pointing towards the snake.
@@ -49,34 +49,63 @@ class RobotState:
     """
 
     __slots__ = (
-        "q", "flange", "arm_jacobian", "axis_point", "axis", "snake_base", "tip",
-        "tip_jacobian", "_axis_jacobian", "_closest",
+        "q", "arm_jacobian", "axis_point", "axis", "snake_base", "tip", "tip_jacobian",
+        "_rot", "_axis_jacobian", "_closest",
     )
 
     def __init__(self, robot: "CoupledRobot", q: np.ndarray) -> None:
+        # Scalar arithmetic throughout, a few arrays built at the end: this runs once or
+        # twice per control tick and small numpy operations cost microseconds each.
         self.q = q
-        flange, jac = robot.arm.fk_jacobian(q[:6])
-        rot = flange[:3, :3]
-        self.flange = flange
-        self.arm_jacobian = jac
-        self.axis_point = flange[:3, 3]
-        self.axis = rot[:, 2]
-        tip_local, dtip_local = robot.sdm.tip_and_derivative(float(q[6]))
-        # SDM tip in flange coordinates: roll about the shaft, then the tool offset.
+        qs = q.tolist()
+        chain = robot.arm.chain(qs[:6])
+        r, (px, py, pz) = chain[-1]
+        tip_local, dtip_local = robot.sdm.tip_and_derivative(qs[6])
         cr, sr = robot._roll_cs
+        length = robot.tool_length
         tx, tz = float(tip_local[0]), float(tip_local[2])
         dx, dz = float(dtip_local[0]), float(dtip_local[2])
-        tip_flange = np.array([cr * tx, sr * tx, robot.tool_length + tz])
-        dtip_flange = np.array([cr * dx, sr * dx, dz])
-        offset = rot @ tip_flange
-        self.snake_base = self.axis_point + robot.tool_length * self.axis
-        self.tip = self.axis_point + offset
-        tip_jac = np.empty((3, 7))
-        tip_jac[:, :6] = jac[:3] - skew(offset) @ jac[3:]
-        tip_jac[:, 6] = rot @ dtip_flange
-        self.tip_jacobian = tip_jac
+        # SDM tip in flange coordinates: roll about the shaft, then the tool offset.
+        fx, fy, fz = cr * tx, sr * tx, length + tz
+        ox = r[0] * fx + r[1] * fy + r[2] * fz
+        oy = r[3] * fx + r[4] * fy + r[5] * fz
+        oz = r[6] * fx + r[7] * fy + r[8] * fz
+        ex, ey, ez = px + ox, py + oy, pz + oz  # tip
+        gx, gy, gz = cr * dx, sr * dx, dz  # d tip / d cable, flange coordinates
+        jv0, jv1, jv2, jw0, jw1, jw2, t0, t1, t2 = ([] for _ in range(9))
+        for ri, pi in chain[:-1]:
+            zx, zy, zz = ri[2], ri[5], ri[8]
+            ax, ay, az = px - pi[0], py - pi[1], pz - pi[2]
+            bx, by, bz = ex - pi[0], ey - pi[1], ez - pi[2]
+            jv0.append(zy * az - zz * ay)
+            jv1.append(zz * ax - zx * az)
+            jv2.append(zx * ay - zy * ax)
+            jw0.append(zx)
+            jw1.append(zy)
+            jw2.append(zz)
+            t0.append(zy * bz - zz * by)
+            t1.append(zz * bx - zx * bz)
+            t2.append(zx * by - zy * bx)
+        t0.append(r[0] * gx + r[1] * gy + r[2] * gz)
+        t1.append(r[3] * gx + r[4] * gy + r[5] * gz)
+        t2.append(r[6] * gx + r[7] * gy + r[8] * gz)
+        self.arm_jacobian = np.array(jv0 + jv1 + jv2 + jw0 + jw1 + jw2).reshape(6, 6)
+        self.tip_jacobian = np.array(t0 + t1 + t2).reshape(3, 7)
+        self._rot = r
+        self.axis_point = np.array((px, py, pz))
+        self.axis = np.array((r[2], r[5], r[8]))
+        self.snake_base = np.array((px + length * r[2], py + length * r[5], pz + length * r[8]))
+        self.tip = np.array((ex, ey, ez))
         self._axis_jacobian: np.ndarray | None = None
         self._closest: tuple[list[float], tuple[np.ndarray, float, np.ndarray]] | None = None
+
+    @property
+    def flange(self) -> np.ndarray:
+        """Flange pose (4, 4) in the world."""
+        out = np.eye(4)
+        out[:3, :3] = np.reshape(self._rot, (3, 3))
+        out[:3, 3] = self.axis_point
+        return out
 
     def point_jacobian(self, offset: np.ndarray) -> np.ndarray:
         """Linear Jacobian (3, 7) of a point rigidly attached to the flange.

@@ -41,7 +41,43 @@ from .tasks import ShaftCenteringTask
 __all__ = ["Scenario", "Setup", "default_scenario_text", "initial_configuration", "load_scenario"]
 
 SCHEMA_VERSION = 1
-_PLANE_KEYS = {"point_mm": list, "normal": list, "body": str}
+_PLANE_KEYS = ("point_mm", "normal", "body")
+# Keys naming a file: resolved against the scenario file's folder when read.
+_FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"))
+# (section, key) -> (lowest, highest, lowest excluded); None = unbounded.
+_RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
+    ("robot", "tool_length_mm"): (0.0, None, True),
+    ("hole", "radius_mm"): (0.0, None, True),
+    ("hole", "polygon_sides"): (3, None, False),
+    ("hole", "safety_margin_mm"): (0.0, None, False),
+    ("fixtures", "cone_max_deg"): (0.0, 90.0, True),
+    ("fixtures", "cable_min_mm"): (0.0, None, False),
+    ("fixtures", "cable_max_mm"): (0.0, None, True),
+    ("control", "rate_hz"): (0.0, None, True),
+    ("control", "max_tip_step_mm"): (0.0, None, True),
+    ("control", "weight_arm_mm_per_rad"): (0.0, None, True),
+    ("control", "weight_cable"): (0.0, None, True),
+    ("control", "centering_gain"): (0.0, None, False),
+    ("control", "max_backtracks"): (0, None, False),
+    ("limits", "joint_speed_deg_s"): (0.0, None, True),
+    ("limits", "cable_speed_mm_s"): (0.0, None, True),
+    ("limits", "speed_scale"): (0.0, 1.0, True),
+    ("path", "speed_mm_s"): (0.0, None, True),
+    ("path", "settle_max_s"): (0.0, None, True),
+    ("plant", "backlash_mm"): (0.0, None, False),
+    ("plant", "joint_noise_rad"): (0.0, None, False),
+    ("plant", "cable_noise_mm"): (0.0, None, False),
+    ("plant", "lag_ticks"): (0, None, False),
+    ("plant", "seed"): (0, None, False),
+    ("sensing", "tip_noise_mm"): (0.0, None, False),
+    ("sensing", "gate_mm"): (0.0, None, True),
+    ("faults", "sensor_jump_mm"): (0.0, None, False),
+}
+_CHOICES = {
+    ("path", "kind"): (*BUILTIN_PATHS, "csv"),
+    ("path", "frame"): ("hole", "world"),
+    ("plant", "model"): ("controller", "data"),
+}
 
 
 def default_scenario_text() -> str:
@@ -105,6 +141,77 @@ def _check_value(ref: object, value: object, name: str, origin: str) -> object:
     raise ScenarioError(f"{origin}: '{name}' has an unsupported type")  # pragma: no cover
 
 
+def _validate(data: dict[str, Any], origin: str) -> None:
+    """Value checks beyond types: ranges, choices, fault tick lists, planes."""
+    for (section, key), (lo, hi, lo_open) in _RANGES.items():
+        value = data[section][key]
+        for v in value if isinstance(value, list) else [value]:
+            if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+                raise ScenarioError(
+                    f"{origin}: '{section}.{key}' must be {_bound_text(lo, hi, lo_open)}, got {value!r}"
+                )
+    for (section, key), options in _CHOICES.items():
+        if data[section][key] not in options:
+            raise ScenarioError(
+                f"{origin}: '{section}.{key}' must be one of {', '.join(options)}, "
+                f"got {data[section][key]!r}"
+            )
+    if data["robot"]["arm"] not in ARM_PRESETS:
+        raise ScenarioError(
+            f"{origin}: 'robot.arm' {data['robot']['arm']!r} is not a preset ({', '.join(ARM_PRESETS)})"
+        )
+    fx, ins = data["fixtures"], data["insertion"]
+    if fx["cable_min_mm"] >= fx["cable_max_mm"]:
+        raise ScenarioError(f"{origin}: 'fixtures.cable_min_mm' must be below 'fixtures.cable_max_mm'")
+    if not ins["min_depth_mm"] < ins["max_depth_mm"]:
+        raise ScenarioError(f"{origin}: 'insertion.min_depth_mm' must be below 'insertion.max_depth_mm'")
+    if not ins["min_depth_mm"] <= ins["initial_depth_mm"] <= ins["max_depth_mm"]:
+        raise ScenarioError(
+            f"{origin}: 'insertion.initial_depth_mm' must lie in [min_depth_mm, max_depth_mm], "
+            f"got {ins['initial_depth_mm']}"
+        )
+    if data["hole"]["safety_margin_mm"] >= data["hole"]["radius_mm"]:
+        raise ScenarioError(f"{origin}: 'hole.safety_margin_mm' must be below 'hole.radius_mm'")
+    if data["path"]["kind"] == "csv" and not data["path"]["file"]:
+        raise ScenarioError(f"{origin}: 'path.kind' = 'csv' needs 'path.file'")
+    faults = data["faults"]
+    for key in ("solver_fail_ticks", "sensor_jump_ticks"):
+        ticks = faults[key]
+        if not all(_is_tick(v) for v in ticks):
+            raise ScenarioError(f"{origin}: 'faults.{key}' must be a list of tick numbers >= 0, got {ticks!r}")
+    ranges = faults["cable_stick_ticks"]
+    if not all(isinstance(v, list) and len(v) == 2 and all(map(_is_tick, v)) and v[0] < v[1]
+               for v in ranges):
+        raise ScenarioError(
+            f"{origin}: 'faults.cable_stick_ticks' must be a list of [start, stop) tick pairs, got {ranges!r}"
+        )
+    for k, plane in enumerate(fx["planes"]):
+        where = f"fixtures.planes[{k}]"
+        if not isinstance(plane, dict) or set(plane) - set(_PLANE_KEYS) or not {"point_mm", "normal"} <= set(plane):
+            raise ScenarioError(
+                f"{origin}: '{where}' must be a table with point_mm, normal and optionally body, got {plane!r}"
+            )
+        for key in ("point_mm", "normal"):
+            v = plane[key]
+            if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) and math.isfinite(x) for x in v)):
+                raise ScenarioError(f"{origin}: '{where}.{key}' must be a list of 3 finite numbers, got {v!r}")
+        if plane.get("body", "tip") not in ("tip", "snake_base"):
+            raise ScenarioError(f"{origin}: '{where}.body' must be 'tip' or 'snake_base', got {plane['body']!r}")
+
+
+def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
+    if lo == 0 and hi is None:
+        return "positive (> 0)" if lo_open else "non-negative (>= 0)"
+    parts = [f"{'>' if lo_open else '>='} {lo}"] if lo is not None else []
+    if hi is not None:
+        parts.append(f"<= {hi}")
+    return " and ".join(parts)
+
+
+def _is_tick(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
 def load_scenario(path: str | Path | None = None) -> "Scenario":
     """Read a scenario TOML file over the embedded default (``None``: the default)."""
     default = _default_data()
@@ -129,7 +236,12 @@ def load_scenario(path: str | Path | None = None) -> "Scenario":
             f"{p}: scenario schema_version {version} is newer than this rcmsnake supports "
             f"({SCHEMA_VERSION}); upgrade rcmsnake"
         )
-    return Scenario(_merge(default, user, "", str(p)), p)
+    data = _merge(default, user, "", str(p))
+    for section, key in _FILE_KEYS:  # relative to the scenario file, recorded absolute
+        name = data[section][key]
+        if name and name != "default" and not Path(name).is_absolute():
+            data[section][key] = str((p.parent / name).resolve())
+    return Scenario(data, p)
 
 
 def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray, depth: float,
@@ -186,16 +298,11 @@ class Scenario:
     def __init__(self, data: dict[str, Any], path: Path | None) -> None:
         self.data = data
         self.path = path
+        _validate(data, self._origin())
 
     # -- helpers -------------------------------------------------------------------
     def _origin(self) -> str:
         return str(self.path) if self.path else "default scenario"
-
-    def _resolve_file(self, name: str) -> Path:
-        p = Path(name)
-        if not p.is_absolute() and self.path is not None:
-            p = self.path.parent / p
-        return p
 
     def with_overrides(self, **sections: dict[str, Any]) -> "Scenario":
         """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
@@ -203,18 +310,13 @@ class Scenario:
 
     # -- building ------------------------------------------------------------------
     def arm(self) -> DHArm:
-        name = self.data["robot"]["arm"]
-        if name not in ARM_PRESETS:
-            raise ScenarioError(
-                f"{self._origin()}: robot.arm {name!r} is not a preset ({', '.join(ARM_PRESETS)})"
-            )
-        return ARM_PRESETS[name]()
+        return ARM_PRESETS[self.data["robot"]["arm"]]()
 
     def sdm(self) -> SDMModel:
         name = self.data["robot"]["sdm_calibration"]
         if name == "default":
             return SDMModel.default()
-        return SDMModel.load(self._resolve_file(name))
+        return SDMModel.load(name)
 
     def robot(self) -> CoupledRobot:
         r = self.data["robot"]
@@ -240,14 +342,7 @@ class Scenario:
                                 scale=lim["speed_scale"]),
             ShaftConeFixture(hole.axis, math.radians(fx["cone_max_deg"])),
         ]
-        for k, plane in enumerate(fx["planes"]):
-            where = f"fixtures.planes[{k}]"
-            if not isinstance(plane, dict) or set(plane) - set(_PLANE_KEYS) or "point_mm" not in plane \
-                    or "normal" not in plane:
-                raise ScenarioError(
-                    f"{self._origin()}: {where} must be a table with point_mm, normal and "
-                    f"optionally body, got {plane!r}"
-                )
+        for k, plane in enumerate(fx["planes"]):  # checked by _validate
             out.append(PlaneFixture(np.array(plane["point_mm"], dtype=float) * 1e-3,
                                     np.array(plane["normal"], dtype=float),
                                     body=plane.get("body", "tip"), name=f"plane{k}"))
@@ -255,8 +350,6 @@ class Scenario:
 
     def controller(self, robot: CoupledRobot, hole: HoleFrame) -> Controller:
         c = self.data["control"]
-        if c["rate_hz"] <= 0:
-            raise ScenarioError(f"{self._origin()}: control.rate_hz must be positive")
         weights = [c["weight_arm_mm_per_rad"] * 1e-3] * 6 + [c["weight_cable"]]
         tasks = [ShaftCenteringTask(hole.origin, c["centering_gain"])] if c["centering_gain"] > 0 else []
         return Controller(robot, self.fixtures(robot, hole), dt=1.0 / c["rate_hz"], weights=weights,
@@ -268,21 +361,10 @@ class Scenario:
         p = self.data["path"]
         kind = p["kind"]
         if kind == "csv":
-            if not p["file"]:
-                raise ScenarioError(f"{self._origin()}: path.kind = 'csv' needs path.file")
-            points = read_path_csv(self._resolve_file(p["file"]))
-        elif kind in BUILTIN_PATHS:
-            points = BUILTIN_PATHS[kind]()
+            points = read_path_csv(p["file"])
         else:
-            raise ScenarioError(
-                f"{self._origin()}: path.kind {kind!r} is not one of csv, {', '.join(BUILTIN_PATHS)}"
-            )
-        frame = p["frame"]
-        if frame == "hole":
-            return hole.to_world(points)
-        if frame == "world":
-            return points
-        raise ScenarioError(f"{self._origin()}: path.frame must be 'hole' or 'world', got {frame!r}")
+            points = BUILTIN_PATHS[kind]()
+        return hole.to_world(points) if p["frame"] == "hole" else points
 
     def build(self) -> Setup:
         """Build robot, fixtures, controller, initial configuration and path."""
@@ -297,16 +379,18 @@ class Scenario:
         d = self.data
         cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
         seed = np.radians(d["robot"]["seed_joints_deg"])
-        depth = d["insertion"]["initial_depth_mm"] * 1e-3
-        ins = d["insertion"]
-        if not ins["min_depth_mm"] <= ins["initial_depth_mm"] <= ins["max_depth_mm"]:
+        arm = robot.arm
+        if np.any(seed < arm.q_min) or np.any(seed > arm.q_max):
             raise ScenarioError(
-                f"{self._origin()}: insertion.initial_depth_mm must lie in "
-                f"[min_depth_mm, max_depth_mm], got {ins['initial_depth_mm']}"
+                f"{self._origin()}: 'robot.seed_joints_deg' {d['robot']['seed_joints_deg']} lies "
+                f"outside the {arm.name}'s joint limits "
+                f"[{np.degrees(arm.q_min[0]):.0f}, {np.degrees(arm.q_max[0]):.0f}] deg"
             )
-        q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0)
+        depth = d["insertion"]["initial_depth_mm"] * 1e-3
+        try:
+            q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0)
+        except ScenarioError as err:
+            raise ScenarioError(f"{self._origin()}: {err}") from None
         speed = d["path"]["speed_mm_s"] * 1e-3
-        if speed <= 0:
-            raise ScenarioError(f"{self._origin()}: path.speed_mm_s must be positive")
         return Setup(robot, controller, hole, q0, self.path_points(hole), speed,
                      d["hole"]["radius_mm"] * 1e-3)

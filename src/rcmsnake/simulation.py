@@ -110,37 +110,18 @@ class _Samples:
         return out
 
 
-def _tick_set(values: object, name: str) -> set[int]:
-    if not isinstance(values, list) or not all(isinstance(v, int) and v >= 0 for v in values):
-        raise ScenarioError(f"faults.{name} must be a list of non-negative tick numbers, got {values!r}")
-    return set(values)
-
-
-def _tick_ranges(values: object, name: str) -> list[tuple[int, int]]:
-    ok = isinstance(values, list) and all(
-        isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and x >= 0 for x in v)
-        and v[0] < v[1] for v in values
-    )
-    if not ok:
-        raise ScenarioError(f"faults.{name} must be a list of [start, stop) tick pairs, got {values!r}")
-    return [(a, b) for a, b in values]
-
-
 def _plant_robot(scenario: Scenario, robot: CoupledRobot) -> CoupledRobot:
-    model = scenario.data["plant"]["model"]
-    if model == "controller":
+    if scenario.data["plant"]["model"] == "controller":
         return robot
-    if model == "data":
-        name = scenario.data["plant"]["calibration_csv"]
-        if name == "default":
-            from importlib import resources
+    name = scenario.data["plant"]["calibration_csv"]
+    if name == "default":
+        from importlib import resources
 
-            with resources.as_file(resources.files("rcmsnake") / "data/sdm_calibration.csv") as p:
-                data = read_calibration_csv(p)
-        else:
-            data = read_calibration_csv(scenario._resolve_file(name))
-        return CoupledRobot(robot.arm, DataSDM(data), robot.tool_length, robot.roll)
-    raise ScenarioError(f"plant.model must be 'controller' or 'data', got {model!r}")
+        with resources.as_file(resources.files("rcmsnake") / "data/sdm_calibration.csv") as p:
+            data = read_calibration_csv(p)
+    else:
+        data = read_calibration_csv(name)
+    return CoupledRobot(robot.arm, DataSDM(data), robot.tool_length, robot.roll)
 
 
 def _check_reachable(scenario: Scenario, setup: Setup) -> None:
@@ -211,9 +192,9 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     d = scenario.data
     _check_reachable(scenario, setup)
     faults = d["faults"]
-    fail_ticks = _tick_set(faults["solver_fail_ticks"], "solver_fail_ticks")
-    jump_ticks = _tick_set(faults["sensor_jump_ticks"], "sensor_jump_ticks")
-    stick = _tick_ranges(faults["cable_stick_ticks"], "cable_stick_ticks")
+    fail_ticks = set(faults["solver_fail_ticks"])  # values checked with the scenario
+    jump_ticks = set(faults["sensor_jump_ticks"])
+    stick = [(a, b) for a, b in faults["cable_stick_ticks"]]
 
     controller = setup.controller
     dt = controller.dt
@@ -237,12 +218,13 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     cone = next((f for f in controller.fixtures if isinstance(f, ShaftConeFixture)), None)
 
     tmp_dir = None
+    created = None  # the first output ancestor this run created, removed on failure
     csv_file = None
     writer = None
     if out_dir is not None:
         out_dir = Path(out_dir)
-        if out_dir.exists() and not out_dir.is_dir():
-            raise ScenarioError(f"output path {out_dir} exists and is not a directory")
+        _check_replaceable(out_dir)
+        created = _first_missing(out_dir.parent)
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         tmp_dir = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
         shutil.rmtree(tmp_dir, ignore_errors=True)
@@ -325,8 +307,7 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     except BaseException:
         if csv_file is not None:
             csv_file.close()
-        if tmp_dir is not None:
-            shutil.rmtree(tmp_dir, ignore_errors=True)
+        _discard(tmp_dir, created)
         raise
     finally:
         controller.backend = solver.inner
@@ -373,7 +354,7 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
         write_outputs(result, tmp_dir, plots=plots)
         _move_into_place(tmp_dir, out_dir)
     except BaseException:
-        shutil.rmtree(tmp_dir, ignore_errors=True)
+        _discard(tmp_dir, created)
         raise
     return SimulationResult(metrics, result.samples, setup, out_dir)
 
@@ -420,6 +401,42 @@ def _json_default(value: object) -> object:
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+OUTPUT_FILES = ("trajectory.csv", "metrics.json", "fig7_tracking.png", "fig8_configurations.png",
+                "tip_error.png")
+
+
+def _check_replaceable(out_dir: Path) -> None:
+    """A run replaces its output directory whole: refuse one holding anything else."""
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise ScenarioError(f"output path {out_dir} exists and is not a directory")
+    foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in OUTPUT_FILES)
+    if foreign:
+        raise ScenarioError(
+            f"output directory {out_dir} holds files rcmsnake did not write "
+            f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+            "choose another --out, a run replaces the whole directory"
+        )
+
+
+def _first_missing(directory: Path) -> Path | None:
+    """The topmost ancestor of ``directory`` (or itself) that does not exist yet."""
+    missing = None
+    for p in (directory, *directory.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+def _discard(tmp_dir: Path | None, created: Path | None) -> None:
+    if tmp_dir is not None:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    if created is not None:
+        shutil.rmtree(created, ignore_errors=True)
 
 
 def _move_into_place(tmp_dir: Path, out_dir: Path) -> None:

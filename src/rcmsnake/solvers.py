@@ -21,6 +21,9 @@ __all__ = ["QPSolution", "available_solvers", "get_solver"]
 
 _INF = 1e30  # DAQP's "no bound"
 _FAR = 1e6  # a bound no step comes near (dq is in rad and m)
+# DAQP's default primal tolerance (1e-6) is a micrometre here: rows are in metres, and a
+# pull-back row asks for micrometres. 1e-10 keeps constraint violations below 0.1 nm.
+_DAQP_PRIMAL_TOL = 1e-10
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,7 +65,7 @@ def _daqp_direct() -> Backend:
         sense = np.zeros(n + h.shape[0], dtype=np.int32)
         t0 = time.perf_counter()
         try:
-            x, _, flag, _ = daqp.solve(P, c, G, bu, bl, sense)
+            x, _, flag, _ = daqp.solve(P, c, G, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
         except Exception as err:  # the binding raises on malformed input
             raise SolverError(f"daqp failed: {err}") from err
         dt = time.perf_counter() - t0
@@ -76,6 +79,7 @@ def _daqp_direct() -> Backend:
 def _via_qpsolvers(name: str) -> Backend:
     import qpsolvers
 
+    settings = {"primal_tol": _DAQP_PRIMAL_TOL} if name == "daqp" else {}
     if name not in qpsolvers.available_solvers:
         raise SolverError(
             f"QP backend {name!r} is not installed (available: "
@@ -90,7 +94,7 @@ def _via_qpsolvers(name: str) -> Backend:
         t0 = time.perf_counter()
         try:
             x = qpsolvers.solve_qp(P, c, G if G.shape[0] else None, h if h.shape[0] else None,
-                                   lb=lb, ub=ub, solver=name)
+                                   lb=lb, ub=ub, solver=name, **settings)
         except Exception as err:  # qpsolvers wraps backend errors in its own types
             raise SolverError(f"{name} failed: {err}") from err
         dt = time.perf_counter() - t0

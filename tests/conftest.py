@@ -1,0 +1,102 @@
+"""Shared set-ups for the robot, fixture and controller tests.
+
+The default scenario is built once per session (it solves the initial pose by least
+squares); tests that change a controller build their own from it with ``make_controller``
+so no test leaks a replaced backend or a tightened fixture into another.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmsnake.arm import UR5
+from rcmsnake.controller import Controller
+from rcmsnake.robot import CoupledRobot
+from rcmsnake.scenario import load_scenario
+
+try:
+    from rcmsnake.sdm import SDMModel
+
+    def default_sdm():
+        return SDMModel.default()
+except ImportError:  # pragma: no cover - the fitted model is not importable yet
+    from rcmsnake.sdm import ConstantCurvatureSDM
+
+    def default_sdm():
+        return ConstantCurvatureSDM()
+
+
+@pytest.fixture(scope="session")
+def setup():
+    """The default scenario's set-up (robot, controller, hole, q0, path)."""
+    return load_scenario().build()
+
+
+@pytest.fixture(scope="session")
+def robot(setup) -> CoupledRobot:
+    return setup.robot
+
+
+@pytest.fixture(scope="session")
+def sdm():
+    return default_sdm()
+
+
+@pytest.fixture(scope="session")
+def ur5_robot(sdm) -> CoupledRobot:
+    """UR5 + the default SDM model, 30 cm tool, no roll."""
+    return CoupledRobot(UR5(), sdm)
+
+
+@pytest.fixture()
+def make_controller(setup):
+    """Factory: a fresh controller with the default settings; any of them may be replaced.
+
+    ``make_controller(fixtures=None, replace=(), add=(), **settings)``: ``fixtures``
+    replaces the default list, ``replace`` swaps fixtures of the same name, ``add``
+    appends fixtures.
+    """
+    base = setup.controller
+
+    def make(fixtures=None, *, replace=(), add=(), **settings) -> Controller:
+        fx = list(base.fixtures if fixtures is None else fixtures)
+        for new in replace:
+            names = [f.name for f in fx]
+            assert new.name in names, f"no fixture named {new.name!r} to replace"
+            fx[names.index(new.name)] = new
+        fx.extend(add)
+        kwargs = {"dt": base.dt, "weights": base.weights, "max_tip_step": base.task.max_step,
+                  "solver": base.solver_name, "max_backtracks": base.max_backtracks,
+                  "tasks": base.tasks}
+        kwargs.update(settings)
+        return Controller(base.robot, fx, **kwargs)
+
+    return make
+
+
+def random_unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+@pytest.fixture()
+def unit():
+    """``unit(rng)``: a uniformly random unit 3-vector."""
+    return random_unit
+
+
+def drive(controller: Controller, q, target, steps: int):
+    """Step ``controller`` from ``q`` towards ``target``; return the list of results."""
+    results = []
+    for _ in range(steps):
+        res = controller.step(q, target)
+        results.append(res)
+        q = res.state
+    return results
+
+
+@pytest.fixture()
+def run():
+    """``run(controller, q, target, steps)`` -> list of StepResult."""
+    return drive

@@ -1,0 +1,420 @@
+"""Property-based tests: every controller step keeps every hard guarantee, under any set-up.
+
+Hypothesis draws whole scenarios -- the screw hole moved by up to +-50 mm and tilted by up
+to 20 deg, epsilon 1-5 mm, 4-64 polygon sides, weights over four decades, with and without
+the centring task -- and drives the controller towards reachable and unreachable targets
+(1-100 mm away in random directions) and along short random paths. After **every** step:
+
+- the exact RCM distance is <= epsilon;
+- the cable lies inside the SDM's calibrated range and the CableLimits;
+- the arm joints lie inside their limits; the insertion depth and the shaft angle too;
+- ``|dq_i| <= speed_i * dt`` (+1e-12); nothing commanded is NaN or infinite;
+- a held step (``infeasible`` / ``solver_failed``) commands exactly ``dq = 0``.
+
+Runs are deterministic (``derandomize=True``, no example database) and bounded. Each test
+prints a one-line summary (``pytest -s``): scenarios and steps tried, the worst value seen.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, Phase, assume, given, settings
+from hypothesis import strategies as st
+
+from rcmsnake.controller import StepStatus
+from rcmsnake.exceptions import InputError, RcmSnakeError, ScenarioError
+from rcmsnake.fixtures import (
+    CableLimits,
+    InsertionLimits,
+    JointPositionLimits,
+    JointVelocityLimits,
+    ShaftConeFixture,
+    VirtualRCM,
+    insertion_depth,
+    rcm_distance,
+)
+from rcmsnake.paths import Reference
+from rcmsnake.scenario import load_scenario
+from rcmsnake.solvers import QPSolution
+
+ROUNDING = 1e-12  # [m, rad]: the controller's own exact-check allowance
+
+PROPERTY_SETTINGS = dict(
+    derandomize=True,
+    database=None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
+
+BASE = load_scenario()
+_DEFAULT_RCM_MM = np.array(BASE.data["hole"]["rcm_mm"])
+_DEFAULT_AXIS = np.array(BASE.data["hole"]["axis"]) / np.linalg.norm(BASE.data["hole"]["axis"])
+
+
+# --------------------------------------------------------------------------- bookkeeping
+@dataclass
+class Tally:
+    """What a property test tried and the worst values it saw (printed at the end)."""
+
+    name: str
+    scenarios: int = 0
+    skipped: int = 0
+    steps: int = 0
+    worst: dict[str, float] = field(default_factory=dict)
+    statuses: dict[str, int] = field(default_factory=dict)
+
+    def see(self, key: str, value: float) -> None:
+        self.worst[key] = max(self.worst.get(key, -math.inf), float(value))
+
+    def line(self) -> str:
+        worst = ", ".join(f"{k} {v:.6g}" for k, v in sorted(self.worst.items()))
+        status = ", ".join(f"{k} {v}" for k, v in sorted(self.statuses.items()))
+        return (f"[{self.name}] scenarios {self.scenarios} (skipped {self.skipped}), steps "
+                f"{self.steps}; worst: {worst}; statuses: {status}")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The hard limits of one set-up, read from its controller's fixtures."""
+
+    rcm: VirtualRCM
+    insertion: InsertionLimits
+    cable: CableLimits
+    joints: JointPositionLimits
+    speed_step: np.ndarray  # per-tick |dq| limits
+    cone: ShaftConeFixture
+    cable_range: tuple[float, float]
+
+    @classmethod
+    def of(cls, controller) -> "Limits":
+        by_type = {type(f): f for f in controller.fixtures}
+        return cls(by_type[VirtualRCM], by_type[InsertionLimits], by_type[CableLimits],
+                   by_type[JointPositionLimits],
+                   np.asarray(by_type[JointVelocityLimits].speeds) * controller.dt,
+                   by_type[ShaftConeFixture], controller.robot.sdm.cable_range)
+
+
+def assert_state_safe(state, lim: Limits, tally: Tally | None = None) -> None:
+    """The exact hard guarantees at one state."""
+    q = state.q
+    assert np.all(np.isfinite(q)), f"non-finite configuration {q}"
+    dist = rcm_distance(state, lim.rcm.point)
+    assert dist <= lim.rcm.radius + ROUNDING, (
+        f"RCM distance {dist * 1e3:.9f} mm > epsilon {lim.rcm.radius * 1e3:.9f} mm")
+    lo, hi = lim.cable_range
+    cable = float(q[6])
+    assert lo - ROUNDING <= cable <= hi + ROUNDING, f"cable {cable} outside calibrated [{lo}, {hi}]"
+    assert lim.cable.lo - ROUNDING <= cable <= lim.cable.hi + ROUNDING, (
+        f"cable {cable} outside CableLimits [{lim.cable.lo}, {lim.cable.hi}]")
+    assert np.all(q[:6] >= lim.joints.q_min - ROUNDING) and np.all(q[:6] <= lim.joints.q_max + ROUNDING)
+    depth = insertion_depth(state, lim.insertion.point)
+    assert lim.insertion.min_depth - ROUNDING <= depth <= lim.insertion.max_depth + ROUNDING, (
+        f"insertion depth {depth * 1e3:.9f} mm outside "
+        f"[{lim.insertion.min_depth * 1e3}, {lim.insertion.max_depth * 1e3}] mm")
+    angle = lim.cone.angle(state)
+    assert angle <= lim.cone.max_angle + ROUNDING, f"shaft angle {math.degrees(angle)} deg past the cone"
+    if tally is not None:
+        tally.see("rcm_dist/eps", dist / lim.rcm.radius)
+        tally.see("cable_past_range_m", max(lo - cable, cable - hi))
+        tally.see("depth_past_limits_m", max(lim.insertion.min_depth - depth,
+                                             depth - lim.insertion.max_depth))
+        tally.see("shaft_angle/cone", angle / lim.cone.max_angle)
+
+
+def assert_step_safe(result, q_before: np.ndarray, lim: Limits, tally: Tally | None = None) -> None:
+    """Every hard guarantee of one step result (see the module docstring)."""
+    dq = result.dq
+    assert dq.shape == (7,) and np.all(np.isfinite(dq)), f"non-finite command {dq}"
+    assert np.all(np.abs(dq) <= lim.speed_step + 1e-12), (
+        f"|dq| {np.abs(dq).tolist()} exceeds the per-tick limits {lim.speed_step.tolist()}")
+    assert isinstance(result.status, StepStatus)
+    if result.held:
+        assert np.array_equal(dq, np.zeros(7)), f"{result.status.value} step commands {dq}"
+        assert np.array_equal(result.q, q_before)
+    assert np.array_equal(result.q, q_before + dq)
+    assert np.array_equal(result.state.q, result.q)
+    assert_state_safe(result.state, lim, tally)
+    if tally is not None:
+        tally.steps += 1
+        tally.statuses[result.status.value] = tally.statuses.get(result.status.value, 0) + 1
+        tally.see("|dq|/limit", float(np.max(np.abs(dq) / lim.speed_step)))
+
+
+# --------------------------------------------------------------------------- strategies
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _tilted_axis(tilt_deg: float, azimuth: float) -> list[float]:
+    """The default hole axis tilted by ``tilt_deg`` towards ``azimuth`` about it."""
+    e1 = _unit(np.cross(_DEFAULT_AXIS, [0.0, 1.0, 0.0]))
+    e2 = np.cross(_DEFAULT_AXIS, e1)
+    perp = math.cos(azimuth) * e1 + math.sin(azimuth) * e2
+    t = math.radians(tilt_deg)
+    return (math.cos(t) * _DEFAULT_AXIS + math.sin(t) * perp).tolist()
+
+
+def _log_uniform(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0**e))
+
+
+@st.composite
+def scenario_overrides(draw) -> dict:
+    """Overrides of the default scenario: a random but physically sensible set-up."""
+    offset = [draw(st.floats(-50.0, 50.0)) for _ in range(3)]
+    return {
+        "hole": {
+            "rcm_mm": (_DEFAULT_RCM_MM + offset).tolist(),
+            "axis": _tilted_axis(draw(st.floats(0.0, 20.0)), draw(st.floats(0.0, 2 * math.pi))),
+            "radius_mm": draw(st.floats(1.0, 5.0)),
+            "polygon_sides": draw(st.integers(4, 64)),
+        },
+        "insertion": {"initial_depth_mm": draw(st.floats(26.0, 54.0))},
+        "robot": {"roll_deg": draw(st.floats(-180.0, 180.0))},
+        "control": {
+            "weight_arm_mm_per_rad": draw(_log_uniform(0.02, 200.0)),
+            "weight_cable": draw(_log_uniform(2e-4, 2.0)),
+            "centering_gain": draw(st.sampled_from([0.0, 0.3, 1.0])),
+            "max_tip_step_mm": draw(st.sampled_from([0.5, 2.0, 5.0])),
+        },
+    }
+
+
+unit_vectors = st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(
+    lambda v: 0.1 < math.sqrt(sum(x * x for x in v)) <= 1.0).map(lambda v: _unit(np.array(v)))
+
+# One leg of a run: hold a far or near target, or follow a short random path.
+moves = st.one_of(
+    st.tuples(st.just("target"), st.floats(1.0, 100.0), unit_vectors, st.integers(10, 40)),
+    st.tuples(st.just("path"), st.lists(st.tuples(st.floats(1.0, 30.0), unit_vectors),
+                                        min_size=1, max_size=4),
+              st.floats(1.0, 60.0), st.integers(10, 30)),
+)
+
+
+def _build(overrides: dict, tally: Tally):
+    try:
+        setup = BASE.with_overrides(**overrides).build()
+    except ScenarioError:
+        tally.skipped += 1
+        assume(False)
+    tally.scenarios += 1
+    return setup
+
+
+def _targets(move, tip: np.ndarray, dt: float):
+    """The per-tick targets of one move, starting from the current tip."""
+    if move[0] == "target":
+        _, dist_mm, direction, steps = move
+        target = tip + direction * dist_mm * 1e-3
+        return [target] * steps
+    _, legs, speed_mm_s, steps = move
+    points = [tip]
+    for dist_mm, direction in legs:
+        points.append(points[-1] + direction * dist_mm * 1e-3)
+    ref = Reference(np.array(points), speed_mm_s * 1e-3)
+    return [ref.at((k + 1) * dt) for k in range(steps)]
+
+
+# --------------------------------------------------------------------------- properties
+def test_every_step_keeps_every_hard_guarantee():
+    """Random set-ups x reachable/unreachable targets and short paths: all guarantees hold."""
+    tally = Tally("hard guarantees")
+
+    @settings(max_examples=50, **PROPERTY_SETTINGS)
+    @given(overrides=scenario_overrides(), plan=st.lists(moves, min_size=1, max_size=4))
+    def check(overrides, plan):
+        setup = _build(overrides, tally)
+        controller = setup.controller
+        lim = Limits.of(controller)
+        state = controller.robot.state(setup.q0)
+        assert_state_safe(state, lim)
+        budget = 60  # steps per scenario: the plan is repeated until they are used
+        while budget:
+            for move in plan:
+                for target in _targets(move, state.tip, controller.dt):
+                    if budget == 0:
+                        return
+                    budget -= 1
+                    result = controller.step(state, target)
+                    assert_step_safe(result, state.q, lim, tally)
+                    state = result.state
+
+    check()
+    print("\n" + tally.line())
+    assert tally.scenarios >= 40 and tally.steps >= 2400, tally.line()
+
+
+def test_guarantees_hold_with_a_failing_solver_and_a_wrong_tip_measurement():
+    """The backend fails on random ticks and the measured tip is off by up to 5 mm: the
+    failing ticks hold exactly (``solver_failed``, dq = 0) and nothing unsafe is commanded."""
+    tally = Tally("faulty solver / measured tip")
+
+    @settings(max_examples=25, **PROPERTY_SETTINGS)
+    @given(overrides=scenario_overrides(), move=moves,
+           fail=st.lists(st.booleans(), min_size=40, max_size=40),
+           tip_offsets=st.lists(st.tuples(st.floats(0.0, 5.0), unit_vectors), min_size=40,
+                                max_size=40))
+    def check(overrides, move, fail, tip_offsets):
+        setup = _build(overrides, tally)
+        controller = setup.controller
+        inner = controller.backend
+        tick = {"k": 0}
+
+        def flaky(P, c, G, h, lb, ub):
+            if fail[tick["k"]]:
+                return QPSolution(None, False, "injected", 0.0)
+            return inner(P, c, G, h, lb, ub)
+
+        controller.backend = flaky
+        lim = Limits.of(controller)
+        state = controller.robot.state(setup.q0)
+        targets = _targets(move, state.tip, controller.dt)
+        for k in range(40):
+            tick["k"] = k
+            mm, direction = tip_offsets[k]
+            measured = state.tip + direction * mm * 1e-3
+            result = controller.step(state, targets[k % len(targets)], tip=measured)
+            assert_step_safe(result, state.q, lim, tally)
+            if fail[k] and result.violated == ():
+                assert result.status is StepStatus.SOLVER_FAILED, result.message
+            state = result.state
+
+    check()
+    print("\n" + tally.line())
+    assert tally.statuses.get("solver_failed", 0) > 0
+
+
+def test_recovery_never_worsens_a_violated_fixture_nor_leaves_a_satisfied_one():
+    """From a state pushed outside the RCM / insertion fixtures (a disturbance), every step
+    keeps each satisfied fixture satisfied, never worsens a violated one, and holds with
+    dq = 0 when it reports ``infeasible``."""
+    tally = Tally("recovery")
+
+    @settings(max_examples=25, **PROPERTY_SETTINGS)
+    @given(overrides=scenario_overrides(), push=st.floats(0.0, 3.0),
+           direction=unit_vectors, joint=st.integers(0, 5), kick=st.floats(0.003, 0.02),
+           sign=st.sampled_from([-1.0, 1.0]), move=moves)
+    def check(overrides, push, direction, joint, kick, sign, move):
+        setup = _build(overrides, tally)
+        controller = setup.controller
+        robot = controller.robot
+        lim = Limits.of(controller)
+        q = setup.q0.copy()
+        q[joint] += sign * kick  # a disturbance of one joint (0.2 to 1.1 deg)
+        state = robot.state(q)
+        targets = _targets(move, state.tip + direction * push * 1e-3, controller.dt)
+        for k in range(40):
+            target = targets[k % len(targets)]
+            margins = [f.margin(state) for f in controller.fixtures]
+            result = controller.step(state, target)
+            dq = result.dq
+            assert np.all(np.isfinite(dq)) and np.all(np.abs(dq) <= lim.speed_step + 1e-12)
+            if result.held:
+                assert np.array_equal(dq, np.zeros(7))
+            for f, m0 in zip(controller.fixtures, margins):
+                m1 = f.margin(result.state)
+                assert m1 >= min(0.0, m0) - ROUNDING, (
+                    f"{f.name}: margin {m0!r} -> {m1!r} ({result.status.value})")
+                tally.see(f"{f.name}_worsened_by", max(0.0, min(0.0, m0) - m1))
+            tally.steps += 1
+            tally.statuses[result.status.value] = tally.statuses.get(result.status.value, 0) + 1
+            state = result.state
+
+    check()
+    print("\n" + tally.line())
+    assert tally.statuses.get("recovery", 0) > 0, tally.line()
+
+
+_garbage = st.one_of(
+    st.just(None), st.text(max_size=5), st.booleans(),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=8),
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).map(
+        lambda v: v[:2] + [float("nan")]),
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).map(
+        lambda v: v[:1] + [float("inf")] + v[2:]),
+    st.lists(st.lists(st.floats(-1, 1), min_size=3, max_size=3), min_size=2, max_size=2),
+    st.dictionaries(st.text(max_size=2), st.integers(), max_size=2),
+)
+
+
+def test_bad_inputs_raise_the_packages_own_error_never_a_command():
+    """Garbage targets, measured tips and configurations: an RcmSnakeError (never a
+    numpy/daqp exception, never a NaN command)."""
+    setup = BASE.build()
+    controller = setup.controller
+    tally = Tally("bad inputs")
+
+    @settings(max_examples=120, **PROPERTY_SETTINGS)
+    @given(where=st.sampled_from(["target", "tip", "q"]), value=_garbage)
+    def check(where, value):
+        good_target = setup.path_world[0]
+        args = {"q": setup.q0, "target": good_target, "tip": None}
+        args[where] = value
+        try:
+            as_array = np.asarray(value, dtype=float)
+            well_formed = as_array.shape == ((7,) if where == "q" else (3,)) and np.all(
+                np.isfinite(as_array))
+        except (TypeError, ValueError):
+            well_formed = False
+        if where == "tip" and value is None:
+            well_formed = True
+        if well_formed:
+            # a valid vector: either a step, or (q with the cable outside its range) an error
+            try:
+                result = controller.step(args["q"], args["target"], tip=args["tip"])
+            except RcmSnakeError:
+                return
+            assert np.all(np.isfinite(result.dq))
+            return
+        tally.steps += 1
+        with pytest.raises(RcmSnakeError) as info:
+            controller.step(args["q"], args["target"], tip=args["tip"])
+        assert isinstance(info.value, InputError), repr(info.value)
+
+    check()
+    print("\n" + tally.line())
+    assert tally.steps >= 60
+
+
+def test_after_an_unreachable_target_a_reachable_one_is_reached_again():
+    """Liveness (best effort, but a permanent hold is a defect): push the tip towards an
+    unreachable target until the fixtures stop it, then ask for the path start, which the
+    set-up reached at the outset. The controller must get there, not hold for ever at the
+    fixture boundary it was stopped on.
+
+    No shrinking phase: the first failing set-up is reported as generated.
+    """
+    tally = Tally("liveness")
+
+    @settings(max_examples=20, phases=[Phase.explicit, Phase.reuse, Phase.generate],
+              **PROPERTY_SETTINGS)
+    @given(overrides=scenario_overrides(), dist=st.floats(40.0, 100.0), direction=unit_vectors)
+    def check(overrides, dist, direction):
+        setup = _build(overrides, tally)
+        controller = setup.controller
+        state = controller.robot.state(setup.q0)
+        far = state.tip + direction * dist * 1e-3
+        for _ in range(60):
+            state = controller.step(state, far).state
+        home = controller.robot.state(setup.q0).tip  # where the set-up started: reachable
+        held = 0
+        for _ in range(400):
+            result = controller.step(state, home)
+            held += result.held
+            state = result.state
+        error = float(np.linalg.norm(state.tip - home))
+        tally.steps += 460
+        tally.see("final_error_mm", error * 1e3)
+        assert error < 1e-4, (
+            f"stuck {error * 1e3:.3f} mm from a reachable target after 400 ticks, {held} of them "
+            f"held; last: {result.status.value}: {result.message}; margins "
+            + ", ".join(f"{f.name} {f.margin(state):.3g}" for f in controller.fixtures))
+
+    check()
+    print("\n" + tally.line())
