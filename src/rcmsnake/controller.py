@@ -29,7 +29,7 @@ Safety is never traded for tracking:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Sequence
 
@@ -124,7 +124,7 @@ class StepResult:
         state: Kinematic state at ``q`` (reuse it as the next step's input).
         tip_error: Distance from the (estimated or measured) tip to the target before
             the step [m].
-        active: Fixtures whose constraint is active at the solution.
+        active: Fixtures whose constraint is active at the solution (computed on request).
         violated: Fixtures the state violated before the step.
         conflicting: Fixtures that prevented a safe step (infeasible steps only).
         backtracks: How often the exact check halved the step.
@@ -137,7 +137,6 @@ class StepResult:
     status: StepStatus
     state: RobotState
     tip_error: float
-    active: tuple[str, ...]
     violated: tuple[str, ...]
     conflicting: tuple[str, ...]
     backtracks: int
@@ -145,6 +144,14 @@ class StepResult:
     build_time: float
     solve_time: float
     step_time: float
+    problem: QPProblem | None = field(default=None, repr=False)
+
+    @property
+    def active(self) -> tuple[str, ...]:
+        """Fixtures with a constraint active (within 1 nm / 1 nrad) at ``dq``."""
+        if self.problem is None or self.held:
+            return ()
+        return _active(self.problem, self.dq)
 
     @property
     def held(self) -> bool:
@@ -323,9 +330,8 @@ class Controller:
             message = f"step halved {backtracks} time(s) by the exact check"
         else:
             status, message = StepStatus.OK, ""
-        return StepResult(dq, q_new, status, new_state, err, self._active(problem, dq),
-                          problem.violated, (), backtracks, message, t1 - t0, solve_time,
-                          time.perf_counter() - t0)
+        return StepResult(dq, q_new, status, new_state, err, problem.violated, (), backtracks,
+                          message, t1 - t0, solve_time, time.perf_counter() - t0, problem)
 
     def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray
                         ) -> RobotState | tuple[str, ...]:
@@ -345,24 +351,9 @@ class Controller:
     def _hold(self, problem: QPProblem, status: StepStatus, err: float, t0: float, t1: float,
               solve_time: float, conflicting: tuple[str, ...], message: str) -> StepResult:
         state = problem.state
-        return StepResult(np.zeros(7), state.q.copy(), status, state, err, (), problem.violated,
-                          conflicting, 0, message, t1 - t0, solve_time, time.perf_counter() - t0)
-
-    @staticmethod
-    def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
-        """Fixtures with a constraint active (within 1 nm / 1 nrad) at ``dq``."""
-        active = []
-        slack = (problem.h - problem.G @ dq).tolist()
-        start = 0
-        for r in problem.constraints:
-            stop = start + r.h.shape[0]
-            if min(slack[start:stop]) <= 1e-9:
-                active.append(r.label)
-            start = stop
-        for b in problem.bounds:
-            if (dq <= b.lb + 1e-12).any() or (dq >= b.ub - 1e-12).any():
-                active.append(b.label)
-        return tuple(active)
+        return StepResult(np.zeros(7), state.q.copy(), status, state, err, problem.violated,
+                          conflicting, 0, message, t1 - t0, solve_time, time.perf_counter() - t0,
+                          problem)
 
     def _conflicts(self, problem: QPProblem) -> tuple[str, ...]:
         """The violated fixtures, and each other fixture whose removal alone would let the
@@ -390,8 +381,26 @@ class Controller:
 
 _NO_ROWS = np.zeros((0, 7))
 _NO_VALUES = np.zeros(0)
-_NO_ROWS.setflags(write=False)
-_NO_VALUES.setflags(write=False)
+_MINUS_INF = np.full(7, -np.inf)
+_PLUS_INF = np.full(7, np.inf)
+for _constant in (_NO_ROWS, _NO_VALUES, _MINUS_INF, _PLUS_INF):
+    _constant.setflags(write=False)
+
+
+def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
+    """Fixtures with a constraint active (within 1 nm / 1 nrad) at ``dq``."""
+    active = []
+    slack = (problem.h - problem.G @ dq).tolist()
+    start = 0
+    for r in problem.constraints:
+        stop = start + r.h.shape[0]
+        if min(slack[start:stop]) <= 1e-9:
+            active.append(r.label)
+        start = stop
+    for b in problem.bounds:
+        if (dq <= b.lb + 1e-12).any() or (dq >= b.ub - 1e-12).any():
+            active.append(b.label)
+    return tuple(active)
 
 
 def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
@@ -420,10 +429,10 @@ def _intersect(boxes: Sequence[Bounds], violated: tuple[str, ...]
     only forbids moving further out; the recovery rows ``G dq <= h`` (h < 0) ask to move
     back inside, as far as the speed and the other fixtures allow.
     """
-    speed_lb = np.full(7, -np.inf)
-    speed_ub = np.full(7, np.inf)
-    pos_lb = np.full(7, -np.inf)
-    pos_ub = np.full(7, np.inf)
+    speed_lb = _MINUS_INF.copy()
+    speed_ub = _PLUS_INF.copy()
+    pos_lb = _MINUS_INF.copy()
+    pos_ub = _PLUS_INF.copy()
     for b in boxes:
         if b.recoverable:
             np.maximum(pos_lb, b.lb, out=pos_lb)
