@@ -100,3 +100,19 @@ def drive(controller: Controller, q, target, steps: int):
 def run():
     """``run(controller, q, target, steps)`` -> list of StepResult."""
     return drive
+
+
+@pytest.fixture(scope="session")
+def default_cli_run(tmp_path_factory: pytest.TempPathFactory):
+    """``rcmsnake simulate`` with no arguments, run once per test session in a fresh working
+    directory (it writes ``results/`` there); returns that directory."""
+    import subprocess
+    import sys
+
+    base = tmp_path_factory.mktemp("default_cli_run")
+    proc = subprocess.run([sys.executable, "-m", "rcmsnake.cli", "simulate"], check=False,
+                          cwd=base, capture_output=True, text=True, timeout=600)
+    (base / "stdout.txt").write_text(proc.stdout, encoding="utf-8")
+    (base / "stderr.txt").write_text(proc.stderr, encoding="utf-8")
+    assert proc.returncode == 0, proc.stderr
+    return base

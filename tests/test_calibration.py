@@ -203,7 +203,7 @@ def test_fit_refuses_unusable_data_and_options(shipped: CalibrationData) -> None
 def test_plot_fig4_writes_an_image(
     tmp_path: Path, shipped: CalibrationData, shipped_fit: FitResult
 ) -> None:
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (a dev dependency: its absence is a failure)
     from rcmsnake.plots_calibration import plot_fig4
 
     cc, _, _ = fit_constant_curvature(shipped)

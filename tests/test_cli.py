@@ -16,13 +16,6 @@ from rcmsnake.cli import main
 from rcmsnake.paths import lesion_boundary, write_path_csv
 from rcmsnake.scenario import load_scenario
 
-try:
-    import rcmsnake.plots  # noqa: F401
-
-    PLOTS = True
-except ImportError:  # the figures are optional; the run is tested with --no-plots then
-    PLOTS = False
-
 COLUMNS_LINE = (
     "t_s,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,cable_mm,tip_x_mm,tip_y_mm,tip_z_mm,"
     "target_x_mm,target_y_mm,target_z_mm,tip_error_mm,rcm_dist_mm,status"
@@ -38,26 +31,6 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 # ----------------------------------------------------------------------------- helpers
-def default_run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``rcmsnake simulate`` with no arguments, run once per test session (shared with
-    test_simulation.py through the session's base temp directory); returns its working dir."""
-    base = tmp_path_factory.getbasetemp() / "default_cli_run"
-    if not (base / "results" / "metrics.json").exists():
-        base.mkdir(exist_ok=True)
-        cmd = [sys.executable, "-m", "rcmsnake.cli", "simulate"] + ([] if PLOTS else ["--no-plots"])
-        proc = subprocess.run(cmd, check=False, cwd=base, capture_output=True, text=True,
-                              timeout=600)
-        (base / "stdout.txt").write_text(proc.stdout, encoding="utf-8")
-        (base / "stderr.txt").write_text(proc.stderr, encoding="utf-8")
-        assert proc.returncode == 0, proc.stderr
-    return base
-
-
-@pytest.fixture(scope="session")
-def default_cli_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return default_run_dir(tmp_path_factory)
-
-
 @pytest.fixture(scope="module")
 def short_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 20 mm stretch of the lesion boundary (hole frame)."""
@@ -95,7 +68,7 @@ def assert_clean_error(rc: int, out: str, err: str, fragment: str) -> None:
 def test_simulate_without_arguments_writes_every_output(default_cli_run: Path) -> None:
     out = default_cli_run / "results"
     names = {p.name for p in out.iterdir()}
-    expected = {"trajectory.csv", "metrics.json"} | (set(FIGURES) if PLOTS else set())
+    expected = {"trajectory.csv", "metrics.json"} | set(FIGURES)
     assert names == expected
     # Nothing else (no temporary directory) beside it.
     assert {p.name for p in default_cli_run.iterdir()} == {"results", "stdout.txt", "stderr.txt"}
@@ -122,14 +95,12 @@ def test_metrics_json_has_the_documented_keys(default_cli_run: Path) -> None:
     assert isinstance(m["ticks"], int) and isinstance(m["infeasible_ticks"], int)
 
 
-@pytest.mark.skipif(not PLOTS, reason="rcmsnake.plots does not import; run tested with --no-plots")
 def test_figures_are_png_files(default_cli_run: Path) -> None:
     for name in FIGURES:
         data = (default_cli_run / "results" / name).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
 
 
-@pytest.mark.skipif(not PLOTS, reason="rcmsnake.plots does not import")
 def test_figures_have_the_same_permissions_as_the_other_outputs(default_cli_run: Path) -> None:
     # Regression: figures rendered through tempfile.mkstemp used to be 0600.
     out = default_cli_run / "results"

@@ -3,19 +3,17 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("matplotlib")
-
-from rcmsnake.arm import UR5  # noqa: E402
-from rcmsnake.exceptions import DataFileError, InputError, RcmSnakeError  # noqa: E402
-from rcmsnake.paths import HoleFrame, Reference, lesion_boundary  # noqa: E402
-from rcmsnake.plots import (  # noqa: E402
+from rcmsnake.arm import UR5
+from rcmsnake.exceptions import DataFileError, InputError, RcmSnakeError
+from rcmsnake.paths import HoleFrame, Reference, lesion_boundary
+from rcmsnake.plots import (
     plot_configurations,
     plot_tip_error,
     plot_tracking,
     snake_curve,
 )
-from rcmsnake.robot import CoupledRobot  # noqa: E402
-from rcmsnake.sdm import ConstantCurvatureSDM  # noqa: E402
+from rcmsnake.robot import CoupledRobot
+from rcmsnake.sdm import ConstantCurvatureSDM
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 Q0 = np.array([0.3, -1.9, 1.9, -1.6, -1.57, 0.0, 0.003])

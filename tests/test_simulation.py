@@ -6,8 +6,6 @@ import csv
 import json
 import math
 import shutil
-import subprocess
-import sys
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,13 +23,6 @@ from rcmsnake.scenario import Scenario, load_scenario
 from rcmsnake.sdm import SDMModel
 from rcmsnake.simulation import COLUMNS, SimulationResult, simulate
 
-try:
-    import rcmsnake.plots  # noqa: F401
-
-    PLOTS = True
-except ImportError:  # the figures are optional; the run is tested with --no-plots then
-    PLOTS = False
-
 FAST = 20.0  # [mm/s] reference speed of the short runs
 # The CSV keeps 9 significant digits: joints ~2 rad are rounded by <= 5e-9 rad, which moves
 # a tip ~0.8 m from the base by up to ~4e-6 mm per joint.
@@ -39,24 +30,9 @@ CSV_TIP_TOL_MM = 2e-5
 
 
 # ----------------------------------------------------------------------------- shared runs
-def default_run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``rcmsnake simulate`` with no arguments, run once per test session (shared with
-    test_cli.py through the session's base temp directory); returns its working directory."""
-    base = tmp_path_factory.getbasetemp() / "default_cli_run"
-    if not (base / "results" / "metrics.json").exists():
-        base.mkdir(exist_ok=True)
-        cmd = [sys.executable, "-m", "rcmsnake.cli", "simulate"] + ([] if PLOTS else ["--no-plots"])
-        proc = subprocess.run(cmd, check=False, cwd=base, capture_output=True, text=True,
-                              timeout=600)
-        (base / "stdout.txt").write_text(proc.stdout, encoding="utf-8")
-        (base / "stderr.txt").write_text(proc.stderr, encoding="utf-8")
-        assert proc.returncode == 0, proc.stderr
-    return base
-
-
 @pytest.fixture(scope="session")
-def default_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return default_run_dir(tmp_path_factory) / "results"
+def default_run(default_cli_run: Path) -> Path:
+    return default_cli_run / "results"
 
 
 @pytest.fixture(scope="module")
