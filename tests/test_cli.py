@@ -176,7 +176,7 @@ BAD_CSVS = {
     "deep": ("x_mm,y_mm,z_mm\n0,0,60\n0,0,200\n", "cannot be reached"),
     "lateral": ("x_mm,y_mm,z_mm\n0,0,60\n100,0,60\n", "cannot be reached"),
     "empty": ("", "empty"),
-    "header-only": ("x_mm,y_mm,z_mm\n", "at least 2"),
+    "header-only": ("x_mm,y_mm,z_mm\n", "no path points"),
     "missing-column": ("x_mm,y_mm\n0,0\n1,0\n", "missing column"),
     "not-a-number": ("x_mm,y_mm,z_mm\n0,0,60\n1,zero,60\n", "not a number"),
     "short-row": ("x_mm,y_mm,z_mm\n0,0,60\n1,0\n", "missing"),
@@ -321,7 +321,7 @@ def test_console_error_has_no_traceback(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.startswith("rcmsnake: error: ") and proc.stderr.count("\n") == 1
-    assert "point 1 at [-0.0, 0.0, 200.0] mm" in proc.stderr
+    assert "deep.csv: line 3: point [-0.0, 0.0, 200.0] mm (hole frame) cannot be reached" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["deep.csv"]
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-import rcmsnake.simulation as simulation
+from rcmsnake import simulation
 from rcmsnake.controller import Controller, StepStatus
 from rcmsnake.fixtures import (
     CableLimits,
@@ -35,8 +35,8 @@ from rcmsnake.fixtures import (
     insertion_depth,
     rcm_distance,
 )
-from rcmsnake.paths import Reference
-from rcmsnake.scenario import Scenario, load_scenario
+from rcmsnake.paths import Reference, write_path_csv
+from rcmsnake.scenario import load_scenario
 from rcmsnake.simulation import COLUMNS, simulate
 from rcmsnake.tasks import ShaftCenteringTask
 
@@ -107,7 +107,7 @@ def base():
 
 def _shoulder_singular(robot, q):
     """``q`` with q2 moved onto the shoulder singularity (det J = 0 with q3, q5 != 0)."""
-    det = lambda x: np.linalg.det(robot.arm.jacobian(np.r_[q[0], x, q[2:6]]))  # noqa: E731
+    det = lambda x: np.linalg.det(robot.arm.jacobian(np.r_[q[0], x, q[2:6]]))
     grid = np.linspace(-math.pi, 0.0, 721)
     values = [det(x) for x in grid]
     i = next(i for i in range(len(grid) - 1) if np.sign(values[i]) != np.sign(values[i + 1]))
@@ -182,7 +182,7 @@ def test_the_cable_at_either_limit_never_leaves_its_range(base, end):
     controller, rcm = controller_around(robot, q)
     state = robot.state(q)
     rng = np.random.default_rng(11 if end == "lo" else 12)
-    statuses, state = drive_around(controller, state, rcm, 0.005, rng, legs=8, steps=10)
+    _, state = drive_around(controller, state, rcm, 0.005, rng, legs=8, steps=10)
     # a target that needs the cable to leave the limit inwards is followed
     inward = robot.state(np.r_[q[:6], 0.5 * (lo + hi)]).tip
     for _ in range(300):
@@ -217,12 +217,13 @@ def test_target_on_the_tip_with_the_shaft_exactly_on_the_rcm_commands_zero(base,
 
 def test_the_rcm_polygon_rows_are_well_defined_when_u_is_zero(base):
     robot = base.robot
-    controller, rcm = controller_around(robot, base.q0)
+    controller, _ = controller_around(robot, base.q0)
     state = robot.state(base.q0)
     problem = controller.build(state, state.tip + [0.001, 0.0, 0.0])
     block = problem.block("rcm")
     assert np.all(np.isfinite(block.G)) and np.all(np.isfinite(block.h))
-    np.testing.assert_allclose(block.h, controller.fixtures[0].apothem, atol=1e-15)
+    assert np.all(block.h > 0.0)  # strictly inside every face: dq = 0 is feasible
+    assert np.linalg.matrix_rank(block.G) == 2  # the faces span the plane normal to the shaft
 
 
 # --------------------------------------------------------------------------- liveness
@@ -309,14 +310,16 @@ def test_a_zero_length_reference_is_held_on_the_point(base):
     assert np.linalg.norm(state.tip - point) < 1e-6
 
 
-def test_a_zero_length_path_runs_in_the_simulation(monkeypatch, tmp_path):
+def test_a_zero_length_path_runs_in_the_simulation(tmp_path):
     point = load_scenario().build().path_world[0]
-    monkeypatch.setattr(Scenario, "path_points", lambda self, hole: np.array([point] * 4))
-    result = simulate(load_scenario(), out_dir=tmp_path / "out", plots=False)
+    still = write_path_csv(tmp_path / "still.csv", np.array([point] * 4))
+    scenario = load_scenario().with_overrides(path={"kind": "csv", "file": str(still), "frame": "world"})
+    result = simulate(scenario, out_dir=tmp_path / "out", plots=False)
     assert result.metrics["ticks"] == 1
     assert result.metrics["path_length_mm"] == 0.0
     assert result.metrics["tip_error_max_mm"] < 1e-3
-    rows = list(csv.reader(open(tmp_path / "out" / "trajectory.csv", encoding="utf-8")))
+    with open(tmp_path / "out" / "trajectory.csv", encoding="utf-8", newline="") as fh:
+        rows = list(csv.reader(fh))
     assert len(rows) == 2 and tuple(rows[0]) == COLUMNS
 
 

@@ -19,11 +19,12 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
-import rcmsnake.simulation as simulation
+from rcmsnake import simulation
 from rcmsnake.cli import main
 from rcmsnake.exceptions import RcmSnakeError
 from rcmsnake.scenario import default_scenario_text, load_scenario
@@ -117,7 +118,6 @@ PATH_CASES = {
     "text-cell": ("x_mm,y_mm,z_mm\n0,0,65\n5,zero,65\n", ["line 3", "y_mm"]),
     "empty-cell": ("x_mm,y_mm,z_mm\n0,0,65\n5,,65\n", ["line 3", "y_mm"]),
     "implausible": ("x_mm,y_mm,z_mm\n0,0,65\n5000,0,65\n", ["line 3", "implausible"]),
-    "all-rows-duplicate": ("x_mm,y_mm,z_mm\n" + "0,0,65\n" * 5, ["distinct"]),
     "bad-row-deep-in-a-big-file": (_many_rows(100_000, bad_at=99_990), ["line 99992", "y_mm"]),
     "line-longer-than-1MiB": ("x_mm,y_mm,z_mm\n0,0,65\n" + "1" * (1 << 21) + ",0,65\n",
                               ["line 3", "longer"]),
@@ -137,7 +137,7 @@ def test_a_hostile_path_csv_is_one_clean_line_and_writes_nothing(case, tmp_path,
 def test_a_path_csv_with_more_rows_than_the_cap_is_refused(tmp_path, capsys, monkeypatch):
     """The reader refuses more than ``MAX_CSV_ROWS`` (1e6) rows, naming the line. The cap is
     lowered to 1000 here: parsing a real 1e6-row file takes ~6 s."""
-    import rcmsnake.paths as paths
+    from rcmsnake import paths
 
     assert paths.MAX_CSV_ROWS == 1_000_000
     monkeypatch.setattr(paths, "MAX_CSV_ROWS", 1000)
@@ -160,11 +160,7 @@ def test_a_missing_or_directory_path_file_is_a_clean_error(what, tmp_path, capsy
 def test_an_unreachable_path_point_names_the_file_and_its_line(tmp_path, capsys):
     """A well-formed file whose 3rd point (line 4) lies 300 mm deep: the message names the
     file and the line (README: "an unreachable path point -- is one line naming the file,
-    line or key").
-
-    FAILS today: "1 of 3 path points cannot be reached ...; first: point 2 at [...] mm in
-    the hole frame" -- neither the file nor its line is named.
-    """
+    line or key")."""
     path_file = write(tmp_path / "deep.csv", "x_mm,y_mm,z_mm\n0,0,65\n5,0,65\n0,0,300\n")
     rc, err, out = simulate_path(capsys, tmp_path, path_file)
     assert_clean_error(rc, err, "deep.csv", "line 4")
@@ -210,7 +206,8 @@ CAL_CASES = {
     "negative-cable": (_cal_rows().replace("\n", "\n-1,0,35\n", 1), ["line 2", "negative"]),
     "implausible": (_cal_rows().replace("\n", "\n1,5000,35\n", 1), ["line 2", "implausible"]),
     "bad-row-deep-in-a-big-file": (
-        "cable_mm,tip_x_mm,tip_z_mm\n" + "".join(f"{k % 7}.0,{k % 5}.0,30.0\n" for k in range(99_998))
+        "cable_mm,tip_x_mm,tip_z_mm\n"
+        + "".join(f"{k % 7}.0,{k % 5}.0,30.0\n" for k in range(99_998))
         + "1,2,x\n", ["line 100000", "tip_z_mm"]),
 }
 
@@ -280,8 +277,9 @@ JSON_CASES = {
     "top-level-list": ("[1, 2, 3]", ["object"]),
     "missing-key": (_json_with(bernstein_coefficients_mm=_DELETE), ["bernstein_coefficients_mm"]),
     "nan-value": (_json_with(string_length_mm=float("nan")), ["string_length_mm"]),
-    "infinite-value": (GOOD_JSON.replace('"string_length_mm": ', '"string_length_mm": Infinity, "x": ', 1),
-                       ["string_length_mm"]),
+    "infinite-value": (
+        GOOD_JSON.replace('"string_length_mm": ', '"string_length_mm": Infinity, "x": ', 1),
+        ["string_length_mm"]),
     "text-for-number": (_json_with(string_length_mm="18"), ["string_length_mm"]),
     "wrong-range-length": (_json_with(cable_range_mm=[0.0]), ["cable_range_mm"]),
     # FAILS today: accepted by SDMModel.load; the run then fails on the scenario's cable
@@ -357,9 +355,13 @@ TOML_CASES = {
     "unreachable-hole": ("[hole]\nrcm_mm = [-2000.0, 0.0, 100.0]\n", ["rcm"]),
     "seed-beyond-limits": ("[robot]\nseed_joints_deg = [0, -100, 115, -105, -900, 0]\n",
                            ["robot.seed_joints_deg"]),
-    "initial-depth-outside": ("[insertion]\ninitial_depth_mm = 80.0\n", ["insertion.initial_depth_mm"]),
-    # FAILS today: VirtualRCM allocates np.arange(sides): a MemoryError traceback, exit 1
-    "huge-polygon": ("[hole]\npolygon_sides = 1000000000000\n", ["hole.polygon_sides"]),
+    "initial-depth-outside": ("[insertion]\ninitial_depth_mm = 80.0\n",
+                              ["insertion.initial_depth_mm"]),
+    # FAIL today: no upper bound, so VirtualRCM's np.arange(sides) / the plant's lag queue
+    # raise MemoryError (a traceback, exit 1). 1e15 x 8 bytes exceeds any address space, so
+    # the allocation fails at once on every machine.
+    "huge-polygon": ("[hole]\npolygon_sides = 1000000000000000\n", ["hole.polygon_sides"]),
+    "huge-lag": ("[plant]\nlag_ticks = 1000000000000000\n", ["plant.lag_ticks"]),
 }
 
 
@@ -384,22 +386,22 @@ def test_a_partial_scenario_is_fine_and_keeps_the_defaults(text, tmp_path, capsy
     scenario = write(tmp_path / "partial.toml", text)
     rc, out, err = cli(capsys, "scenario", "--check", scenario)
     assert rc == 0, err
+    assert out.strip() == f"{scenario}: ok"
+    given = tomllib.loads(text)
     loaded = load_scenario(scenario).data
-    default = load_scenario().data
-    given = load_scenario(write(tmp_path / "given.toml", text)).data
-    for section, values in default.items():
+    for section, values in load_scenario().data.items():
         if not isinstance(values, dict):
             continue
-        for key, value in values.items():
-            if f"{key} =" in text and f"[{section}]" in text:
-                continue  # given in the file
-            assert loaded[section][key] == value, f"{section}.{key} lost its default"
-    assert loaded == given
+        for key, default in values.items():
+            if key in given.get(section, {}):
+                assert loaded[section][key] == given[section][key]
+            else:
+                assert loaded[section][key] == default, f"{section}.{key} lost its default"
 
 
 def test_the_dumped_default_scenario_checks_ok(tmp_path, capsys):
     scenario = write(tmp_path / "dumped.toml", default_scenario_text())
-    rc, out, err = cli(capsys, "scenario", "--check", scenario)
+    rc, _, err = cli(capsys, "scenario", "--check", scenario)
     assert rc == 0, err
 
 
@@ -420,6 +422,39 @@ def test_a_hostile_speed_option_is_a_clean_error(speed, fragment, tmp_path, caps
     out = tmp_path / "results"
     rc, _, err = cli(capsys, "simulate", "--speed", speed, "--out", out, "--no-plots", "--quiet")
     assert_clean_error(rc, err, fragment)
+    assert_no_output(out)
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[control]\nrate_hz = 1e300\n", "control.rate_hz"),
+    ("[path]\nspeed_mm_s = 1e-300\n", "path.speed_mm_s"),
+], ids=["absurd-rate", "absurd-slow-path"])
+def test_an_absurd_run_length_is_refused_not_run_for_ever(text, key, tmp_path, capsys):
+    """A finite but absurd value that makes the run ~1e300 ticks long must be refused at
+    once (a clean error naming the key), not simulated for ever.
+
+    FAIL today: the CLI starts the run and never ends (stopped here after 5 s by SIGALRM).
+    """
+    import signal
+
+    class TooLong(BaseException):  # not an Exception: nothing on the way may swallow it
+        pass
+
+    def too_long(signum, frame):
+        raise TooLong
+
+    scenario = write(tmp_path / "absurd.toml", text)
+    out = tmp_path / "results"
+    previous = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(5)
+    try:
+        rc, _, err = cli(capsys, "simulate", scenario, "--out", out, "--no-plots", "--quiet")
+    except TooLong:
+        pytest.fail(f"{key}: the run was started and still ran after 5 s")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert_clean_error(rc, err, "absurd.toml", key)
     assert_no_output(out)
 
 
@@ -462,7 +497,7 @@ def test_the_console_prints_one_line_and_exits_2_without_traceback(argv, fragmen
     args = [a.format(dir=tmp_path) for a in argv]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     proc = subprocess.run([sys.executable, "-m", "rcmsnake.cli", *args], capture_output=True,
-                          text=True, timeout=120, env=env, cwd=tmp_path)
+                          text=True, timeout=120, env=env, cwd=tmp_path, check=False)
     assert_clean_error(proc.returncode, proc.stderr, fragment)
     assert proc.stdout == ""
     assert not (tmp_path / "out").exists() and not (tmp_path / "model.json").exists()

@@ -185,6 +185,15 @@ def test_csv_columns_any_order_extra_columns_bom_blank_lines_duplicates(tmp_path
     np.testing.assert_allclose(read_path_csv(f), [[0.010, 0.020, 0.001], [0.011, 0.021, 0.002]])
 
 
+def test_a_single_point_csv_is_a_zero_length_path(tmp_path):
+    for content in ("x_mm,y_mm,z_mm\n10,20,65\n", "x_mm,y_mm,z_mm\n10,20,65\n10,20,65\n"):
+        f = tmp_path / "still.csv"
+        f.write_text(content)
+        pts = read_path_csv(f)
+        np.testing.assert_allclose(pts, [[0.010, 0.020, 0.065]] * 2)
+        assert Reference(pts, 0.005).duration == 0.0
+
+
 def _hostile(tmp_path, content):
     f = tmp_path / "hostile_path.csv"
     f.write_bytes(content if isinstance(content, bytes) else content.encode())
@@ -194,9 +203,7 @@ def _hostile(tmp_path, content):
 HOSTILE = [
     (b"", 1, "empty"),
     (b"\n\n", 1, "empty"),
-    (b"x_mm,y_mm,z_mm\n", 1, "at least 2"),
-    (b"x_mm,y_mm,z_mm\n1,2,3\n", 2, "at least 2"),
-    (b"x_mm,y_mm,z_mm\n1,2,3\n1,2,3\n", 3, "at least 2"),
+    (b"x_mm,y_mm,z_mm\n", 1, "no path points"),
     (b"x_mm,y_mm,z_mm\n1,2,3\n4,\x005,6\n", 3, "binary"),
     (b"\x89PNG\r\n\x1a\n\x00\x00", 3, "binary"),
     (b"x_mm,y_mm,z_mm\n" + b"1,2,3\n" * 3000 + b"\x00", 3002, "binary"),

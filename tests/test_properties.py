@@ -7,7 +7,8 @@ the centring task -- and drives the controller towards reachable and unreachable
 
 - the exact RCM distance is <= epsilon;
 - the cable lies inside the SDM's calibrated range and the CableLimits;
-- the arm joints lie inside their limits; the insertion depth and the shaft angle too;
+- the arm joints lie inside their limits; the insertion depth, the shaft angle and any
+  wall (plane fixture) too;
 - ``|dq_i| <= speed_i * dt`` (+1e-12); nothing commanded is NaN or infinite;
 - a held step (``infeasible`` / ``solver_failed``) commands exactly ``dq = 0``.
 
@@ -18,6 +19,7 @@ prints a one-line summary (``pytest -s``): scenarios and steps tried, the worst 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,12 +45,19 @@ from rcmsnake.solvers import QPSolution
 
 ROUNDING = 1e-12  # [m, rad]: the controller's own exact-check allowance
 
-PROPERTY_SETTINGS = dict(
-    derandomize=True,
-    database=None,
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
-)
+# Shrinking a failure re-runs whole scenarios thousands of times (minutes), so CI reports
+# the failing example as generated; RCMSNAKE_SHRINK=1 shrinks it locally.
+_PHASES = [Phase.explicit, Phase.reuse, Phase.generate]
+if os.environ.get("RCMSNAKE_SHRINK") == "1":
+    _PHASES.append(Phase.shrink)
+
+PROPERTY_SETTINGS = {
+    "derandomize": True,
+    "database": None,
+    "deadline": None,
+    "phases": _PHASES,
+    "suppress_health_check": [HealthCheck.too_slow, HealthCheck.filter_too_much],
+}
 
 BASE = load_scenario()
 _DEFAULT_RCM_MM = np.array(BASE.data["hole"]["rcm_mm"])
@@ -90,7 +99,7 @@ class Limits:
     cable_range: tuple[float, float]
 
     @classmethod
-    def of(cls, controller) -> "Limits":
+    def of(cls, controller) -> Limits:
         by_type = {type(f): f for f in controller.fixtures}
         return cls(by_type[VirtualRCM], by_type[InsertionLimits], by_type[CableLimits],
                    by_type[JointPositionLimits],
@@ -110,13 +119,14 @@ def assert_state_safe(state, lim: Limits, tally: Tally | None = None) -> None:
     assert lo - ROUNDING <= cable <= hi + ROUNDING, f"cable {cable} outside calibrated [{lo}, {hi}]"
     assert lim.cable.lo - ROUNDING <= cable <= lim.cable.hi + ROUNDING, (
         f"cable {cable} outside CableLimits [{lim.cable.lo}, {lim.cable.hi}]")
-    assert np.all(q[:6] >= lim.joints.q_min - ROUNDING) and np.all(q[:6] <= lim.joints.q_max + ROUNDING)
+    assert np.all(q[:6] >= lim.joints.q_min - ROUNDING), q
+    assert np.all(q[:6] <= lim.joints.q_max + ROUNDING), q
     depth = insertion_depth(state, lim.insertion.point)
     assert lim.insertion.min_depth - ROUNDING <= depth <= lim.insertion.max_depth + ROUNDING, (
         f"insertion depth {depth * 1e3:.9f} mm outside "
         f"[{lim.insertion.min_depth * 1e3}, {lim.insertion.max_depth * 1e3}] mm")
     angle = lim.cone.angle(state)
-    assert angle <= lim.cone.max_angle + ROUNDING, f"shaft angle {math.degrees(angle)} deg past the cone"
+    assert angle <= lim.cone.max_angle + ROUNDING, f"shaft angle {math.degrees(angle)} deg"
     if tally is not None:
         tally.see("rcm_dist/eps", dist / lim.rcm.radius)
         tally.see("cable_past_range_m", max(lo - cable, cable - hi))
@@ -125,7 +135,8 @@ def assert_state_safe(state, lim: Limits, tally: Tally | None = None) -> None:
         tally.see("shaft_angle/cone", angle / lim.cone.max_angle)
 
 
-def assert_step_safe(result, q_before: np.ndarray, lim: Limits, tally: Tally | None = None) -> None:
+def assert_step_safe(result, q_before: np.ndarray, lim: Limits, tally: Tally | None = None,
+                     fixtures=()) -> None:
     """Every hard guarantee of one step result (see the module docstring)."""
     dq = result.dq
     assert dq.shape == (7,) and np.all(np.isfinite(dq)), f"non-finite command {dq}"
@@ -138,6 +149,11 @@ def assert_step_safe(result, q_before: np.ndarray, lim: Limits, tally: Tally | N
     assert np.array_equal(result.q, q_before + dq)
     assert np.array_equal(result.state.q, result.q)
     assert_state_safe(result.state, lim, tally)
+    for f in fixtures:  # every fixture, the planes included
+        margin = f.margin(result.state)
+        assert margin >= -ROUNDING, f"{f.name}: margin {margin!r}"
+        if tally is not None and f.name.startswith("plane"):
+            tally.see("wall_past_m", -margin)
     if tally is not None:
         tally.steps += 1
         tally.statuses[result.status.value] = tally.statuses.get(result.status.value, 0) + 1
@@ -162,24 +178,45 @@ def _log_uniform(lo: float, hi: float) -> st.SearchStrategy[float]:
     return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0**e))
 
 
+def _wall(axis: list[float], rcm_mm: np.ndarray, azimuth: float, offset_mm: float,
+          body: str) -> dict:
+    """A side wall parallel to the hole axis, ``offset_mm`` from it towards ``azimuth``;
+    the allowed side contains the axis."""
+    a = _unit(np.array(axis))
+    e1 = _unit(np.cross(a, [0.0, 1.0, 0.0]))
+    e2 = np.cross(a, e1)
+    e = math.cos(azimuth) * e1 + math.sin(azimuth) * e2
+    return {"point_mm": (rcm_mm + offset_mm * e).tolist(), "normal": (-e).tolist(), "body": body}
+
+
 @st.composite
 def scenario_overrides(draw) -> dict:
     """Overrides of the default scenario: a random but physically sensible set-up."""
     offset = [draw(st.floats(-50.0, 50.0)) for _ in range(3)]
+    rcm_mm = _DEFAULT_RCM_MM + offset
+    axis = _tilted_axis(draw(st.floats(0.0, 20.0)), draw(st.floats(0.0, 2 * math.pi)))
+    planes = []
+    if draw(st.booleans()):
+        body = draw(st.sampled_from(["tip", "snake_base"]))
+        planes.append(_wall(axis, rcm_mm, draw(st.floats(0.0, 2 * math.pi)),
+                            draw(st.floats(3.0, 15.0)), body))
     return {
         "hole": {
-            "rcm_mm": (_DEFAULT_RCM_MM + offset).tolist(),
-            "axis": _tilted_axis(draw(st.floats(0.0, 20.0)), draw(st.floats(0.0, 2 * math.pi))),
+            "rcm_mm": rcm_mm.tolist(),
+            "axis": axis,
             "radius_mm": draw(st.floats(1.0, 5.0)),
             "polygon_sides": draw(st.integers(4, 64)),
         },
         "insertion": {"initial_depth_mm": draw(st.floats(26.0, 54.0))},
         "robot": {"roll_deg": draw(st.floats(-180.0, 180.0))},
+        "fixtures": {"planes": planes},
+        "limits": {"cable_speed_mm_s": draw(st.sampled_from([1.0, 5.0, 20.0]))},
         "control": {
             "weight_arm_mm_per_rad": draw(_log_uniform(0.02, 200.0)),
             "weight_cable": draw(_log_uniform(2e-4, 2.0)),
             "centering_gain": draw(st.sampled_from([0.0, 0.3, 1.0])),
             "max_tip_step_mm": draw(st.sampled_from([0.5, 2.0, 5.0])),
+            "solver": draw(st.sampled_from(["daqp", "daqp", "quadprog"])),
         },
     }
 
@@ -233,6 +270,7 @@ def test_every_step_keeps_every_hard_guarantee():
         lim = Limits.of(controller)
         state = controller.robot.state(setup.q0)
         assert_state_safe(state, lim)
+        assert all(f.margin(state) >= 0.0 for f in controller.fixtures)
         budget = 60  # steps per scenario: the plan is repeated until they are used
         while budget:
             for move in plan:
@@ -241,7 +279,7 @@ def test_every_step_keeps_every_hard_guarantee():
                         return
                     budget -= 1
                     result = controller.step(state, target)
-                    assert_step_safe(result, state.q, lim, tally)
+                    assert_step_safe(result, state.q, lim, tally, controller.fixtures)
                     state = result.state
 
     check()
@@ -279,7 +317,7 @@ def test_guarantees_hold_with_a_failing_solver_and_a_wrong_tip_measurement():
             mm, direction = tip_offsets[k]
             measured = state.tip + direction * mm * 1e-3
             result = controller.step(state, targets[k % len(targets)], tip=measured)
-            assert_step_safe(result, state.q, lim, tally)
+            assert_step_safe(result, state.q, lim, tally, controller.fixtures)
             if fail[k] and result.violated == ():
                 assert result.status is StepStatus.SOLVER_FAILED, result.message
             state = result.state
@@ -348,7 +386,7 @@ def test_bad_inputs_raise_the_packages_own_error_never_a_command():
     numpy/daqp exception, never a NaN command)."""
     setup = BASE.build()
     controller = setup.controller
-    tally = Tally("bad inputs")
+    tally = Tally("bad inputs (steps = bad inputs tried)")
 
     @settings(max_examples=120, **PROPERTY_SETTINGS)
     @given(where=st.sampled_from(["target", "tip", "q"]), value=_garbage)
@@ -387,13 +425,10 @@ def test_after_an_unreachable_target_a_reachable_one_is_reached_again():
     unreachable target until the fixtures stop it, then ask for the path start, which the
     set-up reached at the outset. The controller must get there, not hold for ever at the
     fixture boundary it was stopped on.
-
-    No shrinking phase: the first failing set-up is reported as generated.
     """
     tally = Tally("liveness")
 
-    @settings(max_examples=20, phases=[Phase.explicit, Phase.reuse, Phase.generate],
-              **PROPERTY_SETTINGS)
+    @settings(max_examples=20, **PROPERTY_SETTINGS)
     @given(overrides=scenario_overrides(), dist=st.floats(40.0, 100.0), direction=unit_vectors)
     def check(overrides, dist, direction):
         setup = _build(overrides, tally)

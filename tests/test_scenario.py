@@ -273,9 +273,9 @@ def test_world_and_hole_frame_csv_give_the_same_path(tmp_path: Path, default: Sc
     write_path_csv(tmp_path / "hole.csv", pts)
     write_path_csv(tmp_path / "world.csv", hole.to_world(pts))
     a = default.with_overrides(path={"kind": "csv", "file": str(tmp_path / "hole.csv"),
-                                     "frame": "hole"}).path_points(hole)
+                                     "frame": "hole"}).path_points(hole)[0]
     b = default.with_overrides(path={"kind": "csv", "file": str(tmp_path / "world.csv"),
-                                     "frame": "world"}).path_points(hole)
+                                     "frame": "world"}).path_points(hole)[0]
     np.testing.assert_allclose(a, b, rtol=0, atol=2e-9)  # the CSVs keep 1e-6 mm
     np.testing.assert_allclose(b, read_path_csv(tmp_path / "world.csv"), rtol=0, atol=0)
 
@@ -283,7 +283,8 @@ def test_world_and_hole_frame_csv_give_the_same_path(tmp_path: Path, default: Sc
 def test_builtin_paths_are_placed_in_the_hole_frame(default: Scenario) -> None:
     hole = default.hole()
     for kind in ("lesion", "smooth", "raster"):
-        world = default.with_overrides(path={"kind": kind}).path_points(hole)
+        world, lines = default.with_overrides(path={"kind": kind}).path_points(hole)
+        assert lines is None
         local = hole.to_hole(world)
         assert np.all(local[:, 2] > 0.04), kind  # inside the body, past the RCM
         assert np.abs(local[:, :2]).max() < 0.035, kind

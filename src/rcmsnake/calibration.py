@@ -665,7 +665,10 @@ def calibrate_file(
     statistics and ``note`` (free provenance text). Returns the fit result.
     """
     data = read_calibration_csv(csv_path)
-    fit = fit_sdm(data, **fit_options)
+    try:
+        fit = fit_sdm(data, **fit_options)
+    except CalibrationError as err:
+        raise CalibrationError(f"{csv_path}: {err}") from None
     parts = [
         (
             f"fit_sdm (Bernstein degree {fit.order}, loss {fit.model.fit_info['loss']}) of "

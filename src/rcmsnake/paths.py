@@ -41,6 +41,7 @@ __all__ = [
     "lesion_boundary",
     "raster_sweep",
     "read_path_csv",
+    "read_path_csv_lines",
     "smooth_loop",
     "write_path_csv",
 ]
@@ -343,12 +344,21 @@ def _text_lines(path: Path, fh: BinaryIO) -> Iterator[str]:
 def read_path_csv(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a path CSV with columns ``x_mm, y_mm, z_mm`` and return it in metres, shape (N, 3).
 
+    See :func:`read_path_csv_lines`, which also returns each point's line in the file.
+    """
+    return read_path_csv_lines(path)[0]
+
+
+def read_path_csv_lines(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[int]]:
+    """Read a path CSV: the points in metres (N, 3) and the file line of each point.
+
     The header is required; columns may come in any order, names are case-insensitive,
     extra columns are ignored and blank lines skipped. Consecutive duplicate points are
     dropped. Every problem raises :class:`DataFileError` naming the file and the line:
     unreadable or binary file, missing column, empty or non-numeric or non-finite cell,
-    fewer than 2 distinct points, more than 1e6 rows, values that look like metres (every
-    |coordinate| < 0.5 mm) or lie beyond 2000 mm.
+    no points, more than 1e6 rows, values that look like metres (every |coordinate| <
+    0.5 mm) or lie beyond 2000 mm. A file whose rows all hold one point is a zero-length
+    path (that point, twice).
     """
     p = Path(path)
     if p.is_dir():
@@ -371,8 +381,11 @@ def read_path_csv(path: str | os.PathLike[str]) -> np.ndarray:
         except OSError as err:
             raise _fail(p, None, f"cannot read path file: {err.strerror or err}") from None
     pts = np.frombuffer(coords, dtype=float).reshape(-1, 3)
-    if pts.shape[0] < 2:
-        raise _fail(p, last_line, f"only {pts.shape[0]} distinct point(s); a path needs at least 2")
+    if pts.shape[0] == 0:
+        raise _fail(p, last_line, "no path points")
+    if pts.shape[0] == 1:  # every row the same point: a zero-length path (hold there)
+        pts = np.vstack((pts, pts))
+        rows = rows * 2
     big = np.abs(pts)
     worst = int(np.argmax(big.max(axis=1)))
     if big[worst].max() > _IMPLAUSIBLE_MM:
@@ -382,7 +395,7 @@ def read_path_csv(path: str | os.PathLike[str]) -> np.ndarray:
         raise _fail(p, f"lines {rows[0]}-{rows[-1]}",
                     f"every |coordinate| is below {_METRES_LOOK} mm: values look like metres; "
                     "this file's columns are in mm (x_mm, y_mm, z_mm)")
-    return pts / 1000.0
+    return pts / 1000.0, rows
 
 
 def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int]:

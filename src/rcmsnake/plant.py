@@ -145,6 +145,14 @@ class Plant:
             self.cable_effective = motor + half
         return self.q.copy()
 
+    def predicted_q(self) -> np.ndarray:
+        """Encoder readings plus the commands still in flight (what the robot will reach
+        once the lag has passed, if it does as commanded)."""
+        if not self._queue:
+            return self.q.copy()
+        q = self.q + np.sum(self._queue, axis=0)
+        return np.clip(q, self._lo, self._hi)
+
     def true_q(self) -> np.ndarray:
         """Configuration with the effective cable (what the SDM really bends with)."""
         q = self.q.copy()

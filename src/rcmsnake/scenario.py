@@ -33,7 +33,7 @@ from .fixtures import (
     ShaftConeFixture,
     VirtualRCM,
 )
-from .paths import BUILTIN_PATHS, HoleFrame, read_path_csv
+from .paths import BUILTIN_PATHS, HoleFrame, read_path_csv_lines
 from .robot import CoupledRobot
 from .sdm import SDMModel
 from .tasks import ShaftCenteringTask
@@ -48,7 +48,7 @@ _FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibra
 _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("robot", "tool_length_mm"): (0.0, None, True),
     ("hole", "radius_mm"): (0.0, None, True),
-    ("hole", "polygon_sides"): (3, None, False),
+    ("hole", "polygon_sides"): (3, 1024, False),
     ("hole", "safety_margin_mm"): (0.0, None, False),
     ("fixtures", "cone_max_deg"): (0.0, 90.0, True),
     ("fixtures", "cable_min_mm"): (0.0, None, False),
@@ -67,7 +67,7 @@ _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("plant", "backlash_mm"): (0.0, None, False),
     ("plant", "joint_noise_rad"): (0.0, None, False),
     ("plant", "cable_noise_mm"): (0.0, None, False),
-    ("plant", "lag_ticks"): (0, None, False),
+    ("plant", "lag_ticks"): (0, 1000, False),
     ("plant", "seed"): (0, None, False),
     ("sensing", "tip_noise_mm"): (0.0, None, False),
     ("sensing", "gate_mm"): (0.0, None, True),
@@ -280,7 +280,9 @@ class Setup:
         hole: The screw-hole frame (origin = RCM).
         q0: Initial configuration: shaft through the RCM at the initial depth, SDM straight.
         path_world: The path to follow, world frame [m] (N, 3).
+        path_lines: The path file's line of each point (None for a built-in path).
         speed: Tip reference speed [m/s].
+        radius: RCM radius epsilon [m].
     """
 
     robot: CoupledRobot
@@ -288,6 +290,7 @@ class Setup:
     hole: HoleFrame
     q0: np.ndarray
     path_world: np.ndarray
+    path_lines: list[int] | None
     speed: float
     radius: float
 
@@ -298,15 +301,17 @@ class Scenario:
     def __init__(self, data: dict[str, Any], path: Path | None) -> None:
         self.data = data
         self.path = path
-        _validate(data, self._origin())
+        _validate(data, self.origin)
 
     # -- helpers -------------------------------------------------------------------
-    def _origin(self) -> str:
+    @property
+    def origin(self) -> str:
+        """Where the scenario came from, for messages: its file or "default scenario"."""
         return str(self.path) if self.path else "default scenario"
 
     def with_overrides(self, **sections: dict[str, Any]) -> "Scenario":
         """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
-        return Scenario(_merge(self.data, sections, "", self._origin()), self.path)
+        return Scenario(_merge(self.data, sections, "", self.origin), self.path)
 
     # -- building ------------------------------------------------------------------
     def arm(self) -> DHArm:
@@ -356,15 +361,17 @@ class Scenario:
                           max_tip_step=c["max_tip_step_mm"] * 1e-3, solver=c["solver"],
                           max_backtracks=c["max_backtracks"], tasks=tasks)
 
-    def path_points(self, hole: HoleFrame) -> np.ndarray:
-        """The path in the world frame [m], (N, 3)."""
+    def path_points(self, hole: HoleFrame) -> tuple[np.ndarray, list[int] | None]:
+        """The path in the world frame [m], (N, 3), and each point's line in the path file
+        (None for a built-in path)."""
         p = self.data["path"]
         kind = p["kind"]
+        lines = None
         if kind == "csv":
-            points = read_path_csv(p["file"])
+            points, lines = read_path_csv_lines(p["file"])
         else:
             points = BUILTIN_PATHS[kind]()
-        return hole.to_world(points) if p["frame"] == "hole" else points
+        return (hole.to_world(points) if p["frame"] == "hole" else points), lines
 
     def build(self) -> Setup:
         """Build robot, fixtures, controller, initial configuration and path."""
@@ -375,14 +382,14 @@ class Scenario:
         except ScenarioError:
             raise
         except RcmSnakeError as err:
-            raise ScenarioError(f"{self._origin()}: {err}") from None
+            raise ScenarioError(f"{self.origin}: {err}") from None
         d = self.data
         cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
         seed = np.radians(d["robot"]["seed_joints_deg"])
         arm = robot.arm
         if np.any(seed < arm.q_min) or np.any(seed > arm.q_max):
             raise ScenarioError(
-                f"{self._origin()}: 'robot.seed_joints_deg' {d['robot']['seed_joints_deg']} lies "
+                f"{self.origin}: 'robot.seed_joints_deg' {d['robot']['seed_joints_deg']} lies "
                 f"outside the {arm.name}'s joint limits "
                 f"[{np.degrees(arm.q_min[0]):.0f}, {np.degrees(arm.q_max[0]):.0f}] deg"
             )
@@ -390,7 +397,7 @@ class Scenario:
         try:
             q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0)
         except ScenarioError as err:
-            raise ScenarioError(f"{self._origin()}: {err}") from None
+            raise ScenarioError(f"{self.origin}: {err}") from None
         speed = d["path"]["speed_mm_s"] * 1e-3
-        return Setup(robot, controller, hole, q0, self.path_points(hole), speed,
-                     d["hole"]["radius_mm"] * 1e-3)
+        path, lines = self.path_points(hole)
+        return Setup(robot, controller, hole, q0, path, lines, speed, d["hole"]["radius_mm"] * 1e-3)

@@ -157,6 +157,10 @@ def _cable_array(cables: ArrayLike, lo: float, hi: float, what: str) -> FloatArr
     return c
 
 
+_METRES_LOOK_MM = 0.5
+"""A calibrated cable range narrower than this [mm] was almost surely written in metres."""
+
+
 def _check_range(cable_range: object, upper_bound: float, what: str) -> tuple[float, float]:
     """Validate a cable range (lo, hi) [m] with 0 <= lo < hi < upper_bound; return it as floats."""
     try:
@@ -635,6 +639,11 @@ def _model_from_json(text: str, origin: str) -> SDMModel:
 
     string_length = number(get(doc, "string_length_mm"), "string_length_mm", -3)
     cable_range = numbers(get(doc, "cable_range_mm"), "cable_range_mm", -3, count=2)
+    if 0.0 <= cable_range[0] < cable_range[1] < _METRES_LOOK_MM * 1e-3:
+        raise fail(
+            f"key 'cable_range_mm' = {[c * 1e3 for c in cable_range]} spans under "
+            f"{_METRES_LOOK_MM} mm: the values look like metres; this key is in mm"
+        )
     bernstein = numbers(get(doc, "bernstein_coefficients_mm"), "bernstein_coefficients_mm", -3)
     raw_sines = get(doc, "sinusoids")
     if not isinstance(raw_sines, list) or len(raw_sines) != _N_SINES:

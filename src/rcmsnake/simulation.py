@@ -110,6 +110,19 @@ class _Samples:
         return out
 
 
+MAX_TICKS = 100_000_000  # ~9 days at 125 Hz
+
+
+def _tick_count(periods: float, what: str) -> int:
+    """``ceil(periods)`` (at least 1), refusing a run too long to be meant."""
+    if not math.isfinite(periods) or periods > MAX_TICKS:
+        raise ScenarioError(
+            f"{what} at control.rate_hz makes {periods:.3g} control ticks (at most "
+            f"{MAX_TICKS:.0e}): check the units of the speed, the rate and the path"
+        )
+    return max(1, int(math.ceil(periods)))
+
+
 def _plant_robot(scenario: Scenario, robot: CoupledRobot) -> CoupledRobot:
     if scenario.data["plant"]["model"] == "controller":
         return robot
@@ -136,10 +149,16 @@ def _check_reachable(scenario: Scenario, setup: Setup) -> None:
     if bad.size:
         i = int(bad[0])
         p = np.round(points_hole[i] * 1e3, 2).tolist()
+        path = d["path"]
+        if setup.path_lines is not None:
+            where = f"{path['file']}: line {setup.path_lines[i]}"
+        else:
+            where = f"{scenario.origin}: built-in path '{path['kind']}', point {i + 1}"
         raise UnreachableError(
-            f"{bad.size} of {len(points_hole)} path points cannot be reached by the SDM through the "
-            f"hole (insertion {d['insertion']['min_depth_mm']}-{d['insertion']['max_depth_mm']} mm, "
-            f"cone {d['fixtures']['cone_max_deg']} deg); first: point {i} at {p} mm in the hole frame"
+            f"{where}: point {p} mm (hole frame) cannot be reached by the SDM through the hole (insertion "
+            f"{d['insertion']['min_depth_mm']}-{d['insertion']['max_depth_mm']} mm, cone "
+            f"{d['fixtures']['cone_max_deg']} deg); {bad.size} of {len(points_hole)} points are "
+            "out of reach"
         )
 
 
@@ -198,7 +217,10 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
 
     controller = setup.controller
     dt = controller.dt
-    settle_ticks_max = max(1, int(math.ceil(d["path"]["settle_max_s"] / dt)))
+    reference = Reference(setup.path_world, setup.speed)
+    ticks = _tick_count(reference.duration / dt,
+                        f"{scenario.origin}: the path's duration (length / path.speed_mm_s)")
+    settle_ticks_max = _tick_count(d["path"]["settle_max_s"] / dt, f"{scenario.origin}: path.settle_max_s")
     q_start, settle_ticks = _settle(controller, setup.q0, setup.path_world[0], settle_ticks_max)
 
     solver = _FaultySolver(controller.backend, fail_ticks)
@@ -212,8 +234,6 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     sensing = d["sensing"]
     rng = np.random.default_rng(pl["seed"] + 1)
 
-    reference = Reference(setup.path_world, setup.speed)
-    ticks = max(1, int(math.ceil(reference.duration / dt)))
     rcm = setup.hole.origin
     cone = next((f for f in controller.fixtures if isinstance(f, ShaftConeFixture)), None)
 
@@ -271,13 +291,16 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
             if stuck:
                 tags.append("cable_stuck")
                 events["cable_stuck"] += 1
-            q_meas = plant.apply(result.dq, cable_stuck=stuck)
+            plant.apply(result.dq, cable_stuck=stuck)
+            q_meas = plant.q.copy()
             true_state = plant.state()
-            # Reuse the controller's state when the plant did exactly as commanded.
-            if plant_robot is setup.robot and np.array_equal(q_meas, result.q):
-                state = result.state
+            # The controller plans from the encoders plus the commands still in flight (a
+            # Smith predictor): with command lag, the encoders alone lag its own steps.
+            q_plan = plant.predicted_q()
+            if plant_robot is setup.robot and np.array_equal(q_plan, result.q):
+                state = result.state  # the plant did exactly as commanded
             else:
-                state = setup.robot.state(q_meas)
+                state = setup.robot.state(q_plan)
 
             tip = true_state.tip
             err = float(np.linalg.norm(tip - target))
