@@ -3,7 +3,9 @@
 Run: ``python benchmarks/bench_step.py`` (add ``--quick`` for a short run). Each timed step
 is a real tracking step along the default lesion path (kinematics + fixtures + solve +
 exact check). Prints median and p95 per backend (m = 16), the growth with the number of
-polygon sides m, and where the time of one step goes.
+polygon sides m, and where the time of one step goes. Each figure is from the best of three
+repetitions (the one with the lowest median), so a burst of load from another process on a
+shared machine does not decide it.
 """
 
 from __future__ import annotations
@@ -44,38 +46,44 @@ def _settled(setup, controller: Controller):
     return state
 
 
-def time_steps(setup, controller: Controller, targets) -> np.ndarray:
-    state = _settled(setup, controller)
-    times = np.empty(len(targets))
-    for k, target in enumerate(targets):
-        t0 = time.perf_counter()
-        result = controller.step(state, target)
-        times[k] = time.perf_counter() - t0
-        state = result.state
-    return times
+def time_steps(setup, controller: Controller, targets, repeats: int = 3) -> np.ndarray:
+    """Step times [s] of the repetition with the lowest median (the machine is shared: the
+    best repetition is the least disturbed one, as timeit reports its minimum)."""
+    best = None
+    for _ in range(repeats):
+        state = _settled(setup, controller)
+        times = np.empty(len(targets))
+        for k, target in enumerate(targets):
+            t0 = time.perf_counter()
+            result = controller.step(state, target)
+            times[k] = time.perf_counter() - t0
+            state = result.state
+        if best is None or np.median(times) < np.median(best):
+            best = times
+    return best
 
 
 def breakdown(setup, controller: Controller, targets) -> dict[str, float]:
-    """Median time of each phase of one step [s], measured separately."""
+    """Median time of each phase of one step [s], timed as `Controller.step` runs them:
+    the state comes from the previous step's exact check (kinematics and margins reused)."""
     state = _settled(setup, controller)
-    parts: dict[str, list[float]] = {"kinematics": [], "build (fixtures + objective)": [],
-                                     "solve": [], "exact check": []}
+    parts: dict[str, list[float]] = {"build (fixture rows + objective)": [], "solve (DAQP)": [],
+                                     "exact check (kinematics + margins)": [], "rest": []}
     for target in targets:
         t0 = time.perf_counter()
-        st = setup.robot.state(state.q)
+        result = controller.step(state, target)
         t1 = time.perf_counter()
-        problem = controller.build(st, target)
+        problem = controller.build(state, target)
         t2 = time.perf_counter()
-        sol = controller.backend(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
+        controller.backend(problem.P, problem.c, problem.G, problem.h, problem.lb, problem.ub)
         t3 = time.perf_counter()
-        new_state = setup.robot.state(st.q + sol.x)
-        _ = [f.margin(new_state) for f in controller.fixtures]
+        controller._exact_failures(problem.margins, result.q)
         t4 = time.perf_counter()
-        parts["kinematics"].append(t1 - t0)
-        parts["build (fixtures + objective)"].append(t2 - t1)
-        parts["solve"].append(t3 - t2)
-        parts["exact check"].append(t4 - t3)
-        state = new_state
+        parts["build (fixture rows + objective)"].append(t2 - t1)
+        parts["solve (DAQP)"].append(t3 - t2)
+        parts["exact check (kinematics + margins)"].append(t4 - t3)
+        parts["rest"].append((t1 - t0) - (t4 - t1))
+        state = result.state
     return {k: float(np.median(v)) for k, v in parts.items()}
 
 
@@ -100,7 +108,7 @@ def main() -> None:
 
     print("\nwhere one step's time goes (daqp, m = 16, medians):")
     for name, seconds in breakdown(setup, _controller(setup, "daqp", 16), targets).items():
-        print(f"  {name:<30} {seconds * 1e6:8.1f} us")
+        print(f"  {name:<36} {seconds * 1e6:8.1f} us")
 
 
 if __name__ == "__main__":

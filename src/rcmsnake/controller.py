@@ -28,6 +28,7 @@ Safety is never traded for tracking:
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -229,7 +230,9 @@ class Controller:
         for fixture in self.fixtures:
             block = fixture.constraint(state, self._ctx)
             (rows if isinstance(block, Constraint) else boxes).append(block)
-        margins = tuple(f.margin(state) for f in self.fixtures)
+        margins = state.cached_margins(self.fixtures)
+        if margins is None:
+            margins = tuple(f.margin(state) for f in self.fixtures)
         violated = tuple(f.name for f, m in zip(self.fixtures, margins) if m < -EXACT_TOLERANCE)
         return self._assemble(state, target_v, dx, tuple(rows), tuple(boxes), violated, margins)
 
@@ -244,10 +247,13 @@ class Controller:
         else:
             owner = np.zeros(h_raw.shape[0], dtype=bool)
         outside = h_raw < 0.0
-        # Rows of violated fixtures may not get worse; rows the state is only slightly
-        # outside ask for part of the excess back; the fallback lets neither get worse.
-        h_hold = np.where(outside, 0.0, h_raw)
-        h = np.where(outside & ~owner, self.pull_back * h_raw, h_hold)
+        if outside.any():
+            # Rows of violated fixtures may not get worse; rows the state is only slightly
+            # outside ask for part of the excess back; the fallback lets neither get worse.
+            h_hold = np.where(outside, 0.0, h_raw)
+            h = np.where(outside & ~owner, self.pull_back * h_raw, h_hold)
+        else:
+            h = h_hold = h_raw
         R = state.tip_jacobian
         if violated:
             mode = "recovery"
@@ -261,13 +267,12 @@ class Controller:
         else:
             mode = "track"
             rec_G, rec_h = _NO_ROWS, _NO_VALUES
-            R_all, s_all = R, dx
-            if self.tasks:
-                extra = [t.residual(state) for t in self.tasks]
-                R_all = np.vstack([R] + [e[0] for e in extra])
-                s_all = np.concatenate([dx] + [e[1] for e in extra])
-            P = R_all.T @ R_all + self._w2
-            c = -(R_all.T @ s_all)
+            P = R.T @ R + self._w2
+            c = -(R.T @ dx)
+            for task in self.tasks:
+                Rt, st = task.residual(state)
+                P += Rt.T @ Rt
+                c -= Rt.T @ st
         return QPProblem(mode, state, target, dx, R, dx, self.weights, rows, boxes, violated,
                          margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
@@ -285,7 +290,7 @@ class Controller:
         t1 = time.perf_counter()
         state = problem.state
         tip_v = state.tip if tip is None else np.asarray(tip, dtype=float)
-        err = float(np.linalg.norm(problem.target - tip_v))
+        err = math.dist(problem.target.tolist(), tip_v.tolist())
 
         if (problem.lb > problem.ub).any():
             return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0,
@@ -341,11 +346,13 @@ class Controller:
             new_state = self.robot.state(q_new)
         except RcmSnakeError as err:  # e.g. the cable left the model's calibrated range
             return (f"model: {err}",)
-        failing = tuple(
-            f.name for f, m0 in zip(self.fixtures, old_margins)
-            if f.margin(new_state) < min(-EXACT_TOLERANCE, m0)
-        )
-        return failing or new_state
+        margins = tuple(f.margin(new_state) for f in self.fixtures)
+        failing = tuple(f.name for f, m, m0 in zip(self.fixtures, margins, old_margins)
+                        if m < min(-EXACT_TOLERANCE, m0))
+        if failing:
+            return failing
+        new_state.cache_margins(self.fixtures, margins)  # the next step's build reuses them
+        return new_state
 
     # ------------------------------------------------------------------ helpers
     def _hold(self, problem: QPProblem, status: StepStatus, err: float, t0: float, t1: float,

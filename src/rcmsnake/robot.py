@@ -50,7 +50,7 @@ class RobotState:
 
     __slots__ = (
         "q", "arm_jacobian", "axis_point", "axis", "snake_base", "tip", "tip_jacobian",
-        "_rot", "_axis_jacobian", "_closest",
+        "_rot", "_axis_jacobian", "_closest", "_margins",
     )
 
     def __init__(self, robot: "CoupledRobot", q: np.ndarray) -> None:
@@ -98,6 +98,17 @@ class RobotState:
         self.tip = np.array((ex, ey, ez))
         self._axis_jacobian: np.ndarray | None = None
         self._closest: tuple[list[float], tuple[np.ndarray, float, np.ndarray]] | None = None
+        self._margins: tuple[tuple, tuple[float, ...]] | None = None
+
+    def cache_margins(self, fixtures: tuple, margins: tuple[float, ...]) -> None:
+        """Remember the exact margins of ``fixtures`` (a tuple) at this state."""
+        self._margins = (fixtures, margins)
+
+    def cached_margins(self, fixtures: tuple) -> tuple[float, ...] | None:
+        """The margins remembered for this very tuple of fixtures, else None."""
+        if self._margins is not None and self._margins[0] is fixtures:
+            return self._margins[1]
+        return None
 
     @property
     def flange(self) -> np.ndarray:
