@@ -25,7 +25,8 @@ from rcmsnake.solvers import available_solvers
 def _controller(setup, solver: str, sides: int) -> Controller:
     base = setup.controller
     fixtures = [
-        VirtualRCM(f.point, f.radius, sides=sides, safety_margin=f.safety_margin) if isinstance(f, VirtualRCM) else f
+        VirtualRCM(f.point, f.radius, sides=sides, safety_margin=f.safety_margin)
+        if isinstance(f, VirtualRCM) else f
         for f in base.fixtures
     ]
     return Controller(base.robot, fixtures, dt=base.dt, weights=base.weights,
@@ -104,7 +105,8 @@ def main() -> None:
     print(f"\n{'backend':<16} {'m':>3} {'median [us]':>12} {'p95 [us]':>10}")
     for sides in (4, 8, 16, 32, 64):
         times = time_steps(setup, _controller(setup, "daqp", sides), targets)
-        print(f"{'daqp':<16} {sides:>3} {np.median(times) * 1e6:>12.1f} {np.percentile(times, 95) * 1e6:>10.1f}")
+        median, p95 = np.median(times) * 1e6, np.percentile(times, 95) * 1e6
+        print(f"{'daqp':<16} {sides:>3} {median:>12.1f} {p95:>10.1f}")
 
     print("\nwhere one step's time goes (daqp, m = 16, medians):")
     for name, seconds in breakdown(setup, _controller(setup, "daqp", 16), targets).items():

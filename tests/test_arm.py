@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from rcmsnake.arm import UR3, UR5, UR5e, UR10, DHArm
+from rcmsnake.arm import UR3, UR5, UR10, DHArm, UR5e
 from rcmsnake.exceptions import InputError, RcmSnakeError
 
 PRESETS = [UR3, UR5, UR10, UR5e]
@@ -100,7 +100,7 @@ def test_point_jacobian_matches_finite_differences():
         jac = arm.point_jacobian(q, p_local)
         assert jac.shape == (3, 6)
 
-        def point(qq):
+        def point(qq, p_local=p_local):
             pose = arm.fk(qq)
             return pose[:3, :3] @ p_local + pose[:3, 3]
 

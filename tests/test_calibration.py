@@ -204,6 +204,7 @@ def test_plot_fig4_writes_an_image(
     tmp_path: Path, shipped: CalibrationData, shipped_fit: FitResult
 ) -> None:
     import matplotlib  # noqa: F401  (a dev dependency: its absence is a failure)
+
     from rcmsnake.plots_calibration import plot_fig4
 
     cc, _, _ = fit_constant_curvature(shipped)

@@ -333,7 +333,7 @@ def test_shaft_off_the_rcm_recovers_without_tracking(setup, make_controller):
     assert rcm_distance(st0, point) == pytest.approx(6e-3, rel=1e-9)
     targets = [st0.tip + np.array([0.01, 0.0, 0.0]), st0.tip - np.array([0.0, 0.0, 0.02])]
     state = st0
-    for k in range(30):
+    for k in range(30):  # noqa: B007  (k counts the steps, checked below)
         results = [ctl.step(state, t) for t in targets]
         res = results[0]
         if res.status is not StepStatus.RECOVERY:
@@ -357,7 +357,7 @@ def test_cable_beyond_tightened_limit_recovers_at_full_speed(setup, make_control
     step = speed_box(ctl)[6]
     state = robot.state(q)
     tip = state.tip
-    for k in range(40):
+    for k in range(40):  # noqa: B007  (k counts the steps, checked below)
         res = ctl.step(state, tip + np.array([0.0, 0.0, 0.01]))
         if state.q[6] <= 0.003 + EXACT_TOLERANCE:
             break

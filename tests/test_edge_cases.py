@@ -107,7 +107,9 @@ def base():
 
 def _shoulder_singular(robot, q):
     """``q`` with q2 moved onto the shoulder singularity (det J = 0 with q3, q5 != 0)."""
-    det = lambda x: np.linalg.det(robot.arm.jacobian(np.r_[q[0], x, q[2:6]]))
+    def det(x):
+        return np.linalg.det(robot.arm.jacobian(np.r_[q[0], x, q[2:6]]))
+
     grid = np.linspace(-math.pi, 0.0, 721)
     values = [det(x) for x in grid]
     i = next(i for i in range(len(grid) - 1) if np.sign(values[i]) != np.sign(values[i + 1]))

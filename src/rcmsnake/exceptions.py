@@ -41,10 +41,3 @@ class UnreachableError(ScenarioError):
 class SolverError(RcmSnakeError):
     """A QP backend is missing or failed in a way that is not a plain infeasibility."""
 
-
-class NoSolutionFound(SolverError):
-    """The per-step QP has no solution; carries the problem for inspection."""
-
-    def __init__(self, message: str, problem: object = None) -> None:
-        super().__init__(message)
-        self.problem = problem

@@ -28,8 +28,8 @@ from typing import BinaryIO
 
 import numpy as np
 
-from .fileio import atomic_file
 from .exceptions import DataFileError, InputError
+from .fileio import atomic_file
 from .validation import as_vector, finite_scalar
 
 __all__ = [

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from .fileio import atomic_file
 from .exceptions import DataFileError, InputError, RcmSnakeError
+from .fileio import atomic_file
 from .paths import HoleFrame
 from .validation import as_vector, finite_scalar
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from rcmsnake.calibration import CalibrationData, FitResult
-from rcmsnake.fileio import atomic_file
 from rcmsnake.exceptions import InputError
+from rcmsnake.fileio import atomic_file
 from rcmsnake.sdm import ConstantCurvatureSDM, SDMModel, normalised_length
 
 __all__ = ["plot_fig4"]

@@ -53,7 +53,7 @@ class RobotState:
         "_rot", "_axis_jacobian", "_closest", "_margins",
     )
 
-    def __init__(self, robot: "CoupledRobot", q: np.ndarray) -> None:
+    def __init__(self, robot: CoupledRobot, q: np.ndarray) -> None:
         # Scalar arithmetic throughout, a few arrays built at the end: this runs once or
         # twice per control tick and small numpy operations cost microseconds each.
         self.q = q

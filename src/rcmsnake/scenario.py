@@ -178,25 +178,35 @@ def _validate(data: dict[str, Any], origin: str) -> None:
     for key in ("solver_fail_ticks", "sensor_jump_ticks"):
         ticks = faults[key]
         if not all(_is_tick(v) for v in ticks):
-            raise ScenarioError(f"{origin}: 'faults.{key}' must be a list of tick numbers >= 0, got {ticks!r}")
+            raise ScenarioError(
+                f"{origin}: 'faults.{key}' must be a list of tick numbers >= 0, got {ticks!r}"
+            )
     ranges = faults["cable_stick_ticks"]
     if not all(isinstance(v, list) and len(v) == 2 and all(map(_is_tick, v)) and v[0] < v[1]
                for v in ranges):
         raise ScenarioError(
-            f"{origin}: 'faults.cable_stick_ticks' must be a list of [start, stop) tick pairs, got {ranges!r}"
+            f"{origin}: 'faults.cable_stick_ticks' must be a list of [start, stop) tick pairs, "
+            f"got {ranges!r}"
         )
     for k, plane in enumerate(fx["planes"]):
         where = f"fixtures.planes[{k}]"
-        if not isinstance(plane, dict) or set(plane) - set(_PLANE_KEYS) or not {"point_mm", "normal"} <= set(plane):
+        keys = set(plane) if isinstance(plane, dict) else set()
+        if not isinstance(plane, dict) or keys - set(_PLANE_KEYS) or not {"point_mm", "normal"} <= keys:
             raise ScenarioError(
-                f"{origin}: '{where}' must be a table with point_mm, normal and optionally body, got {plane!r}"
+                f"{origin}: '{where}' must be a table with point_mm, normal and optionally body, "
+                f"got {plane!r}"
             )
         for key in ("point_mm", "normal"):
             v = plane[key]
-            if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) and math.isfinite(x) for x in v)):
-                raise ScenarioError(f"{origin}: '{where}.{key}' must be a list of 3 finite numbers, got {v!r}")
+            if not (isinstance(v, list) and len(v) == 3
+                    and all(_is_number(x) and math.isfinite(x) for x in v)):
+                raise ScenarioError(
+                    f"{origin}: '{where}.{key}' must be a list of 3 finite numbers, got {v!r}"
+                )
         if plane.get("body", "tip") not in ("tip", "snake_base"):
-            raise ScenarioError(f"{origin}: '{where}.body' must be 'tip' or 'snake_base', got {plane['body']!r}")
+            raise ScenarioError(
+                f"{origin}: '{where}.body' must be 'tip' or 'snake_base', got {plane['body']!r}"
+            )
 
 
 def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
@@ -212,7 +222,7 @@ def _is_tick(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def load_scenario(path: str | Path | None = None) -> "Scenario":
+def load_scenario(path: str | Path | None = None) -> Scenario:
     """Read a scenario TOML file over the embedded default (``None``: the default)."""
     default = _default_data()
     if path is None:
@@ -309,7 +319,7 @@ class Scenario:
         """Where the scenario came from, for messages: its file or "default scenario"."""
         return str(self.path) if self.path else "default scenario"
 
-    def with_overrides(self, **sections: dict[str, Any]) -> "Scenario":
+    def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
         return Scenario(_merge(self.data, sections, "", self.origin), self.path)
 

@@ -162,7 +162,8 @@ def _check_reachable(scenario: Scenario, setup: Setup) -> None:
         )
 
 
-def _settle(controller: Controller, q0: np.ndarray, target: np.ndarray, max_ticks: int) -> tuple[np.ndarray, int]:
+def _settle(controller: Controller, q0: np.ndarray, target: np.ndarray,
+            max_ticks: int) -> tuple[np.ndarray, int]:
     state = controller.robot.state(q0)
     for k in range(max_ticks):
         result = controller.step(state, target)

@@ -10,8 +10,8 @@ about half of the solve time at this problem size (see ``benchmarks/``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -38,7 +38,8 @@ def finite_scalar(value: object, name: str, *, lo: float | None = None, hi: floa
     if not math.isfinite(x):
         raise InputError(f"{name} must be finite, got {x}")
     if lo is not None and (x <= lo if lo_open else x < lo):
-        raise InputError(f"{name} must be {'>' if lo_open else '>='} {lo}{f' {unit}' if unit else ''}, got {x}")
+        bound = f"{'>' if lo_open else '>='} {lo}{f' {unit}' if unit else ''}"
+        raise InputError(f"{name} must be {bound}, got {x}")
     if hi is not None and x > hi:
         raise InputError(f"{name} must be <= {hi}{f' {unit}' if unit else ''}, got {x}")
     return x
