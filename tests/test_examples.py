@@ -1,0 +1,21 @@
+"""The shipped examples run as documented and keep every hard guarantee."""
+
+from pathlib import Path
+
+from rcmsnake.scenario import load_scenario
+from rcmsnake.simulation import simulate
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def test_realistic_example_runs_and_keeps_the_guarantees():
+    scenario = load_scenario(EXAMPLES / "realistic.toml")
+    assert scenario.data["path"]["file"] == str(EXAMPLES / "figure_eight_hole_frame.csv")
+    fast = scenario.with_overrides(path={"speed_mm_s": 40.0})
+    m = simulate(fast, plots=False).metrics
+    assert m["plant"] == "data" and m["scenario"]["sensing"]["tip_sensor"] is True
+    assert m["rcm_dist_max_mm"] <= m["rcm_radius_mm"]
+    assert 0.0 <= m["cable_min_mm"] and m["cable_max_mm"] <= 7.0
+    assert m["infeasible_ticks"] == 0
+    assert m["joint_speed_max_fraction"] <= 1.0 + 1e-9
+    assert m["tip_error_mean_mm"] < 0.5  # the sensor closes the loop around backlash
