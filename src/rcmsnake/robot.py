@@ -50,7 +50,7 @@ class RobotState:
 
     __slots__ = (
         "q", "arm_jacobian", "axis_point", "axis", "snake_base", "tip", "tip_jacobian",
-        "_rot", "_axis_jacobian", "_closest", "_margins",
+        "_rot", "_cols", "_rates", "_axis_jacobian", "_closest", "_margins",
     )
 
     def __init__(self, robot: CoupledRobot, q: np.ndarray) -> None:
@@ -73,6 +73,7 @@ class RobotState:
         ex, ey, ez = px + ox, py + oy, pz + oz  # tip
         gx, gy, gz = cr * dx, sr * dx, dz  # d tip / d cable, flange coordinates
         jv0, jv1, jv2, jw0, jw1, jw2, t0, t1, t2 = ([] for _ in range(9))
+        cols = []
         for ri, pi in chain[:-1]:
             zx, zy, zz = ri[2], ri[5], ri[8]
             ax, ay, az = px - pi[0], py - pi[1], pz - pi[2]
@@ -86,12 +87,15 @@ class RobotState:
             t0.append(zy * bz - zz * by)
             t1.append(zz * bx - zx * bz)
             t2.append(zx * by - zy * bx)
+            cols.append((jv0[-1], jv1[-1], jv2[-1], zx, zy, zz))
         t0.append(r[0] * gx + r[1] * gy + r[2] * gz)
         t1.append(r[3] * gx + r[4] * gy + r[5] * gz)
         t2.append(r[6] * gx + r[7] * gy + r[8] * gz)
         self.arm_jacobian = np.array(jv0 + jv1 + jv2 + jw0 + jw1 + jw2).reshape(6, 6)
         self.tip_jacobian = np.array(t0 + t1 + t2).reshape(3, 7)
         self._rot = r
+        self._cols = cols  # per arm joint: flange linear velocity and joint axis (floats)
+        self._rates: list[tuple[float, float, float]] | None = None
         self.axis_point = np.array((px, py, pz))
         self.axis = np.array((r[2], r[5], r[8]))
         self.snake_base = np.array((px + length * r[2], py + length * r[5], pz + length * r[8]))
@@ -129,13 +133,33 @@ class RobotState:
         out[:, :6] = jac[:3] - skew(offset) @ jac[3:]
         return out
 
+    def _axis_rates(self) -> list[tuple[float, float, float]]:
+        """d(axis)/dq_i = z_i x axis for the six arm joints, as float triples (cached)."""
+        if self._rates is None:
+            ax, ay, az = self._rot[2], self._rot[5], self._rot[8]
+            self._rates = [(zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax)
+                           for _, _, _, zx, zy, zz in self._cols]
+        return self._rates
+
     def axis_jacobian(self) -> np.ndarray:
         """Jacobian (3, 7) of the shaft direction: d(axis) = omega x axis (cached)."""
         if self._axis_jacobian is None:
             out = np.zeros((3, 7))
-            out[:, :6] = -skew(self.axis) @ self.arm_jacobian[3:]
+            out[:, :6] = np.array(self._axis_rates()).T
             self._axis_jacobian = out
         return self._axis_jacobian
+
+    def depth_jacobian(self, point: np.ndarray) -> np.ndarray:
+        """Gradient (7,) of ``axis . (flange origin - point)``: how the depth of the shaft
+        past ``point`` (fixed in the world) changes with q."""
+        ax, ay, az = self._rot[2], self._rot[5], self._rot[8]
+        px, py, pz = point.tolist()
+        fx, fy, fz = self.axis_point.tolist()
+        wx, wy, wz = fx - px, fy - py, fz - pz
+        grad = [ax * vx + ay * vy + az * vz + wx * dx + wy * dy + wz * dz
+                for (vx, vy, vz, _, _, _), (dx, dy, dz) in zip(self._cols, self._axis_rates())]
+        grad.append(0.0)
+        return np.array(grad)
 
     def closest_point(self, point: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """Closest point of the shaft axis to ``point``, its arc length from the flange, and
@@ -146,15 +170,19 @@ class RobotState:
         key = point.tolist()
         if self._closest is not None and self._closest[0] == key:
             return self._closest[1]
-        d = self.axis
-        w = self.axis_point - point
-        s = -float(d @ w)
-        closest = self.axis_point + s * d
-        jv = self.arm_jacobian[:3]
-        jd = self.axis_jacobian()[:, :6]
-        # closest = point + (I - d d^T) w  =>  dc = (I - d d^T) Jv - (Jd d^T w + d w^T Jd)
-        jac = np.zeros((3, 7))
-        jac[:, :6] = jv + s * jd - d[:, None] * (d @ jv + w @ jd)
+        ax, ay, az = self._rot[2], self._rot[5], self._rot[8]
+        fx, fy, fz = self.axis_point.tolist()
+        wx, wy, wz = fx - key[0], fy - key[1], fz - key[2]
+        s = -(ax * wx + ay * wy + az * wz)
+        closest = np.array((fx + s * ax, fy + s * ay, fz + s * az))
+        # closest = f + s a, s = -a.w:  dc = v + s da - a (a.v + w.da)
+        c0, c1, c2 = [], [], []
+        for (vx, vy, vz, _, _, _), (dx, dy, dz) in zip(self._cols, self._axis_rates()):
+            t = ax * vx + ay * vy + az * vz + wx * dx + wy * dy + wz * dz
+            c0.append(vx + s * dx - ax * t)
+            c1.append(vy + s * dy - ay * t)
+            c2.append(vz + s * dz - az * t)
+        jac = np.array(c0 + [0.0] + c1 + [0.0] + c2 + [0.0]).reshape(3, 7)
         self._closest = (key, (closest, s, jac))
         return closest, s, jac
 
