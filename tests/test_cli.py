@@ -288,10 +288,17 @@ def test_output_path_that_is_a_file_is_a_clean_error(tmp_path: Path, short_csv: 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
 
 
+def _block_matplotlib(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make every matplotlib import fail, as on a machine without the [plot] extra."""
+    for name in ("matplotlib", "matplotlib.figure", "matplotlib.backends",
+                 "matplotlib.backends.backend_agg", "mpl_toolkits"):
+        monkeypatch.setitem(sys.modules, name, None)
+
+
 def test_missing_plotting_gives_a_clean_error_and_no_output(
         tmp_path: Path, short_csv: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture) -> None:
-    monkeypatch.setitem(sys.modules, "rcmsnake.plots", None)  # `from .plots import` fails
+    _block_matplotlib(monkeypatch)
     tmp_path.joinpath("parent").mkdir()
     out = tmp_path / "parent" / "res"
     argv = ["simulate", "--path", str(short_csv), "--speed", "20", "--out", str(out)]
@@ -302,9 +309,7 @@ def test_missing_plotting_gives_a_clean_error_and_no_output(
 def test_failed_run_leaves_no_parent_directories_behind(
         tmp_path: Path, short_csv: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture) -> None:
-    # BUG: simulate() creates out_dir.parent (parents=True) before the run and never removes
-    # it, so a run that fails after the set-up leaves new/deeper/ behind.
-    monkeypatch.setitem(sys.modules, "rcmsnake.plots", None)
+    _block_matplotlib(monkeypatch)
     out = tmp_path / "new" / "deeper" / "res"
     argv = ["simulate", "--path", str(short_csv), "--speed", "20", "--out", str(out)]
     assert_clean_error(*run_cli(argv, capsys), "--no-plots")

@@ -36,6 +36,7 @@ from rcmsnake.sdm import (
     SDMModel,
     bernstein_basis,
 )
+from rcmsnake.validation import METRES_LOOK_MM
 
 __all__ = [
     "CSV_COLUMNS",
@@ -57,7 +58,6 @@ CSV_COLUMNS = ("cable_mm", "tip_x_mm", "tip_z_mm")
 MIN_SAMPLES = 20
 """Fewest samples a calibration fit accepts."""
 
-_METRES_LIKE_MM = 0.5
 """If every |tip| [mm] is below this, the file was almost surely written in metres."""
 
 _IMPLAUSIBLE_MM = 1000.0
@@ -240,10 +240,15 @@ def read_calibration_csv(path: str | os.PathLike[str]) -> CalibrationData:
             f"line {line_of[i]}: {CSV_COLUMNS[j]} = {table[i, j]:g} mm is implausible for a "
             f"{SNAKE_LENGTH * 1e3:g} mm snake (> {_IMPLAUSIBLE_MM:g} mm); check the units"
         )
-    if np.max(np.abs(table[:, 1:])) < _METRES_LIKE_MM:
+    if np.max(np.abs(table[:, 1:])) < METRES_LOOK_MM:
         raise fail(
-            f"every tip value is below {_METRES_LIKE_MM} in magnitude: the file looks like "
+            f"every tip value is below {METRES_LOOK_MM} in magnitude: the file looks like "
             "metres, but tip_x_mm and tip_z_mm must be in millimetres"
+        )
+    if 0.0 < np.ptp(table[:, 0]) < METRES_LOOK_MM:
+        raise fail(
+            f"the cable_mm column spans only {np.ptp(table[:, 0]):g}: the file looks like metres, "
+            "but cable_mm must be in millimetres"
         )
     return CalibrationData(
         cable=cable_mm * 1e-3,
@@ -534,7 +539,7 @@ def _sines_jacobian(p: FloatArray, x: FloatArray) -> FloatArray:
 def _sine_amplitudes(x: FloatArray, z: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Ridge least squares of z ~ sum p_i sin(b_i x) + q_i cos(b_i x) for fixed frequencies b.
 
-    Returns (p, a, c) per sinusoid as a flat (9,) array and the augmented residual (N + 6,).
+    Returns (a, b, c) per sinusoid as a flat (9,) array and the augmented residual (N + 6,).
     """
     ridge = _AMPLITUDE_RIDGE * math.sqrt(len(x))
     basis = np.column_stack([f(bi * x) for bi in b for f in (np.sin, np.cos)])
@@ -654,7 +659,7 @@ def fit_constant_curvature(
 
 def calibrate_file(
     csv_path: str | os.PathLike[str],
-    json_path: str | os.PathLike[str],
+    json_path: str | os.PathLike[str] | None,
     *,
     note: str = "",
     **fit_options: Any,
@@ -662,7 +667,8 @@ def calibrate_file(
     """Read a calibration CSV, fit it with :func:`fit_sdm` and save the model as JSON.
 
     The model's ``source`` records the CSV name and SHA-256, the rcmsnake version, the fit
-    statistics and ``note`` (free provenance text). Returns the fit result.
+    statistics and ``note`` (free provenance text). Returns the fit result; with
+    ``json_path=None`` nothing is written (save ``result.model`` yourself).
     """
     data = read_calibration_csv(csv_path)
     try:
@@ -682,7 +688,8 @@ def calibrate_file(
     if note:
         parts.append(note)
     fit = replace(fit, model=replace(fit.model, source="; ".join(parts)))
-    fit.model.save(json_path)
+    if json_path is not None:
+        fit.model.save(json_path)
     return fit
 
 

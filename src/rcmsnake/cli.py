@@ -39,6 +39,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         overrides["sensing"] = {"tip_sensor": True}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
+    if not args.no_plots:
+        _require_matplotlib()
     progress = not args.quiet and sys.stderr.isatty()
     result = simulate(scenario, out_dir=args.out, plots=not args.no_plots, progress=progress)
     if not args.quiet:
@@ -47,19 +49,33 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+_FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _require_matplotlib() -> None:
+    from .plots import matplotlib_figure
+
+    matplotlib_figure()
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from .calibration import calibrate_file, fit_constant_curvature
 
-    fit = calibrate_file(args.data, args.out)
-    data = fit.data
-    cc, cc_x, cc_z = fit_constant_curvature(data)
+    if args.plot:  # checked before any work, so a bad option writes nothing
+        if Path(args.plot).suffix.lower() not in _FIGURE_SUFFIXES:
+            raise RcmSnakeError(f"--plot {args.plot}: the figure must end in {', '.join(_FIGURE_SUFFIXES)}")
+        _require_matplotlib()
+    fit = calibrate_file(args.data, None)
+    cc, cc_x, cc_z = fit_constant_curvature(fit.data)
+    if args.plot:
+        from .plots_calibration import plot_fig4
+
+        plot_fig4(fit, fit.data, args.plot, constant_curvature=cc)
+    fit.model.save(args.out)  # last: a failure above leaves no calibration file behind
     print(fit.summary())
     print(f"constant-curvature model (35 mm arc) for comparison: rms x {cc_x:.4f} mm, z {cc_z:.4f} mm")
     print(f"calibration written to {args.out}")
     if args.plot:
-        from .plots_calibration import plot_fig4
-
-        plot_fig4(fit, data, args.plot, constant_curvature=cc)
         print(f"figure written to {args.plot}")
     return 0
 
@@ -68,7 +84,10 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     from .scenario import default_scenario_text, load_scenario
 
     if args.check:
-        load_scenario(args.check).build()
+        from .simulation import check_reachable
+
+        scenario = load_scenario(args.check)
+        check_reachable(scenario, scenario.build())
         print(f"{args.check}: ok")
         return 0
     sys.stdout.write(default_scenario_text())
@@ -84,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="run a scenario (default: the paper's set-up)")
     sim.add_argument("scenario", nargs="?", help="scenario TOML file (default: embedded)")
-    sim.add_argument("--path", help="path CSV with columns x_mm,y_mm,z_mm")
-    sim.add_argument("--path-kind", choices=["lesion", "smooth", "raster"],
-                     help="built-in path instead of the scenario's")
+    which = sim.add_mutually_exclusive_group()
+    which.add_argument("--path", help="path CSV with columns x_mm,y_mm,z_mm")
+    which.add_argument("--path-kind", choices=["lesion", "smooth", "raster"],
+                       help="built-in path instead of the scenario's")
     sim.add_argument("--path-frame", choices=["hole", "world"], help="frame of the path points")
     sim.add_argument("--speed", type=float, metavar="MM_S", help="tip reference speed [mm/s]")
     sim.add_argument("--plant", choices=["controller", "data"],

@@ -36,7 +36,7 @@ from enum import Enum
 
 import numpy as np
 
-from .exceptions import InputError, RcmSnakeError, SolverError
+from .exceptions import InputError, RcmSnakeError
 from .fixtures.base import Bounds, Constraint, Fixture, StepContext
 from .robot import CoupledRobot, RobotState
 from .solvers import QPSolution, get_solver
@@ -211,7 +211,7 @@ class Controller:
     def _state(self, q: object) -> RobotState:
         if isinstance(q, RobotState):
             return q
-        return self.robot.state(q)
+        return self.robot.state(q, measured=True)
 
     def build(self, q: object, target: object, *, tip: object = None) -> QPProblem:
         """Assemble the QP of one step at configuration ``q`` (or a :class:`RobotState`).
@@ -233,7 +233,9 @@ class Controller:
         margins = state.cached_margins(self.fixtures)
         if margins is None:
             margins = tuple(f.margin(state) for f in self.fixtures)
-        violated = tuple(f.name for f, m in zip(self.fixtures, margins) if m < -EXACT_TOLERANCE)
+        # "not >=" also counts a NaN margin (a broken fixture) as violated
+        violated = tuple(f.name for f, m in zip(self.fixtures, margins)
+                         if not m >= -EXACT_TOLERANCE)
         return self._assemble(state, target_v, dx, tuple(rows), tuple(boxes), violated, margins)
 
     def _assemble(self, state: RobotState, target: np.ndarray, dx: np.ndarray,
@@ -266,7 +268,7 @@ class Controller:
             c = -RECOVERY_GAIN**2 * (rec_G.T @ rec_h)
         else:
             mode = "track"
-            rec_G, rec_h = _NO_ROWS, _NO_VALUES
+            rec_G, rec_h = np.zeros((0, 7)), np.zeros(0)
             P = R.T @ R + self._w2
             c = -(R.T @ dx)
             for task in self.tasks:
@@ -278,10 +280,18 @@ class Controller:
 
     # ------------------------------------------------------------------ step
     def _solve(self, problem: QPProblem, h: np.ndarray) -> QPSolution:
+        """The backend's answer; any error, or an answer that is not a finite 7-vector, is
+        reported as no solution (the step then holds)."""
         try:
-            return self.backend(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
-        except SolverError as err:
-            return QPSolution(None, False, f"backend error: {err}", 0.0)
+            sol = self.backend(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
+        except Exception as err:  # a replaceable backend: whatever it raises, hold
+            return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
+        if sol.found:
+            x = np.asarray(sol.x, dtype=float) if sol.x is not None else None
+            if x is None or x.shape != (7,) or not np.isfinite(x).all():
+                return QPSolution(None, False, "backend returned no finite 7-vector",
+                                  sol.solve_time)
+        return sol
 
     def step(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """One control step from ``q`` towards ``target``; see the module docstring."""
@@ -292,6 +302,10 @@ class Controller:
         tip_v = state.tip if tip is None else np.asarray(tip, dtype=float)
         err = math.dist(problem.target.tolist(), tip_v.tolist())
 
+        broken = self._non_finite(problem)
+        if broken:
+            return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0, broken,
+                              f"fixture(s) {', '.join(broken)} made non-finite rows or margins")
         if (problem.lb > problem.ub).any():
             return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, 0.0,
                               self._conflicts(problem),
@@ -348,13 +362,25 @@ class Controller:
             return (f"model: {err}",)
         margins = tuple(f.margin(new_state) for f in self.fixtures)
         failing = tuple(f.name for f, m, m0 in zip(self.fixtures, margins, old_margins)
-                        if m < min(-EXACT_TOLERANCE, m0))
+                        if not m >= min(-EXACT_TOLERANCE, m0))  # a NaN margin fails
         if failing:
             return failing
         new_state.cache_margins(self.fixtures, margins)  # the next step's build reuses them
         return new_state
 
     # ------------------------------------------------------------------ helpers
+    def _non_finite(self, problem: QPProblem) -> tuple[str, ...]:
+        """Fixtures whose rows, bounds or margin hold NaN (G must be finite; h, lb, ub may
+        be infinite). One check on the assembled arrays; culprits named only on failure."""
+        if (np.isfinite(problem.G).all() and not np.isnan(problem.h).any()
+                and not np.isnan(problem.lb).any() and not np.isnan(problem.ub).any()
+                and all(m == m for m in problem.margins)):
+            return ()
+        bad = {r.label for r in problem.constraints
+               if not np.isfinite(r.G).all() or np.isnan(r.h).any()}
+        bad |= {b.label for b in problem.bounds if np.isnan(b.lb).any() or np.isnan(b.ub).any()}
+        bad |= {f.name for f, m in zip(self.fixtures, problem.margins) if m != m}
+        return tuple(f.name for f in self.fixtures if f.name in bad)
     def _hold(self, problem: QPProblem, status: StepStatus, err: float, t0: float, t1: float,
               solve_time: float, conflicting: tuple[str, ...], message: str) -> StepResult:
         state = problem.state
@@ -386,11 +412,9 @@ class Controller:
         return problem.violated + tuple(blockers)
 
 
-_NO_ROWS = np.zeros((0, 7))
-_NO_VALUES = np.zeros(0)
 _MINUS_INF = np.full(7, -np.inf)
 _PLUS_INF = np.full(7, np.inf)
-for _constant in (_NO_ROWS, _NO_VALUES, _MINUS_INF, _PLUS_INF):
+for _constant in (_MINUS_INF, _PLUS_INF):
     _constant.setflags(write=False)
 
 
@@ -422,7 +446,7 @@ def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:
     """All rows as one (G, h); h as the fixtures gave it."""
     if not rows:
-        return _NO_ROWS, _NO_VALUES
+        return np.zeros((0, 7)), np.zeros(0)  # fresh: DAQP refuses read-only buffers
     if len(rows) == 1:
         return rows[0].G, rows[0].h
     return np.vstack([r.G for r in rows]), np.concatenate([r.h for r in rows])
@@ -449,8 +473,13 @@ def _intersect(boxes: Sequence[Bounds], violated: tuple[str, ...]
             np.minimum(speed_ub, b.ub, out=speed_ub)
     lb = np.maximum(speed_lb, np.minimum(pos_lb, 0.0))
     ub = np.minimum(speed_ub, np.maximum(pos_ub, 0.0))
+    # Position boxes of several fixtures that do not intersect: no step can satisfy both.
+    disjoint = pos_lb > pos_ub
+    if disjoint.any():
+        lb = np.where(disjoint, pos_lb, lb)
+        ub = np.where(disjoint, pos_ub, ub)
     if not violated:
-        return lb, ub, _NO_ROWS, _NO_VALUES
+        return lb, ub, np.zeros((0, 7)), np.zeros(0)
     below = pos_lb > EXACT_TOLERANCE
     above = pos_ub < -EXACT_TOLERANCE
     eye = np.eye(7)

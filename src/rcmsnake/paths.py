@@ -30,7 +30,7 @@ import numpy as np
 
 from .exceptions import DataFileError, InputError
 from .fileio import atomic_file
-from .validation import as_vector, finite_scalar
+from .validation import METRES_LOOK_MM, as_vector, finite_scalar
 
 __all__ = [
     "BUILTIN_PATHS",
@@ -53,7 +53,6 @@ CSV_COLUMNS = ("x_mm", "y_mm", "z_mm")
 MAX_CSV_ROWS = 1_000_000
 """A path file with more data rows than this is refused (a 1 kHz path of 16 min)."""
 _MAX_LINE_BYTES = 1 << 20
-_METRES_LOOK = 0.5  # [mm]: a file whose every |coordinate| is below this is in metres
 _IMPLAUSIBLE_MM = 2000.0  # [mm]: farther than the arm reaches
 # Below this angle [deg] to world x, the hole frame takes its x axis from world y.
 _X_REF_MIN_ANGLE = 10.0
@@ -391,9 +390,9 @@ def read_path_csv_lines(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[
     if big[worst].max() > _IMPLAUSIBLE_MM:
         raise _fail(p, rows[worst], f"implausible coordinate {pts[worst].tolist()} mm "
                                     f"(beyond {_IMPLAUSIBLE_MM:g} mm); columns must be in mm")
-    if big.max() < _METRES_LOOK:
+    if big.max() < METRES_LOOK_MM:
         raise _fail(p, f"lines {rows[0]}-{rows[-1]}",
-                    f"every |coordinate| is below {_METRES_LOOK} mm: values look like metres; "
+                    f"every |coordinate| is below {METRES_LOOK_MM} mm: values look like metres; "
                     "this file's columns are in mm (x_mm, y_mm, z_mm)")
     return pts / 1000.0, rows
 

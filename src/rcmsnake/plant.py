@@ -120,8 +120,8 @@ class Plant:
         self._queue: deque[np.ndarray] = deque([np.zeros(7)] * lag_ticks)
         self._rng = np.random.default_rng(seed)
         self.cable_effective = float(self.q[6])
-        self._lo = np.append(robot.arm.q_min, robot.sdm.cable_range[0])
-        self._hi = np.append(robot.arm.q_max, robot.sdm.cable_range[1])
+        self._lo = robot.q_min
+        self._hi = robot.q_max
 
     def apply(self, dq: np.ndarray, *, cable_stuck: bool = False) -> np.ndarray:
         """Apply one commanded increment; returns the new encoder readings (7,)."""

@@ -37,21 +37,23 @@ _MAX_MARK = dict(marker="o", ms=16, mfc="none", mec="black", mew=1.8, ls="none")
 
 
 # --------------------------------------------------------------------------- plumbing
-def _matplotlib() -> tuple[Any, Any]:
-    """(Figure class, FigureCanvasAgg class), with the 3-D projection registered."""
+def matplotlib_figure() -> tuple[Any, Any]:
+    """(Figure class, FigureCanvasAgg class), with the 3-D projection registered; an
+    RcmSnakeError naming the missing extra when matplotlib is not installed."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
         from mpl_toolkits import mplot3d  # noqa: F401  (registers projection="3d")
     except ImportError as err:
         raise RcmSnakeError(
-            f"plotting needs matplotlib ({err}); install it with: pip install 'rcmsnake[plot]'"
+            f"plotting needs matplotlib ({err}); install it with: pip install 'rcmsnake[plot]', "
+            "or leave the figures out (simulate --no-plots)"
         ) from err
     return Figure, FigureCanvasAgg
 
 
 def _new_figure(figsize: tuple[float, float]) -> Any:
-    Figure, Canvas = _matplotlib()
+    Figure, Canvas = matplotlib_figure()
     fig = Figure(figsize=figsize, dpi=_DPI, layout="constrained")
     Canvas(fig)
     return fig

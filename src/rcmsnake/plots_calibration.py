@@ -15,6 +15,7 @@ import numpy as np
 from rcmsnake.calibration import CalibrationData, FitResult
 from rcmsnake.exceptions import InputError
 from rcmsnake.fileio import atomic_file
+from rcmsnake.plots import matplotlib_figure
 from rcmsnake.sdm import ConstantCurvatureSDM, SDMModel, normalised_length
 
 __all__ = ["plot_fig4"]
@@ -62,13 +63,7 @@ def plot_fig4(
             "constant_curvature must be a ConstantCurvatureSDM or None, got "
             f"{type(constant_curvature).__name__}"
         )
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as err:
-        raise ModuleNotFoundError(
-            "plot_fig4 needs matplotlib; install it with: pip install 'rcmsnake[plot]'"
-        ) from err
+    Figure, FigureCanvasAgg = matplotlib_figure()
 
     length = model.string_length
     lo, hi = model.cable_range

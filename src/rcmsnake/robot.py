@@ -22,10 +22,13 @@ import numpy as np
 
 from .arm import DHArm
 from .exceptions import InputError
-from .sdm import SDM
+from .sdm import CABLE_TOLERANCE, SDM
 from .validation import as_vector, finite_scalar
 
-__all__ = ["CoupledRobot", "RobotState", "skew"]
+__all__ = ["CABLE_READING_SLACK", "CoupledRobot", "RobotState", "skew"]
+
+# How far a measured cable may lie outside the calibrated range and still be read [m].
+CABLE_READING_SLACK = 1e-4
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -60,7 +63,8 @@ class RobotState:
         qs = q.tolist()
         chain = robot.arm.chain(qs[:6])
         r, (px, py, pz) = chain[-1]
-        tip_local, dtip_local = robot.sdm.tip_and_derivative(qs[6])
+        lo, hi = robot.sdm.cable_range
+        tip_local, dtip_local = robot.sdm.tip_and_derivative(min(max(qs[6], lo), hi))
         cr, sr = robot._roll_cs
         length = robot.tool_length
         tx, tz = float(tip_local[0]), float(tip_local[2])
@@ -211,12 +215,13 @@ class CoupledRobot:
         self.roll = float(roll)
         self._roll_cs = (math.cos(self.roll), math.sin(self.roll))
 
-    def check_q(self, q: object) -> np.ndarray:
-        """Validate a configuration: shape (7,), finite, cable inside the SDM's range."""
+    def check_q(self, q: object, slack: float = CABLE_TOLERANCE) -> np.ndarray:
+        """Validate a configuration: shape (7,), finite, cable inside the SDM's range
+        (widened by ``slack`` [m])."""
         qv = as_vector(q, 7, "configuration q").copy()  # never alias the caller's array
         lo, hi = self.sdm.cable_range
         cable = float(qv[6])
-        if not lo - 1e-9 <= cable <= hi + 1e-9:
+        if not lo - slack <= cable <= hi + slack:
             # Delegate the message to the SDM so there is one wording for the range.
             self.sdm.tip(cable)
         return qv
@@ -231,9 +236,17 @@ class CoupledRobot:
         """Upper position limits of all 7 joints ([rad] x6, [m])."""
         return np.append(self.arm.q_max, self.sdm.cable_range[1])
 
-    def state(self, q: object) -> RobotState:
-        """All kinematic quantities at ``q``, computed once."""
-        return RobotState(self, self.check_q(q))
+    def state(self, q: object, *, measured: bool = False) -> RobotState:
+        """All kinematic quantities at ``q``, computed once.
+
+        ``measured=True`` is for encoder readings: a cable up to ``CABLE_READING_SLACK``
+        outside the calibrated range (reading noise at a limit) is accepted, the SDM is
+        evaluated at the nearest calibrated cable, and ``q`` keeps the reading, so the
+        cable fixture sees the excursion and the controller recovers from it.
+        """
+        if not measured:
+            return RobotState(self, self.check_q(q))
+        return RobotState(self, self.check_q(q, CABLE_READING_SLACK))
 
     def snake_base_pose(self, q: object) -> np.ndarray:
         """Pose (4, 4) of the snake base frame in the world."""

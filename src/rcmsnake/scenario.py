@@ -55,8 +55,8 @@ _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("fixtures", "cable_max_mm"): (0.0, None, True),
     ("control", "rate_hz"): (0.0, None, True),
     ("control", "max_tip_step_mm"): (0.0, None, True),
-    ("control", "weight_arm_mm_per_rad"): (0.0, None, True),
-    ("control", "weight_cable"): (0.0, None, True),
+    ("control", "weight_arm_mm_per_rad"): (0.0, 1e4, True),
+    ("control", "weight_cable"): (0.0, 1e4, True),
     ("control", "centering_gain"): (0.0, None, False),
     ("control", "max_backtracks"): (0, None, False),
     ("limits", "joint_speed_deg_s"): (0.0, None, True),
@@ -143,6 +143,26 @@ def _check_value(ref: object, value: object, name: str, origin: str) -> object:
 
 def _validate(data: dict[str, Any], origin: str) -> None:
     """Value checks beyond types: ranges, choices, fault tick lists, planes."""
+    if data["robot"]["arm"] not in ARM_PRESETS:
+        raise ScenarioError(
+            f"{origin}: 'robot.arm' {data['robot']['arm']!r} is not a preset ({', '.join(ARM_PRESETS)})"
+        )
+    speeds = data["limits"]["joint_speed_deg_s"]
+    if speeds:
+        arm = ARM_PRESETS[data["robot"]["arm"]]()
+        published = np.degrees(arm.qd_max)
+        if len(speeds) != 6 or not all(_is_number(v) and math.isfinite(v) for v in speeds):
+            raise ScenarioError(
+                f"{origin}: 'limits.joint_speed_deg_s' must be empty (the arm's limits) or a list of six "
+                f"numbers, got {speeds!r}"
+            )
+        over = [i for i, v in enumerate(speeds) if v > published[i] + 1e-9]
+        if over:
+            i = over[0]
+            raise ScenarioError(
+                f"{origin}: 'limits.joint_speed_deg_s'[{i}] = {speeds[i]} deg/s exceeds the "
+                f"{arm.name}'s published {published[i]:.0f} deg/s"
+            )
     for (section, key), (lo, hi, lo_open) in _RANGES.items():
         value = data[section][key]
         for v in value if isinstance(value, list) else [value]:
@@ -156,10 +176,6 @@ def _validate(data: dict[str, Any], origin: str) -> None:
                 f"{origin}: '{section}.{key}' must be one of {', '.join(options)}, "
                 f"got {data[section][key]!r}"
             )
-    if data["robot"]["arm"] not in ARM_PRESETS:
-        raise ScenarioError(
-            f"{origin}: 'robot.arm' {data['robot']['arm']!r} is not a preset ({', '.join(ARM_PRESETS)})"
-        )
     fx, ins = data["fixtures"], data["insertion"]
     if fx["cable_min_mm"] >= fx["cable_max_mm"]:
         raise ScenarioError(f"{origin}: 'fixtures.cable_min_mm' must be below 'fixtures.cable_max_mm'")
@@ -241,6 +257,8 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     version = user.get("schema_version", SCHEMA_VERSION)
     if not isinstance(version, int) or isinstance(version, bool):
         raise ScenarioError(f"{p}: 'schema_version' must be an integer, got {version!r}")
+    if version < 1:
+        raise ScenarioError(f"{p}: 'schema_version' must be 1 or more, got {version}")
     if version > SCHEMA_VERSION:
         raise ScenarioError(
             f"{p}: scenario schema_version {version} is newer than this rcmsnake supports "
@@ -353,7 +371,8 @@ class Scenario:
             CableLimits(robot, fx["cable_min_mm"] * 1e-3, fx["cable_max_mm"] * 1e-3),
             JointPositionLimits(robot),
             JointVelocityLimits(robot, cable_speed=lim["cable_speed_mm_s"] * 1e-3,
-                                arm_speeds=np.radians(lim["joint_speed_deg_s"]),
+                                arm_speeds=np.radians(lim["joint_speed_deg_s"])
+                                if lim["joint_speed_deg_s"] else None,
                                 scale=lim["speed_scale"]),
             ShaftConeFixture(hole.axis, math.radians(fx["cone_max_deg"])),
         ]

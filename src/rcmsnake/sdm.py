@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rcmsnake.exceptions import CableRangeError, DataFileError, InputError
 from rcmsnake.fileio import atomic_file
+from rcmsnake.validation import METRES_LOOK_MM
 
 __all__ = [
     "CABLE_TOLERANCE",
@@ -155,10 +156,6 @@ def _cable_array(cables: ArrayLike, lo: float, hi: float, what: str) -> FloatArr
     if bad.any():
         _refuse_cable(float(c[np.argmax(bad)]), lo, hi, what)
     return c
-
-
-_METRES_LOOK_MM = 0.5
-"""A calibrated cable range narrower than this [mm] was almost surely written in metres."""
 
 
 def _check_range(cable_range: object, upper_bound: float, what: str) -> tuple[float, float]:
@@ -639,10 +636,10 @@ def _model_from_json(text: str, origin: str) -> SDMModel:
 
     string_length = number(get(doc, "string_length_mm"), "string_length_mm", -3)
     cable_range = numbers(get(doc, "cable_range_mm"), "cable_range_mm", -3, count=2)
-    if 0.0 <= cable_range[0] < cable_range[1] < _METRES_LOOK_MM * 1e-3:
+    if 0.0 <= cable_range[0] < cable_range[1] < METRES_LOOK_MM * 1e-3:
         raise fail(
             f"key 'cable_range_mm' = {[c * 1e3 for c in cable_range]} spans under "
-            f"{_METRES_LOOK_MM} mm: the values look like metres; this key is in mm"
+            f"{METRES_LOOK_MM} mm: the values look like metres; this key is in mm"
         )
     bernstein = numbers(get(doc, "bernstein_coefficients_mm"), "bernstein_coefficients_mm", -3)
     raw_sines = get(doc, "sinusoids")

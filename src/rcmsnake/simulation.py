@@ -29,7 +29,7 @@ import numpy as np
 
 from .calibration import read_calibration_csv
 from .controller import Controller, StepStatus
-from .exceptions import RcmSnakeError, ScenarioError, UnreachableError
+from .exceptions import ScenarioError, UnreachableError
 from .fixtures import ShaftConeFixture, insertion_depth, rcm_distance
 from .metrics import RunningStats, TimeHistogram, comparison_table
 from .paths import Reference
@@ -39,7 +39,7 @@ from .scenario import Scenario, Setup
 from .solvers import QPSolution
 from .workspace import unreachable_points
 
-__all__ = ["COLUMNS", "SimulationResult", "simulate", "write_outputs"]
+__all__ = ["COLUMNS", "SimulationResult", "check_reachable", "simulate", "write_outputs"]
 
 COLUMNS = (
     "t_s", "q1_rad", "q2_rad", "q3_rad", "q4_rad", "q5_rad", "q6_rad", "cable_mm",
@@ -137,7 +137,8 @@ def _plant_robot(scenario: Scenario, robot: CoupledRobot) -> CoupledRobot:
     return CoupledRobot(robot.arm, DataSDM(data), robot.tool_length, robot.roll)
 
 
-def _check_reachable(scenario: Scenario, setup: Setup) -> None:
+def check_reachable(scenario: Scenario, setup: Setup) -> None:
+    """Raise UnreachableError naming the first path point the SDM cannot reach."""
     d = scenario.data
     cone = math.radians(d["fixtures"]["cone_max_deg"])
     points_hole = setup.hole.to_hole(setup.path_world)
@@ -208,9 +209,13 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     Raises:
         ScenarioError / UnreachableError: the scenario cannot be run (nothing written).
     """
+    if plots and out_dir is not None:
+        from .plots import matplotlib_figure
+
+        matplotlib_figure()  # before the run: a missing extra is found at once
     setup = scenario.build()
     d = scenario.data
-    _check_reachable(scenario, setup)
+    check_reachable(scenario, setup)
     faults = d["faults"]
     fail_ticks = set(faults["solver_fail_ticks"])  # values checked with the scenario
     jump_ticks = set(faults["sensor_jump_ticks"])
@@ -400,12 +405,7 @@ def write_outputs(result: SimulationResult, directory: Path, *, plots: bool = Tr
         fh.write("\n")
     if not plots:
         return
-    try:
-        from .plots import plot_configurations, plot_tip_error, plot_tracking
-    except ImportError as err:
-        raise RcmSnakeError(
-            f"the figures need matplotlib ({err}): install `rcmsnake[plot]`, or run with --no-plots"
-        ) from None
+    from .plots import plot_configurations, plot_tip_error, plot_tracking
 
     s = result.samples
     setup = result.setup
@@ -432,7 +432,15 @@ OUTPUT_FILES = ("trajectory.csv", "metrics.json", "fig7_tracking.png", "fig8_con
 
 
 def _check_replaceable(out_dir: Path) -> None:
-    """A run replaces its output directory whole: refuse one holding anything else."""
+    """A run replaces its output directory whole: refuse one holding anything else, and
+    the working directory or one of its parents."""
+    resolved = out_dir.resolve()
+    cwd = Path.cwd().resolve()
+    if resolved == cwd or resolved in cwd.parents:
+        raise ScenarioError(
+            f"output directory {out_dir} is the working directory or holds it; a run replaces "
+            "its output directory whole: choose a new one, e.g. --out results"
+        )
     if not out_dir.exists():
         return
     if not out_dir.is_dir():

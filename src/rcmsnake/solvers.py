@@ -109,7 +109,12 @@ def available_solvers() -> list[str]:
     """Names :func:`get_solver` accepts on this machine."""
     import qpsolvers
 
-    return ["daqp"] + [f"qpsolvers:{s}" if s == "daqp" else s for s in qpsolvers.available_solvers]
+    names = [f"qpsolvers:{s}" if s == "daqp" else s for s in qpsolvers.available_solvers]
+    try:
+        import daqp  # noqa: F401
+    except ImportError:  # pragma: no cover - daqp is a core dependency
+        return names
+    return ["daqp"] + names
 
 
 def get_solver(name: str) -> Backend:

@@ -14,7 +14,7 @@ import numpy as np
 from .exceptions import InputError
 from .validation import as_vector, finite_scalar
 
-__all__ = ["DEFAULT_WEIGHTS", "TipPositionTask", "check_weights"]
+__all__ = ["DEFAULT_WEIGHTS", "ShaftCenteringTask", "TipPositionTask", "check_weights"]
 
 # W's diagonal: arm joints in [m/rad], cable in [m/m] (W dq is compared with a tip motion
 # in [m]). A 1 mrad joint step moves the tip ~0.3-0.5 mm and a 1 um cable step ~1-4 um,

@@ -8,7 +8,11 @@ import numpy as np
 
 from .exceptions import InputError
 
-__all__ = ["as_vector", "finite_scalar"]
+__all__ = ["METRES_LOOK_MM", "as_vector", "finite_scalar"]
+
+METRES_LOOK_MM = 0.5
+"""A file whose values (in a column named ``*_mm``) all lie below this [mm] in magnitude,
+or span less than it, was almost surely written in metres: it is refused, saying so."""
 
 
 def as_vector(value: object, size: int, name: str) -> np.ndarray:

@@ -37,10 +37,9 @@ def unreachable_points(sdm: SDM, points_hole: np.ndarray, *, min_depth: float, m
     cables = np.linspace(cable_lo, cable_hi, samples)
     tips = np.array([sdm.tip(float(c)) for c in cables])
     xb, zb = np.abs(tips[:, 0]), tips[:, 2]
-    # Tolerance: the pivot's lateral slack plus half the tip motion between grid cables.
+    # Tolerance: the pivot's lateral slack plus the tip motion between grid cables.
     grid_step = float(np.max(np.linalg.norm(np.diff(tips, axis=0), axis=1))) if samples > 1 else 0.0
     tol = radius + grid_step
-    ang_tol_num = tol
     bad = []
     for i, p in enumerate(np.asarray(points_hole, dtype=float)):
         r = float(np.linalg.norm(p))
@@ -48,7 +47,7 @@ def unreachable_points(sdm: SDM, points_hole: np.ndarray, *, min_depth: float, m
         s = np.sqrt(np.maximum(r * r - xb * xb, 0.0)) - zb
         depth_ok = np.maximum(np.maximum(min_depth - s, s - max_depth), 0.0) <= tol
         beta = np.arctan2(xb, s + zb)
-        ang_tol = ang_tol_num / max(r, 1e-9)
+        ang_tol = tol / max(r, 1e-9)
         angle_ok = (np.maximum(0.0, beta - cone) - ang_tol <= phi) & (phi <= beta + cone + ang_tol)
         if not np.any(depth_ok & angle_ok & (xb <= r + tol)):
             bad.append(i)
