@@ -36,7 +36,7 @@ from rcmsnake.sdm import (
     SDMModel,
     bernstein_basis,
 )
-from rcmsnake.validation import METRES_LOOK_MM
+from rcmsnake.validation import METRES_LOOK_MM, finite_1d
 
 __all__ = [
     "CSV_COLUMNS",
@@ -96,14 +96,7 @@ class CalibrationData:
     def __post_init__(self) -> None:
         arrays = {}
         for name in ("cable", "tip_x", "tip_z"):
-            try:
-                arr = np.array(getattr(self, name), dtype=float)  # a private copy
-            except (TypeError, ValueError) as err:
-                raise InputError(f"CalibrationData: {name} must be numbers [m]: {err}") from err
-            if arr.ndim != 1:
-                raise InputError(f"CalibrationData: {name} must be 1-D, got shape {arr.shape}")
-            if not np.all(np.isfinite(arr)):
-                raise InputError(f"CalibrationData: {name} holds NaN or inf")
+            arr = finite_1d(getattr(self, name), f"CalibrationData: {name} [m]")
             arr.setflags(write=False)
             arrays[name] = arr
         lengths = {name: len(a) for name, a in arrays.items()}

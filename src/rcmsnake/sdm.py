@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rcmsnake.exceptions import CableRangeError, DataFileError, InputError
 from rcmsnake.fileio import atomic_file
-from rcmsnake.validation import METRES_LOOK_MM
+from rcmsnake.validation import METRES_LOOK_MM, finite_1d
 
 __all__ = [
     "CABLE_TOLERANCE",
@@ -185,15 +185,7 @@ def _positive(value: object, name: str, what: str) -> float:
 
 
 def _finite_tuple(values: object, name: str, what: str) -> tuple[float, ...]:
-    try:
-        arr = np.asarray(values, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"{what}: {name} must be a sequence of numbers, got {values!r}") from err
-    if arr.ndim != 1:
-        raise InputError(f"{what}: {name} must be 1-D, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{what}: {name} must be finite, got {arr.tolist()}")
-    return tuple(float(v) for v in arr)
+    return tuple(finite_1d(values, f"{what}: {name}").tolist())
 
 
 class _CableModel:

@@ -8,7 +8,7 @@ import numpy as np
 
 from .exceptions import InputError
 
-__all__ = ["METRES_LOOK_MM", "as_vector", "finite_scalar"]
+__all__ = ["METRES_LOOK_MM", "as_vector", "finite_1d", "finite_scalar"]
 
 METRES_LOOK_MM = 0.5
 """A file whose values (in a column named ``*_mm``) all lie below this [mm] in magnitude,
@@ -30,6 +30,19 @@ def as_vector(value: object, size: int, name: str) -> np.ndarray:
         raise InputError(f"{name} must have shape ({size},), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def finite_1d(values: object, name: str) -> np.ndarray:
+    """Return ``values`` as a new finite 1-D float array of any length, or raise InputError."""
+    try:
+        arr = np.array(values, dtype=float)  # a private copy
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{name} must be a sequence of numbers, got {values!r}: {err}") from None
+    if arr.ndim != 1:
+        raise InputError(f"{name} must be 1-D, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite (no NaN or inf)")
     return arr
 
 
