@@ -123,7 +123,7 @@ class DHArm:
         chain = self.chain(self._check_q(q))
         r, p = chain[-1]
         ex, ey, ez = p
-        rows = [[], [], [], [], [], []]
+        rows: list[list[float]] = [[], [], [], [], [], []]
         for ri, pi in chain[:-1]:
             zx, zy, zz = ri[2], ri[5], ri[8]
             dx, dy, dz = ex - pi[0], ey - pi[1], ez - pi[2]

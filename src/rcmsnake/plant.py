@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -35,10 +36,10 @@ class DataSDM:
     """
 
     data: CalibrationData
-    _x: object = field(init=False, repr=False)
-    _z: object = field(init=False, repr=False)
-    _dx: object = field(init=False, repr=False)
-    _dz: object = field(init=False, repr=False)
+    _x: Any = field(init=False, repr=False)
+    _z: Any = field(init=False, repr=False)
+    _dx: Any = field(init=False, repr=False)
+    _dz: Any = field(init=False, repr=False)
     _range: tuple[float, float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

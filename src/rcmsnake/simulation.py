@@ -292,28 +292,28 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
             if k in fail_ticks:
                 tags.append("solver_fault")
                 events["solver_fault"] += 1
-            result = controller.step(state, target, tip=measured)
+            step = controller.step(state, target, tip=measured)
             stuck = any(a <= k < b for a, b in stick)
             if stuck:
                 tags.append("cable_stuck")
                 events["cable_stuck"] += 1
-            plant.apply(result.dq, cable_stuck=stuck)
+            plant.apply(step.dq, cable_stuck=stuck)
             q_meas = plant.q.copy()
             true_state = plant.state()
             # The controller plans from the encoders plus the commands still in flight (a
             # Smith predictor): with command lag, the encoders alone lag its own steps.
             q_plan = plant.predicted_q()
-            if plant_robot is setup.robot and np.array_equal(q_plan, result.q):
-                state = result.state  # the plant did exactly as commanded
+            if plant_robot is setup.robot and np.array_equal(q_plan, step.q):
+                state = step.state  # the plant did exactly as commanded
             else:
                 state = setup.robot.state(q_plan)
 
             tip = true_state.tip
             err = float(np.linalg.norm(tip - target))
             dist = rcm_distance(true_state, rcm)
-            status = "+".join([result.status.value] + tags)
-            status_counts[result.status.value] = status_counts.get(result.status.value, 0) + 1
-            if result.status in (StepStatus.INFEASIBLE, StepStatus.SOLVER_FAILED):
+            status = "+".join([step.status.value] + tags)
+            status_counts[step.status.value] = status_counts.get(step.status.value, 0) + 1
+            if step.status in (StepStatus.INFEASIBLE, StepStatus.SOLVER_FAILED):
                 infeasible += 1
             err_stats.add(err, t)
             rcm_stats.add(dist, t)
@@ -323,7 +323,7 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
                 cone_stats.add(cone.angle(true_state))
             speed_ratio.add(float(np.max(np.abs(q_meas - q_prev) / limit_step)))
             q_prev = q_meas
-            times.add(result.step_time)
+            times.add(step.step_time)
             qt = true_state.q
             row = (
                 round(t, 9), *qt[:6].tolist(), qt[6] * 1e3, *(tip * 1e3).tolist(),
@@ -375,17 +375,17 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
         "solver": controller.solver_name,
         "scenario": d,
     }
-    result = SimulationResult(metrics, samples.arrays(), setup, None)
-    if tmp_dir is None:
-        return result
+    run = SimulationResult(metrics, samples.arrays(), setup, None)
+    if tmp_dir is None or out_dir is None or csv_file is None:
+        return run
     try:
         csv_file.close()
-        write_outputs(result, tmp_dir, plots=plots)
+        write_outputs(run, tmp_dir, plots=plots)
         _move_into_place(tmp_dir, out_dir)
     except BaseException:
         _discard(tmp_dir, created)
         raise
-    return SimulationResult(metrics, result.samples, setup, out_dir)
+    return SimulationResult(metrics, run.samples, setup, out_dir)
 
 
 def controller_speed_limits(controller: Controller) -> np.ndarray:
