@@ -229,8 +229,6 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     settle_ticks_max = _tick_count(d["path"]["settle_max_s"] / dt, f"{scenario.origin}: path.settle_max_s")
     q_start, settle_ticks = _settle(controller, setup.q0, setup.path_world[0], settle_ticks_max)
 
-    solver = _FaultySolver(controller.backend, fail_ticks)
-    controller.backend = solver
     pl = d["plant"]
     plant_robot = _plant_robot(scenario, setup.robot)
     speeds = controller_speed_limits(controller)
@@ -269,8 +267,10 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     bar = _Progress(ticks, sys.stderr if progress else None)
     limit_step = speeds * dt
 
+    solver = _FaultySolver(controller.backend, fail_ticks)
+    controller.backend = solver  # restored in `finally` below
     try:
-        state = setup.robot.state(plant.q)
+        state = setup.robot.state(plant.q, measured=True)
         q_prev = plant.q.copy()
         for k in range(ticks):
             t = (k + 1) * dt
@@ -306,7 +306,7 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
             if plant_robot is setup.robot and np.array_equal(q_plan, step.q):
                 state = step.state  # the plant did exactly as commanded
             else:
-                state = setup.robot.state(q_plan)
+                state = setup.robot.state(q_plan, measured=True)
 
             tip = true_state.tip
             err = float(np.linalg.norm(tip - target))
