@@ -371,9 +371,11 @@ class Controller:
     # ------------------------------------------------------------------ helpers
     def _non_finite(self, problem: QPProblem) -> tuple[str, ...]:
         """Fixtures whose rows, bounds or margin hold NaN (G must be finite; h, lb, ub may
-        be infinite). One check on the assembled arrays; culprits named only on failure."""
-        if (np.isfinite(problem.G).all() and not np.isnan(problem.h).any()
-                and not np.isnan(problem.lb).any() and not np.isnan(problem.ub).any()
+        be infinite). Sums are the fast test (a NaN, or an inf in G, spoils them; so would
+        opposite infinities in one vector, which no sane fixture makes); culprits are
+        named only on failure."""
+        if (math.isfinite(problem.G.sum()) and not math.isnan(problem.h.sum())
+                and not math.isnan(problem.lb.sum()) and not math.isnan(problem.ub.sum())
                 and all(m == m for m in problem.margins)):
             return ()
         bad = {r.label for r in problem.constraints
