@@ -73,6 +73,18 @@ def test_a_cable_reading_just_below_the_range_recovers(setup):
     q[6] = setup.robot.sdm.cable_range[0] - 1e-6
     res = setup.controller.step(q, _target(setup))
     assert res.status is StepStatus.RECOVERY and res.dq[6] > 0
+    # Further out than one tick of cable speed: several recovery steps, each checked exactly.
+    q[6] = setup.robot.sdm.cable_range[0] - 0.9 * CABLE_READING_SLACK
+    state, steps = q, 0
+    while True:
+        res = setup.controller.step(state, _target(setup))
+        state = res.state
+        if res.status is not StepStatus.RECOVERY:
+            break
+        steps += 1
+        assert res.dq[6] > 0
+    assert res.status is StepStatus.OK and steps >= 2
+    assert state.q[6] >= setup.robot.sdm.cable_range[0] - 1e-12
     q[6] = setup.robot.sdm.cable_range[0] - 2 * CABLE_READING_SLACK
     with pytest.raises(CableRangeError):
         setup.controller.step(q, _target(setup))
@@ -128,3 +140,20 @@ def test_the_working_directory_is_never_an_output_directory(tmp_path, monkeypatc
     assert main(["simulate", "--out", ".", "--no-plots", "--speed", "40"]) == 2
     assert "working directory" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def test_without_a_cable_fixture_the_cable_still_never_leaves_the_calibrated_range(setup):
+    """The exact check evaluates the model at the new state: a step that would take an
+    in-range cable out of the range is halved, then held, never commanded."""
+    robot = setup.robot
+    no_cable = [f for f in setup.controller.fixtures if not isinstance(f, CableLimits)]
+    ctl = Controller(robot, no_cable, weights=[1.0] * 6 + [1e-4])  # arm expensive: bend instead
+    st0 = robot.state(setup.q0)
+    lo, hi = robot.sdm.cable_range
+    state = st0
+    for _ in range(300):
+        side = st0.flange[:3, 0]
+        res = ctl.step(state, st0.tip + 0.05 * side)  # far to the side: wants full bending
+        state = res.state
+        assert lo - 1e-12 <= state.q[6] <= hi + 1e-12
+    assert state.q[6] > hi - 1e-3  # it did bend up to (near) the end of the range

@@ -329,7 +329,7 @@ class Controller:
         backtracks = 0
         while True:
             q_new = state.q + dq
-            failing = self._exact_failures(problem.margins, q_new)
+            failing = self._exact_failures(problem.margins, q_new, state.q)
             if isinstance(failing, RobotState):
                 new_state = failing
                 break
@@ -352,12 +352,19 @@ class Controller:
         return StepResult(dq, q_new, status, new_state, err, problem.violated, (), backtracks,
                           message, t1 - t0, solve_time, time.perf_counter() - t0, problem)
 
-    def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray
-                        ) -> RobotState | tuple[str, ...]:
+    def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray,
+                        old_q: np.ndarray | None = None) -> RobotState | tuple[str, ...]:
         """The new state if every fixture's exact margin holds (or, where it was violated,
-        does not worsen); else the names of the fixtures that fail."""
+        does not worsen); else the names of the fixtures that fail.
+
+        The new cable must lie inside the SDM's calibrated range, unless the old one
+        (``old_q``) was already outside: then, like a reading, a little outside is allowed
+        while it recovers (a cable fixture's margin must not worsen, checked below).
+        """
+        lo, hi = self.robot.sdm.cable_range
+        recovering = old_q is not None and not lo <= float(old_q[6]) <= hi
         try:
-            new_state = self.robot.state(q_new)
+            new_state = self.robot.state(q_new, measured=recovering)
         except RcmSnakeError as err:  # e.g. the cable left the model's calibrated range
             return (f"model: {err}",)
         margins = tuple(f.margin(new_state) for f in self.fixtures)
