@@ -19,7 +19,13 @@ import numpy as np
 from .exceptions import InputError
 from .validation import as_vector
 
-__all__ = ["ARM_PRESETS", "DHArm", "UR3", "UR5", "UR10", "UR5e"]
+__all__ = ["ARM_PRESETS", "DHArm", "UR3", "UR5", "UR10", "UR5e", "skew"]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix of a 3-vector: ``skew(a) @ b == a x b``."""
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def _frozen(values: object, size: int, name: str) -> np.ndarray:
@@ -151,9 +157,7 @@ class DHArm:
         """
         p_local = as_vector(p_flange, 3, "p_flange")
         pose, jac = self.fk_jacobian(q)
-        ox, oy, oz = (pose[:3, :3] @ p_local).tolist()
-        offset_cross = np.array([[0.0, -oz, oy], [oz, 0.0, -ox], [-oy, ox, 0.0]])
-        return jac[:3] - offset_cross @ jac[3:]
+        return jac[:3] - skew(pose[:3, :3] @ p_local) @ jac[3:]
 
     def within_limits(self, q: object) -> bool:
         """True when every joint lies inside its position limits."""

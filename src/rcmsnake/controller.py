@@ -73,7 +73,7 @@ class QPProblem:
         state: Kinematic state the problem was linearised at.
         target: Target tip position [m].
         dx: Desired tip motion of this step [m] (clamped ``target - tip``).
-        R, s: Least-squares objective ``|| R dq - s ||^2`` before regularisation.
+        R: Tip Jacobian of the objective ``|| R dq - dx ||^2`` before regularisation.
         weights: Diagonal of W.
         constraints: Row blocks, each labelled by its fixture.
         bounds: Box blocks, each labelled by its fixture.
@@ -90,7 +90,6 @@ class QPProblem:
     target: np.ndarray
     dx: np.ndarray
     R: np.ndarray
-    s: np.ndarray
     weights: np.ndarray
     constraints: tuple[Constraint, ...]
     bounds: tuple[Bounds, ...]
@@ -275,7 +274,7 @@ class Controller:
                 Rt, st = task.residual(state)
                 P += Rt.T @ Rt
                 c -= Rt.T @ st
-        return QPProblem(mode, state, target, dx, R, dx, self.weights, rows, boxes, violated,
+        return QPProblem(mode, state, target, dx, R, self.weights, rows, boxes, violated,
                          margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
     # ------------------------------------------------------------------ step

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from .arm import DHArm
+from .arm import DHArm, skew
 from .exceptions import InputError
 from .sdm import CABLE_TOLERANCE, SDM
 from .validation import as_vector, finite_scalar
@@ -29,12 +29,6 @@ __all__ = ["CABLE_READING_SLACK", "CoupledRobot", "RobotState", "skew"]
 
 # How far a measured cable may lie outside the calibrated range and still be read [m].
 CABLE_READING_SLACK = 1e-4
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """The cross-product matrix of a 3-vector: ``skew(a) @ b == a x b``."""
-    x, y, z = v.tolist()
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 class RobotState:
