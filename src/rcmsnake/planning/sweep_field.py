@@ -1,0 +1,163 @@
+"""The lesion's signed distance and the volume a cutter sphere sweeps along a tip path.
+
+This module's one job is measuring: :class:`LesionField` (the signed distance to the
+lesion's skin on its voxel grid) and :func:`swept_volume`, which measures both a plan's
+share and, after a run, the plant's true tip's share with the same code.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from ..validation import finite_scalar
+
+__all__ = ["LesionField", "swept_volume"]
+
+
+class LesionField:
+    """The lesion's signed distance [m] (> 0 inside) anywhere in the world.
+
+    Computed on the voxel grid by Euclidean distance transforms, corrected by half a
+    voxel (the boundary lies between an inside and an outside voxel centre), and
+    interpolated trilinearly; far outside the grid it is negative.
+
+    Args:
+        mask: Boolean voxel mask (I, J, K).
+        affine: 4x4 index -> world transform [m] (axes orthogonal).
+    """
+
+    def __init__(self, mask: np.ndarray, affine: np.ndarray) -> None:
+        from scipy.ndimage import distance_transform_edt
+
+        self.mask = np.asarray(mask, dtype=bool)
+        if self.mask.ndim != 3:
+            raise InputError(f"a lesion mask must be 3-D, got shape {self.mask.shape}")
+        if not self.mask.any():
+            raise InputError("the lesion mask is empty")
+        self.affine = np.asarray(affine, dtype=float)
+        if self.affine.shape != (4, 4) or not np.isfinite(self.affine).all():
+            raise InputError("a lesion affine must be a finite 4x4 matrix")
+        lin = self.affine[:3, :3]
+        self.spacing = np.linalg.norm(lin, axis=0)
+        if np.any(self.spacing <= 0):
+            raise InputError("a lesion affine must not be singular")
+        gram = (lin / self.spacing).T @ (lin / self.spacing)
+        if not np.allclose(gram, np.eye(3), atol=1e-6):
+            raise InputError("a lesion grid's axes must be orthogonal")
+        self.inverse = np.linalg.inv(self.affine)
+        half = 0.5 * float(self.spacing.min())
+        inside = distance_transform_edt(self.mask, sampling=self.spacing)
+        outside = distance_transform_edt(~self.mask, sampling=self.spacing)
+        self.sdf = np.where(self.mask, inside - half, half - outside)
+        self.voxel_volume = float(abs(np.linalg.det(lin)))
+
+    def index(self, points_world: np.ndarray) -> np.ndarray:
+        """Fractional voxel indices (N, 3) of world points."""
+        p = np.asarray(points_world, dtype=float).reshape(-1, 3)
+        return p @ self.inverse[:3, :3].T + self.inverse[:3, 3]
+
+    def centres(self, where: np.ndarray | None = None) -> np.ndarray:
+        """World coordinates (N, 3) of the voxel centres (all, or where ``where`` is True)."""
+        idx = np.argwhere(np.ones(self.mask.shape, dtype=bool) if where is None else where)
+        return idx @ self.affine[:3, :3].T + self.affine[:3, 3]
+
+    def distance(self, points_world: np.ndarray) -> np.ndarray:
+        """Signed distance [m] at world points (N,) (> 0 inside the lesion)."""
+        from scipy.ndimage import map_coordinates
+
+        idx = self.index(points_world)
+        far = -float(np.linalg.norm(self.spacing * np.array(self.mask.shape)))
+        return map_coordinates(self.sdf, idx.T, order=1, mode="constant", cval=far)
+
+
+# ----------------------------------------------------------------------------- swept volume
+def swept_volume(field: LesionField, points_world: object, times: object, radius: float,
+                 cutting: object = None) -> np.ndarray:
+    """When each voxel centre first came within ``radius`` of a tip path [s] (inf: never).
+
+    The path is the polyline through ``points_world`` (N, 3) at ``times`` (N,). It is
+    resampled along its length every quarter voxel (samples on the polyline) and every
+    piece is tested as a capsule (exact distance to the segment), so no voxel between
+    two samples or two ticks is missed. ``cutting`` (N - 1,) bool, if given, says which
+    segments have the cutter on (a transit's do not count); default: all.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_world, dtype=float).reshape(-1, 3)
+    ts = np.asarray(times, dtype=float).reshape(-1)
+    if pts.shape[0] != ts.shape[0] or pts.shape[0] == 0:
+        raise InputError(f"a tip path needs as many times as points, got {pts.shape[0]} and {ts.shape[0]}")
+    radius = finite_scalar(radius, "cutter radius", lo=0.0, lo_open=True, unit="m")
+    out = np.full(field.mask.shape, np.inf)
+    flat = out.reshape(-1)
+    if cutting is None:
+        runs = [(0, pts.shape[0])]
+    else:
+        on = np.asarray(cutting, dtype=bool).reshape(-1)
+        if on.shape[0] != max(pts.shape[0] - 1, 0):
+            raise InputError(f"a tip path of {pts.shape[0]} points needs {pts.shape[0] - 1} cutting flags, "
+                             f"got {on.shape[0]}")
+        # Runs of consecutive cutting segments: [first point, last point + 1).
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], on.astype(np.int8), [0]))))
+        runs = [(int(a), int(b) + 1) for a, b in zip(edges[0::2], edges[1::2])]
+        if not runs:
+            return out
+    step = 0.25 * float(field.spacing.min())
+    parts = []
+    for i0, i1 in runs:
+        p, t = _resample_timed(pts[i0:i1], ts[i0:i1], step)
+        parts.append((p, p, t, t) if p.shape[0] == 1 else (p[:-1], p[1:], t[:-1], t[1:]))
+    a, b, ta, tb = (np.concatenate([part[k] for part in parts]) for k in range(4))
+    # Voxel centres near the path only: the box around it, padded by the radius.
+    idx_pts = field.index(np.vstack((a, b)))
+    pad = radius / field.spacing + 1.0
+    lo = np.maximum(np.floor(idx_pts.min(axis=0) - pad).astype(int), 0)
+    hi = np.minimum(np.ceil(idx_pts.max(axis=0) + pad).astype(int) + 1, field.mask.shape)
+    if np.any(hi <= lo):
+        return out
+    grid = np.stack(np.meshgrid(*(np.arange(l, h) for l, h in zip(lo, hi)), indexing="ij"), axis=-1)
+    grid = grid.reshape(-1, 3)
+    centres = grid @ field.affine[:3, :3].T + field.affine[:3, 3]
+    tree = cKDTree(centres)
+    mid = 0.5 * (a + b)
+    half = 0.5 * float(np.max(np.linalg.norm(b - a, axis=1))) if a.shape[0] else 0.0
+    linear = np.ravel_multi_index(grid.T, field.mask.shape)
+    for s0 in range(0, mid.shape[0], 4096):
+        s1 = min(s0 + 4096, mid.shape[0])
+        hits = tree.query_ball_point(mid[s0:s1], radius + half + 1e-12, return_sorted=False)
+        counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=s1 - s0)
+        if not counts.sum():
+            continue
+        vox = np.fromiter((v for h in hits for v in h), dtype=np.int64, count=int(counts.sum()))
+        seg = np.repeat(np.arange(s0, s1), counts)
+        p, sa, sb = centres[vox], a[seg], b[seg]
+        ab = sb - sa
+        den = np.einsum("ij,ij->i", ab, ab)
+        u = np.where(den > 0, np.einsum("ij,ij->i", p - sa, ab) / np.where(den > 0, den, 1.0), 0.0)
+        u = np.clip(u, 0.0, 1.0)
+        d = np.linalg.norm(sa + u[:, None] * ab - p, axis=1)
+        keep = d <= radius
+        if keep.any():
+            t = ta[seg] + u * (tb[seg] - ta[seg])
+            np.minimum.at(flat, linear[vox[keep]], t[keep])
+    return out
+
+
+def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the polyline every ``step`` of arc length (and its vertices where the
+    path is already denser), with times interpolated."""
+    if pts.shape[0] < 2:
+        return pts, ts
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate(([0.0], np.cumsum(seg)))
+    if cum[-1] == 0.0:
+        return pts[:1], ts[:1]
+    n = max(2, int(math.ceil(cum[-1] / step)) + 1)
+    # The vertices too: the resampled polyline is the same polyline, corners included.
+    s = np.union1d(np.linspace(0.0, cum[-1], n), cum)
+    out = np.column_stack([np.interp(s, cum, pts[:, k]) for k in range(3)])
+    return out, np.interp(s, cum, ts)
+

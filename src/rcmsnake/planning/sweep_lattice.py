@@ -1,0 +1,395 @@
+"""The sweep's pattern: where the cutter centre may go, its components, and the lanes.
+
+This module's one job is the lattice of a sweep (see :mod:`.sweep` for the design): the
+admissible set (:class:`Admissible`), split into its connected components
+(:func:`components`), and per component the layers with their rings and contours
+(:func:`component_layers`), including the extra levels that cover the skin and the
+layers a component thinner than the spacing needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import RcmSnakeError
+from .paths import HoleFrame
+from .sweep_field import LesionField
+from .throughhole import ThroughHoleModel
+
+_SAMPLE = 2.5e-4  # [m] spacing of the samples that test lanes and links
+_LEVEL = 2e-5  # [m] contours are taken this far inside the admissible set's boundary
+
+KIND_LANE, KIND_CONTOUR, KIND_LINK, KIND_TRANSIT = 0, 1, 2, 3
+KIND_NAMES = ("lane", "contour", "link", "transit")
+
+
+@dataclass
+class _Piece:
+    points: np.ndarray  # hole frame (M, 3)
+    closed: bool
+    kind: int
+    axial: bool = False  # a dab on the hole axis: placed at the azimuth it is reached from
+
+
+class Admissible:
+    """Where the cutter centre may go (hole frame): g(p) >= 0."""
+
+    def __init__(self, field: LesionField, model: ThroughHoleModel, hole: HoleFrame, inner: float,
+                 axis_clearance: float) -> None:
+        self.field, self.model, self.hole = field, model, hole
+        self.inner = inner  # required signed distance to the lesion boundary [m]
+        self.axis_clearance = axis_clearance
+
+    def lesion_margin(self, p: np.ndarray) -> np.ndarray:
+        return self.field.distance(self.hole.to_world(p)) - self.inner
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, dtype=float).reshape(-1, 3)
+        return np.minimum(self.lesion_margin(p), self.model.reach_margin(p))
+
+    def clear(self, p: np.ndarray) -> np.ndarray:
+        """g, and minus infinity within the axis clearance (links and contours)."""
+        p = np.asarray(p, dtype=float).reshape(-1, 3)
+        g = self(p)
+        return np.where(np.hypot(p[:, 0], p[:, 1]) >= self.axis_clearance, g, -np.inf)
+
+
+
+def _extreme(sampler: _LayerSampler, z_in: float, reach: float) -> float:
+    """The depth between ``z_in`` (admissible somewhere) and ``z_in + reach`` where the
+    admissible set ends, by bisection (to 1/64 of ``reach``)."""
+    inside, outside = z_in, z_in + reach
+    if (sampler.values(outside) >= _LEVEL).any():
+        return outside
+    if not (sampler.values(inside) >= _LEVEL).any():
+        return inside
+    for _ in range(6):
+        mid = 0.5 * (inside + outside)
+        if (sampler.values(mid) >= _LEVEL).any():
+            inside = mid
+        else:
+            outside = mid
+    return inside
+
+
+def _layers(z: np.ndarray, spacing: float) -> np.ndarray:
+    """Depths of the layers: the admissible set's shallowest and deepest, and evenly
+    between at most ``spacing`` apart."""
+    lo, hi = float(z.min()), float(z.max())
+    if hi - lo < 1e-9:
+        return np.array([lo])
+    n = int(math.ceil((hi - lo) / spacing - 1e-9)) + 1
+    return np.linspace(lo, hi, n)
+
+
+class _LayerSampler:
+    """g on a grid in a layer (a plane normal to the hole axis), computed once per depth.
+    The reach margin is evaluated only near the lesion's admissible part; elsewhere the
+    lesion margin (negative there) stands for g."""
+
+    def __init__(self, g: Admissible, lo: np.ndarray, hi: np.ndarray, step: float) -> None:
+        self.g = g
+        self.xs = np.arange(lo[0], hi[0] + step, step)
+        self.ys = np.arange(lo[1], hi[1] + step, step)
+        gx, gy = np.meshgrid(self.xs, self.ys, indexing="xy")
+        self._xy = np.column_stack((gx.ravel(), gy.ravel()))
+        self.shape = gx.shape
+        self.step = step
+        self._cache: dict[float, np.ndarray] = {}
+
+    def values(self, z: float) -> np.ndarray:
+        if z not in self._cache:
+            pts = np.column_stack((self._xy, np.full(self._xy.shape[0], z)))
+            out = self.g.lesion_margin(pts)
+            near = out >= -3 * self.step
+            if near.any():
+                out[near] = np.minimum(out[near], self.g.model.reach_margin(pts[near]))
+            self._cache[z] = out.reshape(self.shape)
+        return self._cache[z]
+
+    def at(self, z: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return _bilinear(self.values(z), self.xs, self.ys, x, y)
+
+    def labels(self, z: float, parts: Components) -> np.ndarray:
+        """The component of every grid point of the layer (0: none near)."""
+        key = ("labels", z)
+        if key not in self._cache:
+            pts = np.column_stack((self._xy, np.full(self._xy.shape[0], z)))
+            self._cache[key] = parts.label_at(self.g.hole.to_world(pts)).reshape(self.shape)
+        return self._cache[key]
+
+
+class _ComponentSampler:
+    """A :class:`_LayerSampler` restricted to one component: g elsewhere is negative."""
+
+    def __init__(self, base: _LayerSampler, parts: Components, label: int) -> None:
+        self.base, self.parts, self.label = base, parts, label
+        self.xs, self.ys, self.step, self.shape = base.xs, base.ys, base.step, base.shape
+        self._cache: dict[float, np.ndarray] = {}
+
+    def values(self, z: float) -> np.ndarray:
+        if z not in self._cache:
+            v = self.base.values(z)
+            self._cache[z] = np.where(self.base.labels(z, self.parts) == self.label, v,
+                                      np.minimum(v, -4 * self.step))
+        return self._cache[z]
+
+    def at(self, z: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return _bilinear(self.values(z), self.xs, self.ys, x, y)
+
+    def g(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, dtype=float).reshape(-1, 3)
+        ok = self.parts.label_at(self.base.g.hole.to_world(p)) == self.label
+        return np.where(ok, self.base.g(p), -np.inf)
+
+
+# ----------------------------------------------------------------------------- components
+@dataclass(frozen=True, eq=False)
+class Components:
+    """The connected components of the admissible set, on the lesion's voxel grid.
+
+    Attributes:
+        labels: Per voxel, its component (1 = the largest, ...; 0: not admissible).
+        near: Per voxel, the component of the nearest admissible voxel within two voxels
+            (0: none), so points between voxel centres find their component.
+        sizes: Admissible voxels per component (index 0 unused).
+        field: The lesion field the grid belongs to.
+    """
+
+    labels: np.ndarray
+    near: np.ndarray
+    sizes: np.ndarray
+    field: LesionField
+
+    @property
+    def count(self) -> int:
+        return int(self.sizes.shape[0] - 1)
+
+    def label_at(self, points_world: np.ndarray) -> np.ndarray:
+        idx = np.rint(self.field.index(points_world)).astype(np.int64)
+        shape = np.array(self.near.shape)
+        ok = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = np.zeros(idx.shape[0], dtype=self.near.dtype)
+        out[ok] = self.near[tuple(idx[ok].T)]
+        return out
+
+    def voxels_hole(self, label: int, hole: HoleFrame) -> np.ndarray:
+        """The component's admissible voxel centres, hole frame (N, 3)."""
+        return hole.to_hole(self.field.centres(self.labels == label))
+
+
+def components(field: LesionField, model: ThroughHoleModel, hole: HoleFrame, inner: float) -> Components:
+    """The admissible voxel centres (at least ``inner`` inside the lesion, reachable with
+    the model's margins) and their connected components (26-neighbours), largest first."""
+    from scipy import ndimage
+
+    adm = field.sdf >= inner
+    if adm.any():
+        idx = np.argwhere(adm)
+        centres = hole.to_hole(field.centres(adm))
+        ok = model.reach_margin(centres) >= 0.0
+        adm[tuple(idx[~ok].T)] = False
+    lab, n = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    order = np.argsort(-sizes[1:], kind="stable") + 1  # old labels, largest first
+    relabel = np.zeros(n + 1, dtype=np.int32)
+    relabel[order] = np.arange(1, n + 1, dtype=np.int32)
+    lab = relabel[lab]
+    sizes = np.concatenate(([0], sizes[order]))
+    if n:
+        dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
+        near = lab[tuple(nearest)]
+        near[dist > 2.0 * float(field.spacing.max())] = 0
+    else:
+        near = lab
+    return Components(lab, near, sizes, field)
+
+
+def component_layers(base: _LayerSampler, parts: Components, label: int, hole: HoleFrame, *, a: float,
+                     clearance: float, skin: float) -> list[list[_Piece]]:
+    """The layers of one component, shallow to deep, each a list of pieces (rings about
+    the hole axis and contours). Layers ``a sqrt(3) / 2`` apart from the component's
+    shallowest to its deepest depth; between two levels with no contour at all (a
+    component thinner than the spacing, or a gap) a full layer is added; where
+    neighbouring contours lie farther apart than ``skin`` allows, contour levels."""
+    sampler = _ComponentSampler(base, parts, label)
+    vox = parts.voxels_hole(label, hole)
+    h = float(parts.field.spacing.max())
+    lateral = float(np.max(np.hypot(vox[:, 0], vox[:, 1]))) + a
+    b = a * math.sqrt(3.0) / 2.0
+    z_lo = _extreme(sampler, float(vox[:, 2].min()), -1.5 * h)
+    z_hi = _extreme(sampler, float(vox[:, 2].max()), 1.5 * h)
+    layers = _layers(np.array([z_lo, z_hi]), b)
+    pieces: dict[float, list[_Piece]] = {}
+    contours: dict[float, list[_Piece]] = {}
+    for k, z in enumerate(layers):
+        contours[float(z)] = _contours(sampler, float(z), clearance)
+        offset = 0.25 if k % 2 == 0 else 0.75
+        pieces[float(z)] = _rings(sampler, float(z), a, offset, lateral) + contours[float(z)]
+    gap_max = max(1.02 * b, skin)
+    todo = list(zip(layers[:-1], layers[1:]))
+    while todo:
+        z0, z1 = (float(z) for z in todo.pop())
+        if z1 - z0 < 2e-4:
+            continue
+        empty = not contours[z0] and not contours[z1]
+        if not empty and _gap(contours[z0], contours[z1]) <= gap_max:
+            continue
+        zm = 0.5 * (z0 + z1)
+        contours[zm] = _contours(sampler, zm, clearance)
+        if empty:  # a component thinner than the spacing here: a full layer
+            pieces[zm] = _rings(sampler, zm, a, 0.5, lateral) + contours[zm]
+        elif contours[z0] and contours[z1]:
+            pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]), 0.5 * gap_max)
+        else:  # towards a cap: nothing beyond covers its skin
+            pieces[zm] = contours[zm]
+        if contours[zm] or not empty:
+            todo += [(z0, zm), (zm, z1)]
+    return [pieces[z] for z in sorted(pieces) if pieces[z]]
+
+
+def _rings(sampler: _LayerSampler, z: float, a: float, offset: float, lateral: float) -> list[_Piece]:
+    """Rings about the hole axis at radii (j + offset) a: circles where g holds all round,
+    else its arcs."""
+    if not (sampler.values(z) >= _LEVEL).any():
+        return []
+    pieces: list[_Piece] = []
+    radius = offset * a
+    while radius <= lateral:
+        n = max(24, int(math.ceil(2 * math.pi * radius / _SAMPLE)))
+        phi = np.arange(n) * (2 * math.pi / n)
+        ring = np.column_stack((radius * np.cos(phi), radius * np.sin(phi), np.full(n, z)))
+        ok = sampler.at(z, ring[:, 0], ring[:, 1]) >= _LEVEL
+        if ok.all():
+            pieces.append(_Piece(ring, True, KIND_LANE))
+        elif ok.any():
+            for run in _circular_runs(ok):
+                if len(run) >= 2:
+                    pieces.append(_Piece(ring[run], False, KIND_LANE))
+        radius += a
+    return pieces
+
+
+def _contours(sampler: _LayerSampler, z: float, clearance: float) -> list[_Piece]:
+    """The boundary of the admissible set in one layer, clear of the hole axis; where the
+    set is too small for a contour, one point of it (a dab)."""
+    contourpy = _import_contourpy()
+
+    values = sampler.values(z)
+    if not (values >= _LEVEL).any():
+        return []
+    pieces: list[_Piece] = []
+    gen = contourpy.contour_generator(sampler.xs, sampler.ys, values, line_type="Separate")
+    for line in gen.lines(_LEVEL):
+        if line.shape[0] < 2:
+            continue
+        closed = bool(np.allclose(line[0], line[-1]))
+        line = _resample_closed(line, _SAMPLE) if closed else _resample_open(line, _SAMPLE)
+        pts3 = np.column_stack((line, np.full(line.shape[0], z)))
+        src = pts3[:-1] if closed else pts3
+        ok = np.hypot(src[:, 0], src[:, 1]) >= clearance
+        if closed and ok.all() and src.shape[0] >= 3:
+            pieces.append(_Piece(src, True, KIND_CONTOUR))
+            continue
+        for run in (_circular_runs(ok) if closed else _runs(ok)):
+            if len(run) >= 2:
+                pieces.append(_Piece(src[run], False, KIND_CONTOUR))
+    if not pieces:
+        gx, gy = np.meshgrid(sampler.xs, sampler.ys, indexing="xy")
+        ok = (values >= _LEVEL) & (np.hypot(gx, gy) >= clearance)
+        if ok.any():
+            best = np.unravel_index(np.argmax(np.where(ok, values, -np.inf)), values.shape)
+            pieces.append(_Piece(np.array([[gx[best], gy[best], z]]), False, KIND_CONTOUR))
+        elif sampler.g(np.array([[0.0, 0.0, z]]))[0] >= _LEVEL:
+            # A cap on the axis, smaller than the clearance: one point beside the axis,
+            # reached and left along one azimuth (no turn of the roll).
+            pieces.append(_Piece(np.array([[0.0, 0.0, z]]), False, KIND_CONTOUR, axial=True))
+    return pieces
+
+
+def _far_parts(pieces: list[_Piece], sides: tuple[list[_Piece], list[_Piece]],
+               distance: float) -> list[_Piece]:
+    """The runs of the pieces' points farther than ``distance`` from the contours of at
+    least one side (the points near both sides' contours add nothing to the skin)."""
+    from scipy.spatial import cKDTree
+
+    trees = [cKDTree(np.vstack([p.points for p in side])) for side in sides if side]
+    out = []
+    for piece in pieces:
+        far = np.zeros(piece.points.shape[0], dtype=bool)
+        for tree in trees:
+            far |= tree.query(piece.points)[0] > distance
+        if len(trees) < 2 or far.all():
+            out.append(piece)
+            continue
+        for run in (_circular_runs(far) if piece.closed else _runs(far)):
+            out.append(_Piece(piece.points[run], False, piece.kind))
+    return out
+
+
+def _import_contourpy():
+    try:
+        import contourpy
+    except ImportError as err:
+        raise RcmSnakeError(f"sweep planning needs contourpy ({err}); install it with: "
+                            "pip install 'rcmsnake[sweep]'") from err
+    return contourpy
+
+
+def _gap(lower: list[_Piece], upper: list[_Piece]) -> float:
+    """The largest distance from a contour point of one level to the other level's
+    contours (both ways) [m]; inf when only one level has any."""
+    from scipy.spatial import cKDTree
+
+    a = [p.points for p in lower if p.kind == KIND_CONTOUR]
+    b = [p.points for p in upper if p.kind == KIND_CONTOUR]
+    if not a and not b:
+        return 0.0
+    if not a or not b:
+        return math.inf
+    pa, pb = np.vstack(a), np.vstack(b)
+    return float(max(cKDTree(pb).query(pa)[0].max(), cKDTree(pa).query(pb)[0].max()))
+
+
+def _bilinear(values: np.ndarray, xs: np.ndarray, ys: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import map_coordinates
+
+    fx = (x - xs[0]) / (xs[1] - xs[0])
+    fy = (y - ys[0]) / (ys[1] - ys[0])
+    return map_coordinates(values, np.vstack((fy, fx)), order=1, mode="constant", cval=-np.inf)
+
+
+def _runs(ok: np.ndarray) -> list[np.ndarray]:
+    """Index runs where ``ok`` holds."""
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    return np.split(idx, breaks + 1)
+
+
+def _circular_runs(ok: np.ndarray) -> list[np.ndarray]:
+    """Index runs where ``ok`` holds, the last run joined to the first across the end."""
+    if ok.all():
+        return [np.arange(ok.shape[0])]
+    start = int(np.flatnonzero(~ok)[0])
+    order = np.roll(np.arange(ok.shape[0]), -start)
+    return [order[run] for run in _runs(ok[order])]
+
+
+def _resample_open(line: np.ndarray, step: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    cum = np.concatenate(([0.0], np.cumsum(seg)))
+    n = max(2, int(math.ceil(cum[-1] / step)) + 1)
+    s = np.linspace(0.0, cum[-1], n)
+    return np.column_stack([np.interp(s, cum, line[:, k]) for k in range(line.shape[1])])
+
+
+def _resample_closed(line: np.ndarray, step: float) -> np.ndarray:
+    out = _resample_open(line, step)
+    out[-1] = out[0]
+    return out
+

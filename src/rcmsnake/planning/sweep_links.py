@@ -1,0 +1,261 @@
+"""Motions between the lanes of a sweep: links with the cutter on, transits with it off.
+
+This module's one job is connecting two tip positions (hole frame):
+
+* :class:`Linker`: a **link** that stays in the admissible set (the cutter may stay on):
+  straight where that holds and stays clear of the axis, else A* on a grid of admissible
+  points, shortened;
+* :class:`TransitPlanner`: a **transit** with the cutter off, inside the tip's reach with
+  the plan's margins and inside a free space (a parameter; default: everywhere, as the
+  model has no bone). The reachable set is a solid of revolution about the hole axis, so a
+  transit is planned in its meridian half-plane (distance from the axis, depth: straight
+  where it stays reachable, else the shortest grid path) and turned about the axis by the
+  azimuth between its ends, the short way or a whole turn more either way: that is how a
+  transit unwinds the wrist (the roll follows the azimuth).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from .sweep_lattice import _SAMPLE, Admissible
+from .throughhole import ThroughHoleModel
+
+ASTAR_BUDGET = 2_000_000  # expansions before a link search gives up (reported; a transit then)
+
+FreeSpace = Callable[[np.ndarray], np.ndarray]
+"""Points (N, 3), hole frame [m] -> bool (N,): the tool may be there with the cutter off."""
+
+
+class Linker:
+    """Links between lanes: straight where admissible and clear of the axis, else A* on
+    a grid of admissible points, shortened; None if there is no admissible link."""
+
+    def __init__(self, g: Admissible, a: float, budget: int = ASTAR_BUDGET) -> None:
+        self.g = g
+        self.step = max(2.5e-4, min(5e-4, 0.2 * a))
+        self.budget = budget
+        self.budget_hits = 0  # searches that gave up (the caller then uses a transit)
+        self._grid: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def clear(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> bool:
+        n = max(2, int(math.ceil(np.linalg.norm(q - p) / _SAMPLE)) + 1)
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        pts = p + s * (q - p)
+        return bool(np.all((self.g.clear(pts) if axis else self.g(pts)) >= 0.0))
+
+    def link(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> np.ndarray | None:
+        """A link from p to q; ``axis=False``: a straight one that may come near the axis
+        (to an axial dab, along one azimuth), else None."""
+        if self.clear(p, q, axis):
+            return np.vstack((p, q))
+        if not axis:
+            return None
+        path = self._astar(p, q)
+        if path is None:
+            return None
+        return self._shorten(path)
+
+    def _build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._grid is None:
+            c = self.g.field.centres(self.g.field.sdf >= self.g.inner)
+            c = self.g.hole.to_hole(c)
+            lo = c.min(axis=0) - 2 * self.step
+            hi = c.max(axis=0) + 2 * self.step
+            axes = [np.arange(lo[k], hi[k] + self.step, self.step) for k in range(3)]
+            mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            ok = np.zeros(mesh.shape[0], dtype=bool)
+            near = self.g.lesion_margin(mesh) >= 0.0
+            ok[near] = self.g.clear(mesh[near]) >= 0.0
+            self._grid = (lo, np.array([len(x) for x in axes]), ok.reshape([len(x) for x in axes]))
+        return self._grid
+
+    def _astar(self, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        lo, shape, ok = self._build()
+        h = self.step
+
+        def cell(x: np.ndarray) -> tuple[int, int, int] | None:
+            idx = np.round((x - lo) / h).astype(int)
+            best = None
+            for off in np.ndindex(3, 3, 3):  # the admissible cell nearest x, around it
+                c = idx + np.array(off) - 1
+                if np.any(c < 0) or np.any(c >= shape) or not ok[tuple(c)]:
+                    continue
+                dist = float(np.linalg.norm(lo + c * h - x))
+                if best is None or dist < best[0]:
+                    best = (dist, tuple(int(v) for v in c))
+            return None if best is None else best[1]
+
+        start, goal = cell(p), cell(q)
+        if start is None or goal is None:
+            return None
+        offsets = [o for o in np.ndindex(3, 3, 3) if o != (1, 1, 1)]
+        steps = [(o[0] - 1, o[1] - 1, o[2] - 1,
+                  math.sqrt((o[0] - 1) ** 2 + (o[1] - 1) ** 2 + (o[2] - 1) ** 2)) for o in offsets]
+        gx, gy, gz = goal
+
+        def heuristic(c: tuple[int, int, int]) -> float:
+            return math.sqrt((c[0] - gx) ** 2 + (c[1] - gy) ** 2 + (c[2] - gz) ** 2)
+
+        best = {start: 0.0}
+        parent: dict[tuple[int, int, int], tuple[int, int, int]] = {}
+        heap = [(heuristic(start), 0.0, start)]
+        sx, sy, sz = shape
+        expanded = 0
+        while heap:
+            _, cost, c = heapq.heappop(heap)
+            if c == goal:
+                cells = [c]
+                while c in parent:
+                    c = parent[c]
+                    cells.append(c)
+                inner = lo + np.array(cells[::-1], dtype=float) * h
+                return np.vstack((p, inner, q))
+            if cost > best.get(c, math.inf):
+                continue
+            expanded += 1
+            if expanded > self.budget:
+                self.budget_hits += 1
+                return None
+            for dx, dy, dz, w in steps:
+                n = (c[0] + dx, c[1] + dy, c[2] + dz)
+                if not (0 <= n[0] < sx and 0 <= n[1] < sy and 0 <= n[2] < sz) or not ok[n]:
+                    continue
+                new = cost + w
+                if new < best.get(n, math.inf):
+                    best[n] = new
+                    parent[n] = c
+                    heapq.heappush(heap, (new + heuristic(n), new, n))
+        return None
+
+    def _shorten(self, path: np.ndarray) -> np.ndarray:
+        out = [path[0]]
+        i = 0
+        while i < path.shape[0] - 1:
+            j = path.shape[0] - 1
+            while j > i + 1 and not self.clear(path[i], path[j]):
+                j -= 1
+            out.append(path[j])
+            i = j
+        return np.array(out)
+
+
+
+class TransitPlanner:
+    """Transits with the cutter off (see the module docstring).
+
+    Args:
+        model: The through-hole model (reach with margins).
+        clearance: Smallest distance from the hole axis [m].
+        free: The free space (default: everywhere).
+        step: Grid step of the meridian search [m].
+    """
+
+    def __init__(self, model: ThroughHoleModel, clearance: float, free: FreeSpace | None = None,
+                 step: float = 5e-4) -> None:
+        self.model, self.clearance, self.free, self.step = model, clearance, free, step
+
+    def _ok(self, pts: np.ndarray) -> bool:
+        ok = (self.model.reach_margin(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
+        if self.free is not None and ok.all():
+            ok &= np.asarray(self.free(pts), dtype=bool)
+        return bool(ok.all())
+
+    def _section_ok(self, rz: np.ndarray) -> np.ndarray:
+        pts = np.column_stack((rz[:, 0], np.zeros(rz.shape[0]), rz[:, 1]))
+        return (self.model.reach_margin(pts) >= 0.0) & (rz[:, 0] >= self.clearance)
+
+    def plan(self, p: np.ndarray, q: np.ndarray, turn: int = 0) -> np.ndarray | None:
+        """A transit from p to q (M, 3), hole frame, its interior vertices at least one;
+        ``turn``: whole turns about the hole axis added to the short way; None if none."""
+        if turn == 0:
+            n = max(3, int(math.ceil(float(np.linalg.norm(q - p)) / _SAMPLE)) + 1)
+            line = p + np.linspace(0.0, 1.0, n)[:, None] * (q - p)
+            if self._ok(line):
+                return np.vstack((p, 0.5 * (p + q), q))
+        rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
+        if min(rp, rq) < 0.5 * self.clearance:
+            return None
+        a, b = np.array([rp, p[2]]), np.array([rq, q[2]])
+        section = self._meridian(a, b)
+        if section is None:
+            return None
+        seg = np.linalg.norm(np.diff(section, axis=0), axis=1)
+        s = np.concatenate(([0.0], np.cumsum(seg)))
+        # Dense along the section, and <= 2 deg of azimuth apart: the turn is part of it.
+        phi0 = math.atan2(p[1], p[0])
+        dphi = math.remainder(math.atan2(q[1], q[0]) - phi0, 2 * math.pi) + 2 * math.pi * turn
+        n = max(3, int(math.ceil(max(s[-1] / _SAMPLE, abs(dphi) / math.radians(2.0)))) + 1)
+        u = np.linspace(0.0, 1.0, n)
+        t = u * s[-1] if s[-1] > 0 else u
+        rho = np.interp(t, s, section[:, 0]) if s[-1] > 0 else np.full(n, rp)
+        z = np.interp(t, s, section[:, 1]) if s[-1] > 0 else np.full(n, p[2])
+        phi = phi0 + u * dphi
+        pts = np.column_stack((rho * np.cos(phi), rho * np.sin(phi), z))
+        pts[0], pts[-1] = p, q
+        if self.free is not None and not np.all(self.free(pts)):
+            return None
+        return pts
+
+    def _meridian(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+        """A path (K, 2) from a to b in the meridian half-plane (rho, z) inside the reach."""
+        n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / _SAMPLE)) + 1)
+        line = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        if self._section_ok(line).all():
+            return np.vstack((a, b))
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        h = self.step
+        pad = 0.015
+        lo = np.array([self.clearance, min(a[1], b[1]) - pad])
+        hi = np.array([max(a[0], b[0]) + pad, max(a[1], b[1]) + pad])
+        nr, nz = (np.ceil((hi - lo) / h).astype(int) + 1)
+        rr, zz = np.meshgrid(lo[0] + h * np.arange(nr), lo[1] + h * np.arange(nz), indexing="ij")
+        nodes = np.column_stack((rr.ravel(), zz.ravel()))
+        ok = self._section_ok(nodes).reshape(nr, nz)
+        ids = np.arange(nr * nz).reshape(nr, nz)
+        rows, cols, w = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            src = ids[max(0, -di):nr - max(0, di), max(0, -dj):nz - max(0, dj)]
+            dst = ids[max(0, di):nr - max(0, -di) + (0 if di >= 0 else 0), max(0, dj):nz - max(0, -dj)]
+            both = ok.ravel()[src.ravel()] & ok.ravel()[dst.ravel()]
+            rows.append(src.ravel()[both])
+            cols.append(dst.ravel()[both])
+            w.append(np.full(int(both.sum()), h * math.hypot(di, dj)))
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(nr * nz, nr * nz)).tocsr()
+
+        def cell(x: np.ndarray) -> int | None:
+            d = np.linalg.norm(nodes - x, axis=1)
+            d[~ok.ravel()] = np.inf
+            k = int(np.argmin(d))
+            return k if d[k] <= 2 * h else None
+
+        ia, ib = cell(a), cell(b)
+        if ia is None or ib is None:
+            return None
+        dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
+        if not np.isfinite(dist[ib]):
+            return None
+        chain = [ib]
+        while chain[-1] != ia:
+            chain.append(int(pred[chain[-1]]))
+        path = np.vstack((a, nodes[chain[::-1]], b))
+        # Shortened: the farthest vertex a straight piece reaches, repeatedly.
+        out, i = [path[0]], 0
+        while i < path.shape[0] - 1:
+            j = path.shape[0] - 1
+            while j > i + 1:
+                m = max(2, int(math.ceil(float(np.linalg.norm(path[j] - path[i])) / _SAMPLE)) + 1)
+                seg = path[i] + np.linspace(0.0, 1.0, m)[:, None] * (path[j] - path[i])
+                if self._section_ok(seg).all():
+                    break
+                j -= 1
+            out.append(path[j])
+            i = j
+        return np.array(out)

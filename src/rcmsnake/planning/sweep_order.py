@@ -1,0 +1,217 @@
+"""The order of a sweep: every component, layer by layer, the nearest lane next.
+
+This module's one job is putting the pieces of every component into one executable path
+(:func:`order_and_link`): components largest first, in each its layers shallow to deep, in
+a layer the nearest piece next. A piece is reached by a link with the cutter on where one
+stays admissible (never between components), else by a transit with the cutter off; a
+piece whose configurations would wind the wrist past its range is reached by a transit
+that turns the other way about the hole axis (unwinding it by a turn). Every piece that
+still cannot be executed is returned with its reason, never dropped silently.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .sweep_lattice import _SAMPLE, KIND_LINK, KIND_TRANSIT, Admissible, _Piece
+from .sweep_links import Linker, TransitPlanner
+from .sweep_path import PathBuilder
+
+
+@dataclass
+class Skipped:
+    """A piece left out: its points (hole frame) and why."""
+
+    component: int
+    points: np.ndarray
+    reason: str
+
+
+@dataclass
+class Transit:
+    """A transit: between components ``source`` and ``target`` (the same when it replaces
+    a link), its length [m] and its waypoints [first, last] in the plan."""
+
+    source: int
+    target: int
+    length: float
+    first: int
+    last: int
+
+
+@dataclass
+class Order:
+    lanes: int = 0
+    skipped: list[Skipped] = field(default_factory=list)
+    transits: list[Transit] = field(default_factory=list)
+    lanes_by_component: dict[int, int] = field(default_factory=dict)
+
+
+def order_and_link(parts: list[tuple[int, list[list[_Piece]]]], g: Admissible, a: float,
+                   builder: PathBuilder, linker: Linker, transit: TransitPlanner) -> Order:
+    """Every piece of every component (``parts``: (label, layers), largest first) into
+    ``builder`` (see the module docstring)."""
+    out = Order()
+    previous = 0  # the component the path is in (0: none yet)
+    for label, layers in parts:
+        out.lanes_by_component[label] = 0
+        for pieces in layers:
+            todo = list(pieces)
+            while todo:
+                current = builder.end
+                piece = todo.pop(0 if current is None else _nearest(todo, current))
+                reason = _append(piece, builder, g, a, linker, transit, previous, label, out)
+                if reason is None:
+                    out.lanes += 1
+                    out.lanes_by_component[label] += 1
+                    previous = label
+                else:
+                    out.skipped.append(Skipped(label, piece.points, reason))
+    return out
+
+
+def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker: Linker,
+            transit: TransitPlanner, previous: int, label: int, out: Order) -> str | None:
+    """Append one piece (its orientations, each by a link, else by transits); None if it
+    was appended, else the reason it could not be."""
+    current = builder.end
+    reason = "no orientation of it is admissible"
+    options = (_orientations(piece, current, builder.wrist, builder.seam()) if not piece.axial
+               else _axial_dab(piece, current, g))
+    for pts in options:
+        if current is None:
+            solved = builder.solve(pts, np.full(pts.shape[0], piece.kind, dtype=np.uint8))
+            if solved is not None:
+                builder.commit(solved)
+                return None
+            reason = builder.last_error
+            continue
+        if previous == label:  # a link with the cutter on stays inside one component
+            link = linker.link(current, pts[0], axis=not piece.axial)
+            if link is not None:
+                body = np.vstack((link[1:-1], pts))
+                kinds = np.concatenate((np.full(link.shape[0] - 2, KIND_LINK, dtype=np.uint8),
+                                        np.full(pts.shape[0], piece.kind, dtype=np.uint8)))
+                body, kinds = _fillet(current, body, kinds, link.shape[0] - 1, 0.25 * a, g)
+                solved = builder.solve(body, kinds)
+                if solved is not None:
+                    builder.commit(solved)
+                    return None
+                reason = builder.last_error
+        # A transit, the short way round, then a turn more each way (the one that brings
+        # the wrist back towards 0 first): the roll follows the azimuth.
+        target = pts if not piece.axial else pts[::-1]
+        wrist = builder.wrist or 0.0
+        turns = (0, -1, 1) if wrist * builder.roll_sense() > 0 else (0, 1, -1)
+        for turn in turns:
+            path = transit.plan(current, target[0], turn)
+            if path is None:
+                reason = "no transit reaches it inside the reach"
+                continue
+            body = np.vstack((path[1:-1], target))
+            kinds = np.concatenate((np.full(path.shape[0] - 2, KIND_TRANSIT, dtype=np.uint8),
+                                    np.full(target.shape[0], piece.kind, dtype=np.uint8)))
+            first = builder.size
+            solved = builder.solve(body, kinds)
+            if solved is not None:
+                builder.commit(solved)
+                wk = solved[1]
+                n_transit = int(np.count_nonzero(wk == KIND_TRANSIT))
+                length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+                out.transits.append(Transit(previous, label, length, first - 1, first + n_transit))
+                return None
+            reason = builder.last_error
+    return reason
+
+
+def _fillet(start: np.ndarray, body: np.ndarray, kinds: np.ndarray, corners: int, size: float,
+            g: Admissible) -> tuple[np.ndarray, np.ndarray]:
+    """Round the first ``corners`` vertices of the polyline ``start, *body`` (the link's
+    vertices and the lane's first point: the lead-in) by quadratic Bezier fillets of up to
+    ``size`` along each side, where the fillet stays admissible and clear of the axis."""
+    pts = [p for p in body]
+    kk = list(kinds)
+    prev = start
+    i = 0
+    done = 0
+    while done < corners and i + 1 < len(pts):
+        p, nxt = pts[i], pts[i + 1]
+        u, v = p - prev, nxt - p
+        lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+        done += 1
+        if lu < 1e-9 or lv < 1e-9 or float(u @ v) / (lu * lv) > math.cos(math.radians(20.0)):
+            prev, i = p, i + 1
+            continue
+        d = min(size, 0.45 * lu, 0.45 * lv)
+        a, c = p - d * u / lu, p + d * v / lv
+        n = max(3, int(math.ceil(2 * d / _SAMPLE)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        curve = (1 - t) ** 2 * a + 2 * (1 - t) * t * p + t**2 * c
+        if np.all(g.clear(curve) >= 0.0):
+            pts[i:i + 1] = list(curve)
+            kk[i:i + 1] = [kk[i]] * n
+            prev, i = curve[-1], i + n
+        else:
+            prev, i = p, i + 1
+    return np.array(pts), np.array(kk, dtype=np.uint8)
+
+
+def _winding(pts: np.ndarray) -> float:
+    phi = np.unwrap(np.arctan2(pts[:, 1], pts[:, 0]))
+    return float(phi[-1] - phi[0]) / (2 * math.pi)
+
+
+def _orientations(piece: _Piece, near: np.ndarray | None, wrist: float | None,
+                  seam: float | None) -> list[np.ndarray]:
+    """The piece's points in travel order, best first: an open piece from its end nearer
+    ``near`` (then the other end); a closed one closed, from its point nearest the
+    ``seam`` azimuth (else nearest ``near``), first in the direction that turns the wrist
+    towards 0 (turns about the hole axis move the wrist, the roll, in step; if the sign is
+    wrong, the other direction is tried next)."""
+    pts = piece.points
+    if not piece.closed:
+        if pts.shape[0] == 1:
+            return [pts]
+        forward, backward = pts, pts[::-1]
+        if near is not None and np.linalg.norm(pts[-1] - near) < np.linalg.norm(pts[0] - near):
+            return [backward, forward]
+        return [forward, backward]
+    if seam is not None:
+        phi = np.arctan2(pts[:, 1], pts[:, 0])
+        start = int(np.argmin(np.abs(np.angle(np.exp(1j * (phi - seam))))))
+    else:
+        start = 0 if near is None else int(np.argmin(np.linalg.norm(pts - near, axis=1)))
+    pts = np.roll(pts, -start, axis=0)
+    forward = np.vstack((pts, pts[:1]))
+    backward = forward[::-1]
+    turns = _winding(forward)
+    if wrist is not None and wrist * turns > 0:
+        return [backward, forward]
+    return [forward, backward]
+
+
+def _axial_dab(piece: _Piece, near: np.ndarray | None, g: Admissible) -> list[np.ndarray]:
+    """An axial dab at the azimuth of ``near``: 0.1 mm beside the axis, then out along the
+    same azimuth to the axis clearance, so the links to it and from it keep one azimuth
+    (no turn of the roll); none if that is not admissible."""
+    z = float(piece.points[0, 2])
+    phi = 0.0 if near is None else math.atan2(near[1], near[0])
+    u = np.array([math.cos(phi), math.sin(phi), 0.0])
+    radii = np.linspace(1e-4, 1.05 * g.axis_clearance, 12)
+    pts = radii[:, None] * u + np.array([0.0, 0.0, z])
+    return [pts[[0, -1]]] if np.all(g(pts) >= 0.0) else []
+
+
+def _nearest(todo: list[_Piece], current: np.ndarray) -> int:
+    best, best_d = 0, math.inf
+    for i, piece in enumerate(todo):
+        pts = piece.points
+        cand = pts if piece.closed else pts[[0, -1]]
+        dist = float(np.min(np.linalg.norm(cand - current, axis=1)))
+        if dist < best_d:
+            best, best_d = i, dist
+    return best
+
