@@ -10,8 +10,7 @@ import pytest
 
 from rcmsnake.cli import main
 from rcmsnake.planning.paths import read_path_csv
-from rcmsnake.simulation.recorders import COLUMNS
-from rcmsnake.simulation.sweep import COVERAGE_KEYS, SWEEP_FILES
+from rcmsnake.simulation.sweep import COVERAGE_KEYS, SWEEP_COLUMNS, SWEEP_FILES
 
 
 def _ellipsoid_npz(path, centre_mm=(2.0, -1.0, 66.0), semi_mm=(6.0, 5.0, 4.0), voxel_mm=0.5):
@@ -52,7 +51,7 @@ def test_sweep_writes_every_output(sweep_run):
     assert coverage["achieved_fraction"] >= 0.97 * coverage["reachable_fraction"]
     assert coverage["infeasible_ticks"] == 0
     header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
-    assert tuple(header) == COLUMNS
+    assert tuple(header) == SWEEP_COLUMNS
     rows = (out / "trajectory.csv").read_text().splitlines()[1:]
     assert len(rows) == coverage["ticks"]
     path = read_path_csv(out / "path.csv")  # world frame, mm columns

@@ -97,8 +97,10 @@ def test_the_plan_is_one_continuous_branch_within_the_speed_limits(small):
 
 
 def test_waypoints_keep_the_cutter_inside_the_lesion_up_to_the_tolerance(small):
+    """Every waypoint of a segment with the cutter on (transits may leave the lesion)."""
     _, field, plan = small
-    sdf = field.distance(plan.points)
+    on = np.flatnonzero(plan.cutting)
+    sdf = field.distance(plan.points[np.union1d(on, on + 1)])
     assert sdf.min() >= plan.cutter_radius - plan.overcut_tolerance - 0.05e-3
 
 
@@ -252,7 +254,8 @@ def test_achieved_coverage_is_recomputed_from_the_true_tip(executed):
     assert tips.shape[0] == executed.coverage["ticks"]  # short run: every row kept
     start = executed.plan.points[:1]
     removed = swept_volume(field, np.vstack((start, tips)),
-                           np.concatenate(([0.0], executed.samples["t_s"])), executed.plan.cutter_radius)
+                           np.concatenate(([0.0], executed.samples["t_s"])), executed.plan.cutter_radius,
+                           executed.segments[0].cut)
     np.testing.assert_array_equal(np.isfinite(removed), np.isfinite(executed.removed_at))
 
 

@@ -421,6 +421,9 @@ class HoleReach:
         reachable: The voxel centre lies within the cutter radius of a reachable tip position.
         rigid_reachable: The same for a rigid tool (the SDM held straight).
         workspace_volume: Volume of the reachable tip set [m^3].
+        cuttable: The voxel can be cut while the cutter cuts at most the over-cut tolerance
+            outside the lesion: within the cutter radius of a reachable tip position at
+            least ``radius - tolerance`` inside the lesion (a subset of ``reachable``).
     """
 
     index: int
@@ -432,9 +435,12 @@ class HoleReach:
     reachable: np.ndarray
     rigid_reachable: np.ndarray
     workspace_volume: float
+    cuttable: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("tip_reachable", "reachable", "rigid_reachable"):
+        if self.cuttable is None:
+            object.__setattr__(self, "cuttable", np.zeros_like(np.asarray(self.reachable, dtype=bool)))
+        for name in ("tip_reachable", "reachable", "rigid_reachable", "cuttable"):
             arr = np.asarray(getattr(self, name), dtype=bool).copy()
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -451,6 +457,10 @@ class HoleReach:
     def rigid_reachable_fraction(self) -> float:
         return _fraction(self.rigid_reachable)
 
+    @property
+    def cuttable_fraction(self) -> float:
+        return _fraction(self.cuttable)
+
     def to_json(self) -> dict[str, Any]:
         return {
             "index": self.index,
@@ -460,6 +470,7 @@ class HoleReach:
             "tip_reachable_fraction": self.tip_reachable_fraction,
             "reachable_fraction": self.reachable_fraction,
             "rigid_reachable_fraction": self.rigid_reachable_fraction,
+            "cuttable_fraction": self.cuttable_fraction,
             "arm_reachable": self.arm_reachable,
             "arm_message": self.arm_message,
         }
@@ -481,6 +492,8 @@ class ReachReport:
             tip-reachable fraction, then index), then the holes the arm cannot reach.
         union: Greedy order of the arm-reachable holes, each with the reachable fraction of
             the union of it and the holes before it.
+        union_cuttable: The cuttable fraction of the same unions, in the same order.
+        overcut_tolerance: The tolerance the cuttable masks keep [m].
         workspace, rigid_workspace: The tip sets used (the same for every hole).
     """
 
@@ -491,6 +504,8 @@ class ReachReport:
     union: tuple[tuple[int, float], ...]
     workspace: TipWorkspace = field(repr=False)
     rigid_workspace: TipWorkspace = field(repr=False)
+    union_cuttable: tuple[float, ...] = ()
+    overcut_tolerance: float = 0.0
 
     @property
     def best(self) -> HoleReach:
@@ -508,7 +523,9 @@ class ReachReport:
             "cutter_radius_mm": self.cutter_radius * 1e3,
             "holes": [h.to_json() for h in self.holes],
             "ranking": list(self.ranking),
-            "union": [{"index": i, "reachable_fraction": f} for i, f in self.union],
+            "overcut_tolerance_mm": self.overcut_tolerance * 1e3,
+            "union": [{"index": i, "reachable_fraction": f, "cuttable_fraction": c}
+                      for (i, f), c in zip(self.union, self.union_cuttable)],
         }
 
 
@@ -536,6 +553,11 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     ws = workspace or TipWorkspace.from_scenario(scenario)
     rigid = rigid_workspace or TipWorkspace.from_scenario(scenario, rigid=True)
     points = lesion.points()
+    tolerance = scenario.data["lesion"]["overcut_tolerance_mm"] * 1e-3
+    from .sweep_field import LesionField, cuttable_voxels
+
+    lesion_field = LesionField(lesion.mask, lesion.affine)
+    inside = tuple(lesion.indices.T)
     robot = scenario.robot()
     d = scenario.data
     seed = np.radians(d["robot"]["seed_joints_deg"])
@@ -550,10 +572,13 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         except RcmSnakeError as err:
             message = f"hole {index}: {err}"
         local = hole.to_hole(points)
+        cuttable = cuttable_voxels(lesion_field, lambda p, h=hole: ws.contains(h.to_hole(p)),
+                                   cutter_radius, min(tolerance, 0.999 * cutter_radius))[inside]
         results.append(HoleReach(
             index=index, hole=hole, radius=radius, arm_reachable=message is None, arm_message=message,
             tip_reachable=ws.contains(local), reachable=ws.within(local, cutter_radius),
             rigid_reachable=rigid.within(local, cutter_radius), workspace_volume=ws.volume,
+            cuttable=cuttable,
         ))
     usable = [h for h in results if h.arm_reachable]
     if not usable:
@@ -567,7 +592,13 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     ranking = tuple(sorted((h.index for h in usable), key=key.__getitem__)) + tuple(
         h.index for h in results if not h.arm_reachable)
     union = _greedy_union(usable)
-    return ReachReport(lesion, cutter_radius, tuple(results), ranking, union, ws, rigid)
+    covered = np.zeros(len(points), dtype=bool)
+    union_cuttable = []
+    for i, _ in union:
+        covered |= results[i].cuttable
+        union_cuttable.append(_fraction(covered))
+    return ReachReport(lesion, cutter_radius, tuple(results), ranking, union, ws, rigid,
+                       tuple(union_cuttable), tolerance)
 
 
 def _greedy_union(usable: list[HoleReach]) -> tuple[tuple[int, float], ...]:

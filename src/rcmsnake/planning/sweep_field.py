@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import InputError
 from ..validation import finite_scalar
 
-__all__ = ["LesionField", "swept_volume"]
+__all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
 
 
 class LesionField:
@@ -161,3 +161,20 @@ def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.nd
     out = np.column_stack([np.interp(s, cum, pts[:, k]) for k in range(3)])
     return out, np.interp(s, cum, ts)
 
+
+
+def cuttable_voxels(field: LesionField, reachable: object, radius: float, tolerance: float) -> np.ndarray:
+    """The lesion voxels a cutter sphere of ``radius`` can cut while never cutting more than
+    ``tolerance`` outside the lesion: within ``radius`` of a voxel centre that is at least
+    ``radius - tolerance`` inside the lesion and that the tip can reach (``reachable``:
+    world points (N, 3) -> bool (N,)). Grid shape, bool."""
+    from scipy.ndimage import distance_transform_edt
+
+    adm = field.sdf >= radius - tolerance
+    if adm.any():
+        idx = np.argwhere(adm)
+        ok = np.asarray(reachable(field.centres(adm)), dtype=bool)
+        adm[tuple(idx[~ok].T)] = False
+    if not adm.any():
+        return np.zeros(field.mask.shape, dtype=bool)
+    return field.mask & (distance_transform_edt(~adm, sampling=field.spacing) <= radius + 1e-12)

@@ -236,9 +236,12 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
         if z1 - z0 < 2e-4:
             continue
         empty = not contours[z0] and not contours[z1]
-        if not empty and _gap(contours[z0], contours[z1]) <= gap_max:
-            continue
+        wide = empty or _gap(contours[z0], contours[z1]) > gap_max
         zm = 0.5 * (z0 + z1)
+        # Also where the contours of the two levels are close but the one between bulges
+        # out (a small body between its caps): its far parts are swept.
+        if not wide and z1 - z0 < 2.5e-4:
+            continue
         contours[zm] = _contours(sampler, zm, clearance)
         if empty:  # a component thinner than the spacing here: a full layer
             pieces[zm] = _rings(sampler, zm, a, 0.5, lateral) + contours[zm]
@@ -246,6 +249,9 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
             pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]), 0.5 * gap_max)
         else:  # towards a cap: nothing beyond covers its skin
             pieces[zm] = contours[zm]
+        if not wide and not pieces[zm]:
+            del pieces[zm]
+            continue
         if contours[zm] or not empty:
             todo += [(z0, zm), (zm, z1)]
     return [pieces[z] for z in sorted(pieces) if pieces[z]]

@@ -89,6 +89,7 @@ _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("lesion", "cutter_radius_mm"): (0.0, 20.0, True),
     ("lesion", "spacing_mm"): (0.0, 40.0, False),
     ("lesion", "overcut_tolerance_mm"): (0.0, 10.0, False),
+    ("lesion", "min_hole_gain"): (0.0, 1.0, False),
 }
 _CHOICES = {
     ("path", "kind"): (*BUILTIN_PATHS, "csv"),

@@ -1,58 +1,63 @@
-"""``rcmsnake sweep``: plan a sweep of a lesion, execute it closed loop, prove what it removed.
+"""``rcmsnake sweep``: plan a sweep of a lesion through one or more holes, execute it
+closed loop, prove what it removed.
 
 One call of :func:`run_sweep`:
 
-1. the reach of the lesion through every hole (:func:`rcmsnake.planning.reach.reach`) picks
-   the hole (``"auto"``: the best-ranked) and gives the per-voxel ``reachable`` mask;
-2. :func:`~rcmsnake.planning.sweep.plan_sweep` plans the executable sweep;
-3. the scenario's run loop executes it: the scenario's plant, sensing, faults and limits,
-   the controller with the scenario's tasks plus a
+1. the reach of the lesion through every hole (:func:`rcmsnake.planning.reach.reach`);
+2. the holes (:func:`plan_holes`): ``"auto"`` plans every usable hole, takes the one whose
+   *plan* sweeps most (ties: less wrist travel), then re-plans the others for what is
+   left and adds the one that removes most, while a hole adds at least
+   ``[lesion] min_hole_gain`` of the lesion; ``N`` keeps hole N;
+3. every hole's plan (a *segment*) is executed by the scenario's run loop: its plant,
+   sensing, faults and limits, the controller with the scenario's tasks plus a
    :class:`~rcmsnake.control.tasks.PostureTask` whose target the sweep's reference sets
-   every tick. The robot starts at the plan's first configuration (the SDM is brought to
-   the lesion with the cutter off; the approach is not part of the sweep);
+   every tick. Each segment starts at its plan's first configuration (the tool is
+   withdrawn and re-inserted between holes, outside the body, not simulated);
 4. coverage: the share of the lesion swept by the cutter sphere on the plant's **true**
-   tip (every tick), recomputed from the trajectory with the same
-   :func:`~rcmsnake.planning.sweep.swept_volume` as the plan's own share.
+   tip on every tick with the cutter on (transits do not cut), recomputed from the
+   trajectory with the same :func:`~rcmsnake.planning.sweep.swept_volume` as the plan's
+   own share (:mod:`.sweep_report`).
 
 Outputs (written whole or not at all): ``path.csv`` (the planned tip waypoints, world
-frame, mm), ``trajectory.csv`` (as ``simulate``), ``metrics.json``, ``coverage.json``,
+frame, mm), ``trajectory.csv`` (as ``simulate`` plus ``phase`` (cut / transit) and
+``hole``; times run on across segments), ``metrics.json``, ``coverage.json``,
 ``lesion.npz`` (mask, affine in mm, world frame, per-voxel ``removed_at_s`` and
 ``reachable``) and the figures ``sweep_coverage.png`` and ``sweep_tip_error.png``.
 """
 
 from __future__ import annotations
 
-import math
+import csv
+from bisect import bisect_right
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..control.compiled import csv_block
 from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
 from ..planning.paths import write_path_csv
-from ..planning.sweep import KIND_NAMES, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
 from ..scenario.schema import Scenario
 from .loop import build_run, require_outputs, run_loop, run_metrics, standard_recorders
 from .outputs import OutputDirectory, write_json
-from .recorders import TickRecord
+from .recorders import COLUMNS, TickRecord
+from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
-__all__ = ["COVERAGE_KEYS", "KNOWN_FILES", "SWEEP_FILES", "SweepResult", "run_sweep", "sweep_summary"]
+__all__ = ["COVERAGE_KEYS", "KNOWN_FILES", "SWEEP_COLUMNS", "SWEEP_FILES", "Segment", "SweepResult",
+           "plan_holes", "run_sweep", "sweep_summary"]
 
 SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
                "sweep_coverage.png", "sweep_tip_error.png")
 # What may be in an output directory a sweep replaces: its files and the viewer's page.
 KNOWN_FILES = (*SWEEP_FILES, "viewer.html")
-COVERAGE_KEYS = (
-    "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "lesion_volume_ml",
-    "reachable_fraction", "planned_fraction", "achieved_fraction", "overcut_ml",
-    "missed_reachable_ml", "path_length_mm", "duration_s", "ticks", "tip_error_p50_mm",
-    "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm",
-)
-_ML = 1e6  # m^3 -> mL
+SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
+"""``trajectory.csv`` of a sweep: ``simulate``'s columns, the tick's phase (``cut`` or
+``transit``: the cutter off) and the hole of its segment."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,49 +66,116 @@ class SweepResult:
 
     Attributes:
         coverage: The content of ``coverage.json`` (:data:`COVERAGE_KEYS`).
-        metrics: The content of ``metrics.json`` (the run's, as ``simulate``, plus the plan's).
-        plan: The executed plan.
+        metrics: The content of ``metrics.json`` (the runs', as ``simulate``, plus the plans').
+        plan: The first segment's plan; plans: every segment's, in execution order.
+        segments: Every segment's run (:class:`~rcmsnake.simulation.sweep_report.Segment`).
         lesion: The lesion.
-        removed_at: When each voxel was first cut by the true tip [s] (inf: never), grid shape.
-        planned_removed_at: The same for the planned path.
-        reachable: Voxels within the cutter radius of a reachable tip position (grid shape).
-        samples: The run's logged columns (thinned), as ``SimulationResult.samples``.
-        tip_errors: Every tick's tip error [m]; times: every tick's time [s].
+        removed_at: When each voxel was first cut by the true tip [s] (inf: never), grid shape;
+            times run on across segments.
+        planned_removed_at: The same for the planned paths.
+        reachable: Voxels within the cutter radius of a reachable tip position through a
+            hole used (grid shape); cuttable: the same within the over-cut tolerance.
+        samples: The first segment's logged columns (thinned), as ``SimulationResult.samples``.
+        tip_errors: Every tick's tip error [m]; times: every tick's time [s] (all segments).
         out_dir: Where the outputs went (None if not written).
     """
 
     coverage: dict[str, Any]
     metrics: dict[str, Any]
     plan: SweepPlan
+    plans: tuple[SweepPlan, ...]
+    segments: tuple[Segment, ...]
     lesion: Lesion
     removed_at: np.ndarray
     planned_removed_at: np.ndarray
     reachable: np.ndarray
+    cuttable: np.ndarray
     samples: dict[str, Any]
     tip_errors: np.ndarray
     times: np.ndarray
     out_dir: Path | None = None
 
 
-class TipPath:
-    """Recorder: the true tip of every tick and its error (for the swept volume)."""
+class _PhaseOf:
+    """The phase of the plan at a time: True (cut) unless on a transit segment."""
 
-    def __init__(self, start: np.ndarray) -> None:
+    def __init__(self, plan: SweepPlan) -> None:
+        self.times = plan.times.tolist()
+        self.transit = (plan.kinds == KIND_TRANSIT).tolist()
+
+    def cutting(self, t: float) -> bool:
+        i = min(max(bisect_right(self.times, t) - 1, 0), len(self.times) - 1)
+        return not self.transit[i]
+
+
+class TipPath:
+    """Recorder: the true tip of every tick, its error and its phase (for the swept volume)."""
+
+    def __init__(self, start: np.ndarray, phase: _PhaseOf) -> None:
         self.tips: list[np.ndarray] = [np.asarray(start, dtype=float)]
         self.times: list[float] = [0.0]
         self.errors: list[float] = []
+        self.cut: list[bool] = []
+        self._phase = phase
 
     def record(self, rec: TickRecord) -> None:
         self.tips.append(rec.true_state.tip)
         self.times.append(rec.t)
         self.errors.append(rec.tip_error)
+        # The tick's reference lay on a transit for part of the tick at most: the phase of
+        # the interval's start decides (the cutter is switched at waypoints).
+        self.cut.append(self._phase.cutting(rec.t - 0.5 * (rec.t - self.times[-2])))
 
     def close(self) -> None:
         pass
 
 
+class SweepCsv:
+    """``trajectory.csv`` of a sweep (:data:`SWEEP_COLUMNS`), all segments in one file."""
+
+    def __init__(self, path: Path, block: int = 1024) -> None:
+        self._fh = open(path, "w", newline="", encoding="utf-8")
+        csv.writer(self._fh).writerow(SWEEP_COLUMNS)
+        self._block = block
+        self._rows: list[tuple] = []
+        self._tail: list[str] = []
+        self.offset, self.hole, self.tips = 0.0, 0, None
+
+    def segment(self, offset: float, hole: int, tips: TipPath) -> SweepCsv:
+        self.offset, self.hole, self.tips = offset, hole, tips
+        return self
+
+    def record(self, rec: TickRecord) -> None:
+        row = rec.row
+        self._rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
+        self._tail.append(f",{'cut' if self.tips.cut[-1] else 'transit'},{self.hole}")
+        if len(self._rows) >= self._block:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._rows:
+            return
+        text = csv_block(self._rows)
+        lines = (text.splitlines() if text is not None else
+                 [",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in row) for row in self._rows])
+        self._fh.write("".join(f"{line}{tail}\r\n" for line, tail in zip(lines, self._tail)))
+        self._rows.clear()
+        self._tail.clear()
+
+    def close(self) -> None:
+        """Per segment: flush (the file stays open for the next segment)."""
+        self._flush()
+
+    def finish(self) -> None:
+        if not self._fh.closed:
+            try:
+                self._flush()
+            finally:
+                self._fh.close()
+
+
 def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
-    """(hole index, the reach report) for ``hole``: an index or ``"auto"`` (the best-ranked).
+    """(hole index or "auto", the reach report): the hole exists and is usable.
 
     Raises:
         ScenarioError: no such hole, or the arm cannot use it.
@@ -114,7 +186,9 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
     if hole != "auto":
         scenario.hole_table(hole)  # raises for a hole that does not exist
     report = reach(scenario, lesion)
-    index = report.ranking[0] if hole == "auto" else int(hole)
+    if hole == "auto":
+        return "auto", report
+    index = int(hole)
     h = report.holes[index]
     if not h.arm_reachable:
         raise ScenarioError(h.arm_message or f"the arm cannot use hole {index}")
@@ -125,14 +199,70 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
     return index, report
 
 
+def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int | str, report, *,
+               speed: float | None = None) -> list[SweepPlan]:
+    """The plans of the holes to use, in order (see the module docstring)."""
+    if hole != "auto":
+        return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
+    gain_min = float(scenario.data["lesion"]["min_hole_gain"])
+    mask = lesion.mask
+    total = max(1, int(np.count_nonzero(mask)))
+    plans: dict[int, SweepPlan] = {}
+    errors = []
+    for i in report.ranking:
+        h = report.holes[i]
+        if not h.arm_reachable or not h.reachable.any():
+            continue
+        try:
+            plans[i] = plan_sweep(scenario, field, hole_index=i, speed=speed)
+        except UnreachableError as err:
+            errors.append(str(err))
+    if not plans:
+        raise UnreachableError(f"{lesion.source}: " + "; ".join(errors))
+    cut = {i: _planned(field, p) & mask for i, p in plans.items()}
+
+    def travel(p: SweepPlan) -> float:
+        return float(np.abs(np.diff(p.q[:, 5])).sum())
+
+    first = max(plans, key=lambda i: (int(np.count_nonzero(cut[i])), -travel(plans[i])))
+    order, covered = [plans[first]], cut[first].copy()
+    left = [i for i in plans if i != first]
+    while left:
+        # The estimate: each hole's full plan; the chosen one is re-planned for what is left.
+        left.sort(key=lambda i: -int(np.count_nonzero(cut[i] & ~covered)))
+        added = False
+        for i in list(left):
+            if np.count_nonzero(cut[i] & ~covered) < gain_min * total or gain_min * total == 0 and \
+                    not np.count_nonzero(cut[i] & ~covered):
+                break
+            left.remove(i)
+            try:
+                plan = plan_sweep(scenario, field, hole_index=i, speed=speed, todo=mask & ~covered)
+            except UnreachableError:
+                continue
+            new = _planned(field, plan) & mask & ~covered
+            if np.count_nonzero(new) >= max(gain_min * total, 1):
+                order.append(plan)
+                covered |= new
+                added = True
+                break
+        if not added:
+            break
+    return order
+
+
+def _planned(field: LesionField, plan: SweepPlan) -> np.ndarray:
+    return np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))
+
+
 def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
               speed: float | None = None, out_dir: str | Path | None = None, plots: bool = True,
               progress: bool = False, viewer: bool = True) -> SweepResult:
     """Plan, execute and measure a sweep of ``lesion`` (see the module docstring).
 
-    The cutter radius, spacing and over-cut tolerance are the scenario's ``[lesion]`` keys
-    (override them with ``scenario.with_overrides(lesion={...})``); ``speed`` [m/s]
-    overrides ``path.speed_mm_s``.
+    The cutter radius, spacing, over-cut tolerance and ``min_hole_gain`` are the
+    scenario's ``[lesion]`` keys (override them with ``scenario.with_overrides(lesion={...})``);
+    ``speed`` [m/s] overrides ``path.speed_mm_s``.
 
     Raises:
         ScenarioError, UnreachableError, InputError: nothing is written.
@@ -140,49 +270,50 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES) if out_dir is not None else None
     if out_dir is not None:
         require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
-    index, report = select_hole(scenario, lesion, hole)
+    which, report = select_hole(scenario, lesion, hole)
     field = LesionField(lesion.mask, lesion.affine)
-    plan = plan_sweep(scenario, field, hole_index=index, speed=speed)
-    sc = scenario.through_hole(index)
-    setup = sc.build()
-    base = setup.controller
-    posture = PostureTask()
-    controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
-                            max_tip_step=base.task.max_step, solver=base.solver_name,
-                            max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
-    reference = plan.reference(posture)
-    run = build_run(sc, reference=reference, setup=replace(setup, controller=controller,
-                                                           q0=plan.q[0].copy()))
-
-    reachable = np.zeros(lesion.shape, dtype=bool)
-    idx = lesion.indices
-    reachable[tuple(idx.T)] = report.holes[index].reachable
+    plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
+    runs = [_segment_run(scenario, plan) for plan in plans]
 
     def execute(directory: Path | None) -> SweepResult:
-        tip_path = TipPath(run.plant.true_state().tip)
-        stats, samples, recorders = standard_recorders(run, directory, progress, tip_path)
-        run_loop(run, recorders)
-        metrics = run_metrics(sc, run, stats)
+        csv_out = SweepCsv(directory / "trajectory.csv") if directory is not None else None
+        segments, offset, first_samples = [], 0.0, None
+        try:
+            for plan, (sc, run) in zip(plans, runs):
+                tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
+                extra = (tips,) if csv_out is None else (tips, csv_out.segment(offset, plan.hole_index, tips))
+                stats, samples, recorders = standard_recorders(run, None, progress, *extra)
+                run_loop(run, recorders)
+                metrics = run_metrics(sc, run, stats)
+                segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
+                                        np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
+                first_samples = first_samples or samples.arrays()
+                offset += run.ticks * run.controller.dt
+        finally:
+            if csv_out is not None:
+                csv_out.finish()
+        rep = coverage_report(scenario, lesion, field, report, segments)
+        metrics = dict(segments[0].metrics)
         metrics["path_kind"] = "sweep"
-        tips, times = np.array(tip_path.tips), np.array(tip_path.times)
-        errors = np.array(tip_path.errors)
-        removed = swept_volume(field, tips, times, plan.cutter_radius)
-        planned = swept_volume(field, plan.points, plan.times, plan.cutter_radius)
-        coverage = _coverage(plan, lesion, field, removed, planned, reachable, errors, metrics, run.ticks)
-        metrics["sweep"] = {
-            "layers": plan.layers, "lanes": plan.lanes, "skipped_lanes": plan.skipped_lanes,
-            "waypoints": int(plan.points.shape[0]), "speed_mm_s": plan.speed * 1e3,
-            "path_length_by_kind_mm": _length_by_kind(plan),
-            "reach": report.to_json(),
-        }
-        return SweepResult(coverage, metrics, plan, lesion, removed, planned, reachable,
-                           samples.arrays(), errors, times[1:], directory)
+        for key in ("ticks", "duration_s", "infeasible_ticks", "rcm_exceeded_ticks"):
+            metrics[key] = sum(s.metrics[key] for s in segments)
+        for key in ("rcm_dist_max_mm", "tip_error_max_mm", "joint_speed_max_fraction"):
+            metrics[key] = max(s.metrics[key] for s in segments)
+        metrics["path_length_mm"] = sum(s.plan.length for s in segments) * 1e3
+        metrics["segments"] = [{k: v for k, v in s.metrics.items() if k != "scenario"} for s in segments]
+        metrics["sweep"] = {"holes": [_plan_metrics(p) for p in plans], "reach": report.to_json(),
+                            "skipped_lanes": sum(p.skipped_lanes for p in plans)}
+        errors = np.concatenate([s.errors for s in segments])
+        times = np.concatenate([s.times[1:] for s in segments])
+        return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
+                           rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
+                           first_samples, errors, times, directory)
 
     if outputs is None:
         return execute(None)
     with outputs as tmp:
         result = execute(tmp)
-        write_path_csv(tmp / "path.csv", plan.points)
+        write_path_csv(tmp / "path.csv", np.vstack([p.points for p in plans]))
         write_json(tmp / "metrics.json", result.metrics)
         write_json(tmp / "coverage.json", result.coverage)
         _write_lesion_npz(tmp / "lesion.npz", result)
@@ -198,41 +329,32 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     return replace(result, out_dir=Path(out_dir))
 
 
-def _coverage(plan: SweepPlan, lesion: Lesion, field: LesionField, removed: np.ndarray,
-              planned: np.ndarray, reachable: np.ndarray, errors: np.ndarray,
-              metrics: dict[str, Any], ticks: int) -> dict[str, Any]:
-    mask = lesion.mask
-    count = max(1, int(np.count_nonzero(mask)))
-    vox = lesion.voxel_volume
-    cut, cut_plan = np.isfinite(removed), np.isfinite(planned)
-    overcut = cut & ~mask & (field.sdf < -plan.overcut_tolerance)
-    e = errors * 1e3 if errors.size else np.zeros(1)
-    return {
-        "hole_index": plan.hole_index,
-        "cutter_radius_mm": plan.cutter_radius * 1e3,
-        "spacing_mm": plan.spacing * 1e3,
-        "overcut_tolerance_mm": plan.overcut_tolerance * 1e3,
-        "lesion_volume_ml": lesion.volume * _ML,
-        "reachable_fraction": float(np.count_nonzero(reachable & mask) / count),
-        "planned_fraction": float(np.count_nonzero(cut_plan & mask) / count),
-        "achieved_fraction": float(np.count_nonzero(cut & mask) / count),
-        "overcut_ml": float(np.count_nonzero(overcut) * vox * _ML),
-        "missed_reachable_ml": float(np.count_nonzero(reachable & mask & ~cut) * vox * _ML),
-        "path_length_mm": plan.length * 1e3,
-        "duration_s": float(metrics["duration_s"]),
-        "ticks": int(ticks),
-        "tip_error_p50_mm": float(np.percentile(e, 50)),
-        "tip_error_p95_mm": float(np.percentile(e, 95)),
-        "tip_error_max_mm": float(e.max()),
-        "infeasible_ticks": int(metrics["infeasible_ticks"]),
-        "rcm_dist_max_mm": float(metrics["rcm_dist_max_mm"]),
-    }
+def _segment_run(scenario: Scenario, plan: SweepPlan):
+    """The scenario's run through the plan's hole, starting at the plan's first configuration."""
+    sc = scenario.through_hole(plan.hole_index)
+    setup = sc.build()
+    base = setup.controller
+    posture = PostureTask()
+    controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
+                            max_tip_step=base.task.max_step, solver=base.solver_name,
+                            max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
+    return sc, build_run(sc, reference=plan.reference(posture),
+                         setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
 
 
-def _length_by_kind(plan: SweepPlan) -> dict[str, float]:
+def _plan_metrics(plan: SweepPlan) -> dict[str, Any]:
+    from ..planning.sweep import KIND_NAMES
+
     seg = np.linalg.norm(np.diff(plan.points, axis=0), axis=1)
-    kinds = plan.kinds[1:]
-    return {name: float(seg[kinds == k].sum() * 1e3) for k, name in enumerate(KIND_NAMES)}
+    kinds = plan.kinds[:-1]
+    return {
+        "hole_index": plan.hole_index, "layers": plan.layers, "lanes": plan.lanes,
+        "skipped_lanes": plan.skipped_lanes, "transits": len(plan.transits),
+        "link_budget_hits": plan.link_budget_hits, "waypoints": int(plan.points.shape[0]),
+        "speed_mm_s": plan.speed * 1e3, "wrist_range_deg": np.degrees([plan.q[:, 5].min(),
+                                                                        plan.q[:, 5].max()]).tolist(),
+        "path_length_by_kind_mm": {name: float(seg[kinds == k].sum() * 1e3) for k, name in enumerate(KIND_NAMES)},
+    }
 
 
 def _write_lesion_npz(path: Path, result: SweepResult) -> None:
@@ -241,30 +363,3 @@ def _write_lesion_npz(path: Path, result: SweepResult) -> None:
     with open(path, "wb") as fh:
         np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
                             removed_at_s=result.removed_at, reachable=result.reachable)
-
-
-def sweep_summary(result: SweepResult) -> str:
-    """The printed summary: the coverage figures against the targets."""
-    c = result.coverage
-    ratio = c["achieved_fraction"] / c["reachable_fraction"] if c["reachable_fraction"] else math.nan
-    lines = [
-        f"sweep through hole {c['hole_index']}: lesion {c['lesion_volume_ml']:.2f} mL, cutter "
-        f"{c['cutter_radius_mm']:g} mm, spacing {c['spacing_mm']:.2f} mm, path {c['path_length_mm']:.0f} mm, "
-        f"{c['duration_s']:.1f} s ({c['ticks']} ticks)",
-        f"  reachable {100 * c['reachable_fraction']:.1f} %   planned {100 * c['planned_fraction']:.1f} %   "
-        f"achieved {100 * c['achieved_fraction']:.1f} %   (achieved / reachable {ratio:.3f}, target >= 0.97)",
-        f"  over-cut {c['overcut_ml'] * 1e3:.1f} mm^3 "
-        f"({100 * c['overcut_ml'] / c['lesion_volume_ml']:.2f} % of the lesion, target <= 1 %)   "
-        f"missed reachable {c['missed_reachable_ml'] * 1e3:.0f} mm^3",
-        f"  tip error p50 {c['tip_error_p50_mm']:.4f} / p95 {c['tip_error_p95_mm']:.4f} / max "
-        f"{c['tip_error_max_mm']:.4f} mm (target p95 <= 0.2)   infeasible ticks {c['infeasible_ticks']}   "
-        f"RCM distance max {c['rcm_dist_max_mm']:.3f} mm",
-    ]
-    # "infeasible ticks 0" alone hid a run whose plant left the RCM tolerance (e.g. a MuJoCo
-    # arm too weak to follow): the controller was in recovery, not infeasible.
-    eps = result.metrics.get("rcm_radius_mm", math.inf)
-    recovery = result.metrics.get("status_counts", {}).get("recovery", 0)
-    if c["rcm_dist_max_mm"] > eps or recovery:
-        lines.append(f"  WARNING: the true shaft axis came {c['rcm_dist_max_mm']:.3f} mm from the RCM point "
-                     f"(epsilon {eps:g} mm); {recovery} ticks in recovery")
-    return "\n".join(lines)
