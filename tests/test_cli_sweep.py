@@ -54,6 +54,12 @@ def test_sweep_writes_every_output(sweep_run):
     assert tuple(header) == SWEEP_COLUMNS
     rows = (out / "trajectory.csv").read_text().splitlines()[1:]
     assert len(rows) == coverage["ticks"]
+    phases = [row.split(",")[-2] for row in rows]
+    assert set(phases) <= {"cut", "transit"} and phases.count("transit") == coverage["transit_ticks"]
+    assert [h["hole_index"] for h in coverage["holes_used"]] == [0]
+    assert coverage["achieved_over_cuttable"] >= 0.97
+    assert all(set(p) == {"volume_ml", "cuttable_ml", "achieved_ml", "hole_index", "reason"}
+               for p in coverage["components"])
     path = read_path_csv(out / "path.csv")  # world frame, mm columns
     assert path.shape[0] > 10
     metrics = json.loads((out / "metrics.json").read_text())
@@ -95,6 +101,16 @@ def test_bad_inputs_exit_2_without_output(tmp_path, capsys):
     _refused(capsys, ["sweep", str(far), "--out", str(out), "--no-plots"], "reach", out)
     thin = _ellipsoid_npz(tmp_path / "thin.npz", semi_mm=(6.0, 6.0, 1.0))
     _refused(capsys, ["sweep", str(thin), "--out", str(out), "--no-plots"], "inside the lesion", out)
+
+
+def test_a_bad_min_hole_gain_is_refused(tmp_path, capsys):
+    lesion = _ellipsoid_npz(tmp_path / "lesion.npz")
+    out = tmp_path / "out"
+    for bad in ("-0.5", "2.0", "nan"):
+        scenario = tmp_path / "s.toml"
+        scenario.write_text(f"[lesion]\nmin_hole_gain = {bad}\n")
+        _refused(capsys, ["sweep", str(lesion), str(scenario), "--out", str(out), "--no-plots"],
+                 "min_hole_gain", out)
 
 
 def test_an_open_mesh_is_refused(tmp_path, capsys):

@@ -177,4 +177,9 @@ def cuttable_voxels(field: LesionField, reachable: object, radius: float, tolera
         adm[tuple(idx[~ok].T)] = False
     if not adm.any():
         return np.zeros(field.mask.shape, dtype=bool)
-    return field.mask & (distance_transform_edt(~adm, sampling=field.spacing) <= radius + 1e-12)
+    dist, nearest = distance_transform_edt(~adm, sampling=field.spacing, return_indices=True)
+    # An admissible centre c with sdf(c) = radius - tolerance + e has every point within e
+    # of it admissible too (the signed distance is 1-Lipschitz): the set reaches about e
+    # beyond the voxel centres (up to a voxel), which the voxel centres alone would miss.
+    excess = np.clip(field.sdf - (radius - tolerance), 0.0, float(field.spacing.min()))
+    return field.mask & (dist <= radius + excess[tuple(nearest)] + 1e-12)

@@ -1,0 +1,165 @@
+"""Sweeps on the lesion classes that broke them (issue 16): a split admissible set, a small
+shallow part first, a layer thinner than the spacing, a ring around the hole axis that
+needs more than a turn of the wrist, and a sequence of holes. Small lesions on 1 mm voxels
+keep this file to seconds per case; benchmarks/bench_sweep.py runs the full-size cohort.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmsnake.errors import InputError, ScenarioError
+from rcmsnake.planning.lesion_classes import LESION_CLASSES, class_lesion
+from rcmsnake.planning.reach import reach
+from rcmsnake.planning.sweep import KIND_TRANSIT, LesionField, plan_sweep, swept_volume
+from rcmsnake.scenario.schema import load_scenario
+
+SCENARIO = load_scenario()
+HOLE = SCENARIO.hole()
+
+
+def _planned_share(kind, *, scale=1.0, voxel_mm=1.0, seed=1, scenario=SCENARIO):
+    """(plan, planned / cuttable, planned cut outside the cuttable set / lesion)."""
+    lesion = class_lesion(kind, HOLE, seed=seed, scale=scale, voxel_mm=voxel_mm)
+    field = LesionField(lesion.mask, lesion.affine)
+    cuttable = reach(scenario, lesion).holes[0].cuttable
+    plan = plan_sweep(scenario, field, speed=0.04)
+    cut = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))
+    cut = cut[tuple(lesion.indices.T)]
+    return plan, np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable), lesion
+
+
+def test_every_class_makes_a_nonempty_seeded_lesion():
+    for kind in LESION_CLASSES:
+        a = class_lesion(kind, HOLE, seed=3, voxel_mm=1.5)
+        b = class_lesion(kind, HOLE, seed=3, voxel_mm=1.5)
+        assert a.voxel_count > 10, kind
+        np.testing.assert_array_equal(a.mask, b.mask)
+    with pytest.raises(InputError, match="lesion class"):
+        class_lesion("sphere", HOLE)
+
+
+def test_a_neck_thinner_than_the_cutter_splits_the_set_and_both_parts_are_swept():
+    plan, share, _ = _planned_share("dumbbell")
+    assert len(plan.components) == 2
+    assert all(c["lanes"] > 0 and c["reason"] is None for c in plan.components)
+    assert len(plan.transits) >= 1 and {plan.transits[0]["from"], plan.transits[0]["to"]} == {1, 2}
+    assert share >= 0.95
+
+
+def test_a_small_shallow_part_does_not_stop_the_sweep_of_the_large_deep_one():
+    """The planner used to start in the shallow part and sweep only it (9.4 %)."""
+    plan, share, lesion = _planned_share("two-parts")
+    assert len(plan.components) == 2
+    assert plan.components[0]["admissible_voxels"] >= plan.components[1]["admissible_voxels"]
+    assert all(c["lanes"] > 0 for c in plan.components)
+    assert share >= 0.93
+    # Transits are with the cutter off: the swept volume without them is the planned one.
+    on = swept_volume(LesionField(lesion.mask, lesion.affine), plan.points, plan.times, plan.cutter_radius,
+                      plan.cutting)
+    every = swept_volume(LesionField(lesion.mask, lesion.affine), plan.points, plan.times, plan.cutter_radius)
+    assert np.count_nonzero(np.isfinite(every)) > np.count_nonzero(np.isfinite(on))
+    assert np.any(plan.kinds == KIND_TRANSIT)
+
+
+def test_a_layer_thinner_than_the_spacing_is_swept():
+    """An admissible depth range of 2.5 mm under a 2.85 mm layer spacing: no lane, before."""
+    plan, share, _ = _planned_share("thin-layer")
+    assert plan.lanes > 0 and plan.skipped_lanes == 0
+    assert share >= 0.93
+
+
+def test_a_ring_around_the_axis_needs_more_than_a_turn_of_wrist_and_drops_nothing():
+    plan, share, _ = _planned_share("torus", scale=0.7)
+    wrist = np.degrees(plan.q[:, 5])
+    assert wrist.max() - wrist.min() > 360.0  # more than a turn of the roll over the sweep
+    assert np.all(np.abs(plan.q[:, 5]) <= 2 * np.pi - 0.1 + 1e-9)  # never past its range
+    assert plan.skipped_lanes == 0
+    assert share >= 0.97
+
+
+def test_a_transit_keeps_the_reach_and_a_free_space_restricts_it():
+    from rcmsnake.planning.sweep_links import TransitPlanner
+    from rcmsnake.planning.throughhole import ThroughHoleModel
+
+    setup = SCENARIO.build()
+    model = ThroughHoleModel.from_scenario(SCENARIO, setup.robot, HOLE)
+    p, q = np.array([0.012, 0.0, 0.062]), np.array([-0.012, 0.001, 0.064])
+    free = TransitPlanner(model, 8e-4)
+    path = free.plan(p, q)
+    assert path is not None and path.shape[0] >= 3
+    assert np.all(model.reach_margin(path) >= 0.0)
+    assert np.hypot(path[:, 0], path[:, 1]).min() >= 8e-4 - 1e-12  # clear of the axis
+    turned = free.plan(p, q, turn=1)  # a whole turn more about the axis: unwinds the wrist
+    phi = np.unwrap(np.arctan2(turned[:, 1], turned[:, 0]))
+    assert abs(phi[-1] - phi[0]) > 2 * np.pi
+    blocked = TransitPlanner(model, 8e-4, free=lambda pts: pts[:, 0] > 0.0)
+    assert blocked.plan(p, q) is None
+
+
+def test_min_hole_gain_is_validated():
+    for bad in (-0.1, 1.5, float("nan"), "1%"):
+        with pytest.raises(ScenarioError, match="min_hole_gain"):
+            SCENARIO.with_overrides(lesion={"min_hole_gain": bad})
+
+
+CUP = load_scenario(__import__("pathlib").Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+
+
+@pytest.fixture(scope="module")
+def cup_sweep():
+    """A lesion straddling hole 0's dead zone, swept through the 3-hole cup, hole auto."""
+    from rcmsnake.simulation.sweep import run_sweep
+
+    lesion = class_lesion("deadzone-shell", CUP.hole(), seed=2, scale=0.7, voxel_mm=1.0)
+    return run_sweep(CUP, lesion, hole="auto", speed=0.05)
+
+
+def test_hole_auto_plans_a_sequence_and_reports_every_segment(cup_sweep):
+    c = cup_sweep.coverage
+    holes = [h["hole_index"] for h in c["holes_used"]]
+    assert len(holes) == len(set(holes)) == len(cup_sweep.plans) >= 1
+    # Each hole after the first adds at least min_hole_gain of the lesion.
+    for h in c["holes_used"][1:]:
+        assert h["achieved_ml"] >= 0.5 * c["min_hole_gain"] * c["lesion_volume_ml"]
+    assert sum(h["achieved_ml"] for h in c["holes_used"]) == pytest.approx(
+        c["achieved_fraction"] * c["lesion_volume_ml"], rel=1e-9)
+    assert sum(h["ticks"] for h in c["holes_used"]) == c["ticks"] == cup_sweep.tip_errors.shape[0]
+    assert c["achieved_over_cuttable"] >= 0.95
+    assert c["overcut_ml"] <= 0.01 * c["lesion_volume_ml"] and c["infeasible_ticks"] == 0
+    assert c["cuttable_fraction"] <= c["reachable_fraction"] + 1e-12
+    assert sum(p["volume_ml"] for p in c["components"]) == pytest.approx(c["lesion_volume_ml"], rel=1e-6)
+    for h in c["holes_used"]:
+        assert h["tip_error_p95_mm"] <= 0.2 and h["rcm_dist_max_mm"] <= 5.0
+    for t in c["transits"]:
+        assert t["length_mm"] > 0 and t["ticks"] >= 0
+
+
+def test_hole_n_keeps_one_hole_and_a_gain_of_one_keeps_the_best():
+    from rcmsnake.planning.reach import reach as reach_
+    from rcmsnake.simulation.sweep import plan_holes
+
+    lesion = class_lesion("small-offaxis", CUP.hole(), seed=1, voxel_mm=1.0)
+    field = LesionField(lesion.mask, lesion.affine)
+    report = reach_(CUP, lesion)
+    one = plan_holes(CUP, lesion, field, 1, report, speed=0.05)
+    assert [p.hole_index for p in one] == [1]
+    best = plan_holes(CUP.with_overrides(lesion={"min_hole_gain": 1.0}), lesion, field, "auto", report, speed=0.05)
+    assert len(best) == 1
+
+
+def test_a_sweep_that_leaves_a_part_says_so(cup_sweep):
+    """Every part left, every lane left out, is a warning in the summary (never silent)."""
+    from dataclasses import replace
+
+    from rcmsnake.simulation.sweep import sweep_summary
+
+    c = cup_sweep.coverage
+    left = {**c, "components": [*c["components"], {"volume_ml": 0.5, "cuttable_ml": 0.4, "achieved_ml": 0.0,
+                                                   "hole_index": None, "reason": "not swept"}]}
+    from rcmsnake.simulation.sweep_report import _warnings
+
+    left["warnings"] = _warnings(left, list(cup_sweep.segments))
+    text = sweep_summary(replace(cup_sweep, coverage=left))
+    assert "WARNING: part" in text and "not swept" in text
