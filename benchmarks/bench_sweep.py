@@ -45,37 +45,57 @@ def main() -> int:
     args = parser.parse_args()
     names = args.classes.split(",") if args.classes else list(LESION_CLASSES)
     scenarios = {"default": (load_scenario(), 0), "cup": (load_scenario(CUP), "auto")}
-    head = ("| lesion | scenario | mL | holes | reachable | cuttable | achieved | achieved / reachable | "
-            "achieved / cuttable | over-cut % | skipped lanes | parts / transits | tip p95 [mm] | infeasible | "
-            "RCM max [mm] | warnings | time [s] |")
+    head = (
+        "| lesion | scenario | mL | holes | reachable | cuttable | achieved | achieved / reachable | "
+        "achieved / cuttable | over-cut % | skipped lanes | parts / transits | tip p95 [mm] | infeasible | "
+        "RCM max [mm] | warnings | time [s] |"
+    )
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
     eff, ratio, bad = [], [], []
     for name in names:
         for which in args.scenarios.split(","):
             scenario, hole = scenarios[which]
-            lesion = class_lesion(name, scenario.hole(), seed=args.seed, voxel_mm=args.voxel_mm,
-                                  scale=args.scale * SCALES.get(name, 1.0))
+            lesion = class_lesion(
+                name,
+                scenario.hole(),
+                seed=args.seed,
+                voxel_mm=args.voxel_mm,
+                scale=args.scale * SCALES.get(name, 1.0),
+            )
             t0 = time.perf_counter()
-            result = run_sweep(scenario, lesion, hole=hole, speed=None if args.speed is None else args.speed * 1e-3)
+            result = run_sweep(
+                scenario, lesion, hole=hole, speed=None if args.speed is None else args.speed * 1e-3
+            )
             wall = time.perf_counter() - t0
             c = result.coverage
             e, q = c["achieved_over_cuttable"], c["achieved_over_reachable"]
             eff.append(e)
             ratio.append(q)
             over = 100 * c["overcut_ml"] / c["lesion_volume_ml"]
-            if e < 0.97 or over > 1.0 or c["tip_error_p95_mm"] > 0.2 or c["infeasible_ticks"] or \
-                    (e < 0.9 and not c["warnings"]):
+            if (
+                e < 0.97
+                or over > 1.0
+                or c["tip_error_p95_mm"] > 0.2
+                or c["infeasible_ticks"]
+                or (e < 0.9 and not c["warnings"])
+            ):
                 bad.append(f"{name}/{which}")
             holes = "+".join(str(h["hole_index"]) for h in c["holes_used"])
-            print(f"| {name} | {which} | {c['lesion_volume_ml']:.2f} | {holes} | {100 * c['reachable_fraction']:.1f} % | "
-                  f"{100 * c['cuttable_fraction']:.1f} % | {100 * c['achieved_fraction']:.1f} % | {q:.3f} | {e:.3f} | "
-                  f"{over:.3f} | {len(c['skipped_lanes'])} | {len(c['components'])} / {len(c['transits'])} | "
-                  f"{c['tip_error_p95_mm']:.4f} | {c['infeasible_ticks']} | {c['rcm_dist_max_mm']:.3f} | "
-                  f"{len(c['warnings'])} | {wall:.1f} |", flush=True)
-    print(f"achieved / cuttable: median {statistics.median(eff):.3f}, worst {min(eff):.3f}; "
-          f"achieved / reachable: median {statistics.median(ratio):.3f}, worst {min(ratio):.3f}; "
-          f"{len(eff)} runs")
+            print(
+                f"| {name} | {which} | {c['lesion_volume_ml']:.2f} | {holes} | "
+                f"{100 * c['reachable_fraction']:.1f} % | {100 * c['cuttable_fraction']:.1f} % | "
+                f"{100 * c['achieved_fraction']:.1f} % | {q:.3f} | {e:.3f} | "
+                f"{over:.3f} | {len(c['skipped_lanes'])} | {len(c['components'])} / {len(c['transits'])} | "
+                f"{c['tip_error_p95_mm']:.4f} | {c['infeasible_ticks']} | {c['rcm_dist_max_mm']:.3f} | "
+                f"{len(c['warnings'])} | {wall:.1f} |",
+                flush=True,
+            )
+    print(
+        f"achieved / cuttable: median {statistics.median(eff):.3f}, worst {min(eff):.3f}; "
+        f"achieved / reachable: median {statistics.median(ratio):.3f}, worst {min(ratio):.3f}; "
+        f"{len(eff)} runs"
+    )
     print("all targets met" if not bad else f"targets missed: {', '.join(bad)}")
     return 0
 

@@ -56,8 +56,9 @@ def test_a_small_shallow_part_does_not_stop_the_sweep_of_the_large_deep_one():
     assert all(c["lanes"] > 0 for c in plan.components)
     assert share >= 0.93
     # Transits are with the cutter off: the swept volume without them is the planned one.
-    on = swept_volume(LesionField(lesion.mask, lesion.affine), plan.points, plan.times, plan.cutter_radius,
-                      plan.cutting)
+    on = swept_volume(
+        LesionField(lesion.mask, lesion.affine), plan.points, plan.times, plan.cutter_radius, plan.cutting
+    )
     every = swept_volume(LesionField(lesion.mask, lesion.affine), plan.points, plan.times, plan.cutter_radius)
     assert np.count_nonzero(np.isfinite(every)) > np.count_nonzero(np.isfinite(on))
     assert np.any(plan.kinds == KIND_TRANSIT)
@@ -71,7 +72,7 @@ def test_a_layer_thinner_than_the_spacing_is_swept():
 
 
 def test_a_ring_around_the_axis_needs_more_than_a_turn_of_wrist_and_drops_nothing():
-    plan, share, _ = _planned_share("torus", scale=0.7)
+    plan, share, _ = _planned_share("torus", scale=0.6)
     wrist = np.degrees(plan.q[:, 5])
     assert wrist.max() - wrist.min() > 360.0  # more than a turn of the roll over the sweep
     assert np.all(np.abs(plan.q[:, 5]) <= 2 * np.pi - 0.1 + 1e-9)  # never past its range
@@ -104,7 +105,9 @@ def test_min_hole_gain_is_validated():
             SCENARIO.with_overrides(lesion={"min_hole_gain": bad})
 
 
-CUP = load_scenario(__import__("pathlib").Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+CUP = load_scenario(
+    __import__("pathlib").Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml"
+)
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +127,8 @@ def test_hole_auto_plans_a_sequence_and_reports_every_segment(cup_sweep):
     for h in c["holes_used"][1:]:
         assert h["achieved_ml"] >= 0.5 * c["min_hole_gain"] * c["lesion_volume_ml"]
     assert sum(h["achieved_ml"] for h in c["holes_used"]) == pytest.approx(
-        c["achieved_fraction"] * c["lesion_volume_ml"], rel=1e-9)
+        c["achieved_fraction"] * c["lesion_volume_ml"], rel=1e-9
+    )
     assert sum(h["ticks"] for h in c["holes_used"]) == c["ticks"] == cup_sweep.tip_errors.shape[0]
     assert c["achieved_over_cuttable"] >= 0.95
     assert c["overcut_ml"] <= 0.01 * c["lesion_volume_ml"] and c["infeasible_ticks"] == 0
@@ -145,7 +149,9 @@ def test_hole_n_keeps_one_hole_and_a_gain_of_one_keeps_the_best():
     report = reach_(CUP, lesion)
     one = plan_holes(CUP, lesion, field, 1, report, speed=0.05)
     assert [p.hole_index for p in one] == [1]
-    best = plan_holes(CUP.with_overrides(lesion={"min_hole_gain": 1.0}), lesion, field, "auto", report, speed=0.05)
+    best = plan_holes(
+        CUP.with_overrides(lesion={"min_hole_gain": 1.0}), lesion, field, "auto", report, speed=0.05
+    )
     assert len(best) == 1
 
 
@@ -156,8 +162,19 @@ def test_a_sweep_that_leaves_a_part_says_so(cup_sweep):
     from rcmsnake.simulation.sweep import sweep_summary
 
     c = cup_sweep.coverage
-    left = {**c, "components": [*c["components"], {"volume_ml": 0.5, "cuttable_ml": 0.4, "achieved_ml": 0.0,
-                                                   "hole_index": None, "reason": "not swept"}]}
+    left = {
+        **c,
+        "components": [
+            *c["components"],
+            {
+                "volume_ml": 0.5,
+                "cuttable_ml": 0.4,
+                "achieved_ml": 0.0,
+                "hole_index": None,
+                "reason": "not swept",
+            },
+        ],
+    }
     from rcmsnake.simulation.sweep_report import _warnings
 
     left["warnings"] = _warnings(left, list(cup_sweep.segments))

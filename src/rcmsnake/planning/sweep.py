@@ -347,7 +347,8 @@ class _Wanted:
             elif near.any():
                 # The runs that cut something left, grown by a cutter radius each way.
                 grow = max(1, int(math.ceil(self.radius / _SAMPLE)))
-                wide = np.convolve(near.astype(int), np.ones(2 * grow + 1, dtype=int), mode="same") > 0
+                m = near.shape[0]
+                wide = np.convolve(near.astype(int), np.ones(2 * grow + 1, dtype=int))[grow:grow + m] > 0
                 for run in (_circular_runs(wide) if piece.closed else _runs(wide)):
                     if len(run) >= 2 or piece.points.shape[0] == 1:
                         out.append(_Piece(piece.points[run], False, piece.kind, piece.axial))

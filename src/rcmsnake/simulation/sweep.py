@@ -157,7 +157,8 @@ class SweepCsv:
             return
         text = csv_block(self._rows)
         lines = (text.splitlines() if text is not None else
-                 [",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in row) for row in self._rows])
+                 [",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in row)
+                  for row in self._rows])
         self._fh.write("".join(f"{line}{tail}\r\n" for line, tail in zip(lines, self._tail)))
         self._rows.clear()
         self._tail.clear()
@@ -353,7 +354,8 @@ def _plan_metrics(plan: SweepPlan) -> dict[str, Any]:
         "link_budget_hits": plan.link_budget_hits, "waypoints": int(plan.points.shape[0]),
         "speed_mm_s": plan.speed * 1e3, "wrist_range_deg": np.degrees([plan.q[:, 5].min(),
                                                                         plan.q[:, 5].max()]).tolist(),
-        "path_length_by_kind_mm": {name: float(seg[kinds == k].sum() * 1e3) for k, name in enumerate(KIND_NAMES)},
+        "path_length_by_kind_mm": {name: float(seg[kinds == k].sum() * 1e3)
+                                   for k, name in enumerate(KIND_NAMES)},
     }
 
 

@@ -21,12 +21,36 @@ from ..planning.sweep import LesionField, SweepPlan, swept_volume
 __all__ = ["COVERAGE_KEYS", "Segment", "coverage_report", "sweep_summary"]
 
 COVERAGE_KEYS = (
-    "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "min_hole_gain",
-    "lesion_volume_ml", "reachable_fraction", "cuttable_fraction", "planned_fraction", "achieved_fraction",
-    "achieved_over_reachable", "achieved_over_cuttable", "overcut_ml", "missed_reachable_ml",
-    "missed_cuttable_ml", "path_length_mm", "transit_length_mm", "duration_s", "ticks", "transit_ticks",
-    "tip_error_p50_mm", "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm",
-    "holes_used", "components", "transits", "skipped_lanes", "warnings",
+    "hole_index",
+    "cutter_radius_mm",
+    "spacing_mm",
+    "overcut_tolerance_mm",
+    "min_hole_gain",
+    "lesion_volume_ml",
+    "reachable_fraction",
+    "cuttable_fraction",
+    "planned_fraction",
+    "achieved_fraction",
+    "achieved_over_reachable",
+    "achieved_over_cuttable",
+    "overcut_ml",
+    "missed_reachable_ml",
+    "missed_cuttable_ml",
+    "path_length_mm",
+    "transit_length_mm",
+    "duration_s",
+    "ticks",
+    "transit_ticks",
+    "tip_error_p50_mm",
+    "tip_error_p95_mm",
+    "tip_error_max_mm",
+    "infeasible_ticks",
+    "rcm_dist_max_mm",
+    "holes_used",
+    "components",
+    "transits",
+    "skipped_lanes",
+    "warnings",
 )
 _ML = 1e6  # m^3 -> mL
 _WARN_EFFICIENCY = 0.9  # below this share of the cuttable volume removed, the summary warns
@@ -69,8 +93,12 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         removed_by.append(swept_volume(field, s.tips, s.times, r, s.cut))
     removed = np.minimum.reduce(removed_by)
     offsets = [float(s.times[0]) for s in segments]
-    planned = np.minimum.reduce([swept_volume(field, s.plan.points, s.plan.times + o, r, s.plan.cutting)
-                                 for s, o in zip(segments, offsets)])
+    planned = np.minimum.reduce(
+        [
+            swept_volume(field, s.plan.points, s.plan.times + o, r, s.plan.cutting)
+            for s, o in zip(segments, offsets)
+        ]
+    )
     inside = tuple(lesion.indices.T)
     used = list(dict.fromkeys(s.plan.hole_index for s in segments))
     reachable = np.zeros(mask.shape, dtype=bool)
@@ -91,8 +119,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     parts, n_parts = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     owner = np.zeros(mask.shape, dtype=np.int32)
     if n_comp:
-        nearest = ndimage.distance_transform_edt(labels == 0, sampling=field.spacing, return_indices=True,
-                                                 return_distances=False)
+        nearest = ndimage.distance_transform_edt(
+            labels == 0, sampling=field.spacing, return_indices=True, return_distances=False
+        )
         owner = labels[tuple(nearest)]
     with_adm = np.unique(parts[adm & mask]) if n_comp else np.zeros(0, dtype=int)
     owner[~np.isin(parts, with_adm)] = 0
@@ -107,7 +136,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         p = s.plan
         for c in p.components:
             if c["reason"] and c["reason"] != "nothing of it is left to remove":
-                reasons.setdefault(union_label(p, c["label"]), []).append(f"hole {p.hole_index}: {c['reason']}")
+                reasons.setdefault(union_label(p, c["label"]), []).append(
+                    f"hole {p.hole_index}: {c['reason']}"
+                )
     components = []
     for k in range(1, n_comp + 1):
         own = owner == k
@@ -117,20 +148,29 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         reason = None
         if ach_k < _WARN_EFFICIENCY * cut_k:
             reason = "; ".join(reasons.get(k, [])) or "not swept"
-        components.append({"volume_ml": vol * vox * _ML, "cuttable_ml": cut_k * vox * _ML,
-                           "achieved_ml": ach_k * vox * _ML,
-                           "hole_index": None if best is None else segments[best].plan.hole_index,
-                           "reason": reason})
+        components.append(
+            {
+                "volume_ml": vol * vox * _ML,
+                "cuttable_ml": cut_k * vox * _ML,
+                "achieved_ml": ach_k * vox * _ML,
+                "hole_index": None if best is None else segments[best].plan.hole_index,
+                "reason": reason,
+            }
+        )
     for part in range(1, n_parts + 1):
         if part in with_adm:
             continue
         own = parts == part
-        components.append({"volume_ml": int(np.count_nonzero(own)) * vox * _ML,
-                           "cuttable_ml": int(np.count_nonzero(own & cuttable)) * vox * _ML,
-                           "achieved_ml": int(np.count_nonzero(own & achieved)) * vox * _ML,
-                           "hole_index": None,
-                           "reason": "no point of it is deep enough inside the lesion and reachable for the "
-                                     "cutter centre through the holes used"})
+        components.append(
+            {
+                "volume_ml": int(np.count_nonzero(own)) * vox * _ML,
+                "cuttable_ml": int(np.count_nonzero(own & cuttable)) * vox * _ML,
+                "achieved_ml": int(np.count_nonzero(own & achieved)) * vox * _ML,
+                "hole_index": None,
+                "reason": "no point of it is deep enough inside the lesion and reachable for the "
+                "cutter centre through the holes used",
+            }
+        )
 
     transits = []
     for s in segments:
@@ -139,9 +179,15 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         for t in p.transits:
             t0, t1 = p.times[t["first"]], p.times[t["last"]]
             ticks = int(np.count_nonzero((t_tick > t0) & (t_tick <= t1) & ~s.cut))
-            transits.append({"hole_index": p.hole_index, "from": union_label_of(p, t["from"], labels),
-                             "to": union_label_of(p, t["to"], labels), "length_mm": t["length"] * 1e3,
-                             "ticks": ticks})
+            transits.append(
+                {
+                    "hole_index": p.hole_index,
+                    "from": union_label_of(p, t["from"], labels),
+                    "to": union_label_of(p, t["to"], labels),
+                    "length_mm": t["length"] * 1e3,
+                    "ticks": ticks,
+                }
+            )
     skipped = []
     centres = field.centres(mask)
     tree = cKDTree(centres) if centres.shape[0] else None
@@ -154,8 +200,14 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
                     near.update(h)
             idx = np.fromiter(near, dtype=np.int64, count=len(near))
             missed = int(np.count_nonzero(flat_missed[idx])) if idx.size else 0
-            skipped.append({"hole_index": s.plan.hole_index, "component": union_label(s.plan, sk["component"]),
-                            "volume_ml": missed * vox * _ML, "reason": sk["reason"]})
+            skipped.append(
+                {
+                    "hole_index": s.plan.hole_index,
+                    "component": union_label(s.plan, sk["component"]),
+                    "volume_ml": missed * vox * _ML,
+                    "reason": sk["reason"],
+                }
+            )
 
     e = np.concatenate([s.errors for s in segments]) * 1e3
     e = e if e.size else np.zeros(1)
@@ -163,19 +215,30 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     for s, o in zip(segments, offsets):
         mine = achieved & (removed >= o) & (removed <= float(s.times[-1]))
         se = s.errors * 1e3 if s.errors.size else np.zeros(1)
-        holes_used.append({"hole_index": s.plan.hole_index, "achieved_ml": int(np.count_nonzero(mine)) * vox * _ML,
-                           "ticks": int(s.ticks), "transit_ticks": int(np.count_nonzero(~s.cut)),
-                           "duration_s": float(s.metrics["duration_s"]), "path_length_mm": s.plan.length * 1e3,
-                           "tip_error_p95_mm": float(np.percentile(se, 95)),
-                           "rcm_dist_max_mm": float(s.metrics["rcm_dist_max_mm"])})
-    transit_length = sum(float(np.linalg.norm(np.diff(s.plan.points, axis=0), axis=1)[~s.plan.cutting].sum())
-                         for s in segments)
+        holes_used.append(
+            {
+                "hole_index": s.plan.hole_index,
+                "achieved_ml": int(np.count_nonzero(mine)) * vox * _ML,
+                "ticks": int(s.ticks),
+                "transit_ticks": int(np.count_nonzero(~s.cut)),
+                "duration_s": float(s.metrics["duration_s"]),
+                "path_length_mm": s.plan.length * 1e3,
+                "tip_error_p95_mm": float(np.percentile(se, 95)),
+                "rcm_dist_max_mm": float(s.metrics["rcm_dist_max_mm"]),
+            }
+        )
+    transit_length = sum(
+        float(np.linalg.norm(np.diff(s.plan.points, axis=0), axis=1)[~s.plan.cutting].sum()) for s in segments
+    )
     c = {
         "hole_index": first.hole_index,
-        "cutter_radius_mm": r * 1e3, "spacing_mm": first.spacing * 1e3, "overcut_tolerance_mm": tol * 1e3,
+        "cutter_radius_mm": r * 1e3,
+        "spacing_mm": first.spacing * 1e3,
+        "overcut_tolerance_mm": tol * 1e3,
         "min_hole_gain": float(scenario.data["lesion"]["min_hole_gain"]),
         "lesion_volume_ml": lesion.volume * _ML,
-        "reachable_fraction": n_reach / count, "cuttable_fraction": n_cut / count,
+        "reachable_fraction": n_reach / count,
+        "cuttable_fraction": n_cut / count,
         "planned_fraction": int(np.count_nonzero(np.isfinite(planned) & mask)) / count,
         "achieved_fraction": n_ach / count,
         "achieved_over_reachable": n_ach / n_reach if n_reach else None,
@@ -188,11 +251,15 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         "duration_s": float(sum(s.metrics["duration_s"] for s in segments)),
         "ticks": int(sum(s.ticks for s in segments)),
         "transit_ticks": int(sum(np.count_nonzero(~s.cut) for s in segments)),
-        "tip_error_p50_mm": float(np.percentile(e, 50)), "tip_error_p95_mm": float(np.percentile(e, 95)),
+        "tip_error_p50_mm": float(np.percentile(e, 50)),
+        "tip_error_p95_mm": float(np.percentile(e, 95)),
         "tip_error_max_mm": float(e.max()),
         "infeasible_ticks": int(sum(s.metrics["infeasible_ticks"] for s in segments)),
         "rcm_dist_max_mm": float(max(s.metrics["rcm_dist_max_mm"] for s in segments)),
-        "holes_used": holes_used, "components": components, "transits": transits, "skipped_lanes": skipped,
+        "holes_used": holes_used,
+        "components": components,
+        "transits": transits,
+        "skipped_lanes": skipped,
     }
     c["warnings"] = _warnings(c, segments)
     return Report(c, removed, planned, reachable, cuttable)
@@ -209,22 +276,29 @@ def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
     out = []
     for k, comp in enumerate(c["components"], start=1):
         if comp["reason"]:
-            out.append(f"part {k} ({comp['volume_ml']:.3f} mL, {comp['cuttable_ml']:.3f} mL cuttable) "
-                       f"left at {comp['achieved_ml']:.3f} mL removed: {comp['reason']}")
+            out.append(
+                f"part {k} ({comp['volume_ml']:.3f} mL, {comp['cuttable_ml']:.3f} mL cuttable) "
+                f"left at {comp['achieved_ml']:.3f} mL removed: {comp['reason']}"
+            )
     by_reason: dict[str, list[float]] = {}
     for sk in c["skipped_lanes"]:
         by_reason.setdefault(f"hole {sk['hole_index']}: {sk['reason']}", []).append(sk["volume_ml"])
     for reason, vols in by_reason.items():
-        out.append(f"{len(vols)} lane(s) left out ({sum(vols) * 1e3:.0f} mm^3 of the lesion near them not "
-                   f"removed): {reason}")
+        out.append(
+            f"{len(vols)} lane(s) left out ({sum(vols) * 1e3:.0f} mm^3 of the lesion near them not "
+            f"removed): {reason}"
+        )
     for s in segments:
         if s.plan.link_budget_hits:
-            out.append(f"hole {s.plan.hole_index}: {s.plan.link_budget_hits} link search(es) hit the A* budget "
-                       "(transits took their place)")
+            out.append(
+                f"hole {s.plan.hole_index}: {s.plan.link_budget_hits} link search(es) hit the A* budget "
+                "(transits took their place)"
+            )
     eff = c["achieved_over_cuttable"]
     if eff is not None and eff < _WARN_EFFICIENCY:
-        out.append(f"removed {100 * eff:.1f} % of what the holes used can cut (below "
-                   f"{100 * _WARN_EFFICIENCY:.0f} %)")
+        out.append(
+            f"removed {100 * eff:.1f} % of what the holes used can cut (below {100 * _WARN_EFFICIENCY:.0f} %)"
+        )
     return out
 
 
@@ -235,15 +309,20 @@ def sweep_summary(result) -> str:
     def ratio(x):
         return math.nan if x is None else x
 
-    holes = ", ".join(f"{h['hole_index']} ({h['achieved_ml']:.2f} mL, {h['ticks']} ticks)" for h in c["holes_used"])
+    holes = ", ".join(
+        f"{h['hole_index']} ({h['achieved_ml']:.2f} mL, {h['ticks']} ticks)" for h in c["holes_used"]
+    )
     lines = [
         f"sweep through hole(s) {holes}: lesion {c['lesion_volume_ml']:.2f} mL, cutter "
         f"{c['cutter_radius_mm']:g} mm, spacing {c['spacing_mm']:.2f} mm, path {c['path_length_mm']:.0f} mm "
-        f"({c['transit_length_mm']:.0f} mm of it transits, cutter off), {c['duration_s']:.1f} s ({c['ticks']} ticks)",
-        f"  reachable {100 * c['reachable_fraction']:.1f} %   cuttable {100 * c['cuttable_fraction']:.1f} %   "
+        f"({c['transit_length_mm']:.0f} mm of it transits, cutter off), {c['duration_s']:.1f} s "
+        f"({c['ticks']} ticks)",
+        f"  reachable {100 * c['reachable_fraction']:.1f} %   "
+        f"cuttable {100 * c['cuttable_fraction']:.1f} %   "
         f"planned {100 * c['planned_fraction']:.1f} %   achieved {100 * c['achieved_fraction']:.1f} %",
-        f"  achieved / cuttable {ratio(c['achieved_over_cuttable']):.3f} (target >= 0.97)   achieved / reachable "
-        f"{ratio(c['achieved_over_reachable']):.3f}   {len(c['components'])} part(s), {len(c['transits'])} transit(s)",
+        f"  achieved / cuttable {ratio(c['achieved_over_cuttable']):.3f} (target >= 0.97)   "
+        f"achieved / reachable {ratio(c['achieved_over_reachable']):.3f}   "
+        f"{len(c['components'])} part(s), {len(c['transits'])} transit(s)",
         f"  over-cut {c['overcut_ml'] * 1e3:.1f} mm^3 "
         f"({100 * c['overcut_ml'] / c['lesion_volume_ml']:.2f} % of the lesion, target <= 1 %)   "
         f"missed cuttable {c['missed_cuttable_ml'] * 1e3:.0f} mm^3",
@@ -257,6 +336,8 @@ def sweep_summary(result) -> str:
     eps = result.metrics.get("rcm_radius_mm", math.inf)
     recovery = result.metrics.get("status_counts", {}).get("recovery", 0)
     if c["rcm_dist_max_mm"] > eps or recovery:
-        lines.append(f"  WARNING: the true shaft axis came {c['rcm_dist_max_mm']:.3f} mm from the RCM point "
-                     f"(epsilon {eps:g} mm); {recovery} ticks in recovery")
+        lines.append(
+            f"  WARNING: the true shaft axis came {c['rcm_dist_max_mm']:.3f} mm from the RCM point "
+            f"(epsilon {eps:g} mm); {recovery} ticks in recovery"
+        )
     return "\n".join(lines)

@@ -52,10 +52,16 @@ def plot_sweep_coverage(result: SweepResult, out_png: str | os.PathLike[str], *,
     edges = np.linalg.norm(lesion.affine[:3, :3], axis=0) * 1e3
     extent = (-0.5 * edges[0], (i_hi - i_lo + 0.5) * edges[0],
               -0.5 * edges[1], (j_hi - j_lo + 0.5) * edges[1])
-    path_idx = field.index(result.plan.points)
+    plans = getattr(result, "plans", (result.plan,))
+    points = np.vstack([p.points for p in plans])
+    # per point: the segment leaving it has the cutter on
+    cutting = np.concatenate([np.append(p.cutting, False) for p in plans])
+    path_idx = field.index(points)
     fig = _new_figure((2.7 * len(ks) + 0.6, 3.5))
     ratio = c["achieved_fraction"] / c["reachable_fraction"] if c["reachable_fraction"] else float("nan")
-    fig.suptitle(f"Sweep through hole {c['hole_index']}: removed {100 * c['achieved_fraction']:.1f} % of "
+    holes = "+".join(str(h["hole_index"]) for h in c.get("holes_used", [{"hole_index": c["hole_index"]}]))
+    fig.suptitle(f"Sweep through hole {holes} ({len(c.get('components', []))} part(s), "
+                 f"{len(c.get('transits', []))} transit(s)): removed {100 * c['achieved_fraction']:.1f} % of "
                  f"{c['lesion_volume_ml']:.2f} mL (reachable {100 * c['reachable_fraction']:.1f} %, "
                  f"achieved/reachable {ratio:.3f}), over-cut {c['overcut_ml'] * 1e3:.1f} mm³",
                  fontsize=10, fontweight="bold")
@@ -68,15 +74,19 @@ def plot_sweep_coverage(result: SweepResult, out_png: str | os.PathLike[str], *,
         if near.any():
             px = (path_idx[:, 0] - i_lo) * edges[0]
             py = (path_idx[:, 1] - j_lo) * edges[1]
-            ax.plot(np.where(near, px, np.nan), np.where(near, py, np.nan), color="black", lw=0.4)
+            on = near & cutting
+            ax.plot(np.where(on, px, np.nan), np.where(on, py, np.nan), color="black", lw=0.4)
+            off = near & ~cutting
+            ax.plot(np.where(off, px, np.nan), np.where(off, py, np.nan), color="#2c7bb6", lw=0.6, ls="--")
         ax.set_title(f"slice k = {k}", fontsize=8)
         ax.set_xlabel("grid axis i [mm]", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0].set_ylabel("grid axis j [mm]", fontsize=8)
     handles = [Patch(color=_COLOURS[1], label="removed"), Patch(color=_COLOURS[2], label="missed, reachable"),
                Patch(color=_COLOURS[3], label="out of reach"), Patch(color=_COLOURS[4], label="over-cut"),
-               Patch(color="black", label="planned tip path (near the slice)")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=5, fontsize=8, frameon=False)
+               Patch(color="black", label="planned tip path, cutting (near the slice)"),
+               Patch(color="#2c7bb6", label="transit, cutter off")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=6, fontsize=8, frameon=False)
     return _save(fig, out)
 
 
