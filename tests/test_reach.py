@@ -219,10 +219,15 @@ def test_report_ranking_union_and_unreachable_hole(tmp_path, scenario):
         assert np.all(h.tip_reachable <= h.reachable)  # a tip position reaches itself
         assert h.workspace_volume == pytest.approx(report.workspace.volume)
     doc = report.to_json()
-    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union"}
+    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "overcut_tolerance_mm", "holes",
+                        "ranking", "union"}
     assert set(doc["holes"][0]) == {"index", "rcm_mm", "axis", "workspace_volume_ml",
                                     "tip_reachable_fraction", "reachable_fraction",
-                                    "rigid_reachable_fraction", "arm_reachable", "arm_message"}
+                                    "rigid_reachable_fraction", "cuttable_fraction", "arm_reachable",
+                                    "arm_message"}
+    for h in report.holes:  # cuttable (within the over-cut tolerance) is part of reachable
+        assert np.all(h.cuttable <= h.reachable)
+    assert all(set(u) == {"index", "reachable_fraction", "cuttable_fraction"} for u in doc["union"])
     assert doc["voxel_mm"] == pytest.approx(1.5)
 
 

@@ -572,11 +572,12 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         except RcmSnakeError as err:
             message = f"hole {index}: {err}"
         local = hole.to_hole(points)
-        cuttable = cuttable_voxels(lesion_field, lambda p, h=hole: ws.contains(h.to_hole(p)),
-                                   cutter_radius, min(tolerance, 0.999 * cutter_radius))[inside]
+        within = ws.within(local, cutter_radius)
+        cuttable = within & cuttable_voxels(lesion_field, lambda p, h=hole: ws.contains(h.to_hole(p)),
+                                            cutter_radius, min(tolerance, 0.999 * cutter_radius))[inside]
         results.append(HoleReach(
             index=index, hole=hole, radius=radius, arm_reachable=message is None, arm_message=message,
-            tip_reachable=ws.contains(local), reachable=ws.within(local, cutter_radius),
+            tip_reachable=ws.contains(local), reachable=within,
             rigid_reachable=rigid.within(local, cutter_radius), workspace_volume=ws.volume,
             cuttable=cuttable,
         ))
