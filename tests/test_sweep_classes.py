@@ -72,7 +72,7 @@ def test_a_layer_thinner_than_the_spacing_is_swept():
 
 
 def test_a_ring_around_the_axis_needs_more_than_a_turn_of_wrist_and_drops_nothing():
-    plan, share, _ = _planned_share("torus", scale=0.6)
+    plan, share, _ = _planned_share("torus", scale=0.7)
     wrist = np.degrees(plan.q[:, 5])
     assert wrist.max() - wrist.min() > 360.0  # more than a turn of the roll over the sweep
     assert np.all(np.abs(plan.q[:, 5]) <= 2 * np.pi - 0.1 + 1e-9)  # never past its range
@@ -180,3 +180,18 @@ def test_a_sweep_that_leaves_a_part_says_so(cup_sweep):
     left["warnings"] = _warnings(left, list(cup_sweep.segments))
     text = sweep_summary(replace(cup_sweep, coverage=left))
     assert "WARNING: part" in text and "not swept" in text
+
+
+def test_the_tabulated_reach_margin_has_the_models_sign():
+    from rcmsnake.planning.sweep_lattice import MarginTable
+    from rcmsnake.planning.throughhole import ThroughHoleModel
+
+    setup = SCENARIO.build()
+    model = ThroughHoleModel.from_scenario(SCENARIO, setup.robot, HOLE)
+    table = MarginTable(model, 0.03, 0.035, 0.09)
+    rng = np.random.default_rng(5)
+    pts = np.column_stack((rng.uniform(-0.035, 0.035, 4000), rng.uniform(-0.035, 0.035, 4000),
+                           rng.uniform(0.03, 0.095, 4000)))  # partly outside the table
+    exact, fast = model.reach_margin(pts), table(pts)
+    np.testing.assert_array_equal(exact >= 0.0, fast >= 0.0)
+    assert np.abs(exact - fast).max() < 3e-4

@@ -266,7 +266,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
     g = Admissible(field_, model, hole, inner, clearance)
-    parts = components(field_, model, hole, inner)
+    parts = components(field_, g.reach, hole, inner)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
@@ -298,7 +298,8 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         raise UnreachableError(f"no part of the lesion can be swept through hole {hole_index}")
     builder = PathBuilder(model, setup.q0)
     linker = Linker(g, a)
-    order = order_and_link(layered, g, a, builder, linker, TransitPlanner(model, clearance, free))
+    transit = TransitPlanner(model, clearance, free, reach=g.reach)
+    order = order_and_link(layered, g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1
     for label, n in order.lanes_by_component.items():

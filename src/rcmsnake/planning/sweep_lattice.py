@@ -34,6 +34,62 @@ class _Piece:
     axial: bool = False  # a dab on the hole axis: placed at the azimuth it is reached from
 
 
+class MarginTable:
+    """``model.reach_margin`` tabulated on the meridian half-plane.
+
+    The reach (with the plan's margins) is a solid of revolution about the hole axis, so
+    its margin depends on the distance from the axis and the depth only: it is tabulated
+    on a grid ``cell`` apart over the given box and interpolated bilinearly. Where the
+    interpolated value lies within ``3 cell`` of 0 (the margin is Lipschitz with a
+    constant below 2, so the sign could be wrong there), and outside the box, the exact
+    value is computed: the sign, what the planner uses, is the model's own.
+    """
+
+    def __init__(self, model: ThroughHoleModel, rho_max: float, z_lo: float, z_hi: float,
+                 cell: float = 1.5e-4, where: np.ndarray | None = None) -> None:
+        # At most ~2 million nodes (a huge grid gets a coarser table, the same signs).
+        cell = max(cell, math.sqrt(max(rho_max, cell) * max(z_hi - z_lo, cell) / 2e6))
+        self.model, self.cell, self.band = model, cell, 3.0 * cell
+        self.z0 = z_lo
+        self.nr = int(math.ceil(rho_max / cell)) + 2
+        self.nz = int(math.ceil((z_hi - z_lo) / cell)) + 2
+        rr, zz = np.meshgrid(cell * np.arange(self.nr), z_lo + cell * np.arange(self.nz), indexing="ij")
+        nodes = np.column_stack((rr.ravel(), np.zeros(rr.size), zz.ravel()))
+        self.table = np.full(rr.size, np.nan)  # NaN: not tabulated, computed when asked
+        if where is None:
+            self.table[:] = model.reach_margin(nodes)
+        else:  # only the cells of the (rho, z) footprint given (points, hole frame), grown by 2 mm
+            from scipy.ndimage import binary_dilation
+
+            w = np.asarray(where, dtype=float).reshape(-1, 3)
+            fi = np.clip((np.hypot(w[:, 0], w[:, 1]) / cell).astype(np.intp), 0, self.nr - 1)
+            fj = np.clip(((w[:, 2] - z_lo) / cell).astype(np.intp), 0, self.nz - 1)
+            foot = np.zeros((self.nr, self.nz), dtype=bool)
+            foot[fi, fj] = True
+            grow = int(math.ceil(2e-3 / cell))
+            foot = binary_dilation(foot, np.ones((3, 3), dtype=bool), iterations=grow).ravel()
+            self.table[foot] = model.reach_margin(nodes[foot])
+        self.table = self.table.reshape(self.nr, self.nz)
+
+    def __call__(self, points_hole: np.ndarray) -> np.ndarray:
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        fi = np.hypot(p[:, 0], p[:, 1]) / self.cell
+        fj = (p[:, 2] - self.z0) / self.cell
+        inside = (fi < self.nr - 1) & (fj >= 0) & (fj < self.nz - 1)
+        out = np.empty(p.shape[0])
+        i = fi[inside].astype(np.intp)
+        j = fj[inside].astype(np.intp)
+        u, v = fi[inside] - i, fj[inside] - j
+        t = self.table
+        out[inside] = ((1 - u) * (1 - v) * t[i, j] + u * (1 - v) * t[i + 1, j] + (1 - u) * v * t[i, j + 1]
+                       + u * v * t[i + 1, j + 1])
+        exact = ~inside
+        exact[inside] = ~(np.abs(out[inside]) >= self.band)  # NaN (not tabulated) too
+        if exact.any():
+            out[exact] = self.model.reach_margin(p[exact])
+        return out
+
+
 class Admissible:
     """Where the cutter centre may go (hole frame): g(p) >= 0."""
 
@@ -42,13 +98,20 @@ class Admissible:
         self.field, self.model, self.hole = field, model, hole
         self.inner = inner  # required signed distance to the lesion boundary [m]
         self.axis_clearance = axis_clearance
+        # The reach margin, tabulated over the lesion's grid (in the hole frame).
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * \
+            (np.array(field.mask.shape) - 1)
+        box = hole.to_hole(corners @ field.affine[:3, :3].T + field.affine[:3, 3])
+        self.reach = MarginTable(model, float(np.max(np.hypot(box[:, 0], box[:, 1]))) + 1e-3,
+                                 float(box[:, 2].min()) - 1e-3, float(box[:, 2].max()) + 1e-3,
+                                 where=hole.to_hole(field.centres(field.mask)))
 
     def lesion_margin(self, p: np.ndarray) -> np.ndarray:
         return self.field.distance(self.hole.to_world(p)) - self.inner
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
         p = np.asarray(p, dtype=float).reshape(-1, 3)
-        return np.minimum(self.lesion_margin(p), self.model.reach_margin(p))
+        return np.minimum(self.lesion_margin(p), self.reach(p))
 
     def clear(self, p: np.ndarray) -> np.ndarray:
         """g, and minus infinity within the axis clearance (links and contours)."""
@@ -106,7 +169,7 @@ class _LayerSampler:
             out = self.g.lesion_margin(pts)
             near = out >= -3 * self.step
             if near.any():
-                out[near] = np.minimum(out[near], self.g.model.reach_margin(pts[near]))
+                out[near] = np.minimum(out[near], self.g.reach(pts[near]))
             self._cache[z] = out.reshape(self.shape)
         return self._cache[z]
 
@@ -181,16 +244,16 @@ class Components:
         return hole.to_hole(self.field.centres(self.labels == label))
 
 
-def components(field: LesionField, model: ThroughHoleModel, hole: HoleFrame, inner: float) -> Components:
-    """The admissible voxel centres (at least ``inner`` inside the lesion, reachable with
-    the model's margins) and their connected components (26-neighbours), largest first."""
+def components(field: LesionField, reach, hole: HoleFrame, inner: float) -> Components:
+    """The admissible voxel centres (at least ``inner`` inside the lesion, ``reach`` (hole
+    frame points -> margin) >= 0) and their connected components (26-neighbours), largest first."""
     from scipy import ndimage
 
     adm = field.sdf >= inner
     if adm.any():
         idx = np.argwhere(adm)
         centres = hole.to_hole(field.centres(adm))
-        ok = model.reach_margin(centres) >= 0.0
+        ok = reach(centres) >= 0.0
         adm[tuple(idx[~ok].T)] = False
     lab, n = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     sizes = np.bincount(lab.ravel(), minlength=n + 1)

@@ -150,24 +150,26 @@ class TransitPlanner:
 
     Args:
         model: The through-hole model (reach with margins).
+        reach: Its reach margin (hole frame points -> [m]), e.g. tabulated; default the model's.
         clearance: Smallest distance from the hole axis [m].
         free: The free space (default: everywhere).
         step: Grid step of the meridian search [m].
     """
 
     def __init__(self, model: ThroughHoleModel, clearance: float, free: FreeSpace | None = None,
-                 step: float = 5e-4) -> None:
+                 step: float = 5e-4, reach: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.model, self.clearance, self.free, self.step = model, clearance, free, step
+        self.reach = model.reach_margin if reach is None else reach  # hole frame points -> margin
 
     def _ok(self, pts: np.ndarray) -> bool:
-        ok = (self.model.reach_margin(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
+        ok = (self.reach(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
         if self.free is not None and ok.all():
             ok &= np.asarray(self.free(pts), dtype=bool)
         return bool(ok.all())
 
     def _section_ok(self, rz: np.ndarray) -> np.ndarray:
         pts = np.column_stack((rz[:, 0], np.zeros(rz.shape[0]), rz[:, 1]))
-        return (self.model.reach_margin(pts) >= 0.0) & (rz[:, 0] >= self.clearance)
+        return (self.reach(pts) >= 0.0) & (rz[:, 0] >= self.clearance)
 
     def plan(self, p: np.ndarray, q: np.ndarray, turn: int = 0) -> np.ndarray | None:
         """A transit from p to q (M, 3), hole frame, its interior vertices at least one;

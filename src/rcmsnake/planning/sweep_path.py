@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from ..errors import UnreachableError
+from .sweep_ik import configurations
 from .throughhole import ThroughHoleModel
 
 SPEED_HEADROOM = 0.8  # a plan asks at most this fraction of any joint's speed limit
@@ -99,7 +100,7 @@ class PathBuilder:
             return None
         seed = self.q[-1][-1] if self.q else self.seed
         try:
-            q = self.model.configurations(wp, cables, seed, continuing=bool(self.q))
+            q = configurations(self.model, wp, cables, seed, continuing=bool(self.q))
         except UnreachableError as err:
             self.last_error = str(err)
             return None

@@ -206,8 +206,12 @@ class ThroughHoleModel:
             r = fk[:3, :3]
             err = np.empty(6)
             err[:3] = target_p - fk[:3, 3]
-            # Rotation error: 1/2 sum_i r_i x t_i (the small rotation taking r to t).
-            err[3:] = 0.5 * np.cross(r.T, target_r.T).sum(axis=0)
+            # Rotation error: 1/2 sum_i r_i x t_i (the small rotation taking r to t), the
+            # columns' cross products summed: the skew part of M = R T^T.
+            m = r @ target_r.T
+            err[3] = 0.5 * (m[1, 2] - m[2, 1])
+            err[4] = 0.5 * (m[2, 0] - m[0, 2])
+            err[5] = 0.5 * (m[0, 1] - m[1, 0])
             if float(np.max(np.abs(err))) < tol:
                 return q
             try:
