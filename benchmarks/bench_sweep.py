@@ -31,7 +31,12 @@ from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
 
 CUP = ROOT / "examples" / "cup_3holes.toml"
-SCALES = {"blob": 1.05}  # the 20 mL blob
+# Sizes of the cohort (scale of each class's body; its absolute features -- the neck, the
+# thin layer, the finger's radius -- stay): volumes of about 0.5-20 mL, the 20 mL
+# blob, its 0.5 mL shallow part beside a 4.9 mL body, a 2.5 mm admissible layer.
+SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1.67, "torus": 1.19,
+          "crescent": 1.17, "blob": 1.05, "deadzone-shell": 1.52, "pocket": 1.47, "finger": 1.5,
+          "tilted-pancake": 1.55, "small-offaxis": 1.23}
 
 
 def main() -> int:

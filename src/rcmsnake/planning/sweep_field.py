@@ -79,10 +79,12 @@ def swept_volume(field: LesionField, points_world: object, times: object, radius
     """When each voxel centre first came within ``radius`` of a tip path [s] (inf: never).
 
     The path is the polyline through ``points_world`` (N, 3) at ``times`` (N,). It is
-    resampled along its length every quarter voxel (samples on the polyline) and every
-    piece is tested as a capsule (exact distance to the segment), so no voxel between
-    two samples or two ticks is missed. ``cutting`` (N - 1,) bool, if given, says which
-    segments have the cutter on (a transit's do not count); default: all.
+    resampled along its length every quarter voxel (samples on the polyline), runs of 8
+    vertices within 2 um of their chord are merged (a tick log), and every piece is tested
+    as a capsule (exact distance to the segment; the time is that of first contact along
+    it), so no voxel between two samples or two ticks is missed. ``cutting`` (N - 1,)
+    bool, if given, says which segments have the cutter on (a transit's do not count);
+    default: all.
     """
     from scipy.spatial import cKDTree
 
@@ -108,7 +110,7 @@ def swept_volume(field: LesionField, points_world: object, times: object, radius
     step = 0.25 * float(field.spacing.min())
     parts = []
     for i0, i1 in runs:
-        p, t = _resample_timed(pts[i0:i1], ts[i0:i1], step)
+        p, t = _resample_timed(*_thin(pts[i0:i1], ts[i0:i1]), step)
         parts.append((p, p, t, t) if p.shape[0] == 1 else (p[:-1], p[1:], t[:-1], t[1:]))
     a, b, ta, tb = (np.concatenate([part[k] for part in parts]) for k in range(4))
     # Voxel centres near the path only: the box around it, padded by the radius.
@@ -127,23 +129,52 @@ def swept_volume(field: LesionField, points_world: object, times: object, radius
     linear = np.ravel_multi_index(grid.T, field.mask.shape)
     for s0 in range(0, mid.shape[0], 4096):
         s1 = min(s0 + 4096, mid.shape[0])
-        hits = tree.query_ball_point(mid[s0:s1], radius + half + 1e-12, return_sorted=False)
-        counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=s1 - s0)
-        if not counts.sum():
+        # The (piece, voxel) pairs near each other, in C (no Python list per piece).
+        pairs = cKDTree(mid[s0:s1]).sparse_distance_matrix(tree, radius + half + 1e-12, output_type="ndarray")
+        if not pairs.shape[0]:
             continue
-        vox = np.fromiter((v for h in hits for v in h), dtype=np.int64, count=int(counts.sum()))
-        seg = np.repeat(np.arange(s0, s1), counts)
+        seg, vox = pairs["i"].astype(np.int64) + s0, pairs["j"].astype(np.int64)
         p, sa, sb = centres[vox], a[seg], b[seg]
         ab = sb - sa
         den = np.einsum("ij,ij->i", ab, ab)
-        u = np.where(den > 0, np.einsum("ij,ij->i", p - sa, ab) / np.where(den > 0, den, 1.0), 0.0)
-        u = np.clip(u, 0.0, 1.0)
-        d = np.linalg.norm(sa + u[:, None] * ab - p, axis=1)
-        keep = d <= radius
+        raw = np.where(den > 0, np.einsum("ij,ij->i", p - sa, ab) / np.where(den > 0, den, 1.0), 0.0)
+        u = np.clip(raw, 0.0, 1.0)
+        off = sa + u[:, None] * ab - p
+        keep = np.einsum("ij,ij->i", off, off) <= radius * radius
         if keep.any():
-            t = ta[seg] + u * (tb[seg] - ta[seg])
-            np.minimum.at(flat, linear[vox[keep]], t[keep])
+            # First contact along the piece: where its line first comes within the radius.
+            raw, den, seg = raw[keep], den[keep], seg[keep]
+            line = sa[keep] + raw[:, None] * ab[keep] - p[keep]
+            back = np.sqrt(np.maximum(radius * radius - np.einsum("ij,ij->i", line, line), 0.0)
+                           / np.where(den > 0, den, 1.0))
+            first = np.clip(np.where(den > 0, raw - back, 0.0), 0.0, 1.0)
+            np.minimum.at(flat, linear[vox[keep]], ta[seg] + first * (tb[seg] - ta[seg]))
     return out
+
+
+def _thin(pts: np.ndarray, ts: np.ndarray, block: int = 8, tol: float = 2e-6
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """The polyline without the vertices inside each run of ``block`` whose vertices all
+    lie within ``tol`` [m] of the run's chord (a tick log: ticks tens of um apart on
+    smooth motion; the swept set moves by at most ``tol``)."""
+    n = pts.shape[0]
+    if n <= 2 * block:
+        return pts, ts
+    m = (n - 1) // block
+    a, b = pts[0:m * block:block], pts[block:m * block + 1:block]  # the chords' ends (m, 3)
+    idx = np.arange(1, m * block)
+    inner = idx % block != 0
+    idx = idx[inner]
+    j = (idx - 1) // block  # the chord of each inner vertex
+    ab = b[j] - a[j]
+    u = np.clip(np.einsum("ij,ij->i", pts[idx] - a[j], ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30),
+                0.0, 1.0)
+    dev = np.linalg.norm(a[j] + u[:, None] * ab - pts[idx], axis=1)
+    bent = np.zeros(m, dtype=bool)
+    np.logical_or.at(bent, j, dev > tol)
+    keep = np.ones(n, dtype=bool)
+    keep[idx[~bent[j]]] = False
+    return pts[keep], ts[keep]
 
 
 def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
