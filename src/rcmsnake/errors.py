@@ -41,3 +41,11 @@ class UnreachableError(ScenarioError):
 class SolverError(RcmSnakeError):
     """A QP backend is missing or failed in a way that is not a plain infeasibility."""
 
+
+
+class ImmutableError(RcmSnakeError, AttributeError):
+    """A parameter of a fixture, task, robot or controller was assigned after construction.
+
+    They are immutable values: ``replace(...)`` makes a changed copy, and
+    ``Controller.update(...)`` hands new ones to a controller (see the message).
+    """

@@ -48,10 +48,10 @@ from operator import attrgetter
 
 import numpy as np
 
-from .._revision import bump
 from ..kinematics.arm import DHArm
 from ..kinematics.robot import CABLE_READING_SLACK, CoupledRobot, RobotState
 from ..kinematics.sdm import CABLE_TOLERANCE, ConstantCurvatureSDM, SDMModel
+from . import controller as _controller
 from .controller import EXACT_TOLERANCE, StepResult, StepStatus
 from .fixtures import (
     CableLimits,
@@ -98,7 +98,7 @@ def set_enabled(flag: bool) -> None:
     """Switch the compiled step on or off for every controller (from its next step)."""
     global _enabled
     _enabled = bool(flag)
-    bump()
+    _controller._SWITCH[0] += 1  # every controller re-packs before its next step
 
 
 class KernelState(RobotState):

@@ -49,11 +49,12 @@ from enum import Enum
 
 import numpy as np
 
-from .._revision import Tracked, revision
+from .._frozen import Frozen
 from ..errors import InputError, RcmSnakeError
 from ..kinematics.robot import CoupledRobot, RobotState
 from ..validation import as_vector, finite_scalar
 from .fixtures.base import Bounds, Constraint, Fixture, StepContext
+from .fixtures.cable import CableLimits
 from .solvers import QPSolution, get_solver
 from .tasks import DEFAULT_WEIGHTS, PostureTask, ShaftCenteringTask, TipPositionTask, check_weights
 
@@ -178,19 +179,29 @@ class StepResult:
         return self.status in (StepStatus.INFEASIBLE, StepStatus.SOLVER_FAILED)
 
 
-class Controller(Tracked):
+# Bumped by compiled.set_enabled: the process-wide switch of the compiled step, the one
+# setting every controller shares; each controller re-packs when it changed.
+_SWITCH = [0]
+
+# The name of the cable-range guard a controller adds when no CableLimits is given.
+CABLE_GUARD = "cable_range"
+
+
+class Controller(Frozen):
     """Constrained differential-kinematics controller of the coupled robot.
 
     Args:
         robot: The coupled arm + SDM.
-        fixtures: Virtual fixtures (hard constraints), each with a unique ``name``.
+        fixtures: Virtual fixtures (hard constraints), each with a unique ``name``; a
+            list or a tuple (kept as a tuple).
         dt: Control period [s].
         weights: Diagonal of W (7,): arm joints [m/rad], cable [m/m].
         max_tip_step: Largest tip displacement one step asks for [m] (None: unbounded).
         solver: QP backend name (see :func:`rcmsnake.solvers.available_solvers`). The
             resolved backend is the public attribute ``backend``, a callable
             ``(P, c, G, h, lb, ub) -> QPSolution`` that may be replaced (fault injection,
-            a custom solver).
+            a custom solver); every answer it gives is checked (an error, or anything but
+            a finite 7-vector, counts as no solution).
         max_backtracks: How often the exact check may halve a step before holding.
         pull_back: Fraction of a linearised row's excess to remove per step when the
             state is slightly outside the row but inside the fixture's exact limit
@@ -199,41 +210,103 @@ class Controller(Tracked):
             :class:`~rcmsnake.control.tasks.ShaftCenteringTask` or
             :class:`~rcmsnake.control.tasks.PostureTask`; weighted by their own gains.
 
-    A step runs compiled when :attr:`fast_path` says so (see :mod:`rcmsnake.control.compiled`);
-    assigning any attribute of the controller, its robot, fixtures or tasks re-packs it.
+    The SDM's calibrated cable range is always a hard limit: without a
+    :class:`~rcmsnake.control.fixtures.CableLimits` among ``fixtures`` the controller adds
+    one for the model's own range, named ``"cable_range"`` (it is then the last of
+    :attr:`fixtures`).
+
+    The parameters are fixed once the controller is made: assigning ``dt``, ``fixtures``,
+    ``tasks``, ... raises :class:`~rcmsnake.errors.ImmutableError`. :meth:`update` changes
+    them, validated as here, from the next step on, on both paths. Only ``backend`` may be
+    assigned. A step runs compiled when :attr:`fast_path` says so (see
+    :mod:`rcmsnake.control.compiled`).
     """
 
-    _untracked = frozenset({"_kernel", "_kernel_revision", "_kernel_reason"})
+    _assignable = frozenset({"backend"})
+    _how_to_change = "use controller.update(...) (e.g. controller.update(dt=..., fixtures=...))"
+    _UPDATABLE = ("robot", "fixtures", "dt", "weights", "max_tip_step", "solver",
+                  "max_backtracks", "tasks", "pull_back")
 
     def __init__(self, robot: CoupledRobot, fixtures: Sequence[Fixture] = (), *, dt: float = 1 / 125,
                  weights: object = DEFAULT_WEIGHTS, max_tip_step: float | None = 0.002,
                  solver: str = "daqp", max_backtracks: int = 8,
                  tasks: Sequence[ShaftCenteringTask | PostureTask] = (), pull_back: float = 0.5) -> None:
         self.robot = robot
-        self.fixtures = tuple(fixtures)
-        for f in self.fixtures:
+        fixtures = _as_tuple(fixtures, "fixtures")
+        for f in fixtures:
             if not isinstance(f, Fixture):
                 raise InputError(f"fixtures must be Fixture objects, got {f!r}")
-        names = [f.name for f in self.fixtures]
+        given = fixtures
+        if not any(isinstance(f, CableLimits) for f in fixtures):
+            # The SDM is never driven where it was not calibrated, guarded or not.
+            fixtures += (CableLimits(robot, name=CABLE_GUARD),)
+        names = [f.name for f in fixtures]
         if len(set(names)) != len(names):
             raise InputError(f"fixture names must be unique, got {names}")
+        self.fixtures = fixtures
         self.dt = finite_scalar(dt, "dt", lo=0.0, lo_open=True, unit="s")
         self.weights = check_weights(weights)
         self.weights.setflags(write=False)
         self._w2 = np.diag(self.weights**2)
+        self._w2.setflags(write=False)
         self.task = TipPositionTask(max_tip_step)
         self.solver_name = solver
-        self.backend = get_solver(solver)
-        self._native_backend = self.backend  # the compiled step solves as this one does
-        if not isinstance(max_backtracks, int) or max_backtracks < 0:
+        self._backend = get_solver(solver)
+        self._native_backend = self._backend  # the compiled step solves as this one does
+        if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
             raise InputError(f"max_backtracks must be a non-negative integer, got {max_backtracks!r}")
         self.max_backtracks = max_backtracks
-        self.tasks = tuple(tasks)
+        self.tasks = _as_tuple(tasks, "tasks")
+        for t in self.tasks:
+            if not callable(getattr(t, "residual", None)):
+                raise InputError(f"tasks need a residual(state) method, got {t!r}")
         self.pull_back = finite_scalar(pull_back, "pull_back", lo=0.0, lo_open=True, hi=1.0)
         self._ctx = StepContext(self.dt)
+        self._settings = dict(fixtures=given, dt=dt, weights=weights, max_tip_step=max_tip_step, solver=solver,
+                              max_backtracks=max_backtracks, tasks=self.tasks, pull_back=pull_back)
         self._kernel = None
         self._kernel_reason = "not packed yet"
-        self._kernel_revision = -1  # packed on the first step
+        self._packed_at = -1  # packed on the first step
+        self._snapshot: Controller | None = None
+
+    @property
+    def backend(self):
+        """The QP backend: ``(P, c, G, h, lb, ub) -> QPSolution``; assignable. Assigning
+        one other than the controller's own runs every step on the Python path."""
+        return self._backend
+
+    @backend.setter
+    def backend(self, value) -> None:
+        if not callable(value):
+            raise InputError(f"a QP backend must be callable, got {value!r}")
+        self._backend = value
+        self._packed_at = -1  # re-pack: the compiled step solves with the native backend only
+
+    def update(self, **changes: object) -> None:
+        """Change parameters from the next step on, validated as the constructor validates
+        them, on both paths: any of ``robot``, ``fixtures``, ``dt``, ``weights``,
+        ``max_tip_step``, ``solver``, ``max_backtracks``, ``tasks``, ``pull_back``.
+
+        E.g. ``controller.update(dt=1e-3)``, or a tightened limit:
+        ``controller.update(fixtures=[rcm.replace(radius=4e-3) if f is rcm else f for f in
+        controller.fixtures])``. A replaced ``backend`` is kept unless ``solver`` changes.
+        The cable-range guard the controller added is added again when the new fixtures
+        have no :class:`CableLimits`. On error nothing changes.
+        """
+        unknown = [k for k in changes if k not in self._UPDATABLE]
+        if unknown:
+            raise InputError(f"Controller.update: no parameter {', '.join(map(repr, unknown))}; "
+                             f"it takes {', '.join(self._UPDATABLE)}")
+        settings = {**self._settings, "robot": self.robot, **changes}
+        fresh = type(self)(**settings)
+        replaced = self._backend is not self._native_backend and "solver" not in changes
+        keep = self._backend
+        for name, value in fresh.__dict__.items():
+            if name not in ("_init_args", "_frozen"):
+                object.__setattr__(self, name, value)
+        if replaced:
+            self._backend = keep
+        self._packed_at = -1
 
     # ------------------------------------------------------------------ build
     def _state(self, q: object) -> RobotState:
@@ -329,11 +402,13 @@ class Controller(Tracked):
             target: Target tip position [m] (3,).
             tip: Measured tip position [m] to track from instead of the model's estimate.
         """
-        if self._kernel_revision != revision[0]:
+        if self._packed_at != _SWITCH[0]:
             self._pack_kernel()
         kernel = self._kernel
         if kernel is not None:
-            result = kernel.step(self, q, target, tip)
+            # The snapshot: a compiled result's lazy problem is built from the controller as
+            # it was at this step, whatever update() does later.
+            result = kernel.step(self._snapshot, q, target, tip)
             if result is not None:
                 return result
         return self._step_python(q, target, tip=tip)
@@ -342,16 +417,22 @@ class Controller(Tracked):
     def fast_path(self) -> str:
         """``"compiled"`` when steps run compiled (falling back step by step to the Python
         path where they leave what it covers), else why they all run on the Python path."""
-        if self._kernel_revision != revision[0]:
+        if self._packed_at != _SWITCH[0]:
             self._pack_kernel()
         return "compiled" if self._kernel is not None else self._kernel_reason
 
     def _pack_kernel(self) -> None:
+        import copy
+
         from . import compiled
 
-        at = revision[0]
+        at = _SWITCH[0]
         self._kernel, self._kernel_reason = compiled.pack(self)
-        self._kernel_revision = at
+        snapshot = copy.copy(self)
+        object.__setattr__(snapshot, "_kernel", None)
+        object.__setattr__(snapshot, "_snapshot", None)
+        self._snapshot = snapshot
+        self._packed_at = at
 
     def _step_python(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """The reference step (see the module docstring)."""
@@ -524,6 +605,16 @@ class Controller(Tracked):
             if sol.found and _reduces(trial, np.minimum(np.maximum(sol.x, trial.lb), trial.ub)):
                 blockers.append(f.name)
         return problem.violated + tuple(blockers)
+
+
+def _as_tuple(items: object, what: str) -> tuple:
+    """A list, tuple or other iterable of parameters as a tuple (a str is refused)."""
+    if isinstance(items, (str, bytes)):
+        raise InputError(f"{what} must be a list or tuple, got a string")
+    try:
+        return tuple(items)  # type: ignore[arg-type]
+    except TypeError:
+        raise InputError(f"{what} must be a list or tuple, got {type(items).__name__}") from None
 
 
 _MINUS_INF = np.full(7, -np.inf)

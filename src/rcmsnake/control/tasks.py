@@ -3,6 +3,10 @@
 ``|| J dq - dx ||^2 + || W dq ||^2`` with ``dx = target - tip`` (the motion towards the
 target; the paper's step 2 prints the opposite sign), optionally clamped to a largest
 tip displacement per step so far targets are approached along straight, bounded steps.
+
+Tasks are immutable values like the fixtures: ``task.replace(gain=...)`` makes a changed
+copy, ``controller.update(tasks=...)`` hands it to a controller. The one exception is
+:meth:`PostureTask.set_target`, the per-tick reference a step reads as it runs.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import math
 
 import numpy as np
 
-from .._revision import Tracked
+from .._frozen import Frozen
 from ..errors import InputError
 from ..validation import as_vector, finite_scalar
 
@@ -39,12 +43,14 @@ def check_weights(weights: object) -> np.ndarray:
     return w
 
 
-class TipPositionTask(Tracked):
+class TipPositionTask(Frozen):
     """Move the SDM tip towards a target position.
 
     Args:
         max_step: Largest tip displacement asked of one step [m]; ``None`` for none.
     """
+
+    _how_to_change = "use controller.update(max_tip_step=...)"
 
     def __init__(self, max_step: float | None = 0.002) -> None:
         self.max_step = None if max_step is None else finite_scalar(
@@ -60,7 +66,7 @@ class TipPositionTask(Tracked):
         return dx
 
 
-class ShaftCenteringTask(Tracked):
+class ShaftCenteringTask(Frozen):
     """Soft pull of the shaft axis towards the RCM point's centre.
 
     Adds ``|| gain * (u + J_u dq) ||^2`` to the objective, ``u`` the offset of the shaft
@@ -68,6 +74,9 @@ class ShaftCenteringTask(Tracked):
     cylinder (a lateral slide is the cheapest motion); this uses the redundancy left after
     the tip task to keep the shaft centred in the screw hole. Dimensionless gain.
     """
+
+    _how_to_change = ("make a changed copy with .replace(...) and hand it to the controller "
+                      "with controller.update(tasks=...)")
 
     def __init__(self, point: object, gain: float = 0.3) -> None:
         self.point = as_vector(point, 3, "centering point").copy()
@@ -80,7 +89,7 @@ class ShaftCenteringTask(Tracked):
         return self.gain * jac, -self.gain * (closest - self.point)
 
 
-class PostureTask(Tracked):
+class PostureTask(Frozen):
     """Pull the configuration towards a planned one, in the redundancy the tip task leaves.
 
     Adds ``|| P (q + dq - q_target) ||^2`` to the objective, ``P = diag(weights)``: arm
@@ -96,6 +105,9 @@ class PostureTask(Tracked):
         target: Initial target configuration (7,) ([rad] x6, [m]), or None.
     """
 
+    _how_to_change = ("make a changed copy with .replace(...) and hand it to the controller "
+                      "with controller.update(tasks=...); set_target(q) sets the target")
+
     def __init__(self, weights: object = DEFAULT_POSTURE_WEIGHTS, target: object = None) -> None:
         w = as_vector(weights, 7, "posture weights").copy()
         if np.any(w < 0):
@@ -108,8 +120,7 @@ class PostureTask(Tracked):
         if target is not None:
             self.set_target(target)
 
-    # set every tick: the compiled step reads it at each step, no re-packing
-    _untracked = frozenset({"_target"})
+    # set every tick (set_target): the compiled step reads it at each step, no re-packing
 
     @property
     def target(self) -> np.ndarray | None:

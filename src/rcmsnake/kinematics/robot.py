@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from .._revision import Tracked
+from .._frozen import Frozen
 from ..errors import InputError
 from ..validation import as_vector, finite_scalar
 from .arm import DHArm, skew
@@ -186,7 +186,7 @@ class RobotState:
         return closest, s, jac
 
 
-class CoupledRobot(Tracked):
+class CoupledRobot(Frozen):
     """A D-H arm carrying the SDM on a rigid actuation unit (paper Fig. 3).
 
     Args:
@@ -195,9 +195,15 @@ class CoupledRobot(Tracked):
         tool_length: Flange to snake base along the flange z axis in [m] (the paper's
             30 cm actuation unit).
         roll: Rotation of the SDM bending plane about the shaft axis in [rad].
+
+    An immutable value (its attributes cannot be assigned once made): ``robot.replace(
+    tool_length=...)`` makes a changed copy, ``controller.update(robot=...)`` hands it to a
+    controller.
     """
 
     dof = 7
+    _how_to_change = ("make a changed copy with .replace(...) and hand it to the controller "
+                      "with controller.update(robot=...)")
 
     def __init__(self, arm: DHArm, sdm: SDM, tool_length: float = 0.30, roll: float = 0.0) -> None:
         if arm.dof != 6:
