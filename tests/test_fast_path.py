@@ -28,7 +28,7 @@ from rcmsnake.control.fixtures import (
     rcm_distance,
 )
 from rcmsnake.control.tasks import ShaftCenteringTask
-from rcmsnake.errors import InputError
+from rcmsnake.errors import ImmutableError, InputError
 from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import ConstantCurvatureSDM
 from rcmsnake.planning.paths import Reference
@@ -227,9 +227,10 @@ def test_posture_task_steps_agree(setup, make_controller):
             posture.set_target(None)
         state = agree(ctl, state, ref.at((k + 1) * ctl.dt), tally=tally).state
     print(f"\nposture steps: {tally}")
-    posture.weights = posture.weights * 2  # tracked: re-packed (the Python path uses the new weights in s)
+    heavier = posture.replace(weights=posture.weights * 2)  # an immutable value: a new task
+    ctl.update(tasks=[heavier if t is posture else t for t in ctl.tasks])  # re-packed
     assert ctl.fast_path == "compiled"
-    posture.set_target(plan_q)
+    heavier.set_target(plan_q)
     agree(ctl, state, ref.at(1.0))
 
 
@@ -398,15 +399,16 @@ def test_changed_parameters_are_repacked(setup, make_controller):
     state = _settled(setup, ctl)
     target = state.tip + np.array([3e-3, 0.0, 0.0])
     agree(ctl, state, target)
-    ctl.task.max_step = 5e-4
-    ctl.max_backtracks = 3
-    ctl.pull_back = 0.25
-    rcm.apothem *= 0.9
+    tighter = rcm.replace(radius=0.9 * rcm.radius)
+    ctl.update(max_tip_step=5e-4, max_backtracks=3, pull_back=0.25,
+               fixtures=[tighter if f is rcm else f for f in ctl.fixtures])
     assert ctl.fast_path == "compiled"
     res = agree(ctl, state, target)
     assert np.linalg.norm(res.state.tip - state.tip) < 6e-4
     with pytest.raises(ValueError):
         rcm.point[0] = 1.0  # packed arrays are read-only
+    with pytest.raises(ImmutableError, match=r"replace"):
+        rcm.radius = 1.0  # parameters are immutable values
 
 
 def test_daqp_through_its_python_api_gives_the_same_steps(setup, make_controller):
@@ -450,8 +452,9 @@ def test_a_failed_daqp_check_falls_back_to_its_python_api(setup, make_controller
     assert compiled.pack(ctl)[0].direct
 
 
-def test_an_unchecked_daqp_release_is_probed_in_a_child_process(monkeypatch):
-    monkeypatch.setattr(compiled, "_CHECKED_RELEASES", ("0.0.",))
+def test_an_unchecked_daqp_release_is_probed_in_a_child_process(monkeypatch, tmp_path):
+    monkeypatch.setenv("RCMSNAKE_CACHE", str(tmp_path))  # no verdict cached yet
+    monkeypatch.setattr(compiled, "_CHECKED_RELEASES", frozenset())
     calls = []
     real_run = compiled.subprocess.run
 

@@ -64,12 +64,13 @@ class Frozen(metaclass=FrozenMeta):
         replaced, validated as the constructor validates them (e.g.
         ``rcm.replace(radius=4e-3)``, ``limits.replace(q_max=...)``)."""
         args, kwargs = self.__dict__.get("_init_args", ((), {}))
-        signature = inspect.signature(type(self))
-        bound = signature.bind(*args, **kwargs)
-        unknown = [k for k in changes if k not in signature.parameters]
+        signature = inspect.signature(type(self).__init__)  # (self, ...)
+        bound = signature.bind(None, *args, **kwargs)
+        names = list(signature.parameters)[1:]
+        unknown = [k for k in changes if k not in names]
         if unknown:
             raise InputError(
                 f"{type(self).__name__}.replace: no parameter {', '.join(map(repr, unknown))}; "
-                f"it takes {', '.join(signature.parameters)}")
+                f"it takes {', '.join(names)}")
         bound.arguments.update(changes)
-        return type(self)(*bound.args, **bound.kwargs)
+        return type(self)(*bound.args[1:], **bound.kwargs)

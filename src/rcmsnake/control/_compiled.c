@@ -619,6 +619,7 @@ typedef struct {
     double *h_raw, *h, *h_hold, *lam, *margins0, *margins1;
     double lb[NQ], ub[NQ];
     PyObject *solve_args;      /* (P, c, G, bu, bl, sense) */
+    int busy;                  /* a step is using the buffers (see Kernel_step) */
 } KernelObject;
 
 static void Kernel_dealloc(KernelObject *self) {
@@ -636,7 +637,8 @@ static void Kernel_dealloc(KernelObject *self) {
 
 /* Read `n` floats of a Python sequence into `out`. */
 static int read_floats(PyObject *seq, double *out, Py_ssize_t n, const char *what) {
-    PyObject *fast = PySequence_Fast(seq, what);
+    /* a tuple copy: a float's __float__ cannot change the sequence being read */
+    PyObject *fast = PySequence_Tuple(seq);
     if (fast == NULL) return -1;
     if (PySequence_Fast_GET_SIZE(fast) != n) {
         PyErr_Format(PyExc_ValueError, "%s: expected %zd values, got %zd", what, n,
@@ -658,7 +660,7 @@ static PyObject *new_buffer(int nd, npy_intp *dims, int type) {
 }
 
 static int read_ints(PyObject *seq, int *out, Py_ssize_t n, int hi, const char *what) {
-    PyObject *fast = PySequence_Fast(seq, what);
+    PyObject *fast = PySequence_Tuple(seq);
     if (fast == NULL) return -1;
     if (PySequence_Fast_GET_SIZE(fast) != n) {
         PyErr_Format(PyExc_ValueError, "%s: expected %zd values, got %zd", what, n,
@@ -766,7 +768,7 @@ static int Kernel_init(KernelObject *self, PyObject *args, PyObject *kwds) {
     }
     if (parse_robot(robot, &self->robot, 0)) return -1;
 
-    PyObject *fxs = PySequence_Fast(fixtures, "fixtures");
+    PyObject *fxs = PySequence_Tuple(fixtures);   /* a copy: see read_floats */
     if (fxs == NULL) return -1;
     Py_ssize_t nf = PySequence_Fast_GET_SIZE(fxs);
     self->nf = (int)nf;
@@ -842,7 +844,7 @@ static int Kernel_init(KernelObject *self, PyObject *args, PyObject *kwds) {
         self->max_step = PyFloat_AsDouble(max_step);
         if (PyErr_Occurred()) return -1;
     }
-    PyObject *ts = PySequence_Fast(tasks, "tasks");
+    PyObject *ts = PySequence_Tuple(tasks);
     if (ts == NULL) return -1;
     self->ntasks = (int)PySequence_Fast_GET_SIZE(ts);
     if (self->ntasks > MAX_TASKS) { Py_DECREF(ts); PyErr_SetString(PyExc_ValueError, "too many tasks"); return -1; }
@@ -1166,30 +1168,29 @@ static void kernel_objective(KernelObject *self, const Kin *k, const double *dx)
 
 /* A float64 vector of `n` values from `obj` (a C-contiguous float64 ndarray of shape (n,)),
    all finite; 0 on success, 1 when not covered. */
+/* float64 data the kernel may read as C doubles: the type number alone does not say
+   that ('>f8' has NPY_DOUBLE too), so byte order, alignment and layout are checked. */
+static inline int plain_doubles(PyArrayObject *a) {
+    return PyArray_TYPE(a) == NPY_DOUBLE && PyArray_ISNOTSWAPPED(a) && PyArray_ISCARRAY_RO(a);
+}
+
 static int read_vector(PyObject *obj, double *out, int n) {
     if (!PyArray_CheckExact(obj)) return 1;
     PyArrayObject *a = (PyArrayObject *)obj;
-    if (PyArray_TYPE(a) != NPY_DOUBLE || PyArray_NDIM(a) != 1 || PyArray_DIM(a, 0) != n)
-        return 1;
-    const char *data = PyArray_BYTES(a);
-    npy_intp stride = PyArray_STRIDE(a, 0);
-    for (int i = 0; i < n; i++) {
-        out[i] = *(const double *)(data + i * stride);
+    if (PyArray_NDIM(a) != 1 || PyArray_DIM(a, 0) != n || !plain_doubles(a)) return 1;
+    memcpy(out, PyArray_DATA(a), sizeof(double) * (size_t)n);
+    for (int i = 0; i < n; i++)
         if (!isfinite(out[i])) return 1;
-    }
     return 0;
 }
 
 static int read_matrix(PyObject *obj, double *out, int rows, int cols) {
     if (!PyArray_CheckExact(obj)) return 1;
     PyArrayObject *a = (PyArrayObject *)obj;
-    if (PyArray_TYPE(a) != NPY_DOUBLE || PyArray_NDIM(a) != 2 || PyArray_DIM(a, 0) != rows ||
-        PyArray_DIM(a, 1) != cols)
+    if (PyArray_NDIM(a) != 2 || PyArray_DIM(a, 0) != rows || PyArray_DIM(a, 1) != cols ||
+        !plain_doubles(a))
         return 1;
-    for (int i = 0; i < rows; i++)
-        for (int j = 0; j < cols; j++)
-            out[i * cols + j] = *(const double *)(PyArray_BYTES(a) + i * PyArray_STRIDE(a, 0) +
-                                                   j * PyArray_STRIDE(a, 1));
+    memcpy(out, PyArray_DATA(a), sizeof(double) * (size_t)rows * (size_t)cols);
     return 0;
 }
 
@@ -1207,16 +1208,20 @@ static int read_robot_state(PyObject *st, Kin *k) {
     if (!PyList_Check(rot) || PyList_GET_SIZE(rot) != 9 || !PyList_Check(cols) ||
         PyList_GET_SIZE(cols) != NJ)
         goto done;
+    /* Floats only, read without calling back into Python: a __float__ could change the
+       list under the loop. Anything else is the Python path's to judge. */
     for (int i = 0; i < 9; i++) {
-        k->R[i] = PyFloat_AsDouble(PyList_GET_ITEM(rot, i));
-        if (PyErr_Occurred()) goto done;
+        PyObject *v = PyList_GET_ITEM(rot, i);
+        if (!PyFloat_Check(v)) goto done;
+        k->R[i] = PyFloat_AS_DOUBLE(v);
     }
     for (int i = 0; i < NJ; i++) {
         PyObject *c = PyList_GET_ITEM(cols, i);
         if (!PyTuple_Check(c) || PyTuple_GET_SIZE(c) != 6) goto done;
         for (int j = 0; j < 6; j++) {
-            k->cols[i][j] = PyFloat_AsDouble(PyTuple_GET_ITEM(c, j));
-            if (PyErr_Occurred()) goto done;
+            PyObject *v = PyTuple_GET_ITEM(c, j);
+            if (!PyFloat_Check(v)) goto done;
+            k->cols[i][j] = PyFloat_AS_DOUBLE(v);
         }
     }
     bad = 0;
@@ -1250,7 +1255,7 @@ static PyObject *vector_array(const double *v, int n) {
 }
 
 /* Kernel.step(controller, q, target, tip) -> StepResult, or None: not covered. */
-static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+static PyObject *kernel_step(KernelObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 4) {
         PyErr_SetString(PyExc_TypeError, "step(controller, q, target, tip)");
         return NULL;
@@ -1261,7 +1266,7 @@ static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize
     double *m0 = self->margins0, *m1 = self->margins1;
     Kin cur;
     const Kin *kc;
-    KinObject *kin_in = NULL;   /* borrowed (input state) */
+    KinObject *kin_in = NULL;   /* borrowed, used only before any call into Python */
     int have_m0 = 0;
     PyObject *state_in = NULL;  /* the state of `problem` (lazy), new reference */
 
@@ -1272,8 +1277,10 @@ static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize
     if (Py_IS_TYPE(qo, g_state_type)) {
         kin_in = state_kin(qo);
         if (kin_in == NULL) Py_RETURN_NONE;   /* the Python path says what is wrong */
-        kc = &kin_in->k;
-        if (kin_in->margins != NULL && kin_in->fixtures == self->fixtures) {
+        /* A copy: the state's slot could be reassigned by Python code the step calls. */
+        cur = kin_in->k;
+        kc = &cur;
+        if (kin_in->margins != NULL && kin_in->fixtures == self->fixtures && kin_in->nf == nf) {
             memcpy(m0, kin_in->margins, sizeof(double) * nf);
             have_m0 = 1;
         }
@@ -1284,9 +1291,8 @@ static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize
         int got = read_cached_margins(qo, self->fixtures, m0, nf);
         if (got < 0) Py_RETURN_NONE;
         have_m0 = got;
-        kc = &cur;
-        Py_INCREF(qo);
-        state_in = qo;
+        kc = &cur;   /* state_in: a KernelState of these values, made below (the caller's
+                        arrays may change later) */
     } else {
         double q[NQ];
         if (read_vector(qo, q, NQ)) Py_RETURN_NONE;
@@ -1404,7 +1410,13 @@ static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize
             if (state_in == NULL) { Py_DECREF(state); goto error; }
         }
         PyObject *dq_a = vector_array(dq, NQ), *q_a = vector_array(q_new, NQ);
-        PyObject *lazy = PyTuple_Pack(4, controller, state_in, target_o, tip_o);
+        /* copies: the problem is built later, and the caller may change its arrays */
+        PyObject *target_c = vector_array(target, 3);
+        PyObject *tip_c = tip_o == Py_None ? Py_NewRef(Py_None) : vector_array(tip, 3);
+        PyObject *lazy = target_c && tip_c ? PyTuple_Pack(4, controller, state_in, target_c, tip_c)
+                                           : NULL;
+        Py_XDECREF(target_c);
+        Py_XDECREF(tip_c);
         PyObject *err_o = PyFloat_FromDouble(err), *bt = PyLong_FromLong(backtracks);
         PyObject *message = backtracks == 0 ? g_empty_str
             : (backtracks < PyTuple_GET_SIZE(g_halved_messages) ? PyTuple_GET_ITEM(g_halved_messages, backtracks) : NULL);
@@ -1453,9 +1465,30 @@ error:
     return NULL;
 }
 
+/* The step uses the kernel's buffers across calls into Python (daqp.solve releases the GIL,
+   a posture target is read), so a second thread stepping the same controller meanwhile
+   would overwrite them: it runs the Python path instead, which shares nothing. The flag is
+   tested and set while this thread holds the GIL. */
+static PyObject *Kernel_step(KernelObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (self->busy) Py_RETURN_NONE;
+    self->busy = 1;
+    PyObject *result = kernel_step(self, args, nargs);
+    self->busy = 0;
+    return result;
+}
+
 /* Kernel.state(q) -> KernelState of q (no checks: q must be valid for the model). */
+static int kernel_ready(KernelObject *self) {
+    if (self->h_raw == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "the kernel was not initialised");
+        return 0;
+    }
+    return 1;
+}
+
 static PyObject *Kernel_state(KernelObject *self, PyObject *qo) {
     double q[NQ];
+    if (!kernel_ready(self)) return NULL;
     if (read_vector(qo, q, NQ)) {
         PyErr_SetString(PyExc_ValueError, "q must be a finite float64 array of shape (7,)");
         return NULL;
@@ -1472,6 +1505,7 @@ static PyObject *Kernel_state(KernelObject *self, PyObject *qo) {
 /* Kernel.problem_arrays() -> (P, c, G, h, h_hold, lb, ub) of the last step (for tests). */
 static PyObject *Kernel_last_problem(KernelObject *self, PyObject *unused) {
     (void)unused;
+    if (!kernel_ready(self)) return NULL;
     npy_intp d77[2] = {NQ, NQ}, dG[2] = {self->K, NQ}, dk = self->K;
     PyObject *P = frozen_array(2, d77, self->P), *c = vector_array(self->c, NQ),
              *G = frozen_array(2, dG, self->G), *h = frozen_array(1, &dk, self->h),
@@ -1491,6 +1525,7 @@ static PyObject *Kernel_get_direct(KernelObject *self, void *closure) {
 
 static PyObject *Kernel_get_rows(KernelObject *self, void *closure) {
     (void)closure;
+    if (!kernel_ready(self)) return NULL;
     return PyLong_FromLong(self->K);
 }
 
@@ -1527,6 +1562,7 @@ static PyTypeObject Kernel_Type = {
 typedef struct {
     PyObject_HEAD
     Robot robot;
+    int ready;
 } KinematicsObject;
 
 static int Kinematics_init(KinematicsObject *self, PyObject *args, PyObject *kwds) {
@@ -1537,7 +1573,10 @@ static int Kinematics_init(KinematicsObject *self, PyObject *args, PyObject *kwd
         return -1;
     }
     if (!PyArg_ParseTuple(args, "O", &robot)) return -1;
-    return parse_robot(robot, &self->robot, 1);
+    self->ready = 0;
+    if (parse_robot(robot, &self->robot, 1)) return -1;
+    self->ready = 1;
+    return 0;
 }
 
 /* Kinematics.state(q, slack) -> KernelState of q, or None when q is not a finite float64
@@ -1546,6 +1585,10 @@ static int Kinematics_init(KinematicsObject *self, PyObject *args, PyObject *kwd
 static PyObject *Kinematics_state(KinematicsObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 2 && nargs != 6) {
         PyErr_SetString(PyExc_TypeError, "state(q, slack[, tx, tz, dx, dz])");
+        return NULL;
+    }
+    if (!self->ready) {
+        PyErr_SetString(PyExc_RuntimeError, "the kinematics were not initialised");
         return NULL;
     }
     double q[NQ], slack = PyFloat_AsDouble(args[1]);
@@ -1655,8 +1698,10 @@ static PyObject *mod_clip(PyObject *mod, PyObject *const *args, Py_ssize_t nargs
     npy_intp n = -1;
     for (Py_ssize_t i = 0; i < nargs; i++) {
         if (!PyArray_Check(args[i]) || PyArray_TYPE((PyArrayObject *)args[i]) != NPY_DOUBLE ||
-            PyArray_NDIM((PyArrayObject *)args[i]) != 1) {
-            PyErr_SetString(PyExc_TypeError, "clip takes 1-D float64 arrays");
+            PyArray_NDIM((PyArrayObject *)args[i]) != 1 ||
+            !PyArray_ISNOTSWAPPED((PyArrayObject *)args[i]) ||
+            !PyArray_ISALIGNED((PyArrayObject *)args[i])) {
+            PyErr_SetString(PyExc_TypeError, "clip takes 1-D native float64 arrays");
             return NULL;
         }
         a[i] = (PyArrayObject *)args[i];

@@ -40,11 +40,14 @@ Python path.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
 import sys
+from dataclasses import fields
 from operator import attrgetter
+from pathlib import Path
 
 import numpy as np
 
@@ -169,6 +172,15 @@ class CompiledStepResult(StepResult):
         self.__dict__.pop("_lazy", None)
         self.__dict__["_problem"] = value
 
+    def __reduce__(self):
+        # Pickled (and copied) as a plain StepResult, its problem built now.
+        return (_plain_result, ({f.name: getattr(self, f.name) for f in fields(StepResult)},))
+
+
+def _plain_result(values: dict) -> StepResult:
+    """The StepResult of a CompiledStepResult's fields (see CompiledStepResult.__reduce__)."""
+    return StepResult(**values)
+
 
 # ------------------------------------------------------------------------------ DAQP
 _daqp_mode: str | None = None
@@ -182,10 +194,75 @@ def daqp_mode() -> str:
     return _daqp_mode
 
 
-# Releases whose struct layout (leading fields of DAQPProblem, DAQPResult, DAQPSettings)
-# was read from daqp's source and found the same as this module declares; others are
-# probed in a child process first.
-_CHECKED_RELEASES = ("0.5.", "0.6.", "0.7.", "0.8.", "0.9.", "0.10.", "0.11.")
+# Releases whose struct layout (the leading fields of DAQPProblem, DAQPResult and
+# DAQPSettings) was read from daqp's source, found the same as _compiled.c declares, and run
+# against daqp.solve here. Every other release (or a build of unknown version) is probed in
+# a child interpreter first, so that a changed layout cannot crash the caller; the verdict
+# is kept in the user cache, once per install of daqp and rcmsnake.
+_CHECKED_RELEASES = frozenset({"0.11.0"})
+_PROBE_TIMEOUT = 120.0  # [s] a child that takes longer counts as failed
+
+
+def _cache_dir() -> Path:
+    """The rcmsnake cache folder, as viz.jsassets.cache_dir chooses it: ``$RCMSNAKE_CACHE``,
+    else ``$XDG_CACHE_HOME/rcmsnake``, else ``~/.cache/rcmsnake``."""
+    env = os.environ.get("RCMSNAKE_CACHE")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "rcmsnake"
+
+
+def _install_key(daqp_file: str, release: str) -> str:
+    """What the probe's verdict depends on: this daqp and this compiled module, as installed."""
+    parts = [release, sys.version]
+    for path in (daqp_file, getattr(_compiled, "__file__", "")):
+        try:
+            st = os.stat(path)
+            parts += [os.path.realpath(path), str(st.st_size), str(st.st_mtime_ns)]
+        except OSError:
+            parts.append(path)
+    return "|".join(parts)
+
+
+def _child_python() -> str | None:
+    """A Python interpreter to run the probe in, or None where there is none to trust: a
+    frozen application, or one embedding Python (``sys.executable`` is then the host
+    program, or empty)."""
+    if getattr(sys, "frozen", False):
+        return None
+    version = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    candidates = [sys.executable]
+    if os.name == "nt":
+        candidates.append(os.path.join(sys.exec_prefix, "python.exe"))
+    else:
+        candidates += [os.path.join(sys.exec_prefix, "bin", f"python{version}"),
+                       os.path.join(sys.exec_prefix, "bin", "python3")]
+    for path in candidates:
+        name = os.path.basename(path or "").lower().removesuffix(".exe")
+        if (name.startswith(("python", "pypy")) and os.path.isfile(path)
+                and os.access(path, os.X_OK)):
+            return path
+    return None
+
+
+def _probe_in_child() -> bool:
+    """True when a child interpreter bound and checked DAQP's C API without failing."""
+    python = _child_python()
+    if python is None:
+        return False
+    package_root = str(Path(__file__).resolve().parents[2])  # the folder holding rcmsnake/
+    env = {**os.environ, "RCMSNAKE_FAST": "1",
+           "PYTHONPATH": os.pathsep.join(p for p in (package_root, os.environ.get("PYTHONPATH"))
+                                         if p)}
+    try:
+        child = subprocess.run(
+            [python, "-c", "from rcmsnake.control.compiled import _probe_daqp; "
+             "raise SystemExit(0 if _probe_daqp() else 3)"],
+            capture_output=True, timeout=_PROBE_TIMEOUT, env=env, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return child.returncode == 0  # a failed check, a crash or a missing module: no
 
 
 def _bind_daqp() -> str:
@@ -194,19 +271,32 @@ def _bind_daqp() -> str:
     try:
         from importlib.metadata import version
 
-        release = version("daqp")
-    except Exception:  # no metadata: treat as unchecked
-        release = "unknown"
-    if not release.startswith(_CHECKED_RELEASES):
+        import daqp
+
+        release, daqp_file = version("daqp"), daqp.__file__ or ""
+    except Exception:  # no metadata: an unknown build, probed
+        release, daqp_file = "unknown", ""
+    if release not in _CHECKED_RELEASES:
+        cache = _cache_dir() / "daqp-probe.json"
+        key = _install_key(daqp_file, release)
         try:
-            child = subprocess.run(
-                [sys.executable, "-c", "from rcmsnake.control.compiled import _probe_daqp; "
-                 "raise SystemExit(0 if _probe_daqp() else 3)"],
-                capture_output=True, timeout=60, env={**os.environ, "RCMSNAKE_FAST": "1"},
-                check=False)
-        except (OSError, subprocess.SubprocessError):
-            return "python"
-        if child.returncode != 0:  # a failed check, or a crash
+            verdicts = json.loads(cache.read_text())
+            if not isinstance(verdicts, dict):
+                verdicts = {}
+        except (OSError, ValueError):
+            verdicts = {}
+        verdict = verdicts.get(key)
+        if not isinstance(verdict, bool):
+            verdict = _probe_in_child()
+            verdicts[key] = verdict
+            try:  # best effort: an unwritable cache only means probing again next time
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+                tmp.write_text(json.dumps(verdicts, indent=1))
+                os.replace(tmp, cache)
+            except OSError:
+                pass
+        if not verdict:
             return "python"
     return "c-api" if _probe_daqp() else "python"
 
@@ -340,27 +430,32 @@ def _objective_formulas() -> tuple:
 
 def _rcm_formulas(m: int) -> tuple[int, ...]:
     """Codes of a VirtualRCM with m sides: cos_sin @ basis (m, 3), normals @ jac (m, 7),
-    normals @ u (m,)."""
+    normals @ u (m,). The operand pairs are laid out with numpy (linear in m)."""
     key = ("rcm", m)
     if key in _formulas:
         return _formulas[key]
     rng = np.random.default_rng(1000 + m)
-    csb, nj, nu = ([], []), ([], []), ([], [])
+    parts: dict[str, tuple[list, list, list]] = {p: ([], [], []) for p in ("csb", "nj", "nu")}
     for _ in range(_TRIALS):
         angles = rng.uniform(0.0, 2.0 * math.pi, m)
         cs = np.column_stack((np.cos(angles), np.sin(angles)))
         basis = _operands(rng, 2, 3)
         normals = cs @ basis
-        csb[0].append([(cs[i], basis[:, j]) for i in range(m) for j in range(3)])
-        csb[1].append(normals.ravel())
         jac, u = _operands(rng, 3, 7), _operands(rng, 3)
-        nj[0].append([(normals[i], jac[:, j]) for i in range(m) for j in range(7)])
-        nj[1].append((normals @ jac).ravel())
-        nu[0].append([(normals[i], u) for i in range(m)])
-        nu[1].append(normals @ u)
+        # entry (i, j) of a product A @ B pairs row i of A with column j of B
+        for part, a, b, out in (("csb", np.repeat(cs, 3, axis=0), np.tile(basis.T, (m, 1)), normals),
+                                ("nj", np.repeat(normals, 7, axis=0), np.tile(jac.T, (m, 1)),
+                                 normals @ jac),
+                                ("nu", normals, np.tile(u, (m, 1)), normals @ u)):
+            parts[part][0].append(a)
+            parts[part][1].append(b)
+            parts[part][2].append(out.ravel())
     codes: tuple[int, ...] = ()
-    for part, (pairs, outs) in zip(("csb", "nj", "nu"), (csb, nj, nu)):
-        codes += _match((key, part), [list(zip(*entry)) for entry in pairs], outs)
+    for part, (a, b, out) in parts.items():
+        found = _compiled.formula_codes(np.array(a), np.array(b), np.array(out))
+        if -1 in found:
+            _inexact.add((key, part))
+        codes += tuple(max(c, 0) for c in found)
     _formulas[key] = codes
     return codes
 
@@ -490,8 +585,11 @@ def geometry(state: RobotState, target: np.ndarray, point: np.ndarray,
     :meth:`ShaftConeFixture.angle` compute them, in one call for a :class:`KernelState`."""
     if type(state) is KernelState:
         dot = _formulas.get("objective")
-        return _compiled.geometry(state, target, point, hole_axis,
-                                  (dot or _objective_formulas())[0])
+        try:
+            return _compiled.geometry(state, target, point, hole_axis,
+                                      (dot or _objective_formulas())[0])
+        except ValueError:  # not finite native float64 (3,) arrays: the formulas below
+            pass
     from .fixtures import insertion_depth, rcm_distance
 
     angle = math.nan

@@ -248,7 +248,6 @@ class Controller(Frozen):
         self.weights = check_weights(weights)
         self.weights.setflags(write=False)
         self._w2 = np.diag(self.weights**2)
-        self._w2.setflags(write=False)
         self.task = TipPositionTask(max_tip_step)
         self.solver_name = solver
         self._backend = get_solver(solver)
@@ -302,7 +301,7 @@ class Controller(Frozen):
         replaced = self._backend is not self._native_backend and "solver" not in changes
         keep = self._backend
         for name, value in fresh.__dict__.items():
-            if name not in ("_init_args", "_frozen"):
+            if name != "_frozen":  # (its _init_args too: replace() starts from the new ones)
                 object.__setattr__(self, name, value)
         if replaced:
             self._backend = keep
@@ -381,18 +380,38 @@ class Controller(Frozen):
 
     # ------------------------------------------------------------------ step
     def _solve(self, problem: QPProblem, h: np.ndarray) -> QPSolution:
-        """The backend's answer; any error, or an answer that is not a finite 7-vector, is
-        reported as no solution (the step then holds)."""
+        """The checked answer of the backend to ``problem`` with row bounds ``h``."""
+        return self._checked_solve(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
+
+    def _checked_solve(self, P: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray,
+                       lb: np.ndarray, ub: np.ndarray) -> QPSolution:
+        """The backend's answer to one QP, checked, for every QP a step solves. Any error, an
+        answer that is not a :class:`QPSolution`, or a solution that is not a finite
+        7-vector counts as no solution (the step then holds or tries its fallback); a
+        solve time that is not a finite number >= 0 counts as 0."""
         try:
-            sol = self.backend(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
-        except Exception as err:  # a replaceable backend: whatever it raises, hold
+            sol = self.backend(P, c, G, h, lb, ub)
+        except Exception as err:  # a replaceable backend: whatever it raises, no solution
             return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
-        if sol.found:
-            x = np.asarray(sol.x, dtype=float) if sol.x is not None else None
-            if x is None or x.shape != (7,) or not np.isfinite(x).all():
-                return QPSolution(None, False, "backend returned no finite 7-vector",
-                                  sol.solve_time)
-        return sol
+        if not isinstance(sol, QPSolution):
+            return QPSolution(None, False, f"backend returned a {type(sol).__name__}, not a "
+                              f"QPSolution", 0.0)
+        t = sol.solve_time
+        if isinstance(t, (int, float)) and math.isfinite(t) and t >= 0.0:
+            t = float(t)
+        else:
+            t = 0.0
+        try:
+            found = bool(sol.found)
+            status = str(sol.status)
+            x = None if not found or sol.x is None else np.asarray(sol.x, dtype=float)
+        except Exception:  # e.g. an array as `found`, or an x numpy cannot read
+            return QPSolution(None, False, "backend returned an unreadable answer", t)
+        if not found:
+            return QPSolution(None, False, status, t)
+        if x is None or x.shape != (7,) or not np.isfinite(x).all():
+            return QPSolution(None, False, "backend returned no finite 7-vector", t)
+        return QPSolution(x, True, status, t)
 
     def step(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """One control step from ``q`` towards ``target``; see the module docstring.
@@ -520,14 +539,11 @@ class Controller(Frozen):
         for delta in INTERIOR_STEPS:
             h = problem.h_hold.copy()
             h[mask] = problem.h[mask] - delta
-            try:
-                sol = self.backend(self._w2, zero, problem.G, h, problem.lb, problem.ub)
-            except Exception:  # a replaceable backend: whatever it raises, no interior step
-                return None
+            sol = self._checked_solve(self._w2, zero, problem.G, h, problem.lb, problem.ub)
             spent += sol.solve_time
-            if not sol.found or sol.x is None:
+            if not sol.found:
                 continue
-            dq = np.minimum(np.maximum(np.asarray(sol.x, dtype=float), problem.lb), problem.ub)
+            dq = np.minimum(np.maximum(sol.x, problem.lb), problem.ub)
             if dq.shape != (7,) or not np.isfinite(dq).all() or not dq.any():
                 continue
             state = self._exact_failures(problem.margins, problem.state.q + dq, problem.state.q)
