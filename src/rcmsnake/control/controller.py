@@ -322,8 +322,9 @@ class Controller(Frozen):
             tip: Measured tip position [m] to use instead of the model's estimate.
         """
         state = self._state(q)
-        target_v = as_vector(target, 3, "target")
-        tip_v = state.tip if tip is None else as_vector(tip, 3, "measured tip")
+        # copies: the problem outlives the step, the caller may reuse its arrays
+        target_v = as_vector(target, 3, "target").copy()
+        tip_v = state.tip if tip is None else as_vector(tip, 3, "measured tip").copy()
         dx = self.task.error(tip_v, target_v)
         rows: list[Constraint] = []
         boxes: list[Bounds] = []
