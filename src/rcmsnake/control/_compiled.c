@@ -81,6 +81,11 @@ typedef struct {
     double cols[NJ][6];   /* per arm joint: flange linear velocity, joint axis (_cols) */
 } Kin;
 
+/* Python's `x ** y` on floats is libm's pow. GCC rewrites pow(x, 2.0) as x * x, which
+   rounds differently in the last bit for about 1 cable in 1000 (the constant-curvature
+   model's versine): the library's pow is called through a pointer it cannot see through. */
+static double (*volatile libm_pow)(double, double) = pow;
+
 /* SDMModel._eval / ConstantCurvatureSDM._eval */
 static void sdm_eval(const Robot *r, double c, double *x, double *z, double *dx, double *dz) {
     if (r->sdm_kind == SDM_BERNSTEIN) {
@@ -117,7 +122,7 @@ static void sdm_eval(const Robot *r, double c, double *x, double *z, double *dx,
         } else {
             double s = sin(th);
             double co = cos(th);
-            double versine = 2.0 * pow(sin(0.5 * th), 2.0);
+            double versine = 2.0 * libm_pow(sin(0.5 * th), 2.0);
             xv = big_l * versine / th;
             zv = big_l * s / th;
             dx_dth = big_l * (th * s - versine) / (th * th);
