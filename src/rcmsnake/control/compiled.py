@@ -5,7 +5,8 @@ whole step -- kinematics, the rows and boxes of the built-in fixtures, the objec
 the shaft-centring task, one DAQP solve and the exact check with its halvings -- on buffers
 allocated once, with the same formulas as the Python path. A controller packs its robot,
 fixtures, tasks and settings into a kernel on its first step (:func:`pack`) and again after
-any of them changed (:mod:`rcmsnake._revision`).
+:meth:`Controller.update` or an assigned backend; those parameters are immutable values
+(:mod:`rcmsnake._frozen`), so nothing else can change them behind the kernel.
 
 What it covers: a :class:`~rcmsnake.kinematics.robot.CoupledRobot` of a 6-joint
 :class:`~rcmsnake.kinematics.arm.DHArm` and an :class:`~rcmsnake.kinematics.sdm.SDMModel`
@@ -14,25 +15,31 @@ or :class:`~rcmsnake.kinematics.sdm.ConstantCurvatureSDM`; the fixtures
 :class:`JointPositionLimits`, :class:`JointVelocityLimits`, :class:`ShaftConeFixture` and
 :class:`PlaneFixture`; :class:`TipPositionTask`, :class:`ShaftCenteringTask` and
 :class:`PostureTask` (its target read at each step); the
-``"daqp"`` backend as the controller made it; ``q``, ``target`` and ``tip`` as float64
-arrays or states. Anything else -- a custom fixture, task or SDM, another or a replaced
-backend -- runs every step on the Python path (:attr:`Controller.fast_path` says why).
+``"daqp"`` backend as the controller made it; ``q``, ``target`` and ``tip`` as native-endian,
+aligned, C-contiguous float64 arrays or states. Anything else -- a custom fixture, task or
+SDM, another or a replaced backend, another array layout -- runs on the Python path
+(:attr:`Controller.fast_path` says why for a set-up).
 Within a covered set-up, a step that leaves the common case -- a violated fixture
 (recovery), boxes that do not intersect, non-finite rows, a solver failure, halvings
-exhausted, invalid input -- is handed to the Python path, which also names conflicts and
-raises the errors.
+exhausted, invalid input, another thread inside the same kernel -- is handed to the Python
+path, which also names conflicts and raises the errors.
 
-Results agree with the Python path to rounding (``dq`` to 1e-12, the same statuses and
-halvings; ``tests/test_fast_path.py``). A compiled step returns a
-:class:`CompiledStepResult` whose ``problem`` is built by the Python path on first access,
-and a :class:`KernelState` whose arrays are read-only and built on first access.
+Agreement with the Python path: the kinematics (:class:`KernelState`) bit for bit, for both
+SDM models (the same scalar formulas and libm calls); rows, objective and margins bit for
+bit while :func:`formulas_exact` (numpy's product rounding reproduced), else to rounding;
+``dq`` to 1e-12 always (``tests/test_fast_path.py``, ``tests/test_compiled_hardening.py``).
+A compiled step returns a :class:`CompiledStepResult` whose ``problem`` is built on first
+access from copies of the step's inputs and the controller as it was at the step; it
+pickles and copies as a plain :class:`StepResult`.
 
 DAQP is called through its documented C API (``daqp_quadprog`` with the ``DAQPProblem``,
 ``DAQPResult`` and ``DAQPSettings`` structs), found in the installed ``daqp`` module and
 checked at first use against ``daqp.solve`` on probe problems: the same answers, bit for
 bit, or the kernel calls ``daqp.solve`` through Python instead (a little slower, the same
-results). A daqp release this module was not checked against is probed in a child process
-first, so a changed struct layout cannot crash the caller.
+results). A daqp release not in :data:`_CHECKED_RELEASES` is probed first in a child
+interpreter, once per install (the verdict is cached in the user cache), so a changed
+struct layout cannot crash the caller; where no interpreter can be trusted (frozen or
+embedded Python) there is no probe and the kernel uses ``daqp.solve``.
 
 ``RCMSNAKE_FAST=0`` in the environment (or :func:`set_enabled`) runs every step on the
 Python path.
