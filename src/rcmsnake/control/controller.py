@@ -46,6 +46,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
@@ -261,9 +262,11 @@ class Controller(Frozen):
                 raise InputError(f"tasks need a residual(state) method, got {t!r}")
         self.pull_back = finite_scalar(pull_back, "pull_back", lo=0.0, lo_open=True, hi=1.0)
         self._ctx = StepContext(self.dt)
-        self._settings = dict(fixtures=given, dt=dt, weights=weights, max_tip_step=max_tip_step, solver=solver,
-                              max_backtracks=max_backtracks, tasks=self.tasks, pull_back=pull_back)
-        self._kernel = None
+        # what update() starts from: the arguments as given (the cable guard is added again)
+        self._settings = dict(fixtures=given, dt=dt, weights=weights, max_tip_step=max_tip_step,
+                              solver=solver, max_backtracks=max_backtracks, tasks=self.tasks,
+                              pull_back=pull_back)
+        self._kernel: Any = None  # a compiled kernel, or None: the Python path
         self._kernel_reason = "not packed yet"
         self._packed_at = -1  # packed on the first step
         self._snapshot: Controller | None = None
@@ -296,7 +299,7 @@ class Controller(Frozen):
         if unknown:
             raise InputError(f"Controller.update: no parameter {', '.join(map(repr, unknown))}; "
                              f"it takes {', '.join(self._UPDATABLE)}")
-        settings = {**self._settings, "robot": self.robot, **changes}
+        settings: dict[str, Any] = {**self._settings, "robot": self.robot, **changes}
         fresh = type(self)(**settings)
         replaced = self._backend is not self._native_backend and "solver" not in changes
         keep = self._backend
