@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import pickle
 
 import numpy as np
@@ -30,6 +31,9 @@ from rcmsnake.control.tasks import PostureTask, ShaftCenteringTask
 from rcmsnake.errors import ImmutableError, InputError
 
 pytestmark = pytest.mark.usefixtures("step_path")
+
+# Episodes of the random property run; RCMSNAKE_GUARANTEE_EPISODES=500 for a long audit.
+EPISODES = int(os.environ.get("RCMSNAKE_GUARANTEE_EPISODES", "10"))
 
 
 def _settled(setup, ctl, steps=120):
@@ -376,3 +380,57 @@ def test_the_problem_is_built_from_the_step_as_it_was(setup, make_controller):
     np.testing.assert_allclose(problem.lb, expected.lb, rtol=0, atol=1e-15)
     np.testing.assert_allclose(problem.h, expected.h, rtol=0, atol=1e-12)
     assert problem.margins == pytest.approx(expected.margins, rel=0, abs=1e-15)
+
+
+# ------------------------------------------------------------------ property run
+def _tightened(f, state, rng):
+    """A random changed copy of fixture ``f`` around ``state`` (often violated by it)."""
+    if isinstance(f, VirtualRCM):
+        r = max(rcm_distance(state, f.point), 1e-4) * rng.uniform(0.6, 1.6)
+        return f.replace(radius=r, safety_margin=rng.uniform(0.0, 0.05) * r)
+    if isinstance(f, InsertionLimits):
+        depth = insertion_depth(state, f.point)
+        return f.replace(max_depth=depth + rng.uniform(-5e-4, 2e-3), safety_margin=5e-5)
+    if isinstance(f, ShaftConeFixture):
+        return f.replace(max_angle=min(max(f.angle(state) + rng.uniform(-0.005, 0.05), 0.002), 1.5),
+                         safety_margin=1e-4)
+    if isinstance(f, JointPositionLimits):
+        return f.replace(q_max=state.q[:6] + rng.uniform(-5e-4, 0.05, 6))
+    if isinstance(f, CableLimits):
+        lo, hi = f.lo, f.hi
+        return f.replace(hi=min(max(float(state.q[6]) + rng.uniform(-5e-5, 1e-3), lo + 1e-4), hi))
+    return f.replace(scale=rng.uniform(0.2, 1.0))  # JointVelocityLimits
+
+
+def test_random_fixture_subsets_with_parameters_changed_mid_run_keep_every_limit(setup, make_controller):
+    rng = np.random.default_rng(1901)
+    base = setup.controller.fixtures
+    changed = 0
+    for episode in range(EPISODES):
+        keep = [f for f in base if rng.random() < 0.7] or [base[0]]
+        ctl = make_controller(fixtures=keep, dt=rng.uniform(2e-3, 1e-2))
+        state = setup.robot.state(setup.q0)
+        for k in range(36):
+            if k == 18:  # one parameter changed mid-run: dt, or a random fixture tightened
+                try:
+                    if rng.random() < 0.25:
+                        ctl.update(dt=rng.uniform(1e-3, 1e-2))
+                    else:
+                        old = ctl.fixtures[rng.integers(len(ctl.fixtures))]
+                        ctl.update(fixtures=_swap(ctl, old, _tightened(old, state, rng)))
+                    changed += 1
+                except InputError:  # a random change the constructor refuses
+                    pass
+            target = state.tip + rng.normal(size=3) * 3e-3
+            res = ctl.step(state, target)
+            for f in ctl.fixtures:
+                assert f.margin(res.state) >= min(-EXACT_TOLERANCE, f.margin(state)), (episode, k, f.name)
+            vel = [f for f in ctl.fixtures if isinstance(f, JointVelocityLimits)]
+            if vel:
+                assert np.all(np.abs(res.dq) <= vel[0].speeds * ctl.dt * (1 + 1e-12) + 1e-15)
+            lo, hi = setup.robot.sdm.cable_range
+            assert lo - 1e-12 <= float(res.state.q[6]) <= hi + 1e-12 or res.held or \
+                abs(float(res.state.q[6]) - np.clip(res.state.q[6], lo, hi)) <= \
+                abs(float(state.q[6]) - np.clip(state.q[6], lo, hi))
+            state = res.state
+    assert changed >= 0.7 * EPISODES
