@@ -1649,20 +1649,22 @@ static PyObject *mod_geometry(PyObject *mod, PyObject *const *args, Py_ssize_t n
         PyErr_SetString(PyExc_TypeError, "geometry(KernelState, target, point, axis, dot_code)");
         return NULL;
     }
-    const Kin *k = &state_kin(args[0])->k;
-    double target[3], pt[3], hole[3];
-    int has_axis = args[3] != Py_None;
-    if (read_vector(args[1], target, 3) || read_vector(args[2], pt, 3) ||
-        (has_axis && read_vector(args[3], hole, 3))) {
-        PyErr_SetString(PyExc_ValueError, "target, point and axis must be finite float64 (3,) arrays");
-        return NULL;
-    }
+    /* the code first: its __index__ could run Python code that replaces the state's Kin */
     long code = PyLong_AsLong(args[4]);
     if (code == -1 && PyErr_Occurred()) return NULL;
     if (code < 0 || code >= 36) {
         PyErr_SetString(PyExc_ValueError, "dot_code out of range");
         return NULL;
     }
+    double target[3], pt[3], hole[3];
+    int has_axis = args[3] != Py_None;
+    if (read_vector(args[1], target, 3) || read_vector(args[2], pt, 3) ||
+        (has_axis && read_vector(args[3], hole, 3))) {
+        PyErr_SetString(PyExc_ValueError,
+                        "target, point and axis must be finite native float64 (3,) arrays");
+        return NULL;
+    }
+    const Kin *k = &state_kin(args[0])->k;   /* no call into Python from here on */
     Formulas F;
     F.dot = (int)code;
     double e[3] = {k->tip[0] - target[0], k->tip[1] - target[1], k->tip[2] - target[2]};
