@@ -2,8 +2,9 @@
 
 Every comparison runs both paths on the same input: ``controller.step`` (compiled where
 covered) against ``controller._step_python`` (the reference). They must agree exactly on
-``dq`` (asserted to 1e-12, and in practice bit for bit), the status, the halvings, the
-message and the new state; the compiled path must really have run (a
+``dq`` (to 1e-12; bit for bit while ``compiled.formulas_exact()``), the status, the
+halvings, the message and the new state (its kinematics bit for bit, for both SDM models;
+``tests/test_compiled_hardening.py``); the compiled path must really have run (a
 :class:`CompiledStepResult`), and a fallback really have fallen back.
 """
 
@@ -59,7 +60,8 @@ def agree(ctl, state, target, tip=None, tally: Tally | None = None, *,
     if expect_compiled is not None:
         assert isinstance(fast, CompiledStepResult) is expect_compiled, (fast.status, fast.message)
     np.testing.assert_allclose(fast.dq, ref.dq, rtol=0, atol=1e-12)
-    assert fast.dq.tolist() == ref.dq.tolist()  # bit for bit: numpy's rounding reproduced
+    if compiled.formulas_exact():  # bit for bit while numpy's product rounding is reproduced
+        assert fast.dq.tolist() == ref.dq.tolist()
     np.testing.assert_array_equal(fast.q, ref.q)
     assert fast.status is ref.status
     assert fast.backtracks == ref.backtracks
