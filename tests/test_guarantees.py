@@ -225,6 +225,9 @@ def test_without_cable_limits_the_controller_guards_the_calibrated_range(setup, 
     assert guard.name == CABLE_GUARD and isinstance(guard, CableLimits)
     assert (guard.lo, guard.hi) == setup.robot.sdm.cable_range
     assert sum(isinstance(f, CableLimits) for f in make_controller().fixtures) == 1  # given: kept
+    clash = _fixture(ctl, VirtualRCM).replace(name=CABLE_GUARD)
+    with pytest.raises(InputError, match="guard of the SDM's cable range"):
+        make_controller(fixtures=[clash])
 
 
 @pytest.mark.parametrize("side", ["lo", "hi"])

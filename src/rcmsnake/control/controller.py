@@ -240,6 +240,10 @@ class Controller(Frozen):
         given = fixtures
         if not any(isinstance(f, CableLimits) for f in fixtures):
             # The SDM is never driven where it was not calibrated, guarded or not.
+            if any(f.name == CABLE_GUARD for f in fixtures):
+                raise InputError(f"the fixture name {CABLE_GUARD!r} is the controller's own "
+                                 f"guard of the SDM's cable range (added when no CableLimits "
+                                 f"is given): rename that fixture, or give a CableLimits")
             fixtures += (CableLimits(robot, name=CABLE_GUARD),)
         names = [f.name for f in fixtures]
         if len(set(names)) != len(names):
