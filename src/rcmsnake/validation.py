@@ -8,7 +8,17 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["METRES_LOOK_MM", "as_vector", "finite_1d", "finite_scalar", "unit_vector"]
+__all__ = [
+    "METRES_LOOK_MM",
+    "STRAIGHT_TIP_MAX_DEG",
+    "as_vector",
+    "did_you_mean",
+    "finite_1d",
+    "finite_scalar",
+    "not_millimetres",
+    "straight_tip_problem",
+    "unit_vector",
+]
 
 METRES_LOOK_MM = 0.5
 """A file whose values (in a column named ``*_mm``) all lie below this [mm] in magnitude,
@@ -71,3 +81,57 @@ def unit_vector(value: object, name: str) -> np.ndarray:
     unit = v / norm
     unit.setflags(write=False)
     return unit
+
+
+# Unit slips: a value off by 1000 (metres in a mm key, mm in a metres argument) or by 10 (cm).
+_SLIP_FACTORS = (1e3, 1e-3, 10.0, 0.1)
+
+
+def did_you_mean(value: float, lo: float, hi: float, unit: str) -> str:
+    """``"did you mean 300 mm?"`` for the first unit slip (x1000, /1000, x10, /10) that brings
+    ``value`` into the plausible range [lo, hi], else ``""``."""
+    for factor in _SLIP_FACTORS:
+        guess = value * factor
+        if lo <= guess <= hi:
+            return f"did you mean {guess:.6g} {unit}?"
+    return ""
+
+
+def not_millimetres(value: float, name: str, hi: float) -> float:
+    """``value`` [m], refused when it exceeds ``hi`` [m]: a length that large in an SI argument
+    is almost surely millimetres (the message suggests the value in metres)."""
+    if value > hi:
+        raise InputError(
+            f"{name} = {value:g} m is implausibly long (at most {hi:g} m): did you mean "
+            f"{value * 1e-3:.6g} m? (the API takes metres)"
+        )
+    return value
+
+
+STRAIGHT_TIP_MAX_DEG = 15.0
+"""Largest angle [deg] between the shaft axis (+z of the snake base) and the tip of an SDM
+at (almost) zero cable. The SDM is straight at zero cable: the shipped calibration's tip lies
+1.4 deg off the axis at 0 mm (residual bend and fit noise) and 6.3 deg at 1 mm of cable, so
+15 deg leaves room for a pre-bent prototype while a swap of the x and z columns (tip along
+x, about 90 deg off) or a flipped z (180 deg) is caught."""
+STRAIGHT_CABLE_MM = 1.0
+"""The straight-tip check judges the tip at the lowest calibrated cable only when it is at
+most this [mm]: a calibration that starts at a larger pull does not show the straight SDM."""
+
+
+def straight_tip_problem(cable_mm: float, x_mm: float, z_mm: float) -> str:
+    """Why the tip ``(x_mm, z_mm)`` at the lowest cable ``cable_mm`` cannot be a straight SDM's
+    (``""`` when it can, or when ``cable_mm`` exceeds :data:`STRAIGHT_CABLE_MM`)."""
+    if cable_mm > STRAIGHT_CABLE_MM:
+        return ""
+    angle = math.degrees(math.atan2(abs(x_mm), z_mm))
+    if angle <= STRAIGHT_TIP_MAX_DEG:
+        return ""
+    hint = ("are the x and z columns swapped? (tip_z_mm runs along the shaft)"
+            if abs(x_mm) > abs(z_mm) else "is the sign of z flipped? (+z runs along the shaft, "
+            "away from the snake base)")
+    return (
+        f"the tip at {cable_mm:g} mm of cable (the straight SDM) lies at x = {x_mm:.2f} mm, "
+        f"z = {z_mm:.2f} mm, {angle:.0f} deg off the shaft axis (at most {STRAIGHT_TIP_MAX_DEG:g} deg): "
+        f"{hint}"
+    )

@@ -36,7 +36,7 @@ from ..kinematics.sdm import (
     SDMModel,
     bernstein_basis,
 )
-from ..validation import METRES_LOOK_MM, finite_1d
+from ..validation import METRES_LOOK_MM, finite_1d, straight_tip_problem
 
 __all__ = [
     "CSV_COLUMNS",
@@ -302,6 +302,7 @@ def fit_sdm(
     order_tolerance: float = 1.0,
     string_length: float = STRING_LENGTH,
     source: str = "",
+    allow_bent: bool = False,
 ) -> FitResult:
     """Fit the paper's SDM model (eq. 3) to calibration samples.
 
@@ -327,9 +328,12 @@ def fit_sdm(
             the degree (0 picks the best degree).
         string_length: Cable length normalising the string length in [m].
         source: Provenance text stored in the model.
+        allow_bent: Accept data whose tip at (almost) zero cable is off the shaft axis (a
+            pre-bent SDM); by default such data is refused as a probable column swap.
 
     Raises:
-        CalibrationError: too few or degenerate samples, bad options.
+        CalibrationError: too few or degenerate samples, bad options, or a "straight" tip
+            more than 15 deg off the shaft axis (swapped x/z columns, a flipped z).
     """
     if not isinstance(data, CalibrationData):
         raise CalibrationError(f"data must be a CalibrationData, got {type(data).__name__}")
@@ -370,6 +374,8 @@ def fit_sdm(
             f"{n} samples are too few for {n_folds}-fold cross-validation of degree "
             f"{max(order_list)}"
         )
+    if not allow_bent:
+        _check_straight_tip(cable_mm, x_mm, z_mm)
     l = 1.0 - cable_mm / length_mm
 
     folds = np.array_split(np.random.default_rng(seed).permutation(n), n_folds)
@@ -430,6 +436,16 @@ def fit_sdm(
         data=data,
         **stats,
     )
+
+
+def _check_straight_tip(cable_mm: FloatArray, x_mm: FloatArray, z_mm: FloatArray) -> None:
+    """Refuse data whose tip at the lowest cable (the straight SDM) is off the shaft axis."""
+    lowest = cable_mm <= np.min(cable_mm) + 0.05  # the samples at the lowest pull (0.05 mm band)
+    problem = straight_tip_problem(float(np.min(cable_mm)), float(np.mean(x_mm[lowest])),
+                                   float(np.mean(z_mm[lowest])))
+    if problem:
+        raise CalibrationError(f"{problem}; refit with allow_bent=True (rcmsnake fit --force) "
+                               "if the SDM is pre-bent")
 
 
 def _cross_validate(

@@ -8,7 +8,9 @@ This module's one job is the *desired motion*: where the tip should be, and when
   :func:`lesion_boundary` (an irregular D-shaped lesion contour with two 90-degree corners,
   the paper's hard case), :func:`smooth_loop` (no corners) and :func:`raster_sweep` (the
   surgeon sweeping through the lesion). :data:`BUILTIN_PATHS` maps their names.
-* :func:`read_path_csv` / :func:`write_path_csv`: user paths as CSV with columns in mm.
+* :func:`read_path_csv` / :func:`write_path_csv`: user paths as CSV with columns in mm; a
+  file may record the frame of its points in a comment line before the header
+  (``# frame = world``), which :func:`read_path_csv_file` returns.
 * :class:`Reference`: a polyline traversed at constant speed, ``at(t)`` in O(log N).
 
 Units: metres and seconds in the API; CSV files name their units in the header (``x_mm``).
@@ -35,12 +37,15 @@ from ..validation import METRES_LOOK_MM, as_vector, finite_scalar
 __all__ = [
     "BUILTIN_PATHS",
     "DEFAULT_STEP",
+    "PATH_FRAMES",
     "HoleFrame",
+    "PathCsv",
     "Reference",
     "corner_indices",
     "lesion_boundary",
     "raster_sweep",
     "read_path_csv",
+    "read_path_csv_file",
     "read_path_csv_lines",
     "smooth_loop",
     "write_path_csv",
@@ -50,6 +55,8 @@ DEFAULT_STEP = 0.0005
 """Largest distance between consecutive points of a built-in path [m]."""
 
 CSV_COLUMNS = ("x_mm", "y_mm", "z_mm")
+PATH_FRAMES = ("hole", "world")
+"""The frames a path CSV can record in its ``# frame = ...`` line."""
 MAX_CSV_ROWS = 1_000_000
 """A path file with more data rows than this is refused (a 1 kHz path of 16 min)."""
 _MAX_LINE_BYTES = 1 << 20
@@ -351,13 +358,40 @@ def read_path_csv(path: str | os.PathLike[str]) -> np.ndarray:
 def read_path_csv_lines(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[int]]:
     """Read a path CSV: the points in metres (N, 3) and the file line of each point.
 
-    The header is required; columns may come in any order, names are case-insensitive,
+    See :func:`read_path_csv_file`, which also returns the frame the file records.
+    """
+    csv_file = read_path_csv_file(path)
+    return csv_file.points, csv_file.lines
+
+
+@dataclass(frozen=True, eq=False)
+class PathCsv:
+    """A path CSV as read: points [m] (N, 3), each point's line, and the recorded frame.
+
+    Attributes:
+        points: (N, 3) path points [m], in the file's frame.
+        lines: The file line of each point.
+        frame: "hole" or "world" when the file records it (``# frame = world`` before the
+            header), else None (files written before the record: the reader's default).
+    """
+
+    points: np.ndarray
+    lines: list[int]
+    frame: str | None
+
+
+def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
+    """Read a path CSV: its points in metres (N, 3), the file line of each point and its frame.
+
+    Lines starting with ``#`` are comments; one before the header of the form
+    ``# frame = hole`` or ``# frame = world`` records the frame of the points. The header is
+    required; columns may come in any order, names are case-insensitive,
     extra columns are ignored and blank lines skipped. Consecutive duplicate points are
     dropped. Every problem raises :class:`DataFileError` naming the file and the line:
     unreadable or binary file, missing column, empty or non-numeric or non-finite cell,
     no points, more than 1e6 rows, values that look like metres (every |coordinate| <
-    0.5 mm) or lie beyond 2000 mm. A file whose rows all hold one point is a zero-length
-    path (that point, twice).
+    0.5 mm) or lie beyond 2000 mm, an unknown or repeated frame record. A file whose rows
+    all hold one point is a zero-length path (that point, twice).
     """
     p = Path(path)
     if p.is_dir():
@@ -376,7 +410,7 @@ def read_path_csv_lines(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[
             line = head[: head.index(b"\x00")].count(b"\n") + 1
             raise _fail(p, line, "binary data (NUL byte); expected a UTF-8 text CSV")
         try:
-            coords, rows, last_line = _parse(p, fh)
+            coords, rows, last_line, frame = _parse(p, fh)
         except OSError as err:
             raise _fail(p, None, f"cannot read path file: {err.strerror or err}") from None
     pts = np.frombuffer(coords, dtype=float).reshape(-1, 3)
@@ -394,13 +428,27 @@ def read_path_csv_lines(path: str | os.PathLike[str]) -> tuple[np.ndarray, list[
         raise _fail(p, f"lines {rows[0]}-{rows[-1]}",
                     f"every |coordinate| is below {METRES_LOOK_MM} mm: values look like metres; "
                     "this file's columns are in mm (x_mm, y_mm, z_mm)")
-    return pts / 1000.0, rows
+    return PathCsv(pts / 1000.0, rows, frame)
 
 
-def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int]:
-    """Parse the CSV body: (flat xyz in mm, source line of each point, last line number)."""
+def _frame_record(p: Path, line: int, comment: str) -> str | None:
+    """The frame of a ``# frame = X`` comment line (None for any other comment)."""
+    key, sep, value = comment.lstrip("#").partition("=")
+    if not sep or key.strip().lower() != "frame":
+        return None
+    frame = value.strip().strip("'\"").lower()
+    if frame not in PATH_FRAMES:
+        raise _fail(p, line, f"unknown frame {value.strip()!r} in the frame record; expected "
+                             f"'# frame = hole' or '# frame = world'")
+    return frame
+
+
+def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
+    """Parse the CSV body: (flat xyz in mm, source line of each point, last line number,
+    recorded frame or None)."""
     reader = csv.reader(_text_lines(p, fh))
     header: list[str] | None = None
+    frame: str | None = None
     cols: list[int] = []
     coords = array("d")
     rows: list[int] = []
@@ -410,6 +458,13 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int]:
         for cells in reader:
             line = reader.line_num
             if not cells or all(not c.strip() for c in cells):
+                continue
+            if cells[0].lstrip().startswith("#"):
+                record = _frame_record(p, line, ",".join(cells).strip()) if header is None else None
+                if record is not None:
+                    if frame is not None:
+                        raise _fail(p, line, "a second frame record; a file has one frame")
+                    frame = record
                 continue
             if header is None:
                 header = [c.strip().lower() for c in cells]
@@ -445,7 +500,7 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int]:
         raise _fail(p, reader.line_num, f"malformed CSV: {err}") from None
     if header is None:
         raise _fail(p, 1, "file is empty; expected a header line 'x_mm,y_mm,z_mm' and points")
-    return coords, rows, max(reader.line_num, 1)
+    return coords, rows, max(reader.line_num, 1), frame
 
 
 def _columns(p: Path, line: int, header: list[str]) -> list[int]:
@@ -474,17 +529,21 @@ def _all_numbers(cells: list[str]) -> bool:
     return True
 
 
-def write_path_csv(path: str | os.PathLike[str], points_m: object) -> Path:
+def write_path_csv(path: str | os.PathLike[str], points_m: object, *, frame: str | None = None) -> Path:
     """Write a path [m] to a CSV with columns ``x_mm,y_mm,z_mm``, atomically; return the path.
 
-    The file is written to a temporary file in the same directory and moved into place, so a
-    reader never sees a partial file.
+    ``frame`` ("hole" or "world"), when given, is recorded in a first line ``# frame = ...``,
+    which ``rcmsnake simulate --path`` reads. The file is written to a temporary file in the
+    same directory and moved into place, so a reader never sees a partial file.
     """
+    if frame is not None and frame not in PATH_FRAMES:
+        raise InputError(f"path frame must be one of {', '.join(PATH_FRAMES)} or None, got {frame!r}")
     pts = _polyline(points_m, "path points", min_points=1)
     if np.abs(pts).max() * 1000.0 > _IMPLAUSIBLE_MM:
         raise InputError(f"path points reach {np.abs(pts).max():g} m; pass metres, not mm")
     p = Path(path)
-    lines = ["x_mm,y_mm,z_mm\n"]
+    lines = [f"# frame = {frame}\n"] if frame is not None else []
+    lines.append("x_mm,y_mm,z_mm\n")
     lines += [f"{x:.6f},{y:.6f},{z:.6f}\n" for x, y, z in (pts * 1000.0).tolist()]
     with atomic_file(p, what="path file") as fh:
         fh.writelines(lines)

@@ -546,7 +546,8 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         message = None
         try:
             scenario.through_hole(index)  # the hole's own consistency (radius vs margin)
-            initial_configuration(robot, hole.origin, hole.axis, depth0, seed, cable0)
+            initial_configuration(robot, hole.origin, hole.axis, depth0, seed, cable0,
+                                  allow_below_base=scenario.allows("below_base"))
         except RcmSnakeError as err:
             message = f"hole {index}: {err}"
         local = hole.to_hole(points)

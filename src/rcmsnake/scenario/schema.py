@@ -36,14 +36,43 @@ from ..errors import DataFileError, RcmSnakeError, ScenarioError
 from ..kinematics.arm import ARM_PRESETS, DHArm
 from ..kinematics.robot import CoupledRobot
 from ..kinematics.sdm import SDMModel
-from ..planning.paths import BUILTIN_PATHS, HoleFrame, read_path_csv_lines
+from ..planning.paths import BUILTIN_PATHS, HoleFrame, read_path_csv_file
+from ..validation import did_you_mean, straight_tip_problem
 
-__all__ = ["Scenario", "Setup", "default_scenario_text", "initial_configuration", "load_scenario"]
+__all__ = [
+    "PLAUSIBILITY_CHECKS",
+    "Scenario",
+    "Setup",
+    "default_scenario_text",
+    "initial_configuration",
+    "load_scenario",
+    "rigid_transform",
+]
 
 SCHEMA_VERSION = 1
 MAX_RATE_HZ = 10_000.0  # a control rate above this is a unit mistake, not a servo loop
 # [mm/s] The UR5's rated tool speed (1 m/s); the tip of a 35 mm SDM cannot be asked for more.
 MAX_PATH_SPEED_MM_S = 1000.0
+# Plausibility checks: a value inside the hard ranges below, but so unusual that it is almost
+# surely a slip (a unit, a sign). Each refuses the scenario naming the probable slip; the ids
+# listed in [checks] allow (or all of them, with --force / load_scenario(force=True)) are
+# skipped for a set-up that is unusual on purpose. The flange inside the body is never allowed.
+PLAUSIBILITY_CHECKS = ("tool_length", "slow_rate", "long_run", "below_base", "bent_calibration")
+# [mm] robot.tool_length_mm, flange -> snake base, of an actuation unit on a UR-series arm.
+# Below 50 mm there is no room between the flange and the shaft for the unit that pulls the
+# cable (motor, spool, load cell: the paper's is 30 cm long; the UR5's flange alone is 63 mm
+# across); above 1000 mm the tool is longer than the UR5's whole 850 mm reach and its payload
+# moment (5 kg at the flange) no longer holds a tool of even 0.5 kg at its end. A mm key given
+# in metres (0.3) or in cm (30) falls far outside.
+TOOL_LENGTH_MM = (50.0, 1000.0)
+# [Hz] control.rate_hz: the UR5's servo loop runs at 125 Hz (500 Hz on the e-series); below
+# 10 Hz one period lets a 180 deg/s joint turn 18 deg, no longer a servo loop. A period given
+# in seconds (0.008 for 125 Hz) falls far below.
+MIN_RATE_HZ = 10.0
+# A run longer than this many control ticks or seconds of path is a slip of a speed or a rate
+# (0.005 mm/s: 2.56 million ticks and a 460 MB trajectory.csv), not a plan.
+MAX_RUN_TICKS = 1_000_000
+MAX_RUN_S = 3600.0
 # Keys naming a file: resolved against the scenario file's folder when read.
 _FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"))
 # (section, key) -> (lowest, highest, lowest excluded); None = unbounded.
@@ -89,10 +118,11 @@ _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("lesion", "cutter_radius_mm"): (0.0, 20.0, True),
     ("lesion", "spacing_mm"): (0.0, 40.0, False),
     ("lesion", "overcut_tolerance_mm"): (0.0, 10.0, False),
+    ("lesion", "label"): (0, None, False),
 }
 _CHOICES = {
     ("path", "kind"): (*BUILTIN_PATHS, "csv"),
-    ("path", "frame"): ("hole", "world"),
+    ("path", "frame"): ("auto", "hole", "world"),
     ("plant", "model"): ("controller", "data"),
     ("plant", "arm"): ("kinematic", "mujoco"),
     ("plant.mujoco", "plan_from"): ("command", "encoder"),
@@ -234,6 +264,90 @@ def _validate(data: dict[str, Any], origin: str) -> None:
             raise ScenarioError(
                 f"{origin}: '{where}.body' must be 'tip' or 'snake_base', got {plane['body']!r}"
             )
+    lesion = data["lesion"]
+    if lesion["to_world"]:
+        rigid_transform(lesion["to_world"], f"{origin}: 'lesion.to_world'")
+        if lesion["frame"] != "world":
+            raise ScenarioError(
+                f"{origin}: 'lesion.to_world' maps the lesion file into the world frame: set "
+                f"lesion.frame = \"world\" (--frame world), got {lesion['frame']!r}"
+            )
+    allow = data["checks"]["allow"]
+    unknown = [a for a in allow if a not in PLAUSIBILITY_CHECKS]
+    if unknown or not all(isinstance(a, str) for a in allow):
+        raise ScenarioError(
+            f"{origin}: 'checks.allow' must list check names among {', '.join(PLAUSIBILITY_CHECKS)}, "
+            f"got {allow!r}"
+        )
+    _plausible(data, origin)
+
+
+def _override(check: str) -> str:
+    return f" (if this is intended: [checks] allow = [\"{check}\"], or --force)"
+
+
+def _plausible(data: dict[str, Any], origin: str) -> None:
+    """The plausibility checks of the scenario's values alone (see PLAUSIBILITY_CHECKS)."""
+    allow = data["checks"]["allow"]
+    length = data["robot"]["tool_length_mm"]
+    lo, hi = TOOL_LENGTH_MM
+    if "tool_length" not in allow and not lo <= length <= hi:
+        hint = did_you_mean(length, lo, hi, "mm") or "the key is in mm"
+        raise ScenarioError(
+            f"{origin}: 'robot.tool_length_mm' = {length:g} mm is implausible for an actuation unit "
+            f"on a {data['robot']['arm']} (flange to snake base {lo:g}-{hi:g} mm): {hint}"
+            + _override("tool_length")
+        )
+    depth = data["insertion"]["max_depth_mm"]
+    if length <= depth:
+        hint = f"did you mean {length * 1e3:g} mm?" if depth < length * 1e3 <= hi else ""
+        raise ScenarioError(
+            f"{origin}: the flange would lie {depth - length:g} mm inside the body at the "
+            f"deepest insertion: 'robot.tool_length_mm' = {length:g} mm must exceed "
+            f"'insertion.max_depth_mm' = {depth:g} mm, so that the flange stays on the arm's side "
+            f"of the RCM{': ' + hint if hint else ''}"
+        )
+    rate = data["control"]["rate_hz"]
+    if "slow_rate" not in allow and rate < MIN_RATE_HZ:
+        if MIN_RATE_HZ <= 1.0 / rate <= MAX_RATE_HZ:
+            hint = f"a period in seconds? did you mean {1.0 / rate:.6g} Hz?"
+        else:
+            hint = did_you_mean(rate, MIN_RATE_HZ, MAX_RATE_HZ, "Hz") or "the key is in Hz"
+        raise ScenarioError(
+            f"{origin}: 'control.rate_hz' = {rate:g} Hz is too slow for a servo loop (at least "
+            f"{MIN_RATE_HZ:g} Hz; the UR5's runs at 125 Hz): {hint}" + _override("slow_rate")
+        )
+
+
+def rigid_transform(matrix: object, what: str) -> np.ndarray:
+    """``matrix`` as a rigid 4x4 homogeneous transform (rotation, det +1, and translation), or
+    raise ScenarioError naming what is wrong."""
+    try:
+        m = np.array(matrix, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{what} must be a 4x4 matrix of numbers (a nested list), got {matrix!r}") from None
+    if m.shape != (4, 4):
+        raise ScenarioError(f"{what} must be a 4x4 matrix (4 rows of 4 numbers), got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ScenarioError(f"{what} must be finite (no NaN or inf)")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ScenarioError(f"{what}: the bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    # A registration printed to 6 digits is orthonormal to ~1e-6; a scaled or sheared one is off
+    # by 1e-2 or more. Rotations only: a reflection would mirror the lesion.
+    off = float(np.max(np.abs(r.T @ r - np.eye(3))))
+    if off > RIGID_TOLERANCE:
+        raise ScenarioError(
+            f"{what} is not rigid: its 3x3 part is not a rotation (|R^T R - I| = {off:.3g} > "
+            f"{RIGID_TOLERANCE:g}; scaling or shear); give a rigid CT-to-robot registration in mm"
+        )
+    if np.linalg.det(r) < 0:
+        raise ScenarioError(f"{what} is a reflection (det -1), not a rotation: it would mirror the lesion; "
+                            "check the LPS/RAS axes")
+    return m
+
+
+RIGID_TOLERANCE = 1e-4
 
 
 def _check_table(table: object, where: str, origin: str, *, required: tuple[str, ...],
@@ -303,10 +417,16 @@ def _is_tick(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Read a scenario TOML file over the embedded default (``None``: the default)."""
+def load_scenario(path: str | Path | None = None, *, force: bool = False) -> Scenario:
+    """Read a scenario TOML file over the embedded default (``None``: the default).
+
+    ``force``: skip every plausibility check that can be skipped (``[checks] allow`` set to
+    all of :data:`PLAUSIBILITY_CHECKS`; the CLI's ``--force``).
+    """
     default = _default_data()
     if path is None:
+        if force:
+            default["checks"]["allow"] = list(PLAUSIBILITY_CHECKS)
         return Scenario(default, None)
     p = Path(path)
     try:
@@ -330,6 +450,8 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
             f"({SCHEMA_VERSION}); upgrade rcmsnake"
         )
     data = _merge(default, user, "", str(p))
+    if force:
+        data["checks"]["allow"] = list(PLAUSIBILITY_CHECKS)
     for section, key in _FILE_KEYS:  # relative to the scenario file, recorded absolute
         name = data[section][key]
         if name and name != "default" and not Path(name).is_absolute():
@@ -338,12 +460,13 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 
 
 def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray, depth: float,
-                          seed: np.ndarray, cable: float) -> np.ndarray:
+                          seed: np.ndarray, cable: float, *, allow_below_base: bool = False) -> np.ndarray:
     """Arm joints that put the shaft through ``rcm`` along ``axis`` at insertion ``depth``.
 
     Solved by nonlinear least squares from ``seed`` (the joint vector's redundancy, a
     roll about the shaft, is settled near the seed). Raises ScenarioError if the arm
-    cannot reach the pose within its joint limits.
+    cannot reach the pose within its joint limits, or (unless ``allow_below_base``) if the
+    pose puts a joint or the flange below the arm's base plane (z < 0 of the base frame).
     """
     flange_target = rcm - (robot.tool_length - depth) * axis
 
@@ -360,7 +483,38 @@ def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray
             f"{np.round(rcm * 1e3, 1).tolist()} mm along the hole axis at {depth * 1e3:.1f} mm "
             f"insertion (closest pose misses by {err * 1e3:.2f} mm): move the hole or the seed joints"
         )
+    if not allow_below_base:
+        _check_above_base(robot, sol.x, rcm, axis, depth)
     return np.append(sol.x, cable)
+
+
+def _check_above_base(robot: CoupledRobot, q_arm: np.ndarray, rcm: np.ndarray, axis: np.ndarray,
+                      depth: float) -> None:
+    """Refuse a start pose with a joint origin (shoulder on) or the flange below the base plane.
+
+    The arm stands on its base plane (a floor, a table, a cart): links below it pass through
+    the mount. The usual cause is a hole axis with its sign flipped, which makes the tool come
+    from beneath the patient; an arm at a table's edge reaching down is allowed with the
+    ``below_base`` check (the caller's ``allow_below_base``).
+    """
+    heights = robot.arm.frames(q_arm)[2:, 2, 3]  # joint 2 ... flange (joint 1 sits on the base)
+    k = int(np.argmin(heights))
+    if heights[k] >= 0.0:
+        return
+    part = "the flange" if k == len(heights) - 1 else f"joint {k + 2}"
+    lever = robot.tool_length - depth
+    flange_z, flipped_z = (rcm - lever * axis)[2], (rcm + lever * axis)[2]
+    if flange_z < 0.0 <= flipped_z:
+        a = (np.round(axis, 4) + 0.0).tolist()  # + 0.0: no -0.0 in the message
+        b = (np.round(-axis, 4) + 0.0).tolist()
+        hint = (f"is the hole axis' sign flipped? It points into the body, from the arm's side, "
+                f"and puts the tool below the patient: did you mean axis = {b} instead of {a}?")
+    else:
+        hint = "move the hole, the arm's base or the seed joints"
+    raise ScenarioError(
+        f"the start pose puts {part} at z = {heights[k] * 1e3:.0f} mm, below the {robot.arm.name}'s "
+        f"base plane (z = 0): {hint}" + _override("below_base")
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -376,6 +530,7 @@ class Setup:
         path_lines: The path file's line of each point (None for a built-in path).
         speed: Tip reference speed [m/s].
         radius: RCM radius epsilon [m].
+        path_frame: The frame the path's points were given in ("hole" or "world").
     """
 
     robot: CoupledRobot
@@ -386,6 +541,7 @@ class Setup:
     path_lines: list[int] | None
     speed: float
     radius: float
+    path_frame: str = "hole"
 
 
 class Scenario:
@@ -401,6 +557,12 @@ class Scenario:
     def origin(self) -> str:
         """Where the scenario came from, for messages: its file or "default scenario"."""
         return str(self.path) if self.path else "default scenario"
+
+    def allows(self, check: str) -> bool:
+        """Whether the plausibility check ``check`` is skipped ([checks] allow, or --force)."""
+        if check not in PLAUSIBILITY_CHECKS:
+            raise ScenarioError(f"unknown plausibility check {check!r} ({', '.join(PLAUSIBILITY_CHECKS)})")
+        return check in self.data["checks"]["allow"]
 
     def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
@@ -459,7 +621,15 @@ class Scenario:
         name = self.data["robot"]["sdm_calibration"]
         if name == "default":
             return SDMModel.default()
-        return SDMModel.load(name)
+        model = SDMModel.load(name)
+        if not self.allows("bent_calibration"):
+            lo = model.cable_range[0]
+            tip = model.tip(lo) * 1e3
+            problem = straight_tip_problem(lo * 1e3, float(tip[0]), float(tip[2]))
+            if problem:
+                raise ScenarioError(f"{self.origin}: 'robot.sdm_calibration' {name}: {problem}"
+                                    + _override("bent_calibration"))
+        return model
 
     def robot(self) -> CoupledRobot:
         r = self.data["robot"]
@@ -503,14 +673,55 @@ class Scenario:
     def path_points(self, hole: HoleFrame) -> tuple[np.ndarray, list[int] | None]:
         """The path in the world frame [m], (N, 3), and each point's line in the path file
         (None for a built-in path)."""
+        points, lines, _ = self.path_and_frame(hole)
+        return points, lines
+
+    def path_and_frame(self, hole: HoleFrame) -> tuple[np.ndarray, list[int] | None, str]:
+        """The path in the world frame [m] (N, 3), each point's line in the path file (None
+        for a built-in path) and the frame its points were given in.
+
+        ``path.frame = "auto"`` takes the frame a path CSV records (``# frame = world``), else
+        the hole frame; an explicit frame that contradicts the file's record is an error.
+        """
         p = self.data["path"]
-        kind = p["kind"]
+        kind, frame = p["kind"], p["frame"]
         lines = None
         if kind == "csv":
-            points, lines = read_path_csv_lines(p["file"])
+            csv = read_path_csv_file(p["file"])
+            points, lines = csv.points, csv.lines
+            if csv.frame is not None and frame not in ("auto", csv.frame):
+                raise ScenarioError(
+                    f"{p['file']}: the file records frame {csv.frame!r} ('# frame = {csv.frame}') but "
+                    f"path.frame = {frame!r} was asked (--path-frame {frame}): drop the option, or "
+                    "fix the file's frame line"
+                )
+            if frame == "auto":
+                frame = csv.frame or "hole"
         else:
             points = BUILTIN_PATHS[kind]()
-        return (hole.to_world(points) if p["frame"] == "hole" else points), lines
+            if frame == "auto":
+                frame = "hole"
+        return (hole.to_world(points) if frame == "hole" else points), lines, frame
+
+    def check_run_length(self, duration: float, what: str) -> None:
+        """Refuse a run of more than an hour of path or 10^6 control ticks (the ``long_run``
+        check): ``duration`` [s] of ``what`` at ``control.rate_hz``."""
+        if self.allows("long_run"):
+            return
+        rate = self.data["control"]["rate_hz"]
+        ticks = duration * rate
+        if ticks <= MAX_RUN_TICKS and duration <= MAX_RUN_S:
+            return
+        speed = self.data["path"]["speed_mm_s"]
+        fit = max(ticks / MAX_RUN_TICKS, duration / MAX_RUN_S)  # how much faster would fit
+        hint = did_you_mean(speed, speed * fit, MAX_PATH_SPEED_MM_S, "mm/s")
+        hint = (f"'path.speed_mm_s' = {speed:g} mm/s: {hint}" if hint
+                else "check path.speed_mm_s (mm/s), control.rate_hz and the path's length (mm)")
+        raise ScenarioError(
+            f"{self.origin}: {what} takes {duration:.4g} s ({duration / 3600:.3g} h), "
+            f"{ticks:.3g} control ticks at {rate:g} Hz (at most {MAX_RUN_TICKS:.0e} ticks and "
+            f"{MAX_RUN_S / 3600:g} h): {hint}" + _override("long_run")
+        )
 
     def build(self) -> Setup:
         """Build robot, fixtures, controller, initial configuration and path."""
@@ -534,9 +745,13 @@ class Scenario:
             )
         depth = d["insertion"]["initial_depth_mm"] * 1e-3
         try:
-            q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0)
+            q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0,
+                                       allow_below_base=self.allows("below_base"))
         except ScenarioError as err:
             raise ScenarioError(f"{self.origin}: {err}") from None
         speed = d["path"]["speed_mm_s"] * 1e-3
-        path, lines = self.path_points(hole)
-        return Setup(robot, controller, hole, q0, path, lines, speed, d["hole"]["radius_mm"] * 1e-3)
+        path, lines, frame = self.path_and_frame(hole)
+        length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+        self.check_run_length(length / speed, f"the path ({length * 1e3:.0f} mm at path.speed_mm_s)")
+        return Setup(robot, controller, hole, q0, path, lines, speed, d["hole"]["radius_mm"] * 1e-3,
+                     frame)

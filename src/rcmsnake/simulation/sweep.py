@@ -182,7 +182,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
         return execute(None)
     with outputs as tmp:
         result = execute(tmp)
-        write_path_csv(tmp / "path.csv", plan.points)
+        write_path_csv(tmp / "path.csv", plan.points, frame="world")
         write_json(tmp / "metrics.json", result.metrics)
         write_json(tmp / "coverage.json", result.coverage)
         _write_lesion_npz(tmp / "lesion.npz", result)
