@@ -20,7 +20,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .scenario.schema import load_scenario
     from .simulation.loop import simulate, summary
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, force=args.force)
     path: dict[str, object] = {}
     if args.path is not None:
         path.update(kind="csv", file=str(Path(args.path).resolve()))
@@ -64,7 +64,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         if Path(args.plot).suffix.lower() not in _FIGURE_SUFFIXES:
             raise RcmSnakeError(f"--plot {args.plot}: the figure must end in {', '.join(_FIGURE_SUFFIXES)}")
         _require_matplotlib()
-    fit = calibrate_file(args.data, None)
+    fit = calibrate_file(args.data, None, allow_bent=args.force)
     cc, cc_x, cc_z = fit_constant_curvature(fit.data)
     if args.plot:
         from .calibration.figures import plot_fig4
@@ -85,7 +85,7 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     if args.check:
         from .simulation.loop import check_reachable
 
-        scenario = load_scenario(args.check)
+        scenario = load_scenario(args.check, force=args.force)
         check_reachable(scenario, scenario.build())
         print(f"{args.check}: ok")
         return 0
@@ -95,8 +95,20 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
 
 def _lesion_overrides(args: argparse.Namespace) -> dict[str, object]:
     """The [lesion] keys given on the command line (checked like a scenario file's)."""
-    keys = {k: getattr(args, k, None) for k in ("frame", "cutter_radius_mm", "voxel_mm", "spacing_mm")}
+    keys = {k: getattr(args, k, None) for k in ("frame", "cutter_radius_mm", "voxel_mm", "spacing_mm", "label")}
+    if args.transform is not None and args.frame is None:
+        keys["frame"] = "world"  # the transform maps the file into the world frame
     return {k: v for k, v in keys.items() if v is not None}
+
+
+def _read_lesion(args: argparse.Namespace, scenario: object, margin: float = 0.0) -> object:
+    """The lesion file of ``reach`` / ``sweep``, with the scenario's [lesion] keys and --transform."""
+    from .planning.lesion import load_lesion
+
+    opts = scenario.data["lesion"]  # type: ignore[attr-defined]
+    return load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),  # type: ignore[attr-defined]
+                       voxel=opts["voxel_mm"] * 1e-3, margin=margin, to_world=opts["to_world"] or None,
+                       transform=args.transform, label=opts["label"])
 
 
 def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
@@ -110,28 +122,36 @@ def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: lesion.frame)")
     parser.add_argument("--cutter-radius-mm", type=float, metavar="R",
                         help="radius of the cutter sphere at the tip [mm] (default: lesion.cutter_radius_mm)")
+    parser.add_argument("--transform", metavar="FILE",
+                        help="CT-to-robot registration, an ITK transform file (.tfm/.txt, LPS, robot "
+                             "fixed, CT moving); implies --frame world (see also lesion.to_world)")
+    parser.add_argument("--label", type=int, metavar="N",
+                        help="read label N of a label map (default: lesion.label; 0: a 0/1 mask)")
+    _add_force_argument(parser)
+
+
+def _add_force_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--force", action="store_true",
+                        help="skip the plausibility checks that can be skipped ([checks] allow)")
 
 
 def _cmd_reach(args: argparse.Namespace) -> int:
     import time
 
-    from .planning.lesion import load_lesion
     from .planning.reach import REACH_FILES, reach, reach_summary, write_reach
     from .scenario.schema import load_scenario
     from .simulation.loop import require_outputs
     from .simulation.outputs import OutputDirectory
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, force=args.force)
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
     require_outputs(plots=not args.no_plots, viewer=False)
     out = Path(args.out)
     OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
-    opts = scenario.data["lesion"]
     start = time.perf_counter()
-    lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
-                         voxel=opts["voxel_mm"] * 1e-3)
+    lesion = _read_lesion(args, scenario)
     report = reach(scenario, lesion)
     elapsed = time.perf_counter() - start
     write_reach(report, out, plots=not args.no_plots)
@@ -154,14 +174,13 @@ def _hole_argument(text: str) -> int | str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .planning.lesion import load_lesion
     from .scenario.schema import load_scenario
     from .simulation.loop import require_outputs
     from .simulation.outputs import OutputDirectory
     from .simulation.sweep import KNOWN_FILES, run_sweep, sweep_summary
 
     hole = _hole_argument(args.hole)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, force=args.force)
     keys = _lesion_overrides(args)
     overrides: dict[str, dict[str, object]] = {}
     if keys:
@@ -176,8 +195,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         scenario.hole_table(hole)
     opts = scenario.data["lesion"]
     margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"]) * 1e-3 + 2 * opts["voxel_mm"] * 1e-3
-    lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
-                         voxel=opts["voxel_mm"] * 1e-3, margin=margin)
+    lesion = _read_lesion(args, scenario, margin)
     progress = not args.quiet and sys.stderr.isatty()
     result = run_sweep(scenario, lesion, hole=hole, out_dir=args.out, plots=not args.no_plots,
                        progress=progress, viewer=not args.no_viewer)
@@ -208,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--path", help="path CSV with columns x_mm,y_mm,z_mm")
     which.add_argument("--path-kind", choices=["lesion", "smooth", "raster"],
                        help="built-in path instead of the scenario's")
-    sim.add_argument("--path-frame", choices=["hole", "world"], help="frame of the path points")
+    sim.add_argument("--path-frame", choices=["hole", "world"], help="frame of the path points (default: path.frame; auto: the frame the CSV records, "
+                          "else hole)")
     sim.add_argument("--speed", type=float, metavar="MM_S", help="tip reference speed [mm/s]")
     sim.add_argument("--plant", choices=["controller", "data"],
                      help="plant SDM: the controller's model or the raw-data interpolant")
@@ -217,18 +236,22 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-plots", action="store_true", help="skip the figures")
     sim.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")
     sim.add_argument("--quiet", action="store_true", help="print nothing on success")
+    _add_force_argument(sim)
     sim.set_defaults(func=_cmd_simulate)
 
     fit = sub.add_parser("fit", help="fit the SDM model (paper eq. 3) to calibration data")
     fit.add_argument("data", help="CSV with columns cable_mm,tip_x_mm,tip_z_mm")
     fit.add_argument("--out", required=True, help="calibration JSON to write")
     fit.add_argument("--plot", help="write the paper's Fig. 4 to this PNG")
+    fit.add_argument("--force", action="store_true",
+                     help="accept a straight tip off the shaft axis (a pre-bent SDM)")
     fit.set_defaults(func=_cmd_fit)
 
     scen = sub.add_parser("scenario", help="print the default scenario or check a file")
     group = scen.add_mutually_exclusive_group(required=True)
     group.add_argument("--dump", action="store_true", help="print the embedded default scenario")
     group.add_argument("--check", metavar="FILE", help="validate a scenario file and its set-up")
+    _add_force_argument(scen)
     scen.set_defaults(func=_cmd_scenario)
 
     rch = sub.add_parser("reach", help="how much of a lesion the SDM reaches through each screw hole")

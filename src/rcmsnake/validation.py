@@ -16,6 +16,7 @@ __all__ = [
     "finite_1d",
     "finite_scalar",
     "not_millimetres",
+    "rigid_transform",
     "straight_tip_problem",
     "unit_vector",
 ]
@@ -135,3 +136,34 @@ def straight_tip_problem(cable_mm: float, x_mm: float, z_mm: float) -> str:
         f"z = {z_mm:.2f} mm, {angle:.0f} deg off the shaft axis (at most {STRAIGHT_TIP_MAX_DEG:g} deg): "
         f"{hint}"
     )
+
+
+RIGID_TOLERANCE = 1e-4
+"""Largest |R^T R - I| of a rigid transform's 3x3 part: a registration printed to 6 digits is
+orthonormal to ~1e-6, a scaled or sheared one is off by 1e-2 or more."""
+
+
+def rigid_transform(matrix: object, what: str) -> np.ndarray:
+    """``matrix`` as a rigid 4x4 homogeneous transform (a rotation, det +1, and a translation),
+    a new float array, or raise InputError naming what is wrong."""
+    try:
+        m = np.array(matrix, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a 4x4 matrix of numbers (rows of 4), got {matrix!r}") from None
+    if m.shape != (4, 4):
+        raise InputError(f"{what} must be a 4x4 matrix (4 rows of 4 numbers), got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise InputError(f"{what} must be finite (no NaN or inf)")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise InputError(f"{what}: the bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    off = float(np.max(np.abs(r.T @ r - np.eye(3))))
+    if off > RIGID_TOLERANCE:
+        raise InputError(
+            f"{what} is not rigid: its 3x3 part is not a rotation (max |R^T R - I| = {off:.3g} > "
+            f"{RIGID_TOLERANCE:g}: a scaling or a shear); give a rigid registration in mm"
+        )
+    if float(np.linalg.det(r)) < 0.0:
+        raise InputError(f"{what} is a reflection (det -1), not a rotation: it would mirror the lesion; "
+                         "check the LPS/RAS axes")
+    return m

@@ -22,12 +22,14 @@ import numpy as np
 
 from .._revision import Tracked
 from ..errors import InputError
-from ..validation import as_vector, finite_scalar
+from ..validation import as_vector, finite_scalar, not_millimetres
 from .arm import DHArm, skew
 from .sdm import CABLE_TOLERANCE, SDM
 
 __all__ = ["CABLE_READING_SLACK", "CoupledRobot", "RobotState", "skew"]
 
+# [m] A tool longer than this (the UR10's reach is 1.3 m) is a length given in mm, not metres.
+MAX_TOOL_LENGTH = 2.0
 # How far a measured cable may lie outside the calibrated range and still be read [m].
 CABLE_READING_SLACK = 1e-4
 
@@ -203,6 +205,7 @@ class CoupledRobot(Tracked):
         if arm.dof != 6:
             raise InputError(f"the coupled robot needs a 6-joint arm, {arm.name} has {arm.dof}")
         tool_length = finite_scalar(tool_length, "tool_length", lo=0.0, lo_open=True, unit="m")
+        not_millimetres(tool_length, "tool_length", hi=MAX_TOOL_LENGTH)
         roll = finite_scalar(roll, "roll", unit="rad")
         self.arm = arm
         self.sdm = sdm

@@ -14,7 +14,10 @@ volume computations of ``rcmsnake reach`` and ``rcmsnake sweep`` run.
   ``[nifti]`` extra; 0/1 values, the image's affine in mm), used on their own grid.
 
 File coordinates are in mm, in the frame of hole 0 (``frame="hole"``, like paths) or in the
-world (``frame="world"``). The API is SI: positions [m], volumes [m^3].
+world (``frame="world"``). A lesion segmented on a CT in scanner coordinates is brought into the
+world by a rigid CT-to-robot registration: ``to_world`` (a 4x4 matrix [mm], file -> world) or
+``transform`` (an ITK transform file, see :func:`read_itk_transform`). A label map (integer
+labels) gives one lesion with ``label=N``. The API is SI: positions [m], volumes [m^3].
 """
 
 from __future__ import annotations
@@ -30,13 +33,14 @@ import numpy as np
 
 from ..errors import DataFileError, InputError, RcmSnakeError
 from ..fileio import atomic_file
-from ..validation import METRES_LOOK_MM, finite_scalar
+from ..validation import METRES_LOOK_MM, finite_scalar, rigid_transform
 from .paths import HoleFrame
 
 if TYPE_CHECKING:  # pragma: no cover
     import trimesh
 
-__all__ = ["FRAMES", "MAX_VOXELS", "MESH_SUFFIXES", "Lesion", "load_lesion", "write_lesion_npz"]
+__all__ = ["FRAMES", "MAX_VOXELS", "MESH_SUFFIXES", "Lesion", "load_lesion", "read_itk_transform",
+           "write_lesion_npz"]
 
 FRAMES = ("hole", "world")
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
@@ -57,12 +61,16 @@ class Lesion:
             voxel centre.
         source: The file it came from (for messages).
         mesh: The surface in the world frame [m] when read from a mesh, else None.
+        frame: The frame the file's coordinates were read in ("hole" or "world"), or None
+            when unknown or brought in by a CT-to-robot transform (used to hint at a frame
+            slip when the lesion is out of reach).
     """
 
     mask: np.ndarray
     affine: np.ndarray
     source: str
     mesh: trimesh.Trimesh | None = None
+    frame: str | None = None
     _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -151,45 +159,169 @@ class Lesion:
 
 
 # --------------------------------------------------------------------------- reading
-def load_lesion(path: str | os.PathLike[str], *, frame: str = "hole", hole: HoleFrame,
-                voxel: float = 0.5e-3, margin: float = 0.0) -> Lesion:
+def load_lesion(path: str | os.PathLike[str], *, frame: str | None = None, hole: HoleFrame,
+                voxel: float = 0.5e-3, margin: float = 0.0, to_world: object = None,
+                transform: str | os.PathLike[str] | None = None, label: int = 0) -> Lesion:
     """Read a lesion mesh (STL, OBJ, PLY) or voxel mask (``.npz``, NIfTI ``.nii``/``.nii.gz``)
     into a :class:`Lesion`.
 
     Args:
         path: The file. Coordinates in mm.
         frame: "hole": the file's coordinates are in ``hole``'s frame (hole 0's, origin at
-            the RCM, +z along the hole axis); "world": in the world frame.
+            the RCM, +z along the hole axis); "world": in the world frame. Default: "hole",
+            or "world" with a transform ("hole" with a transform is an error).
         hole: Hole 0's frame; a mesh's voxel grid is aligned with it.
         voxel: Edge of a voxel of a mesh's grid [m] (a mask keeps its own grid).
         margin: Empty border added on every side of the grid [m] (room for the sweep's
             over-cut accounting).
+        to_world: A rigid 4x4 transform [mm] from the file's coordinates (as the file holds
+            them: RAS for NIfTI) to the world frame.
+        transform: An ITK transform file of a CT-to-robot registration (the robot frame
+            fixed, the CT moving, both LPS; see :func:`read_itk_transform`): the lesion is
+            mapped by its inverse, a NIfTI mask's RAS coordinates first turned to LPS.
+        label: The label to read from a label map (integer labels; 0: the file is a 0/1
+            mask).
 
     Raises:
         DataFileError: unreadable, open or badly oriented mesh, malformed mask, empty
-            lesion, metres-looking or implausibly large coordinates; the message names
-            the file.
+            lesion, a label not in the mask, metres-looking or implausibly large coordinates,
+            a bad transform file; the message names the file.
+        InputError: a bad argument (frame, a non-rigid ``to_world``, both transforms).
     """
     p = Path(path)
+    if to_world is not None and transform is not None:
+        raise InputError("give the CT-to-robot transform once: to_world or transform, not both")
+    transformed = to_world is not None or transform is not None
+    if frame is None:
+        frame = "world" if transformed else "hole"
     if frame not in FRAMES:
         raise InputError(f"lesion frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+    if transformed and frame != "world":
+        raise InputError("a CT-to-robot transform maps the lesion into the world frame: use frame 'world'")
     if not isinstance(hole, HoleFrame):
         raise InputError(f"hole must be a HoleFrame, got {type(hole).__name__}")
+    if isinstance(label, bool) or not isinstance(label, (int, np.integer)) or label < 0:
+        raise InputError(f"lesion label must be a whole number >= 0 (0: a 0/1 mask), got {label!r}")
     voxel = finite_scalar(voxel, "lesion voxel", lo=0.0, lo_open=True, hi=0.01, unit="m")
     margin = finite_scalar(margin, "lesion margin", lo=0.0, hi=0.1, unit="m")
+    matrix = None if to_world is None else rigid_transform(to_world, "lesion to_world")
     if not p.is_file():
         raise DataFileError(f"{p}: lesion file not found" if not p.exists() else f"{p}: not a file")
     suffix = p.suffix.lower()
+    nifti = suffix == ".nii" or p.name.lower().endswith(".nii.gz")
+    if transform is not None:
+        # ITK's physical space is LPS; NIfTI files are RAS (nibabel's affine), which ITK
+        # turns to LPS when it reads them, and so do we: x and y negated.
+        ras_to_lps = np.diag([-1.0, -1.0, 1.0, 1.0]) if nifti else np.eye(4)
+        matrix = np.linalg.inv(read_itk_transform(transform)) @ ras_to_lps
+    read = _Read(p, frame, hole, voxel, margin, matrix, int(label))
     if suffix == ".npz":
-        return _load_npz(p, frame, hole, voxel, margin)
-    if suffix == ".nii" or p.name.lower().endswith(".nii.gz"):
-        return _load_nifti(p, frame, hole, voxel, margin)
+        return _load_npz(read)
+    if nifti:
+        return _load_nifti(read)
     if suffix in MESH_SUFFIXES:
-        return _load_mesh(p, frame, hole, voxel, margin)
+        return _load_mesh(read)
     raise DataFileError(
         f"{p}: unknown lesion format {suffix or '(no suffix)'!r}; expected a mesh "
         f"({', '.join(MESH_SUFFIXES)}) or a voxel mask (.npz, .nii, .nii.gz)"
     )
+
+
+@dataclass(frozen=True)
+class _Read:
+    """How to read one lesion file (the arguments of :func:`load_lesion`, checked)."""
+
+    path: Path
+    frame: str
+    hole: HoleFrame
+    voxel: float
+    margin: float
+    to_world: np.ndarray | None  # rigid 4x4 [mm], file -> world
+    label: int
+
+    @property
+    def recorded_frame(self) -> str | None:
+        return None if self.to_world is not None else self.frame
+
+    def file_to_frame(self, points_mm: np.ndarray) -> np.ndarray:
+        """File coordinates [mm] (N, 3) -> coordinates in ``frame`` [mm]."""
+        if self.to_world is None:
+            return points_mm
+        return points_mm @ self.to_world[:3, :3].T + self.to_world[:3, 3]
+
+
+# ITK transform types with the affine parameter layout: 9 matrix entries (row-major), then
+# the translation; FixedParameters: the centre of rotation.
+_ITK_AFFINE_TYPES = ("AffineTransform", "MatrixOffsetTransformBase")
+
+
+def read_itk_transform(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read an ITK text transform file (``.tfm``, ``.txt``: ``AffineTransform_double_3_3``,
+    as written by ITK, SimpleITK, 3D Slicer, ANTs, elastix) as a rigid 4x4 matrix [mm].
+
+    ITK's convention: the matrix maps points of the *fixed* space to the *moving* space,
+    ``p_moving = M (p_fixed - c) + c + t`` with ``Parameters: M (9, row-major) t (3)`` and
+    ``FixedParameters: c (3)``, both spaces in LPS mm. For a CT-to-robot registration (the
+    robot frame fixed, the CT moving) its inverse brings the CT into the robot's frame.
+
+    Raises:
+        DataFileError: unreadable or binary file, not exactly one 3-D affine transform,
+            wrong parameter counts, non-finite numbers, a non-rigid matrix.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as err:
+        raise DataFileError(f"{p}: cannot read the transform file: {err.strerror or err}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise DataFileError(f"{p}: not a text ITK transform file (.tfm, .txt); convert a binary "
+                            "(.h5, .mat) transform to text first") from None
+    kinds, params, fixed = [], None, None
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        key = key.strip()
+        if not sep or key.startswith("#"):
+            continue
+        if key == "Transform":
+            kinds.append(value.strip())
+        elif key in ("Parameters", "FixedParameters"):
+            try:
+                numbers = [float(v) for v in value.split()]
+            except ValueError:
+                raise DataFileError(f"{p}: {key}: not a list of numbers: {value.strip()[:60]!r}") from None
+            if key == "Parameters":
+                params = numbers
+            else:
+                fixed = numbers
+    if len(kinds) != 1:
+        raise DataFileError(
+            f"{p}: an ITK transform file with exactly one transform is needed, found {len(kinds)}"
+            f"{' (' + ', '.join(kinds) + ')' if kinds else ''}"
+        )
+    kind = kinds[0]
+    name, _, dims = kind.partition("_")
+    if name not in _ITK_AFFINE_TYPES or not dims.endswith("_3_3"):
+        raise DataFileError(f"{p}: transform type {kind!r} is not a 3-D affine transform "
+                            "(AffineTransform_double_3_3)")
+    if params is None or len(params) != 12:
+        raise DataFileError(f"{p}: Parameters must hold 12 numbers (9 of the matrix, 3 of the "
+                            f"translation), got {0 if params is None else len(params)}")
+    fixed = [0.0, 0.0, 0.0] if fixed is None else fixed
+    if len(fixed) != 3:
+        raise DataFileError(f"{p}: FixedParameters must hold the 3 coordinates of the centre, got {len(fixed)}")
+    if not all(map(math.isfinite, params + fixed)):
+        raise DataFileError(f"{p}: the transform holds NaN or inf")
+    m = np.array(params[:9]).reshape(3, 3)
+    t, c = np.array(params[9:]), np.array(fixed)
+    out = np.eye(4)
+    out[:3, :3] = m
+    out[:3, 3] = t + c - m @ c
+    try:
+        return rigid_transform(out, f"{p}: the transform")
+    except InputError as err:
+        raise DataFileError(str(err)) from None
 
 
 def _import_trimesh() -> Any:
@@ -203,7 +335,10 @@ def _import_trimesh() -> Any:
     return trimesh
 
 
-def _load_mesh(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float) -> Lesion:
+def _load_mesh(read: _Read) -> Lesion:
+    p, frame, hole, voxel, margin = read.path, read.frame, read.hole, read.voxel, read.margin
+    if read.label:
+        raise DataFileError(f"{p}: a mesh has no labels: --label (lesion.label) is for voxel label maps")
     trimesh = _import_trimesh()
     try:
         # process=False: check the raw numbers first, then merge the vertices ourselves.
@@ -228,7 +363,7 @@ def _load_mesh(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float
         )
     if not mesh.is_winding_consistent:
         raise DataFileError(f"{p}: the lesion mesh's faces are not consistently oriented; fix the normals")
-    v_mm = np.asarray(mesh.vertices, dtype=float)
+    v_mm = read.file_to_frame(np.asarray(mesh.vertices, dtype=float))
     _check_extent(p, v_mm.max(axis=0) - v_mm.min(axis=0))
     v_m = v_mm * 1e-3
     v_world = hole.to_world(v_m) if frame == "hole" else v_m
@@ -239,7 +374,8 @@ def _load_mesh(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float
     affine[:3, :3] = hole.rotation * voxel
     affine[:3, 3] = hole.to_world(lower)
     world_mesh = trimesh.Trimesh(vertices=v_world, faces=faces, process=False)
-    return _checked(Lesion(mask, affine, str(p), world_mesh), p, f"at {voxel * 1e3:g} mm voxels")
+    return _checked(Lesion(mask, affine, str(p), world_mesh, read.recorded_frame), p,
+                    f"at {voxel * 1e3:g} mm voxels")
 
 
 def _check_extent(p: Path, extent_mm: np.ndarray) -> None:
@@ -353,7 +489,8 @@ def _add_crossings(winding: np.ndarray, tri: np.ndarray, area2: np.ndarray, px: 
     np.add.at(winding, (ci[inside], cj[inside], k), (-orient[inside]).astype(np.int16))
 
 
-def _load_npz(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float) -> Lesion:
+def _load_npz(read: _Read) -> Lesion:
+    p, frame = read.path, read.frame
     try:
         with np.load(p, allow_pickle=False) as data:
             keys = set(data.files)
@@ -370,14 +507,20 @@ def _load_npz(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float)
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise DataFileError(f"{p}: cannot read the lesion mask (.npz): {err}") from None
+    if recorded is not None and read.to_world is not None:
+        raise DataFileError(
+            f"{p}: the file records frame {recorded!r}: it is already in the robot's frames, so a "
+            "CT-to-robot transform does not apply; read it without one"
+        )
     if recorded is not None and recorded != frame:
         raise DataFileError(
             f"{p}: the file records frame {recorded!r} but frame {frame!r} was asked: pass --frame {recorded}"
         )
-    return _from_mask(p, raw_mask, raw_affine, frame, hole, margin, "'mask'", "'affine'")
+    return _from_mask(read, raw_mask, raw_affine, "'mask'", "'affine'")
 
 
-def _load_nifti(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: float) -> Lesion:
+def _load_nifti(read: _Read) -> Lesion:
+    p = read.path
     try:
         import nibabel
     except ImportError as err:
@@ -394,26 +537,22 @@ def _load_nifti(p: Path, frame: str, hole: HoleFrame, voxel: float, margin: floa
         raise DataFileError(f"{p}: cannot read the lesion mask (NIfTI): {detail}") from None
     if raw_mask.ndim == 4 and raw_mask.shape[3] == 1:  # a single volume stored as 4-D
         raw_mask = raw_mask[..., 0]
-    return _from_mask(p, raw_mask, raw_affine, frame, hole, margin, "the image", "its affine")
+    return _from_mask(read, raw_mask, raw_affine, "the image", "its affine")
 
 
-def _from_mask(p: Path, raw_mask: np.ndarray, raw_affine: np.ndarray, frame: str, hole: HoleFrame,
-               margin: float, mask_name: str, affine_name: str) -> Lesion:
-    """A lesion from a 0/1 voxel mask and its affine (voxel index -> mm, ``frame``)."""
+def _from_mask(read: _Read, raw_mask: np.ndarray, raw_affine: np.ndarray, mask_name: str,
+               affine_name: str) -> Lesion:
+    """A lesion from a 0/1 voxel mask (or label ``read.label`` of a label map) and its affine
+    (voxel index -> mm in the file's coordinates)."""
+    p, frame, hole, margin = read.path, read.frame, read.hole, read.margin
     if raw_mask.ndim != 3:
         raise DataFileError(f"{p}: {mask_name} must be a 3-D array, got shape {raw_mask.shape}")
-    if raw_mask.dtype == bool:
+    if raw_mask.dtype == bool and not read.label:
         mask = raw_mask
-    elif raw_mask.dtype.kind in "iuf":
+    elif raw_mask.dtype.kind in "iufb":
         if raw_mask.dtype.kind == "f" and not np.all(np.isfinite(raw_mask)):
             raise DataFileError(f"{p}: {mask_name} holds NaN or inf values")
-        if not np.all((raw_mask == 0) | (raw_mask == 1)):
-            values = np.unique(raw_mask)
-            raise DataFileError(
-                f"{p}: {mask_name} must hold only 0 and 1 (or booleans), got values "
-                f"{values[:6].tolist()}{' ...' if len(values) > 6 else ''}; a label map? keep one label"
-            )
-        mask = raw_mask == 1
+        mask = _pick_label(p, raw_mask, read.label, mask_name)
     else:
         raise DataFileError(f"{p}: {mask_name} must be boolean or numeric 0/1, got dtype {raw_mask.dtype}")
     if raw_affine.shape != (4, 4) or raw_affine.dtype.kind not in "iuf":
@@ -423,6 +562,8 @@ def _from_mask(p: Path, raw_mask: np.ndarray, raw_affine: np.ndarray, frame: str
         _check_affine(affine_mm, f"{p}: {affine_name}")
     except InputError as err:
         raise DataFileError(str(err)) from None
+    if read.to_world is not None:
+        affine_mm = read.to_world @ affine_mm
     if not mask.any():
         raise DataFileError(f"{p}: the lesion mask is empty (no voxel is 1)")
     idx = np.argwhere(mask)
@@ -440,7 +581,33 @@ def _from_mask(p: Path, raw_mask: np.ndarray, raw_affine: np.ndarray, frame: str
     affine[:3, 3] -= pad * affine[:3, :3].sum(axis=1)
     if frame == "hole":
         affine = hole.matrix @ affine
-    return _checked(Lesion(np.ascontiguousarray(mask), affine, str(p), None), p, "")
+    return _checked(Lesion(np.ascontiguousarray(mask), affine, str(p), None, read.recorded_frame), p, "")
+
+
+def _labels_text(values: np.ndarray) -> str:
+    shown = [int(v) if float(v).is_integer() else float(v) for v in values[:8]]
+    return f"{shown}{' ...' if len(values) > 8 else ''}"
+
+
+def _pick_label(p: Path, raw: np.ndarray, label: int, mask_name: str) -> np.ndarray:
+    """The voxels of ``label`` (0: a 0/1 mask, its 1s) of a numeric mask or label map."""
+    if not label:
+        if not np.all((raw == 0) | (raw == 1)):
+            values = np.unique(raw)
+            raise DataFileError(
+                f"{p}: {mask_name} must hold only 0 and 1 (or booleans), got values "
+                f"{_labels_text(values)}; a label map? pick one label with --label N (lesion.label)"
+            )
+        return raw == 1
+    if raw.dtype.kind == "f" and not np.all(raw == np.round(raw)):
+        raise DataFileError(f"{p}: {mask_name} holds non-integer values: not a label map")
+    mask = raw == label
+    if not mask.any():
+        present = np.unique(raw)
+        present = present[present != 0]
+        raise DataFileError(f"{p}: label {label} is not in {mask_name} (labels present: "
+                            f"{_labels_text(present) if present.size else 'none'})")
+    return mask
 
 
 def _check_affine(affine: np.ndarray, what: str) -> None:

@@ -85,6 +85,11 @@ class HoleFrame:
 
     def __post_init__(self) -> None:
         origin = as_vector(self.origin, 3, "hole origin").copy()
+        if np.abs(origin).max() * 1000.0 > _IMPLAUSIBLE_MM:
+            raise InputError(
+                f"hole origin {origin.tolist()} m lies beyond {_IMPLAUSIBLE_MM / 1000:g} m of the arm's base: "
+                f"did you mean {(origin * 1e-3).tolist()} m? (the API takes metres)"
+            )
         axis = as_vector(self.axis, 3, "hole axis").copy()
         norm = float(np.linalg.norm(axis))
         if norm < 1e-12:

@@ -53,6 +53,7 @@ from ..errors import DataFileError, InputError, RcmSnakeError, ScenarioError, Un
 from ..validation import finite_scalar
 from .lesion import Lesion
 from .paths import HoleFrame
+from .workspace import out_of_reach_hint
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..kinematics.sdm import SDM
@@ -590,11 +591,15 @@ def _out_of_reach_message(lesion: Lesion, usable: list[HoleReach], ws: TipWorksp
     for h in usable:
         r = np.linalg.norm(h.hole.to_hole(lesion.points()), axis=1) * 1e3
         parts.append(f"hole {h.index}: {r.min():.0f}-{r.max():.0f} mm from its RCM")
+    hole0 = next((h.hole for h in usable if h.index == 0), None)  # the frame of hole-frame files
+    hint = "" if hole0 is None else out_of_reach_hint(
+        lesion.points(), hole0, lesion.frame, lambda p: float(np.mean(ws.within(p, cutter_radius))),
+        option="--frame")
     return (
         f"{lesion.source}: the lesion is entirely out of reach of every hole the arm can use "
         f"({'; '.join(parts)}); the tip reaches {ws.r0 * 1e3:.0f}-{ws.r_max * 1e3:.0f} mm from the RCM "
         f"within {math.degrees(ws.phi_max):.0f} deg of the hole axis (cutter radius "
-        f"{cutter_radius * 1e3:g} mm)"
+        f"{cutter_radius * 1e3:g} mm){hint}"
     )
 
 

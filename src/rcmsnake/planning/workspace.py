@@ -14,12 +14,18 @@ the arm's own reach is checked by running the controller.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
 from ..kinematics.sdm import SDM
+from .paths import HoleFrame
 
-__all__ = ["unreachable_points"]
+__all__ = ["FITS_FRACTION", "out_of_reach_hint", "unreachable_points"]
+
+FITS_FRACTION = 0.5
+"""A file out of reach in its frame "fits" the other frame (or the flipped hole axis) when at
+least this share of its points is reachable there."""
 
 
 def unreachable_points(sdm: SDM, points_hole: np.ndarray, *, min_depth: float, max_depth: float,
@@ -52,3 +58,40 @@ def unreachable_points(sdm: SDM, points_hole: np.ndarray, *, min_depth: float, m
         if not np.any(depth_ok & angle_ok & (xb <= r + tol)):
             bad.append(i)
     return np.array(bad, dtype=int)
+
+
+def out_of_reach_hint(points_world: np.ndarray, hole: HoleFrame, frame: str | None,
+                      reachable_share: Callable[[np.ndarray], float], *, option: str) -> str:
+    """The probable slip behind a file whose every point is out of reach, as text to append
+    to the error (``""`` when neither explanation fits).
+
+    Two slips are tried, in this order:
+
+    * the other frame: the file's numbers read in the hole frame instead of the world (or
+      the reverse) fit -> ``"did you mean `--frame world`?"`` (``option`` names the flag);
+    * a hole axis pointing out of the body: with world-frame points, the points lie on the
+      outer side of the RCM (negative depth along the axis) and the flipped axis fits.
+
+    Args:
+        points_world: The points as read, world frame [m] (N, 3).
+        hole: The frame the file's hole-frame coordinates refer to (hole 0).
+        frame: The frame the points were read in ("hole", "world"; None: unknown, e.g. a
+            lesion brought in by a CT transform, so no frame hint).
+        reachable_share: Hole-frame points (N, 3) [m] -> share of them in reach.
+    """
+    pts = np.asarray(points_world, dtype=float).reshape(-1, 3)
+    if frame in ("hole", "world"):
+        # hole: world = H p_file, so p_file (read as world) = H^-1 world; world: the reverse.
+        other = "world" if frame == "hole" else "hole"
+        alt = hole.to_hole(pts) if frame == "hole" else hole.to_world(pts)
+        if reachable_share(hole.to_hole(alt)) >= FITS_FRACTION:
+            return f"; in the {other} frame it would fit: did you mean `{option} {other}`?"
+    if frame == "world":
+        depth = (pts - hole.origin) @ hole.axis
+        if float(np.median(depth)) < 0.0:
+            flipped = HoleFrame(hole.origin, -hole.axis)
+            if reachable_share(flipped.to_hole(pts)) >= FITS_FRACTION:
+                axis = (np.round(-hole.axis, 4) + 0.0).tolist()
+                return (f"; the points lie outside the body, behind the RCM along the hole axis (which "
+                        f"points into the body): is the axis' sign flipped? did you mean axis = {axis}?")
+    return ""

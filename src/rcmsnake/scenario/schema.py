@@ -32,12 +32,12 @@ from ..control.fixtures import (
     VirtualRCM,
 )
 from ..control.tasks import ShaftCenteringTask
-from ..errors import DataFileError, RcmSnakeError, ScenarioError
+from ..errors import DataFileError, InputError, RcmSnakeError, ScenarioError
 from ..kinematics.arm import ARM_PRESETS, DHArm
 from ..kinematics.robot import CoupledRobot
 from ..kinematics.sdm import SDMModel
 from ..planning.paths import BUILTIN_PATHS, HoleFrame, read_path_csv_file
-from ..validation import did_you_mean, straight_tip_problem
+from ..validation import did_you_mean, rigid_transform, straight_tip_problem
 
 __all__ = [
     "PLAUSIBILITY_CHECKS",
@@ -46,7 +46,6 @@ __all__ = [
     "default_scenario_text",
     "initial_configuration",
     "load_scenario",
-    "rigid_transform",
 ]
 
 SCHEMA_VERSION = 1
@@ -266,7 +265,10 @@ def _validate(data: dict[str, Any], origin: str) -> None:
             )
     lesion = data["lesion"]
     if lesion["to_world"]:
-        rigid_transform(lesion["to_world"], f"{origin}: 'lesion.to_world'")
+        try:
+            rigid_transform(lesion["to_world"], f"{origin}: 'lesion.to_world'")
+        except InputError as err:
+            raise ScenarioError(str(err)) from None
         if lesion["frame"] != "world":
             raise ScenarioError(
                 f"{origin}: 'lesion.to_world' maps the lesion file into the world frame: set "
@@ -319,35 +321,6 @@ def _plausible(data: dict[str, Any], origin: str) -> None:
         )
 
 
-def rigid_transform(matrix: object, what: str) -> np.ndarray:
-    """``matrix`` as a rigid 4x4 homogeneous transform (rotation, det +1, and translation), or
-    raise ScenarioError naming what is wrong."""
-    try:
-        m = np.array(matrix, dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{what} must be a 4x4 matrix of numbers (a nested list), got {matrix!r}") from None
-    if m.shape != (4, 4):
-        raise ScenarioError(f"{what} must be a 4x4 matrix (4 rows of 4 numbers), got shape {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ScenarioError(f"{what} must be finite (no NaN or inf)")
-    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ScenarioError(f"{what}: the bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
-    r = m[:3, :3]
-    # A registration printed to 6 digits is orthonormal to ~1e-6; a scaled or sheared one is off
-    # by 1e-2 or more. Rotations only: a reflection would mirror the lesion.
-    off = float(np.max(np.abs(r.T @ r - np.eye(3))))
-    if off > RIGID_TOLERANCE:
-        raise ScenarioError(
-            f"{what} is not rigid: its 3x3 part is not a rotation (|R^T R - I| = {off:.3g} > "
-            f"{RIGID_TOLERANCE:g}; scaling or shear); give a rigid CT-to-robot registration in mm"
-        )
-    if np.linalg.det(r) < 0:
-        raise ScenarioError(f"{what} is a reflection (det -1), not a rotation: it would mirror the lesion; "
-                            "check the LPS/RAS axes")
-    return m
-
-
-RIGID_TOLERANCE = 1e-4
 
 
 def _check_table(table: object, where: str, origin: str, *, required: tuple[str, ...],

@@ -38,7 +38,7 @@ from ..control.fixtures import JointVelocityLimits, ShaftConeFixture
 from ..errors import ScenarioError, UnreachableError
 from ..kinematics.robot import CoupledRobot
 from ..planning.paths import Reference
-from ..planning.workspace import unreachable_points
+from ..planning.workspace import out_of_reach_hint, unreachable_points
 from ..scenario import Scenario, Setup
 from .faults import FaultInjector
 from .metrics import comparison_table
@@ -168,6 +168,8 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
     if reference is None:
         check_reachable(scenario, setup)
         reference = Reference(setup.path_world, setup.speed)
+    else:  # the scenario's own path was checked by build()
+        scenario.check_run_length(reference.duration, "the reference")
     controller = setup.controller
     dt = controller.dt
     ticks = _tick_count(reference.duration / dt,
@@ -314,11 +316,15 @@ def check_reachable(scenario: Scenario, setup: Setup) -> None:
     d = scenario.data
     cone = math.radians(d["fixtures"]["cone_max_deg"])
     points_hole = setup.hole.to_hole(setup.path_world)
-    bad = unreachable_points(
-        setup.robot.sdm, points_hole, min_depth=d["insertion"]["min_depth_mm"] * 1e-3,
-        max_depth=d["insertion"]["max_depth_mm"] * 1e-3, cone=cone, radius=setup.radius,
-        cable_lo=d["fixtures"]["cable_min_mm"] * 1e-3, cable_hi=d["fixtures"]["cable_max_mm"] * 1e-3,
-    )
+
+    def unreachable(points: np.ndarray) -> np.ndarray:
+        return unreachable_points(
+            setup.robot.sdm, points, min_depth=d["insertion"]["min_depth_mm"] * 1e-3,
+            max_depth=d["insertion"]["max_depth_mm"] * 1e-3, cone=cone, radius=setup.radius,
+            cable_lo=d["fixtures"]["cable_min_mm"] * 1e-3, cable_hi=d["fixtures"]["cable_max_mm"] * 1e-3,
+        )
+
+    bad = unreachable(points_hole)
     if bad.size:
         i = int(bad[0])
         p = np.round(points_hole[i] * 1e3, 2).tolist()
@@ -331,7 +337,10 @@ def check_reachable(scenario: Scenario, setup: Setup) -> None:
             f"{where}: point {p} mm (hole frame) cannot be reached by the SDM through the hole (insertion "
             f"{d['insertion']['min_depth_mm']}-{d['insertion']['max_depth_mm']} mm, cone "
             f"{d['fixtures']['cone_max_deg']} deg); {bad.size} of {len(points_hole)} points are "
-            "out of reach"
+            "out of reach" + (out_of_reach_hint(setup.path_world, setup.hole, setup.path_frame,
+                                                lambda p: 1.0 - unreachable(p).size / len(p),
+                                                option="--path-frame")
+                              if bad.size == len(points_hole) else "")
         )
 
 
