@@ -88,10 +88,11 @@ def unit_vector(value: object, name: str) -> np.ndarray:
 _SLIP_FACTORS = (1e3, 1e-3, 10.0, 0.1)
 
 
-def did_you_mean(value: float, lo: float, hi: float, unit: str) -> str:
-    """``"did you mean 300 mm?"`` for the first unit slip (x1000, /1000, x10, /10) that brings
-    ``value`` into the plausible range [lo, hi], else ``""``."""
-    for factor in _SLIP_FACTORS:
+def did_you_mean(value: float, lo: float, hi: float, unit: str,
+                 factors: tuple[float, ...] = _SLIP_FACTORS) -> str:
+    """``"did you mean 300 mm?"`` for the first unit slip (by default x1000, /1000, x10, /10)
+    that brings ``value`` into the plausible range [lo, hi], else ``""``."""
+    for factor in factors:
         guess = value * factor
         if lo <= guess <= hi:
             return f"did you mean {guess:.6g} {unit}?"
@@ -128,9 +129,12 @@ def straight_tip_problem(cable_mm: float, x_mm: float, z_mm: float) -> str:
     angle = math.degrees(math.atan2(abs(x_mm), z_mm))
     if angle <= STRAIGHT_TIP_MAX_DEG:
         return ""
-    hint = ("are the x and z columns swapped? (tip_z_mm runs along the shaft)"
-            if abs(x_mm) > abs(z_mm) else "is the sign of z flipped? (+z runs along the shaft, "
-            "away from the snake base)")
+    if abs(x_mm) > abs(z_mm):
+        hint = "are the x and z columns swapped? (tip_z_mm runs along the shaft)"
+    elif z_mm < 0.0:
+        hint = "is the sign of z flipped? (+z runs along the shaft, away from the snake base)"
+    else:
+        hint = "is the SDM bent at zero cable (a pre-loaded cable, a turned snake base)?"
     return (
         f"the tip at {cable_mm:g} mm of cable (the straight SDM) lies at x = {x_mm:.2f} mm, "
         f"z = {z_mm:.2f} mm, {angle:.0f} deg off the shaft axis (at most {STRAIGHT_TIP_MAX_DEG:g} deg): "

@@ -61,6 +61,7 @@ MAX_CSV_ROWS = 1_000_000
 """A path file with more data rows than this is refused (a 1 kHz path of 16 min)."""
 _MAX_LINE_BYTES = 1 << 20
 _IMPLAUSIBLE_MM = 2000.0  # [mm]: farther than the arm reaches
+_MM_LOOK_M = 10.0  # [m]: a hole origin this far from the base was given in mm (the API takes metres)
 # Below this angle [deg] to world x, the hole frame takes its x axis from world y.
 _X_REF_MIN_ANGLE = 10.0
 
@@ -85,9 +86,9 @@ class HoleFrame:
 
     def __post_init__(self) -> None:
         origin = as_vector(self.origin, 3, "hole origin").copy()
-        if np.abs(origin).max() * 1000.0 > _IMPLAUSIBLE_MM:
+        if np.abs(origin).max() > _MM_LOOK_M:
             raise InputError(
-                f"hole origin {origin.tolist()} m lies beyond {_IMPLAUSIBLE_MM / 1000:g} m of the arm's base: "
+                f"hole origin {origin.tolist()} m lies beyond {_MM_LOOK_M:g} m of the arm's base: "
                 f"did you mean {(origin * 1e-3).tolist()} m? (the API takes metres)"
             )
         axis = as_vector(self.axis, 3, "hole axis").copy()

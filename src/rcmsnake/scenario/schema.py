@@ -71,6 +71,7 @@ MIN_RATE_HZ = 10.0
 # A run longer than this many control ticks or seconds of path is a slip of a speed or a rate
 # (0.005 mm/s: 2.56 million ticks and a 460 MB trajectory.csv), not a plan.
 MAX_RUN_TICKS = 1_000_000
+PLAUSIBLE_TIP_SPEED_MM_S = 100.0  # [mm/s] the fastest a slip's suggested tip speed may be
 MAX_RUN_S = 3600.0
 # Keys naming a file: resolved against the scenario file's folder when read.
 _FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"))
@@ -687,7 +688,7 @@ class Scenario:
             return
         speed = self.data["path"]["speed_mm_s"]
         fit = max(ticks / MAX_RUN_TICKS, duration / MAX_RUN_S)  # how much faster would fit
-        hint = did_you_mean(speed, speed * fit, MAX_PATH_SPEED_MM_S, "mm/s")
+        hint = did_you_mean(speed, speed * fit, PLAUSIBLE_TIP_SPEED_MM_S, "mm/s", (1e3,))  # m/s?
         hint = (f"'path.speed_mm_s' = {speed:g} mm/s: {hint}" if hint
                 else "check path.speed_mm_s (mm/s), control.rate_hz and the path's length (mm)")
         raise ScenarioError(
