@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rcmsnake.cli import main
-from rcmsnake.planning.paths import read_path_csv
+from rcmsnake.planning.paths import read_path_csv, read_path_csv_file
 from rcmsnake.simulation.recorders import COLUMNS
 from rcmsnake.simulation.sweep import COVERAGE_KEYS, SWEEP_FILES
 
@@ -37,6 +37,19 @@ def sweep_run(tmp_path_factory):
     return code, out
 
 
+def test_simulate_follows_the_sweeps_path_in_the_frame_it_records(sweep_run, tmp_path, capsys):
+    """Regression (issue 18): simulate --path read the sweep's world-frame path.csv in the hole
+    frame and refused it as out of reach."""
+    code, out = sweep_run
+    assert code == 0
+    sim = tmp_path / "sim"
+    rc = main(["simulate", "--path", str(out / "path.csv"), "--speed", "40", "--out", str(sim),
+               "--no-plots", "--no-viewer", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    metrics = json.loads((sim / "metrics.json").read_text())
+    assert metrics["scenario"]["path"]["frame"] == "auto" and metrics["infeasible_ticks"] == 0
+
+
 def test_sweep_writes_every_output(sweep_run):
     code, out = sweep_run
     assert code == 0
@@ -57,6 +70,7 @@ def test_sweep_writes_every_output(sweep_run):
     assert len(rows) == coverage["ticks"]
     path = read_path_csv(out / "path.csv")  # world frame, mm columns
     assert path.shape[0] > 10
+    assert read_path_csv_file(out / "path.csv").frame == "world"  # recorded: # frame = world
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["path_kind"] == "sweep" and metrics["infeasible_ticks"] == 0
     with np.load(out / "lesion.npz") as npz:
