@@ -13,7 +13,6 @@ from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError, InputError, ScenarioError, UnreachableError
 from rcmsnake.planning.lesion import load_lesion, read_itk_transform
 from rcmsnake.planning.paths import (
-    HoleFrame,
     lesion_boundary,
     read_path_csv,
     read_path_csv_file,
@@ -163,7 +162,8 @@ def test_a_world_path_behind_the_rcm_suggests_a_flipped_hole_axis(tmp_path):
     s = SCENARIO.with_overrides(path={"kind": "csv", "file": str(f)}, hole={"axis": axis},
                                 checks={"allow": ["below_base"]})
     with pytest.raises(UnreachableError, match=r"behind the RCM along the hole axis .*is the axis' sign "
-                                               r"flipped\? did you mean axis = \[-0\.1961, 0\.0, -0\.9806\]\?"):
+                                               r"flipped\? did you mean axis = "
+                                               r"\[-0\.1961, 0\.0, -0\.9806\]\?"):
         check_reachable(s, s.build())
 
 
@@ -191,7 +191,8 @@ def test_to_world_brings_a_ct_mask_onto_the_world_lesion(tmp_path):
         load_lesion(tmp_path / "ct.npz", hole=HOLE, frame="hole", to_world=T_CT_TO_WORLD)
 
 
-def _write_tfm(path: Path, fixed_to_moving: np.ndarray, centre=(0.0, 0.0, 0.0), kind="AffineTransform_double_3_3"):
+def _write_tfm(path: Path, fixed_to_moving: np.ndarray, centre=(0.0, 0.0, 0.0),
+               kind="AffineTransform_double_3_3"):
     """An ITK text transform file of ``fixed_to_moving`` [mm], with rotation centre ``centre``."""
     m, offset, c = fixed_to_moving[:3, :3], fixed_to_moving[:3, 3], np.asarray(centre)
     t = offset - c + m @ c  # ITK: p' = M (p - c) + c + t
@@ -244,7 +245,8 @@ def test_reach_runs_on_a_ct_mask_with_transform_and_label(tmp_path, capsys):
     ([[1, 0, 0, math.nan], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "must be finite"),
     ([[1, 0, 0], [0, 1, 0], [0, 0, 1]], "must be a 4x4 matrix"),
 ])
-def test_a_bad_to_world_is_refused_by_the_scenario_in_one_line(tmp_path, capsys, monkeypatch, matrix, fragment):
+def test_a_bad_to_world_is_refused_by_the_scenario_in_one_line(tmp_path, capsys, monkeypatch, matrix,
+                                                               fragment):
     monkeypatch.chdir(tmp_path)
     rows = np.asarray(matrix, dtype=float).tolist()
     text = "[lesion]\nframe = \"world\"\nto_world = " + str(rows) + "\n"
@@ -313,7 +315,8 @@ def test_a_missing_label_is_refused_on_the_command_line(tmp_path, capsys, monkey
     monkeypatch.chdir(tmp_path)
     mask, affine = _box_mask(np.eye(4))
     np.savez(tmp_path / "m.npz", mask=mask, affine=affine)
-    rc, _, err = run_cli(["sweep", "m.npz", "--label", "7", "--out", "out", "--no-plots", "--no-viewer"], capsys)
+    rc, _, err = run_cli(["sweep", "m.npz", "--label", "7", "--out", "out", "--no-plots", "--no-viewer"],
+                         capsys)
     assert_clean_error(rc, err, "label 7 is not in 'mask' (labels present: [1])")
     assert not (tmp_path / "out").exists()
 

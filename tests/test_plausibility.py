@@ -56,7 +56,8 @@ def test_a_tool_length_in_another_unit_is_refused_with_the_value_in_mm(value, sl
 
 def test_the_plausible_tool_lengths_are_accepted():
     for value in (56.0, 120.0, 1000.0):  # (the flange must stay behind the 55 mm deepest insertion)
-        assert load_scenario().with_overrides(robot={"tool_length_mm": value}).data["robot"]["tool_length_mm"] == value
+        s = load_scenario().with_overrides(robot={"tool_length_mm": value})
+        assert s.data["robot"]["tool_length_mm"] == value
 
 
 def test_a_flange_inside_the_body_is_refused_even_when_forced():
@@ -115,7 +116,8 @@ def test_a_long_run_on_purpose_builds_with_the_override():
 def test_a_flipped_hole_axis_folds_the_arm_below_its_base_and_is_refused():
     s = load_scenario().with_overrides(hole={"axis": [0.2, 0.0, 1.0]})
     with pytest.raises(ScenarioError, match=r"below the UR5's base plane \(z = 0\): is the hole axis' "
-                                            r"sign flipped\?.*did you mean axis = \[-0\.1961, 0\.0, -0\.9806\]"):
+                                            r"sign flipped\?.*did you mean axis = "
+                                            r"\[-0\.1961, 0\.0, -0\.9806\]"):
         s.build()
     allowed = s.with_overrides(checks={"allow": ["below_base"]})
     setup = allowed.build()
@@ -192,7 +194,8 @@ def test_a_pre_bent_sdm_is_fitted_on_purpose_only():
     c, s = math.cos(turn), math.sin(turn)
     bent = type(data)(cable=data.cable, tip_x=c * data.tip_x + s * data.tip_z,
                       tip_z=-s * data.tip_x + c * data.tip_z)
-    with pytest.raises(CalibrationError, match=r"24 deg off the shaft axis \(at most 15 deg\): is the SDM bent"):
+    with pytest.raises(CalibrationError,
+                       match=r"24 deg off the shaft axis \(at most 15 deg\): is the SDM bent"):
         fit_sdm(bent, orders=(6,), n_starts=2)
     fit = fit_sdm(bent, orders=(6,), n_starts=2, allow_bent=True)
     tip = fit.model.tip(0.0)
@@ -209,7 +212,8 @@ def test_a_scenario_refuses_a_calibration_whose_straight_tip_is_off_the_axis(tmp
     assert abs(tip[0]) > 25.0  # the file itself is a valid model
     s = load_scenario().with_overrides(robot={"sdm_calibration": str(cal)})
     with pytest.raises(ScenarioError, match=r"'robot.sdm_calibration' .*shifted.json: the tip at 0 mm of "
-                                            r"cable \(the straight SDM\).*off the shaft axis.*bent_calibration"):
+                                            r"cable \(the straight SDM\).*off the shaft axis.*"
+                                            r"bent_calibration"):
         s.build()
     s.with_overrides(checks={"allow": ["bent_calibration"]}).sdm()
 

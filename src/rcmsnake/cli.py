@@ -11,7 +11,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from .errors import RcmSnakeError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .planning.lesion import Lesion
+    from .scenario.schema import Scenario
 
 __all__ = ["main"]
 
@@ -95,18 +101,19 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
 
 def _lesion_overrides(args: argparse.Namespace) -> dict[str, object]:
     """The [lesion] keys given on the command line (checked like a scenario file's)."""
-    keys = {k: getattr(args, k, None) for k in ("frame", "cutter_radius_mm", "voxel_mm", "spacing_mm", "label")}
+    names = ("frame", "cutter_radius_mm", "voxel_mm", "spacing_mm", "label")
+    keys = {k: getattr(args, k, None) for k in names}
     if args.transform is not None and args.frame is None:
         keys["frame"] = "world"  # the transform maps the file into the world frame
     return {k: v for k, v in keys.items() if v is not None}
 
 
-def _read_lesion(args: argparse.Namespace, scenario: object, margin: float = 0.0) -> object:
+def _read_lesion(args: argparse.Namespace, scenario: Scenario, margin: float = 0.0) -> Lesion:
     """The lesion file of ``reach`` / ``sweep``, with the scenario's [lesion] keys and --transform."""
     from .planning.lesion import load_lesion
 
-    opts = scenario.data["lesion"]  # type: ignore[attr-defined]
-    return load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),  # type: ignore[attr-defined]
+    opts = scenario.data["lesion"]
+    return load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
                        voxel=opts["voxel_mm"] * 1e-3, margin=margin, to_world=opts["to_world"] or None,
                        transform=args.transform, label=opts["label"])
 
@@ -226,7 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--path", help="path CSV with columns x_mm,y_mm,z_mm")
     which.add_argument("--path-kind", choices=["lesion", "smooth", "raster"],
                        help="built-in path instead of the scenario's")
-    sim.add_argument("--path-frame", choices=["hole", "world"], help="frame of the path points (default: path.frame; auto: the frame the CSV records, "
+    sim.add_argument("--path-frame", choices=["hole", "world"],
+                     help="frame of the path points (default: path.frame; auto: the frame the CSV records, "
                           "else hole)")
     sim.add_argument("--speed", type=float, metavar="MM_S", help="tip reference speed [mm/s]")
     sim.add_argument("--plant", choices=["controller", "data"],

@@ -310,7 +310,8 @@ def read_itk_transform(path: str | os.PathLike[str]) -> np.ndarray:
                             f"translation), got {0 if params is None else len(params)}")
     fixed = [0.0, 0.0, 0.0] if fixed is None else fixed
     if len(fixed) != 3:
-        raise DataFileError(f"{p}: FixedParameters must hold the 3 coordinates of the centre, got {len(fixed)}")
+        raise DataFileError(f"{p}: FixedParameters must hold the 3 coordinates of the centre, "
+                            f"got {len(fixed)}")
     if not all(map(math.isfinite, params + fixed)):
         raise DataFileError(f"{p}: the transform holds NaN or inf")
     m = np.array(params[:9]).reshape(3, 3)
