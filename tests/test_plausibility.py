@@ -244,3 +244,15 @@ def test_every_check_is_named_in_the_default_scenario():
     text = (resources.files("rcmsnake") / "scenario/default.toml").read_text(encoding="utf-8")
     for check in PLAUSIBILITY_CHECKS:
         assert check in text
+
+
+def test_a_given_reference_too_long_to_be_meant_is_refused_before_the_run():
+    """A sweep passes its own reference to build_run: it is checked like the scenario's path."""
+    from rcmsnake.planning.paths import Reference
+    from rcmsnake.simulation.loop import build_run
+
+    s = load_scenario()
+    setup = s.build()
+    slow = Reference(setup.path_world, 0.005e-3)  # 0.005 mm/s
+    with pytest.raises(ScenarioError, match=r"the tip reference takes 2\.049e\+04 s.*\"long_run\""):
+        build_run(s, reference=slow, setup=setup)

@@ -169,7 +169,7 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
         check_reachable(scenario, setup)
         reference = Reference(setup.path_world, setup.speed)
     else:  # the scenario's own path was checked by build()
-        scenario.check_run_length(reference.duration, "the reference")
+        scenario.check_run_length(reference.duration, "the tip reference")
     controller = setup.controller
     dt = controller.dt
     ticks = _tick_count(reference.duration / dt,
