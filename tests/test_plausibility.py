@@ -256,3 +256,14 @@ def test_a_given_reference_too_long_to_be_meant_is_refused_before_the_run():
     slow = Reference(setup.path_world, 0.005e-3)  # 0.005 mm/s
     with pytest.raises(ScenarioError, match=r"the tip reference takes 2\.049e\+04 s.*\"long_run\""):
         build_run(s, reference=slow, setup=setup)
+
+
+def test_the_data_plant_refuses_raw_calibration_data_with_swapped_columns(tmp_path):
+    rows = _shipped_rows()
+    swapped = tmp_path / "swapped.csv"
+    body = [rows[0]] + [[r[0], r[2], r[1]] for r in rows[1:]]
+    swapped.write_text("\n".join(",".join(r) for r in body) + "\n", encoding="utf-8")
+    s = load_scenario().with_overrides(plant={"model": "data", "calibration_csv": str(swapped)})
+    with pytest.raises(ScenarioError, match=r"'plant.calibration_csv' .*swapped.csv: .*are the x and z "
+                                            r"columns swapped\?"):
+        s.build()

@@ -47,6 +47,7 @@ __all__ = [
     "fit_constant_curvature",
     "fit_sdm",
     "read_calibration_csv",
+    "straight_tip_check",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -374,8 +375,9 @@ def fit_sdm(
             f"{n} samples are too few for {n_folds}-fold cross-validation of degree "
             f"{max(order_list)}"
         )
-    if not allow_bent:
-        _check_straight_tip(cable_mm, x_mm, z_mm)
+    problem = "" if allow_bent else straight_tip_check(data)
+    if problem:
+        raise CalibrationError(f"{problem}; pass --force (allow_bent=True) if the SDM is pre-bent")
     l = 1.0 - cable_mm / length_mm
 
     folds = np.array_split(np.random.default_rng(seed).permutation(n), n_folds)
@@ -438,14 +440,14 @@ def fit_sdm(
     )
 
 
-def _check_straight_tip(cable_mm: FloatArray, x_mm: FloatArray, z_mm: FloatArray) -> None:
-    """Refuse data whose tip at the lowest cable (the straight SDM) is off the shaft axis."""
+def straight_tip_check(data: CalibrationData) -> str:
+    """Why the tip of ``data`` at its lowest cable (the straight SDM) cannot be a straight
+    SDM's: more than 15 deg off the shaft axis, with the probable slip (swapped x and z
+    columns, a flipped z); ``""`` when it can, or when the lowest cable exceeds 1 mm."""
+    cable_mm = data.cable * 1e3
     lowest = cable_mm <= np.min(cable_mm) + 0.05  # the samples at the lowest pull (0.05 mm band)
-    problem = straight_tip_problem(float(np.min(cable_mm)), float(np.mean(x_mm[lowest])),
-                                   float(np.mean(z_mm[lowest])))
-    if problem:
-        raise CalibrationError(f"{problem}; refit with allow_bent=True (rcmsnake fit --force) "
-                               "if the SDM is pre-bent")
+    return straight_tip_problem(float(np.min(cable_mm)), float(np.mean(data.tip_x[lowest]) * 1e3),
+                                float(np.mean(data.tip_z[lowest]) * 1e3))
 
 
 def _cross_validate(

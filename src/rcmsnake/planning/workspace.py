@@ -26,6 +26,7 @@ __all__ = ["FITS_FRACTION", "out_of_reach_hint", "unreachable_points"]
 FITS_FRACTION = 0.5
 """A file out of reach in its frame "fits" the other frame (or the flipped hole axis) when at
 least this share of its points is reachable there."""
+_HINT_SAMPLES = 4096  # points of a file tried in the other frame (evenly spaced)
 
 
 def unreachable_points(sdm: SDM, points_hole: np.ndarray, *, min_depth: float, max_depth: float,
@@ -80,6 +81,8 @@ def out_of_reach_hint(points_world: np.ndarray, hole: HoleFrame, frame: str | No
         reachable_share: Hole-frame points (N, 3) [m] -> share of them in reach.
     """
     pts = np.asarray(points_world, dtype=float).reshape(-1, 3)
+    if len(pts) > _HINT_SAMPLES:  # a share is all it needs: evenly spaced points of a long file
+        pts = pts[np.linspace(0, len(pts) - 1, _HINT_SAMPLES).astype(np.intp)]
     if frame in ("hole", "world"):
         # hole: world = H p_file, so p_file (read as world) = H^-1 world; world: the reverse.
         other = "world" if frame == "hole" else "hole"

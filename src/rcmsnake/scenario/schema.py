@@ -610,6 +610,19 @@ class Scenario:
         return CoupledRobot(self.arm(), self.sdm(), tool_length=r["tool_length_mm"] * 1e-3,
                             roll=math.radians(r["roll_deg"]))
 
+    def _check_plant_calibration(self) -> None:
+        """The raw calibration data of the "data" plant has a straight tip on the shaft axis
+        (the ``bent_calibration`` check, as for the controller's calibration JSON)."""
+        pl = self.data["plant"]
+        if pl["model"] != "data" or pl["calibration_csv"] == "default" or self.allows("bent_calibration"):
+            return
+        from ..calibration.fit import read_calibration_csv, straight_tip_check
+
+        problem = straight_tip_check(read_calibration_csv(pl["calibration_csv"]))
+        if problem:
+            raise ScenarioError(f"{self.origin}: 'plant.calibration_csv' {pl['calibration_csv']}: {problem}"
+                                + _override("bent_calibration"))
+
     def hole(self) -> HoleFrame:
         h = self.data["hole"]
         return HoleFrame(np.array(h["rcm_mm"]) * 1e-3, np.array(h["axis"], dtype=float))
@@ -723,6 +736,7 @@ class Scenario:
                                        allow_below_base=self.allows("below_base"))
         except ScenarioError as err:
             raise ScenarioError(f"{self.origin}: {err}") from None
+        self._check_plant_calibration()
         speed = d["path"]["speed_mm_s"] * 1e-3
         path, lines, frame = self.path_and_frame(hole)
         length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
