@@ -71,8 +71,8 @@ MIN_RATE_HZ = 10.0
 # A run longer than this many control ticks or seconds of path is a slip of a speed or a rate
 # (0.005 mm/s: 2.56 million ticks and a 460 MB trajectory.csv), not a plan.
 MAX_RUN_TICKS = 1_000_000
-PLAUSIBLE_TIP_SPEED_MM_S = 100.0  # [mm/s] the fastest a slip's suggested tip speed may be
 MAX_RUN_S = 3600.0
+PLAUSIBLE_TIP_SPEED_MM_S = 100.0  # [mm/s] the fastest tip speed a "did you mean" suggests
 # Keys naming a file: resolved against the scenario file's folder when read.
 _FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"))
 # (section, key) -> (lowest, highest, lowest excluded); None = unbounded.
@@ -322,8 +322,6 @@ def _plausible(data: dict[str, Any], origin: str) -> None:
         )
 
 
-
-
 def _check_table(table: object, where: str, origin: str, *, required: tuple[str, ...],
                  optional: tuple[str, ...]) -> None:
     """A table with the ``required`` keys (each a list of 3 finite numbers) and ``optional`` ones."""
@@ -481,8 +479,8 @@ def _check_above_base(robot: CoupledRobot, q_arm: np.ndarray, rcm: np.ndarray, a
     if flange_z < 0.0 <= flipped_z:
         a = (np.round(axis, 4) + 0.0).tolist()  # + 0.0: no -0.0 in the message
         b = (np.round(-axis, 4) + 0.0).tolist()
-        hint = (f"is the hole axis' sign flipped? It points into the body, from the arm's side, "
-                f"and puts the tool below the patient: did you mean axis = {b} instead of {a}?")
+        hint = (f"is the hole axis' sign flipped? (it points into the body; this one brings the tool "
+                f"from below the patient) did you mean axis = {b} instead of {a}?")
     else:
         hint = "move the hole, the arm's base or the seed joints"
     raise ScenarioError(
