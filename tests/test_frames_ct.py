@@ -238,6 +238,41 @@ def test_reach_runs_on_a_ct_mask_with_transform_and_label(tmp_path, capsys):
     assert f"{8 * 8 * 6} voxels" in stdout
 
 
+# Files written by SimpleITK 2.5.8 (ITK 5.4) with sitk.WriteTransform, and the points its
+# TransformPoint gave for (100, -50, 20) and (-30, 40, 700): ITK's own conventions.
+_SITK_FILES = {
+    "euler": ("Transform: Euler3DTransform_double_3_3\nParameters: 0.3 -0.5 1.1 5 7 -9\n"
+              "FixedParameters: 10 -20 30 0\n",
+              [(87.59553785373028, 44.054770675833126, 44.97167134047405),
+               (-47.903224429875934, -380.7996495577423, 582.1297551739051)]),
+    "euler_zyx": ("Transform: Euler3DTransform_double_3_3\nParameters: 0.3 -0.5 1.1 5 7 -9\n"
+                  "FixedParameters: 10 -20 30 1\n",
+                  [(77.74000560025073, 53.599912845685296, 47.98413063686931),
+                   (-18.5994386052287, -389.1549273354352, 579.1026324670821)]),
+    "versor": ("Transform: VersorRigid3DTransform_double_3_3\nParameters: 0.1 -0.2 0.3 1 2 3\n"
+               "FixedParameters: 4 5 6\n",
+               [(104.48971467765823, 8.299429355316448, 59.36971467765823),
+                (-256.83024827550173, -194.5560064482916, 621.2394117929729)]),
+    "composite_affine": ("Transform: CompositeTransform_double_3_3\n#Transform 1\n"
+                         "Transform: AffineTransform_double_3_3\nParameters: 0.9241831858532453 "
+                         "0.3816559020950483 0.014973689664239037 -0.3692046980194052 0.90270109637546 "
+                         "-0.22094936425104827 -0.09784339500725571 0.19866933079506122 0.975170327201816 "
+                         "11 -12 13\nFixedParameters: 1 2 3\n",
+                         [(83.90258121482083, -97.24786130771285, 12.560594255369374),
+                          (8.28990721413584, -118.25371958211159, 706.2762978751031)]),
+}
+
+
+@pytest.mark.parametrize("name", list(_SITK_FILES))
+def test_itk_files_map_points_as_itk_does(tmp_path, name):
+    text, expected = _SITK_FILES[name]
+    f = tmp_path / f"{name}.tfm"
+    f.write_text("#Insight Transform File V1.0\n#Transform 0\n" + text, encoding="utf-8")
+    m = read_itk_transform(f)
+    pts = np.array([(100.0, -50.0, 20.0), (-30.0, 40.0, 700.0)])
+    np.testing.assert_allclose(pts @ m[:3, :3].T + m[:3, 3], expected, rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("matrix, fragment", [
     (np.diag([1.01, 1.0, 1.0, 1.0]), "is not rigid"),
     (np.diag([-1.0, 1.0, 1.0, 1.0]), "is a reflection"),
@@ -267,7 +302,8 @@ def test_to_world_needs_the_world_frame():
 @pytest.mark.parametrize("text, fragment", [
     ("Transform: AffineTransform_double_3_3\nParameters: 1 0 0 0 1 0 0 0 1 0 0\nFixedParameters: 0 0 0\n",
      "Parameters must hold 12 numbers"),
-    ("Transform: BSplineTransform_double_3_3\nParameters: 1 2 3\n", "is not a 3-D affine transform"),
+    ("Transform: BSplineTransform_double_3_3\nParameters: 1 2 3\n", "is not a 3-D rigid or affine transform"),
+    ("Transform: VersorRigid3DTransform_double_3_3\nParameters: 0.9 0.5 0 0 0 0\n", "longer than 1"),
     ("Transform: AffineTransform_double_3_3\nParameters: 1 0 0 0 1 0 0 0 1 0 0 0\n"
      "Transform: AffineTransform_double_3_3\nParameters: 1 0 0 0 1 0 0 0 1 0 0 0\n", "found 2"),
     ("Transform: AffineTransform_double_3_3\nParameters: 2 0 0 0 2 0 0 0 2 0 0 0\n", "is not rigid"),
