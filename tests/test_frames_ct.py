@@ -89,6 +89,10 @@ def test_a_path_file_records_its_frame_and_old_files_keep_none(tmp_path):
     got = read_path_csv_file(new)
     assert got.frame == "world"
     np.testing.assert_allclose(got.points, HOLE.to_world(pts), atol=1e-9)
+    colon = tmp_path / "colon.csv"
+    colon.write_text("# written by hand\n# Frame: World\nx_mm,y_mm,z_mm\n1,2,60\n# a comment\n3,4,61\n",
+                     encoding="utf-8")
+    assert read_path_csv_file(colon).frame == "world" and read_path_csv_file(colon).lines == [4, 6]
     old = write_path_csv(tmp_path / "old.csv", pts)
     assert read_path_csv_file(old).frame is None
     np.testing.assert_allclose(read_path_csv(old), pts, atol=1e-9)  # comments change nothing else

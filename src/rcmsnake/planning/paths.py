@@ -390,7 +390,8 @@ def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
     """Read a path CSV: its points in metres (N, 3), the file line of each point and its frame.
 
     Lines starting with ``#`` are comments; one before the header of the form
-    ``# frame = hole`` or ``# frame = world`` records the frame of the points. The header is
+    ``# frame = hole`` or ``# frame = world`` (or ``# frame: world``) records the frame of
+    the points. The header is
     required; columns may come in any order, names are case-insensitive,
     extra columns are ignored and blank lines skipped. Consecutive duplicate points are
     dropped. Every problem raises :class:`DataFileError` naming the file and the line:
@@ -439,7 +440,10 @@ def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
 
 def _frame_record(p: Path, line: int, comment: str) -> str | None:
     """The frame of a ``# frame = X`` comment line (None for any other comment)."""
-    key, sep, value = comment.lstrip("#").partition("=")
+    body = comment.lstrip("#")
+    key, sep, value = body.partition("=")
+    if not sep:  # "# frame: world" reads the same
+        key, sep, value = body.partition(":")
     if not sep or key.strip().lower() != "frame":
         return None
     frame = value.strip().strip("'\"").lower()
