@@ -376,3 +376,23 @@ def test_a_mesh_has_no_labels(tmp_path):
     moved = load_lesion(tmp_path / "ct.stl", hole=HOLE, to_world=T_CT_TO_WORLD)
     assert moved.voxel_count == pytest.approx(direct.voxel_count, rel=0.02)
     np.testing.assert_allclose(moved.points().mean(axis=0), direct.points().mean(axis=0), atol=5e-5)
+
+
+def test_simulate_hints_at_the_frame_of_a_world_path_without_a_record(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_path_csv(tmp_path / "world.csv", HOLE.to_world(lesion_boundary()[:30]))  # no record
+    rc, _, err = run_cli(["simulate", "--path", "world.csv", "--out", "out", "--no-plots", "--no-viewer"],
+                         capsys)
+    assert_clean_error(rc, err, "30 of 30 points are out of reach", "did you mean `--path-frame world`?")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["world.csv"]
+
+
+def test_simulate_hints_at_a_hole_axis_pointing_out_of_the_body(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    write_path_csv(tmp_path / "world.csv", HOLE.to_world(lesion_boundary()[:30]), frame="world")
+    (tmp_path / "s.toml").write_text("[hole]\naxis = [0.2, 0.0, 1.0]\n[checks]\nallow = [\"below_base\"]\n",
+                                     encoding="utf-8")
+    rc, _, err = run_cli(["simulate", "s.toml", "--path", "world.csv", "--out", "out", "--no-plots",
+                          "--no-viewer"], capsys)
+    assert_clean_error(rc, err, "is the axis' sign flipped? did you mean axis = [-0.1961, 0.0, -0.9806]?")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml", "world.csv"]

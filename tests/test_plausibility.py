@@ -144,6 +144,7 @@ def test_scenario_check_reports_a_slip_and_force_accepts_the_unusual_value(tmp_p
     ("[control]\nrate_hz = 0.008\n", "did you mean 125 Hz?"),
     ("[path]\nspeed_mm_s = 0.005\n", "did you mean 5 mm/s?"),
     ("[hole]\naxis = [0.2, 0.0, 1.0]\n", "is the hole axis' sign flipped?"),
+    ("[robot]\ntool_length_mm = 52.0\n", "the flange would lie 3 mm inside the body"),
 ])
 @pytest.mark.parametrize("command", ["scenario", "simulate"])
 def test_the_slips_are_refused_by_scenario_check_and_simulate_writing_nothing(
@@ -267,3 +268,12 @@ def test_the_data_plant_refuses_raw_calibration_data_with_swapped_columns(tmp_pa
     with pytest.raises(ScenarioError, match=r"'plant.calibration_csv' .*swapped.csv: .*are the x and z "
                                             r"columns swapped\?"):
         s.build()
+
+
+def test_scenario_check_refuses_a_calibration_json_off_the_axis(tmp_path, capsys):
+    doc = json.loads((resources.files("rcmsnake") / "data/sdm_default.json").read_text(encoding="utf-8"))
+    doc["bernstein_coefficients_mm"] = [b + 30.0 for b in doc["bernstein_coefficients_mm"]]
+    (tmp_path / "shifted.json").write_text(json.dumps(doc), encoding="utf-8")
+    path = scenario_file(tmp_path, '[robot]\nsdm_calibration = "shifted.json"\n')
+    rc, _, err = run_cli(["scenario", "--check", str(path)], capsys)
+    assert_clean_error(rc, err, "off the shaft axis", "bent_calibration")
