@@ -8,7 +8,18 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["METRES_LOOK_MM", "as_vector", "finite_1d", "finite_scalar", "unit_vector"]
+__all__ = [
+    "METRES_LOOK_MM",
+    "STRAIGHT_TIP_MAX_DEG",
+    "as_vector",
+    "did_you_mean",
+    "finite_1d",
+    "finite_scalar",
+    "not_millimetres",
+    "rigid_transform",
+    "straight_tip_problem",
+    "unit_vector",
+]
 
 METRES_LOOK_MM = 0.5
 """A file whose values (in a column named ``*_mm``) all lie below this [mm] in magnitude,
@@ -71,3 +82,92 @@ def unit_vector(value: object, name: str) -> np.ndarray:
     unit = v / norm
     unit.setflags(write=False)
     return unit
+
+
+# Unit slips: a value off by 1000 (metres in a mm key, mm in a metres argument) or by 10 (cm).
+_SLIP_FACTORS = (1e3, 1e-3, 10.0, 0.1)
+
+
+def did_you_mean(value: float, lo: float, hi: float, unit: str,
+                 factors: tuple[float, ...] = _SLIP_FACTORS) -> str:
+    """``"did you mean 300 mm?"`` for the first unit slip (by default x1000, /1000, x10, /10)
+    that brings ``value`` into the plausible range [lo, hi], else ``""``."""
+    for factor in factors:
+        guess = value * factor
+        if lo <= guess <= hi:
+            return f"did you mean {guess:.6g} {unit}?"
+    return ""
+
+
+def not_millimetres(value: float, name: str, hi: float) -> float:
+    """``value`` [m], refused when it exceeds ``hi`` [m]: a length that large in an SI argument
+    is almost surely millimetres (the message suggests the value in metres)."""
+    if value > hi:
+        raise InputError(
+            f"{name} = {value:g} m is implausibly long (at most {hi:g} m): did you mean "
+            f"{value * 1e-3:.6g} m? (the API takes metres)"
+        )
+    return value
+
+
+STRAIGHT_TIP_MAX_DEG = 15.0
+"""Largest angle [deg] between the shaft axis (+z of the snake base) and the tip of an SDM
+at (almost) zero cable. The SDM is straight at zero cable: the shipped calibration's tip lies
+1.4 deg off the axis at 0 mm (residual bend and fit noise) and 6.3 deg at 1 mm of cable, so
+15 deg leaves room for a pre-bent prototype while a swap of the x and z columns (tip along
+x, about 90 deg off) or a flipped z (180 deg) is caught."""
+STRAIGHT_CABLE_MM = 1.0
+"""The straight-tip check judges the tip at the lowest calibrated cable only when it is at
+most this [mm]: a calibration that starts at a larger pull does not show the straight SDM."""
+
+
+def straight_tip_problem(cable_mm: float, x_mm: float, z_mm: float) -> str:
+    """Why the tip ``(x_mm, z_mm)`` at the lowest cable ``cable_mm`` cannot be a straight SDM's
+    (``""`` when it can, or when ``cable_mm`` exceeds :data:`STRAIGHT_CABLE_MM`)."""
+    if cable_mm > STRAIGHT_CABLE_MM:
+        return ""
+    angle = math.degrees(math.atan2(abs(x_mm), z_mm))
+    if angle <= STRAIGHT_TIP_MAX_DEG:
+        return ""
+    if abs(x_mm) > abs(z_mm):
+        hint = "are the x and z columns swapped? (tip_z_mm runs along the shaft)"
+    elif z_mm < 0.0:
+        hint = "is the sign of z flipped? (+z runs along the shaft, away from the snake base)"
+    else:
+        hint = "is the SDM bent at zero cable (a pre-loaded cable, a turned snake base)?"
+    return (
+        f"the tip at {cable_mm:g} mm of cable (the straight SDM) lies at x = {x_mm:.2f} mm, "
+        f"z = {z_mm:.2f} mm, {angle:.0f} deg off the shaft axis (at most {STRAIGHT_TIP_MAX_DEG:g} deg): "
+        f"{hint}"
+    )
+
+
+RIGID_TOLERANCE = 1e-4
+"""Largest |R^T R - I| of a rigid transform's 3x3 part: a registration printed to 6 digits is
+orthonormal to ~1e-6, a scaled or sheared one is off by 1e-2 or more."""
+
+
+def rigid_transform(matrix: object, what: str) -> np.ndarray:
+    """``matrix`` as a rigid 4x4 homogeneous transform (a rotation, det +1, and a translation),
+    a new float array, or raise InputError naming what is wrong."""
+    try:
+        m = np.array(matrix, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a 4x4 matrix of numbers (rows of 4), got {matrix!r}") from None
+    if m.shape != (4, 4):
+        raise InputError(f"{what} must be a 4x4 matrix (4 rows of 4 numbers), got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise InputError(f"{what} must be finite (no NaN or inf)")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise InputError(f"{what}: the bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    off = float(np.max(np.abs(r.T @ r - np.eye(3))))
+    if off > RIGID_TOLERANCE:
+        raise InputError(
+            f"{what} is not rigid: its 3x3 part is not a rotation (max |R^T R - I| = {off:.3g} > "
+            f"{RIGID_TOLERANCE:g}: a scaling or a shear); give a rigid registration in mm"
+        )
+    if float(np.linalg.det(r)) < 0.0:
+        raise InputError(f"{what} is a reflection (det -1), not a rotation: it would mirror the lesion; "
+                         "check the LPS/RAS axes")
+    return m
