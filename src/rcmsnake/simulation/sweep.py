@@ -28,6 +28,7 @@ frame, mm), ``trajectory.csv`` (as ``simulate`` plus ``phase`` (cut / transit) a
 from __future__ import annotations
 
 import csv
+import weakref
 from bisect import bisect_right
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -220,6 +221,8 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
             errors.append(str(err))
     if not plans:
         raise UnreachableError(f"{lesion.source}: " + "; ".join(errors))
+    if len(plans) == 1:
+        return list(plans.values())
     cut = {i: _planned(field, p) & mask for i, p in plans.items()}
 
     def travel(p: SweepPlan) -> float:
@@ -252,8 +255,19 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     return order
 
 
+_PLANNED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def planned_removed_at(field: LesionField, plan: SweepPlan) -> np.ndarray:
+    """When the planned path first cuts each voxel [s from the plan's start] (cached per plan:
+    the hole sequence and the coverage both need it)."""
+    if plan not in _PLANNED:
+        _PLANNED[plan] = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
+    return _PLANNED[plan]
+
+
 def _planned(field: LesionField, plan: SweepPlan) -> np.ndarray:
-    return np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))
+    return np.isfinite(planned_removed_at(field, plan))
 
 
 def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",

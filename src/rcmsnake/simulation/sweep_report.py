@@ -93,12 +93,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         removed_by.append(swept_volume(field, s.tips, s.times, r, s.cut))
     removed = np.minimum.reduce(removed_by)
     offsets = [float(s.times[0]) for s in segments]
-    planned = np.minimum.reduce(
-        [
-            swept_volume(field, s.plan.points, s.plan.times + o, r, s.plan.cutting)
-            for s, o in zip(segments, offsets)
-        ]
-    )
+    from .sweep import planned_removed_at
+
+    planned = np.minimum.reduce([planned_removed_at(field, s.plan) + o for s, o in zip(segments, offsets)])
     inside = tuple(lesion.indices.T)
     used = list(dict.fromkeys(s.plan.hole_index for s in segments))
     reachable = np.zeros(mask.shape, dtype=bool)
