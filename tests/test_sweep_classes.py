@@ -195,3 +195,9 @@ def test_the_tabulated_reach_margin_has_the_models_sign():
     exact, fast = model.reach_margin(pts), table(pts)
     np.testing.assert_array_equal(exact >= 0.0, fast >= 0.0)
     assert np.abs(exact - fast).max() < 3e-4
+
+
+def test_a_todo_mask_of_the_wrong_shape_is_refused():
+    lesion = class_lesion("small-offaxis", HOLE, seed=1, voxel_mm=1.0)
+    with pytest.raises(InputError, match="todo must have the lesion grid's shape"):
+        plan_sweep(SCENARIO, lesion, todo=np.ones((2, 2, 2), dtype=bool))
