@@ -57,6 +57,7 @@ import numpy as np
 from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
+from .sweep_components import components
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -71,7 +72,6 @@ from .sweep_lattice import (
     _Piece,
     _runs,
     component_layers,
-    components,
 )
 from .sweep_links import FreeSpace, Linker, TransitPlanner
 from .sweep_order import order_and_link

@@ -1,8 +1,8 @@
-"""The sweep's pattern: where the cutter centre may go, its components, and the lanes.
+"""The sweep's pattern: where the cutter centre may go, and the lanes.
 
 This module's one job is the lattice of a sweep (see :mod:`.sweep` for the design): the
-admissible set (:class:`Admissible`), split into its connected components
-(:func:`components`), and per component the layers with their rings and contours
+admissible set (:class:`Admissible`) and, per connected component of it
+(:mod:`.sweep_components`), the layers with their rings and contours
 (:func:`component_layers`), including the extra levels that cover the skin and the
 layers a component thinner than the spacing needs.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from ..errors import RcmSnakeError
 from .paths import HoleFrame
 from .sweep_field import LesionField
 from .throughhole import ThroughHoleModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .sweep_components import Components
 
 _SAMPLE = 2.5e-4  # [m] spacing of the samples that test lanes and links
 _LEVEL = 2e-5  # [m] contours are taken this far inside the admissible set's boundary
@@ -207,68 +211,6 @@ class _ComponentSampler:
         p = np.asarray(p, dtype=float).reshape(-1, 3)
         ok = self.parts.label_at(self.base.g.hole.to_world(p)) == self.label
         return np.where(ok, self.base.g(p), -np.inf)
-
-
-# ----------------------------------------------------------------------------- components
-@dataclass(frozen=True, eq=False)
-class Components:
-    """The connected components of the admissible set, on the lesion's voxel grid.
-
-    Attributes:
-        labels: Per voxel, its component (1 = the largest, ...; 0: not admissible).
-        near: Per voxel, the component of the nearest admissible voxel within two voxels
-            (0: none), so points between voxel centres find their component.
-        sizes: Admissible voxels per component (index 0 unused).
-        field: The lesion field the grid belongs to.
-    """
-
-    labels: np.ndarray
-    near: np.ndarray
-    sizes: np.ndarray
-    field: LesionField
-
-    @property
-    def count(self) -> int:
-        return int(self.sizes.shape[0] - 1)
-
-    def label_at(self, points_world: np.ndarray) -> np.ndarray:
-        idx = np.rint(self.field.index(points_world)).astype(np.int64)
-        shape = np.array(self.near.shape)
-        ok = np.all((idx >= 0) & (idx < shape), axis=1)
-        out = np.zeros(idx.shape[0], dtype=self.near.dtype)
-        out[ok] = self.near[tuple(idx[ok].T)]
-        return out
-
-    def voxels_hole(self, label: int, hole: HoleFrame) -> np.ndarray:
-        """The component's admissible voxel centres, hole frame (N, 3)."""
-        return hole.to_hole(self.field.centres(self.labels == label))
-
-
-def components(field: LesionField, reach, hole: HoleFrame, inner: float) -> Components:
-    """The admissible voxel centres (at least ``inner`` inside the lesion, ``reach`` (hole
-    frame points -> margin) >= 0) and their connected components (26-neighbours), largest first."""
-    from scipy import ndimage
-
-    adm = field.sdf >= inner
-    if adm.any():
-        idx = np.argwhere(adm)
-        centres = hole.to_hole(field.centres(adm))
-        ok = reach(centres) >= 0.0
-        adm[tuple(idx[~ok].T)] = False
-    lab, n = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    order = np.argsort(-sizes[1:], kind="stable") + 1  # old labels, largest first
-    relabel = np.zeros(n + 1, dtype=np.int32)
-    relabel[order] = np.arange(1, n + 1, dtype=np.int32)
-    lab = relabel[lab]
-    sizes = np.concatenate(([0], sizes[order]))
-    if n:
-        dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
-        near = lab[tuple(nearest)]
-        near[dist > 2.0 * float(field.spacing.max())] = 0
-    else:
-        near = lab
-    return Components(lab, near, sizes, field)
 
 
 def component_layers(base: _LayerSampler, parts: Components, label: int, hole: HoleFrame, *, a: float,
