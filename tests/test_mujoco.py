@@ -3,7 +3,9 @@ servo's response, holding still, the closed loop (deterministic, RCM kept) and b
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 import sys
 
 import numpy as np
@@ -19,6 +21,7 @@ from rcmsnake.kinematics.dynamics import ARM_DYNAMICS, cylinder_inertia  # noqa:
 from rcmsnake.kinematics.robot import CoupledRobot  # noqa: E402
 from rcmsnake.kinematics.sdm import SDMModel  # noqa: E402
 from rcmsnake.simulation.mujoco_plant import build_model, import_mujoco, substeps  # noqa: E402
+from rcmsnake.simulation.loop import build_run, run_loop  # noqa: E402
 
 DT = 0.008
 FAST = {"path": {"speed_mm_s": 50.0}, "plant": {"arm": "mujoco"}}
@@ -259,3 +262,92 @@ def test_missing_mujoco_names_the_extra(monkeypatch, capsys, tmp_path):
     err = capsys.readouterr().err
     assert err.startswith("rcmsnake: error: ") and "rcmsnake[mujoco]" in err and err.count("\n") == 1
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------ lag and noise (issue 19, finding 1)
+# The premise under which the RCM holds on the plant's true state (README, "Safety and
+# guarantees"): lag_ticks 0-3 and a per-tick joint noise whose shaft displacement at the
+# RCM stays inside the polygon's safety margin -- 1e-4 rad at the default set-up
+# (||J_c|| ~ 0.84 m, so ~0.084 mm RMS against delta = 0.1 mm).
+PREMISE_NOISE = 1e-4
+HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0") or 0)
+
+
+class _WorstRcm:
+    """A recorder keeping the largest RCM distance of the plant's true shaft."""
+
+    def __init__(self) -> None:
+        self.worst = 0.0
+
+    def record(self, rec) -> None:
+        self.worst = max(self.worst, rec.rcm_distance)
+
+    def close(self) -> None:
+        pass
+
+
+def _closed_loop_worst(arm: str, lag: int, noise: float, seed: int, ticks: int, speed: float = 5.0,
+                       **mujoco_keys) -> float:
+    """The largest true RCM distance / epsilon of a closed-loop lesion run (its first
+    ``ticks`` ticks; 0: all)."""
+    plant = {"arm": arm, "lag_ticks": lag, "joint_noise_rad": noise, "seed": seed}
+    if mujoco_keys:
+        plant["mujoco"] = mujoco_keys
+    scenario = load_scenario().with_overrides(path={"speed_mm_s": speed}, plant=plant)
+    run = build_run(scenario)
+    if ticks:
+        run = dataclasses.replace(run, ticks=min(ticks, run.ticks))
+    rec = _WorstRcm()
+    run_loop(run, [rec])
+    return rec.worst / run.setup.radius
+
+
+PLANTS = {
+    "kinematic": ("kinematic", {}),
+    "mujoco-command": ("mujoco", {"plan_from": "command"}),
+    "mujoco-encoder": ("mujoco", {"plan_from": "encoder"}),
+}
+
+
+def test_the_command_prediction_follows_the_servo_and_does_not_accumulate_noise(q0):
+    """Streaming a steady motion planned from ``predicted_q`` through a lagged, noisy
+    servo: successive plans differ by the commanded increment plus at most one tick's
+    noise. The servo moves its reference to each command's absolute target, so adding the
+    commands' increments to the reference (the old prediction) counted each tick's noise
+    again in later targets: successive plans jumped back and forth by an alternating
+    random walk of the noise (at lag 2, ~20 noise std after 400 ticks)."""
+    noise = PREMISE_NOISE
+    dq = np.zeros(7)
+    dq[[0, 2]] = 2e-5  # a slow, steady motion
+    for lag in (1, 2, 3):
+        plant = MujocoPlant(_robot(), q0, speed_limits=np.full(7, 10.0), dt=DT, lag_ticks=lag,
+                            joint_noise=noise, seed=lag)
+        previous, worst = None, 0.0
+        for _ in range(400):
+            q_plan = plant.predicted_q()
+            if previous is not None:
+                worst = max(worst, float(np.max(np.abs(q_plan - previous - dq))))
+            plant.apply(JointCommand(q_plan + dq, dq, DT))
+            previous = q_plan
+        assert worst <= 10 * noise, (lag, worst)  # two ticks' noise, at ~5 std
+
+
+@pytest.mark.parametrize("plant", sorted(PLANTS))
+@pytest.mark.parametrize("lag", [0, 1, 2, 3])
+def test_true_rcm_stays_inside_epsilon_under_lag_and_noise(plant, lag):
+    """Every plant the README offers, lag 0-3, joint noise up to the premise: the plant's
+    true shaft stays inside epsilon. Before the servo-model prediction, MuJoCo with
+    ``plan_from = "command"`` and lag >= 1 left it by up to 4.7 epsilon: the prediction
+    added the commands in flight to a reference that moves to their absolute targets."""
+    arm, keys = PLANTS[plant]
+    ticks = 0 if HEAVY else 400  # 0: the whole 5 mm/s lesion path, 2562 ticks
+    seeds = range(8 * HEAVY) if HEAVY else (0,)
+    noises = (0.0, 0.5 * PREMISE_NOISE, PREMISE_NOISE) if HEAVY else (0.0, PREMISE_NOISE)
+    for noise in noises:
+        for seed in seeds:
+            worst = _closed_loop_worst(arm, lag, noise, seed, ticks, **keys)
+            assert worst <= 1.0, (plant, lag, noise, seed, worst)  # the hard guarantee
+            # and the deviation is one tick's noise (~0.017 epsilon RMS) and the servo's
+            # lag, not an accumulation: the old prediction reached 0.18 epsilon here
+            # (lag 2, seed 0, 400 ticks) and 4.7 epsilon on longer runs
+            assert worst <= 0.15, (plant, lag, noise, seed, worst)

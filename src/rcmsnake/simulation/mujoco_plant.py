@@ -416,9 +416,23 @@ class MujocoPlant:
         """What the controller plans from: the servo reference (``plan_from = "command"``)
         or the encoders (``"encoder"``), plus the commands still in flight."""
         if self.settings.plan_from == "command":
-            q = np.append(self.reference, self.cable_motor)
-        else:
-            q = self.read()
+            # The servo's own model: each command in flight moves the reference towards
+            # its absolute target (speed- and position-limited, as apply does), the cable
+            # motor by its increment. Adding the increments to the reference instead
+            # counted the reference's noise again in every later target; with lag the
+            # targets then alternated about the path with a growing amplitude and the
+            # shaft left the RCM (issue 19, finding 1).
+            reference, cable = self.reference, self.cable_motor
+            if self._queue:
+                limit = self.speed * self.dt
+                lo, hi = self._lo, self._hi
+                for target, dq, _ in self._queue:
+                    step = np.clip(target[:6] - reference, -limit[:6], limit[:6])
+                    reference = np.clip(reference + step, lo[:6], hi[:6])
+                    cable = min(max(cable + float(np.clip(dq[6], -limit[6], limit[6])),
+                                    float(lo[6])), float(hi[6]))
+            return np.clip(np.append(reference, cable), self._lo, self._hi)
+        q = self.read()
         for _, dq, _ in self._queue:
             q = q + dq
         return np.clip(q, self._lo, self._hi)
