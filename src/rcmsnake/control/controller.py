@@ -70,6 +70,14 @@ RECOVERY_GAIN = 10.0
 # tried in turn: small enough that one step's linearisation error (~ its square) is
 # negligible, large enough to leave room for the next tracking step.
 INTERIOR_STEPS = (1e-6, 1e-5, 1e-4)
+# How often an interior step re-solves after its exact check failed (each time tightening
+# the rows of the fixtures that failed by what the exact check saw).
+INTERIOR_ROUNDS = 4
+# A recovery step must cut the violated rows' total excess by this fraction of it (or by
+# 1e-12, whichever is less), so that an excess of a few 1e-12 still counts as progress.
+RECOVERY_PROGRESS = 1e-6
+# The backend a failing DAQP hands the same problem to.
+FALLBACK_SOLVER = "quadprog"
 
 
 class StepStatus(str, Enum):
@@ -307,19 +315,27 @@ class Controller(Tracked):
                          margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
     # ------------------------------------------------------------------ step
-    def _solve(self, problem: QPProblem, h: np.ndarray) -> QPSolution:
-        """The backend's answer; any error, or an answer that is not a finite 7-vector, is
-        reported as no solution (the step then holds)."""
-        try:
-            sol = self.backend(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
-        except Exception as err:  # a replaceable backend: whatever it raises, hold
-            return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
-        if sol.found:
-            x = np.asarray(sol.x, dtype=float) if sol.x is not None else None
-            if x is None or x.shape != (7,) or not np.isfinite(x).all():
-                return QPSolution(None, False, "backend returned no finite 7-vector",
-                                  sol.solve_time)
-        return sol
+    def _solve(self, problem: QPProblem, h: np.ndarray, P: np.ndarray | None = None,
+               c: np.ndarray | None = None) -> QPSolution:
+        """The backend's answer to the problem with row bounds ``h`` (and, if given, the
+        objective ``P``, ``c``); any error, or an answer that is not a finite 7-vector, is
+        reported as no solution (the step then holds).
+
+        When the controller's own DAQP backend fails (DAQP's dual active set can cycle on
+        an ill-conditioned P), the same problem goes to quadprog (a core dependency through
+        qpsolvers) and its answer is checked the same way. A replaced backend (a custom
+        solver, fault injection) gets no fallback: its failure is the answer."""
+        P = problem.P if P is None else P
+        c = problem.c if c is None else c
+        sol = _checked(self.backend, P, c, problem.G, h, problem.lb, problem.ub)
+        if sol.found or self.solver_name != "daqp" or self.backend is not self._native_backend:
+            return sol
+        second = _checked(_fallback_backend(), P, c, problem.G, h, problem.lb, problem.ub)
+        if not second.found:
+            return QPSolution(None, False, f"{sol.status}; {FALLBACK_SOLVER}: {second.status}",
+                              sol.solve_time + second.solve_time)
+        return QPSolution(second.x, True, f"{sol.status}; solved by {FALLBACK_SOLVER}",
+                          sol.solve_time + second.solve_time)
 
     def step(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """One control step from ``q`` towards ``target``; see the module docstring.
@@ -396,11 +412,11 @@ class Controller(Tracked):
             if backtracks == self.max_backtracks:
                 interior = self._interior_step(problem, failing)
                 if interior is not None:
-                    dq, new_state, extra = interior
+                    dq, new_state, extra, how = interior
                     return StepResult(dq, new_state.q, StepStatus.INTERIOR, new_state, err,
                                       problem.violated, (), backtracks,
                                       f"the step failed the exact check of {', '.join(failing)} "
-                                      f"after {backtracks} halvings; stepped into its interior",
+                                      f"after {backtracks} halvings; {how}",
                                       t1 - t0, solve_time + extra, time.perf_counter() - t0,
                                       problem)
                 return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, solve_time,
@@ -422,39 +438,103 @@ class Controller(Tracked):
                           message, t1 - t0, solve_time, time.perf_counter() - t0, problem)
 
     def _interior_step(self, problem: QPProblem, failing: tuple[str, ...]
-                       ) -> tuple[np.ndarray, RobotState, float] | None:
-        """The least motion that moves the rows of the ``failing`` fixtures inward (see the
-        module docstring), with no other row getting worse; None if no such step passes
-        the exact check with every failing fixture's exact margin rising."""
+                       ) -> tuple[np.ndarray, RobotState, float, str] | None:
+        """A verified step for a track-mode state whose step failed the exact check of the
+        ``failing`` fixtures after every halving (see the module docstring); None if none
+        passes. Returns ``(dq, new state, solve time, how)``.
+
+        Two kinds, tried in turn:
+
+        1. *tightened*: the tracking QP re-solved with the failing fixtures' rows tightened
+           by the shortfall the exact check saw (twice it, accumulated over
+           ``INTERIOR_ROUNDS`` re-solves). It covers a step whose linearisation error
+           exceeded its rows' slack, e.g. every step with ``max_backtracks = 0``.
+        2. *inward*: the least motion ``min || W dq ||`` that moves the failing fixtures'
+           rows ``delta`` (``INTERIOR_STEPS``) inward from where the state is -- never
+           the pull-back's ask, which inside a wide safety band is far more than one tick
+           can do -- while no other row may get worse. A fixture whose exact check such a
+           step fails (a second limit at a corner, whose row the step kept but whose
+           curvature it crossed) has its rows moved inward too, and the step is
+           re-solved. It is taken only if the originally failing fixtures' exact margins
+           rise, so repeated interior steps climb away from the limit.
+        """
         if problem.mode != "track" or not problem.constraints:
             return None
-        mask = np.concatenate([np.full(r.h.shape[0], r.label in failing)
-                               for r in problem.constraints])
-        if not mask.any():
-            return None
         names = [f.name for f in self.fixtures]
-        index = [names.index(n) for n in failing if n in names]
-        zero = np.zeros(7)
+        if any(n not in names for n in failing):  # e.g. the model's cable range: no rows
+            return None
+        labels = np.concatenate([np.full(r.h.shape[0], r.label, dtype=object)
+                                 for r in problem.constraints])
+        owned = {n: labels == n for n in names}
+        if not any(owned[n].any() for n in failing):
+            return None
+        margins0 = problem.margins
         spent = 0.0
-        for delta in INTERIOR_STEPS:
-            h = problem.h_hold.copy()
-            h[mask] = problem.h[mask] - delta
-            try:
-                sol = self.backend(self._w2, zero, problem.G, h, problem.lb, problem.ub)
-            except Exception:  # a replaceable backend: whatever it raises, no interior step
-                return None
+
+        def attempt(h: np.ndarray, P: np.ndarray, c: np.ndarray):
+            nonlocal spent
+            sol = self._solve(problem, h, P, c)
             spent += sol.solve_time
-            if not sol.found or sol.x is None:
-                continue
-            dq = np.minimum(np.maximum(np.asarray(sol.x, dtype=float), problem.lb), problem.ub)
-            if dq.shape != (7,) or not np.isfinite(dq).all() or not dq.any():
-                continue
-            state = self._exact_failures(problem.margins, problem.state.q + dq, problem.state.q)
-            if not isinstance(state, RobotState):
-                continue
-            margins = state.cached_margins(self.fixtures)
-            if margins is not None and all(margins[i] > problem.margins[i] for i in index):
-                return dq, state, spent
+            if not sol.found:
+                return None
+            dq = np.minimum(np.maximum(sol.x, problem.lb), problem.ub)
+            if not dq.any():
+                return None
+            return dq, self._exact_failures(margins0, problem.state.q + dq, problem.state.q)
+
+        def shortfall(state_or_names, dq) -> dict[str, float]:
+            """How far each failing fixture's exact margin fell below what it must keep."""
+            trial = self.robot.state(problem.state.q + dq, measured=True)
+            out = {}
+            for i, f in enumerate(self.fixtures):
+                if f.name in state_or_names:
+                    need = min(-EXACT_TOLERANCE, margins0[i])
+                    out[f.name] = max(need - f.margin(trial), EXACT_TOLERANCE)
+            return out
+
+        # 1. the tracking step, its failing rows tightened by what the exact check saw
+        h = problem.h_hold.copy()
+        outcome = attempt(problem.h, problem.P, problem.c)
+        if outcome is None and problem.h is not problem.h_hold:
+            outcome = attempt(h, problem.P, problem.c)
+        for _ in range(INTERIOR_ROUNDS):
+            if outcome is None:
+                break
+            dq, checked = outcome
+            if isinstance(checked, RobotState):
+                return dq, checked, spent, "re-solved with its rows tightened"
+            if any(n not in names for n in checked):
+                break
+            try:
+                cut = shortfall(checked, dq)
+            except RcmSnakeError:
+                break
+            for n, e in cut.items():
+                h[owned[n]] -= 2.0 * e
+            outcome = attempt(h, problem.P, problem.c)
+
+        # 2. the least motion into the interior of the failing fixtures
+        zero = np.zeros(7)
+        index = [names.index(n) for n in failing]
+        for delta in INTERIOR_STEPS:
+            pushed = set(failing)
+            for _ in range(INTERIOR_ROUNDS):
+                h = problem.h_hold.copy()
+                for n in pushed:
+                    h[owned[n]] -= delta  # delta inward from the state, bounded
+                outcome = attempt(h, self._w2, zero)
+                if outcome is None:
+                    break
+                dq, checked = outcome
+                if isinstance(checked, RobotState):
+                    margins = checked.cached_margins(self.fixtures)
+                    if margins is not None and all(margins[i] > margins0[i] for i in index):
+                        return dq, checked, spent, "stepped into its interior"
+                    break
+                grown = set(checked) - pushed
+                if not grown or any(n not in names for n in grown):
+                    break
+                pushed |= grown  # a second limit's curvature: move off it too
         return None
 
     def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray,
@@ -530,6 +610,31 @@ _MINUS_INF = np.full(7, -np.inf)
 _PLUS_INF = np.full(7, np.inf)
 for _constant in (_MINUS_INF, _PLUS_INF):
     _constant.setflags(write=False)
+
+
+_FALLBACK: list = []  # the fallback backend, resolved when DAQP first fails
+
+
+def _fallback_backend():
+    if not _FALLBACK:
+        _FALLBACK.append(get_solver(FALLBACK_SOLVER))
+    return _FALLBACK[0]
+
+
+def _checked(backend, P, c, G, h, lb, ub) -> QPSolution:
+    """``backend``'s answer, or no solution if it raised or returned no finite 7-vector."""
+    try:
+        sol = backend(P, c, G, h, lb, ub)
+    except Exception as err:  # a replaceable backend: whatever it raises, hold
+        return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
+    if not isinstance(sol, QPSolution):
+        return QPSolution(None, False, f"backend returned {type(sol).__name__}, not a QPSolution", 0.0)
+    if sol.found:
+        x = np.asarray(sol.x, dtype=float) if sol.x is not None else None
+        if x is None or x.shape != (7,) or not np.isfinite(x).all():
+            return QPSolution(None, False, "backend returned no finite 7-vector", sol.solve_time)
+        return QPSolution(x, True, sol.status, sol.solve_time)
+    return sol
 
 
 def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
