@@ -66,6 +66,9 @@ EXACT_TOLERANCE = 1e-12
 # high enough that a step asks back all but ~1e-6 of the excess, low enough that P stays
 # well conditioned for every backend.
 RECOVERY_GAIN = 10.0
+# A recovery step's regularisation uses W scaled down so its largest entry is at most this
+# (the default cable weight): the cut then stays ~all of the excess whatever the weights.
+RECOVERY_WEIGHT_CAP = 2e-2
 # How far [m or rad] an interior step asks the failing fixtures' rows to move inward,
 # tried in turn: small enough that one step's linearisation error (~ its square) is
 # negligible, large enough to leave room for the next tracking step.
@@ -73,8 +76,7 @@ INTERIOR_STEPS = (1e-6, 1e-5, 1e-4)
 # How often an interior step re-solves after its exact check failed (each time tightening
 # the rows of the fixtures that failed by what the exact check saw).
 INTERIOR_ROUNDS = 4
-# A recovery step must cut the violated rows' total excess by this fraction of it (or by
-# 1e-12, whichever is less), so that an excess of a few 1e-12 still counts as progress.
+# A recovery step must cut the violated rows' total excess by this fraction of it.
 RECOVERY_PROGRESS = 1e-6
 # The backend a failing DAQP hands the same problem to.
 FALLBACK_SOLVER = "quadprog"
@@ -229,6 +231,7 @@ class Controller(Tracked):
         self.weights = check_weights(weights)
         self.weights.setflags(write=False)
         self._w2 = np.diag(self.weights**2)
+        self._recovery_scale = min(1.0, (RECOVERY_WEIGHT_CAP / float(self.weights.max()))**2)
         self.task = TipPositionTask(max_tip_step)
         self.solver_name = solver
         self.backend = get_solver(solver)
@@ -300,7 +303,10 @@ class Controller(Tracked):
             rec_h = np.concatenate((h_raw[bad], box_h))
             # A high gain makes the regularisation negligible: the whole excess is asked
             # back, as far as the speed and the other fixtures allow.
-            P = RECOVERY_GAIN**2 * (rec_G.T @ rec_G) + self._w2
+            # W is capped at the default's scale (its ratios kept), so that heavy weights
+            # cannot shrink the step's cut to a fraction of the excess (with a cable weight
+            # 1000x the default the cut was 1/5 and a 4.9e-12 m excess never finished).
+            P = RECOVERY_GAIN**2 * (rec_G.T @ rec_G) + self._w2 * self._recovery_scale
             c = -RECOVERY_GAIN**2 * (rec_G.T @ rec_h)
         else:
             mode = "track"
@@ -659,7 +665,9 @@ def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
         return False
     excess = float(-problem.recovery_h.sum())
     reduction = float(-(problem.recovery_G @ dq).sum())
-    return reduction > max(1e-12, 1e-6 * excess)
+    # Relative progress, so that an excess of a few 1e-12 m can finish (an absolute 1e-12
+    # floor once stalled a recovery 4.9e-12 m outside); 1e-15 stays above rounding.
+    return reduction > max(RECOVERY_PROGRESS * excess, 1e-15)
 
 
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:
