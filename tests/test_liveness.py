@@ -11,11 +11,26 @@ raises the margin with every limit kept.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from rcmsnake.control.controller import EXACT_TOLERANCE, Controller, StepStatus
+from rcmsnake.control.fixtures import (
+    CableLimits,
+    InsertionLimits,
+    JointPositionLimits,
+    JointVelocityLimits,
+    ShaftConeFixture,
+    VirtualRCM,
+    insertion_depth,
+)
+from rcmsnake.control.solvers import QPSolution
 from rcmsnake.scenario.schema import load_scenario
+
+# Every test here runs on the compiled step and again on the Python path only.
+pytestmark = pytest.mark.usefixtures("step_path")
 
 
 @pytest.fixture(scope="module")
@@ -96,3 +111,149 @@ def test_interior_step_raises_the_failing_margin_and_keeps_every_limit(zero_marg
         assert f.margin(res.state) >= min(-EXACT_TOLERANCE, f.margin(state)), f.name
     speeds = next(f for f in ctl.fixtures if f.name == "joint_velocity").speeds
     assert np.all(np.abs(res.dq) <= speeds * ctl.dt + 1e-15)
+
+
+# ------------------------------------------------------------------ issue 19, finding 5
+# Five more ways the controller used to hold for good while a safe step existed. Each runs
+# on the compiled step and on the Python path (the compiled step hands interior steps,
+# recoveries and solver failures to the Python path). A hold streak of more than
+# MAX_STREAK ticks fails; every step keeps every fixture (no limit traded for liveness).
+MAX_STREAK = 3
+
+
+def _controller(*, hole_margin=1e-4, insertion_margin=1e-4, rate=125.0, max_backtracks=8,
+                weights=None, cable=(0.0, 7e-3), speed_scale=1.0):
+    """The default set-up's fixtures with the given margins and settings, no centring task."""
+    setup = load_scenario().with_overrides(control={"rate_hz": rate}).build()
+    robot, hole = setup.robot, setup.hole
+    fixtures = [
+        VirtualRCM(hole.origin, 5e-3, sides=16, safety_margin=hole_margin),
+        InsertionLimits(hole.origin, 0.025, 0.055, safety_margin=insertion_margin),
+        CableLimits(robot, *cable),
+        JointPositionLimits(robot),
+        JointVelocityLimits(robot, cable_speed=5e-3, scale=speed_scale),
+        ShaftConeFixture(hole.axis, math.radians(30.0)),
+    ]
+    ctl = Controller(robot, fixtures, dt=1.0 / rate,
+                     weights=setup.controller.weights if weights is None else weights,
+                     max_backtracks=max_backtracks)
+    return setup, ctl
+
+
+def _drive(ctl, state, target, ticks):
+    """Step towards ``target``; every step keeps every fixture. Returns the longest hold
+    streak, the statuses seen and the final state."""
+    streak = longest = 0
+    statuses: dict[str, int] = {}
+    for _ in range(ticks):
+        res = ctl.step(state, target)
+        for f, m0 in zip(ctl.fixtures, res.problem.margins):
+            assert f.margin(res.state) >= min(-EXACT_TOLERANCE, m0), (f.name, res.status, res.message)
+        if res.held:
+            assert not res.dq.any()
+            streak += 1
+            longest = max(longest, streak)
+        else:
+            streak = 0
+        statuses[res.status.value] = statuses.get(res.status.value, 0) + 1
+        state = res.state
+    return longest, statuses, state
+
+
+def test_no_hold_at_the_corner_of_two_zero_margin_limits():
+    """Hole margin 0 and insertion margin 0: the shaft on the RCM circle and the snake base
+    at the deepest insertion. The old interior step kept the insertion row (zero slack)
+    but crossed its curvature, failed the exact check and held 343 of 400 ticks."""
+    setup, ctl = _controller(hole_margin=0.0, insertion_margin=0.0)
+    st0 = setup.robot.state(setup.q0)
+    side = np.cross(st0.axis, (0.0, -1.0, 0.0))
+    target = st0.tip + 0.05 * side / np.linalg.norm(side) + 0.02 * st0.axis
+    longest, statuses, _ = _drive(ctl, st0, target, 400)
+    assert longest <= MAX_STREAK, (longest, statuses)
+    assert statuses.get("interior", 0) > 0  # the case does reach the corner
+
+
+def _at_the_deepest_insertion(setup, ctl):
+    """The default start moved along the shaft onto the exact max-depth limit, the shaft
+    kept through the RCM point (Gauss-Newton on depth and closest point)."""
+    rcm, ins = ctl.fixtures[0], ctl.fixtures[1]
+    state = setup.robot.state(setup.q0)
+    for _ in range(6):
+        closest, _, jc = state.closest_point(rcm.point)
+        A = np.vstack([state.depth_jacobian(ins.point), jc])
+        b = np.concatenate([[ins.max_depth - insertion_depth(state, ins.point)], rcm.point - closest])
+        state = setup.robot.state(state.q + np.linalg.lstsq(A, b, rcond=None)[0])
+    assert abs(ins.margin(state)) < 1e-12 and rcm.margin(state) > 4.9e-3
+    return state
+
+
+def test_no_hold_at_an_exact_limit_inside_a_wide_safety_band():
+    """Insertion band 1.6 mm at 50 Hz, slow joints (1.8 deg/s): the state at the exact
+    limit lies 1.6 mm inside the band's row. The pull-back asks 0.8 mm in one tick (more
+    than the speed allows), the no-worse fallback slides along the limit and fails the
+    exact check by curvature, and the old interior step asked the same 0.8 mm again: held
+    300 of 300 ticks. A 1 um step inward is safe."""
+    setup, ctl = _controller(insertion_margin=1.6e-3, rate=50.0, speed_scale=0.01)
+    state = _at_the_deepest_insertion(setup, ctl)
+    target = state.tip + 0.01 * np.cross(state.axis, (0.0, 1.0, 0.0))
+    longest, statuses, end = _drive(ctl, state, target, 300)
+    assert longest <= MAX_STREAK, (longest, statuses)
+    assert np.linalg.norm(end.tip - target) < 1e-3  # and it gets there (was 10 mm off)
+
+
+def test_no_hold_with_max_backtracks_zero():
+    """``max_backtracks = 0``: a step whose linearisation error exceeds its rows' slack
+    used to hold (the interior QP's least motion was dq = 0: the rows had slack), 193 of
+    200 ticks on the way to this target. It is re-solved with the rows tightened."""
+    setup, ctl = _controller(max_backtracks=0)
+    st0 = setup.robot.state(setup.q0)
+    direction = np.random.default_rng(0).normal(size=3)
+    target = st0.tip + 0.02 * direction / np.linalg.norm(direction)
+    longest, statuses, _ = _drive(ctl, st0, target, 200)
+    assert longest <= MAX_STREAK, (longest, statuses)
+
+
+@pytest.mark.parametrize("cable_weight", [2.0, 20.0, 200.0])
+def test_recovery_finishes_a_tiny_excess_under_a_heavy_cable_weight(cable_weight):
+    """A cable reading 4.9e-12 m below a CableLimits minimum, cable weight 100-10000x the
+    default: the recovery step cut only a fraction of the excess (the weight dominated
+    its objective), below the old absolute 1e-12 progress test, and held for good
+    (weights 20 and 200: 50 of 50 ticks)."""
+    weights = np.array([2e-3] * 6 + [cable_weight])
+    setup, ctl = _controller(weights=weights, cable=(1e-3, 6e-3))
+    st0 = setup.robot.state(setup.q0)
+    cable = next(f for f in ctl.fixtures if f.name == "cable")
+    for excess in (4.9e-12, 5e-9, 1e-6):
+        q = st0.q.copy()
+        q[6] = 1e-3 - excess
+        state = setup.robot.state(q, measured=True)
+        longest, statuses, end = _drive(ctl, state, st0.tip + np.array([0.005, 0.0, 0.0]), 40)
+        assert longest <= MAX_STREAK, (excess, longest, statuses)
+        assert cable.margin(end) >= -EXACT_TOLERANCE, excess  # the recovery finished
+
+
+def test_a_failing_daqp_falls_back_to_quadprog(monkeypatch):
+    """DAQP reporting cycling (exit flag -2) on every problem, as it did on an
+    ill-conditioned one (arm weights 500x below the default): the controller's own DAQP
+    backend hands the same problem to quadprog, whose answer is checked like any other
+    (the exact check included), instead of reporting ``solver_failed`` on every tick."""
+    import daqp
+
+    from rcmsnake.control import compiled
+
+    compiled.daqp_mode()  # bind (and check) DAQP's C API before daqp.solve is broken
+    # The compiled step calls daqp.solve too (then fails and hands the step to the Python path).
+    monkeypatch.setattr(compiled, "_daqp_mode", "python")
+    monkeypatch.setattr(daqp, "solve", lambda *a, **k: (np.zeros(7), 0.0, -2, {}))
+    weights = np.array([4e-6] * 6 + [2e-2])
+    setup, ctl = _controller(weights=weights)
+    st0 = setup.robot.state(setup.q0)
+    res = ctl.step(st0, st0.tip + np.array([0.002, 0.0, 0.0]))
+    assert res.status is StepStatus.OK, res.message
+    assert res.dq.any()
+    longest, statuses, end = _drive(ctl, st0, st0.tip + np.array([0.01, 0.0, 0.0]), 30)
+    assert longest == 0 and "solver_failed" not in statuses
+    assert np.linalg.norm(end.tip - (st0.tip + np.array([0.01, 0.0, 0.0]))) < 1e-6
+    # a replaced backend (fault injection, a custom solver) gets no fallback: its failure holds
+    ctl.backend = lambda *a: QPSolution(None, False, "injected", 0.0)
+    assert ctl.step(st0, st0.tip + np.array([0.002, 0.0, 0.0])).status is StepStatus.SOLVER_FAILED
