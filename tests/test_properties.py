@@ -556,3 +556,118 @@ def test_after_an_unreachable_target_a_reachable_one_is_reached_again():
     tally = run_liveness()  # shared with the README's guarantees table
     print("\n" + tally.line())
 
+
+
+# ------------------------------------------- closed loop: MuJoCo, lag, noise, mid-run changes
+# Issue 19: random fixture subsets, parameters changed mid-run, the MuJoCo plant with lag
+# and joint noise (within the premise, README "Safety and guarantees"). After every tick:
+# the commanded configuration keeps every limit of the controller in force (cable inside
+# the SDM's calibrated range whatever the fixtures), a held step commands dq = 0, and the
+# plant's *true* shaft stays within epsilon. RCMSNAKE_HEAVY=N runs 8N times the examples.
+HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0") or 0)
+_OPTIONAL = ("insertion", "cable", "joint_position", "cone")  # rcm and speeds always kept
+
+
+def _controller_with(controller, **changes):
+    """``controller`` with some parameters changed from the next step on: through
+    ``Controller.update`` where the controller has it, else as a fresh controller built
+    from the same settings."""
+    if hasattr(controller, "update"):
+        controller.update(**changes)
+        return controller
+    from rcmsnake.control.controller import Controller
+
+    settings = dict(fixtures=controller.fixtures, dt=controller.dt, weights=controller.weights,
+                    max_tip_step=controller.task.max_step, solver=controller.solver_name,
+                    max_backtracks=controller.max_backtracks, tasks=controller.tasks,
+                    pull_back=controller.pull_back)
+    settings.update(changes)
+    return Controller(controller.robot, **settings)
+
+
+def _speed_limits(controller) -> np.ndarray:
+    speeds = [f for f in controller.fixtures if isinstance(f, JointVelocityLimits)]
+    return np.asarray(speeds[0].speeds) * controller.dt
+
+
+@functools.cache
+def run_closed_loop_mujoco() -> Tally:
+    pytest.importorskip("mujoco")
+    from rcmsnake.simulation.loop import build_run
+    from rcmsnake.simulation.plants import JointCommand
+
+    tally = Tally("closed loop, MuJoCo, lag + noise, mid-run changes")
+
+    @settings(max_examples=6 * max(1, 8 * HEAVY), **PROPERTY_SETTINGS)
+    @given(keep=st.lists(st.booleans(), min_size=len(_OPTIONAL), max_size=len(_OPTIONAL)),
+           lag=st.integers(0, 3), noise=st.sampled_from([0.0, 5e-5, 1e-4]),
+           seed=st.integers(0, 2**16), plan_from=st.sampled_from(["command", "encoder"]),
+           change_at=st.integers(10, 100),
+           change=st.sampled_from(["speed_scale", "weights", "max_backtracks", "pull_back",
+                                   "insertion_band", "centering_off"]))
+    def check(keep, lag, noise, seed, plan_from, change_at, change):
+        scenario = BASE.with_overrides(
+            path={"speed_mm_s": 20.0},
+            plant={"arm": "mujoco", "lag_ticks": lag, "joint_noise_rad": noise, "seed": seed,
+                   "mujoco": {"plan_from": plan_from}})
+        run = build_run(scenario)
+        ctl = run.controller
+        kept = [f for f in ctl.fixtures
+                if f.name not in _OPTIONAL or keep[_OPTIONAL.index(f.name)]]
+        ctl = _controller_with(ctl, fixtures=kept)
+        plant, rcm, eps = run.plant, run.setup.hole.origin, run.setup.radius
+        lo, hi = ctl.robot.sdm.cable_range
+        state = ctl.robot.state(plant.predicted_q(), measured=True)
+        tally.scenarios += 1
+        for k in range(150 * max(1, HEAVY)):
+            if k == change_at:
+                ctl = _controller_with(ctl, **_mid_run_change(ctl, change))
+            step = ctl.step(state, run.reference.at((k + 1) * ctl.dt))
+            tally.steps += 1
+            tally.statuses[step.status.value] = tally.statuses.get(step.status.value, 0) + 1
+            assert np.all(np.isfinite(step.dq))
+            if step.held:
+                assert not step.dq.any(), step.message
+            assert np.all(np.abs(step.dq) <= _speed_limits(ctl) + 1e-12), step.dq
+            q = step.q
+            assert lo - ROUNDING <= q[6] <= hi + ROUNDING, f"cable {q[6]} outside [{lo}, {hi}]"
+            for f in ctl.fixtures:
+                if isinstance(f, JointPositionLimits):
+                    assert np.all(q[:6] >= f.q_min - ROUNDING) and np.all(q[:6] <= f.q_max + ROUNDING)
+            for f, m0 in zip(ctl.fixtures, step.problem.margins if step.problem else ()):
+                assert f.margin(step.state) >= min(-ROUNDING, m0), (f.name, step.status)
+            plant.apply(JointCommand(step.q, step.dq, ctl.dt))
+            true_dist = rcm_distance(plant.true_state(), rcm)
+            tally.see("true_rcm_dist/eps", true_dist / eps)
+            assert true_dist <= eps, (
+                f"true RCM distance {true_dist * 1e3:.4f} mm > epsilon {eps * 1e3} mm "
+                f"(lag {lag}, noise {noise}, {plan_from}, tick {k})")
+            state = ctl.robot.state(plant.predicted_q(), measured=True)
+
+    check()
+    return tally
+
+
+def _mid_run_change(ctl, change: str) -> dict:
+    """One parameter change of a running controller (as a user tunes it mid-run)."""
+    if change == "speed_scale":  # the speed limits halved
+        fixtures = [JointVelocityLimits(ctl.robot, cable_speed=float(f.speeds[6]), scale=0.5)
+                    if isinstance(f, JointVelocityLimits) else f for f in ctl.fixtures]
+        return {"fixtures": fixtures}
+    if change == "weights":
+        return {"weights": np.asarray(ctl.weights) * 10.0}
+    if change == "max_backtracks":
+        return {"max_backtracks": 0}
+    if change == "pull_back":
+        return {"pull_back": 1.0}
+    if change == "insertion_band":  # a 1.6 mm insertion safety band
+        fixtures = [InsertionLimits(f.point, f.min_depth, f.max_depth, safety_margin=1.6e-3)
+                    if isinstance(f, InsertionLimits) else f for f in ctl.fixtures]
+        return {"fixtures": fixtures}
+    return {"tasks": ()}
+
+
+def test_closed_loop_mujoco_with_lag_noise_and_mid_run_changes_keeps_the_hard_guarantees():
+    tally = run_closed_loop_mujoco()
+    print("\n" + tally.line())
+    assert tally.steps >= 6 * 150
