@@ -28,11 +28,22 @@ Safety is never traded for tracking:
   does not simply hold. At a limit with no linearisation slack (e.g. an RCM polygon with
   ``safety_margin = 0``: the state sits on the circle, the curvature of the exact margin
   pushes every tracking step out) holding would repeat forever although a step away from
-  the limit exists. Instead the step is re-solved without the tracking term, as the least
-  motion (``min || W dq ||``) that moves the failing fixtures' linearised rows
-  ``INTERIOR_STEPS`` inward while no other row may get worse; it is taken only if the exact
-  check passes and the failing fixtures' exact margins rise (status ``interior``). A limit
-  is never traded: if no such step passes, the robot holds (``infeasible``).
+  the limit exists. Two verified steps are tried first (status ``interior``): the
+  tracking QP re-solved with the failing fixtures' rows tightened by twice the shortfall
+  the exact check saw (a few rounds; this is what moves on with ``max_backtracks = 0``),
+  then the least motion (``min || W dq ||``) that moves the failing fixtures' rows
+  ``INTERIOR_STEPS`` inward *from where the state is* (never the pull-back's ask, which
+  inside a wide safety band can be more than a tick allows) while no other row may get
+  worse; a second fixture whose exact check that step fails (a corner of two limits) is
+  moved off too, and the least motion is taken only if the failing fixtures' exact
+  margins rise. A limit is never traded: if no such step passes, the robot holds
+  (``infeasible``).
+- **solver fallback**: when the controller's own DAQP backend fails (its dual active set
+  can cycle on an ill-conditioned problem), the same problem goes to quadprog and its
+  answer is checked like any other. A replaced backend gets no fallback.
+
+The compiled step hands every interior step, recovery and solver failure to the Python
+path, so these modes behave the same on both paths.
 
 :meth:`Controller.step` first tries the compiled step (:mod:`rcmsnake.control.compiled`),
 which covers the built-in robot models, fixtures and tasks and gives the same results;
@@ -87,7 +98,7 @@ class StepStatus(str, Enum):
 
     OK = "ok"  #: the QP step, verified on the exact model
     SCALED = "scaled"  #: the QP step shortened by the exact check
-    INTERIOR = "interior"  #: every halving failed at a limit; a least step into its interior
+    INTERIOR = "interior"  #: every halving failed at a limit; a re-solved or inward step
     RECOVERY = "recovery"  #: the state violated a fixture; the step reduces the violation
     INFEASIBLE = "infeasible"  #: no step keeps every fixture; holding (dq = 0)
     SOLVER_FAILED = "solver_failed"  #: the QP backend failed; holding (dq = 0)
