@@ -257,3 +257,42 @@ def test_a_failing_daqp_falls_back_to_quadprog(monkeypatch):
     # a replaced backend (fault injection, a custom solver) gets no fallback: its failure holds
     ctl.backend = lambda *a: QPSolution(None, False, "injected", 0.0)
     assert ctl.step(st0, st0.tip + np.array([0.002, 0.0, 0.0])).status is StepStatus.SOLVER_FAILED
+
+
+def _ill_conditioned_qp():
+    """A QP shaped like a step's (3-row task, arm weights 500x below the default, a
+    polygon of rows with zero and tiny slacks, a speed box), cond(P) ~ 6e10, on which
+    DAQP reports "infeasible" although it is feasible (quadprog solves it, dq = 0 is
+    feasible): draw 6909 of the seeded search that found it."""
+    rng = np.random.default_rng(0)
+    w2 = np.array([4e-6] * 6 + [2e-2]) ** 2
+    for _ in range(6910):
+        R = rng.normal(size=(3, 7)) * rng.choice([0.3, 1.0])
+        c = -R.T @ rng.normal(size=3) * 1e-3
+        m = rng.integers(2, 19)
+        base = rng.normal(size=(2, 7))
+        G = np.vstack([math.cos(t) * base[0] + math.sin(t) * base[1]
+                       for t in np.linspace(0, 2 * math.pi, m, endpoint=False)]) * 0.3
+        h = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1e-6, 1e-3], size=m)
+    return R.T @ R + np.diag(w2), c, G, h
+
+
+def test_the_fallback_solves_an_ill_conditioned_problem_daqp_gives_up_on():
+    import dataclasses
+
+    P, c, G, h = _ill_conditioned_qp()
+    box = np.full(7, 0.02)
+    setup, ctl = _controller(weights=np.array([4e-6] * 6 + [2e-2]))
+    st0 = setup.robot.state(setup.q0)
+    problem = dataclasses.replace(ctl.build(st0, st0.tip), P=P, c=c, G=G, h=h, h_hold=h,
+                                  lb=-box, ub=box)
+    sol = ctl._solve(problem, h)
+    assert sol.found, sol.status  # DAQP alone: "infeasible" (on this problem, this machine)
+    x = np.asarray(sol.x)
+    assert np.all(G @ x <= h + 1e-12) and np.all(np.abs(x) <= box + 1e-12)
+    # it is the optimum: no feasible point has a lower objective than quadprog's
+    from rcmsnake.control.solvers import get_solver
+
+    ref = get_solver("quadprog")(P, c, G, h, -box, box)
+    objective = lambda v: 0.5 * v @ P @ v + c @ v  # noqa: E731
+    assert objective(x) <= objective(ref.x) + 1e-12
