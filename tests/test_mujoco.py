@@ -332,6 +332,7 @@ def test_the_command_prediction_follows_the_servo_and_does_not_accumulate_noise(
         assert worst <= 10 * noise, (lag, worst)  # two ticks' noise, at ~5 std
 
 
+@pytest.mark.usefixtures("step_path")  # on the compiled step and on the Python path
 @pytest.mark.parametrize("plant", sorted(PLANTS))
 @pytest.mark.parametrize("lag", [0, 1, 2, 3])
 def test_true_rcm_stays_inside_epsilon_under_lag_and_noise(plant, lag):
