@@ -338,15 +338,19 @@ class Controller(Tracked):
         objective ``P``, ``c``); any error, or an answer that is not a finite 7-vector, is
         reported as no solution (the step then holds).
 
-        When the controller's own DAQP backend fails (DAQP's dual active set can cycle on
-        an ill-conditioned P), the same problem goes to quadprog (a core dependency through
-        qpsolvers) and its answer is checked the same way. A replaced backend (a custom
-        solver, fault injection) gets no fallback: its failure is the answer."""
+        When the controller's own DAQP backend fails (DAQP's dual active set can cycle, or
+        call a feasible problem infeasible, when P is ill-conditioned), the same problem
+        goes to quadprog (a core dependency through qpsolvers) and its answer is checked
+        the same way; "infeasible" is taken as it is where dq = 0 is not feasible either
+        (a pull-back ask). A replaced backend (a custom solver, fault injection) gets no
+        fallback: its failure is the answer."""
         P = problem.P if P is None else P
         c = problem.c if c is None else c
         sol = _checked(self.backend, P, c, problem.G, h, problem.lb, problem.ub)
         if sol.found or self.solver_name != "daqp" or self.backend is not self._native_backend:
             return sol
+        if sol.status == "infeasible" and not _zero_is_feasible(problem, h):
+            return sol  # e.g. a pull-back ask more than one tick allows: may well be right
         second = _checked(_fallback_backend(), P, c, problem.G, h, problem.lb, problem.ub)
         if not second.found:
             return QPSolution(None, False, f"{sol.status}; {FALLBACK_SOLVER}: {second.status}",
@@ -636,6 +640,11 @@ def _fallback_backend():
     if not _FALLBACK:
         _FALLBACK.append(get_solver(FALLBACK_SOLVER))
     return _FALLBACK[0]
+
+
+def _zero_is_feasible(problem: QPProblem, h: np.ndarray) -> bool:
+    """Does ``dq = 0`` satisfy the rows ``h`` and the box (so "infeasible" is wrong)?"""
+    return bool((h >= 0.0).all() and (problem.lb <= 0.0).all() and (problem.ub >= 0.0).all())
 
 
 def _checked(backend, P, c, G, h, lb, ub) -> QPSolution:
