@@ -20,8 +20,8 @@ from rcmsnake.kinematics.arm import ARM_PRESETS  # noqa: E402
 from rcmsnake.kinematics.dynamics import ARM_DYNAMICS, cylinder_inertia  # noqa: E402
 from rcmsnake.kinematics.robot import CoupledRobot  # noqa: E402
 from rcmsnake.kinematics.sdm import SDMModel  # noqa: E402
-from rcmsnake.simulation.mujoco_plant import build_model, import_mujoco, substeps  # noqa: E402
 from rcmsnake.simulation.loop import build_run, run_loop  # noqa: E402
+from rcmsnake.simulation.mujoco_plant import build_model, import_mujoco, substeps  # noqa: E402
 
 DT = 0.008
 FAST = {"path": {"speed_mm_s": 50.0}, "plant": {"arm": "mujoco"}}
