@@ -626,8 +626,8 @@ def run_closed_loop_mujoco() -> Tally:
             tally.steps += 1
             tally.statuses[step.status.value] = tally.statuses.get(step.status.value, 0) + 1
             assert np.all(np.isfinite(step.dq))
-            if step.held:
-                assert not step.dq.any(), step.message
+            if step.held:  # holds exactly where it planned from
+                assert not step.dq.any() and np.array_equal(step.q, state.q), step.message
             assert np.all(np.abs(step.dq) <= _speed_limits(ctl) + 1e-12), step.dq
             q = step.q
             assert lo - ROUNDING <= q[6] <= hi + ROUNDING, f"cable {q[6]} outside [{lo}, {hi}]"
