@@ -22,6 +22,7 @@ from rcmsnake.kinematics.robot import CoupledRobot  # noqa: E402
 from rcmsnake.kinematics.sdm import SDMModel  # noqa: E402
 from rcmsnake.simulation.loop import build_run, run_loop  # noqa: E402
 from rcmsnake.simulation.mujoco_plant import build_model, import_mujoco, substeps  # noqa: E402
+from rcmsnake.simulation.plants import joint_noise_premise  # noqa: E402
 
 DT = 0.008
 FAST = {"path": {"speed_mm_s": 50.0}, "plant": {"arm": "mujoco"}}
@@ -265,11 +266,9 @@ def test_missing_mujoco_names_the_extra(monkeypatch, capsys, tmp_path):
 
 
 # ------------------------------------------------------------ lag and noise (issue 19, finding 1)
-# The premise under which the RCM holds on the plant's true state (README, "Safety and
-# guarantees"): lag_ticks 0-3 and a per-tick joint noise whose shaft displacement at the
-# RCM stays inside the polygon's safety margin -- 1e-4 rad at the default set-up
-# (||J_c|| ~ 0.84 m, so ~0.084 mm RMS against delta = 0.1 mm).
-PREMISE_NOISE = 1e-4
+# The audit's noise (1e-4 rad per tick); the premise under which the RCM holds on the
+# plant's true state is plants.joint_noise_premise (README, "Safety and guarantees").
+AUDIT_NOISE = 1e-4
 HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0") or 0)
 
 
@@ -287,13 +286,14 @@ class _WorstRcm:
 
 
 def _closed_loop_worst(arm: str, lag: int, noise: float, seed: int, ticks: int, speed: float = 5.0,
-                       **mujoco_keys) -> float:
+                       control: dict | None = None, **mujoco_keys) -> float:
     """The largest true RCM distance / epsilon of a closed-loop lesion run (its first
     ``ticks`` ticks; 0: all)."""
     plant = {"arm": arm, "lag_ticks": lag, "joint_noise_rad": noise, "seed": seed}
     if mujoco_keys:
         plant["mujoco"] = mujoco_keys
-    scenario = load_scenario().with_overrides(path={"speed_mm_s": speed}, plant=plant)
+    scenario = load_scenario().with_overrides(path={"speed_mm_s": speed}, plant=plant,
+                                              control=control or {})
     run = build_run(scenario)
     if ticks:
         run = dataclasses.replace(run, ticks=min(ticks, run.ticks))
@@ -309,6 +309,14 @@ PLANTS = {
 }
 
 
+def _premise(lag: int) -> float:
+    """joint_noise_premise at the default start, the default safety margin."""
+    setup = load_scenario().build()
+    radius, margin = setup.radius, load_scenario().data["hole"]["safety_margin_mm"] * 1e-3
+    assert radius > margin
+    return joint_noise_premise(setup.robot.state(setup.q0), setup.hole.origin, margin, lag)
+
+
 def test_the_command_prediction_follows_the_servo_and_does_not_accumulate_noise(q0):
     """Streaming a steady motion planned from ``predicted_q`` through a lagged, noisy
     servo: successive plans differ by the commanded increment plus at most one tick's
@@ -316,7 +324,7 @@ def test_the_command_prediction_follows_the_servo_and_does_not_accumulate_noise(
     commands' increments to the reference (the old prediction) counted each tick's noise
     again in later targets: successive plans jumped back and forth by an alternating
     random walk of the noise (at lag 2, ~20 noise std after 400 ticks)."""
-    noise = PREMISE_NOISE
+    noise = AUDIT_NOISE
     dq = np.zeros(7)
     dq[[0, 2]] = 2e-5  # a slow, steady motion
     for lag in (1, 2, 3):
@@ -335,20 +343,30 @@ def test_the_command_prediction_follows_the_servo_and_does_not_accumulate_noise(
 @pytest.mark.usefixtures("step_path")  # on the compiled step and on the Python path
 @pytest.mark.parametrize("plant", sorted(PLANTS))
 @pytest.mark.parametrize("lag", [0, 1, 2, 3])
-def test_true_rcm_stays_inside_epsilon_under_lag_and_noise(plant, lag):
-    """Every plant the README offers, lag 0-3, joint noise up to the premise: the plant's
-    true shaft stays inside epsilon. Before the servo-model prediction, MuJoCo with
-    ``plan_from = "command"`` and lag >= 1 left it by up to 4.7 epsilon: the prediction
-    added the commands in flight to a reference that moves to their absolute targets."""
+def test_true_rcm_stays_inside_epsilon_under_lag_and_noise_up_to_the_premise(plant, lag):
+    """Every plant the README offers, lag 0-3, joint noise 0 to the premise, centring task
+    off (the shaft rides the polygon's edge, epsilon - delta: the hardest case): the
+    plant's true shaft stays inside epsilon on every tick."""
     arm, keys = PLANTS[plant]
-    ticks = 0 if HEAVY else 400  # 0: the whole 5 mm/s lesion path, 2562 ticks
+    premise = _premise(lag)
+    ticks = 0 if HEAVY else 200  # the edge is reached by tick 100; 0: the whole path, 2562 ticks
     seeds = range(8 * HEAVY) if HEAVY else (0,)
-    noises = (0.0, 0.5 * PREMISE_NOISE, PREMISE_NOISE) if HEAVY else (0.0, PREMISE_NOISE)
-    for noise in noises:
+    for noise in (0.0, 0.5 * premise, premise):
         for seed in seeds:
-            worst = _closed_loop_worst(arm, lag, noise, seed, ticks, **keys)
-            assert worst <= 1.0, (plant, lag, noise, seed, worst)  # the hard guarantee
-            # and the deviation is one tick's noise (~0.017 epsilon RMS) and the servo's
-            # lag, not an accumulation: the old prediction reached 0.18 epsilon here
-            # (lag 2, seed 0, 400 ticks) and 4.7 epsilon on longer runs
-            assert worst <= 0.15, (plant, lag, noise, seed, worst)
+            worst = _closed_loop_worst(arm, lag, noise, seed, ticks, control={"centering_gain": 0.0},
+                                       **keys)
+            assert worst <= 1.0, (plant, lag, noise, seed, worst)
+
+
+@pytest.mark.parametrize("lag", [1, 2, 3])
+def test_the_command_plan_does_not_accumulate_the_audits_noise(lag):
+    """The audit's case: MuJoCo, ``plan_from = "command"``, 1e-4 rad per tick (beyond the
+    premise), default set-up with its centring task. The deviation stays one tick's noise
+    (~0.017 epsilon RMS) plus the servo's lag: <= 0.15 epsilon. With the old prediction
+    the targets swung with a growing amplitude: 0.18 epsilon after 400 ticks at lag 2
+    (seed 0), and on whole runs 5 of 8 (lag 1) and 7 of 8 (lag 2) left epsilon, by up to
+    2.6 epsilon."""
+    ticks = 0 if HEAVY else 400
+    for seed in (range(8 * HEAVY) if HEAVY else (0,)):
+        worst = _closed_loop_worst("mujoco", lag, AUDIT_NOISE, seed, ticks, plan_from="command")
+        assert worst <= 0.15, (lag, seed, worst)

@@ -560,7 +560,8 @@ def test_after_an_unreachable_target_a_reachable_one_is_reached_again():
 
 # ------------------------------------------- closed loop: MuJoCo, lag, noise, mid-run changes
 # Issue 19: random fixture subsets, parameters changed mid-run, the MuJoCo plant with lag
-# and joint noise (within the premise, README "Safety and guarantees"). After every tick:
+# and joint noise up to the premise (plants.joint_noise_premise; README "Safety and
+# guarantees"). After every tick:
 # the commanded configuration keeps every limit of the controller in force (cable inside
 # the SDM's calibrated range whatever the fixtures), a held step commands dq = 0, and the
 # plant's *true* shaft stays within epsilon. RCMSNAKE_HEAVY=N runs 8N times the examples.
@@ -594,18 +595,23 @@ def _speed_limits(controller) -> np.ndarray:
 def run_closed_loop_mujoco() -> Tally:
     pytest.importorskip("mujoco")
     from rcmsnake.simulation.loop import build_run
-    from rcmsnake.simulation.plants import JointCommand
+    from rcmsnake.simulation.plants import JointCommand, joint_noise_premise
 
     tally = Tally("closed loop, MuJoCo, lag + noise, mid-run changes")
 
     @settings(max_examples=6 * max(1, 8 * HEAVY), **PROPERTY_SETTINGS)
     @given(keep=st.lists(st.booleans(), min_size=len(_OPTIONAL), max_size=len(_OPTIONAL)),
-           lag=st.integers(0, 3), noise=st.sampled_from([0.0, 5e-5, 1e-4]),
+           lag=st.integers(0, 3), noise_fraction=st.sampled_from([0.0, 0.5, 1.0]),
            seed=st.integers(0, 2**16), plan_from=st.sampled_from(["command", "encoder"]),
            change_at=st.integers(10, 100),
            change=st.sampled_from(["speed_scale", "weights", "max_backtracks", "pull_back",
                                    "insertion_band", "centering_off"]))
-    def check(keep, lag, noise, seed, plan_from, change_at, change):
+    def check(keep, lag, noise_fraction, seed, plan_from, change_at, change):
+        # joint noise up to the premise under which the true shaft keeps epsilon
+        start = BASE.build()
+        noise = noise_fraction * joint_noise_premise(
+            start.robot.state(start.q0), start.hole.origin,
+            BASE.data["hole"]["safety_margin_mm"] * 1e-3, lag)
         scenario = BASE.with_overrides(
             path={"speed_mm_s": 20.0},
             plant={"arm": "mujoco", "lag_ticks": lag, "joint_noise_rad": noise, "seed": seed,

@@ -30,7 +30,11 @@ from ..errors import CalibrationError, InputError
 from ..kinematics.robot import CoupledRobot, RobotState
 from ..validation import as_vector, finite_scalar
 
-__all__ = ["DataSDM", "JointCommand", "KinematicPlant", "Plant"]
+__all__ = ["DataSDM", "JointCommand", "KinematicPlant", "Plant", "joint_noise_premise"]
+
+# How many standard deviations of the plant's unseen per-tick deviation the premise keeps
+# inside the safety margin (Gaussian noise has no hard bound; 5 std: ~6e-7 per tick).
+PREMISE_STDS = 5.0
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -58,6 +62,32 @@ class JointCommand:
         """The command that moves ``dq`` from the planning configuration ``q_plan``."""
         step = as_vector(dq, 7, "command dq")
         return cls(as_vector(q_plan, 7, "planning q") + step, step, dt)
+
+
+def joint_noise_premise(state: RobotState, rcm_point: object, safety_margin: float,
+                        lag_ticks: int = 0) -> float:
+    """The largest per-tick joint noise std [rad] under which the RCM holds on the plant's
+    true state (README, "Safety and guarantees").
+
+    The controller keeps the shaft of the state it plans from inside the polygon at
+    ``epsilon - safety_margin``; the true shaft differs from it by the noise the plan has
+    not seen: one tick's, plus one per tick of lag on a plant that applies increments
+    (the kinematic plant; MuJoCo's servo moves to absolute targets, so its unseen noise is
+    one tick's at any lag). Its RMS at the RCM is ``||J_c||_F sigma sqrt(lag + 1)``, J_c
+    the arm columns of the closest point's Jacobian; the premise keeps ``PREMISE_STDS`` of
+    it inside the margin: ``sigma <= margin / (5 ||J_c||_F sqrt(lag + 1))``. At the
+    default set-up (``||J_c||_F`` = 0.84 m, margin 0.1 mm): 2.4e-5 rad without lag,
+    1.2e-5 rad at lag 3.
+    """
+    point = as_vector(rcm_point, 3, "RCM point")
+    margin = finite_scalar(safety_margin, "safety_margin", lo=0.0, unit="m")
+    if not isinstance(lag_ticks, int) or lag_ticks < 0:
+        raise InputError(f"lag_ticks must be a non-negative integer, got {lag_ticks!r}")
+    _, _, jac = state.closest_point(point)
+    spread = float(np.sqrt(np.sum(np.asarray(jac)[:, :6] ** 2)))
+    if spread == 0.0:
+        return float("inf")
+    return margin / (PREMISE_STDS * spread * float(np.sqrt(lag_ticks + 1)))
 
 
 @runtime_checkable
