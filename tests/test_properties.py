@@ -353,9 +353,10 @@ def run_recovery() -> Tally:
 
     The disturbances last: the drives may be slowed (``limits.speed_scale`` 0.05-1), a joint
     is kicked by 0.2-1.7 deg (the shaft leaves the RCM, the insertion or the cone), and/or the
-    cable is left 0.05-1 mm beyond a tightened ``fixtures.cable_max_mm``; so most steps are
-    recovery steps (measured: 722 of 1000; the run asserts at least 500, and 50 back to
-    tracking).
+    cable is left 0.05-1 mm beyond a tightened ``fixtures.cable_max_mm``; so many steps are
+    recovery steps (measured: 471 of 1000 since the recovery objective caps W at the
+    default's scale -- 724 before, when heavy drawn weights slowed recoveries down; the run
+    asserts at least 400, and 50 back to tracking).
     """
     tally = Tally("recovery")
 
@@ -415,7 +416,7 @@ def test_recovery_never_worsens_a_violated_fixture_nor_leaves_a_satisfied_one():
     tally = run_recovery()  # shared with the README's guarantees table
     print("\n" + tally.line())
     assert tally.steps >= 800, tally.line()
-    assert tally.statuses.get("recovery", 0) >= 500, tally.line()
+    assert tally.statuses.get("recovery", 0) >= 400, tally.line()
     # ... and recoveries end: the runs get back to tracking
     assert tally.statuses.get("ok", 0) + tally.statuses.get("scaled", 0) >= 50, tally.line()
 
