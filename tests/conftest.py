@@ -7,6 +7,8 @@ so no test leaks a replaced backend or a tightened fixture into another.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -134,6 +136,23 @@ def default_cli_run(tmp_path_factory: pytest.TempPathFactory):
     return base
 
 
+@pytest.fixture(scope="session")
+def sweep_cli_run(tmp_path_factory: pytest.TempPathFactory):
+    """``rcmsnake sweep LESION --speed 40 --out out`` of a small ellipsoid (``ellipsoid_npz``)
+    in a subprocess (stderr a pipe, as in a log), once per session; returns (directory,
+    completed process)."""
+    import subprocess
+    import sys
+
+    base = tmp_path_factory.mktemp("sweep_cli_run")
+    lesion = ellipsoid_npz(base / "lesion.npz")
+    proc = subprocess.run([sys.executable, "-m", "rcmsnake.cli", "sweep", str(lesion), "--speed", "40",
+                           "--out", "out"], check=False, cwd=base, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return base, proc
+
+
 def load_readme_tables():
     """``benchmarks/readme_tables.py`` (the README's tables as a registry of rows), as a module."""
     import importlib.util
@@ -155,8 +174,8 @@ def row_run():
     """``row_run(key)``: the SimulationResult of the README results table's row ``key`` (the
     default scenario with the row's overrides), run once per session and shared by every test
     that asks for it."""
+    from rcmsnake.outputs import simulate
     from rcmsnake.scenario.schema import load_scenario
-    from rcmsnake.simulation.loop import simulate
 
     table = load_readme_tables().RESULTS
     cache: dict = {}
@@ -168,3 +187,17 @@ def row_run():
         return cache[key]
 
     return run
+
+
+def ellipsoid_npz(path, centre_mm=(2.0, -1.0, 66.0), semi_mm=(6.0, 5.0, 4.0), voxel_mm=0.5):
+    """An ellipsoid in hole 0's frame as a .npz mask (mm affine, hole frame)."""
+    extent = max(semi_mm) + 1.0
+    n = int(math.ceil(2 * extent / voxel_mm)) + 1
+    lo = np.asarray(centre_mm) - extent
+    idx = np.indices((n, n, n)).reshape(3, -1).T
+    local = lo + idx * voxel_mm - np.asarray(centre_mm)
+    mask = (np.sum((local / np.asarray(semi_mm)) ** 2, axis=1) <= 1.0).reshape(n, n, n)
+    affine = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])
+    affine[:3, 3] = lo
+    np.savez(path, mask=mask, affine=affine)
+    return path

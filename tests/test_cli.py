@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from rcmsnake.cli import main
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.paths import lesion_boundary, write_path_csv
 from rcmsnake.scenario.schema import load_scenario
 
@@ -47,7 +48,7 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, s
         pytest.fail(f"rcmsnake {' '.join(argv)} raised {type(exc).__name__}: {exc} "
                     "(the user would see a traceback)")
     out, err = capsys.readouterr()
-    return rc, out, err
+    return rc, out, without_feedback(err)  # the phase lines (test_feedback.py) aside
 
 
 def snapshot(directory: Path) -> dict[str, bytes]:
@@ -351,8 +352,9 @@ def test_console_error_has_no_traceback(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
-    assert proc.stderr.startswith("rcmsnake: error: ") and proc.stderr.count("\n") == 1
-    assert "deep.csv: line 3: point [-0.0, 0.0, 200.0] mm (hole frame) cannot be reached" in proc.stderr
+    err = without_feedback(proc.stderr)
+    assert err.startswith("rcmsnake: error: ") and err.count("\n") == 1
+    assert "deep.csv: line 3: point [-0.0, 0.0, 200.0] mm (hole frame) cannot be reached" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["deep.csv"]
 
 

@@ -3,38 +3,23 @@
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
+from conftest import ellipsoid_npz as _ellipsoid_npz
 
 from rcmsnake.cli import main
+from rcmsnake.outputs import SWEEP_FILES
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.paths import read_path_csv
 from rcmsnake.simulation.recorders import COLUMNS
-from rcmsnake.simulation.sweep import COVERAGE_KEYS, SWEEP_FILES
-
-
-def _ellipsoid_npz(path, centre_mm=(2.0, -1.0, 66.0), semi_mm=(6.0, 5.0, 4.0), voxel_mm=0.5):
-    """An ellipsoid in hole 0's frame as a .npz mask (mm affine, hole frame)."""
-    extent = max(semi_mm) + 1.0
-    n = int(math.ceil(2 * extent / voxel_mm)) + 1
-    lo = np.asarray(centre_mm) - extent
-    idx = np.indices((n, n, n)).reshape(3, -1).T
-    local = lo + idx * voxel_mm - np.asarray(centre_mm)
-    mask = (np.sum((local / np.asarray(semi_mm)) ** 2, axis=1) <= 1.0).reshape(n, n, n)
-    affine = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])
-    affine[:3, 3] = lo
-    np.savez(path, mask=mask, affine=affine)
-    return path
+from rcmsnake.simulation.sweep import COVERAGE_KEYS
 
 
 @pytest.fixture(scope="module")
-def sweep_run(tmp_path_factory):
-    base = tmp_path_factory.mktemp("sweep_cli")
-    lesion = _ellipsoid_npz(base / "lesion.npz")
-    out = base / "out"
-    code = main(["sweep", str(lesion), "--out", str(out), "--speed", "40", "--quiet"])
-    return code, out
+def sweep_run(sweep_cli_run):
+    base, proc = sweep_cli_run  # rcmsnake sweep LESION --speed 40 --out out (conftest)
+    return proc.returncode, base / "out"
 
 
 def test_sweep_writes_every_output(sweep_run):
@@ -72,7 +57,7 @@ def test_sweep_writes_every_output(sweep_run):
 
 def _refused(capsys, argv, match, out):
     code = main(argv)
-    err = capsys.readouterr().err
+    err = without_feedback(capsys.readouterr().err)
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rcmsnake: error: "), err

@@ -35,10 +35,11 @@ from rcmsnake.control.fixtures import (
     rcm_distance,
 )
 from rcmsnake.control.tasks import ShaftCenteringTask
+from rcmsnake.outputs import simulate
 from rcmsnake.planning.paths import Reference, write_path_csv
 from rcmsnake.scenario.schema import load_scenario
 from rcmsnake.simulation import loop as simulation
-from rcmsnake.simulation.loop import COLUMNS, simulate
+from rcmsnake.simulation.loop import COLUMNS
 
 ROUNDING = 1e-12
 DT = 1 / 125
@@ -401,7 +402,7 @@ def test_a_very_long_run_writes_one_row_per_tick_in_bounded_memory(tmp_path):
             n_rows += 1
             last = row
     assert n_rows == ticks
-    assert math.isclose(float(last[0]), ticks * result.setup.controller.dt, rel_tol=1e-9)
+    assert math.isclose(float(last[0]), ticks * result.setup.dt, rel_tol=1e-9)
     assert len(result.samples["t_s"]) <= 20000
     csv_mib = (out / "trajectory.csv").stat().st_size / 2**20
     assert result.metrics["rcm_dist_max_mm"] <= 5.0

@@ -2,8 +2,8 @@
 
 from pathlib import Path
 
+from rcmsnake.outputs import simulate
 from rcmsnake.scenario.schema import load_scenario
-from rcmsnake.simulation.loop import simulate
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

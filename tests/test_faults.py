@@ -28,8 +28,9 @@ import math
 import numpy as np
 import pytest
 
+from rcmsnake.outputs import simulate
 from rcmsnake.scenario.schema import load_scenario
-from rcmsnake.simulation.loop import COLUMNS, simulate
+from rcmsnake.simulation.loop import COLUMNS
 
 FAST = load_scenario().with_overrides(path={"speed_mm_s": 40.0})
 ROUNDING_MM = 1e-9  # [mm] rounding allowance of the logged values

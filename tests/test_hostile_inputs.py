@@ -26,8 +26,9 @@ import pytest
 
 from rcmsnake.cli import main
 from rcmsnake.errors import RcmSnakeError
+from rcmsnake.outputs import runs as simulation
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.scenario.schema import default_scenario_text, load_scenario
-from rcmsnake.simulation import loop as simulation
 
 DATA = Path(__file__).resolve().parents[1] / "src" / "rcmsnake" / "data"
 GOOD_JSON = (DATA / "sdm_default.json").read_text(encoding="utf-8")
@@ -48,7 +49,7 @@ def assert_clean_error(rc, err, *fragments) -> str:
     (case-insensitive). Returns the message."""
     assert rc == 2, f"exit status {rc}, stderr {err!r}"
     assert "Traceback" not in err, err
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in without_feedback(err).splitlines() if line.strip()]  # phases aside
     assert len(lines) == 1, f"expected one line, got {len(lines)}: {err!r}"
     msg = lines[0]
     assert msg.startswith("rcmsnake: error: "), msg

@@ -12,9 +12,10 @@ import pytest
 import trimesh  # the [mesh] extra, part of [dev]
 from test_cli import assert_clean_error, run_cli, snapshot
 
+from rcmsnake.outputs import REACH_FILES
 from rcmsnake.planning.lesion import load_lesion
 from rcmsnake.planning.phantoms import lesion_mesh
-from rcmsnake.planning.reach import REACH_FILES, TipWorkspace
+from rcmsnake.planning.reach import TipWorkspace
 from rcmsnake.scenario.schema import load_scenario
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

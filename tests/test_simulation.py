@@ -17,9 +17,10 @@ from rcmsnake.control.fixtures import insertion_depth, rcm_distance
 from rcmsnake.errors import ScenarioError, UnreachableError
 from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import SDMModel
+from rcmsnake.outputs import simulate
 from rcmsnake.planning.paths import lesion_boundary, write_path_csv
 from rcmsnake.scenario.schema import Scenario, load_scenario
-from rcmsnake.simulation.loop import COLUMNS, SimulationResult, simulate
+from rcmsnake.simulation.loop import COLUMNS, SimulationResult
 from rcmsnake.simulation.plants import DataSDM
 
 FAST = 20.0  # [mm/s] reference speed of the short runs

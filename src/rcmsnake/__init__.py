@@ -33,8 +33,18 @@ from .errors import (
 from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
+from .outputs import (
+    OutputDirectory,
+    StderrReporter,
+    simulate,
+    sweep,
+    write_reach,
+    write_simulation,
+    write_sweep,
+)
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
+from .reporting import SILENT, Reporter
 from .scenario.schema import Scenario, Setup, load_scenario
 from .simulation import (
     FaultInjector,
@@ -42,10 +52,10 @@ from .simulation import (
     KinematicPlant,
     MujocoPlant,
     MujocoSettings,
-    OutputDirectory,
     Plant,
     Recorder,
     Run,
+    RunSetup,
     RunStatistics,
     Sensor,
     SimulationResult,
@@ -55,8 +65,9 @@ from .simulation import (
     XraySensor,
     build_run,
     run_loop,
-    simulate,
+    run_simulation,
 )
+from .simulation.sweep import SweepResult, run_sweep
 
 __version__ = "0.1.0"
 
@@ -76,4 +87,7 @@ __all__ = [
     # lesions and reach
     "HoleReach", "Lesion", "ReachLimits", "ReachReport", "TipWorkspace", "load_lesion", "reach",
     "write_lesion_npz",
+    # jobs (results, no files) and the face's writers
+    "RunSetup", "SILENT", "Reporter", "StderrReporter", "SweepResult", "run_simulation", "run_sweep",
+    "sweep", "write_reach", "write_simulation", "write_sweep",
 ]

@@ -2,6 +2,11 @@
 
 Every error of the package (bad file, bad value, unreachable target) is printed as one
 line ``rcmsnake: error: ...`` and the command exits with status 2, without a traceback.
+
+``simulate``, ``reach`` and ``sweep`` are the face of their jobs: they read the inputs, run
+the job with a :class:`~rcmsnake.outputs.feedback.StderrReporter` (one line per phase on
+stderr, a progress bar; none with ``--quiet``) and hand the result to the writers of
+:mod:`rcmsnake.outputs`.
 """
 
 from __future__ import annotations
@@ -12,15 +17,36 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .errors import RcmSnakeError
+from .reporting import SILENT, Reporter
 
 __all__ = ["main"]
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .scenario.schema import load_scenario
-    from .simulation.loop import simulate, summary
+def _reporter(args: argparse.Namespace) -> Reporter:
+    """The command's feedback on stderr (none with --quiet); main() ends an open bar's line
+    before it prints an error."""
+    if getattr(args, "quiet", False):
+        return SILENT
+    from .outputs.feedback import StderrReporter
 
-    scenario = load_scenario(args.scenario)
+    reporter = StderrReporter(sys.stderr)
+    args.reporter = reporter
+    return reporter
+
+
+def _load_scenario(args: argparse.Namespace, reporter: Reporter):
+    from .scenario.schema import load_scenario
+
+    reporter.phase("reading", f"scenario {args.scenario or '(embedded default)'}")
+    return load_scenario(args.scenario)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from .outputs.runs import simulate
+    from .simulation.loop import summary
+
+    reporter = _reporter(args)
+    scenario = _load_scenario(args, reporter)
     path: dict[str, object] = {}
     if args.path is not None:
         path.update(kind="csv", file=str(Path(args.path).resolve()))
@@ -39,9 +65,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         overrides["sensing"] = {"tip_sensor": True}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
-    progress = not args.quiet and sys.stderr.isatty()
-    result = simulate(scenario, out_dir=args.out, plots=not args.no_plots, progress=progress,
-                      viewer=not args.no_viewer)
+    result = simulate(scenario, out_dir=args.out, plots=not args.no_plots, viewer=not args.no_viewer,
+                      reporter=reporter)
     if not args.quiet:
         print(summary(result))
         print(f"outputs written to {result.out_dir}/")
@@ -115,13 +140,12 @@ def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
 def _cmd_reach(args: argparse.Namespace) -> int:
     import time
 
+    from .outputs import REACH_FILES, OutputDirectory, require_outputs, write_reach
     from .planning.lesion import load_lesion
-    from .planning.reach import REACH_FILES, reach, reach_summary, write_reach
-    from .scenario.schema import load_scenario
-    from .simulation.loop import require_outputs
-    from .simulation.outputs import OutputDirectory
+    from .planning.reach import reach, reach_summary
 
-    scenario = load_scenario(args.scenario)
+    reporter = _reporter(args)
+    scenario = _load_scenario(args, reporter)
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
@@ -130,11 +154,12 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
     opts = scenario.data["lesion"]
     start = time.perf_counter()
+    reporter.phase("reading", f"lesion {args.lesion}")
     lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
                          voxel=opts["voxel_mm"] * 1e-3)
-    report = reach(scenario, lesion)
+    report = reach(scenario, lesion, reporter=reporter)
     elapsed = time.perf_counter() - start
-    write_reach(report, out, plots=not args.no_plots)
+    write_reach(report, out, plots=not args.no_plots, reporter=reporter)
     if not args.quiet:
         print(reach_summary(report))
         print(f"reach computed in {elapsed:.2f} s; outputs written to {out}/")
@@ -154,14 +179,13 @@ def _hole_argument(text: str) -> int | str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .outputs import KNOWN_FILES, OutputDirectory, require_outputs, sweep
     from .planning.lesion import load_lesion
-    from .scenario.schema import load_scenario
-    from .simulation.loop import require_outputs
-    from .simulation.outputs import OutputDirectory
-    from .simulation.sweep import KNOWN_FILES, run_sweep, sweep_summary
+    from .simulation.sweep import sweep_summary
 
     hole = _hole_argument(args.hole)
-    scenario = load_scenario(args.scenario)
+    reporter = _reporter(args)
+    scenario = _load_scenario(args, reporter)
     keys = _lesion_overrides(args)
     overrides: dict[str, dict[str, object]] = {}
     if keys:
@@ -176,11 +200,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         scenario.hole_table(hole)
     opts = scenario.data["lesion"]
     margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"]) * 1e-3 + 2 * opts["voxel_mm"] * 1e-3
+    reporter.phase("reading", f"lesion {args.lesion}")
     lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
                          voxel=opts["voxel_mm"] * 1e-3, margin=margin)
-    progress = not args.quiet and sys.stderr.isatty()
-    result = run_sweep(scenario, lesion, hole=hole, out_dir=args.out, plots=not args.no_plots,
-                       progress=progress, viewer=not args.no_viewer)
+    result = sweep(scenario, lesion, hole=hole, out_dir=args.out, plots=not args.no_plots,
+                   viewer=not args.no_viewer, reporter=reporter)
     if not args.quiet:
         print(sweep_summary(result))
         print(f"outputs written to {result.out_dir}/")
@@ -216,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default="results", help="output directory (default: results)")
     sim.add_argument("--no-plots", action="store_true", help="skip the figures")
     sim.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")
-    sim.add_argument("--quiet", action="store_true", help="print nothing on success")
+    sim.add_argument("--quiet", action="store_true",
+                     help="print nothing on success (and no progress on stderr)")
     sim.set_defaults(func=_cmd_simulate)
 
     fit = sub.add_parser("fit", help="fit the SDM model (paper eq. 3) to calibration data")
@@ -237,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
     rch.add_argument("--out", default="results-reach", help="output directory (default: results-reach)")
     rch.add_argument("--no-plots", action="store_true", help="skip the figures")
-    rch.add_argument("--quiet", action="store_true", help="print nothing on success")
+    rch.add_argument("--quiet", action="store_true",
+                     help="print nothing on success (and no progress on stderr)")
     rch.set_defaults(func=_cmd_reach)
 
     swp = sub.add_parser("sweep", help="plan and execute a sweep that removes a lesion, with coverage")
@@ -251,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", default="results-sweep", help="output directory (default: results-sweep)")
     swp.add_argument("--no-plots", action="store_true", help="skip the figures")
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")
-    swp.add_argument("--quiet", action="store_true", help="print nothing on success")
+    swp.add_argument("--quiet", action="store_true",
+                     help="print nothing on success (and no progress on stderr)")
     swp.set_defaults(func=_cmd_sweep)
 
     view = sub.add_parser("view", help="build the interactive 3-D viewer (viewer.html) of a run")
@@ -267,15 +294,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except RcmSnakeError as err:
-        print(f"rcmsnake: error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
+    except (RcmSnakeError, OSError) as err:
+        _end_feedback(args)
         print(f"rcmsnake: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _end_feedback(args)
         print("rcmsnake: interrupted", file=sys.stderr)
         return 130
+
+
+def _end_feedback(args: argparse.Namespace) -> None:
+    reporter = getattr(args, "reporter", None)
+    if reporter is not None:
+        reporter.end_line()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -40,16 +40,14 @@ of the same length.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import DataFileError, InputError, RcmSnakeError, ScenarioError, UnreachableError
+from ..errors import InputError, RcmSnakeError, ScenarioError, UnreachableError
+from ..reporting import SILENT, Reporter
 from ..validation import finite_scalar
 from .lesion import Lesion
 from .paths import HoleFrame
@@ -58,8 +56,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..kinematics.sdm import SDM
     from ..scenario.schema import Scenario
 
-__all__ = ["REACH_FILES", "HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "reach_summary",
-           "straight_cable", "write_reach"]
+__all__ = ["HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "reach_summary",
+           "straight_cable"]
 
 _ML = 1e6  # [mL per m^3]
 
@@ -514,7 +512,7 @@ class ReachReport:
 
 def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = None,
           workspace: TipWorkspace | None = None, rigid_workspace: TipWorkspace | None = None,
-          ) -> ReachReport:
+          reporter: Reporter = SILENT) -> ReachReport:
     """Which voxels of ``lesion`` the SDM reaches through each hole of ``scenario``'s cup.
 
     Args:
@@ -522,6 +520,8 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         lesion: The lesion, world frame.
         cutter_radius: Cutter sphere radius [m] (default: the scenario's lesion.cutter_radius_mm).
         workspace, rigid_workspace: Precomputed tip sets of this scenario (optional).
+        reporter: Receives the phase (``reach``) and the holes done (a job: it writes nothing;
+            :func:`rcmsnake.outputs.write_reach` writes ``reach.json`` and the figures).
 
     Raises:
         UnreachableError: no hole the arm can use reaches any voxel of the lesion.
@@ -533,6 +533,8 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     if cutter_radius is None:
         cutter_radius = scenario.data["lesion"]["cutter_radius_mm"] * 1e-3
     cutter_radius = finite_scalar(cutter_radius, "cutter radius", lo=0.0, lo_open=True, hi=0.02, unit="m")
+    holes = scenario.holes()
+    reporter.phase("reach", f"of {lesion.voxel_count} voxels through {len(holes)} hole(s)")
     ws = workspace or TipWorkspace.from_scenario(scenario)
     rigid = rigid_workspace or TipWorkspace.from_scenario(scenario, rigid=True)
     points = lesion.points()
@@ -542,7 +544,7 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     depth0 = d["insertion"]["initial_depth_mm"] * 1e-3
     cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
     results = []
-    for index, (hole, radius) in enumerate(scenario.holes()):
+    for index, (hole, radius) in enumerate(holes):
         message = None
         try:
             scenario.through_hole(index)  # the hole's own consistency (radius vs margin)
@@ -555,6 +557,7 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
             tip_reachable=ws.contains(local), reachable=ws.within(local, cutter_radius),
             rigid_reachable=rigid.within(local, cutter_radius), workspace_volume=ws.volume,
         ))
+        reporter.progress(index + 1, len(holes), "holes")
     usable = [h for h in results if h.arm_reachable]
     if not usable:
         raise ScenarioError(
@@ -595,35 +598,6 @@ def _out_of_reach_message(lesion: Lesion, usable: list[HoleReach], ws: TipWorksp
         f"within {math.degrees(ws.phi_max):.0f} deg of the hole axis (cutter radius "
         f"{cutter_radius * 1e3:g} mm)"
     )
-
-
-# ------------------------------------------------------------------------------ outputs
-REACH_FILES = ("reach.json", "reach_slices.png", "reach_holes.png")
-"""The files ``rcmsnake reach`` writes into its output directory."""
-
-
-def write_reach(report: ReachReport, out_dir: str | os.PathLike[str], *, plots: bool = True) -> Path:
-    """Write ``reach.json`` (and the figures) into ``out_dir``, whole or not at all.
-
-    Through :class:`~rcmsnake.simulation.outputs.OutputDirectory`: an existing ``out_dir``
-    holding files other than :data:`REACH_FILES` is refused (ScenarioError).
-    """
-    from ..simulation.outputs import OutputDirectory
-
-    out = Path(out_dir)
-    try:
-        with OutputDirectory(out, known=REACH_FILES) as tmp:
-            with open(tmp / "reach.json", "w", encoding="utf-8") as fh:
-                json.dump(report.to_json(), fh, indent=2, allow_nan=False)
-                fh.write("\n")
-            if plots:
-                from ..viz.reach import plot_reach_bars, plot_reach_slices
-
-                plot_reach_slices(report, tmp / "reach_slices.png")
-                plot_reach_bars(report, tmp / "reach_holes.png")
-    except OSError as err:
-        raise DataFileError(f"{out}: cannot write the reach outputs: {err.strerror or err}") from None
-    return out
 
 
 def reach_summary(report: ReachReport) -> str:

@@ -17,13 +17,21 @@ scenario's speed. One tick of :func:`run_loop`:
 
 The parts are built by :func:`build_run` from a scenario; any of them can be replaced, so
 a user's plant, sensor or recorder runs through the same loop.
+
+:func:`run_simulation` is the *job*: a scenario (or a :class:`Run`) in, a
+:class:`SimulationResult` out — metrics and the logged columns as arrays, small and
+picklable, so a worker can return it. It writes no file and draws nothing; the face
+(:mod:`rcmsnake.outputs`: the CLI's ``simulate``, a study's writer) writes
+``trajectory.csv``, ``metrics.json``, the figures and the viewer from it. A long run's
+every-tick log does not fit a result (the in-memory log is thinned beyond 20000 rows),
+so the face streams ``trajectory.csv`` by passing a
+:class:`~rcmsnake.simulation.recorders.TrajectoryCsv` recorder into the job.
 """
 
 from __future__ import annotations
 
 import math
-import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -37,22 +45,20 @@ from ..control.controller import Controller
 from ..control.fixtures import JointVelocityLimits, ShaftConeFixture
 from ..errors import ScenarioError, UnreachableError
 from ..kinematics.robot import CoupledRobot
-from ..planning.paths import Reference
+from ..planning.paths import HoleFrame, Reference
 from ..planning.workspace import unreachable_points
+from ..reporting import SILENT, Reporter
 from ..scenario import Scenario, Setup
 from .faults import FaultInjector
 from .metrics import comparison_table
-from .outputs import OutputDirectory, write_json
 from .plants import DataSDM, JointCommand, KinematicPlant, Plant
-from .recorders import COLUMNS, FigureSamples, Progress, Recorder, RunStatistics, TickRecord, TrajectoryCsv
+from .recorders import COLUMNS, FigureSamples, Progress, Recorder, RunStatistics, TickRecord
 from .sensing import Sensor, TipSensor, XraySensor
 
-__all__ = ["COLUMNS", "OUTPUT_FILES", "Run", "SimulationResult", "build_run", "check_reachable",
-           "run_loop", "simulate", "summary", "write_outputs"]
+__all__ = ["COLUMNS", "Run", "RunSetup", "SimulationResult", "build_run", "check_reachable",
+           "run_loop", "run_simulation", "summary"]
 
-OUTPUT_FILES = ("trajectory.csv", "metrics.json", "fig7_tracking.png", "fig8_configurations.png",
-                "tip_error.png", "viewer.html")
-_SAMPLE_LIMIT = 20000  # rows kept in memory for figures; the CSV has every row
+_SAMPLE_LIMIT = 20000  # rows kept in memory (the result's log); a streamed CSV has every row
 _SETTLE_TOLERANCE = 1e-6  # [m]
 MAX_TICKS = 100_000_000  # ~9 days at 125 Hz
 
@@ -69,21 +75,55 @@ class TipReference(Protocol):
 
 
 @dataclass(frozen=True, eq=False)
+class RunSetup:
+    """The set-up of a run as a plain value: what the figures and the viewer need of it.
+
+    :class:`~rcmsnake.scenario.Setup` without its controller (whose solver callbacks and
+    compiled kernel do not pickle), plus the control period.
+
+    Attributes:
+        robot: The controller's robot model.
+        hole: The hole frame (RCM point, axis); radius: its tolerance epsilon [m].
+        q0: The set-up's initial configuration; path_world: the scenario's path (N, 3) [m];
+        path_lines: its file's line numbers (or None); speed: [m/s]; dt: control period [s].
+    """
+
+    robot: CoupledRobot
+    hole: HoleFrame
+    radius: float
+    q0: np.ndarray
+    path_world: np.ndarray
+    path_lines: list[int] | None
+    speed: float
+    dt: float
+
+    @classmethod
+    def of(cls, setup: Setup) -> RunSetup:
+        return cls(setup.robot, setup.hole, setup.radius, setup.q0, setup.path_world, setup.path_lines,
+                   setup.speed, setup.controller.dt)
+
+
+@dataclass(frozen=True, eq=False)
 class SimulationResult:
-    """What a run produced.
+    """What a run produced: plain values that pickle (a job's result).
 
     Attributes:
         metrics: The figures of ``metrics.json``.
         samples: The logged columns (every row, or an evenly thinned subset of at most
             20000 rows on very long runs), numeric columns as arrays, ``status`` as a list.
-        setup: The robot, controller, hole and path of the run.
+        setup: The robot, hole and path of the run (:class:`RunSetup`).
         out_dir: Where the outputs were written (None if not written).
     """
 
     metrics: dict[str, Any]
     samples: dict[str, Any]
-    setup: Setup
-    out_dir: Path | None
+    setup: RunSetup
+    out_dir: Path | None = None
+
+    @property
+    def complete_log(self) -> bool:
+        """``samples`` holds every tick (so ``trajectory.csv`` can be written from it)."""
+        return len(self.samples["t_s"]) == self.metrics["ticks"]
 
 
 @dataclass(eq=False)
@@ -204,58 +244,63 @@ def make_plant(scenario: Scenario, setup: Setup, q_start: np.ndarray) -> Plant:
     return KinematicPlant(robot, q_start, **common)
 
 
-def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bool = True,
-             progress: bool = False, viewer: bool = True) -> SimulationResult:
-    """Run a scenario; write ``trajectory.csv``, ``metrics.json``, the figures (``plots``) and
-    the interactive ``viewer.html`` (``viewer``) to ``out_dir``.
+def run_simulation(scenario: Scenario, *, run: Run | None = None, plant: Plant | None = None,
+                   sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
+                   reporter: Reporter = SILENT) -> SimulationResult:
+    """The simulation job: run a scenario closed loop and return its result (no files).
+
+    Args:
+        scenario: The scenario (its metrics describe it).
+        run: The parts to run (default: ``build_run(scenario)``), e.g. with your plant or sensors.
+        plant, sensors: Replace the run's plant / sensors (a plant should start at the
+            settled configuration, ``build_run(scenario).plant.read()``).
+        recorders: Extra recorders, e.g. a
+            :class:`~rcmsnake.simulation.recorders.TrajectoryCsv` the face streams to disk;
+            they see every tick after the standard ones and are closed at the end.
+        reporter: Receives the phases (``settling``, ``simulating``) and the progress.
 
     Raises:
-        ScenarioError / UnreachableError: the scenario cannot be run (nothing written).
+        ScenarioError / UnreachableError: the scenario cannot be run.
     """
-    if out_dir is not None:
-        require_outputs(plots=plots, viewer=viewer)  # a missing extra is found before the run
-    run = build_run(scenario)
-    if out_dir is None:
-        return _execute(scenario, run, None, progress)
-    with OutputDirectory(out_dir, known=OUTPUT_FILES) as tmp:
-        result = _execute(scenario, run, tmp, progress)
-        write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name)
-    return replace(result, out_dir=Path(out_dir))
+    if run is None:
+        reporter.phase("settling", "onto the path start")
+        run = build_run(scenario)
+    run = with_parts(run, plant=plant, sensors=sensors)
+    reporter.phase("simulating", f"{run.ticks} ticks at {1.0 / run.controller.dt:g} Hz")
+    stats, samples, standard = standard_recorders(run, reporter, *recorders)
+    run_loop(run, standard)
+    return SimulationResult(run_metrics(scenario, run, stats), samples.arrays(), RunSetup.of(run.setup))
 
 
-def require_outputs(*, plots: bool, viewer: bool) -> None:
-    """Check that the figures' and the viewer's libraries are there (before a run)."""
-    if plots:
-        from ..viz.figures import matplotlib_figure
+def with_parts(run: Run, *, plant: Plant | Callable[[Run], Plant] | None = None,
+               sensors: Sequence[Sensor] | None = None) -> Run:
+    """``run`` with its plant and / or sensors replaced (None keeps the run's).
 
-        matplotlib_figure()
-    if viewer:
-        from ..viz.viewer import require_viewer
-
-        require_viewer()
-
-
-def _execute(scenario: Scenario, run: Run, directory: Path | None, progress: bool) -> SimulationResult:
-    """The loop with the standard recorders; the result's metrics."""
-    stats, samples, recorders = standard_recorders(run, directory, progress)
-    run_loop(run, recorders)
-    return SimulationResult(run_metrics(scenario, run, stats), samples.arrays(), run.setup, None)
+    ``plant`` may be a function of the run returning the plant, for runs whose start the
+    caller does not know in advance (a sweep starts at its plan's first configuration).
+    """
+    if plant is not None:
+        if callable(plant) and not hasattr(plant, "apply"):
+            plant = plant(run)
+        run = replace(run, plant=plant)
+    if sensors is not None:
+        run = replace(run, sensors=tuple(sensors))
+    return run
 
 
-def standard_recorders(run: Run, directory: Path | None, progress: bool, *extra: Recorder
+def standard_recorders(run: Run, reporter: Reporter = SILENT, *extra: Recorder
                        ) -> tuple[RunStatistics, FigureSamples, list[Recorder]]:
-    """A run's statistics, figure samples and their recorders: ``trajectory.csv`` in
-    ``directory`` (if given), the two, any ``extra`` ones, and the progress bar last."""
+    """A run's statistics, its in-memory log and their recorders: the two, any ``extra``
+    ones, and the progress (to ``reporter``) last."""
     controller = run.controller
     stats = RunStatistics(run.setup.hole.origin,
                           next((f for f in controller.fixtures if isinstance(f, ShaftConeFixture)), None),
                           controller_speed_limits(controller) * controller.dt, run.plant.read(),
                           radius=run.setup.radius)
     samples = FigureSamples(_SAMPLE_LIMIT)
-    bar = Progress(run.ticks, sys.stderr if progress else None)
-    recorders: list[Recorder] = [stats, samples, *extra, bar]
-    if directory is not None:
-        recorders.insert(0, TrajectoryCsv(directory / "trajectory.csv"))
+    recorders: list[Recorder] = [stats, samples, *extra]
+    if reporter is not SILENT:
+        recorders.append(Progress(run.ticks, reporter))
     return stats, samples, recorders
 
 
@@ -353,35 +398,6 @@ def _settle(controller: Controller, q0: np.ndarray, target: np.ndarray,
         f"the tip cannot reach the path start {np.round(target * 1e3, 2).tolist()} mm within "
         f"{max_ticks} ticks under the fixtures (still {err:.3f} mm away)"
     )
-
-
-def write_outputs(result: SimulationResult, directory: Path, *, plots: bool = True,
-                  viewer: bool = False, name: str | None = None) -> None:
-    """Write ``metrics.json`` and (optionally) the figures and the viewer (titled ``name``) of
-    a run into ``directory`` (which already holds its ``trajectory.csv``)."""
-    write_json(directory / "metrics.json", result.metrics)
-    if plots:
-        write_figures(result, directory)
-    if viewer:
-        from ..viz.viewer import write_viewer
-
-        write_viewer(directory, name=name)
-
-
-def write_figures(result: SimulationResult, directory: Path) -> None:
-    """Fig. 7, Fig. 8 and the tip-error figure of a run."""
-    from ..viz.figures import plot_configurations, plot_tip_error, plot_tracking
-
-    s = result.samples
-    setup = result.setup
-    rcm = setup.hole.origin
-    plot_tracking(s, setup.path_world * 1e3, directory / "fig7_tracking.png", rcm_mm=rcm * 1e3)
-    qs = s["q"]
-    if len(qs):
-        picks = np.unique(np.linspace(0, len(qs) - 1, 5).round().astype(int))
-        plot_configurations(setup.robot, qs[picks], directory / "fig8_configurations.png", rcm=rcm,
-                            hole_axis=setup.hole.axis, radius=setup.radius, path_m=setup.path_world)
-    plot_tip_error(s, directory / "tip_error.png", rcm_radius_mm=setup.radius * 1e3)
 
 
 def summary(result: SimulationResult) -> str:

@@ -1,9 +1,10 @@
 """Recorders: each sees one immutable :class:`TickRecord` per tick and owns its output.
 
-- :class:`TrajectoryCsv` writes ``trajectory.csv`` in blocks;
+- :class:`TrajectoryCsv` writes ``trajectory.csv`` in blocks (the face passes it into a job
+  to stream a long run's log; a job never opens a file itself);
 - :class:`RunStatistics` keeps the running statistics behind ``metrics.json``;
 - :class:`FigureSamples` keeps a bounded, evenly thinned copy of the log for the figures;
-- :class:`Progress` draws a progress bar.
+- :class:`Progress` reports the run's progress to a reporter (the face draws the bar).
 
 A recorder is any object with ``record(rec)`` and ``close()``; the loop calls ``close()``
 once at the end of a run, also when it fails.
@@ -15,7 +16,7 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, TextIO, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from ..control.compiled import csv_block, geometry
 from ..control.controller import StepResult, StepStatus
 from ..control.fixtures import ShaftConeFixture
 from ..kinematics.robot import RobotState
+from ..reporting import Reporter
 from .metrics import RunningStats, TimeHistogram
 
 __all__ = ["COLUMNS", "FigureSamples", "Progress", "Recorder", "RunStatistics", "TickRecord",
@@ -126,7 +128,11 @@ class TrajectoryCsv:
         self._rows: list[tuple] = []
 
     def record(self, rec: TickRecord) -> None:
-        self._rows.append(rec.row)
+        self.add_row(rec.row)
+
+    def add_row(self, row: tuple) -> None:
+        """One log row in :data:`COLUMNS` order (as ``TickRecord.row``)."""
+        self._rows.append(row)
         if len(self._rows) >= self._block:
             self._flush()
 
@@ -268,24 +274,20 @@ class FigureSamples:
 
 
 class Progress:
-    """A progress bar on ``stream`` (nothing when None)."""
+    """Forwards the run's progress to a :class:`~rcmsnake.reporting.Reporter`, once per
+    whole percent (``progress(done, total, "ticks")``); the face draws it."""
 
-    def __init__(self, total: int, stream: TextIO | None) -> None:
+    def __init__(self, total: int, reporter: Reporter) -> None:
         self.total = total
-        self.stream = stream
+        self.reporter = reporter
         self.last = -1
 
     def record(self, rec: TickRecord) -> None:
-        if self.stream is None:
-            return
-        pct = int(100 * (rec.k + 1) / self.total)
+        done = rec.k + 1
+        pct = 100 * done // self.total
         if pct != self.last:
             self.last = pct
-            bar = "#" * (pct // 4)
-            self.stream.write(f"\rsimulating [{bar:<25}] {pct:3d}% {rec.k + 1}/{self.total} ticks")
-            if rec.k + 1 == self.total:
-                self.stream.write("\n")
-            self.stream.flush()
+            self.reporter.progress(done, self.total, "ticks")
 
     def close(self) -> None:
         pass

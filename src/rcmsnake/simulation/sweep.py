@@ -14,15 +14,18 @@ One call of :func:`run_sweep`:
    tip (every tick), recomputed from the trajectory with the same
    :func:`~rcmsnake.planning.sweep.swept_volume` as the plan's own share.
 
-Outputs (written whole or not at all): ``path.csv`` (the planned tip waypoints, world
-frame, mm), ``trajectory.csv`` (as ``simulate``), ``metrics.json``, ``coverage.json``,
-``lesion.npz`` (mask, affine in mm, world frame, per-voxel ``removed_at_s`` and
-``reachable``) and the figures ``sweep_coverage.png`` and ``sweep_tip_error.png``.
+:func:`run_sweep` is a job: it returns a :class:`SweepResult` and writes nothing. The face
+(:mod:`rcmsnake.outputs.sweeps`) writes its files: ``path.csv`` (the planned tip
+waypoints, world frame, mm), ``trajectory.csv`` (as ``simulate``), ``metrics.json``,
+``coverage.json``, ``lesion.npz`` (mask, affine in mm, world frame, per-voxel
+``removed_at_s`` and ``reachable``), the figures ``sweep_coverage.png`` and
+``sweep_tip_error.png`` and the viewer.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,19 +36,16 @@ from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
-from ..planning.paths import write_path_csv
 from ..planning.sweep import KIND_NAMES, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
-from .loop import build_run, require_outputs, run_loop, run_metrics, standard_recorders
-from .outputs import OutputDirectory, write_json
-from .recorders import TickRecord
+from .loop import build_run, run_loop, run_metrics, standard_recorders, with_parts
+from .plants import Plant
+from .recorders import Recorder, TickRecord
+from .sensing import Sensor
 
-__all__ = ["COVERAGE_KEYS", "KNOWN_FILES", "SWEEP_FILES", "SweepResult", "run_sweep", "sweep_summary"]
+__all__ = ["COVERAGE_KEYS", "SweepResult", "run_sweep", "sweep_summary"]
 
-SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
-               "sweep_coverage.png", "sweep_tip_error.png")
-# What may be in an output directory a sweep replaces: its files and the viewer's page.
-KNOWN_FILES = (*SWEEP_FILES, "viewer.html")
 COVERAGE_KEYS = (
     "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "lesion_volume_ml",
     "reachable_fraction", "planned_fraction", "achieved_fraction", "overcut_ml",
@@ -126,22 +126,26 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
 
 def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
-              speed: float | None = None, out_dir: str | Path | None = None, plots: bool = True,
-              progress: bool = False, viewer: bool = True) -> SweepResult:
-    """Plan, execute and measure a sweep of ``lesion`` (see the module docstring).
+              speed: float | None = None, plant: Plant | Callable[..., Plant] | None = None,
+              sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
+              reporter: Reporter = SILENT) -> SweepResult:
+    """The sweep job: plan, execute and measure a sweep of ``lesion`` (see the module
+    docstring); it writes nothing.
 
     The cutter radius, spacing and over-cut tolerance are the scenario's ``[lesion]`` keys
     (override them with ``scenario.with_overrides(lesion={...})``); ``speed`` [m/s]
-    overrides ``path.speed_mm_s``.
+    overrides ``path.speed_mm_s``. ``plant`` (a Plant, or a function of the built
+    :class:`~rcmsnake.simulation.loop.Run` returning one: the run starts at the plan's first
+    configuration), ``sensors`` and ``recorders`` are as for ``run_simulation``;
+    ``reporter`` receives the phases (reach, planning, settling, simulating, coverage).
 
     Raises:
-        ScenarioError, UnreachableError, InputError: nothing is written.
+        ScenarioError, UnreachableError, InputError.
     """
-    outputs = OutputDirectory(out_dir, known=KNOWN_FILES) if out_dir is not None else None
-    if out_dir is not None:
-        require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
+    reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
     index, report = select_hole(scenario, lesion, hole)
     field = LesionField(lesion.mask, lesion.affine)
+    reporter.phase("planning", f"the sweep through hole {index}")
     plan = plan_sweep(scenario, field, hole_index=index, speed=speed)
     sc = scenario.through_hole(index)
     setup = sc.build()
@@ -151,17 +155,21 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                             max_tip_step=base.task.max_step, solver=base.solver_name,
                             max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
     reference = plan.reference(posture)
+    reporter.phase("settling", "onto the plan's start")
     run = build_run(sc, reference=reference, setup=replace(setup, controller=controller,
                                                            q0=plan.q[0].copy()))
+    run = with_parts(run, plant=plant, sensors=sensors)
 
     reachable = np.zeros(lesion.shape, dtype=bool)
     idx = lesion.indices
     reachable[tuple(idx.T)] = report.holes[index].reachable
 
-    def execute(directory: Path | None) -> SweepResult:
+    def execute() -> SweepResult:
         tip_path = TipPath(run.plant.true_state().tip)
-        stats, samples, recorders = standard_recorders(run, directory, progress, tip_path)
-        run_loop(run, recorders)
+        reporter.phase("simulating", f"{run.ticks} ticks at {1.0 / run.controller.dt:g} Hz")
+        stats, samples, standard = standard_recorders(run, reporter, tip_path, *recorders)
+        run_loop(run, standard)
+        reporter.phase("coverage", "swept volume of the true tip")
         metrics = run_metrics(sc, run, stats)
         metrics["path_kind"] = "sweep"
         tips, times = np.array(tip_path.tips), np.array(tip_path.times)
@@ -176,26 +184,9 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
             "reach": report.to_json(),
         }
         return SweepResult(coverage, metrics, plan, lesion, removed, planned, reachable,
-                           samples.arrays(), errors, times[1:], directory)
+                           samples.arrays(), errors, times[1:])
 
-    if outputs is None:
-        return execute(None)
-    with outputs as tmp:
-        result = execute(tmp)
-        write_path_csv(tmp / "path.csv", plan.points)
-        write_json(tmp / "metrics.json", result.metrics)
-        write_json(tmp / "coverage.json", result.coverage)
-        _write_lesion_npz(tmp / "lesion.npz", result)
-        if plots:
-            from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
-
-            plot_sweep_coverage(result, tmp / "sweep_coverage.png")
-            plot_sweep_tip_error(result, tmp / "sweep_tip_error.png")
-        if viewer:
-            from ..viz.viewer import write_viewer
-
-            write_viewer(tmp, name=Path(out_dir).resolve().name)
-    return replace(result, out_dir=Path(out_dir))
+    return execute()
 
 
 def _coverage(plan: SweepPlan, lesion: Lesion, field: LesionField, removed: np.ndarray,
@@ -233,14 +224,6 @@ def _length_by_kind(plan: SweepPlan) -> dict[str, float]:
     seg = np.linalg.norm(np.diff(plan.points, axis=0), axis=1)
     kinds = plan.kinds[1:]
     return {name: float(seg[kinds == k].sum() * 1e3) for k, name in enumerate(KIND_NAMES)}
-
-
-def _write_lesion_npz(path: Path, result: SweepResult) -> None:
-    affine_mm = np.array(result.lesion.affine, dtype=float)
-    affine_mm[:3, :] *= 1e3
-    with open(path, "wb") as fh:
-        np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
-                            removed_at_s=result.removed_at, reachable=result.reachable)
 
 
 def sweep_summary(result: SweepResult) -> str:

@@ -1,0 +1,109 @@
+"""The face of a sweep: its files, figures and viewer, and :func:`sweep`.
+
+The job (:func:`rcmsnake.simulation.sweep.run_sweep`) returns a
+:class:`~rcmsnake.simulation.sweep.SweepResult` and writes nothing. :func:`sweep` runs it
+into an output directory (``trajectory.csv`` streamed during the run) and writes the rest;
+:func:`write_sweep` writes a result that came back from elsewhere (a worker).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..planning.lesion import Lesion
+from ..planning.paths import write_path_csv
+from ..reporting import SILENT, Reporter
+from ..scenario import Scenario
+from ..simulation.plants import Plant
+from ..simulation.recorders import Recorder, TrajectoryCsv
+from ..simulation.sensing import Sensor
+from ..simulation.sweep import SweepResult, run_sweep
+from .directory import OutputDirectory, write_json
+from .runs import _reporter, require_outputs, write_trajectory_csv
+
+__all__ = ["KNOWN_FILES", "SWEEP_FILES", "sweep", "write_lesion_npz", "write_sweep", "write_sweep_files"]
+
+SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
+               "sweep_coverage.png", "sweep_tip_error.png")
+# What may be in an output directory a sweep replaces: its files and the viewer's page.
+KNOWN_FILES = (*SWEEP_FILES, "viewer.html")
+
+
+def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed: float | None = None,
+          out_dir: str | os.PathLike[str] | None = None, plots: bool = True, viewer: bool = True,
+          progress: bool = False, plant: Plant | Callable[..., Plant] | None = None,
+          sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
+          reporter: Reporter | None = None) -> SweepResult:
+    """Run the sweep job (:func:`~rcmsnake.simulation.sweep.run_sweep`; same arguments) and
+    write its outputs (:data:`SWEEP_FILES` and ``viewer.html``) to ``out_dir``, whole or not
+    at all (nothing is written without it).
+
+    Raises:
+        ScenarioError, UnreachableError, InputError: nothing is written.
+    """
+    reporter = _reporter(progress, reporter)
+    if out_dir is None:
+        return run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
+                         recorders=recorders, reporter=reporter)
+    outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
+    require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
+    with outputs as tmp:
+        log = TrajectoryCsv(tmp / "trajectory.csv")
+        try:
+            result = run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
+                               recorders=(log, *recorders), reporter=reporter)
+        finally:
+            log.close()  # also when planning failed before the loop
+        write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
+                          reporter=reporter)
+    return replace(result, out_dir=Path(out_dir))
+
+
+def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: bool = True,
+                viewer: bool = True, reporter: Reporter = SILENT) -> Path:
+    """Write a sweep's output directory from its result alone (``trajectory.csv`` from its
+    log: see :func:`~.runs.write_trajectory_csv`), whole or not at all."""
+    outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
+    require_outputs(plots=plots, viewer=viewer)
+    with outputs as tmp:
+        write_trajectory_csv(tmp / "trajectory.csv", result.samples, result.coverage["ticks"])
+        write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
+                          reporter=reporter)
+    return Path(out_dir)
+
+
+def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = True, viewer: bool = True,
+                      name: str | None = None, reporter: Reporter = SILENT) -> None:
+    """``path.csv``, ``metrics.json``, ``coverage.json``, ``lesion.npz``, the figures and the
+    viewer of a sweep into ``directory`` (which already holds its ``trajectory.csv``)."""
+    reporter.phase("writing", "path.csv, metrics.json, coverage.json, lesion.npz")
+    write_path_csv(directory / "path.csv", result.plan.points)
+    write_json(directory / "metrics.json", result.metrics)
+    write_json(directory / "coverage.json", result.coverage)
+    write_lesion_npz(directory / "lesion.npz", result)
+    if plots:
+        from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
+
+        reporter.phase("figures", "sweep_coverage.png, sweep_tip_error.png")
+        plot_sweep_coverage(result, directory / "sweep_coverage.png")
+        plot_sweep_tip_error(result, directory / "sweep_tip_error.png")
+    if viewer:
+        from ..viz.viewer import write_viewer
+
+        reporter.phase("viewer", "viewer.html")
+        write_viewer(directory, name=name)
+
+
+def write_lesion_npz(path: Path, result: SweepResult) -> None:
+    """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``
+    and ``reachable``."""
+    affine_mm = np.array(result.lesion.affine, dtype=float)
+    affine_mm[:3, :] *= 1e3
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
+                            removed_at_s=result.removed_at, reachable=result.reachable)
