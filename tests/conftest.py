@@ -153,6 +153,20 @@ def sweep_cli_run(tmp_path_factory: pytest.TempPathFactory):
     return base, proc
 
 
+@pytest.fixture(scope="session")
+def reach_cli_run(tmp_path_factory: pytest.TempPathFactory):
+    """``rcmsnake reach LESION --out out`` of the same ellipsoid, as ``sweep_cli_run``."""
+    import subprocess
+    import sys
+
+    base = tmp_path_factory.mktemp("reach_cli_run")
+    lesion = ellipsoid_npz(base / "lesion.npz")
+    proc = subprocess.run([sys.executable, "-m", "rcmsnake.cli", "reach", str(lesion), "--out", "out"],
+                          check=False, cwd=base, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return base, proc
+
+
 def load_readme_tables():
     """``benchmarks/readme_tables.py`` (the README's tables as a registry of rows), as a module."""
     import importlib.util

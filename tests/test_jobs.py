@@ -74,22 +74,6 @@ PIN = {
 }
 
 
-def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    """The console command in a subprocess: stderr is a pipe (not a terminal)."""
-    return subprocess.run([sys.executable, "-m", "rcmsnake.cli", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=600, check=False)
-
-
-@pytest.fixture(scope="module")
-def reach_run(tmp_path_factory):
-    """``rcmsnake reach`` of a small ellipsoid, as a user runs it."""
-    base = tmp_path_factory.mktemp("reach_run")
-    lesion = ellipsoid_npz(base / "ellipsoid.npz")
-    proc = _cli(["reach", str(lesion), "--out", "reach"], base)
-    assert proc.returncode == 0, proc.stderr
-    return base / "reach", proc
-
-
 def _header(path: Path) -> str:
     return path.read_text(encoding="utf-8").splitlines()[0]
 
@@ -103,8 +87,8 @@ def test_simulate_writes_the_pinned_files_and_keys(default_cli_run):
     assert _header(out / "trajectory.csv") == pin["trajectory.csv"]
 
 
-def test_reach_writes_the_pinned_files_and_keys(reach_run):
-    out, pin = reach_run[0], PIN["reach"]
+def test_reach_writes_the_pinned_files_and_keys(reach_cli_run):
+    out, pin = reach_cli_run[0] / "out", PIN["reach"]
     assert sorted(p.name for p in out.iterdir()) == pin["files"]
     doc = json.loads((out / "reach.json").read_text())
     assert list(doc) == pin["reach.json"] and list(doc["holes"][0]) == pin["holes[]"]

@@ -213,3 +213,53 @@ def test_ticks_beyond_the_rcm_tolerance_are_counted_and_the_summary_warns():
     assert run_warnings({**m, "rcm_exceeded_ticks": 0}) == ""
     assert "3 ticks were recovery steps" in run_warnings({**m, "rcm_exceeded_ticks": 0,
                                                           "status_counts": {"ok": 5, "recovery": 3}})
+
+
+# ------------------------------------------------- custom parts, standard outputs
+def test_simulate_gives_custom_parts_the_standard_outputs(tmp_path):
+    """Issue 18, item 7: a run with a user's plant, sensor and recorder gets metrics.json
+    and trajectory.csv (and the figures and viewer, see test_readme.py) like a scenario's."""
+    from rcmsnake import simulate
+
+    run = build_run(SCENARIO)
+    plant = BiasedPlant(run.setup.robot, run.plant.read(), run.controller.dt)
+    sensor, counter = EveryTenthTick(), TickCounter()
+    out = tmp_path / "custom"
+    result = simulate(SCENARIO, run=run, plant=plant, sensors=[sensor], recorders=[counter], out_dir=out,
+                      plots=False, viewer=False)
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
+    ticks = result.metrics["ticks"]
+    assert counter.ticks == ticks == len(plant.commands) == len(sensor.calls) and counter.closed == 1
+    rows = (out / "trajectory.csv").read_text().splitlines()[1:]
+    assert len(rows) == ticks
+    assert sum(row.endswith("+tenth") for row in rows) == len(range(0, ticks, 10))
+    # the metrics are the biased plant's truth: its tip error is the bias's (about 0.08 mm),
+    # not the model plant's (0.003 mm on this path)
+    assert result.metrics["tip_error_mean_mm"] > 10 * 0.0031
+    worst = max(r.tip_error for r in counter.records) * 1e3
+    assert worst == pytest.approx(result.metrics["tip_error_max_mm"])
+
+
+def test_a_sweep_takes_a_plant_factory_and_recorders(tmp_path):
+    """A sweep's run starts at its plan's first configuration, so its plant may be a
+    function of the built run."""
+    from conftest import ellipsoid_npz
+
+    from rcmsnake import load_lesion, sweep
+
+    lesion = load_lesion(ellipsoid_npz(tmp_path / "lesion.npz"), hole=SCENARIO.hole())
+    plants: list[BiasedPlant] = []
+
+    def biased(run):
+        plants.append(BiasedPlant(run.setup.robot, run.plant.read(), run.controller.dt))
+        return plants[-1]
+
+    counter = TickCounter()
+    out = tmp_path / "sweep"
+    result = sweep(SCENARIO, lesion, hole=0, speed=0.04, plant=biased, recorders=[counter], out_dir=out,
+                   plots=False, viewer=False)
+    assert len(plants) == 1 and len(plants[0].commands) == counter.ticks == result.coverage["ticks"]
+    assert counter.closed == 1
+    assert {"coverage.json", "metrics.json", "trajectory.csv", "lesion.npz", "path.csv"} == {
+        p.name for p in out.iterdir()}
+    assert result.metrics["tip_error_mean_mm"] > 0.03  # the biased plant's tip (0.005 mm unbiased)
