@@ -37,7 +37,7 @@ def test_simulate_shows_each_phase_and_its_progress_in_a_log(default_cli_run):
     """``rcmsnake simulate`` with stderr a pipe (conftest: a subprocess)."""
     err = (default_cli_run / "stderr.txt").read_text(encoding="utf-8")
     assert "\r" not in err  # no bar drawn in place outside a terminal
-    assert _phases(err) == ["reading", "settling", "simulating", "writing", "figures", "viewer"]
+    assert _phases(err) == ["reading", "checking", "settling", "simulating", "writing", "figures", "viewer"]
     assert _progress(err, "simulating") == [10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
     assert re.search(STAMP + r"simulating 100% (\d+)/\1 ticks$", err, re.M)
 
@@ -45,15 +45,15 @@ def test_simulate_shows_each_phase_and_its_progress_in_a_log(default_cli_run):
 def test_sweep_shows_its_long_phases(sweep_cli_run):
     """The phases that were silent (reach, planning, coverage) each get a line."""
     err = sweep_cli_run[1].stderr
-    assert _phases(err) == ["reading", "reading", "reach", "planning", "settling", "simulating",
-                            "coverage", "writing", "figures", "viewer"]
+    assert _phases(err) == ["reading", "checking", "reading", "reach", "planning", "settling",
+                            "simulating", "coverage", "writing", "figures", "viewer"]
     assert _progress(err, "simulating") == [10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
     assert sweep_cli_run[1].stdout.startswith("sweep through hole 0")  # the summary stays on stdout
 
 
 def test_reach_shows_its_phases(reach_cli_run):
     err = reach_cli_run[1].stderr
-    assert _phases(err) == ["reading", "reading", "reach", "writing", "figures"]
+    assert _phases(err) == ["reading", "checking", "reading", "reach", "writing", "figures"]
     assert _progress(err, "reach") == [100]  # the one hole of the default cup
 
 
@@ -74,7 +74,7 @@ def test_an_error_after_some_phases_is_still_one_error_line(tmp_path):
                            "out"], cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.splitlines()
-    assert _phases("\n".join(lines[:-1])) == ["reading", "settling"]
+    assert _phases("\n".join(lines[:-1])) == ["reading", "checking", "settling"]
     assert "deep.csv: line 3" in lines[-1]
     assert lines[-1].startswith("rcmsnake: error: ") and "Traceback" not in proc.stderr
     assert without_feedback(proc.stderr) == lines[-1] + "\n"

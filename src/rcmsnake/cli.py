@@ -149,7 +149,7 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
-    require_outputs(plots=not args.no_plots, viewer=False)
+    require_outputs(plots=not args.no_plots, viewer=False, reporter=reporter)
     out = Path(args.out)
     OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
     opts = scenario.data["lesion"]
@@ -194,7 +194,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["path"] = {"speed_mm_s": args.speed}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
-    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer)
+    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer, reporter=reporter)
     OutputDirectory(args.out, known=KNOWN_FILES)  # checks before any work: a bad --out writes nothing
     if hole != "auto":
         scenario.hole_table(hole)

@@ -59,7 +59,7 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
     if out_dir is None:
         return run_simulation(scenario, run=run, plant=plant, sensors=sensors, recorders=recorders,
                               reporter=reporter)
-    require_outputs(plots=plots, viewer=viewer)  # a missing extra is found before the run
+    require_outputs(plots=plots, viewer=viewer, reporter=reporter)  # a missing extra: before the run
     if run is None:  # a scenario that cannot be run is refused before out_dir is looked at
         reporter.phase("settling", "onto the path start")
         run = build_run(scenario)
@@ -146,8 +146,12 @@ def write_figures(result: SimulationResult, directory: Path) -> None:
     plot_tip_error(s, directory / "tip_error.png", rcm_radius_mm=setup.radius * 1e3)
 
 
-def require_outputs(*, plots: bool, viewer: bool) -> None:
-    """Check that the figures' and the viewer's libraries are there (before a run)."""
+def require_outputs(*, plots: bool, viewer: bool, reporter: Reporter = SILENT) -> None:
+    """Check that the figures' and the viewer's libraries are there (before a run; the
+    viewer's three.js may be fetched now, once)."""
+    if plots or viewer:
+        parts = [name for name, wanted in (("matplotlib", plots), ("the viewer's assets", viewer)) if wanted]
+        reporter.phase("checking", " and ".join(parts))
     if plots:
         from ..viz.figures import matplotlib_figure
 

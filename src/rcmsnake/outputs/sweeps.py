@@ -51,7 +51,7 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
         return run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
                          recorders=recorders, reporter=reporter)
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
-    require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
+    require_outputs(plots=plots, viewer=viewer)  # before any work (silent: the CLI has said so)
     with outputs as tmp:
         log = TrajectoryCsv(tmp / "trajectory.csv")
         try:

@@ -280,9 +280,8 @@ def with_parts(run: Run, *, plant: Plant | Callable[[Run], Plant] | None = None,
     caller does not know in advance (a sweep starts at its plan's first configuration).
     """
     if plant is not None:
-        if callable(plant) and not hasattr(plant, "apply"):
-            plant = plant(run)
-        run = replace(run, plant=plant)
+        part: Plant = plant(run) if callable(plant) and not hasattr(plant, "apply") else plant  # type: ignore[assignment]
+        run = replace(run, plant=part)
     if sensors is not None:
         run = replace(run, sensors=tuple(sensors))
     return run
