@@ -109,8 +109,13 @@ def test_sweep_writes_the_pinned_files_and_keys(sweep_cli_run):
 # ------------------------------------------------------------------- results pickle
 @pytest.fixture(scope="module")
 def small_lesion(tmp_path_factory):
+    """The lesion of ``sweep_cli_run``, read as ``rcmsnake sweep`` reads it (with its margin
+    of cutter radius, over-cut tolerance and two voxels)."""
     path = ellipsoid_npz(tmp_path_factory.mktemp("jobs") / "ellipsoid.npz")
-    return load_lesion(path, hole=load_scenario().hole())
+    scenario = load_scenario()
+    opts = scenario.data["lesion"]
+    margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"] + 2 * opts["voxel_mm"]) * 1e-3
+    return load_lesion(path, hole=scenario.hole(), margin=margin)
 
 
 def _round_trip(result):
@@ -145,13 +150,19 @@ def test_the_log_of_a_long_run_is_bounded(monkeypatch):
     assert len(blob) < 64 * 250 + 100_000
 
 
-def test_reach_and_sweep_results_pickle(small_lesion):
+@pytest.fixture(scope="module")
+def swept(small_lesion):
+    """The sweep job on the lesion of ``sweep_cli_run``, as that command runs it."""
+    return run_sweep(load_scenario(), small_lesion, hole="auto", speed=0.04)
+
+
+def test_reach_and_sweep_results_pickle(small_lesion, swept):
     scenario = load_scenario()
     report = reach(scenario, small_lesion)
     blob, back = _round_trip(report)
     assert back.to_json() == report.to_json()
     assert len(blob) < 2_000_000, len(blob)  # the lesion's mask and two tip sets of a few thousand rows
-    result = run_sweep(scenario, small_lesion, hole=0, speed=0.04)
+    result = swept
     blob, back = _round_trip(result)
     assert back.coverage == result.coverage and back.metrics == result.metrics
     np.testing.assert_array_equal(back.removed_at, result.removed_at)
@@ -248,6 +259,22 @@ def test_a_result_written_later_equals_the_streamed_run(tmp_path):
                 del doc["step_time_median_us"], doc["step_time_p95_us"]
         assert a == b, name
     assert streamed.out_dir == tmp_path / "streamed"
+
+
+def test_a_sweep_result_written_later_equals_the_commands_output(swept, sweep_cli_run, tmp_path):
+    """``write_sweep`` of a result that was pickled (as from a worker) writes what
+    ``rcmsnake sweep`` wrote streaming: same trajectory, path, coverage, lesion grids."""
+    from rcmsnake import write_sweep
+
+    out = write_sweep(pickle.loads(pickle.dumps(swept)), tmp_path / "later", plots=False, viewer=False)
+    streamed = sweep_cli_run[0] / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["coverage.json", "lesion.npz", "metrics.json",
+                                                    "path.csv", "trajectory.csv"]
+    for name in ("trajectory.csv", "path.csv", "coverage.json"):
+        assert (out / name).read_text() == (streamed / name).read_text(), name
+    with np.load(out / "lesion.npz") as a, np.load(streamed / "lesion.npz") as b:
+        for key in b.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 def test_a_thinned_result_is_refused_by_the_writer(tmp_path, monkeypatch):

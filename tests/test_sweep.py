@@ -220,11 +220,11 @@ def test_the_written_lesion_npz_reads_back_in_the_world_frame(executed, tmp_path
     """lesion.npz records its frame: read back with the default frame="hole" it was taken
     for hole coordinates and reported 470 mm out of reach."""
     from rcmsnake.errors import DataFileError
-    from rcmsnake.outputs import write_lesion_npz
+    from rcmsnake.outputs import write_sweep_lesion_npz
     from rcmsnake.planning.lesion import load_lesion
 
     path = tmp_path / "lesion.npz"
-    write_lesion_npz(path, executed)
+    write_sweep_lesion_npz(path, executed)
     with pytest.raises(DataFileError, match="records frame 'world'"):
         load_lesion(path, hole=HOLE)
     back = load_lesion(path, frame="world", hole=HOLE)

@@ -9,7 +9,7 @@ writes them. The CLI, the API helpers and a study runner call it; ``planning`` a
 - ``runs``: :func:`simulate` (job + files), :func:`write_simulation`, :func:`write_outputs`,
   :func:`write_figures`, :func:`write_trajectory_csv`, :func:`require_outputs`;
 - ``reach``: :func:`write_reach`; ``sweeps``: :func:`sweep`, :func:`write_sweep`,
-  :func:`write_lesion_npz`;
+  :func:`write_sweep_lesion_npz`;
 - ``feedback``: :class:`StderrReporter`, the phases and progress on stderr.
 """
 
@@ -25,11 +25,11 @@ from .runs import (
     write_simulation,
     write_trajectory_csv,
 )
-from .sweeps import KNOWN_FILES, SWEEP_FILES, sweep, write_lesion_npz, write_sweep, write_sweep_files
+from .sweeps import KNOWN_FILES, SWEEP_FILES, sweep, write_sweep, write_sweep_files, write_sweep_lesion_npz
 
 __all__ = [
     "KNOWN_FILES", "OUTPUT_FILES", "REACH_FILES", "SWEEP_FILES", "OutputDirectory", "StderrReporter",
-    "require_outputs", "simulate", "sweep", "write_figures", "write_json", "write_lesion_npz",
+    "require_outputs", "simulate", "sweep", "write_figures", "write_json", "write_sweep_lesion_npz",
     "write_outputs", "write_reach", "write_simulation", "write_sweep", "write_sweep_files",
     "write_trajectory_csv",
 ]

@@ -26,7 +26,8 @@ from ..simulation.sweep import SweepResult, run_sweep
 from .directory import OutputDirectory, write_json
 from .runs import _reporter, require_outputs, write_trajectory_csv
 
-__all__ = ["KNOWN_FILES", "SWEEP_FILES", "sweep", "write_lesion_npz", "write_sweep", "write_sweep_files"]
+__all__ = ["KNOWN_FILES", "SWEEP_FILES", "sweep", "write_sweep", "write_sweep_files",
+           "write_sweep_lesion_npz"]
 
 SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
                "sweep_coverage.png", "sweep_tip_error.png")
@@ -85,7 +86,7 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
     write_path_csv(directory / "path.csv", result.plan.points)
     write_json(directory / "metrics.json", result.metrics)
     write_json(directory / "coverage.json", result.coverage)
-    write_lesion_npz(directory / "lesion.npz", result)
+    write_sweep_lesion_npz(directory / "lesion.npz", result)
     if plots:
         from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
 
@@ -99,7 +100,7 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
         write_viewer(directory, name=name)
 
 
-def write_lesion_npz(path: Path, result: SweepResult) -> None:
+def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
     """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``
     and ``reachable``."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
