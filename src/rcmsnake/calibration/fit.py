@@ -36,7 +36,7 @@ from ..kinematics.sdm import (
     SDMModel,
     bernstein_basis,
 )
-from ..validation import METRES_LOOK_MM, finite_1d
+from ..validation import METRES_LOOK_MM, finite_1d, straight_tip_problem
 
 __all__ = [
     "CSV_COLUMNS",
@@ -47,6 +47,7 @@ __all__ = [
     "fit_constant_curvature",
     "fit_sdm",
     "read_calibration_csv",
+    "straight_tip_check",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -302,6 +303,7 @@ def fit_sdm(
     order_tolerance: float = 1.0,
     string_length: float = STRING_LENGTH,
     source: str = "",
+    allow_bent: bool = False,
 ) -> FitResult:
     """Fit the paper's SDM model (eq. 3) to calibration samples.
 
@@ -327,9 +329,12 @@ def fit_sdm(
             the degree (0 picks the best degree).
         string_length: Cable length normalising the string length in [m].
         source: Provenance text stored in the model.
+        allow_bent: Accept data whose tip at (almost) zero cable is off the shaft axis (a
+            pre-bent SDM); by default such data is refused as a probable column swap.
 
     Raises:
-        CalibrationError: too few or degenerate samples, bad options.
+        CalibrationError: too few or degenerate samples, bad options, or a "straight" tip
+            more than 15 deg off the shaft axis (swapped x/z columns, a flipped z).
     """
     if not isinstance(data, CalibrationData):
         raise CalibrationError(f"data must be a CalibrationData, got {type(data).__name__}")
@@ -370,6 +375,9 @@ def fit_sdm(
             f"{n} samples are too few for {n_folds}-fold cross-validation of degree "
             f"{max(order_list)}"
         )
+    problem = "" if allow_bent else straight_tip_check(data)
+    if problem:
+        raise CalibrationError(f"{problem}; pass --force (allow_bent=True) if the SDM is pre-bent")
     l = 1.0 - cable_mm / length_mm
 
     folds = np.array_split(np.random.default_rng(seed).permutation(n), n_folds)
@@ -430,6 +438,16 @@ def fit_sdm(
         data=data,
         **stats,
     )
+
+
+def straight_tip_check(data: CalibrationData) -> str:
+    """Why the tip of ``data`` at its lowest cable (the straight SDM) cannot be a straight
+    SDM's: more than 15 deg off the shaft axis, with the probable slip (swapped x and z
+    columns, a flipped z); ``""`` when it can, or when the lowest cable exceeds 1 mm."""
+    cable_mm = data.cable * 1e3
+    lowest = cable_mm <= np.min(cable_mm) + 0.05  # the samples at the lowest pull (0.05 mm band)
+    return straight_tip_problem(float(np.min(cable_mm)), float(np.mean(data.tip_x[lowest]) * 1e3),
+                                float(np.mean(data.tip_z[lowest]) * 1e3))
 
 
 def _cross_validate(

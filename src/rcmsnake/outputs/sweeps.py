@@ -83,7 +83,7 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
     """``path.csv``, ``metrics.json``, ``coverage.json``, ``lesion.npz``, the figures and the
     viewer of a sweep into ``directory`` (which already holds its ``trajectory.csv``)."""
     reporter.phase("writing", "path.csv, metrics.json, coverage.json, lesion.npz")
-    write_path_csv(directory / "path.csv", result.plan.points)
+    write_path_csv(directory / "path.csv", result.plan.points, frame="world")
     write_json(directory / "metrics.json", result.metrics)
     write_json(directory / "coverage.json", result.coverage)
     write_sweep_lesion_npz(directory / "lesion.npz", result)
