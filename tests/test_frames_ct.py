@@ -11,6 +11,7 @@ import pytest
 
 from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError, InputError, ScenarioError, UnreachableError
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.lesion import load_lesion, read_itk_transform
 from rcmsnake.planning.paths import (
     lesion_boundary,
@@ -32,7 +33,7 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, s
     except SystemExit as exc:  # argparse
         rc = exc.code
     out, err = capsys.readouterr()
-    return rc, out, err
+    return rc, out, without_feedback(err)  # the phase lines (test_feedback.py) aside
 
 
 def assert_clean_error(rc: int, err: str, *fragments: str) -> None:

@@ -30,8 +30,8 @@ FAST = {"path": {"speed_mm_s": 40.0}}  # the default path at 40 mm/s: ~400 ticks
 
 # ---------------------------------------------------------------------------- the pin
 # What the commands wrote before the jobs layer (measured on a01e300 with
-# `rcmsnake simulate`, `rcmsnake reach LESION`, `rcmsnake sweep LESION --speed 40`).
-# A change that adds a file or a key on purpose updates this pin.
+# `rcmsnake simulate`, `rcmsnake reach LESION`, `rcmsnake sweep LESION --speed 40`), with
+# the later intended changes noted. A change that adds a file or a key on purpose updates it.
 RUN_METRIC_KEYS = [
     "tip_error_mean_mm", "tip_error_std_mm", "tip_error_max_mm", "tip_error_max_at_s", "rcm_dist_max_mm",
     "rcm_dist_mean_mm", "rcm_exceeded_ticks", "cable_min_mm", "cable_max_mm", "insertion_min_mm",
@@ -68,7 +68,7 @@ PIN = {
             "missed_reachable_ml", "path_length_mm", "duration_s", "ticks", "tip_error_p50_mm",
             "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm"],
         "lesion.npz": ["affine", "frame", "mask", "reachable", "removed_at_s"],
-        "path.csv": "x_mm,y_mm,z_mm",
+        "path.csv": ["# frame = world", "x_mm,y_mm,z_mm"],  # the frame record: issue 18 item 4
         "trajectory.csv": TRAJECTORY_HEADER,
     },
 }
@@ -102,7 +102,7 @@ def test_sweep_writes_the_pinned_files_and_keys(sweep_cli_run):
     assert list(json.loads((out / "coverage.json").read_text())) == pin["coverage.json"]
     with np.load(out / "lesion.npz") as npz:
         assert sorted(npz.files) == pin["lesion.npz"]
-    assert _header(out / "path.csv") == pin["path.csv"]
+    assert (out / "path.csv").read_text(encoding="utf-8").splitlines()[:2] == pin["path.csv"]
     assert _header(out / "trajectory.csv") == pin["trajectory.csv"]
 
 

@@ -18,6 +18,7 @@ from rcmsnake.errors import CalibrationError, InputError, ScenarioError
 from rcmsnake.kinematics.arm import UR5
 from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import SDMModel
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.paths import HoleFrame
 from rcmsnake.scenario.schema import MAX_RUN_TICKS, PLAUSIBILITY_CHECKS, load_scenario
 from rcmsnake.validation import did_you_mean, straight_tip_problem
@@ -29,7 +30,7 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, s
     except SystemExit as exc:  # argparse
         rc = exc.code
     out, err = capsys.readouterr()
-    return rc, out, err
+    return rc, out, without_feedback(err)  # the phase lines (test_feedback.py) aside
 
 
 def assert_clean_error(rc: int, err: str, *fragments: str) -> None:
