@@ -18,11 +18,12 @@ One call of :func:`run_sweep`:
    trajectory with the same :func:`~rcmsnake.planning.sweep.swept_volume` as the plan's
    own share (:mod:`.sweep_report`).
 
-Outputs (written whole or not at all): ``path.csv`` (the planned tip waypoints, world
-frame, mm), ``trajectory.csv`` (as ``simulate`` plus ``phase`` (cut / transit) and
-``hole``; times run on across segments), ``metrics.json``, ``coverage.json``,
-``lesion.npz`` (mask, affine in mm, world frame, per-voxel ``removed_at_s`` and
-``reachable``) and the figures ``sweep_coverage.png`` and ``sweep_tip_error.png``.
+:func:`run_sweep` is a job: it returns a :class:`SweepResult` and writes nothing. The face
+(:mod:`rcmsnake.outputs.sweeps`) writes its files: ``path.csv`` (the planned tip
+waypoints of every segment, world frame, mm), ``trajectory.csv`` (:class:`SweepCsv`: as
+``simulate`` plus ``phase`` (cut / transit) and ``hole``; times run on across segments),
+``metrics.json``, ``coverage.json``, ``lesion.npz`` (mask, affine in mm, world frame,
+per-voxel ``removed_at_s`` and ``reachable``), the figures and the viewer.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from __future__ import annotations
 import csv
 import weakref
 from bisect import bisect_right
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -41,21 +43,18 @@ from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
-from ..planning.paths import write_path_csv
 from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
-from .loop import build_run, require_outputs, run_loop, run_metrics, standard_recorders
-from .outputs import OutputDirectory, write_json
-from .recorders import COLUMNS, TickRecord
+from .loop import build_run, run_loop, run_metrics, standard_recorders, with_parts
+from .plants import Plant
+from .recorders import COLUMNS, Recorder, TickRecord
+from .sensing import Sensor
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
-__all__ = ["COVERAGE_KEYS", "KNOWN_FILES", "SWEEP_COLUMNS", "SWEEP_FILES", "Segment", "SweepResult",
-           "plan_holes", "run_sweep", "sweep_summary"]
+__all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepResult", "plan_holes", "run_sweep",
+           "sweep_summary"]
 
-SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
-               "sweep_coverage.png", "sweep_tip_error.png")
-# What may be in an output directory a sweep replaces: its files and the viewer's page.
-KNOWN_FILES = (*SWEEP_FILES, "viewer.html")
 SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
 """``trajectory.csv`` of a sweep: ``simulate``'s columns, the tick's phase (``cut`` or
 ``transit``: the cutter off) and the hole of its segment."""
@@ -132,7 +131,11 @@ class TipPath:
 
 
 class SweepCsv:
-    """``trajectory.csv`` of a sweep (:data:`SWEEP_COLUMNS`), all segments in one file."""
+    """``trajectory.csv`` of a sweep (:data:`SWEEP_COLUMNS`), all segments in one file.
+
+    A *segment-aware* recorder: :func:`run_sweep` calls ``segment(offset, hole, tips)`` on
+    every recorder that has it before each segment (``close`` ends a segment and only
+    flushes; :meth:`finish` closes the file)."""
 
     def __init__(self, path: Path, block: int = 1024) -> None:
         self._fh = open(path, "w", newline="", encoding="utf-8")
@@ -271,80 +274,66 @@ def _planned(field: LesionField, plan: SweepPlan) -> np.ndarray:
 
 
 def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
-              speed: float | None = None, out_dir: str | Path | None = None, plots: bool = True,
-              progress: bool = False, viewer: bool = True) -> SweepResult:
-    """Plan, execute and measure a sweep of ``lesion`` (see the module docstring).
+              speed: float | None = None, plant: Plant | Callable[..., Plant] | None = None,
+              sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
+              reporter: Reporter = SILENT) -> SweepResult:
+    """The sweep job: plan, execute and measure a sweep of ``lesion`` (see the module
+    docstring); it writes nothing.
 
     The cutter radius, spacing, over-cut tolerance and ``min_hole_gain`` are the
     scenario's ``[lesion]`` keys (override them with ``scenario.with_overrides(lesion={...})``);
-    ``speed`` [m/s] overrides ``path.speed_mm_s``.
+    ``speed`` [m/s] overrides ``path.speed_mm_s``. ``plant`` (a Plant, or a function of the
+    built :class:`~rcmsnake.simulation.loop.Run` returning one: each segment starts at its
+    plan's first configuration), ``sensors`` and ``recorders`` are as for
+    ``run_simulation``, for every segment (a recorder's ``close`` ends a segment; one with
+    a ``segment(offset, hole, tips)`` method is told each segment first); ``reporter``
+    receives the phases (reach, planning, settling, simulating, coverage).
 
     Raises:
-        ScenarioError, UnreachableError, InputError: nothing is written.
+        ScenarioError, UnreachableError, InputError.
     """
-    outputs = OutputDirectory(out_dir, known=KNOWN_FILES) if out_dir is not None else None
-    if out_dir is not None:
-        require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
+    reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
     which, report = select_hole(scenario, lesion, hole)
     field = LesionField(lesion.mask, lesion.affine)
+    reporter.phase("planning", "through " + ("the usable holes" if which == "auto" else f"hole {which}"))
     plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
-    runs = [_segment_run(scenario, plan) for plan in plans]
-
-    def execute(directory: Path | None) -> SweepResult:
-        csv_out = SweepCsv(directory / "trajectory.csv") if directory is not None else None
-        segments, offset, first_samples = [], 0.0, None
-        try:
-            for plan, (sc, run) in zip(plans, runs):
-                tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
-                extra = (tips,) if csv_out is None else (tips, csv_out.segment(offset, plan.hole_index, tips))
-                stats, samples, recorders = standard_recorders(run, None, progress, *extra)
-                run_loop(run, recorders)
-                metrics = run_metrics(sc, run, stats)
-                segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
-                                        np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
-                first_samples = first_samples or samples.arrays()
-                offset += run.ticks * run.controller.dt
-        finally:
-            if csv_out is not None:
-                csv_out.finish()
-        rep = coverage_report(scenario, lesion, field, report, segments)
-        metrics = dict(segments[0].metrics)
-        metrics["path_kind"] = "sweep"
-        for key in ("ticks", "duration_s", "infeasible_ticks", "rcm_exceeded_ticks"):
-            metrics[key] = sum(s.metrics[key] for s in segments)
-        for key in ("rcm_dist_max_mm", "tip_error_max_mm", "joint_speed_max_fraction"):
-            metrics[key] = max(s.metrics[key] for s in segments)
-        metrics["path_length_mm"] = sum(s.plan.length for s in segments) * 1e3
-        metrics["segments"] = [{k: v for k, v in s.metrics.items() if k != "scenario"} for s in segments]
-        metrics["sweep"] = {"holes": [_plan_metrics(p) for p in plans], "reach": report.to_json(),
-                            "skipped_lanes": sum(p.skipped_lanes for p in plans)}
-        errors = np.concatenate([s.errors for s in segments])
-        times = np.concatenate([s.times[1:] for s in segments])
-        return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
-                           rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
-                           first_samples, errors, times, directory)
-
-    if outputs is None:
-        return execute(None)
-    with outputs as tmp:
-        result = execute(tmp)
-        write_path_csv(tmp / "path.csv", np.vstack([p.points for p in plans]), frame="world")
-        write_json(tmp / "metrics.json", result.metrics)
-        write_json(tmp / "coverage.json", result.coverage)
-        _write_lesion_npz(tmp / "lesion.npz", result)
-        if plots:
-            from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
-
-            plot_sweep_coverage(result, tmp / "sweep_coverage.png")
-            plot_sweep_tip_error(result, tmp / "sweep_tip_error.png")
-        if viewer:
-            from ..viz.viewer import write_viewer
-
-            write_viewer(tmp, name=Path(out_dir).resolve().name)
-    return replace(result, out_dir=Path(out_dir))
+    reporter.phase("settling", "onto each plan's start")
+    runs = [_segment_run(scenario, plan, plant, sensors) for plan in plans]
+    segments, offset, first_samples = [], 0.0, None
+    for plan, (sc, run) in zip(plans, runs):
+        tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
+        for rec in recorders:
+            if hasattr(rec, "segment"):
+                rec.segment(offset, plan.hole_index, tips)
+        reporter.phase("simulating", f"hole {plan.hole_index}: {run.ticks} ticks at "
+                       f"{1.0 / run.controller.dt:g} Hz")
+        stats, samples, standard = standard_recorders(run, reporter, tips, *recorders)
+        run_loop(run, standard)
+        metrics = run_metrics(sc, run, stats)
+        segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
+                                np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
+        first_samples = first_samples or samples.arrays()
+        offset += run.ticks * run.controller.dt
+    reporter.phase("coverage", "swept volume of the true tip")
+    rep = coverage_report(scenario, lesion, field, report, segments)
+    metrics = dict(segments[0].metrics)
+    metrics["path_kind"] = "sweep"
+    for key in ("ticks", "duration_s", "infeasible_ticks", "rcm_exceeded_ticks"):
+        metrics[key] = sum(s.metrics[key] for s in segments)
+    for key in ("rcm_dist_max_mm", "tip_error_max_mm", "joint_speed_max_fraction"):
+        metrics[key] = max(s.metrics[key] for s in segments)
+    metrics["path_length_mm"] = sum(s.plan.length for s in segments) * 1e3
+    metrics["segments"] = [{k: v for k, v in s.metrics.items() if k != "scenario"} for s in segments]
+    metrics["sweep"] = {"holes": [_plan_metrics(p) for p in plans], "reach": report.to_json(),
+                        "skipped_lanes": sum(p.skipped_lanes for p in plans)}
+    errors = np.concatenate([s.errors for s in segments])
+    times = np.concatenate([s.times[1:] for s in segments])
+    return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
+                       rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
+                       first_samples, errors, times)
 
 
-def _segment_run(scenario: Scenario, plan: SweepPlan):
+def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
     """The scenario's run through the plan's hole, starting at the plan's first configuration."""
     sc = scenario.through_hole(plan.hole_index)
     setup = sc.build()
@@ -353,8 +342,9 @@ def _segment_run(scenario: Scenario, plan: SweepPlan):
     controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
                             max_tip_step=base.task.max_step, solver=base.solver_name,
                             max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
-    return sc, build_run(sc, reference=plan.reference(posture),
-                         setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
+    run = build_run(sc, reference=plan.reference(posture),
+                    setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
+    return sc, with_parts(run, plant=plant, sensors=sensors)
 
 
 def _plan_metrics(plan: SweepPlan) -> dict[str, Any]:
@@ -371,11 +361,3 @@ def _plan_metrics(plan: SweepPlan) -> dict[str, Any]:
         "path_length_by_kind_mm": {name: float(seg[kinds == k].sum() * 1e3)
                                    for k, name in enumerate(KIND_NAMES)},
     }
-
-
-def _write_lesion_npz(path: Path, result: SweepResult) -> None:
-    affine_mm = np.array(result.lesion.affine, dtype=float)
-    affine_mm[:3, :] *= 1e3
-    with open(path, "wb") as fh:
-        np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
-                            removed_at_s=result.removed_at, reachable=result.reachable)
