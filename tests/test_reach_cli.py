@@ -21,7 +21,7 @@ from rcmsnake.scenario.schema import load_scenario
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 HOLE_KEYS = {"index", "rcm_mm", "axis", "workspace_volume_ml", "tip_reachable_fraction", "reachable_fraction",
-             "rigid_reachable_fraction", "arm_reachable", "arm_message"}
+             "rigid_reachable_fraction", "cuttable_fraction", "arm_reachable", "arm_message"}
 
 
 @pytest.fixture(scope="module")
@@ -53,13 +53,15 @@ def test_reach_writes_json_and_figures(small_lesion, two_holes, tmp_path, capsys
     for name in REACH_FILES[1:]:
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
     doc = json.loads((out / "reach.json").read_text())
-    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union"}
+    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "overcut_tolerance_mm", "holes",
+                        "ranking", "union"}
     assert doc["voxel_mm"] == 1.0 and doc["cutter_radius_mm"] == 1.5  # the scenario's [lesion]
     assert doc["lesion_volume_ml"] == pytest.approx(3.0, rel=0.05)
     assert [h["index"] for h in doc["holes"]] == [0, 1]
     for h in doc["holes"]:
         assert set(h) == HOLE_KEYS and h["arm_reachable"] is True and h["arm_message"] is None
         assert 0 <= h["tip_reachable_fraction"] <= h["reachable_fraction"] <= 1
+        assert 0 <= h["cuttable_fraction"] <= h["reachable_fraction"]
         assert h["workspace_volume_ml"] == pytest.approx(467.0, rel=0.01)
     assert doc["holes"][0]["rcm_mm"] == [-450.0, -100.0, 100.0]
     assert sorted(doc["ranking"]) == [0, 1]
