@@ -52,24 +52,28 @@ PIN = {
     },
     "reach": {
         "files": ["reach.json", "reach_holes.png", "reach_slices.png"],
-        "reach.json": ["lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union"],
+        "reach.json": ["lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking",
+                       "overcut_tolerance_mm", "union"],
         "holes[]": ["index", "rcm_mm", "axis", "workspace_volume_ml", "tip_reachable_fraction",
-                    "reachable_fraction", "rigid_reachable_fraction", "arm_reachable", "arm_message"],
+                    "reachable_fraction", "rigid_reachable_fraction", "cuttable_fraction", "arm_reachable",
+                    "arm_message"],
     },
     "sweep": {
         "files": ["coverage.json", "lesion.npz", "metrics.json", "path.csv", "sweep_coverage.png",
                   "sweep_tip_error.png", "trajectory.csv", "viewer.html"],
-        "metrics.json": [*RUN_METRIC_KEYS, "sweep"],
-        "sweep": ["layers", "lanes", "skipped_lanes", "waypoints", "speed_mm_s", "path_length_by_kind_mm",
-                  "reach"],
+        "metrics.json": [*RUN_METRIC_KEYS, "segments", "sweep"],
+        "sweep": ["holes", "reach", "skipped_lanes"],  # issue 16: per hole of the sequence
         "coverage.json": [
-            "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "lesion_volume_ml",
-            "reachable_fraction", "planned_fraction", "achieved_fraction", "overcut_ml",
-            "missed_reachable_ml", "path_length_mm", "duration_s", "ticks", "tip_error_p50_mm",
-            "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm"],
+            "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "min_hole_gain",
+            "lesion_volume_ml", "reachable_fraction", "cuttable_fraction", "planned_fraction",
+            "achieved_fraction", "achieved_over_reachable", "achieved_over_cuttable", "overcut_ml",
+            "missed_reachable_ml", "missed_cuttable_ml", "path_length_mm", "transit_length_mm", "duration_s",
+            "ticks", "transit_ticks", "tip_error_p50_mm", "tip_error_p95_mm", "tip_error_max_mm",
+            "infeasible_ticks", "rcm_dist_max_mm", "holes_used", "components", "transits", "skipped_lanes",
+            "warnings"],
         "lesion.npz": ["affine", "frame", "mask", "reachable", "removed_at_s"],
         "path.csv": ["# frame = world", "x_mm,y_mm,z_mm"],  # the frame record: issue 18 item 4
-        "trajectory.csv": TRAJECTORY_HEADER,
+        "trajectory.csv": TRAJECTORY_HEADER + ",phase,hole",  # issue 16: cutter on or off, the segment
     },
 }
 

@@ -72,10 +72,32 @@ def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: 
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
     require_outputs(plots=plots, viewer=viewer)
     with outputs as tmp:
-        write_trajectory_csv(tmp / "trajectory.csv", result.samples, result.coverage["ticks"])
+        _write_sweep_csv(tmp / "trajectory.csv", result)
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                           reporter=reporter)
     return Path(out_dir)
+
+
+def _write_sweep_csv(path: Path, result: SweepResult) -> None:
+    """``trajectory.csv`` of a one-hole sweep from its log, as :class:`SweepCsv` streams it."""
+    from ..errors import InputError
+    from ..simulation.recorders import COLUMNS
+
+    segments = getattr(result, "segments", ())
+    if len(segments) != 1:
+        raise InputError(f"a sweep through {len(segments)} holes keeps the log of its first only: its "
+                         "trajectory.csv must be streamed (sweep(..., out_dir=...))")
+    s = result.samples
+    if len(s["t_s"]) != result.coverage["ticks"]:
+        write_trajectory_csv(path, s, result.coverage["ticks"])  # raises: the log is thinned
+    numeric = np.column_stack([s[c] for c in COLUMNS[:-1]]).tolist() if len(s["t_s"]) else []
+    log = SweepCsv(path)
+    log.hole = segments[0].plan.hole_index
+    try:
+        for row, status, cut in zip(numeric, s["status"], segments[0].cut.tolist()):
+            log.add_row((*row, status), cut)
+    finally:
+        log.finish()
 
 
 def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = True, viewer: bool = True,

@@ -151,8 +151,12 @@ class SweepCsv:
 
     def record(self, rec: TickRecord) -> None:
         row = rec.row
-        self._rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
-        self._tail.append(f",{'cut' if self.tips.cut[-1] else 'transit'},{self.hole}")
+        self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row, self.tips.cut[-1])
+
+    def add_row(self, row: tuple, cut: bool) -> None:
+        """One row of :data:`~rcmsnake.simulation.recorders.COLUMNS` and its phase."""
+        self._rows.append(row)
+        self._tail.append(f",{'cut' if cut else 'transit'},{self.hole}")
         if len(self._rows) >= self._block:
             self._flush()
 
@@ -328,6 +332,12 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                         "skipped_lanes": sum(p.skipped_lanes for p in plans)}
     errors = np.concatenate([s.errors for s in segments])
     times = np.concatenate([s.times[1:] for s in segments])
+    # The admissible grids served the coverage; the result stays small (it may be pickled).
+    plans = [replace(p, admissible=None) for p in plans]
+    # The true tip paths served it too: the log (samples) and tip_errors keep the rest.
+    empty = np.zeros((0, 3))
+    segments = [replace(s, plan=p, tips=empty, times=s.times[[0, -1]], errors=np.zeros(0))
+                for s, p in zip(segments, plans)]
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
                        first_samples, errors, times)

@@ -62,9 +62,9 @@ class Segment:
 
     plan: SweepPlan
     metrics: dict[str, Any]
-    tips: np.ndarray  # (ticks + 1, 3) true tip [m], the start first
-    times: np.ndarray  # (ticks + 1,) [s]
-    errors: np.ndarray  # (ticks,) tip error [m]
+    tips: np.ndarray  # (ticks + 1, 3) true tip [m], the start first (empty in a result)
+    times: np.ndarray  # (ticks + 1,) [s] (the first and last in a result)
+    errors: np.ndarray  # (ticks,) tip error [m] (empty in a result: see its tip_errors)
     cut: np.ndarray  # (ticks,) bool: the cutter was on during the tick
     ticks: int
 
@@ -306,11 +306,11 @@ def sweep_summary(result) -> str:
     def ratio(x):
         return math.nan if x is None else x
 
-    holes = ", ".join(
-        f"{h['hole_index']} ({h['achieved_ml']:.2f} mL, {h['ticks']} ticks)" for h in c["holes_used"]
-    )
+    holes = ", ".join(f"{h['hole_index']} ({h['achieved_ml']:.2f} mL, {h['ticks']} ticks)"
+                      for h in c["holes_used"])
+    holes = ("hole " if len(c["holes_used"]) == 1 else "holes ") + holes
     lines = [
-        f"sweep through hole(s) {holes}: lesion {c['lesion_volume_ml']:.2f} mL, cutter "
+        f"sweep through {holes}: lesion {c['lesion_volume_ml']:.2f} mL, cutter "
         f"{c['cutter_radius_mm']:g} mm, spacing {c['spacing_mm']:.2f} mm, path {c['path_length_mm']:.0f} mm "
         f"({c['transit_length_mm']:.0f} mm of it transits, cutter off), {c['duration_s']:.1f} s "
         f"({c['ticks']} ticks)",
