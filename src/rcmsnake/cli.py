@@ -187,6 +187,19 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    from .study import run_study
+
+    result = run_study(args.study, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                       resume=args.resume, dry_run=args.dry_run, plots=not args.no_plots,
+                       progress=not args.quiet)
+    if not args.quiet and not args.dry_run:
+        print(f"study {result.study_hash}: {result.total} jobs, ran {result.ran} now; {result.ok} ok, "
+              f"{result.failed} failed, {result.lost} lost; {result.elapsed_s:.1f} s")
+        print(f"outputs written to {result.out_dir}/ (results.parquet, results.csv, report.md)")
+    return 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from .viz.viewer import write_viewer
 
@@ -253,6 +266,19 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")
     swp.add_argument("--quiet", action="store_true", help="print nothing on success")
     swp.set_defaults(func=_cmd_sweep)
+
+    std = sub.add_parser("study", help="run reach / sweep jobs over lesions x designs on Dask")
+    std.add_argument("study", help="study TOML file (README: Studies)")
+    where = std.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786)")
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="worker processes of the local cluster (default: one per core)")
+    std.add_argument("--out", help="output folder (default: results-study)")
+    std.add_argument("--resume", action="store_true", help="run only the jobs the folder has no row for")
+    std.add_argument("--dry-run", action="store_true", help="print the job count and estimated time; run nothing")
+    std.add_argument("--no-plots", action="store_true", help="skip the summary figures")
+    std.add_argument("--quiet", action="store_true", help="no progress bar, print nothing on success")
+    std.set_defaults(func=_cmd_study)
 
     view = sub.add_parser("view", help="build the interactive 3-D viewer (viewer.html) of a run")
     view.add_argument("results", metavar="RESULTS_DIR", help="output directory of a run")

@@ -1,0 +1,155 @@
+"""The worker side of a study: run one job, return its outcome (a small, picklable value).
+
+This module's one job is to turn a :class:`~rcmsnake.study.jobs.Job` and the bytes of the
+files it reads into an :class:`Outcome`: the status, the error message, the wall time and
+every metric, flattened to ``dotted.keys``. It imports the engine only (planning,
+simulation), never matplotlib or the study's writers: a worker of a cluster runs it with
+the core dependencies. A job that raises records its error; it never stops the study.
+
+The files arrive as bytes and are written into a private temporary folder (a worker needs
+no shared file system); the scenario's file keys are pointed at them.
+"""
+
+from __future__ import annotations
+
+import copy
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .jobs import Job
+
+__all__ = ["Outcome", "flatten", "run_job"]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a job gave.
+
+    Attributes:
+        status: "ok", "failed" (the job raised: ``error`` says why) or "lost" (its
+            workers kept dying; set by the runner).
+        error: One line, or None.
+        wall_s: The job's wall time on its worker [s].
+        metrics: Flattened metrics (dotted key -> number, string, bool or None).
+        files: The job's run folder (file name -> bytes) when the study keeps runs.
+    """
+
+    status: str
+    error: str | None
+    wall_s: float
+    metrics: dict[str, Any] = field(default_factory=dict)
+    files: dict[str, bytes] = field(default_factory=dict, repr=False)
+
+
+def flatten(value: Any, prefix: str) -> dict[str, Any]:
+    """Nested dicts and lists -> {"prefix.key.0": scalar}; numpy scalars -> Python ones."""
+    out: dict[str, Any] = {}
+    if isinstance(value, dict):
+        for key, item in value.items():
+            out.update(flatten(item, f"{prefix}.{key}"))
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            out.update(flatten(item, f"{prefix}.{i}"))
+    else:
+        if hasattr(value, "item") and callable(value.item):  # numpy scalar
+            value = value.item()
+        out[prefix] = value
+    return out
+
+
+def run_job(job: Job, lesion_bytes: bytes, files: dict[str, bytes], keep_runs: bool = False) -> Outcome:
+    """Run ``job`` (``files``: SHA-256 -> bytes of every file its scenario names)."""
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rcmsnake-job-") as tmp:
+        folder = Path(tmp)
+        try:
+            metrics, run_files = _run(job, folder, lesion_bytes, files, keep_runs)
+        except Exception as err:  # noqa: BLE001  (any failure is this job's row, not the study's end)
+            text = str(err).replace(str(folder / "lesion"), job.lesion).replace(str(folder), "<job>")
+            detail = text.splitlines()[0] if text else ""
+            message = detail if _is_ours(err) else f"{type(err).__name__}: {detail}"
+            return Outcome("failed", message, time.perf_counter() - start)
+    return Outcome("ok", None, time.perf_counter() - start, metrics, run_files)
+
+
+def _is_ours(err: Exception) -> bool:
+    from ..errors import RcmSnakeError
+
+    return isinstance(err, RcmSnakeError)
+
+
+def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
+         keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+    from ..planning.lesion import load_lesion
+    from ..scenario.schema import Scenario
+
+    data = copy.deepcopy(job.scenario)
+    for key, sha in job.files.items():
+        *sections, leaf = key.split(".")
+        node = data
+        for s in sections:
+            node = node[s]
+        local = folder / sha[:16] / Path(node[leaf]).name  # the original name, for messages
+        local.parent.mkdir(exist_ok=True)
+        local.write_bytes(files[sha])
+        node[leaf] = str(local)
+    scenario = Scenario(data, Path(job.scenario_path) if job.scenario_path else None)
+    lesion_path = folder / f"lesion{job.lesion_suffix}"
+    lesion_path.write_bytes(lesion_bytes)
+    opts = scenario.data["lesion"]
+    margin = 0.0
+    if job.kind == "sweep":  # room for the over-cut accounting, as `rcmsnake sweep` gives it
+        margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"] + 2 * opts["voxel_mm"]) * 1e-3
+    lesion = load_lesion(lesion_path, frame=opts["frame"], hole=scenario.hole(),
+                         voxel=opts["voxel_mm"] * 1e-3, margin=margin)
+    if job.kind == "reach":
+        return _reach(scenario, lesion, folder, keep_runs)
+    return _sweep(scenario, lesion, job.sweep_hole, folder, keep_runs)
+
+
+def _reach(scenario: Any, lesion: Any, folder: Path, keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+    from ..planning.reach import reach, write_reach
+
+    report = reach(scenario, lesion)
+    best = report.best
+    metrics = {
+        "reach.best_hole": best.index,
+        "reach.best_reachable_fraction": best.reachable_fraction,
+        "reach.best_rigid_reachable_fraction": best.rigid_reachable_fraction,
+        "reach.best_tip_reachable_fraction": best.tip_reachable_fraction,
+        "reach.union_reachable_fraction": report.union[-1][1],
+        **flatten(report.to_json(), "reach"),
+    }
+    run_files: dict[str, bytes] = {}
+    if keep_runs:
+        out = write_reach(report, folder / "run", plots=False)
+        run_files = _folder_bytes(out)
+    return _clean(metrics), run_files
+
+
+def _sweep(scenario: Any, lesion: Any, hole: int | str, folder: Path,
+           keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+    from ..simulation.sweep import run_sweep
+
+    out = folder / "run" if keep_runs else None
+    result = run_sweep(scenario, lesion, hole=hole, out_dir=out, plots=False, viewer=False)
+    metrics = {**flatten(result.coverage, "sweep"), **flatten(result.metrics, "sweep.run")}
+    return _clean(metrics), (_folder_bytes(out) if out is not None else {})
+
+
+def _folder_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _clean(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Metrics as table cells: numbers, strings, bools or None; anything else as its text."""
+    out: dict[str, Any] = {}
+    for key, value in metrics.items():
+        if isinstance(value, (bool, int, float, str)) or value is None:
+            out[key] = value
+        else:
+            out[key] = str(value)
+    return out
