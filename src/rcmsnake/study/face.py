@@ -23,7 +23,7 @@ from typing import Any, TextIO
 from .. import __version__
 from ..errors import RcmSnakeError
 from .jobs import Expansion, Job, expand
-from .runner import Engine, Progress, connect, run_jobs
+from .runner import CONNECT_TIMEOUT_S, Engine, Progress, connect, run_jobs
 from .spec import FILE_KEYS, StudySpec, load_study
 from .table import INPUT_COLUMNS, ResultTable, import_pyarrow
 from .work import Outcome
@@ -56,6 +56,7 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
               scheduler: str | None = None, workers: int | None = None, resume: bool = False,
               dry_run: bool = False, plots: bool = True, progress: bool = True,
               engine: Engine | None = None, stream: TextIO | None = None,
+              connect_timeout: float = CONNECT_TIMEOUT_S,
               function: Callable[..., Outcome] | None = None) -> StudyResult:
     """Run a study (a file or a parsed :class:`StudySpec`); see the module docstring.
 
@@ -67,6 +68,7 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
         dry_run: Print the plan (job count, estimated time) and stop.
         plots: Write the summary figures (needs matplotlib, the ``[plot]`` extra).
         progress: The progress bar on ``stream`` (default stderr).
+        connect_timeout: How long to wait for the scheduler [s].
         function: The worker function (default :func:`rcmsnake.study.work.run_job`).
 
     Raises:
@@ -92,7 +94,7 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
     if dry_run:
         count = workers or (None if scheduler else os.cpu_count() or 1)
         if count is None:
-            probe = connect(scheduler)
+            probe = connect(scheduler, timeout=connect_timeout)
             try:
                 count = probe.workers
             finally:
@@ -101,7 +103,7 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
         return StudyResult(folder, expansion.study_hash, len(expansion.jobs), 0, *_counts(done, expansion),
                            0.0)
     own = engine is None
-    engine = engine or connect(scheduler, workers)
+    engine = engine or connect(scheduler, workers, timeout=connect_timeout)
     start = time.monotonic()
     try:
         table.claim(_description(spec, expansion))

@@ -24,9 +24,9 @@ from ..errors import RcmSnakeError
 from .jobs import Job
 from .work import Outcome, run_job
 
-__all__ = ["Engine", "Progress", "connect", "run_jobs"]
+__all__ = ["CONNECT_TIMEOUT_S", "Engine", "Progress", "connect", "run_jobs"]
 
-CONNECT_TIMEOUT_S = 10.0
+CONNECT_TIMEOUT_S = 5.0  # [s] a scheduler that does not answer by then is a wrong address
 
 
 def _import_distributed() -> Any:

@@ -1,0 +1,251 @@
+"""Study files, job expansion and hashing, bad inputs, the worker side and the progress bar
+(no cluster here: tests/test_study_cluster.py runs studies on Dask)."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from rcmsnake.cli import main
+from rcmsnake.errors import RcmSnakeError, ScenarioError
+from rcmsnake.study import expand, load_study, run_study
+from rcmsnake.study.runner import Progress
+from rcmsnake.study.table import ResultTable
+from rcmsnake.study.work import run_job
+
+pytest.importorskip("distributed")
+pytest.importorskip("pyarrow")
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def write_study(folder: Path, body: str, name: str = "study.toml") -> Path:
+    shutil.copy(EXAMPLES / "cup_3holes.toml", folder / "cup.toml")
+    path = folder / name
+    path.write_text(textwrap.dedent(body), encoding="utf-8")
+    return path
+
+
+BASE = """
+[study]
+jobs = ["reach"]
+[scenario]
+file = "cup.toml"
+set = {"lesion.voxel_mm" = 1.0}
+[lesions]
+phantoms = [{shape = "lobed", seeds = [1, 2], volume_ml = 0.5, centre_mm = [2.0, 1.0, 48.0], subdivisions = 2}]
+"""
+
+
+def cli_error(argv: list[str], capsys) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.startswith("rcmsnake: error: ") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+def test_grid_expands_every_combination_named_by_content(tmp_path):
+    path = write_study(tmp_path, BASE + """
+    [grid]
+    "fixtures.cone_max_deg" = [15, 30.0]
+    lesion.cutter_radius_mm = [1.0, 2.0, 3.0]
+    """)
+    spec = load_study(path)
+    assert spec.parameters == ("fixtures.cone_max_deg", "lesion.cutter_radius_mm")
+    assert len(spec.designs) == 6
+    exp = expand(spec)
+    assert len(exp.jobs) == 2 * 6 and len({j.job_id for j in exp.jobs}) == 12
+    assert [j.job_id for j in exp.jobs] == sorted(j.job_id for j in exp.jobs)
+    assert len({j.lesion_sha256 for j in exp.jobs}) == 2
+    # The same study written with 15.0 for 15 is the same study (the scenario resolves both alike).
+    same = write_study(tmp_path, BASE + """
+    [grid]
+    "fixtures.cone_max_deg" = [15.0, 30.0]
+    "lesion.cutter_radius_mm" = [1.0, 2.0, 3.0]
+    """, name="same.toml")
+    assert expand(load_study(same)).study_hash == exp.study_hash
+    # Another value is another design, another job, another study.
+    other = write_study(tmp_path, BASE + """
+    [grid]
+    "fixtures.cone_max_deg" = [16.0, 30.0]
+    "lesion.cutter_radius_mm" = [1.0, 2.0, 3.0]
+    """, name="other.toml")
+    moved = expand(load_study(other))
+    assert moved.study_hash != exp.study_hash
+    assert len({j.job_id for j in moved.jobs} & {j.job_id for j in exp.jobs}) == 2 * 3  # the 30-deg half
+
+
+def test_lesion_files_hash_by_content_and_calibrations_count_by_content(tmp_path):
+    (tmp_path / "cohort").mkdir()
+    shutil.copy(EXAMPLES / "lesion_lobed.stl", tmp_path / "cohort" / "a.stl")
+    shutil.copy(EXAMPLES / "lesion_lobed.stl", tmp_path / "cohort" / "b.stl")
+    cal = Path(__file__).resolve().parent.parent / "src" / "rcmsnake" / "data" / "sdm_default.json"
+    shutil.copy(cal, tmp_path / "cal.json")
+    path = write_study(tmp_path, """
+    [scenario]
+    file = "cup.toml"
+    [lesions]
+    files = ["cohort/*.stl"]
+    [grid]
+    "robot.sdm_calibration" = ["default", "cal.json"]
+    """)
+    exp = expand(load_study(path))
+    assert sorted({j.lesion for j in exp.jobs}) == ["cohort/a.stl", "cohort/b.stl"]
+    assert len({j.lesion_sha256 for j in exp.jobs}) == 1  # one content
+    designs = {j.design: j for j in exp.jobs}
+    assert designs[0].files == {} and list(designs[1].files) == ["robot.sdm_calibration"]
+    sha = designs[1].files["robot.sdm_calibration"]
+    assert exp.blobs[sha] == cal.read_bytes()  # shipped by content: no shared file system needed
+    assert designs[0].scenario_sha256 != designs[1].scenario_sha256
+
+
+def test_sample_is_seeded_and_within_its_bounds(tmp_path):
+    body = BASE + """
+    [sample]
+    count = 7
+    seed = SEED
+    [sample.uniform]
+    "insertion.min_depth_mm" = [20.0, 30.0]
+    [sample.choice]
+    "fixtures.cone_max_deg" = [15.0, 20.0, 30.0]
+    """
+    a = load_study(write_study(tmp_path, body.replace("SEED", "3"), "a.toml")).designs
+    b = load_study(write_study(tmp_path, body.replace("SEED", "3"), "b.toml")).designs
+    c = load_study(write_study(tmp_path, body.replace("SEED", "4"), "c.toml")).designs
+    assert a == b and a != c and len(a) == 7
+    assert all(20.0 <= d["insertion.min_depth_mm"] <= 30.0 for d in a)
+    assert {d["fixtures.cone_max_deg"] for d in a} <= {15.0, 20.0, 30.0}
+
+
+@pytest.mark.parametrize("extra, message", [
+    ('[grid]\n"fixtures.cone_max" = [10.0]\n', "grid' key 'fixtures.cone_max' is not a scenario key"),
+    ('[grid]\n"fixture.cone_max_deg" = [10.0]\n', "is not a scenario key"),
+    ('[grid]\n"fixtures" = [10.0]\n', "is a table of the scenario"),
+    ('[grid]\n"insertion.min_depth_mm" = [20.0, 60.0]\n', "design 1 (insertion.min_depth_mm=60.0)"),
+    ('[grid]\n"fixtures.cone_max_deg" = ["wide"]\n', "'fixtures.cone_max_deg' must be a number"),
+    ('[grid]\n"robot.sdm_calibration" = ["missing.json"]\n', "missing.json not found"),
+    ('[grid]\n"fixtures.cone_max_deg" = 10.0\n', "must be a non-empty list of values"),
+    ('[sample]\ncount = 3\n[sample.uniform]\n"lesion.cutter" = [1.0, 2.0]\n', "is not a scenario key"),
+])
+def test_bad_designs_are_one_line_errors_before_anything_runs(tmp_path, capsys, extra, message):
+    path = write_study(tmp_path, BASE + extra)
+    out = tmp_path / "out"
+    err = cli_error(["study", str(path), "--out", str(out)], capsys)
+    assert message in err
+    assert not out.exists()
+
+
+def test_bad_lesions_and_files_are_one_line_errors(tmp_path, capsys):
+    glob_study = write_study(tmp_path, '[lesions]\nfiles = ["cohort/*.stl"]\n', "glob.toml")
+    assert "glob 'cohort/*.stl' matches no file" in cli_error(["study", str(glob_study)], capsys)
+    missing = write_study(tmp_path, '[lesions]\nfiles = ["nope.stl"]\n', "missing.toml")
+    assert "lesion file nope.stl not found" in cli_error(["study", str(missing)], capsys)
+    none = write_study(tmp_path, '[study]\njobs = ["reach"]\n', "none.toml")
+    assert "names no lesion" in cli_error(["study", str(none)], capsys)
+    kind = write_study(tmp_path, '[study]\njobs = ["simulate"]\n', "kind.toml")
+    assert "'study.jobs' must be a list of distinct reach / sweep" in cli_error(["study", str(kind)], capsys)
+    typo = write_study(tmp_path, '[studdy]\nname = "x"\n', "typo.toml")
+    assert "unknown key 'studdy'" in cli_error(["study", str(typo)], capsys)
+
+
+def test_unreachable_scheduler_fails_fast_and_writes_nothing(tmp_path):
+    path = write_study(tmp_path, BASE)
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    with pytest.raises(RcmSnakeError, match=f"--scheduler tcp://127.0.0.1:{port}: cannot reach the Dask "
+                                            "scheduler within 1 s"):
+        run_study(path, out=out, scheduler=f"tcp://127.0.0.1:{port}", connect_timeout=1.0, progress=False)
+    assert not out.exists()
+
+
+def test_a_folder_holding_another_study_is_refused(tmp_path, capsys):
+    path = write_study(tmp_path, BASE)
+    out = tmp_path / "out"
+    ResultTable(out).claim({"study_hash": "0123456789abcdef"})
+    err = cli_error(["study", str(path), "--out", str(out), "--resume"], capsys)
+    assert "holds another study (study hash 0123456789abcdef" in err
+    stranger = tmp_path / "stranger"
+    stranger.mkdir()
+    (stranger / "notes.txt").write_text("mine")
+    assert "is not a study's output" in cli_error(["study", str(path), "--out", str(stranger)], capsys)
+    assert sorted(p.name for p in stranger.iterdir()) == ["notes.txt"]
+
+
+def test_dry_run_prints_the_job_count_and_an_estimate(tmp_path, capsys):
+    path = write_study(tmp_path, BASE + '[grid]\n"fixtures.cone_max_deg" = [15.0, 20.0, 30.0]\n')
+    out = tmp_path / "out"
+    assert main(["study", str(path), "--dry-run", "--workers", "2", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "6 jobs = 2 lesions x 3 designs x 1 kinds (reach)" in err
+    assert "0 already in" in err and "6 to run" in err
+    assert "estimated 4s on 2 workers (reach ~1.5 s/job (reference))" in err
+    assert not out.exists()
+
+
+def test_worker_side_runs_a_job_without_matplotlib(tmp_path):
+    """The worker's import closure and a real reach job, in a fresh interpreter."""
+    path = write_study(tmp_path, BASE)
+    code = textwrap.dedent(f"""
+        import sys
+        from rcmsnake.study.jobs import expand
+        from rcmsnake.study.spec import load_study
+        from rcmsnake.study.work import run_job
+        exp = expand(load_study({str(path)!r}))
+        sys.modules.pop("matplotlib", None)  # expansion made the phantoms on the face side
+        before = {{m for m in sys.modules if m.startswith("matplotlib")}}
+        job = exp.jobs[0]
+        out = run_job(job, exp.blobs[job.lesion_sha256], {{}})
+        assert out.status == "ok", out.error
+        assert not {{m for m in sys.modules if m.startswith(("matplotlib", "distributed", "pyarrow"))}} - before
+        print(out.metrics["reach.best_reachable_fraction"])
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert 0.0 < float(done.stdout) <= 1.0
+
+
+def test_a_failing_job_records_its_error(tmp_path):
+    path = write_study(tmp_path, BASE.replace("centre_mm = [2.0, 1.0, 48.0]", "centre_mm = [2.0, 1.0, 400.0]"))
+    exp = expand(load_study(path))
+    job = exp.jobs[0]
+    out = run_job(job, exp.blobs[job.lesion_sha256], {})
+    assert out.status == "failed" and out.metrics == {}
+    assert "entirely out of reach" in out.error and "\n" not in out.error
+    assert "rcmsnake-job-" not in out.error  # the worker's temporary folder is not the user's file
+
+
+def test_progress_prints_a_line_per_tenth_when_not_a_terminal():
+    stream = io.StringIO()
+    bar = Progress(20, stream, tty=False)
+    for k in range(1, 21):
+        bar.update(ok=k - k // 7, failed=k // 7, running=2)
+    bar.update(ok=18, failed=2, running=0, final=True)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 10
+    assert lines[-1].startswith("study [########################] 20/20 (18 done, 2 failed, 2 running)")
+    assert "ETA 0s" in lines[-1]
+    tty = io.StringIO()
+    bar = Progress(4, tty, tty=True)
+    bar.update(ok=1, failed=0, running=2, final=True)
+    assert tty.getvalue().startswith("\rstudy [######..................] 1/4 (1 done, 0 failed, 2 running)")
+
+
+def test_study_json_names_the_study(tmp_path):
+    out = tmp_path / "out"
+    table = ResultTable(out)
+    table.claim({"study_hash": "feedfacefeedface"})
+    assert json.loads((out / "study.json").read_text())["study_hash"] == "feedfacefeedface"
+    table.check("feedfacefeedface", resume=True)  # the same study, resumed: accepted
+    with pytest.raises(ScenarioError, match="already holds this study"):
+        table.check("feedfacefeedface", resume=False)
