@@ -1,9 +1,10 @@
 """The study's ``report.md``: the jobs by status, the best design per objective, the best
 hole per lesion, the SDM against a rigid tool and the coverage by parameter value.
 
-This module's one job is that text. A design competes for an objective only when every one
-of its jobs of that kind succeeded (a design that failed on some lesion is listed apart):
-a mean over a subset of the cohort would not compare with the others' means.
+This module's one job is that text. Designs are compared over one cohort: the lesions on
+which some design succeeded. A design whose job failed on one of them is left out (a mean
+over fewer lesions would not compare with the others'); a lesion on which every design
+failed (out of reach, unreadable) is left out of every mean and named.
 """
 
 from __future__ import annotations
@@ -44,32 +45,33 @@ def _cell(v: Any) -> str:
 
 
 def best_designs(rows: list[dict[str, Any]], spec: StudySpec) -> list[dict[str, Any]]:
-    """Per objective (of the kinds the study ran): the best complete design, its value,
-    the runner-up and the designs left out for failed jobs."""
+    """Per objective (of the kinds the study ran): the best design, its value, the runner-up,
+    the designs left out (a job failed where another design's succeeded) and the lesions
+    left out (no design succeeded on them: a property of the lesion, not of a design)."""
     out = []
-    lesions = len(spec.lesions)
     for kind, metric, agg, higher, label in OBJECTIVES:
         if kind not in spec.jobs:
             continue
-        by_design: dict[int, list[float]] = defaultdict(list)
-        incomplete: set[int] = set()
+        values: dict[int, dict[str, float]] = defaultdict(dict)
         for r in rows:
-            if r.get("kind") != kind:
-                continue
-            if r.get("status") == "ok" and isinstance(r.get(metric), (int, float)):
-                by_design[r["design"]].append(float(r[metric]))
-            else:
-                incomplete.add(r["design"])
-        scores = {k: (min(v) if agg == "min" else sum(v) / len(v)) for k, v in by_design.items()
-                  if k not in incomplete and len(v) == lesions}
-        incomplete |= {k for k in range(len(spec.designs)) if k not in scores}
+            if r.get("kind") == kind and r.get("status") == "ok" and isinstance(r.get(metric), (int, float)):
+                values[r["design"]][r["lesion"]] = float(r[metric])
+        cohort = [s.name for s in spec.lesions if any(s.name in v for v in values.values())]
+        scores = {k: (min if agg == "min" else _mean)([v[n] for n in cohort])
+                  for k, v in values.items() if cohort and all(n in v for n in cohort)}
+        incomplete = sorted(k for k in range(len(spec.designs)) if k not in scores)
         ranked = sorted(scores, key=lambda k: ((-scores[k] if higher else scores[k]), k))
         out.append({"objective": label, "metric": metric, "aggregate": agg, "kind": kind,
                     "best": ranked[0] if ranked else None, "value": scores[ranked[0]] if ranked else math.nan,
                     "runner_up": ranked[1] if len(ranked) > 1 else None,
                     "runner_up_value": scores[ranked[1]] if len(ranked) > 1 else math.nan,
-                    "incomplete": sorted(incomplete)})
+                    "incomplete": incomplete,
+                    "lesions_left_out": [s.name for s in spec.lesions if s.name not in cohort]})
     return out
+
+
+def _mean(v: list[float]) -> float:
+    return sum(v) / len(v)
 
 
 def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansion, *,
@@ -88,8 +90,8 @@ def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansio
         "",
         "## Best design per objective",
         "",
-        "| objective | best | value | runner-up | left out (failed jobs) |",
-        "|---|---|---|---|---|",
+        "| objective | best | value | runner-up | designs left out | lesions left out |",
+        "|---|---|---|---|---|---|",
     ]
     for b in best_designs(rows, spec):
         pct = b["metric"].endswith("fraction")
@@ -98,7 +100,8 @@ def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansio
         runner = (f"{_design_label(spec, b['runner_up'], rows)}: {fmt(b['runner_up_value'])}"
                   if b["runner_up"] is not None else "-")
         value = fmt(b["value"]) if b["best"] is not None else "-"
-        lines.append(f"| {b['objective']} | {best} | {value} | {runner} | {len(b['incomplete'])} |")
+        lines.append(f"| {b['objective']} | {best} | {value} | {runner} | {len(b['incomplete'])} | "
+                     f"{', '.join(b['lesions_left_out']) or '-'} |")
     reach = [r for r in rows if r.get("kind") == "reach" and r.get("status") == "ok"]
     if reach:
         lines += ["", "## Best hole per lesion (reach, over the designs)", "",

@@ -89,7 +89,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, *,
         raise RcmSnakeError(f"--workers must be a whole number >= 1, got {n!r}")
     # processes: the engine's numpy and QP work holds the GIL; one thread per worker.
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.ERROR)
+                                       dashboard_address=":0", silence_logs=logging.ERROR)
     return Engine(distributed.Client(cluster), cluster, f"local cluster of {n} worker process{'es' * (n > 1)}")
 
 

@@ -97,7 +97,7 @@ class ResultTable:
             pa = import_pyarrow()
             try:
                 for row in pa.parquet.read_table(table).to_pylist():
-                    out[row["job_id"]] = {k: v for k, v in row.items() if v is not None}
+                    out[row["job_id"]] = row
             except (OSError, pa.ArrowException) as err:
                 raise DataFileError(f"{table}: cannot read the results table: {err}") from None
         if self.parts.is_dir():
@@ -134,14 +134,17 @@ class ResultTable:
 
 
 def _columns(rows: list[dict[str, Any]]) -> list[str]:
-    """Inputs, parameters, outcome, then the metrics in order of first appearance."""
-    seen: dict[str, None] = {}
-    for row in rows:
-        for key in row:
-            seen.setdefault(key, None)
-    params = [c for c in seen if c.startswith("param.")]
+    """Inputs, parameters, outcome, then the metrics: each group in natural order of the
+    names (holes.2 before holes.10), so the columns depend on the rows' keys only, never
+    on the order the jobs finished or on what an earlier compaction held."""
+    seen = {key for row in rows for key in row}
+    params = sorted((c for c in seen if c.startswith("param.")), key=_natural)
     first = [*INPUT_COLUMNS, *params, *OUTCOME_COLUMNS]
-    return first + [c for c in seen if c not in first]
+    return first + sorted(seen - set(first), key=_natural)
+
+
+def _natural(name: str) -> list[tuple[int, int | str]]:
+    return [(0, int(part)) if part.isdigit() else (1, part) for part in name.split(".")]
 
 
 def _array(pa: Any, values: list[Any]) -> Any:

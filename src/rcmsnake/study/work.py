@@ -68,7 +68,8 @@ def run_job(job: Job, lesion_bytes: bytes, files: dict[str, bytes], keep_runs: b
         try:
             metrics, run_files = _run(job, folder, lesion_bytes, files, keep_runs)
         except Exception as err:  # noqa: BLE001  (any failure is this job's row, not the study's end)
-            text = str(err).replace(str(folder / "lesion"), job.lesion).replace(str(folder), "<job>")
+            text = (str(err).replace(str(folder / f"lesion{job.lesion_suffix}"), job.lesion)
+                    .replace(str(folder), "<job>"))
             detail = text.splitlines()[0] if text else ""
             message = detail if _is_ours(err) else f"{type(err).__name__}: {detail}"
             return Outcome("failed", message, time.perf_counter() - start)
