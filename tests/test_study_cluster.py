@@ -3,7 +3,7 @@ a scheduler and workers started as processes and reached by address, a worker SI
 mid-study, a study interrupted and resumed, 1 worker against 2.
 
 Jobs are reach jobs on small phantoms at 1 mm voxels with a narrow insertion window
-(under a second each); one lesion lies out of reach, so every study also has failed rows
+(under a second each); one lesion file is not a mesh, so every study also has failed rows
 that must not stop it. One LocalCluster serves the module (the SIGKILL test kills one of
 its workers; the nanny starts another).
 """
@@ -37,21 +37,20 @@ keep = "KEEP"
 [scenario]
 set = {"lesion.voxel_mm" = 1.0, "insertion.min_depth_mm" = 38.0, "insertion.max_depth_mm" = 44.0}
 [lesions]
-phantoms = [
-    {shape = "lobed", seeds = [1], volume_ml = 0.5, centre_mm = [2.0, 1.0, 76.0], subdivisions = 2},
-    {shape = "ellipsoid", seeds = [3], volume_ml = 0.5, centre_mm = [0.0, 0.0, 400.0], subdivisions = 2},
-]
+files = ["broken.stl"]
+phantoms = [{shape = "lobed", seeds = [1], volume_ml = 0.5, centre_mm = [2.0, 1.0, 76.0], subdivisions = 2}]
 [grid]
 "fixtures.cone_max_deg" = [12.0, 30.0]
 "lesion.cutter_radius_mm" = [1.0, 2.0]
 """
 JOBS = 2 * 4
-OK = 4  # the far lesion's 4 jobs fail
+OK = 4  # broken.stl's 4 jobs fail
 TIMING = {"wall_s"}  # the only columns allowed to differ between runs
 
 
 def make_study(folder: Path, keep: str = "metrics") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
+    (folder / "broken.stl").write_text("solid nothing\nendsolid nothing\n")
     path = folder / "study.toml"
     path.write_text(textwrap.dedent(STUDY).replace("KEEP", keep), encoding="utf-8")
     return path
@@ -105,9 +104,9 @@ def test_local_cluster_of_two_processes_runs_the_study(reference):
     assert len(imported) == 2 and all(mods == [] for mods in imported.values())  # workers: no matplotlib
     rows = table(out)
     assert len(rows) == JOBS
-    far = [r for r in rows if r["lesion"] == "phantom-ellipsoid-s3-0.5ml"]
-    assert all(r["status"] == "failed" and r["error"].startswith("phantom-ellipsoid-s3-0.5ml: the lesion is "
-                                                                 "entirely out of reach") for r in far)
+    broken = [r for r in rows if r["lesion"] == "broken.stl"]
+    assert len(broken) == JOBS - OK
+    assert all(r["status"] == "failed" and r["error"].startswith("broken.stl: ") for r in broken)
     ok = [r for r in rows if r["status"] == "ok"]
     assert all(r["error"] is None and 0 < r["reach.best_reachable_fraction"] <= 1 for r in ok)
     assert {r["param.fixtures.cone_max_deg"] for r in rows} == {12.0, 30.0}
@@ -126,8 +125,8 @@ def test_local_cluster_of_two_processes_runs_the_study(reference):
     # The cone does not matter to this lesion on the hole axis: the tie goes to the lower design.
     assert "| mean coverage, best hole (reach) | design 1 (fixtures.cone_max_deg = 12, " \
            "lesion.cutter_radius_mm = 2) |" in report
-    # Out of reach for every design: named, and left out of each objective's means.
-    assert report.count(" | phantom-ellipsoid-s3-0.5ml |\n") == 3
+    # Failed for every design: named, and left out of each objective's means.
+    assert report.count(" | broken.stl |\n") == 3
     for name in ("coverage_by_parameter.png", "best_hole.png", "rigid_vs_sdm.png"):
         assert (out / name).stat().st_size > 1000
 
@@ -159,10 +158,11 @@ def test_scheduler_and_workers_started_as_processes_by_address(reference, tmp_pa
         code = main(["study", str(path), "--scheduler", address, "--out", str(tmp_path / "out"), "--quiet",
                      "--no-plots"])
         assert code == 0, capsys.readouterr().err
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
+    finally:  # workers first (killed: nothing of theirs is kept), then the scheduler
+        for p in procs[1:]:
+            p.kill()
+        procs[0].terminate()
+        for p in procs:
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
@@ -203,33 +203,33 @@ def test_a_worker_killed_mid_study_loses_nothing(engine, reference, tmp_path):
     assert_same_rows(table(tmp_path / "out"), table(out))
 
 
-def test_an_interrupted_study_resumes_with_only_what_is_missing_on_one_worker(reference, tmp_path):
-    """Interrupted (Ctrl-C) and resumed, all on 1 worker: the rows of the 2-worker study."""
+def test_a_killed_study_resumes_with_only_what_is_missing_on_one_worker(reference, tmp_path):
+    """The study's process and its workers SIGKILLed mid-study (no clean-up at all), then
+    resumed: nothing finished is lost, only the missing jobs run, and the rows, all computed
+    on 1 worker, are those of the 2-worker study."""
     _, out, *_ = reference
     path = make_study(tmp_path / "study")
     folder = tmp_path / "out"
+    # Its own session: the kill reaches the study's process and its worker processes alike.
     proc = subprocess.Popen([sys.executable, "-m", "rcmsnake.cli", "study", str(path), "--workers", "1",
                              "--out", str(folder), "--no-plots", "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and len(list((folder / "parts").glob("*.json"))) < 2:
-            time.sleep(0.02)
-        proc.send_signal(signal.SIGINT)  # Ctrl-C
-        _, err = proc.communicate(timeout=60)
+            time.sleep(0.01)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 130, err
-    assert "rcmsnake: interrupted" in err
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
     kept = {p.stem for p in (folder / "parts").glob("*.json")}
     assert 2 <= len(kept) < JOBS
-    assert not (folder / "results.parquet").exists() or len(pq.read_table(folder / "results.parquet")) < JOBS
+    assert not (folder / "results.parquet").exists()
     with pytest.raises(Exception, match="already holds this study"):
         run_study(path, out=folder, workers=1, progress=False, plots=False)
     result = run_study(path, out=folder, workers=1, resume=True, progress=False, plots=False)
     assert result.ran == JOBS - len(kept)
     assert_same_rows(table(folder), table(out))
-    again = run_study(path, out=folder, workers=1, resume=True, progress=False, plots=False)
-    assert again.ran == 0
+    assert not (folder / "parts").exists()
+    again = run_study(path, out=folder, resume=True, dry_run=True, progress=False)
+    assert again.ran == 0 and again.ok == OK

@@ -128,8 +128,11 @@ class ResultTable:
         for part in self.parts.glob("*.json") if self.parts.is_dir() else ():
             if part.stem in held:
                 part.unlink()
-        if final and self.parts.is_dir() and not any(self.parts.iterdir()):
-            self.parts.rmdir()
+        if final and self.parts.is_dir():
+            for stale in self.parts.glob(".*.tmp"):  # a part a killed study was writing
+                stale.unlink()
+            if not any(self.parts.iterdir()):
+                self.parts.rmdir()
         return len(ordered)
 
 
