@@ -41,7 +41,8 @@ jobs = ["reach"]
 file = "cup.toml"
 set = {"lesion.voxel_mm" = 1.0}
 [lesions]
-phantoms = [{shape = "lobed", seeds = [1, 2], volume_ml = 0.5, centre_mm = [2.0, 1.0, 48.0], subdivisions = 2}]
+phantoms = [{shape = "lobed", seeds = [1, 2], volume_ml = 0.5, centre_mm = [2.0, 1.0, 48.0],
+             subdivisions = 2}]
 """
 
 
@@ -207,7 +208,8 @@ def test_worker_side_runs_a_job_without_matplotlib(tmp_path):
         job = exp.jobs[0]
         out = run_job(job, exp.blobs[job.lesion_sha256], {{}})
         assert out.status == "ok", out.error
-        assert not {{m for m in sys.modules if m.startswith(("matplotlib", "distributed", "pyarrow"))}} - before
+        after = {{m for m in sys.modules if m.startswith(("matplotlib", "distributed", "pyarrow"))}}
+        assert not after - before, after - before
         print(out.metrics["reach.best_reachable_fraction"])
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -216,7 +218,8 @@ def test_worker_side_runs_a_job_without_matplotlib(tmp_path):
 
 
 def test_a_failing_job_records_its_error(tmp_path):
-    path = write_study(tmp_path, BASE.replace("centre_mm = [2.0, 1.0, 48.0]", "centre_mm = [2.0, 1.0, 400.0]"))
+    far = BASE.replace("centre_mm = [2.0, 1.0, 48.0]", "centre_mm = [2.0, 1.0, 400.0]")
+    path = write_study(tmp_path, far)
     exp = expand(load_study(path))
     job = exp.jobs[0]
     out = run_job(job, exp.blobs[job.lesion_sha256], {})
@@ -249,3 +252,11 @@ def test_study_json_names_the_study(tmp_path):
     table.check("feedfacefeedface", resume=True)  # the same study, resumed: accepted
     with pytest.raises(ScenarioError, match="already holds this study"):
         table.check("feedfacefeedface", resume=False)
+
+
+def test_the_example_study_is_valid_and_small():
+    spec = load_study(EXAMPLES / "study.toml")
+    exp = expand(spec)
+    assert len(spec.lesions) == 4 and len(spec.designs) == 6 and len(exp.jobs) == 24
+    assert {j.kind for j in exp.jobs} == {"reach"}
+    assert all(j.scenario["lesion"]["voxel_mm"] == 1.0 for j in exp.jobs)

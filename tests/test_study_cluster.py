@@ -71,8 +71,8 @@ def assert_same_rows(a: list[dict], b: list[dict]) -> None:
         assert ra.keys() == rb.keys()
         for key in ra:
             x, y = ra[key], rb[key]
-            if isinstance(x, float) and isinstance(y, float):
-                assert math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-15) or (math.isnan(x) and math.isnan(y)), key
+            if isinstance(x, float) and isinstance(y, float) and not (math.isnan(x) and math.isnan(y)):
+                assert math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-15), key
             else:
                 assert x == y, (key, x, y)
 
@@ -115,7 +115,8 @@ def test_local_cluster_of_two_processes_runs_the_study(reference):
     for r in ok:
         assert r["reach.best_rigid_reachable_fraction"] <= r["reach.best_reachable_fraction"]
         if r["param.fixtures.cone_max_deg"] == 12.0:
-            twin = next(t for t in ok if t["lesion"] == r["lesion"] and t["param.fixtures.cone_max_deg"] == 30.0
+            twin = next(t for t in ok if t["lesion"] == r["lesion"]
+                        and t["param.fixtures.cone_max_deg"] == 30.0
                         and t["param.lesion.cutter_radius_mm"] == r["param.lesion.cutter_radius_mm"])
             assert twin["reach.union_reachable_fraction"] >= r["reach.union_reachable_fraction"] - 1e-12
     csv_lines = (out / "results.csv").read_text().splitlines()
@@ -213,7 +214,8 @@ def test_a_killed_study_resumes_with_only_what_is_missing_on_one_worker(referenc
     # Its own session: the kill reaches the study's process and its worker processes alike.
     proc = subprocess.Popen([sys.executable, "-m", "rcmsnake.cli", "study", str(path), "--workers", "1",
                              "--out", str(folder), "--no-plots", "--quiet"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and len(list((folder / "parts").glob("*.json"))) < 2:

@@ -275,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="worker processes of the local cluster (default: one per core)")
     std.add_argument("--out", help="output folder (default: results-study)")
     std.add_argument("--resume", action="store_true", help="run only the jobs the folder has no row for")
-    std.add_argument("--dry-run", action="store_true", help="print the job count and estimated time; run nothing")
+    std.add_argument("--dry-run", action="store_true",
+                     help="print the job count and estimated time; run nothing")
     std.add_argument("--no-plots", action="store_true", help="skip the summary figures")
     std.add_argument("--quiet", action="store_true", help="no progress bar, print nothing on success")
     std.set_defaults(func=_cmd_study)

@@ -85,7 +85,7 @@ def levels(values: list[Any]) -> tuple[list[str], list[int]]:
 
 def _coverage_by_parameter(rows: list[dict[str, Any]], spec: StudySpec, path: Path) -> Path:
     kinds = [k for k in spec.jobs if any(COVERAGE[k] in r for r in rows)]
-    params = list(spec.parameters) or [None]
+    params: list[str | None] = list(spec.parameters) or [None]
     fig = _figure((4.0 * len(params), 3.2 * len(kinds)))
     axes = np.atleast_2d(fig.subplots(len(kinds), len(params), squeeze=False))
     for i, kind in enumerate(kinds):

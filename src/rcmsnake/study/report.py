@@ -125,10 +125,12 @@ def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansio
                 groups[r.get(f"param.{param}")].append(r[COVERAGE[kind]])
             if len(groups) > 8:
                 continue  # a sampled parameter: see the figure
-            lines += ["", f"## {kind}: coverage by `{param}`", "", "| value | jobs | mean | min |", "|---|---|---|---|"]
+            lines += ["", f"## {kind}: coverage by `{param}`", "", "| value | jobs | mean | min |",
+                      "|---|---|---|---|"]
             for value in sorted(groups, key=lambda v: (isinstance(v, str), v)):
                 g = groups[value]
-                lines.append(f"| {_cell(value)} | {len(g)} | {100 * sum(g) / len(g):.1f} % | {100 * min(g):.1f} % |")
+                lines.append(f"| {_cell(value)} | {len(g)} | {100 * sum(g) / len(g):.1f} % | "
+                             f"{100 * min(g):.1f} % |")
     failures = [r for r in rows if r.get("status") != "ok"]
     if failures:
         lines += ["", "## Failed jobs", ""]

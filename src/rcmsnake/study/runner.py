@@ -90,7 +90,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, *,
     # processes: the engine's numpy and QP work holds the GIL; one thread per worker.
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                        dashboard_address=":0", silence_logs=logging.ERROR)
-    return Engine(distributed.Client(cluster), cluster, f"local cluster of {n} worker process{'es' * (n > 1)}")
+    return Engine(distributed.Client(cluster), cluster, f"local cluster of {n} worker processes")
 
 
 class Progress:

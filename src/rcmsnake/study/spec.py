@@ -32,6 +32,7 @@ from __future__ import annotations
 import glob
 import itertools
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,7 +108,7 @@ class StudySpec:
     designs: tuple[dict[str, Any], ...]
 
 
-def load_study(path: str | Path) -> StudySpec:
+def load_study(path: str | os.PathLike[str]) -> StudySpec:
     """Read and check a study file (see the module docstring)."""
     p = Path(path)
     try:
@@ -166,7 +167,7 @@ def parse_study(data: dict[str, Any], *, base_dir: Path, origin: str = "study",
     elif "sample" in data:
         parameters, designs = _sample(_table(data, "sample", origin), base.data, base_dir, origin)
     else:
-        parameters, designs = (), [{}]
+        parameters, designs = [], [{}]
     overlap = sorted(set(parameters) & set(fixed))
     if overlap:
         raise ScenarioError(f"{origin}: '{overlap[0]}' is both fixed (scenario.set) and varied")
@@ -315,7 +316,8 @@ def _phantoms(spec: dict[str, Any], where: str, origin: str) -> list[LesionSourc
         args[key] = float(value)
     centre = spec.get("centre_mm", [4.0, -3.0, 50.0])
     if not (isinstance(centre, list) and len(centre) == 3 and all(map(_finite, centre))):
-        raise ScenarioError(f"{origin}: '{where}.centre_mm' must be a list of 3 finite numbers, got {centre!r}")
+        raise ScenarioError(f"{origin}: '{where}.centre_mm' must be a list of 3 finite numbers, "
+                            f"got {centre!r}")
     args["centre_mm"] = tuple(float(c) for c in centre)
     sub = spec.get("subdivisions", 3)
     if isinstance(sub, bool) or not isinstance(sub, int) or not 1 <= sub <= 6:
@@ -342,7 +344,8 @@ def _grid(table: dict[str, Any], default: dict[str, Any], base_dir: Path,
     for key, options in axes.items():
         _check_key(key, default, "grid", origin)
         if not isinstance(options, list) or not options:
-            raise ScenarioError(f"{origin}: 'grid' key '{key}' must be a non-empty list of values, got {options!r}")
+            raise ScenarioError(f"{origin}: 'grid' key '{key}' must be a non-empty list of values, "
+                                f"got {options!r}")
         values.append([_file_value(key, v, base_dir, "grid", origin) for v in options])
     count = math.prod(len(v) for v in values)
     if count > MAX_DESIGNS:
@@ -374,7 +377,8 @@ def _sample(table: dict[str, Any], default: dict[str, Any], base_dir: Path,
     for key, options in choice.items():
         _check_key(key, default, "sample.choice", origin)
         if not isinstance(options, list) or not options:
-            raise ScenarioError(f"{origin}: 'sample.choice' key '{key}' must be a non-empty list, got {options!r}")
+            raise ScenarioError(f"{origin}: 'sample.choice' key '{key}' must be a non-empty list, "
+                                f"got {options!r}")
         choice[key] = [_file_value(key, v, base_dir, "sample.choice", origin) for v in options]
     # One generator, keys drawn in the file's order per design: the same file, the same designs.
     rng = np.random.default_rng(seed)

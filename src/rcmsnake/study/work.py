@@ -111,7 +111,8 @@ def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
     return _sweep(scenario, lesion, job.sweep_hole, folder, keep_runs)
 
 
-def _reach(scenario: Any, lesion: Any, folder: Path, keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+def _reach(scenario: Any, lesion: Any, folder: Path,
+           keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
     from ..planning.reach import reach, write_reach
 
     report = reach(scenario, lesion)
