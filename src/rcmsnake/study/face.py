@@ -23,7 +23,7 @@ from typing import Any, TextIO
 from .. import __version__
 from ..errors import RcmSnakeError
 from .jobs import Expansion, Job, expand
-from .runner import CONNECT_TIMEOUT_S, Engine, Progress, connect, run_jobs
+from .runner import CONNECT_TIMEOUT_S, Engine, Progress, connect, cores, run_jobs
 from .spec import FILE_KEYS, StudySpec, load_study
 from .table import INPUT_COLUMNS, ResultTable, import_pyarrow
 from .work import Outcome
@@ -92,7 +92,7 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
     done = table.rows()
     todo = [j for j in expansion.jobs if done.get(j.job_id, {}).get("status") not in ("ok", "failed")]
     if dry_run:
-        count = workers or (None if scheduler else os.cpu_count() or 1)
+        count = workers or (None if scheduler else cores())
         if count is None:
             probe = connect(scheduler, timeout=connect_timeout)
             try:

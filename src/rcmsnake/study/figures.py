@@ -54,7 +54,7 @@ def write_figures(rows: list[dict[str, Any]], spec: StudySpec, folder: Path) -> 
     ok = [r for r in rows if r.get("status") == "ok"]
     if any(COVERAGE[k] in r for r in ok for k in spec.jobs):
         written.append(_coverage_by_parameter(ok, spec, folder / FIGURES[0]))
-    reach = [r for r in ok if r.get("kind") == "reach"]
+    reach = [r for r in ok if r.get("kind") == "reach" and "reach.best_hole" in r]
     if reach:
         written.append(_best_hole(reach, spec, folder / FIGURES[1]))
         written.append(_rigid_vs_sdm(reach, spec, folder / FIGURES[2]))

@@ -24,7 +24,7 @@ from ..errors import RcmSnakeError
 from .jobs import Job
 from .work import Outcome, run_job
 
-__all__ = ["CONNECT_TIMEOUT_S", "Engine", "Progress", "connect", "run_jobs"]
+__all__ = ["CONNECT_TIMEOUT_S", "Engine", "Progress", "connect", "cores", "run_jobs"]
 
 CONNECT_TIMEOUT_S = 5.0  # [s] a scheduler that does not answer by then is a wrong address
 
@@ -49,9 +49,7 @@ class Engine:
     @property
     def workers(self) -> int:
         """Worker threads now connected (each runs one job at a time)."""
-        info = self.client.scheduler_info(n_workers=-1) if _takes_n_workers(self.client) else \
-            self.client.scheduler_info()
-        return sum(int(w.get("nthreads", 1)) for w in info["workers"].values())
+        return sum(self.client.nthreads().values())
 
     def close(self) -> None:
         self.client.close()
@@ -59,10 +57,12 @@ class Engine:
             self.cluster.close()
 
 
-def _takes_n_workers(client: Any) -> bool:
-    import inspect
-
-    return "n_workers" in inspect.signature(client.scheduler_info).parameters
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def connect(scheduler: str | None = None, workers: int | None = None, *,
@@ -84,7 +84,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, *,
         return Engine(client, None, f"scheduler {scheduler}")
     import logging
 
-    n = workers if workers is not None else (os.cpu_count() or 1)
+    n = workers if workers is not None else cores()
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise RcmSnakeError(f"--workers must be a whole number >= 1, got {n!r}")
     # processes: the engine's numpy and QP work holds the GIL; one thread per worker.
