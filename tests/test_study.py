@@ -41,8 +41,7 @@ jobs = ["reach"]
 file = "cup.toml"
 set = {"lesion.voxel_mm" = 1.0}
 [lesions]
-phantoms = [{shape = "lobed", seeds = [1, 2], volume_ml = 0.5, centre_mm = [2.0, 1.0, 48.0],
-             subdivisions = 2}]
+phantoms = [{shape = "lobed", seeds = [1, 2], volume_ml = 0.5, centre_mm = [2, 1, 48], subdivisions = 2}]
 """
 
 
@@ -218,7 +217,7 @@ def test_worker_side_runs_a_job_without_matplotlib(tmp_path):
 
 
 def test_a_failing_job_records_its_error(tmp_path):
-    far = BASE.replace("centre_mm = [2.0, 1.0, 48.0]", "centre_mm = [2.0, 1.0, 400.0]")
+    far = BASE.replace("centre_mm = [2, 1, 48]", "centre_mm = [2, 1, 400]")
     path = write_study(tmp_path, far)
     exp = expand(load_study(path))
     job = exp.jobs[0]
@@ -260,3 +259,26 @@ def test_the_example_study_is_valid_and_small():
     assert len(spec.lesions) == 4 and len(spec.designs) == 6 and len(exp.jobs) == 24
     assert {j.kind for j in exp.jobs} == {"reach"}
     assert all(j.scenario["lesion"]["voxel_mm"] == 1.0 for j in exp.jobs)
+
+
+def test_a_sweep_job_gives_its_coverage_and_keeps_its_run(tmp_path):
+    path = write_study(tmp_path, """
+    [study]
+    jobs = ["sweep"]
+    keep = "runs"
+    [scenario]
+    set = {"lesion.voxel_mm" = 1.0, "path.speed_mm_s" = 10.0}
+    [lesions]
+    phantoms = [{shape = "ellipsoid", seeds = [1], volume_ml = 0.3, centre_mm = [0, 0, 50], subdivisions = 2}]
+    """)
+    exp = expand(load_study(path))
+    (job,) = exp.jobs
+    out = run_job(job, exp.blobs[job.lesion_sha256], {}, True)
+    assert out.status == "ok", out.error
+    m = out.metrics
+    assert m["sweep.hole_index"] == 0 and m["sweep.cutter_radius_mm"] == 2.0
+    assert 0.0 < m["sweep.achieved_fraction"] <= 1.0 and 0.0 < m["sweep.reachable_fraction"] <= 1.0
+    assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.lanes"] >= 1
+    assert all(isinstance(v, (bool, int, float, str)) or v is None for v in m.values())
+    assert {"coverage.json", "metrics.json", "lesion.npz"} <= set(out.files)
+    assert json.loads(out.files["coverage.json"])["achieved_fraction"] == m["sweep.achieved_fraction"]

@@ -102,7 +102,8 @@ def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansio
         value = fmt(b["value"]) if b["best"] is not None else "-"
         lines.append(f"| {b['objective']} | {best} | {value} | {runner} | {len(b['incomplete'])} | "
                      f"{', '.join(b['lesions_left_out']) or '-'} |")
-    reach = [r for r in rows if r.get("kind") == "reach" and r.get("status") == "ok" and "reach.best_hole" in r]
+    reach = [r for r in rows
+             if r.get("kind") == "reach" and r.get("status") == "ok" and "reach.best_hole" in r]
     if reach:
         lines += ["", "## Best hole per lesion (reach, over the designs)", "",
                   "| lesion | most often best | designs | SDM coverage (mean) | rigid tool (mean) |",

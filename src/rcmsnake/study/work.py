@@ -8,6 +8,11 @@ the core dependencies. A job that raises records its error; it never stops the s
 
 The files arrive as bytes and are written into a private temporary folder (a worker needs
 no shared file system); the scenario's file keys are pointed at them.
+
+A worker keeps the last tip workspaces it built (:class:`~rcmsnake.planning.reach.TipWorkspace`,
+about half of a small reach's time): they depend on the SDM and the limits only, not on the
+lesion or the cutter, so the jobs of one design over a cohort share them. A workspace is a
+deterministic function of its key: a reused one gives the very numbers of a new one.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import copy
 import tempfile
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +28,9 @@ from typing import Any
 from .jobs import Job
 
 __all__ = ["Outcome", "flatten", "run_job"]
+
+_WORKSPACES: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+_KEEP_WORKSPACES = 16  # a few MB each
 
 
 @dataclass(frozen=True)
@@ -107,15 +116,32 @@ def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
     lesion = load_lesion(lesion_path, frame=opts["frame"], hole=scenario.hole(),
                          voxel=opts["voxel_mm"] * 1e-3, margin=margin)
     if job.kind == "reach":
-        return _reach(scenario, lesion, folder, keep_runs)
+        sdm = job.files.get("robot.sdm_calibration", scenario.data["robot"]["sdm_calibration"])
+        return _reach(scenario, lesion, sdm, folder, keep_runs)
     return _sweep(scenario, lesion, job.sweep_hole, folder, keep_runs)
 
 
-def _reach(scenario: Any, lesion: Any, folder: Path,
+def _workspace(scenario: Any, sdm_key: str, rigid: bool) -> Any:
+    """The scenario's tip workspace, from this worker's cache when it built it already."""
+    from ..planning.reach import ReachLimits, TipWorkspace
+
+    key = (sdm_key, ReachLimits.from_scenario(scenario), rigid)
+    if key in _WORKSPACES:
+        _WORKSPACES.move_to_end(key)
+        return _WORKSPACES[key]
+    ws = TipWorkspace.from_scenario(scenario, rigid=rigid)
+    _WORKSPACES[key] = ws
+    while len(_WORKSPACES) > _KEEP_WORKSPACES:
+        _WORKSPACES.popitem(last=False)
+    return ws
+
+
+def _reach(scenario: Any, lesion: Any, sdm_key: str, folder: Path,
            keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
     from ..planning.reach import reach, write_reach
 
-    report = reach(scenario, lesion)
+    report = reach(scenario, lesion, workspace=_workspace(scenario, sdm_key, False),
+                   rigid_workspace=_workspace(scenario, sdm_key, True))
     best = report.best
     metrics = {
         "reach.best_hole": best.index,
