@@ -155,6 +155,13 @@ def test_bad_lesions_and_files_are_one_line_errors(tmp_path, capsys):
     assert "'study.jobs' must be a list of distinct reach / sweep" in cli_error(["study", str(kind)], capsys)
     typo = write_study(tmp_path, '[studdy]\nname = "x"\n', "typo.toml")
     assert "unknown key 'studdy'" in cli_error(["study", str(typo)], capsys)
+    fixed = write_study(tmp_path, BASE.replace('"lesion.voxel_mm"', '"lesion.voxel"'), "fixed.toml")
+    err = cli_error(["study", str(fixed)], capsys)
+    assert "'scenario.set' key 'lesion.voxel' is not a scenario key" in err
+    fmt = tmp_path / "lesion.xyz"
+    fmt.write_text("1 2 3\n")
+    other = write_study(tmp_path, '[lesions]\nfiles = ["lesion.xyz"]\n', "format.toml")
+    assert "lesion.xyz: unknown format" in cli_error(["study", str(other)], capsys)
 
 
 def test_unreachable_scheduler_fails_fast_and_writes_nothing(tmp_path):

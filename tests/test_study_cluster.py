@@ -138,10 +138,9 @@ def test_scheduler_and_workers_started_as_processes_by_address(reference, tmp_pa
     dask = Path(sys.executable).parent / "dask"
     command = [str(dask)] if dask.exists() else [sys.executable, "-m", "dask"]
     scheduler_file = tmp_path / "scheduler.json"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     procs = [subprocess.Popen([*command, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                "--scheduler-file", str(scheduler_file)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         deadline = time.monotonic() + 60
         while not scheduler_file.exists() and time.monotonic() < deadline:
@@ -153,7 +152,7 @@ def test_scheduler_and_workers_started_as_processes_by_address(reference, tmp_pa
         for _ in range(2):
             procs.append(subprocess.Popen([*command, "worker", address, "--nthreads", "1", "--no-dashboard",
                                            "--host", "127.0.0.1"],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         with distributed.Client(address, timeout=30) as client:
             client.wait_for_workers(2, timeout=60)
         code = main(["study", str(path), "--scheduler", address, "--out", str(tmp_path / "out"), "--quiet",

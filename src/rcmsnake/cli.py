@@ -273,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (tcp://host:8786)")
     where.add_argument("--workers", type=int, metavar="N",
                        help="worker processes of the local cluster (default: one per core)")
-    std.add_argument("--out", help="output folder (default: results-study)")
+    std.add_argument("--out", metavar="DIR", help="output folder (default: results-study)")
     std.add_argument("--resume", action="store_true", help="run only the jobs the folder has no row for")
     std.add_argument("--dry-run", action="store_true",
                      help="print the job count and estimated time; run nothing")
