@@ -20,14 +20,16 @@ import math
 
 import numpy as np
 
-from .._revision import Tracked
+from .._frozen import Frozen
 from ..errors import InputError
-from ..validation import as_vector, finite_scalar
+from ..validation import as_vector, finite_scalar, not_millimetres
 from .arm import DHArm, skew
 from .sdm import CABLE_TOLERANCE, SDM
 
 __all__ = ["CABLE_READING_SLACK", "CoupledRobot", "RobotState", "skew"]
 
+# [m] A tool longer than this (the UR10's reach is 1.3 m) is a length given in mm, not metres.
+MAX_TOOL_LENGTH = 2.0
 # How far a measured cable may lie outside the calibrated range and still be read [m].
 CABLE_READING_SLACK = 1e-4
 
@@ -186,7 +188,7 @@ class RobotState:
         return closest, s, jac
 
 
-class CoupledRobot(Tracked):
+class CoupledRobot(Frozen):
     """A D-H arm carrying the SDM on a rigid actuation unit (paper Fig. 3).
 
     Args:
@@ -195,14 +197,21 @@ class CoupledRobot(Tracked):
         tool_length: Flange to snake base along the flange z axis in [m] (the paper's
             30 cm actuation unit).
         roll: Rotation of the SDM bending plane about the shaft axis in [rad].
+
+    An immutable value (its attributes cannot be assigned once made): ``robot.replace(
+    tool_length=...)`` makes a changed copy, ``controller.update(robot=...)`` hands it to a
+    controller.
     """
 
     dof = 7
+    _how_to_change = ("make a changed copy with .replace(...) and hand it to the controller "
+                      "with controller.update(robot=...)")
 
     def __init__(self, arm: DHArm, sdm: SDM, tool_length: float = 0.30, roll: float = 0.0) -> None:
         if arm.dof != 6:
             raise InputError(f"the coupled robot needs a 6-joint arm, {arm.name} has {arm.dof}")
         tool_length = finite_scalar(tool_length, "tool_length", lo=0.0, lo_open=True, unit="m")
+        not_millimetres(tool_length, "tool_length", hi=MAX_TOOL_LENGTH)
         roll = finite_scalar(roll, "roll", unit="rad")
         self.arm = arm
         self.sdm = sdm
