@@ -111,11 +111,9 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
         last = [time.monotonic()]
 
         def record(job: Job, outcome: Outcome) -> None:
-            row = job_row(job, outcome, spec)
-            table.write(row)
-            done[job.job_id] = row
-            if outcome.files:
+            if outcome.files:  # before the row: a row on disk means its job is complete
                 _write_run(runs / job.job_id, outcome.files)
+            table.write(job_row(job, outcome, spec))
             if time.monotonic() - last[0] > COMPACT_EVERY_S:
                 last[0] = time.monotonic()
                 table.compact(final=False)
@@ -131,11 +129,12 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
     ordered = [rows[j.job_id] for j in expansion.jobs if j.job_id in rows]
     from .report import write_report
 
+    figures: list[str] = []
     if plots:
         from .figures import write_figures
 
-        write_figures(ordered, spec, folder)
-    write_report(ordered, spec, expansion, folder, figures=plots)
+        figures = [p.name for p in write_figures(ordered, spec, folder)]
+    write_report(ordered, spec, expansion, folder, figures=figures)
     return StudyResult(folder, expansion.study_hash, len(expansion.jobs), len(todo),
                        *_counts(rows, expansion), time.monotonic() - start)
 

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 from collections import Counter, defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from ..fileio import atomic_file
-from .figures import COVERAGE, FIGURES
+from .figures import COVERAGE
 from .jobs import Expansion
 from .spec import StudySpec
 
@@ -75,7 +76,7 @@ def _mean(v: list[float]) -> float:
 
 
 def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansion, *,
-                figures: bool = True) -> str:
+                figures: Sequence[str] = ()) -> str:
     statuses = Counter(r.get("status") for r in rows)
     missing = len(expansion.jobs) - len(rows)
     lines = [
@@ -141,12 +142,12 @@ def report_text(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansio
         if len(failures) > 20:
             lines.append(f"- ... and {len(failures) - 20} more (the table's `error` column)")
     if figures:
-        lines += ["", "## Figures", ""] + [f"- `{name}`" for name in FIGURES]
+        lines += ["", "## Figures", ""] + [f"- `{name}`" for name in figures]
     return "\n".join(lines) + "\n"
 
 
 def write_report(rows: list[dict[str, Any]], spec: StudySpec, expansion: Expansion, folder: Path, *,
-                 figures: bool = True) -> Path:
+                 figures: Sequence[str] = ()) -> Path:
     path = Path(folder) / "report.md"
     with atomic_file(path, what="the study report") as fh:
         fh.write(report_text(rows, spec, expansion, figures=figures))
