@@ -87,6 +87,17 @@ def load() -> str:
     return f"load {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} cores"
 
 
+def occupancy(result, workers: int) -> str:
+    """The share of the workers' time spent in jobs: sum of the rows' wall_s over
+    workers x elapsed. Near 1: the engine kept every worker busy (a low speed-up is then
+    the machine's: other processes taking the cores), well below 1: the engine's overhead."""
+    import pyarrow.parquet as pq
+
+    walls = pq.read_table(result.out_dir / "results.parquet", columns=["wall_s"]).column(0).to_pylist()
+    busy = sum(walls) / (workers * result.elapsed_s)
+    return f"worker occupancy {busy:.2f}, mean job {sum(walls) / len(walls):.2f} s"
+
+
 def study(text: str, folder: Path, workers: int, **options) -> tuple[float, float, object]:
     path = folder / "study.toml"
     path.write_text(text, encoding="utf-8")
@@ -119,7 +130,7 @@ def main() -> int:
                 assert result.ok == 16, result
                 times[workers] = elapsed
                 print(f"16-sweep study, {workers} worker(s): {elapsed:.1f} s (cluster start {started:.1f} s; "
-                      f"{result.ok} ok) [{before} -> {load()}]")
+                      f"{result.ok} ok; {occupancy(result, workers)}) [{before} -> {load()}]")
             print(f"speed-up 2 vs 1 workers: {times[1] / times[2]:.2f}x (target >= 1.7x)")
         if args.only in (None, "overhead"):
             for workers in (1, 2):
@@ -138,8 +149,8 @@ def main() -> int:
             before = load()
             started, elapsed, result = study(REACH100, folder, 2)
             print(f"100-reach study (5 lesions x 20 designs), 2 workers: {elapsed:.1f} s "
-                  f"(target <= 120 s; cluster start {started:.1f} s; {result.ok} ok, {result.failed} failed) "
-                  f"[{before} -> {load()}]")
+                  f"(target <= 120 s; cluster start {started:.1f} s; {result.ok} ok, {result.failed} failed; "
+                  f"{occupancy(result, 2)}) [{before} -> {load()}]")
     return 0
 
 
