@@ -77,6 +77,30 @@ phantoms = [{{shape = "lobed", seeds = [1], volume_ml = 0.5, subdivisions = 1}}]
 """
 
 
+def _spin(count: int) -> float:
+    start = time.perf_counter()
+    x = 0
+    for i in range(count):
+        x += i
+    return time.perf_counter() - start
+
+
+def free_parallelism() -> str:
+    """A control without Dask or rcmsnake: a CPU-bound loop alone, then two at once in two
+    processes. On an idle 2-core machine both take the same time (2 cores free); on a shared
+    one the pair is slower, and no study can beat the ratio printed."""
+    import multiprocessing
+
+    alone = _spin(6_000_000)
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(_spin, [1, 1], chunksize=1)  # both up, this module imported, before the clock
+        start = time.perf_counter()
+        pool.map(_spin, [6_000_000, 6_000_000], chunksize=1)
+        pair = time.perf_counter() - start
+    return (f"control: a loop alone {alone:.2f} s, two at once {pair:.2f} s: at most "
+            f"{2 * alone / pair:.2f}x from 2 processes now")
+
+
 def trivial_job(job, lesion_bytes, files, keep_runs=False):
     """A job that does nothing: what remains of a study's time is the engine's."""
     return Outcome("ok", None, 0.0, {"trivial.len": len(lesion_bytes)})
@@ -121,6 +145,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-study-") as tmp:
         base = Path(tmp)
         if args.only in (None, "speedup"):
+            print(free_parallelism())
             times = {}
             for workers in (1, 2):
                 folder = base / f"sweeps-{workers}"
@@ -132,6 +157,7 @@ def main() -> int:
                 print(f"16-sweep study, {workers} worker(s): {elapsed:.1f} s (cluster start {started:.1f} s; "
                       f"{result.ok} ok; {occupancy(result, workers)}) [{before} -> {load()}]")
             print(f"speed-up 2 vs 1 workers: {times[1] / times[2]:.2f}x (target >= 1.7x)")
+            print(free_parallelism())
         if args.only in (None, "overhead"):
             for workers in (1, 2):
                 folder = base / f"trivial-{workers}"
