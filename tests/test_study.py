@@ -287,5 +287,9 @@ def test_a_sweep_job_gives_its_coverage_and_keeps_its_run(tmp_path):
     assert 0.0 < m["sweep.achieved_fraction"] <= 1.0 and 0.0 < m["sweep.reachable_fraction"] <= 1.0
     assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.lanes"] >= 1
     assert all(isinstance(v, (bool, int, float, str)) or v is None for v in m.values())
-    assert {"coverage.json", "metrics.json", "lesion.npz"} <= set(out.files)
-    assert json.loads(out.files["coverage.json"])["achieved_fraction"] == m["sweep.achieved_fraction"]
+    assert out.result.coverage["achieved_fraction"] == m["sweep.achieved_fraction"]  # kept for the face
+    from rcmsnake.outputs.sweeps import write_sweep
+
+    written = write_sweep(out.result, tmp_path / "run", plots=False, viewer=False)
+    coverage = json.loads((written / "coverage.json").read_text())
+    assert coverage["achieved_fraction"] == m["sweep.achieved_fraction"]

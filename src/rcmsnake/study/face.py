@@ -111,8 +111,8 @@ def run_study(study: str | os.PathLike[str] | StudySpec, *, out: str | os.PathLi
         last = [time.monotonic()]
 
         def record(job: Job, outcome: Outcome) -> None:
-            if outcome.files:  # before the row: a row on disk means its job is complete
-                _write_run(runs / job.job_id, outcome.files)
+            if outcome.result is not None:  # before the row: a row on disk means its job is complete
+                _write_run(runs / job.job_id, job, outcome.result, plots=plots)
             table.write(job_row(job, outcome, spec))
             if time.monotonic() - last[0] > COMPACT_EVERY_S:
                 last[0] = time.monotonic()
@@ -165,13 +165,17 @@ def _param_cell(key: str, value: Any, spec: StudySpec) -> Any:
     return value
 
 
-def _write_run(folder: Path, files: dict[str, bytes]) -> None:
-    from ..fileio import atomic_file
+def _write_run(folder: Path, job: Job, result: Any, *, plots: bool) -> None:
+    """A kept job's folder, by the CLI's own writers: what ``rcmsnake reach`` / ``sweep``
+    write (the sweep without its viewer page: ``rcmsnake view`` builds it)."""
+    if job.kind == "reach":
+        from ..outputs.reach import write_reach
 
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, data in files.items():
-        with atomic_file(folder / name, what="a run file", binary=True) as fh:
-            fh.write(data)
+        write_reach(result, folder, plots=plots)
+    else:
+        from ..outputs.sweeps import write_sweep
+
+        write_sweep(result, folder, plots=plots, viewer=False)
 
 
 def _description(spec: StudySpec, expansion: Expansion) -> dict[str, Any]:

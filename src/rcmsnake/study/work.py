@@ -2,9 +2,11 @@
 
 This module's one job is to turn a :class:`~rcmsnake.study.jobs.Job` and the bytes of the
 files it reads into an :class:`Outcome`: the status, the error message, the wall time and
-every metric, flattened to ``dotted.keys``. It imports the engine only (planning,
-simulation), never matplotlib or the study's writers: a worker of a cluster runs it with
-the core dependencies. A job that raises records its error; it never stops the study.
+every metric, flattened to ``dotted.keys`` (and, when the study keeps runs, the job's own
+result object for the face's writers). It calls the pure jobs (:func:`~rcmsnake.planning.reach.reach`,
+:func:`~rcmsnake.simulation.sweep.run_sweep`) and imports the engine only, never
+matplotlib or a writer: a worker of a cluster runs it with the core dependencies. A job
+that raises records its error; it never stops the study.
 
 The files arrive as bytes and are written into a private temporary folder (a worker needs
 no shared file system); the scenario's file keys are pointed at them.
@@ -43,14 +45,15 @@ class Outcome:
         error: One line, or None.
         wall_s: The job's wall time on its worker [s].
         metrics: Flattened metrics (dotted key -> number, string, bool or None).
-        files: The job's run folder (file name -> bytes) when the study keeps runs.
+        result: The job's result (a ReachReport or a SweepResult) when the study keeps runs,
+            for the face to write; else None.
     """
 
     status: str
     error: str | None
     wall_s: float
     metrics: dict[str, Any] = field(default_factory=dict)
-    files: dict[str, bytes] = field(default_factory=dict, repr=False)
+    result: Any = field(default=None, repr=False)
 
 
 def flatten(value: Any, prefix: str) -> dict[str, Any]:
@@ -75,14 +78,14 @@ def run_job(job: Job, lesion_bytes: bytes, files: dict[str, bytes], keep_runs: b
     with tempfile.TemporaryDirectory(prefix="rcmsnake-job-") as tmp:
         folder = Path(tmp)
         try:
-            metrics, run_files = _run(job, folder, lesion_bytes, files, keep_runs)
+            metrics, result = _run(job, folder, lesion_bytes, files, keep_runs)
         except Exception as err:  # noqa: BLE001  (any failure is this job's row, not the study's end)
             text = (str(err).replace(str(folder / f"lesion{job.lesion_suffix}"), job.lesion)
                     .replace(str(folder), "<job>"))
             detail = text.splitlines()[0] if text else ""
             message = detail if _is_ours(err) else f"{type(err).__name__}: {detail}"
             return Outcome("failed", message, time.perf_counter() - start)
-    return Outcome("ok", None, time.perf_counter() - start, metrics, run_files)
+    return Outcome("ok", None, time.perf_counter() - start, metrics, result)
 
 
 def _is_ours(err: Exception) -> bool:
@@ -92,7 +95,7 @@ def _is_ours(err: Exception) -> bool:
 
 
 def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
-         keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+         keep_runs: bool) -> tuple[dict[str, Any], Any]:
     from ..planning.lesion import load_lesion
     from ..scenario.schema import Scenario
 
@@ -117,8 +120,8 @@ def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
                          voxel=opts["voxel_mm"] * 1e-3, margin=margin)
     if job.kind == "reach":
         sdm = job.files.get("robot.sdm_calibration", scenario.data["robot"]["sdm_calibration"])
-        return _reach(scenario, lesion, sdm, folder, keep_runs)
-    return _sweep(scenario, lesion, job.sweep_hole, folder, keep_runs)
+        return _reach(scenario, lesion, sdm, keep_runs)
+    return _sweep(scenario, lesion, job.sweep_hole, keep_runs)
 
 
 def _workspace(scenario: Any, sdm_key: str, rigid: bool) -> Any:
@@ -136,9 +139,8 @@ def _workspace(scenario: Any, sdm_key: str, rigid: bool) -> Any:
     return ws
 
 
-def _reach(scenario: Any, lesion: Any, sdm_key: str, folder: Path,
-           keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
-    from ..planning.reach import reach, write_reach
+def _reach(scenario: Any, lesion: Any, sdm_key: str, keep_runs: bool) -> tuple[dict[str, Any], Any]:
+    from ..planning.reach import reach
 
     report = reach(scenario, lesion, workspace=_workspace(scenario, sdm_key, False),
                    rigid_workspace=_workspace(scenario, sdm_key, True))
@@ -151,25 +153,15 @@ def _reach(scenario: Any, lesion: Any, sdm_key: str, folder: Path,
         "reach.union_reachable_fraction": report.union[-1][1],
         **flatten(report.to_json(), "reach"),
     }
-    run_files: dict[str, bytes] = {}
-    if keep_runs:
-        out = write_reach(report, folder / "run", plots=False)
-        run_files = _folder_bytes(out)
-    return _clean(metrics), run_files
+    return _clean(metrics), (report if keep_runs else None)
 
 
-def _sweep(scenario: Any, lesion: Any, hole: int | str, folder: Path,
-           keep_runs: bool) -> tuple[dict[str, Any], dict[str, bytes]]:
+def _sweep(scenario: Any, lesion: Any, hole: int | str, keep_runs: bool) -> tuple[dict[str, Any], Any]:
     from ..simulation.sweep import run_sweep
 
-    out = folder / "run" if keep_runs else None
-    result = run_sweep(scenario, lesion, hole=hole, out_dir=out, plots=False, viewer=False)
+    result = run_sweep(scenario, lesion, hole=hole)
     metrics = {**flatten(result.coverage, "sweep"), **flatten(result.metrics, "sweep.run")}
-    return _clean(metrics), (_folder_bytes(out) if out is not None else {})
-
-
-def _folder_bytes(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+    return _clean(metrics), (result if keep_runs else None)
 
 
 def _clean(metrics: dict[str, Any]) -> dict[str, Any]:
