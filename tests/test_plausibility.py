@@ -126,8 +126,12 @@ def test_a_flipped_hole_axis_folds_the_arm_below_its_base_and_is_refused():
 
 
 def test_the_shipped_scenarios_pass_every_check():
+    import tomllib
+
     examples = Path(__file__).resolve().parent.parent / "examples"
-    for path in [None, *sorted(examples.glob("*.toml"))]:
+    # A [study] file (rcmsnake study) is not a scenario: tests/test_study.py checks it.
+    scenarios = [p for p in sorted(examples.glob("*.toml")) if "study" not in tomllib.loads(p.read_text())]
+    for path in [None, *scenarios]:
         load_scenario(path).build()
 
 
