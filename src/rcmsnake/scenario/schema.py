@@ -89,6 +89,14 @@ _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("lesion", "cutter_radius_mm"): (0.0, 20.0, True),
     ("lesion", "spacing_mm"): (0.0, 40.0, False),
     ("lesion", "overcut_tolerance_mm"): (0.0, 10.0, False),
+    # [collision] (and the holes' bores): bone-aware reach, planning/freespace.py
+    ("hole", "bore_diameter_mm"): (0.0, 50.0, True),
+    ("collision", "sdm_diameter_mm"): (0.0, 50.0, True),
+    ("collision", "sdm_length_mm"): (0.0, 500.0, True),
+    ("collision", "shaft_diameter_mm"): (0.0, 50.0, False),
+    ("collision", "channel_clearance_mm"): (0.0, 20.0, False),
+    ("collision", "channel_depth_mm"): (0.0, 500.0, False),
+    ("collision", "cup_thickness_mm"): (0.0, 30.0, False),
 }
 _CHOICES = {
     ("path", "kind"): (*BUILTIN_PATHS, "csv"),
@@ -97,6 +105,7 @@ _CHOICES = {
     ("plant", "arm"): ("kinematic", "mujoco"),
     ("plant.mujoco", "plan_from"): ("command", "encoder"),
     ("lesion", "frame"): ("hole", "world"),
+    ("collision", "body_in"): ("lesion", "cleared"),
 }
 
 
@@ -197,6 +206,10 @@ def _validate(data: dict[str, Any], origin: str) -> None:
                 f"got {_section(data, section)[key]!r}"
             )
     _validate_holes(data["implant"]["holes"], origin)
+    if data["collision"]["enabled"]:  # cross-key geometry: the body must pass the bores
+        from ..planning.freespace import CollisionSettings
+
+        CollisionSettings.from_data(data, origin)
     if data["plant"]["arm"] == "mujoco":
         _validate_servo(data, origin)
     fx, ins = data["fixtures"], data["insertion"]
@@ -279,12 +292,13 @@ def _validate_holes(holes: object, origin: str) -> None:
     """``implant.holes``: tables of rcm_mm (3), axis (3, non-zero) and optionally radius_mm (> 0)."""
     for k, hole in enumerate(holes if isinstance(holes, list) else []):
         where = f"implant.holes[{k}]"
-        _check_table(hole, where, origin, required=("rcm_mm", "axis"), optional=("radius_mm",))
+        _check_table(hole, where, origin, required=("rcm_mm", "axis"), optional=("radius_mm", "bore_diameter_mm"))
         if math.hypot(*hole["axis"]) < 1e-9:
             raise ScenarioError(f"{origin}: '{where}.axis' must not be zero")
-        r = hole.get("radius_mm", 5.0)
-        if not (_is_number(r) and math.isfinite(r) and r > 0):
-            raise ScenarioError(f"{origin}: '{where}.radius_mm' must be positive, got {r!r}")
+        for key, default in (("radius_mm", 5.0), ("bore_diameter_mm", 8.0)):
+            r = hole.get(key, default)
+            if not (_is_number(r) and math.isfinite(r) and r > 0):
+                raise ScenarioError(f"{origin}: '{where}.{key}' must be positive, got {r!r}")
 
 
 def _bound_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
@@ -421,10 +435,12 @@ class Scenario:
             )
         h = self.data["hole"]
         if index == 0:
-            return {"rcm_mm": list(h["rcm_mm"]), "axis": list(h["axis"]), "radius_mm": h["radius_mm"]}
+            return {"rcm_mm": list(h["rcm_mm"]), "axis": list(h["axis"]), "radius_mm": h["radius_mm"],
+                    "bore_diameter_mm": h["bore_diameter_mm"]}
         extra = self.data["implant"]["holes"][index - 1]
         return {"rcm_mm": [float(x) for x in extra["rcm_mm"]], "axis": [float(x) for x in extra["axis"]],
-                "radius_mm": float(extra.get("radius_mm", 5.0))}
+                "radius_mm": float(extra.get("radius_mm", 5.0)),
+                "bore_diameter_mm": float(extra.get("bore_diameter_mm", 8.0))}
 
     def holes(self) -> list[tuple[HoleFrame, float]]:
         """Every hole's frame and radius epsilon [m], hole 0 first."""

@@ -1,0 +1,362 @@
+"""Where the shaft and the SDM may be: the free space F around a lesion, and its distance field.
+
+This module's one job is the bone model of the collision checks: the scenario's
+``[collision]`` geometry (:class:`CollisionSettings`) and, per screw hole, the free space
+(:class:`FreeSpace`)::
+
+    F = cavity (inside the cup) ∪ hole bore ∪ drilled channel ∪ lesion ∪ free-space mask
+
+Everything else is bone, or the cup's wall. In the hole frame (origin at the RCM, +z along
+the hole axis into the bone):
+
+* the cup is a locally flat shell ``|z| <= t/2`` around the hole (the RCM on its mid-plane,
+  the pivot that leaves the shaft the most tilt); its bore is the cylinder ``rho <= R_b``
+  (``R_b`` = ``bore_diameter_mm / 2``). ``z < -t/2`` is the cup's inside, free. A shaft of
+  radius ``r_s`` through the RCM at tilt ``psi`` has, at height ``z``, an elliptic section
+  reaching ``|z| tan(psi) + r_s / cos(psi)`` from the axis, so the bore allows
+  ``(t/2) tan(psi) + r_s / cos(psi) <= R_b`` (:meth:`CollisionSettings.cup_tilt_limit`);
+* the drilled channel runs along the hole axis from the cup (``z = t/2``) to depth
+  ``z_ch``, of radius ``R_ch = r_s + channel_clearance`` (radial clearance). Its depth is
+  ``channel_depth_mm`` if given (then it must meet the lesion), else derived: the drill goes
+  one channel radius past the first lesion voxel it meets (``min z`` of the lesion's voxel
+  centres within ``R_ch`` of the axis), so the channel opens fully into a lesion surface
+  curved no tighter than the channel, but not past the last such voxel (at least ``t/2``). A hole whose axis meets no lesion voxel gets no
+  channel: the shaft cannot enter the bone there (:attr:`FreeSpace.channel_message`);
+* the lesion is free (``body_in = "lesion"``: the body may pass through uncut granulation
+  tissue, the static bound of reach); ``body_in = "cleared"``, the sweep's growing-cavity
+  rule (the body follows only where the cutter has been), is not used by reach;
+* an optional CT free-space mask (other voids), on the lesion's voxel grid.
+
+The distance field: on a grid aligned with the lesion's (its voxels split to at most
+``cell`` [m], 0.5 mm by default), the cells whose centres lie in F; the signed distance
+to bone (positive in F) is the Euclidean distance transform between cell centres less half
+a cell, interpolated trilinearly. Where the exact value matters most -- the narrow channel,
+where the shaft has 1 mm of slack -- the channel's analytic clearance
+``min(R_ch - rho, z_ch - z)`` is used when larger (a ball inside the channel is in F). The
+field's box covers the lesion, the channel and the part of the mask near them, padded;
+beyond it is bone.
+
+With collisions on, the RCM tolerance epsilon follows from the bore: the shaft may pass
+``R_b - r_s`` off the hole centre (1 mm for the published device's 8 mm holes and 6 mm
+tube), not the scenario's ``hole.radius_mm`` (:meth:`CollisionSettings.epsilon`; the
+controller does not use it yet).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import InputError, ScenarioError
+from .lesion import MAX_VOXELS, Lesion
+from .paths import HoleFrame
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..scenario.schema import Scenario
+
+__all__ = ["BODY_IN", "CollisionSettings", "FreeSpace", "check_same_grid"]
+
+BODY_IN = ("lesion", "cleared")
+DEFAULT_BORE_MM = 8.0
+"""Screw-hole bore diameter of the published cup [mm] (1 mm radial clearance to a 6 mm tube)."""
+
+
+@dataclass(frozen=True)
+class CollisionSettings:
+    """The ``[collision]`` geometry of a scenario, SI.
+
+    Attributes:
+        enabled: Collision-aware reach (and later sweeps and control) is on.
+        sdm_radius: Outer radius of the SDM tube [m].
+        sdm_length: Length of the SDM [m] (the body model's reference, see kinematics/body.py).
+        shaft_radius: Outer radius of the rigid shaft [m].
+        body_in: "lesion" or "cleared" (see the module doc).
+        channel_clearance: Radial clearance of the drilled channel to the shaft [m].
+        channel_depth: Depth of the channel's end along the hole axis from the RCM [m];
+            None: derived from the lesion.
+        cup_thickness: Thickness of the cup's wall [m].
+        bore_radii: Bore radius of each hole [m] (hole 0 first).
+    """
+
+    enabled: bool
+    sdm_radius: float
+    sdm_length: float
+    shaft_radius: float
+    body_in: str
+    channel_clearance: float
+    channel_depth: float | None
+    cup_thickness: float
+    bore_radii: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if self.body_in not in BODY_IN:
+            raise InputError(f"body_in must be one of {', '.join(BODY_IN)}, got {self.body_in!r}")
+        if not self.bore_radii:
+            raise InputError("bore_radii needs one radius per hole")
+        widest = max(self.sdm_radius, self.shaft_radius)
+        for i, rb in enumerate(self.bore_radii):
+            if not widest < rb:
+                part = "SDM" if self.sdm_radius >= self.shaft_radius else "shaft"
+                raise ScenarioError(
+                    f"the {part} ({2e3 * widest:g} mm wide) does not pass through hole {i}'s bore "
+                    f"({2e3 * rb:g} mm): the body is wider than the hole")
+        if self.sdm_radius > self.channel_radius:
+            raise ScenarioError(
+                f"the SDM ({2e3 * self.sdm_radius:g} mm wide) is wider than the drilled channel "
+                f"({2e3 * self.channel_radius:g} mm = shaft + 2 x clearance): it cannot follow the shaft")
+
+    @classmethod
+    def from_data(cls, data: dict[str, Any], origin: str) -> CollisionSettings:
+        """From a scenario's data (checked by the schema's ranges), cross-key checks here."""
+        c = data["collision"]
+        sdm_r = 0.5e-3 * c["sdm_diameter_mm"]
+        shaft_r = 0.5e-3 * c["shaft_diameter_mm"] if c["shaft_diameter_mm"] > 0 else sdm_r
+        bores = [data["hole"]["bore_diameter_mm"]] + [
+            float(h.get("bore_diameter_mm", DEFAULT_BORE_MM)) for h in data["implant"]["holes"]]
+        try:
+            return cls(enabled=bool(c["enabled"]), sdm_radius=sdm_r, sdm_length=c["sdm_length_mm"] * 1e-3,
+                       shaft_radius=shaft_r, body_in=c["body_in"],
+                       channel_clearance=c["channel_clearance_mm"] * 1e-3,
+                       channel_depth=c["channel_depth_mm"] * 1e-3 if c["channel_depth_mm"] > 0 else None,
+                       cup_thickness=c["cup_thickness_mm"] * 1e-3, bore_radii=tuple(0.5e-3 * b for b in bores))
+        except (ScenarioError, InputError) as err:
+            raise ScenarioError(f"{origin}: [collision]: {err}") from None
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> CollisionSettings:
+        return cls.from_data(scenario.data, scenario.origin)
+
+    @property
+    def channel_radius(self) -> float:
+        """Radius of the drilled channel [m]: the shaft's plus the clearance."""
+        return self.shaft_radius + self.channel_clearance
+
+    def epsilon(self, index: int) -> float:
+        """RCM tolerance of hole ``index`` [m] with collisions on: bore radius - shaft radius."""
+        return self.bore_radii[index] - self.shaft_radius
+
+    def cup_tilt_limit(self, index: int) -> float:
+        """Largest shaft tilt [rad] through hole ``index``'s bore: the root of
+        ``(t/2) tan(psi) + r_s / cos(psi) = R_b`` (increasing in psi)."""
+        rb, rs, half = self.bore_radii[index], self.shaft_radius, 0.5 * self.cup_thickness
+        if half == 0.0:
+            return math.acos(min(1.0, rs / rb))
+        lo, hi = 0.0, 0.5 * math.pi - 1e-9
+        for _ in range(80):  # bisection to round-off
+            mid = 0.5 * (lo + hi)
+            if half * math.tan(mid) + rs / math.cos(mid) <= rb:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+
+
+def check_same_grid(lesion: Lesion, mask: Lesion, *, tol: float = 1e-3) -> np.ndarray:
+    """The integer offset (3,) of ``mask``'s voxel (0, 0, 0) in ``lesion``'s voxel indices;
+    an InputError (one line) when the mask lies on another grid (other axes or voxel
+    edges, or an origin off the lesion's lattice)."""
+    a, b = lesion.affine[:3, :3], mask.affine[:3, :3]
+    if not np.allclose(a, b, rtol=0.0, atol=tol * float(np.min(np.linalg.norm(a, axis=0)))):
+        ea, eb = (np.linalg.norm(m, axis=0) * 1e3 for m in (a, b))
+        raise InputError(
+            f"{mask.source}: the free-space mask lies on another grid than the lesion (voxel edges "
+            f"{np.round(eb, 4).tolist()} mm against {np.round(ea, 4).tolist()} mm, or other axes): "
+            "give it on the lesion's grid")
+    offset = lesion.world_to_index(mask.affine[:3, 3])[0]
+    k = np.rint(offset)
+    if float(np.max(np.abs(offset - k))) > tol:
+        raise InputError(
+            f"{mask.source}: the free-space mask lies on another grid than the lesion (its voxel "
+            f"centres fall between the lesion's, offset {np.round(offset - k, 3).tolist()} voxel): "
+            "give it on the lesion's grid")
+    return k.astype(np.int64)
+
+
+class FreeSpace:
+    """The free space F of one hole and its signed distance field (see the module doc).
+
+    Args:
+        settings: The collision geometry.
+        index: The hole's index (its bore radius).
+        hole: The hole's frame.
+        lesion: The lesion (world frame); its grid's axes must be orthogonal.
+        free_space: An optional CT free-space mask on the lesion's grid.
+        cell: Largest cell edge of the distance field [m].
+        reach: Farthest distance from the RCM any part of the tool gets [m]: the part of the
+            mask beyond it is not needed.
+    """
+
+    def __init__(self, settings: CollisionSettings, index: int, hole: HoleFrame, lesion: Lesion, *,
+                 free_space: Lesion | None = None, cell: float = 0.5e-3, reach: float = 0.2) -> None:
+        from scipy import ndimage
+
+        self.settings = settings
+        self.index = index
+        self.hole = hole
+        self.lesion = lesion
+        self.half_thickness = 0.5 * settings.cup_thickness
+        self.bore_radius = settings.bore_radii[index]
+        self.channel_radius = settings.channel_radius
+        a = lesion.affine[:3, :3]
+        edges = np.linalg.norm(a, axis=0)
+        gram = (a.T @ a) / np.outer(edges, edges)
+        if not np.allclose(gram, np.eye(3), atol=1e-6):
+            raise InputError(f"{lesion.source}: collision-aware reach needs a lesion grid with orthogonal axes")
+        # The lesion in this hole's frame: voxel index -> hole-frame position.
+        to_hole = np.linalg.inv(hole.matrix) @ lesion.affine
+        pts = hole.to_hole(lesion.points())
+        rho = np.hypot(pts[:, 0], pts[:, 1])
+        self.channel_message: str | None = None
+        self.channel_depth = self._channel_depth(pts, rho, float(edges.max()))
+        # Fine cells: each lesion voxel split k times per axis.
+        k = np.maximum(1, np.ceil(edges / cell - 1e-9)).astype(np.int64)
+        self.cell = edges / k
+        # The box, in lesion voxel indices (inclusive): lesion, channel, nearby mask.
+        boxes = [np.array([lesion.indices.min(axis=0), lesion.indices.max(axis=0)], dtype=float)]
+        inv = np.linalg.inv(to_hole)
+        if self.channel_depth is not None:
+            ends = np.array([[0, 0, self.half_thickness], [0, 0, self.channel_depth]])
+            ring = np.array([[x, y, 0.0] for x in (-1, 1) for y in (-1, 1)]) * self.channel_radius
+            cpts = (ends[:, None, :] + ring[None]).reshape(-1, 3)
+            cidx = cpts @ inv[:3, :3].T + inv[:3, 3]
+            boxes.append(np.array([cidx.min(axis=0), cidx.max(axis=0)]))
+        mask_idx = None
+        if free_space is not None:
+            offset = check_same_grid(lesion, free_space)
+            midx = free_space.indices + offset
+            mpts = midx @ to_hole[:3, :3].T + to_hole[:3, 3]
+            near = (np.linalg.norm(mpts, axis=1) <= reach) & (mpts[:, 2] >= -self.half_thickness)
+            mask_idx = midx[near]
+            if len(mask_idx):
+                boxes.append(np.array([mask_idx.min(axis=0), mask_idx.max(axis=0)], dtype=float))
+        lo = np.floor(np.min([b[0] for b in boxes], axis=0)).astype(np.int64)
+        hi = np.ceil(np.max([b[1] for b in boxes], axis=0)).astype(np.int64)
+        pad = int(np.ceil((max(settings.sdm_radius, settings.shaft_radius) + 2 * edges.max()) / edges.min()))
+        lo -= pad
+        hi += pad
+        shape = (hi - lo + 1) * k
+        if int(np.prod(shape)) > MAX_VOXELS:
+            raise InputError(
+                f"{lesion.source}: the free-space grid of hole {index} would have {int(np.prod(shape))} cells "
+                f"(at most {MAX_VOXELS}): use coarser cells")
+        # Fine cell (i, j, l) centre = lesion voxel (lo + (i + 1/2) / k - 1/2) ...
+        fine = np.array(to_hole, dtype=float)
+        fine[:3, :3] = to_hole[:3, :3] / k
+        fine[:3, 3] = to_hole[:3, 3] + to_hole[:3, :3] @ (lo + (0.5 / k) - 0.5)
+        self.affine_hole = fine  # fine cell index -> hole-frame position
+        self._to_index = np.linalg.inv(fine)
+        self.shape = tuple(int(s) for s in shape)
+        free = np.zeros(self.shape, dtype=bool)
+        self._paint(free, lesion.indices - lo, k)
+        if mask_idx is not None and len(mask_idx):
+            self._paint(free, mask_idx - lo, k)
+        centres = self._cell_centres()
+        free |= self._primitive_free(centres).reshape(self.shape)
+        self.free = free
+        h = float(self.cell.min())
+        if free.all():
+            field = np.full(self.shape, 1.0)
+        else:
+            inside = ndimage.distance_transform_edt(free, sampling=self.cell)
+            outside = ndimage.distance_transform_edt(~free, sampling=self.cell)
+            field = np.where(free, inside - 0.5 * h, 0.5 * h - outside)
+        self.field = field.astype(np.float64)
+        for arr in (self.free, self.field):
+            arr.setflags(write=False)
+
+    # -- geometry ------------------------------------------------------------------------
+    def _channel_depth(self, pts: np.ndarray, rho: np.ndarray, voxel: float) -> float | None:
+        s = self.settings
+        r = self.channel_radius
+        if s.channel_depth is not None:
+            met = (rho <= r + 0.5 * voxel) & (pts[:, 2] <= s.channel_depth + 0.5 * voxel)
+            if not met.any():
+                nearest = float(pts[rho <= r + 0.5 * voxel, 2].min()) if (rho <= r + 0.5 * voxel).any() else None
+                where = (f"the lesion starts {nearest * 1e3:.1f} mm along its axis" if nearest is not None
+                         else "its axis misses the lesion")
+                raise InputError(
+                    f"the drilled channel of hole {self.index} ({s.channel_depth * 1e3:g} mm deep, "
+                    f"{2e3 * r:g} mm wide) misses the lesion: {where}")
+            return max(s.channel_depth, self.half_thickness)
+        on_axis = rho <= r
+        if not on_axis.any():
+            self.channel_message = (
+                f"hole {self.index}'s axis misses the lesion by {float(rho.min() - r) * 1e3:.1f} mm: "
+                "no channel can be drilled to it along the axis")
+            return None
+        z = pts[on_axis, 2]
+        # Into the lesion by one channel radius (the channel opens fully into a lesion surface
+        # curved no tighter than itself), but not beyond the lesion's last voxel on the axis.
+        return max(min(float(z.min()) + r, float(z.max())), self.half_thickness)
+
+    def _cell_centres(self) -> np.ndarray:
+        idx = np.indices(self.shape).reshape(3, -1).T
+        return idx @ self.affine_hole[:3, :3].T + self.affine_hole[:3, 3]
+
+    @staticmethod
+    def _paint(free: np.ndarray, coarse: np.ndarray, k: np.ndarray) -> None:
+        """Mark the fine cells of coarse voxels ``coarse`` (N, 3) (box indices) free."""
+        for off in np.ndindex(*(int(v) for v in k)):
+            f = coarse * k + np.array(off)
+            ok = np.all((f >= 0) & (f < np.array(free.shape)), axis=1)
+            f = f[ok]
+            free[f[:, 0], f[:, 1], f[:, 2]] = True
+
+    def _primitive_free(self, p: np.ndarray) -> np.ndarray:
+        """In the cavity, the bore or the channel (hole-frame points (N, 3))."""
+        rho = np.hypot(p[:, 0], p[:, 1])
+        z = p[:, 2]
+        t = self.half_thickness
+        out = (z < -t) | ((np.abs(z) <= t) & (rho <= self.bore_radius))
+        if self.channel_depth is not None:
+            out |= (z >= t) & (z <= self.channel_depth) & (rho <= self.channel_radius)
+        return out
+
+    # -- queries -------------------------------------------------------------------------
+    def contains(self, points_hole: np.ndarray) -> np.ndarray:
+        """Bool per hole-frame point (N, 3): it lies in F, from the primitives and the voxels
+        themselves (no distance field): the cavity, bore, channel, a lesion or mask voxel."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        out = self._primitive_free(p)
+        idx = np.rint(p @ self._to_index[:3, :3].T + self._to_index[:3, 3]).astype(np.int64)
+        ok = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=1)
+        i = idx[ok]
+        out[ok] |= self.free[i[:, 0], i[:, 1], i[:, 2]]
+        return out
+
+    def clearance(self, points_hole: np.ndarray) -> np.ndarray:
+        """Signed distance [m] of hole-frame points (..., 3) to bone: > 0 in F. Beyond the
+        field's box only the channel is free."""
+        p = np.asarray(points_hole, dtype=float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        m = self._to_index
+        out = _trilinear(self.field, p @ m[:3, :3].T + m[:3, 3])
+        if self.channel_depth is not None:
+            rho = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
+            ch = np.minimum(self.channel_radius - rho, self.channel_depth - p[:, 2])
+            out = np.maximum(out, ch)
+        return out.reshape(shape)
+
+
+def _trilinear(field: np.ndarray, idx: np.ndarray, outside: float = -1.0) -> np.ndarray:
+    """Trilinear interpolation of ``field`` at fractional indices (N, 3); ``outside`` beyond
+    the grid (a point less than a cell outside takes the border cells' values)."""
+    n = np.array(field.shape)
+    i0 = np.floor(idx).astype(np.intp)
+    inside = np.all((i0 >= -1) & (i0 < n), axis=1)
+    i0 = np.clip(i0, 0, n - 2)
+    fr = np.clip(idx - i0, 0.0, 1.0)
+    flat = field.ravel()
+    s0, s1 = int(n[1] * n[2]), int(n[2])
+    base = i0[:, 0] * s0 + i0[:, 1] * s1 + i0[:, 2]
+    fx, fy, fz = fr[:, 0], fr[:, 1], fr[:, 2]
+    c00 = flat[base] * (1 - fz) + flat[base + 1] * fz
+    c01 = flat[base + s1] * (1 - fz) + flat[base + s1 + 1] * fz
+    c10 = flat[base + s0] * (1 - fz) + flat[base + s0 + 1] * fz
+    c11 = flat[base + s0 + s1] * (1 - fz) + flat[base + s0 + s1 + 1] * fz
+    out = (c00 * (1 - fy) + c01 * fy) * (1 - fx) + (c10 * (1 - fy) + c11 * fy) * fx
+    return np.where(inside, out, outside)

@@ -1,0 +1,113 @@
+"""An independent check of collision-aware reach: a dense search over tips and configurations.
+
+Used by tests/test_collision_reach.py. For a lesion voxel it samples tip positions in the
+cutter ball around the voxel centre (the centre first), and for each tip the whole
+(cable, roll) family on a grid: cables over the whole range, the shaft's angle gamma about
+the tip direction over the full circle, with the insertion window and the cone. No closed
+form tilt interval, distance field, ball model or search order of the library is used:
+the cup is checked on the shaft's surface within the wall (rho <= bore radius), and the
+shaft and the SDM tube (radius r around the constant-curvature backbone, flat end) are
+checked by points on their surfaces, each of which must lie in F by
+``FreeSpace.contains`` (the primitives and the voxels themselves).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rcmsnake.kinematics.body import arc_points
+
+
+class DenseCollisionCheck:
+    def __init__(self, sdm, limits, settings, space, *, rigid=False, cables=41, gammas=96,
+                 stations=24, around=8):
+        from rcmsnake.planning.reach import straight_cable
+
+        self.lim, self.space = limits, space
+        self.r_t, self.r_s = settings.sdm_radius, settings.shaft_radius
+        self.rb = space.bore_radius
+        self.half = 0.5 * settings.cup_thickness
+        if rigid:
+            table = np.array([straight_cable(sdm, limits.cable_lo, limits.cable_hi)])
+        else:
+            table = np.linspace(limits.cable_lo, limits.cable_hi, cables)
+        tips = np.array([sdm.tip(float(c)) for c in table])
+        self.tx = np.zeros(1) if rigid else np.abs(tips[:, 0])
+        self.tz = tips[:, 2]
+        f = np.linspace(0.0, 1.0, stations)
+        self.backbone = arc_points(self.tx, self.tz, f)  # (J, S, 3), bending towards +x
+        # Backbone tangents by finite differences (the last one backwards).
+        t = np.gradient(self.backbone, axis=1)
+        self.tangent = t / np.linalg.norm(t, axis=2, keepdims=True)
+        self.gammas = np.linspace(0.0, 2 * math.pi, gammas, endpoint=False)
+        self.around = np.linspace(0.0, 2 * math.pi, around, endpoint=False)
+
+    def _tube(self, centres, tangents, radius):
+        """Surface points (..., A, 3) of circles of ``radius`` about centres normal to tangents."""
+        ref = np.where(np.abs(tangents[..., 1:2]) < 0.9, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+        n1 = np.cross(tangents, ref)
+        n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
+        n2 = np.cross(tangents, n1)
+        ca, sa = np.cos(self.around), np.sin(self.around)
+        return (centres[..., None, :] + radius * (ca[:, None] * n1[..., None, :] + sa[:, None] * n2[..., None, :]))
+
+    def tip_free(self, q):
+        """Some configuration puts the tip at q (hole frame) with everything in F."""
+        lim = self.lim
+        r = float(np.linalg.norm(q))
+        qh = q / r
+        ref = np.array([1.0, 0.0, 0.0]) if abs(qh[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        a = np.cross(qh, ref)
+        a /= np.linalg.norm(a)
+        b = np.cross(qh, a)
+        for j in range(len(self.tx)):
+            x, z = self.tx[j], self.tz[j]
+            if r <= x:
+                continue
+            d = math.sqrt(r * r - x * x) - z
+            if not lim.min_depth <= d <= lim.max_depth:
+                continue
+            beta = math.asin(x / r)
+            w = np.cos(self.gammas)[:, None] * a + np.sin(self.gammas)[:, None] * b
+            u = math.cos(beta) * qh + math.sin(beta) * w
+            e = math.sin(beta) * qh - math.cos(beta) * w
+            keep = u[:, 2] >= math.cos(lim.cone)
+            u, e = u[keep], e[keep]
+            if len(u) == 0:
+                continue
+            # The cup: the shaft's surface within the wall stays in the bore.
+            zs = np.linspace(-self.half, self.half, 5)
+            s_cup = zs[None, :] / u[:, 2:3]  # (G, 5) along the shaft
+            cup = self._tube(s_cup[..., None] * u[:, None, :], np.repeat(u[:, None, :], 5, axis=1), self.r_s)
+            ok = np.all(np.hypot(cup[..., 0], cup[..., 1]) <= self.rb + 1e-12, axis=(1, 2))
+            u, e = u[ok], e[ok]
+            if len(u) == 0:
+                continue
+            # The shaft from the wall's outer face to the snake base.
+            s = np.linspace(self.half, d, max(2, int(math.ceil((d - self.half) / 1e-3)) + 1))
+            axis = s[None, :, None] * u[:, None, :]
+            shaft = self._tube(axis, np.repeat(u[:, None, :], len(s), axis=1), self.r_s)
+            ok = self.space.contains(shaft.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
+            u, e = u[ok], e[ok]
+            if len(u) == 0:
+                continue
+            bb, tg = self.backbone[j], self.tangent[j]
+            centres = (d + bb[None, :, 2:3]) * u[:, None, :] + bb[None, :, 0:1] * e[:, None, :]
+            tangents = tg[None, :, 2:3] * u[:, None, :] + tg[None, :, 0:1] * e[:, None, :]
+            tube = self._tube(centres, tangents, self.r_t)
+            ok = self.space.contains(tube.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
+            if ok.any():
+                return True
+        return False
+
+    def voxel_reached(self, p, cutter_radius, tips=48, seed=0):
+        """Some tip in the cutter ball about p (the centre, then ``tips`` random ones) is free."""
+        if self.tip_free(p):
+            return True
+        rng = np.random.default_rng(seed)
+        v = rng.normal(size=(tips, 3))
+        v *= (cutter_radius * rng.random(tips) ** (1 / 3) / np.linalg.norm(v, axis=1))[:, None]
+        order = np.argsort(np.linalg.norm(v, axis=1))
+        return any(self.tip_free(p + v[i]) for i in order)
