@@ -125,6 +125,8 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
+    if args.collision or args.free_space:  # --free-space implies --collision
+        scenario = scenario.with_overrides(collision={"enabled": True})
     require_outputs(plots=not args.no_plots, viewer=False)
     out = Path(args.out)
     OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
@@ -132,7 +134,9 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
                          voxel=opts["voxel_mm"] * 1e-3)
-    report = reach(scenario, lesion)
+    free_space = (load_lesion(args.free_space, frame=opts["frame"], hole=scenario.hole(),
+                              voxel=opts["voxel_mm"] * 1e-3) if args.free_space else None)
+    report = reach(scenario, lesion, free_space=free_space)
     elapsed = time.perf_counter() - start
     write_reach(report, out, plots=not args.no_plots)
     if not args.quiet:
@@ -235,6 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lesion_arguments(rch)
     rch.add_argument("--voxel-mm", type=float, metavar="H",
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
+    rch.add_argument("--collision", action="store_true",
+                     help="also report collision-aware reach: shaft and SDM body in free space (collision.enabled)")
+    rch.add_argument("--free-space", metavar="MASK",
+                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
+                          "lesion's grid); implies --collision")
     rch.add_argument("--out", default="results-reach", help="output directory (default: results-reach)")
     rch.add_argument("--no-plots", action="store_true", help="skip the figures")
     rch.add_argument("--quiet", action="store_true", help="print nothing on success")

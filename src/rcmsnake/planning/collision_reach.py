@@ -63,7 +63,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..kinematics.sdm import SDM
     from .reach import HoleReach
 
-__all__ = ["CAUSES", "CollisionHoleReach", "CollisionReach", "CollisionSearch", "collision_reach"]
+__all__ = ["CAUSES", "CollisionHoleReach", "CollisionReach", "CollisionSearch", "collision_reach",
+           "collision_summary"]
 
 CAUSES = ("out_of_workspace", "blocked_by_cup", "blocked_by_bone")
 _ML = 1e6
@@ -403,7 +404,7 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
         cup_ws = TipWorkspace(sdm, cup_limits)
         cup_reach = cup_ws.within(local, cutter_radius) & h.reachable
         empty = np.zeros(len(points), dtype=bool)
-        if space.channel_depth is None:
+        if space.channel_depth is None and free_space is None:  # the shaft cannot enter the bone
             results.append(CollisionHoleReach(h.index, empty, empty, cup_reach, h.reachable,
                                               settings.epsilon(h.index), cup_lim, 0.0, None,
                                               space.channel_message, lesion.voxel_volume))
@@ -501,3 +502,19 @@ def _greedy(hs: list[CollisionHoleReach]) -> tuple[tuple[int, float], ...]:
         covered = covered | h.reachable
         order.append((h.index, _fraction(covered)))
     return tuple(order)
+
+
+def collision_summary(report: CollisionReach) -> list[str]:
+    """The printed lines of collision-aware reach: per hole and the union."""
+    lines = [f"collision-aware (shaft and body in free space, body through the lesion; SDM "
+             f"{2e3 * report.settings.sdm_radius:g} mm, channel {2e3 * report.settings.channel_radius:g} mm):",
+             f"{'hole':>4}  {'SDM':>6}  {'rigid':>6}  {'no workspace':>12}  {'cup':>6}  {'bone':>6}"]
+    for h in report.holes:
+        c = {k: _fraction(m) for k, m in h.causes().items()}
+        note = f"  {h.message}" if h.message else ""
+        lines.append(f"{h.index:>4}  {_fraction(h.reachable) * 100:>5.1f}%  {_fraction(h.rigid_reachable) * 100:>5.1f}%"
+                     f"  {c['out_of_workspace'] * 100:>11.1f}%  {c['blocked_by_cup'] * 100:>5.1f}%"
+                     f"  {c['blocked_by_bone'] * 100:>5.1f}%{note}")
+    m = report.union_masks()
+    lines.append(f"union {_fraction(m['reachable']) * 100:.1f}% (rigid {_fraction(m['rigid_reachable']) * 100:.1f}%)")
+    return lines

@@ -57,6 +57,7 @@ from .paths import HoleFrame
 if TYPE_CHECKING:  # pragma: no cover
     from ..kinematics.sdm import SDM
     from ..scenario.schema import Scenario
+    from .collision_reach import CollisionReach
 
 __all__ = ["REACH_FILES", "HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "reach_summary",
            "straight_cable", "write_reach"]
@@ -482,6 +483,7 @@ class ReachReport:
         union: Greedy order of the arm-reachable holes, each with the reachable fraction of
             the union of it and the holes before it.
         workspace, rigid_workspace: The tip sets used (the same for every hole).
+        collision: Collision-aware reach (shaft and body in free space), when it is on.
     """
 
     lesion: Lesion
@@ -491,6 +493,7 @@ class ReachReport:
     union: tuple[tuple[int, float], ...]
     workspace: TipWorkspace = field(repr=False)
     rigid_workspace: TipWorkspace = field(repr=False)
+    collision: CollisionReach | None = field(default=None, repr=False)  # planning/collision_reach.py
 
     @property
     def best(self) -> HoleReach:
@@ -502,7 +505,7 @@ class ReachReport:
         edges = np.linalg.norm(self.lesion.affine[:3, :3], axis=0) * 1e3
         voxel: float | list[float] = (float(edges[0]) if np.allclose(edges, edges[0], rtol=1e-9)
                                       else edges.tolist())
-        return {
+        data = {
             "lesion_volume_ml": self.lesion.volume * _ML,
             "voxel_mm": voxel,
             "cutter_radius_mm": self.cutter_radius * 1e3,
@@ -510,11 +513,12 @@ class ReachReport:
             "ranking": list(self.ranking),
             "union": [{"index": i, "reachable_fraction": f} for i, f in self.union],
         }
+        return self.collision.annotate(data) if self.collision is not None else data
 
 
 def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = None,
           workspace: TipWorkspace | None = None, rigid_workspace: TipWorkspace | None = None,
-          ) -> ReachReport:
+          collision: bool | None = None, free_space: Lesion | None = None) -> ReachReport:
     """Which voxels of ``lesion`` the SDM reaches through each hole of ``scenario``'s cup.
 
     Args:
@@ -522,6 +526,9 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         lesion: The lesion, world frame.
         cutter_radius: Cutter sphere radius [m] (default: the scenario's lesion.cutter_radius_mm).
         workspace, rigid_workspace: Precomputed tip sets of this scenario (optional).
+        collision: Also compute collision-aware reach (default: the scenario's
+            ``collision.enabled``); see :mod:`rcmsnake.planning.collision_reach`.
+        free_space: A CT free-space mask on the lesion's grid (needs collision on).
 
     Raises:
         UnreachableError: no hole the arm can use reaches any voxel of the lesion.
@@ -567,7 +574,26 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     ranking = tuple(sorted((h.index for h in usable), key=key.__getitem__)) + tuple(
         h.index for h in results if not h.arm_reachable)
     union = _greedy_union(usable)
-    return ReachReport(lesion, cutter_radius, tuple(results), ranking, union, ws, rigid)
+    return ReachReport(lesion, cutter_radius, tuple(results), ranking, union, ws, rigid,
+                       _collision(scenario, lesion, results, cutter_radius, collision, free_space))
+
+
+def _collision(scenario: Scenario, lesion: Lesion, results: list[HoleReach], cutter_radius: float,
+               collision: bool | None, free_space: Lesion | None) -> CollisionReach | None:
+    """Collision-aware reach when asked for (the argument, else the scenario), else None."""
+    from .collision_reach import collision_reach
+    from .freespace import CollisionSettings
+
+    on = scenario.data["collision"]["enabled"] if collision is None else bool(collision)
+    if free_space is not None and not on:
+        raise InputError("a free-space mask needs collision-aware reach: pass collision=True")
+    if not on:
+        return None
+    if free_space is not None and not isinstance(free_space, Lesion):
+        raise InputError(f"free_space must be a Lesion (a voxel grid), got {type(free_space).__name__}")
+    settings = CollisionSettings.from_scenario(scenario)
+    return collision_reach(settings, scenario.sdm(), ReachLimits.from_scenario(scenario), lesion, results,
+                           cutter_radius, free_space=free_space)
 
 
 def _greedy_union(usable: list[HoleReach]) -> tuple[tuple[int, float], ...]:
@@ -642,6 +668,10 @@ def reach_summary(report: ReachReport) -> str:
                      f"{'yes' if h.arm_reachable else 'NO: ' + str(h.arm_message)}")
     union = ", ".join(f"+{i}: {f * 100:.1f}%" for i, f in report.union)
     lines.append(f"ranking {list(report.ranking)}; union (greedy) {union}")
+    if report.collision is not None:
+        from .collision_reach import collision_summary
+
+        lines.extend(collision_summary(report.collision))
     lines.append("published: Murphy 2014 SDM >98.8% vs rigid <=50% (lesion coverage); "
                  "Sefati 2021 91% vs 54% (workspace behind the cup)")
     return "\n".join(lines)
