@@ -22,7 +22,7 @@ from rcmsnake.kinematics.body import arc_points
 
 class DenseCollisionCheck:
     def __init__(self, sdm, limits, settings, space, *, rigid=False, cables=41, gammas=96,
-                 stations=24, around=8):
+                 stations=48, around=16):
         from rcmsnake.planning.reach import straight_cable
 
         self.lim, self.space = limits, space
@@ -85,19 +85,23 @@ class DenseCollisionCheck:
             u, e = u[ok], e[ok]
             if len(u) == 0:
                 continue
-            # The shaft from the wall's outer face to the snake base.
+            # The tube, stations from the tip back (its end fails most often), then the shaft
+            # from the wall's outer face to the snake base; failed rolls are dropped early.
+            bb, tg = self.backbone[j], self.tangent[j]
+            for st in np.array_split(np.arange(len(bb))[::-1], 4):
+                centres = (d + bb[None, st, 2:3]) * u[:, None, :] + bb[None, st, 0:1] * e[:, None, :]
+                tangents = tg[None, st, 2:3] * u[:, None, :] + tg[None, st, 0:1] * e[:, None, :]
+                tube = self._tube(centres, tangents, self.r_t)
+                ok = self.space.contains(tube.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
+                u, e = u[ok], e[ok]
+                if len(u) == 0:
+                    break
+            if len(u) == 0:
+                continue
             s = np.linspace(self.half, d, max(2, int(math.ceil((d - self.half) / 1e-3)) + 1))
             axis = s[None, :, None] * u[:, None, :]
             shaft = self._tube(axis, np.repeat(u[:, None, :], len(s), axis=1), self.r_s)
             ok = self.space.contains(shaft.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
-            u, e = u[ok], e[ok]
-            if len(u) == 0:
-                continue
-            bb, tg = self.backbone[j], self.tangent[j]
-            centres = (d + bb[None, :, 2:3]) * u[:, None, :] + bb[None, :, 0:1] * e[:, None, :]
-            tangents = tg[None, :, 2:3] * u[:, None, :] + tg[None, :, 0:1] * e[:, None, :]
-            tube = self._tube(centres, tangents, self.r_t)
-            ok = self.space.contains(tube.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
             if ok.any():
                 return True
         return False
