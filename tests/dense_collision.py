@@ -51,7 +51,8 @@ class DenseCollisionCheck:
         n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
         n2 = np.cross(tangents, n1)
         ca, sa = np.cos(self.around), np.sin(self.around)
-        return (centres[..., None, :] + radius * (ca[:, None] * n1[..., None, :] + sa[:, None] * n2[..., None, :]))
+        ring = ca[:, None] * n1[..., None, :] + sa[:, None] * n2[..., None, :]
+        return centres[..., None, :] + radius * ring
 
     def tip_free(self, q):
         """Some configuration puts the tip at q (hole frame) with everything in F."""

@@ -63,7 +63,8 @@ def test_epsilon_and_the_bore_tilt_follow_from_the_geometry(scenario):
     s = CollisionSettings.from_scenario(scenario)
     assert s.epsilon(0) == pytest.approx(1e-3)  # 8 mm bore, 6 mm tube
     psi = s.cup_tilt_limit(0)
-    assert 0.5 * s.cup_thickness * math.tan(psi) + s.shaft_radius / math.cos(psi) == pytest.approx(4e-3, abs=1e-12)
+    wall = 0.5 * s.cup_thickness * math.tan(psi) + s.shaft_radius / math.cos(psi)
+    assert wall == pytest.approx(4e-3, abs=1e-12)
     assert math.degrees(psi) == pytest.approx(21.3, abs=0.05)
     thick = CollisionSettings.from_scenario(scenario.with_overrides(collision={"cup_thickness_mm": 12.0}))
     assert thick.cup_tilt_limit(0) < psi
@@ -107,7 +108,8 @@ def test_free_space_field_and_the_channel(scenario):
     assert np.array_equal(c[far] > 0, fs.contains(q[far]))
     # A ball's clearance is its distance to the sphere's wall (to a cell).
     inner = np.array([[0.0, 0.003, 0.060], [0.002, 0.0, 0.066]])
-    assert np.allclose(fs.clearance(inner), 0.012 - np.linalg.norm(inner - [0, 0, 0.06], axis=1), atol=0.8 * h)
+    wall = 0.012 - np.linalg.norm(inner - [0, 0, 0.06], axis=1)
+    assert np.allclose(fs.clearance(inner), wall, atol=0.8 * h)
 
 
 def test_a_given_channel_that_misses_the_lesion_is_an_error(scenario):

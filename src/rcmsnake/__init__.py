@@ -31,8 +31,11 @@ from .errors import (
     UnreachableError,
 )
 from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
+from .kinematics.body import BodyModel
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
+from .planning.collision_reach import CollisionReach, collision_reach
+from .planning.freespace import CollisionSettings, FreeSpace
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .scenario.schema import Scenario, Setup, load_scenario
@@ -76,4 +79,6 @@ __all__ = [
     # lesions and reach
     "HoleReach", "Lesion", "ReachLimits", "ReachReport", "TipWorkspace", "load_lesion", "reach",
     "write_lesion_npz",
+    # collision-aware reach (the body in free space)
+    "BodyModel", "CollisionReach", "CollisionSettings", "FreeSpace", "collision_reach",
 ]

@@ -240,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     rch.add_argument("--voxel-mm", type=float, metavar="H",
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
     rch.add_argument("--collision", action="store_true",
-                     help="also report collision-aware reach: shaft and SDM body in free space (collision.enabled)")
+                     help="also report collision-aware reach: shaft and SDM body in free space "
+                          "(collision.enabled)")
     rch.add_argument("--free-space", metavar="MASK",
                      help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
                           "lesion's grid); implies --collision")

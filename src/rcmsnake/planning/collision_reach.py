@@ -124,7 +124,8 @@ class CollisionSearch:
             (self.limits.min_depth - self.face) / _SHAFT_SPACING)) + 1))
         best = -1.0
         for psi in psis:
-            u = np.stack([np.sin(psi) * np.cos(az), np.sin(psi) * np.sin(az), np.full_like(az, np.cos(psi))], 1)
+            sp, cp = math.sin(psi), math.cos(psi)
+            u = np.stack([sp * np.cos(az), sp * np.sin(az), np.full_like(az, cp)], 1)
             c = self.space.clearance(s[None, :, None] * u[:, None, :])
             if np.any(np.all(c >= self.shaft_radius, axis=1)):
                 best = psi
@@ -474,7 +475,8 @@ def _reach_mask(search: CollisionSearch, space: FreeSpace, ws: TipWorkspace, loc
         near_free = cKDTree(centres[found]).query(centres[rest], distance_upper_bound=2.0 * h * 1.001)[0]
         rest = rest[np.isfinite(near_free)]
         if len(rest):
-            dn, _ = cKDTree(local[~reached]).query(centres[rest], distance_upper_bound=cutter_radius * (1 + 1e-9))
+            dn, _ = cKDTree(local[~reached]).query(centres[rest],
+                                                   distance_upper_bound=cutter_radius * (1 + 1e-9))
             rest = rest[np.isfinite(dn)]
             found[rest] = search.free_tips(centres[rest])
             reached |= _within(local, centres[rest[found[rest]]], cutter_radius)
@@ -506,15 +508,18 @@ def _greedy(hs: list[CollisionHoleReach]) -> tuple[tuple[int, float], ...]:
 
 def collision_summary(report: CollisionReach) -> list[str]:
     """The printed lines of collision-aware reach: per hole and the union."""
+    s = report.settings
     lines = [f"collision-aware (shaft and body in free space, body through the lesion; SDM "
-             f"{2e3 * report.settings.sdm_radius:g} mm, channel {2e3 * report.settings.channel_radius:g} mm):",
+             f"{2e3 * s.sdm_radius:g} mm, channel {2e3 * s.channel_radius:g} mm):",
              f"{'hole':>4}  {'SDM':>6}  {'rigid':>6}  {'no workspace':>12}  {'cup':>6}  {'bone':>6}"]
     for h in report.holes:
         c = {k: _fraction(m) for k, m in h.causes().items()}
         note = f"  {h.message}" if h.message else ""
-        lines.append(f"{h.index:>4}  {_fraction(h.reachable) * 100:>5.1f}%  {_fraction(h.rigid_reachable) * 100:>5.1f}%"
+        lines.append(f"{h.index:>4}  {_fraction(h.reachable) * 100:>5.1f}%  "
+                     f"{_fraction(h.rigid_reachable) * 100:>5.1f}%"
                      f"  {c['out_of_workspace'] * 100:>11.1f}%  {c['blocked_by_cup'] * 100:>5.1f}%"
                      f"  {c['blocked_by_bone'] * 100:>5.1f}%{note}")
     m = report.union_masks()
-    lines.append(f"union {_fraction(m['reachable']) * 100:.1f}% (rigid {_fraction(m['rigid_reachable']) * 100:.1f}%)")
+    lines.append(f"union {_fraction(m['reachable']) * 100:.1f}% "
+                 f"(rigid {_fraction(m['rigid_reachable']) * 100:.1f}%)")
     return lines

@@ -20,8 +20,9 @@ the hole axis into the bone):
   ``channel_depth_mm`` if given (then it must meet the lesion), else derived: the drill goes
   one channel radius past the first lesion voxel it meets (``min z`` of the lesion's voxel
   centres within ``R_ch`` of the axis), so the channel opens fully into a lesion surface
-  curved no tighter than the channel, but not past the last such voxel (at least ``t/2``). A hole whose axis meets no lesion voxel gets no
-  channel: the shaft cannot enter the bone there (:attr:`FreeSpace.channel_message`);
+  curved no tighter than the channel, but not past the last such voxel (at least ``t/2``).
+  A hole whose axis meets no lesion voxel gets no channel: the shaft cannot enter the bone
+  there (:attr:`FreeSpace.channel_message`);
 * the lesion is free (``body_in = "lesion"``: the body may pass through uncut granulation
   tissue, the static bound of reach); ``body_in = "cleared"``, the sweep's growing-cavity
   rule (the body follows only where the cutter has been), is not used by reach;
@@ -121,7 +122,8 @@ class CollisionSettings:
                        shaft_radius=shaft_r, body_in=c["body_in"],
                        channel_clearance=c["channel_clearance_mm"] * 1e-3,
                        channel_depth=c["channel_depth_mm"] * 1e-3 if c["channel_depth_mm"] > 0 else None,
-                       cup_thickness=c["cup_thickness_mm"] * 1e-3, bore_radii=tuple(0.5e-3 * b for b in bores))
+                       cup_thickness=c["cup_thickness_mm"] * 1e-3,
+                       bore_radii=tuple(0.5e-3 * b for b in bores))
         except (ScenarioError, InputError) as err:
             raise ScenarioError(f"{origin}: [collision]: {err}") from None
 
@@ -204,7 +206,8 @@ class FreeSpace:
         edges = np.linalg.norm(a, axis=0)
         gram = (a.T @ a) / np.outer(edges, edges)
         if not np.allclose(gram, np.eye(3), atol=1e-6):
-            raise InputError(f"{lesion.source}: collision-aware reach needs a lesion grid with orthogonal axes")
+            raise InputError(
+                f"{lesion.source}: collision-aware reach needs a lesion grid with orthogonal axes")
         # The lesion in this hole's frame: voxel index -> hole-frame position.
         to_hole = np.linalg.inv(hole.matrix) @ lesion.affine
         pts = hole.to_hole(lesion.points())
@@ -240,7 +243,8 @@ class FreeSpace:
         shape = (hi - lo + 1) * k
         if int(np.prod(shape)) > MAX_VOXELS:
             raise InputError(
-                f"{lesion.source}: the free-space grid of hole {index} would have {int(np.prod(shape))} cells "
+                f"{lesion.source}: the free-space grid of hole {index} would have "
+                f"{int(np.prod(shape))} cells "
                 f"(at most {MAX_VOXELS}): use coarser cells")
         # Fine cell (i, j, l) centre = lesion voxel (lo + (i + 1/2) / k - 1/2) ...
         fine = np.array(to_hole, dtype=float)
@@ -274,7 +278,8 @@ class FreeSpace:
         if s.channel_depth is not None:
             met = (rho <= r + 0.5 * voxel) & (pts[:, 2] <= s.channel_depth + 0.5 * voxel)
             if not met.any():
-                nearest = float(pts[rho <= r + 0.5 * voxel, 2].min()) if (rho <= r + 0.5 * voxel).any() else None
+                near_axis = rho <= r + 0.5 * voxel
+                nearest = float(pts[near_axis, 2].min()) if near_axis.any() else None
                 where = (f"the lesion starts {nearest * 1e3:.1f} mm along its axis" if nearest is not None
                          else "its axis misses the lesion")
                 raise InputError(

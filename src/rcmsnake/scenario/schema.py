@@ -292,7 +292,8 @@ def _validate_holes(holes: object, origin: str) -> None:
     """``implant.holes``: tables of rcm_mm (3), axis (3, non-zero) and optionally radius_mm (> 0)."""
     for k, hole in enumerate(holes if isinstance(holes, list) else []):
         where = f"implant.holes[{k}]"
-        _check_table(hole, where, origin, required=("rcm_mm", "axis"), optional=("radius_mm", "bore_diameter_mm"))
+        _check_table(hole, where, origin, required=("rcm_mm", "axis"),
+                     optional=("radius_mm", "bore_diameter_mm"))
         if math.hypot(*hole["axis"]) < 1e-9:
             raise ScenarioError(f"{origin}: '{where}.axis' must not be zero")
         for key, default in (("radius_mm", 5.0), ("bore_diameter_mm", 8.0)):

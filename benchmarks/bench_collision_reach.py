@@ -1,0 +1,113 @@
+"""Time collision-aware reach and check its search against an independent dense sampler.
+
+Run: ``python benchmarks/bench_collision_reach.py`` (``--quick``: timing only).
+
+1. Timing: the example lesion (examples/lesion_lobed.stl, 10 mL) at 0.5 mm voxels through
+   the 3-hole cup (examples/cup_3holes.toml) with ``[collision] enabled``: the tip-only
+   reach, then the collision-aware part (free space and distance field per hole, the
+   search for the SDM and the rigid tool). Only hole 0's axis meets this lesion (holes 1
+   and 2 get no channel), so a second case adds a free-space mask (a 60 x 60 x 72 mm
+   void behind the cup) under which all three holes are searched. Best of two.
+2. Accuracy: tips near two overlapping balls (15 and 8 mm), at random: the library's
+   verdict (some (cable, gamma) configuration is free) against tests/dense_collision.py,
+   whose tube surface points are tested for membership in F (no distance field, the full
+   roll circle, cables over the whole range).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+
+from dense_collision import DenseCollisionCheck  # noqa: E402
+from test_collision_reach import _box_mask, _spheres  # noqa: E402
+
+from rcmsnake.kinematics.body import BodyModel  # noqa: E402
+from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach  # noqa: E402
+from rcmsnake.planning.freespace import CollisionSettings, FreeSpace  # noqa: E402
+from rcmsnake.planning.lesion import load_lesion  # noqa: E402
+from rcmsnake.planning.reach import ReachLimits, TipWorkspace, reach  # noqa: E402
+from rcmsnake.scenario.schema import load_scenario  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "lesion_lobed.stl"
+CUP = ROOT / "examples" / "cup_3holes.toml"
+
+
+def best_of(fn, repeats=2):
+    times, result = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), result
+
+
+def timing() -> None:
+    sc = load_scenario(CUP).with_overrides(collision={"enabled": True})
+    lesion = load_lesion(EXAMPLE, hole=sc.hole(), voxel=0.5e-3)
+    settings = CollisionSettings.from_scenario(sc)
+    limits = ReachLimits.from_scenario(sc)
+    t_tip, rep = best_of(lambda: reach(sc, lesion, collision=False))
+    for name, mask in (("example", None),
+                       ("example + free-space void", _box_mask(sc.hole(), (-30, -30, 3), (30, 30, 75), 0.5e-3,
+                                                               lesion))):
+        def run(mask=mask):
+            return collision_reach(settings, sc.sdm(), limits, lesion, list(rep.holes), rep.cutter_radius,
+                                   free_space=mask)
+
+        t_col, cr = best_of(run)
+        searched = [h.index for h in cr.holes if h.message is None]
+        fr = ", ".join(f"hole {h.index}: {h.reachable.mean() * 100:.1f} % "
+                       f"(rigid {h.rigid_reachable.mean() * 100:.1f} %)" for h in cr.holes)
+        print(f"{name}: {lesion.volume * 1e6:.1f} mL, {lesion.voxel_count} voxels, holes searched {searched}")
+        print(f"  tip-only reach {t_tip:.2f} s; collision-aware part {t_col:.2f} s; "
+              f"whole {t_tip + t_col:.2f} s (target <= 20 s)")
+        print(f"  collision-free: {fr}")
+
+
+def accuracy(n: int) -> None:
+    sc = load_scenario().with_overrides(collision={"enabled": True})
+    hole = sc.hole()
+    lesion = _spheres(hole, [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
+    settings = CollisionSettings.from_scenario(sc)
+    limits = ReachLimits.from_scenario(sc)
+    fs = FreeSpace(settings, 0, hole, lesion)
+    sdm = sc.sdm()
+    cup = TipWorkspace(sdm, ReachLimits(limits.min_depth, limits.max_depth, settings.cup_tilt_limit(0),
+                                        limits.cable_lo, limits.cable_hi))
+    rng = np.random.default_rng(11)
+    pts = hole.to_hole(lesion.points())
+    q = pts[rng.choice(len(pts), 4 * n)] + rng.normal(scale=1e-3, size=(4 * n, 3))
+    q = q[cup.contains(q) & (fs.clearance(q) > 0)][:n]
+    for rigid in (False, True):
+        t0 = time.perf_counter()
+        mine = CollisionSearch(fs, BodyModel(sdm, settings.sdm_radius), limits, rigid=rigid).free_tips(q)
+        t1 = time.perf_counter()
+        dense = DenseCollisionCheck(sdm, limits, settings, fs, rigid=rigid)
+        theirs = np.array([dense.tip_free(p) for p in q])
+        t2 = time.perf_counter()
+        print(f"{'rigid' if rigid else 'SDM'}: {len(q)} tips, library {mine.mean() * 100:.1f} % free "
+              f"({t1 - t0:.1f} s), dense {theirs.mean() * 100:.1f} % ({t2 - t1:.1f} s): difference "
+              f"{abs(mine.mean() - theirs.mean()) * 100:.1f} pp, "
+              f"{np.count_nonzero(mine != theirs)} tips differ")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="timing only")
+    parser.add_argument("--tips", type=int, default=300, help="tips of the dense check")
+    args = parser.parse_args()
+    timing()
+    if not args.quick:
+        accuracy(args.tips)
+
+
+if __name__ == "__main__":
+    main()
