@@ -122,14 +122,31 @@ class CollisionSearch:
         az = np.linspace(0.0, 2 * math.pi, azimuths, endpoint=False)
         s = np.linspace(self.face, self.limits.min_depth, max(2, int(math.ceil(
             (self.limits.min_depth - self.face) / _SHAFT_SPACING)) + 1))
+        from scipy import ndimage
+
         best = -1.0
-        for psi in psis:
+        table = np.zeros((len(psis), azimuths), dtype=bool)
+        for i, psi in enumerate(psis):
             sp, cp = math.sin(psi), math.cos(psi)
             u = np.stack([sp * np.cos(az), sp * np.sin(az), np.full_like(az, cp)], 1)
             c = self.space.clearance(s[None, :, None] * u[:, None, :])
-            if np.any(np.all(c >= self.shaft_radius, axis=1)):
+            table[i] = np.all(c >= self.shaft_radius, axis=1)
+            if table[i].any():
                 best = psi
+        # The free shaft directions, grown by a grid step (azimuth wraps): a direction far from
+        # every free one on the grid is not free.
+        grown = ndimage.binary_dilation(np.concatenate([table[:, -1:], table, table[:, :1]], axis=1),
+                                        structure=np.ones((3, 3), dtype=bool))[:, 1:-1]
+        grown[0] = grown[: min(2, len(grown))].any(axis=0).any()  # psi = 0: one direction
+        self._shaft_table, self._psi_step, self._az_step = grown, step, 2 * math.pi / azimuths
         return min(top, best + step) if best >= 0 else 0.0
+
+    def _shaft_free_direction(self, u: np.ndarray) -> np.ndarray:
+        """Bool per shaft direction (N, 3): near a direction whose shaft at the minimum depth is free."""
+        psi = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
+        i = np.minimum(np.rint(psi / self._psi_step).astype(np.intp), len(self._shaft_table) - 1)
+        j = np.rint(np.arctan2(u[:, 1], u[:, 0]) / self._az_step).astype(np.intp) % self._shaft_table.shape[1]
+        return self._shaft_table[i, j]
 
     # -- configurations ------------------------------------------------------------------
     def _families(self, q: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -190,7 +207,10 @@ class CollisionSearch:
         sbv, cbv = np.sin(beta[ti, cj])[:, None], np.cos(beta[ti, cj])[:, None]
         u = cbv * qv + sbv * w
         e = sbv * qv - cbv * w
-        # Round-robin order per tip (tips' configs interleaved: diverse ones first).
+        # Round-robin order per tip (tips' configs interleaved: diverse ones first); shaft
+        # directions that are not free at the minimum depth are dropped.
+        keep = self._shaft_free_direction(u)
+        ti, cj, k, u, e = ti[keep], cj[keep], k[keep], u[keep], e[keep]
         order = np.lexsort((np.mod(k * 0.6180339887 + cj * 0.7548776662, 1.0), ti))
         return ti[order], cj[order], d[ti, cj][order], u[order], e[order]
 
