@@ -41,12 +41,14 @@ CUP = ROOT / "examples" / "cup_3holes.toml"
 
 
 def best_of(fn, repeats=2):
+    """Best wall time, the CPU time of that run (the machine is shared) and the result."""
     times, result = [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), result
+        times.append((time.perf_counter() - t0, time.process_time() - c0))
+    wall, cpu = min(times)
+    return wall, cpu, result
 
 
 def timing() -> None:
@@ -54,7 +56,7 @@ def timing() -> None:
     lesion = load_lesion(EXAMPLE, hole=sc.hole(), voxel=0.5e-3)
     settings = CollisionSettings.from_scenario(sc)
     limits = ReachLimits.from_scenario(sc)
-    t_tip, rep = best_of(lambda: reach(sc, lesion, collision=False))
+    t_tip, c_tip, rep = best_of(lambda: reach(sc, lesion, collision=False))
     for name, mask in (("example", None),
                        ("example + free-space void", _box_mask(sc.hole(), (-30, -30, 3), (30, 30, 75), 0.5e-3,
                                                                lesion))):
@@ -62,13 +64,13 @@ def timing() -> None:
             return collision_reach(settings, sc.sdm(), limits, lesion, list(rep.holes), rep.cutter_radius,
                                    free_space=mask)
 
-        t_col, cr = best_of(run)
+        t_col, c_col, cr = best_of(run)
         searched = [h.index for h in cr.holes if h.message is None]
         fr = ", ".join(f"hole {h.index}: {h.reachable.mean() * 100:.1f} % "
                        f"(rigid {h.rigid_reachable.mean() * 100:.1f} %)" for h in cr.holes)
         print(f"{name}: {lesion.volume * 1e6:.1f} mL, {lesion.voxel_count} voxels, holes searched {searched}")
-        print(f"  tip-only reach {t_tip:.2f} s; collision-aware part {t_col:.2f} s; "
-              f"whole {t_tip + t_col:.2f} s (target <= 20 s)")
+        print(f"  tip-only reach {t_tip:.2f} s (CPU {c_tip:.2f} s); collision-aware part {t_col:.2f} s "
+              f"(CPU {c_col:.2f} s); whole {t_tip + t_col:.2f} s, CPU {c_tip + c_col:.2f} s (target <= 20 s)")
         print(f"  collision-free: {fr}")
 
 

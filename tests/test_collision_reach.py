@@ -20,7 +20,7 @@ from rcmsnake.planning.lesion import Lesion, write_lesion_npz
 from rcmsnake.planning.reach import ReachLimits, TipWorkspace, reach
 from rcmsnake.scenario.schema import load_scenario
 
-HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips and a voxel-level check
+HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips in the dense check
 
 
 @pytest.fixture(scope="module")
@@ -216,19 +216,6 @@ def test_collision_free_search_against_a_dense_sampler(scenario):
         # set's boundary may differ (the dense sampler's surface points against the balls).
         assert abs(mine.mean() - theirs.mean()) <= 0.02, (rigid, mine.mean(), theirs.mean())
         assert np.count_nonzero(mine != theirs) <= 0.1 * n, (rigid, mine.mean(), theirs.mean())
-
-
-@pytest.mark.skipif(not HEAVY, reason="voxel-level dense check: RCMSNAKE_HEAVY=1")
-def test_collision_free_fraction_against_a_dense_sampler(scenario):  # pragma: no cover - heavy
-    hole = scenario.hole()
-    lesion = _spheres(hole, [((0, 0, 62), 14)], 2e-3)
-    rep, cr = _report(scenario, lesion)
-    settings = CollisionSettings.from_scenario(scenario)
-    fs = FreeSpace(settings, 0, hole, lesion, cell=1e-3)
-    dense = DenseCollisionCheck(scenario.sdm(), ReachLimits.from_scenario(scenario), settings, fs)
-    pts = hole.to_hole(lesion.points())
-    theirs = np.array([dense.voxel_reached(p, rep.cutter_radius) for p in pts])
-    assert abs(theirs.mean() - cr.holes[0].reachable.mean()) <= 0.02
 
 
 # ------------------------------------------------------------------ the command

@@ -85,8 +85,8 @@ class CollisionSearch:
     """
 
     def __init__(self, space: FreeSpace, body: BodyModel, limits: ReachLimits, *, rigid: bool = False,
-                 cables: int = 201, cables_per_tip: int = 12, gamma_step: float = 0.5e-3,
-                 max_gammas: int = 16) -> None:
+                 cables: int = 201, cables_per_tip: int = 24, gamma_step: float = 0.25e-3,
+                 max_gammas: int = 32) -> None:
         self.space, self.body, self.limits, self.rigid = space, body, limits, rigid
         s = space.settings
         self.shaft_radius = s.shaft_radius
@@ -157,22 +157,17 @@ class CollisionSearch:
         qh = q / np.maximum(r, 1e-12)[:, None]
         cos_t = np.clip(qh[:, 2], -1.0, 1.0)
         sin_t = np.sqrt(np.maximum(1.0 - cos_t**2, 0.0))
-        ax = np.abs(self.tx)[None, :]
-        q2 = r[:, None] ** 2 - ax**2
+        ax = np.abs(self.tx)
+        q2 = r[:, None] ** 2 - (ax * ax)[None, :]
         with np.errstate(invalid="ignore"):
             d = np.sqrt(q2) - self.tz[None, :]
-            sb = ax / r[:, None]
-        cb = np.sqrt(np.maximum(1.0 - sb**2, 0.0))
-        ok = (q2 > 0) & (d >= lim.min_depth) & (d <= lim.max_depth)
-        theta = np.arccos(cos_t)[:, None]
-        beta = np.arcsin(np.clip(sb, 0.0, 1.0))
-        ok &= np.abs(theta - beta) <= self.psi_max + 1e-12
-        den = sb * sin_t[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            kappa = (math.cos(self.psi_max) - cb * cos_t[:, None]) / den
-        gmax = np.where(den > 1e-12, np.arccos(np.clip(kappa, -1.0, 1.0)), math.pi)
+        tip_i, cab_j = np.nonzero((q2 > 0) & (d >= lim.min_depth) & (d <= lim.max_depth))
+        # The cone about the tip direction must meet the tilt limit: |theta - beta| <= psi_max.
+        theta_q = np.arccos(cos_t)
+        beta_p = np.arcsin(np.clip(ax[cab_j] / r[tip_i], 0.0, 1.0))
+        fit = np.abs(theta_q[tip_i] - beta_p) <= self.psi_max + 1e-12
+        tip_i, cab_j = tip_i[fit], cab_j[fit]
         # Spread at most cables_per_tip of each tip's admissible cables.
-        tip_i, cab_j = np.nonzero(ok)
         if len(tip_i) == 0:
             empty = np.zeros(0, dtype=np.intp)
             return empty, empty, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
@@ -183,7 +178,14 @@ class CollisionSearch:
         keep = (rank * take) // n_i != ((rank - 1) * take) // n_i  # evenly spaced picks
         keep |= rank == 0
         tip_i, cab_j = tip_i[keep], cab_j[keep]
-        dd, gm, bb = d[tip_i, cab_j], gmax[tip_i, cab_j], beta[tip_i, cab_j]
+        dd = d[tip_i, cab_j]
+        sb = ax[cab_j] / r[tip_i]
+        bb = np.arcsin(np.clip(sb, 0.0, 1.0))
+        cb = np.sqrt(np.maximum(1.0 - sb * sb, 0.0))
+        den = sb * sin_t[tip_i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kappa = (math.cos(self.psi_max) - cb * cos_t[tip_i]) / den
+        gm = np.where(den > 1e-12, np.arccos(np.clip(kappa, -1.0, 1.0)), math.pi)
         reach_far = dd * np.sin(bb) + np.abs(self.tx[cab_j]) + 1e-3
         n_g = np.clip(np.ceil(2 * gm * reach_far / self.gamma_step).astype(np.intp) + 1, 1, self.max_gammas)
         n_g = np.where(gm < 1e-12, 1, n_g)
@@ -204,7 +206,7 @@ class CollisionSearch:
         a /= np.linalg.norm(a, axis=1)[:, None]
         b = np.cross(qv, a)
         w = np.cos(gamma)[:, None] * a + np.sin(gamma)[:, None] * b
-        sbv, cbv = np.sin(beta[ti, cj])[:, None], np.cos(beta[ti, cj])[:, None]
+        sbv, cbv = np.sin(bb[rep])[:, None], np.cos(bb[rep])[:, None]
         u = cbv * qv + sbv * w
         e = sbv * qv - cbv * w
         # Round-robin order per tip (tips' configs interleaved: diverse ones first); shaft
@@ -335,7 +337,7 @@ class CollisionReach:
 
     Attributes:
         settings: The collision geometry.
-        holes: One :class:`CollisionHoleReach` per hole, by index.
+        holes: One :class:`CollisionHoleReach` per hole given (in their order).
         usable: Indices of the holes the arm can use (the union is over these).
         union: Greedy order of the usable holes with the cumulative collision-free fraction.
         body_length_error: (min, max) arc length minus the SDM's length over the cable range [m].
@@ -347,8 +349,15 @@ class CollisionReach:
     union: tuple[tuple[int, float], ...]
     body_length_error: tuple[float, float]
 
+    def hole(self, index: int) -> CollisionHoleReach:
+        """The result of hole ``index``."""
+        for h in self.holes:
+            if h.index == index:
+                return h
+        raise InputError(f"no collision-aware result for hole {index!r}")
+
     def union_masks(self) -> dict[str, np.ndarray]:
-        hs = [self.holes[i] for i in self.usable]
+        hs = [self.hole(i) for i in self.usable]
         any_ = np.zeros_like(self.holes[0].reachable)
         out = {"reachable": any_.copy(), "rigid_reachable": any_.copy(), "cup_reachable": any_.copy(),
                "tip_reachable_any": any_.copy()}
@@ -380,7 +389,7 @@ class CollisionReach:
     def annotate(self, data: dict[str, Any]) -> dict[str, Any]:
         """Add the collision keys to a ``reach.json`` dict: per hole and ``collision`` (union)."""
         for entry in data["holes"]:
-            entry.update(self.holes[entry["index"]].to_json())
+            entry.update(self.hole(entry["index"]).to_json())
         data["collision"] = self.to_json()
         return data
 
@@ -441,7 +450,8 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
                                           settings.epsilon(h.index), cup_lim, tilt, space.channel_depth,
                                           None, lesion.voxel_volume))
     usable = tuple(h.index for h in holes if h.arm_reachable)
-    union = _greedy([results[i] for i in usable])
+    by_index = {r.index: r for r in results}
+    union = _greedy([by_index[i] for i in usable])
     return CollisionReach(settings, tuple(results), usable, union, (float(err.min()), float(err.max())))
 
 
