@@ -14,6 +14,7 @@ from dense_collision import DenseCollisionCheck
 from rcmsnake.cli import main
 from rcmsnake.errors import InputError, ScenarioError
 from rcmsnake.kinematics.body import BodyModel
+from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import Lesion, write_lesion_npz
@@ -247,13 +248,13 @@ def test_reach_command_reports_collisions_and_refuses_bad_masks(tmp_path, capsys
     capsys.readouterr()
     assert main(["reach", str(path), "--frame", "world", "--free-space", str(other), "--no-plots",
                  "--out", str(bad)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = without_feedback(capsys.readouterr().err).strip().splitlines()
     assert len(err) == 1 and err[0].startswith("rcmsnake: error:") and "another grid" in err[0]
     assert not bad.exists()
     # A body wider than the hole: one line, nothing written.
     toml = tmp_path / "wide.toml"
     toml.write_text("[collision]\nenabled = true\nsdm_diameter_mm = 9.0\n")
     assert main(["reach", str(path), str(toml), "--frame", "world", "--no-plots", "--out", str(bad)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = without_feedback(capsys.readouterr().err).strip().splitlines()
     assert len(err) == 1 and "wider than the hole" in err[0]
     assert not bad.exists()

@@ -34,8 +34,6 @@ from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
 from .kinematics.body import BodyModel
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
-from .planning.collision_reach import CollisionReach, collision_reach
-from .planning.freespace import CollisionSettings, FreeSpace
 from .outputs import (
     OutputDirectory,
     StderrReporter,
@@ -45,6 +43,8 @@ from .outputs import (
     write_simulation,
     write_sweep,
 )
+from .planning.collision_reach import CollisionReach, collision_reach
+from .planning.freespace import CollisionSettings, FreeSpace
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .reporting import SILENT, Reporter
