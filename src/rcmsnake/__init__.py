@@ -31,6 +31,7 @@ from .errors import (
     UnreachableError,
 )
 from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
+from .kinematics.body import BodyModel
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
 from .outputs import (
@@ -42,6 +43,8 @@ from .outputs import (
     write_simulation,
     write_sweep,
 )
+from .planning.collision_reach import CollisionReach, collision_reach
+from .planning.freespace import CollisionSettings, FreeSpace
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .reporting import SILENT, Reporter
@@ -90,4 +93,6 @@ __all__ = [
     # jobs (results, no files) and the face's writers
     "RunSetup", "SILENT", "Reporter", "StderrReporter", "SweepResult", "run_simulation", "run_sweep",
     "sweep", "write_reach", "write_simulation", "write_sweep",
+    # collision-aware reach (the body in free space)
+    "BodyModel", "CollisionReach", "CollisionSettings", "FreeSpace", "collision_reach",
 ]
