@@ -142,6 +142,16 @@ def _read_lesion(args: argparse.Namespace, scenario: Scenario, margin: float = 0
                        transform=args.transform, label=opts["label"])
 
 
+def _read_free_space(args: argparse.Namespace, scenario: Scenario) -> Lesion:
+    """The --free-space mask of ``reach``: the lesion's formats, frame and CT transform (0/1 mask)."""
+    from .planning.lesion import load_lesion
+
+    opts = scenario.data["lesion"]
+    return load_lesion(args.free_space, frame=opts["frame"], hole=scenario.hole(),
+                       voxel=opts["voxel_mm"] * 1e-3, to_world=opts["to_world"] or None,
+                       transform=args.transform)
+
+
 def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
     """The lesion, the scenario and the [lesion] options that ``reach`` and ``sweep`` share."""
     parser.add_argument("lesion",
@@ -177,13 +187,16 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
+    if args.collision or args.free_space:  # --free-space implies --collision
+        scenario = scenario.with_overrides(collision={"enabled": True})
     require_outputs(plots=not args.no_plots, viewer=False, reporter=reporter)
     out = Path(args.out)
     OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
     start = time.perf_counter()
     reporter.phase("reading", f"lesion {args.lesion}")
     lesion = _read_lesion(args, scenario)
-    report = reach(scenario, lesion, reporter=reporter)
+    free_space = _read_free_space(args, scenario) if args.free_space else None
+    report = reach(scenario, lesion, reporter=reporter, free_space=free_space)
     elapsed = time.perf_counter() - start
     write_reach(report, out, plots=not args.no_plots, reporter=reporter)
     if not args.quiet:
@@ -303,6 +316,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lesion_arguments(rch)
     rch.add_argument("--voxel-mm", type=float, metavar="H",
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
+    rch.add_argument("--collision", action="store_true",
+                     help="also report collision-aware reach: shaft and SDM body in free space "
+                          "(collision.enabled)")
+    rch.add_argument("--free-space", metavar="MASK",
+                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
+                          "lesion's grid); implies --collision")
     rch.add_argument("--out", default="results-reach", help="output directory (default: results-reach)")
     rch.add_argument("--no-plots", action="store_true", help="skip the figures")
     rch.add_argument("--quiet", action="store_true",
