@@ -20,9 +20,9 @@ from ..planning.paths import write_path_csv
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
 from ..simulation.plants import Plant
-from ..simulation.recorders import Recorder, TrajectoryCsv
+from ..simulation.recorders import Recorder
 from ..simulation.sensing import Sensor
-from ..simulation.sweep import SweepResult, run_sweep
+from ..simulation.sweep import SweepCsv, SweepResult, run_sweep
 from .directory import OutputDirectory, write_json
 from .runs import _reporter, require_outputs, write_trajectory_csv
 
@@ -54,12 +54,12 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
     require_outputs(plots=plots, viewer=viewer)  # before any work (silent: the CLI has said so)
     with outputs as tmp:
-        log = TrajectoryCsv(tmp / "trajectory.csv")
+        log = SweepCsv(tmp / "trajectory.csv")  # every segment, with its phase and hole
         try:
             result = run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
                                recorders=(log, *recorders), reporter=reporter)
         finally:
-            log.close()  # also when planning failed before the loop
+            log.finish()  # also when planning failed before the loop
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                           reporter=reporter)
     return replace(result, out_dir=Path(out_dir))
@@ -72,10 +72,32 @@ def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: 
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
     require_outputs(plots=plots, viewer=viewer)
     with outputs as tmp:
-        write_trajectory_csv(tmp / "trajectory.csv", result.samples, result.coverage["ticks"])
+        _write_sweep_csv(tmp / "trajectory.csv", result)
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                           reporter=reporter)
     return Path(out_dir)
+
+
+def _write_sweep_csv(path: Path, result: SweepResult) -> None:
+    """``trajectory.csv`` of a one-hole sweep from its log, as :class:`SweepCsv` streams it."""
+    from ..errors import InputError
+    from ..simulation.recorders import COLUMNS
+
+    segments = getattr(result, "segments", ())
+    if len(segments) != 1:
+        raise InputError(f"a sweep through {len(segments)} holes keeps the log of its first only: its "
+                         "trajectory.csv must be streamed (sweep(..., out_dir=...))")
+    s = result.samples
+    if len(s["t_s"]) != result.coverage["ticks"]:
+        write_trajectory_csv(path, s, result.coverage["ticks"])  # raises: the log is thinned
+    numeric = np.column_stack([s[c] for c in COLUMNS[:-1]]).tolist() if len(s["t_s"]) else []
+    log = SweepCsv(path)
+    log.hole = segments[0].plan.hole_index
+    try:
+        for row, status, cut in zip(numeric, s["status"], segments[0].cut.tolist()):
+            log.add_row((*row, status), cut)
+    finally:
+        log.finish()
 
 
 def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = True, viewer: bool = True,
@@ -83,7 +105,8 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
     """``path.csv``, ``metrics.json``, ``coverage.json``, ``lesion.npz``, the figures and the
     viewer of a sweep into ``directory`` (which already holds its ``trajectory.csv``)."""
     reporter.phase("writing", "path.csv, metrics.json, coverage.json, lesion.npz")
-    write_path_csv(directory / "path.csv", result.plan.points, frame="world")
+    plans = getattr(result, "plans", (result.plan,))
+    write_path_csv(directory / "path.csv", np.vstack([p.points for p in plans]), frame="world")
     write_json(directory / "metrics.json", result.metrics)
     write_json(directory / "coverage.json", result.coverage)
     write_sweep_lesion_npz(directory / "lesion.npz", result)
