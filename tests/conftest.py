@@ -215,3 +215,18 @@ def ellipsoid_npz(path, centre_mm=(2.0, -1.0, 66.0), semi_mm=(6.0, 5.0, 4.0), vo
     affine[:3, 3] = lo
     np.savez(path, mask=mask, affine=affine)
     return path
+
+
+def two_hole_lesion_npz(path):
+    """A ``pocket`` lesion (seed 0, scale 0.7, 1 mm voxels) as a world-frame ``.npz`` that
+    ``--hole auto`` sweeps through two holes (1 then 2) of ``examples/cup_3holes.toml``, in
+    a few seconds (tests/test_sweep_segments.py checks that it takes two)."""
+    from pathlib import Path
+
+    from rcmsnake.planning.lesion import write_lesion_npz
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.scenario.schema import load_scenario
+
+    cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+    write_lesion_npz(path, class_lesion("pocket", cup.hole(), seed=0, scale=0.7, voxel_mm=1.0))
+    return path

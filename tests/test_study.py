@@ -285,7 +285,7 @@ def test_a_sweep_job_gives_its_coverage_and_keeps_its_run(tmp_path):
     m = out.metrics
     assert m["sweep.hole_index"] == 0 and m["sweep.cutter_radius_mm"] == 2.0
     assert 0.0 < m["sweep.achieved_fraction"] <= 1.0 and 0.0 < m["sweep.reachable_fraction"] <= 1.0
-    assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.lanes"] >= 1
+    assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.holes.0.lanes"] >= 1
     assert all(isinstance(v, (bool, int, float, str)) or v is None for v in m.values())
     assert out.result.coverage["achieved_fraction"] == m["sweep.achieved_fraction"]  # kept for the face
     from rcmsnake.outputs.sweeps import write_sweep
@@ -293,3 +293,52 @@ def test_a_sweep_job_gives_its_coverage_and_keeps_its_run(tmp_path):
     written = write_sweep(out.result, tmp_path / "run", plots=False, viewer=False)
     coverage = json.loads((written / "coverage.json").read_text())
     assert coverage["achieved_fraction"] == m["sweep.achieved_fraction"]
+
+
+def test_a_multi_hole_sweep_job_keeps_every_segment_in_its_run_folder(tmp_path):
+    """A study's kept sweep through two holes (the result pickled as from a worker) writes
+    the folder ``rcmsnake sweep`` writes: every segment in trajectory.csv, a hole column in
+    path.csv. Dask in this process (threads): the face is under test, not the cluster."""
+    import pickle
+
+    import distributed
+    from conftest import two_hole_lesion_npz
+
+    from rcmsnake.study.runner import Engine
+
+    two_hole_lesion_npz(tmp_path / "pocket.npz")
+    path = write_study(tmp_path, """
+    [study]
+    jobs = ["sweep"]
+    keep = "runs"
+    [scenario]
+    file = "cup.toml"
+    set = {"lesion.voxel_mm" = 1.0, "lesion.frame" = "world", "path.speed_mm_s" = 50.0}
+    [lesions]
+    files = ["pocket.npz"]
+    """)
+
+    def pickled(*args):
+        return pickle.loads(pickle.dumps(run_job(*args)))
+
+    client = distributed.Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None)
+    engine = Engine(client, None, "in-process")
+    try:
+        result = run_study(path, out=tmp_path / "out", engine=engine, plots=False, progress=False,
+                           function=pickled)
+    finally:
+        client.close()
+    assert (result.total, result.ok, result.failed) == (1, 1, 0)
+    (run,) = list((tmp_path / "out" / "runs").iterdir())
+    coverage = json.loads((run / "coverage.json").read_text())
+    holes = [h["hole_index"] for h in coverage["holes_used"]]
+    assert len(holes) == 2
+    rows = (run / "trajectory.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert header[-2:] == ["phase", "hole"] and len(rows) - 1 == coverage["ticks"]
+    t = [float(r.split(",")[0]) for r in rows[1:]]
+    assert all(b > a for a, b in zip(t, t[1:]))  # times run on across segments
+    assert sorted({int(r.rsplit(",", 1)[1]) for r in rows[1:]}) == sorted(holes)
+    path_rows = (run / "path.csv").read_text().splitlines()
+    assert path_rows[:2] == ["# frame = world", "x_mm,y_mm,z_mm,hole"]
+    assert sorted({int(r.rsplit(",", 1)[1]) for r in path_rows[2:]}) == sorted(holes)

@@ -24,7 +24,7 @@ from ..simulation.recorders import Recorder
 from ..simulation.sensing import Sensor
 from ..simulation.sweep import SweepCsv, SweepResult, run_sweep
 from .directory import OutputDirectory, write_json
-from .runs import _reporter, require_outputs, write_trajectory_csv
+from .runs import _reporter, require_outputs
 
 __all__ = ["KNOWN_FILES", "SWEEP_FILES", "sweep", "write_sweep", "write_sweep_files",
            "write_sweep_lesion_npz"]
@@ -68,7 +68,11 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
 def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: bool = True,
                 viewer: bool = True, reporter: Reporter = SILENT) -> Path:
     """Write a sweep's output directory from its result alone (``trajectory.csv`` from its
-    log: see :func:`~.runs.write_trajectory_csv`), whole or not at all."""
+    log, every segment, as streamed), whole or not at all.
+
+    Raises:
+        InputError: the result's log is thinned (a very long sweep: stream it instead).
+    """
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
     require_outputs(plots=plots, viewer=viewer)
     with outputs as tmp:
@@ -79,22 +83,20 @@ def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: 
 
 
 def _write_sweep_csv(path: Path, result: SweepResult) -> None:
-    """``trajectory.csv`` of a one-hole sweep from its log, as :class:`SweepCsv` streams it."""
+    """``trajectory.csv`` of a sweep from its log (every segment), as :class:`SweepCsv` streams it."""
     from ..errors import InputError
     from ..simulation.recorders import COLUMNS
 
-    segments = getattr(result, "segments", ())
-    if len(segments) != 1:
-        raise InputError(f"a sweep through {len(segments)} holes keeps the log of its first only: its "
-                         "trajectory.csv must be streamed (sweep(..., out_dir=...))")
-    s = result.samples
-    if len(s["t_s"]) != result.coverage["ticks"]:
-        write_trajectory_csv(path, s, result.coverage["ticks"])  # raises: the log is thinned
+    s, ticks = result.samples, result.coverage["ticks"]
+    if len(s["t_s"]) != ticks:
+        raise InputError(
+            f"the sweep's log holds {len(s['t_s'])} of its {ticks} ticks (thinned): its trajectory.csv "
+            "must be streamed during the run (sweep(..., out_dir=...) or a SweepCsv recorder)")
     numeric = np.column_stack([s[c] for c in COLUMNS[:-1]]).tolist() if len(s["t_s"]) else []
     log = SweepCsv(path)
-    log.hole = segments[0].plan.hole_index
     try:
-        for row, status, cut in zip(numeric, s["status"], segments[0].cut.tolist()):
+        for row, status, cut, hole in zip(numeric, s["status"], s["cut"].tolist(), s["hole"].tolist()):
+            log.hole = hole
             log.add_row((*row, status), cut)
     finally:
         log.finish()
@@ -106,7 +108,9 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
     viewer of a sweep into ``directory`` (which already holds its ``trajectory.csv``)."""
     reporter.phase("writing", "path.csv, metrics.json, coverage.json, lesion.npz")
     plans = getattr(result, "plans", (result.plan,))
-    write_path_csv(directory / "path.csv", np.vstack([p.points for p in plans]), frame="world")
+    # One polyline per hole: the hole column tells them apart (simulate --path refuses more than one).
+    write_path_csv(directory / "path.csv", np.vstack([p.points for p in plans]), frame="world",
+                   holes=np.concatenate([np.full(len(p.points), p.hole_index) for p in plans]))
     write_json(directory / "metrics.json", result.metrics)
     write_json(directory / "coverage.json", result.coverage)
     write_sweep_lesion_npz(directory / "lesion.npz", result)

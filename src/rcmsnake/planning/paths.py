@@ -393,7 +393,8 @@ def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
     ``# frame = hole`` or ``# frame = world`` (or ``# frame: world``) records the frame of
     the points. The header is
     required; columns may come in any order, names are case-insensitive,
-    extra columns are ignored and blank lines skipped. Consecutive duplicate points are
+    extra columns are ignored (but a ``hole`` column, a sweep's, must hold one value: a path
+    is one hole's) and blank lines skipped. Consecutive duplicate points are
     dropped. Every problem raises :class:`DataFileError` naming the file and the line:
     unreadable or binary file, missing column, empty or non-numeric or non-finite cell,
     no points, more than 1e6 rows, values that look like metres (every |coordinate| <
@@ -464,6 +465,8 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
     rows: list[int] = []
     n_data = 0
     prev: tuple[float, float, float] | None = None
+    hole_col: int | None = None  # a sweep's path.csv: the hole of each point (one polyline a hole)
+    hole: str | None = None
     try:
         for cells in reader:
             line = reader.line_num
@@ -479,6 +482,7 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
             if header is None:
                 header = [c.strip().lower() for c in cells]
                 cols = _columns(p, line, header)
+                hole_col = header.index("hole") if header.count("hole") == 1 else None
                 continue
             n_data += 1
             if n_data > MAX_CSV_ROWS:
@@ -500,6 +504,14 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
                 if not math.isfinite(value):
                     raise _fail(p, line, f"column {name!r}: non-finite value {cell[:40]!r}")
                 xyz.append(value)
+            if hole_col is not None and hole_col < len(cells):
+                cell = cells[hole_col].strip()
+                if hole is None:
+                    hole = cell
+                elif cell != hole:
+                    raise _fail(p, line, f"the path changes from hole {hole} to hole {cell} (column 'hole'): "
+                                         "a sweep through several holes is one path a hole, with the "
+                                         "tool withdrawn between them; keep one hole's rows")
             point = (xyz[0], xyz[1], xyz[2])
             if point == prev:
                 continue
@@ -539,11 +551,14 @@ def _all_numbers(cells: list[str]) -> bool:
     return True
 
 
-def write_path_csv(path: str | os.PathLike[str], points_m: object, *, frame: str | None = None) -> Path:
+def write_path_csv(path: str | os.PathLike[str], points_m: object, *, frame: str | None = None,
+                   holes: object = None) -> Path:
     """Write a path [m] to a CSV with columns ``x_mm,y_mm,z_mm``, atomically; return the path.
 
     ``frame`` ("hole" or "world"), when given, is recorded in a first line ``# frame = ...``,
-    which ``rcmsnake simulate --path`` reads. The file is written to a temporary file in the
+    which ``rcmsnake simulate --path`` reads. ``holes`` (N,) ints, when given, adds a column
+    ``hole``: the hole each point is reached through (a sweep's segments; a reader refuses
+    a file of more than one hole). The file is written to a temporary file in the
     same directory and moved into place, so a reader never sees a partial file.
     """
     if frame is not None and frame not in PATH_FRAMES:
@@ -553,8 +568,16 @@ def write_path_csv(path: str | os.PathLike[str], points_m: object, *, frame: str
         raise InputError(f"path points reach {np.abs(pts).max():g} m; pass metres, not mm")
     p = Path(path)
     lines = [f"# frame = {frame}\n"] if frame is not None else []
-    lines.append("x_mm,y_mm,z_mm\n")
-    lines += [f"{x:.6f},{y:.6f},{z:.6f}\n" for x, y, z in (pts * 1000.0).tolist()]
+    if holes is None:
+        lines.append("x_mm,y_mm,z_mm\n")
+        lines += [f"{x:.6f},{y:.6f},{z:.6f}\n" for x, y, z in (pts * 1000.0).tolist()]
+    else:
+        h = np.asarray(holes)
+        if h.shape != (pts.shape[0],) or not np.issubdtype(h.dtype, np.integer) or (h < 0).any():
+            raise InputError(f"holes must be {pts.shape[0]} non-negative integers (one a point), "
+                             f"got {h.dtype} {h.shape}")
+        lines.append("x_mm,y_mm,z_mm,hole\n")
+        lines += [f"{x:.6f},{y:.6f},{z:.6f},{k}\n" for (x, y, z), k in zip((pts * 1000.0).tolist(), h.tolist())]
     with atomic_file(p, what="path file") as fh:
         fh.writelines(lines)
     return p

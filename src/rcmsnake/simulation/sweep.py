@@ -46,13 +46,14 @@ from ..planning.lesion import Lesion
 from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
 from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
+from . import loop
 from .loop import build_run, run_loop, run_metrics, standard_recorders, with_parts
 from .plants import Plant
-from .recorders import COLUMNS, Recorder, TickRecord
+from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord
 from .sensing import Sensor
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
-__all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepResult", "plan_holes", "run_sweep",
+__all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes", "run_sweep",
            "sweep_summary"]
 
 SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
@@ -75,7 +76,10 @@ class SweepResult:
         planned_removed_at: The same for the planned paths.
         reachable: Voxels within the cutter radius of a reachable tip position through a
             hole used (grid shape); cuttable: the same within the over-cut tolerance.
-        samples: The first segment's logged columns (thinned), as ``SimulationResult.samples``.
+        samples: Every segment's logged columns, as ``SimulationResult.samples`` (every
+            tick, or an evenly thinned subset of at most 20000 rows on very long sweeps;
+            ``t_s`` runs on across segments as in ``trajectory.csv``) plus ``hole`` (int
+            array: the segment's hole) and ``cut`` (bool array: the cutter was on).
         tip_errors: Every tick's tip error [m]; times: every tick's time [s] (all segments).
         out_dir: Where the outputs went (None if not written).
     """
@@ -128,6 +132,43 @@ class TipPath:
 
     def close(self) -> None:
         pass
+
+
+class SweepLog(FigureSamples):
+    """The in-memory log of a whole sweep (:attr:`SweepResult.samples`): every segment's
+    rows as :class:`SweepCsv` writes them (times run on), each with its hole and phase,
+    thinned over the sweep's ticks as ``run_simulation``'s log is over a run's."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(limit)
+        self.k = 0  # ticks of the sweep so far (a segment's ``rec.k`` restarts at 0)
+        self.holes: list[int] = []
+        self.cuts: list[bool] = []
+        self.offset, self.hole, self.tips = 0.0, 0, None
+
+    def segment(self, offset: float, hole: int, tips: TipPath) -> SweepLog:
+        self.offset, self.hole, self.tips = offset, hole, tips
+        return self
+
+    def record(self, rec: TickRecord) -> None:
+        k, self.k = self.k, self.k + 1
+        if k % self.stride:
+            return
+        row = rec.row
+        self.rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
+        self.qs.append(rec.true_state.q)
+        self.holes.append(self.hole)
+        self.cuts.append(self.tips.cut[-1])
+        if len(self.rows) >= self.limit:
+            self.rows, self.qs = self.rows[::2], self.qs[::2]
+            self.holes, self.cuts = self.holes[::2], self.cuts[::2]
+            self.stride *= 2
+
+    def arrays(self) -> dict[str, Any]:
+        out = super().arrays()
+        out["hole"] = np.array(self.holes, dtype=np.int16)
+        out["cut"] = np.array(self.cuts, dtype=bool)
+        return out
 
 
 class SweepCsv:
@@ -303,20 +344,20 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
     reporter.phase("settling", "onto each plan's start")
     runs = [_segment_run(scenario, plan, plant, sensors) for plan in plans]
-    segments, offset, first_samples = [], 0.0, None
+    segments, offset = [], 0.0
+    log = SweepLog(loop._SAMPLE_LIMIT)
     for plan, (sc, run) in zip(plans, runs):
         tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
-        for rec in recorders:
+        for rec in (log, *recorders):
             if hasattr(rec, "segment"):
                 rec.segment(offset, plan.hole_index, tips)
         reporter.phase("simulating", f"hole {plan.hole_index}: {run.ticks} ticks at "
                        f"{1.0 / run.controller.dt:g} Hz")
-        stats, samples, standard = standard_recorders(run, reporter, tips, *recorders)
+        stats, _, standard = standard_recorders(run, reporter, tips, log, *recorders)
         run_loop(run, standard)
         metrics = run_metrics(sc, run, stats)
         segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
                                 np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
-        first_samples = first_samples or samples.arrays()
         offset += run.ticks * run.controller.dt
     reporter.phase("coverage", "swept volume of the true tip")
     rep = coverage_report(scenario, lesion, field, report, segments)
@@ -334,13 +375,14 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     times = np.concatenate([s.times[1:] for s in segments])
     # The admissible grids served the coverage; the result stays small (it may be pickled).
     plans = [replace(p, admissible=None) for p in plans]
-    # The true tip paths served it too: the log (samples) and tip_errors keep the rest.
+    # The true tip paths served it too: the log (samples) and tip_errors keep the rest; the
+    # log's phases are the segments' (cut) when it is complete.
     empty = np.zeros((0, 3))
     segments = [replace(s, plan=p, tips=empty, times=s.times[[0, -1]], errors=np.zeros(0))
                 for s, p in zip(segments, plans)]
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
-                       first_samples, errors, times)
+                       log.arrays(), errors, times)
 
 
 def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
