@@ -577,7 +577,8 @@ def write_path_csv(path: str | os.PathLike[str], points_m: object, *, frame: str
             raise InputError(f"holes must be {pts.shape[0]} non-negative integers (one a point), "
                              f"got {h.dtype} {h.shape}")
         lines.append("x_mm,y_mm,z_mm,hole\n")
-        lines += [f"{x:.6f},{y:.6f},{z:.6f},{k}\n" for (x, y, z), k in zip((pts * 1000.0).tolist(), h.tolist())]
+        mm = (pts * 1000.0).tolist()
+        lines += [f"{x:.6f},{y:.6f},{z:.6f},{k}\n" for (x, y, z), k in zip(mm, h.tolist())]
     with atomic_file(p, what="path file") as fh:
         fh.writelines(lines)
     return p

@@ -53,8 +53,8 @@ from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord
 from .sensing import Sensor
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
-__all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes", "run_sweep",
-           "sweep_summary"]
+__all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes",
+           "run_sweep", "sweep_summary"]
 
 SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
 """``trajectory.csv`` of a sweep: ``simulate``'s columns, the tick's phase (``cut`` or
