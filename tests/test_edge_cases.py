@@ -213,8 +213,16 @@ def test_target_on_the_tip_with_the_shaft_exactly_on_the_rcm_commands_zero(base,
     assert np.linalg.norm(closest - rcm) < 1e-15  # u = 0
     result = controller.step(state, state.tip.copy())
     assert result.status is StepStatus.OK
-    assert np.array_equal(result.dq, np.zeros(7)), result.dq
+    # The tip error is zero by construction (the target is the tip's own copy). dq is exactly
+    # zero only without the centring task: then the QP's linear term is exactly zero and
+    # dq = 0 is feasible, so the solver returns 0. The centring task pulls on the shaft's
+    # distance u from the RCM, which the set-up leaves at rounding level (< 1e-15 m here,
+    # its size depends on the CPU's SIMD kernels), so dq is at rounding level too.
     assert result.tip_error == 0.0
+    if centering:
+        assert np.max(np.abs(result.dq)) <= 1e-12, result.dq
+    else:
+        assert np.array_equal(result.dq, np.zeros(7)), result.dq
 
 
 def test_the_rcm_polygon_rows_are_well_defined_when_u_is_zero(base):

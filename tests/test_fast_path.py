@@ -1,10 +1,15 @@
 """The compiled step agrees with the Python path; whatever it does not cover falls back.
 
-Every comparison runs both paths on the same input: ``controller.step`` (compiled where
-covered) against ``controller._step_python`` (the reference). They must agree exactly on
-``dq`` (asserted to 1e-12, and in practice bit for bit), the status, the halvings, the
-message and the new state; the compiled path must really have run (a
-:class:`CompiledStepResult`), and a fallback really have fallen back.
+Every comparison runs both paths on the same input, in the same process: ``controller.step``
+(compiled where covered) against ``controller._step_python`` (the reference). They must agree
+exactly on ``dq`` (asserted to 1e-12, and bit for bit), the status, the halvings, the message
+and the new state; the compiled path must really have run (a :class:`CompiledStepResult`),
+and a fallback really have fallen back. Bit identity holds within one process only: the C
+step reproduces the rounding of the numpy kernels that the same process selected for its
+CPU; nothing here compares with numbers made on another machine.
+
+The module skips (with the reason) when the compiled step is not built or is switched off
+with ``RCMSNAKE_FAST=0``.
 """
 
 from __future__ import annotations
@@ -33,7 +38,14 @@ from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import ConstantCurvatureSDM
 from rcmsnake.planning.paths import Reference
 
-pytestmark = pytest.mark.skipif(not compiled.available(), reason="compiled extension not built")
+# Every test here compares the compiled step with the Python path, so none has a meaning
+# without it: skip (CI separately fails when the extension was not built; see .ci/run).
+pytestmark = [
+    pytest.mark.skipif(not compiled.available(), reason="compiled extension not built (no C compiler at "
+                       "install): every step runs on the Python path"),
+    pytest.mark.skipif(compiled.available() and not compiled.enabled(),
+                       reason="compiled step switched off (RCMSNAKE_FAST=0): every step runs on the Python path"),
+]
 
 STATE_FIELDS = ("q", "tip", "axis", "axis_point", "snake_base", "tip_jacobian", "arm_jacobian")
 
