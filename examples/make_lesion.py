@@ -1,8 +1,11 @@
 """Make a synthetic lesion mesh (STL, mm) for `rcmsnake reach` / `rcmsnake sweep`.
 
-    python examples/make_lesion.py                       # examples/lesion_lobed.stl (the example)
+    python examples/make_lesion.py --out my_lesion.stl   # the example's shape (lesion_lobed.stl)
     python examples/make_lesion.py --shape multilobe --centre-mm 0 5 58 --volume-ml 6 --seed 3 \\
         --out /tmp/lesion.stl
+
+``--out`` is required, so a run never replaces the shipped example by accident (regenerate
+it on purpose with ``--out examples/lesion_lobed.stl``).
 
 The example lesion is a lobed blob of 10 mL centred 50 mm behind hole 0 (hole frame), so part
 of it lies in the dead zone right behind the cup: with the default insertion window the tip
@@ -30,7 +33,8 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--volume-ml", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tilt-deg", type=float, default=0.0)
-    parser.add_argument("--out", type=Path, default=EXAMPLE)
+    parser.add_argument("--out", type=Path, required=True,
+                        help=f"STL file to write (the shipped {EXAMPLE.name} is the defaults' shape)")
     args = parser.parse_args(argv)
     mesh = lesion_mesh(args.shape, centre_mm=args.centre_mm, volume_ml=args.volume_ml, seed=args.seed,
                        tilt_deg=args.tilt_deg)

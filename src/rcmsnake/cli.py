@@ -52,9 +52,9 @@ _FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def _require_matplotlib() -> None:
-    from .viz.figures import matplotlib_figure
+    from .extras import require
 
-    matplotlib_figure()
+    require("figures")
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
@@ -70,7 +70,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         from .calibration.figures import plot_fig4
 
         plot_fig4(fit, fit.data, args.plot, constant_curvature=cc)
-    fit.model.save(args.out)  # last: a failure above leaves no calibration file behind
+    fit.model.save(args.out, inputs=[("calibration data", args.data)])  # last: a failure above leaves no file
     print(fit.summary())
     print(f"constant-curvature model (35 mm arc) for comparison: rms x {cc_x:.4f} mm, z {cc_z:.4f} mm")
     print(f"calibration written to {args.out}")
@@ -99,6 +99,14 @@ def _lesion_overrides(args: argparse.Namespace) -> dict[str, object]:
     return {k: v for k, v in keys.items() if v is not None}
 
 
+def _lesion_parts(path: str) -> tuple[str, ...]:
+    """The optional part reading this lesion file needs (mesh, NIfTI), if any."""
+    from .extras import lesion_part
+
+    part = lesion_part(path)
+    return (part,) if part else ()
+
+
 def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
     """The lesion, the scenario and the [lesion] options that ``reach`` and ``sweep`` share."""
     parser.add_argument("lesion",
@@ -117,6 +125,7 @@ def _cmd_reach(args: argparse.Namespace) -> int:
 
     from .planning.lesion import load_lesion
     from .planning.reach import REACH_FILES, reach, reach_summary, write_reach
+    from .provenance import scenario_inputs
     from .scenario.schema import load_scenario
     from .simulation.loop import require_outputs
     from .simulation.outputs import OutputDirectory
@@ -125,16 +134,18 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
-    require_outputs(plots=not args.no_plots, viewer=False)
+    require_outputs(plots=not args.no_plots, viewer=False, parts=_lesion_parts(args.lesion))
     out = Path(args.out)
-    OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
+    inputs = [("scenario", args.scenario)] if args.scenario else []
+    # checks --out before any work: a bad one (or one holding the lesion) writes nothing
+    OutputDirectory(out, known=REACH_FILES, inputs=[args.lesion, *(p for _, p in inputs)])
     opts = scenario.data["lesion"]
     start = time.perf_counter()
     lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
                          voxel=opts["voxel_mm"] * 1e-3)
     report = reach(scenario, lesion)
     elapsed = time.perf_counter() - start
-    write_reach(report, out, plots=not args.no_plots)
+    write_reach(report, out, plots=not args.no_plots, inputs=scenario_inputs(scenario))
     if not args.quiet:
         print(reach_summary(report))
         print(f"reach computed in {elapsed:.2f} s; outputs written to {out}/")
@@ -155,6 +166,7 @@ def _hole_argument(text: str) -> int | str:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .planning.lesion import load_lesion
+    from .provenance import scenario_inputs
     from .scenario.schema import load_scenario
     from .simulation.loop import require_outputs
     from .simulation.outputs import OutputDirectory
@@ -170,8 +182,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["path"] = {"speed_mm_s": args.speed}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
-    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer)
-    OutputDirectory(args.out, known=KNOWN_FILES)  # checks before any work: a bad --out writes nothing
+    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
+                    parts=("sweep", *_lesion_parts(args.lesion)))
+    # checks before any work: a bad --out (or one holding the lesion) writes nothing
+    OutputDirectory(args.out, known=KNOWN_FILES, announce=False,
+                    inputs=[args.lesion, *(p for _, p in scenario_inputs(scenario))])
     if hole != "auto":
         scenario.hole_table(hole)
     opts = scenario.data["lesion"]
@@ -200,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rcmsnake",
         description="Control of a UR5 + snake-like manipulator through a remote center of motion.",
     )
+    parser.add_argument("--version", action=_Version,
+                        help="print the version (and the git commit when run from a checkout)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="run a scenario (default: the paper's set-up)")
@@ -261,6 +278,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Version(argparse.Action):
+    """``--version``: the version line, computed only when asked for (it may run git)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from .provenance import version_line
+
+        print(version_line())
+        parser.exit()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rcmsnake`` console script."""
     parser = build_parser()
@@ -276,6 +308,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rcmsnake: interrupted", file=sys.stderr)
         return 130
+    except SystemExit as stop:
+        from .simulation.outputs import Terminated
+
+        if isinstance(stop, Terminated):  # SIGTERM during a run: its outputs were cleaned up
+            print("rcmsnake: terminated", file=sys.stderr)
+            return 143
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

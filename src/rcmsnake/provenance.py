@@ -56,7 +56,9 @@ def git_commit() -> tuple[str, bool] | None:
     """
     package = Path(__file__).resolve().parent
     root = package.parent.parent
-    if package.parent.name != "src" or not (root / "pyproject.toml").is_file() or not (root / ".git").exists():
+    if package.parent.name != "src" or not (root / "pyproject.toml").is_file():
+        return None
+    if not (root / ".git").exists():
         return None
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "HEAD"], capture_output=True,

@@ -682,7 +682,7 @@ def calibrate_file(
         parts.append(note)
     fit = replace(fit, model=replace(fit.model, source="; ".join(parts)))
     if json_path is not None:
-        fit.model.save(json_path)
+        fit.model.save(json_path, inputs=[("calibration data", csv_path)])
     return fit
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 from functools import cache
@@ -405,14 +405,20 @@ class SDMModel(_CableModel):
             raise DataFileError(f"{p}: cannot read calibration file: {err}") from err
         return _model_from_json(text, str(p))
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
+    def save(self, path: str | os.PathLike[str], *,
+             inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> Path:
         """Write this model as versioned JSON (units mm) atomically; return the path.
 
         Numbers are written as the decimal shift of each float's ``repr``, so :meth:`load`
-        gives back exactly this model (``==``) despite the m <-> mm conversion.
+        gives back exactly this model (``==``) despite the m <-> mm conversion. The file
+        records its :mod:`~rcmsnake.provenance` (the ``inputs``, e.g. the calibration data,
+        with their SHA-256); :meth:`load` ignores it.
         """
+        from ..provenance import provenance
+
         p = Path(path)
-        _atomic_write_text(p, _json_text(self._to_document()) + "\n")
+        document = {**self._to_document(), "provenance": _jsonable(provenance(inputs))}
+        _atomic_write_text(p, _json_text(document) + "\n")
         return p
 
     def _to_document(self) -> dict[str, Any]:

@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -602,19 +603,25 @@ REACH_FILES = ("reach.json", "reach_slices.png", "reach_holes.png")
 """The files ``rcmsnake reach`` writes into its output directory."""
 
 
-def write_reach(report: ReachReport, out_dir: str | os.PathLike[str], *, plots: bool = True) -> Path:
+def write_reach(report: ReachReport, out_dir: str | os.PathLike[str], *, plots: bool = True,
+                inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> Path:
     """Write ``reach.json`` (and the figures) into ``out_dir``, whole or not at all.
 
     Through :class:`~rcmsnake.simulation.outputs.OutputDirectory`: an existing ``out_dir``
-    holding files other than :data:`REACH_FILES` is refused (ScenarioError).
+    holding files other than :data:`REACH_FILES`, or the lesion file, is refused
+    (ScenarioError). ``reach.json``'s provenance names the lesion and the other ``inputs``
+    (role, path).
     """
+    from ..provenance import provenance
     from ..simulation.outputs import OutputDirectory
 
     out = Path(out_dir)
+    files = [("lesion", report.lesion.source), *inputs]
     try:
-        with OutputDirectory(out, known=REACH_FILES) as tmp:
+        with OutputDirectory(out, known=REACH_FILES, inputs=[p for _, p in files]) as tmp:
             with open(tmp / "reach.json", "w", encoding="utf-8") as fh:
-                json.dump(report.to_json(), fh, indent=2, allow_nan=False)
+                json.dump({**report.to_json(), "provenance": provenance(files)}, fh, indent=2,
+                          allow_nan=False)
                 fh.write("\n")
             if plots:
                 from ..viz.reach import plot_reach_bars, plot_reach_slices

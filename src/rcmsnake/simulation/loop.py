@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -39,6 +39,7 @@ from ..errors import ScenarioError, UnreachableError
 from ..kinematics.robot import CoupledRobot
 from ..planning.paths import Reference
 from ..planning.workspace import unreachable_points
+from ..provenance import scenario_inputs
 from ..scenario import Scenario, Setup
 from .faults import FaultInjector
 from .metrics import comparison_table
@@ -214,22 +215,27 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     """
     if out_dir is not None:
         require_outputs(plots=plots, viewer=viewer)  # a missing extra is found before the run
+    inputs = scenario_inputs(scenario)
+    outputs = None if out_dir is None else OutputDirectory(out_dir, known=OUTPUT_FILES,
+                                                            inputs=[p for _, p in inputs])
     run = build_run(scenario)
-    if out_dir is None:
+    if outputs is None:
         return _execute(scenario, run, None, progress)
-    with OutputDirectory(out_dir, known=OUTPUT_FILES) as tmp:
+    with outputs as tmp:
         result = _execute(scenario, run, tmp, progress)
-        write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name)
+        write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
+                      inputs=inputs)
     return replace(result, out_dir=Path(out_dir))
 
 
-def require_outputs(*, plots: bool, viewer: bool) -> None:
-    """Check that the figures' and the viewer's libraries are there (before a run)."""
-    if plots:
-        from ..viz.figures import matplotlib_figure
+def require_outputs(*, plots: bool, viewer: bool, parts: Iterable[str] = ()) -> None:
+    """Check, before a run, that the figures', the viewer's and any other ``parts``' packages
+    are installed: one error names every missing one (:func:`rcmsnake.extras.require`).
+    three.js is not needed here: a run that cannot get it writes all but the viewer."""
+    from ..extras import require
 
-        matplotlib_figure()
-    if viewer:
+    require(*(("figures",) if plots else ()), *(("viewer",) if viewer else ()), *parts)
+    if viewer:  # the packages are there: check that the arm meshes are in them
         from ..viz.viewer import require_viewer
 
         require_viewer()
@@ -356,16 +362,18 @@ def _settle(controller: Controller, q0: np.ndarray, target: np.ndarray,
 
 
 def write_outputs(result: SimulationResult, directory: Path, *, plots: bool = True,
-                  viewer: bool = False, name: str | None = None) -> None:
-    """Write ``metrics.json`` and (optionally) the figures and the viewer (titled ``name``) of
-    a run into ``directory`` (which already holds its ``trajectory.csv``)."""
-    write_json(directory / "metrics.json", result.metrics)
+                  viewer: bool = False, name: str | None = None,
+                  inputs: Iterable[tuple[str, str | Path]] = ()) -> None:
+    """Write ``metrics.json`` (its provenance naming the ``inputs`` (role, path)) and
+    (optionally) the figures and the viewer (titled ``name``) of a run into ``directory``
+    (which already holds its ``trajectory.csv``)."""
+    write_json(directory / "metrics.json", result.metrics, inputs=inputs)
     if plots:
         write_figures(result, directory)
     if viewer:
-        from ..viz.viewer import write_viewer
+        from ..viz.viewer import write_viewer_or_explain
 
-        write_viewer(directory, name=name)
+        write_viewer_or_explain(directory, name=name)
 
 
 def write_figures(result: SimulationResult, directory: Path) -> None:

@@ -2,25 +2,33 @@
 
 :class:`OutputDirectory` is a context manager: the run writes into a temporary directory
 beside the requested one; on success it is moved into place (replacing an earlier run's
-outputs), on any failure it is removed, with every parent directory the run created. A
-directory holding files that rcmsnake did not write is never replaced.
+outputs, which it announces on stderr), on any failure -- an error, Ctrl-C or SIGTERM -- it
+is removed, with every parent directory the run created. A directory holding files that
+rcmsnake did not write is never replaced, nor one holding an input file of the run.
+:func:`write_json` stamps every JSON document with its :mod:`~rcmsnake.provenance`.
 """
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import shutil
+import signal
+import sys
+import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from types import TracebackType
+from types import FrameType, TracebackType
+from typing import Any
 
 import numpy as np
 
 from ..errors import ScenarioError
+from ..provenance import PROVENANCE_KEY, provenance
 
-__all__ = ["OutputDirectory", "write_json"]
+__all__ = ["OutputDirectory", "Terminated", "write_json"]
 
 
 class OutputDirectory:
@@ -30,31 +38,58 @@ class OutputDirectory:
         path: The output directory to create or replace.
         known: The file names this kind of run writes; an existing ``path`` holding any other
             file is refused (a run replaces the whole directory).
+        inputs: The files the run reads; one inside ``path`` is refused (the run would
+            replace its own input).
+        announce: On entering, say on stderr which earlier run's outputs are being replaced
+            (``rcmsnake: replacing results/ from a run at ...``).
 
     Raises:
         ScenarioError: ``path`` is the working directory or one of its parents, exists and is
-            not a directory, or holds files rcmsnake did not write (checked on construction,
-            before any work).
+            not a directory, holds files rcmsnake did not write, or holds an input file
+            (checked on construction, before any work).
+
+    While the ``with`` block runs in the main thread, SIGTERM raises :class:`Terminated`
+    (a ``SystemExit(143)``)
+    (unless the program installed its own handler), so a terminated run is cleaned up like
+    an interrupted one: no temporary directory is left behind.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, known: Iterable[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, known: Iterable[str],
+                 inputs: Iterable[str | os.PathLike[str]] = (), announce: bool = True) -> None:
         self.path = Path(path)
         self.known = frozenset(known)
+        self.announce = announce
         _check_replaceable(self.path, self.known)
+        _check_inputs_outside(self.path, inputs)
         self._tmp: Path | None = None
         self._created: Path | None = None
+        self._sigterm: Any = None
 
     def __enter__(self) -> Path:
-        self._created = _first_missing(self.path.parent)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.parent / f".{self.path.name}.tmp-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
+        if self.announce and self.path.is_dir():
+            print(f"rcmsnake: replacing {self.path}/ from a run at {_written_at(self.path)}", file=sys.stderr)
+        self._sigterm = _terminate_as_exit()
+        try:
+            self._created = _first_missing(self.path.parent)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.parent / f".{self.path.name}.tmp-{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+        except BaseException:
+            _restore_sigterm(self._sigterm)
+            raise
         self._tmp = tmp
         return tmp
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        try:
+            self._finish(exc_type)
+        finally:
+            _restore_sigterm(self._sigterm)
+            self._sigterm = None
+
+    def _finish(self, exc_type: type[BaseException] | None) -> None:
         tmp, self._tmp = self._tmp, None
         if tmp is None:
             return
@@ -68,8 +103,13 @@ class OutputDirectory:
         _discard(tmp, self._created)
 
 
-def write_json(path: Path, data: object) -> None:
-    """``data`` as indented JSON (numpy scalars and arrays as numbers and lists)."""
+def write_json(path: Path, data: object, *,
+               inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> None:
+    """``data`` as indented JSON (numpy scalars and arrays as numbers and lists); a dict gets
+    a ``provenance`` object (version, commit, date, dependencies, the ``inputs`` (role, path)
+    with their SHA-256) unless it has one."""
+    if isinstance(data, dict) and PROVENANCE_KEY not in data:
+        data = {**data, PROVENANCE_KEY: provenance(inputs)}
     with open(path, "w", encoding="utf-8") as fh:
         json.dump(data, fh, indent=2, default=_json_default)
         fh.write("\n")
@@ -104,6 +144,60 @@ def _check_replaceable(out_dir: Path, known: frozenset[str]) -> None:
             f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
             "choose another --out, a run replaces the whole directory"
         )
+
+
+def _check_inputs_outside(out_dir: Path, inputs: Iterable[str | os.PathLike[str]]) -> None:
+    """A run replaces its output directory: refuse one that holds a file the run reads."""
+    resolved = out_dir.resolve()
+    for name in inputs:
+        if not name:
+            continue
+        p = Path(name).resolve()
+        if p == resolved or resolved in p.parents:
+            raise ScenarioError(
+                f"input file {name} lies inside the output directory {out_dir}/, which this run "
+                "replaces: move the file out of it or choose another --out"
+            )
+
+
+def _written_at(directory: Path) -> str:
+    """When the files of ``directory`` were last written (UTC), for the replacement notice."""
+    try:
+        stamps = [p.stat().st_mtime for p in directory.iterdir()] or [directory.stat().st_mtime]
+    except OSError:
+        return "an unknown time"
+    return datetime.datetime.fromtimestamp(max(stamps), datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+class Terminated(SystemExit):
+    """SIGTERM arrived while an output directory was being written (exit status 143)."""
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise Terminated(128 + signum)
+
+
+def _terminate_as_exit() -> Any:
+    """Make SIGTERM raise SystemExit (so ``with`` blocks clean up); return what to restore, or
+    None when left alone (not the main thread, or the program has its own handler)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    try:
+        if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+            return None
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except (ValueError, OSError, AttributeError):  # no SIGTERM here, or not allowed
+        return None
+    return signal.SIG_DFL
+
+
+def _restore_sigterm(previous: Any) -> None:
+    if previous is None:
+        return
+    try:
+        signal.signal(signal.SIGTERM, previous)
+    except (ValueError, OSError):
+        pass
 
 
 def _first_missing(directory: Path) -> Path | None:

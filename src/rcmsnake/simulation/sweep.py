@@ -35,6 +35,7 @@ from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
 from ..planning.paths import write_path_csv
 from ..planning.sweep import KIND_NAMES, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..provenance import scenario_inputs
 from ..scenario.schema import Scenario
 from .loop import build_run, require_outputs, run_loop, run_metrics, standard_recorders
 from .outputs import OutputDirectory, write_json
@@ -137,7 +138,9 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     Raises:
         ScenarioError, UnreachableError, InputError: nothing is written.
     """
-    outputs = OutputDirectory(out_dir, known=KNOWN_FILES) if out_dir is not None else None
+    inputs = [*scenario_inputs(scenario), ("lesion", lesion.source)]
+    outputs = (OutputDirectory(out_dir, known=KNOWN_FILES, inputs=[p for _, p in inputs])
+               if out_dir is not None else None)
     if out_dir is not None:
         require_outputs(plots=plots, viewer=viewer)  # before any work: a missing extra is found at once
     index, report = select_hole(scenario, lesion, hole)
@@ -183,8 +186,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     with outputs as tmp:
         result = execute(tmp)
         write_path_csv(tmp / "path.csv", plan.points)
-        write_json(tmp / "metrics.json", result.metrics)
-        write_json(tmp / "coverage.json", result.coverage)
+        write_json(tmp / "metrics.json", result.metrics, inputs=inputs)
+        write_json(tmp / "coverage.json", result.coverage, inputs=inputs)
         _write_lesion_npz(tmp / "lesion.npz", result)
         if plots:
             from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
@@ -192,9 +195,9 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
             plot_sweep_coverage(result, tmp / "sweep_coverage.png")
             plot_sweep_tip_error(result, tmp / "sweep_tip_error.png")
         if viewer:
-            from ..viz.viewer import write_viewer
+            from ..viz.viewer import write_viewer_or_explain
 
-            write_viewer(tmp, name=Path(out_dir).resolve().name)
+            write_viewer_or_explain(tmp, name=Path(out_dir).resolve().name)
     return replace(result, out_dir=Path(out_dir))
 
 

@@ -28,6 +28,7 @@ import csv
 import gzip
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -40,7 +41,7 @@ from ..fileio import atomic_file
 from ..kinematics.robot import CoupledRobot
 from ..kinematics.sdm import SNAKE_LENGTH
 from .figures import snake_curve
-from .jsassets import CORE_IMPORT, THREE_IMPORT, three_sources
+from .jsassets import CORE_IMPORT, THREE_IMPORT, AssetError, three_sources
 
 __all__ = ["MAX_FRAMES", "MAX_TRACE_POINTS", "REQUIRED_COLUMNS", "ViewerData", "load_results",
            "read_viewer_data", "require_viewer", "write_viewer"]
@@ -482,24 +483,29 @@ def _html(payload: bytes, meta: dict[str, Any], three_version: str, three_licens
 
 
 def require_viewer() -> None:
-    """Check, before a run, that its viewer can be built: the ``[viewer]`` extra is installed
-    and three.js is cached (fetched now if not). Raises an RcmSnakeError saying what is
-    missing (the run can go on without the viewer: ``--no-viewer``)."""
+    """Check, before a run, that the ``[viewer]`` extra is installed (every missing package
+    in one message, :func:`rcmsnake.extras.require`). three.js is not checked: a run that
+    cannot get it writes its other outputs (:func:`write_viewer_or_explain`)."""
+    from ..extras import require
     from .meshes import ur_description
 
-    try:
-        import trimesh  # noqa: F401
-    except ImportError:
-        raise RcmSnakeError("the viewer needs trimesh: pip install 'rcmsnake[viewer]', or run with "
-                            "--no-viewer") from None
+    require("viewer")
     try:
         ur_description()
     except RcmSnakeError as err:
         raise RcmSnakeError(f"{err}, or run with --no-viewer") from None
+
+
+def write_viewer_or_explain(directory: Path, *, name: str | None = None) -> Path | None:
+    """:func:`write_viewer`, except that when three.js can be neither found in the cache nor
+    fetched, one line on stderr says how to get the viewer later, and None is returned: the
+    run's other outputs stand."""
     try:
-        three_sources()
-    except RcmSnakeError as err:
-        raise RcmSnakeError(f"{err} (or run with --no-viewer)") from None
+        return write_viewer(directory, name=name)
+    except AssetError as err:
+        later = f"rcmsnake view {name}" if name else "rcmsnake view RESULTS_DIR"
+        print(f"rcmsnake: viewer.html not written: {err}; then build it with '{later}'", file=sys.stderr)
+        return None
 
 
 def write_viewer(directory: Path, out: Path | None = None, *, name: str | None = None) -> Path:
