@@ -135,7 +135,7 @@ def test_no_viewer_and_no_plots_write_the_log_and_metrics_only(short_csv: Path, 
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
 
 
-def test_a_viewer_that_cannot_be_built_stops_the_run_before_it_starts(
+def test_a_run_without_three_js_writes_everything_else_and_says_how_to_get_the_viewer(
         short_csv: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture) -> None:
     monkeypatch.setenv("RCMSNAKE_CACHE", str(tmp_path / "empty-cache"))
@@ -143,10 +143,11 @@ def test_a_viewer_that_cannot_be_built_stops_the_run_before_it_starts(
     out = tmp_path / "res"
     rc, stdout, stderr = run_cli(["simulate", "--path", str(short_csv), "--speed", "20",
                                   "--no-plots", "--out", str(out)], capsys)
-    assert rc == 2 and stdout == ""
-    assert stderr.startswith("rcmsnake: error: three.js") and "--no-viewer" in stderr
+    assert rc == 0 and "outputs written to" in stdout
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
+    assert stderr.startswith("rcmsnake: viewer.html not written: three.js")
+    assert "python -m rcmsnake.viz.jsassets" in stderr and "rcmsnake view res" in stderr
     assert len(stderr.strip().splitlines()) == 1
-    assert not out.exists()  # nothing written: the check comes before the run
 
 
 def test_relative_path_option_resolves_against_the_working_directory(

@@ -46,7 +46,8 @@ def test_sweep_writes_every_output(sweep_run):
     meta, arrays = read_viewer_data(out / "viewer.html")[0]
     assert "lesion" in meta and "coverage" in meta and "lesion_c" in arrays  # the sweep's viewer
     coverage = json.loads((out / "coverage.json").read_text())
-    assert list(coverage) == list(COVERAGE_KEYS)
+    assert list(coverage) == [*COVERAGE_KEYS, "provenance"]
+    assert "lesion" in [f["role"] for f in coverage["provenance"]["inputs"]]
     assert coverage["hole_index"] == 0
     assert coverage["cutter_radius_mm"] == 2.0 and coverage["overcut_tolerance_mm"] == 0.5
     assert coverage["achieved_fraction"] >= 0.97 * coverage["reachable_fraction"]

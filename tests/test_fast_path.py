@@ -44,7 +44,8 @@ pytestmark = [
     pytest.mark.skipif(not compiled.available(), reason="compiled extension not built (no C compiler at "
                        "install): every step runs on the Python path"),
     pytest.mark.skipif(compiled.available() and not compiled.enabled(),
-                       reason="compiled step switched off (RCMSNAKE_FAST=0): every step runs on the Python path"),
+                       reason="compiled step switched off (RCMSNAKE_FAST=0): every step runs on the "
+                       "Python path"),
 ]
 
 STATE_FIELDS = ("q", "tip", "axis", "axis_point", "snake_base", "tip_jacobian", "arm_jacobian")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import runpy
 import sys
@@ -52,7 +53,10 @@ def test_reach_writes_json_and_figures(small_lesion, two_holes, tmp_path, capsys
     for name in REACH_FILES[1:]:
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
     doc = json.loads((out / "reach.json").read_text())
-    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union"}
+    assert set(doc) == {"lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union",
+                        "provenance"}
+    lesion_input = next(f for f in doc["provenance"]["inputs"] if f["role"] == "lesion")
+    assert lesion_input["sha256"] == hashlib.sha256(small_lesion.read_bytes()).hexdigest()
     assert doc["voxel_mm"] == 1.0 and doc["cutter_radius_mm"] == 1.5  # the scenario's [lesion]
     assert doc["lesion_volume_ml"] == pytest.approx(3.0, rel=0.05)
     assert [h["index"] for h in doc["holes"]] == [0, 1]

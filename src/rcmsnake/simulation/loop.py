@@ -215,13 +215,11 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     """
     if out_dir is not None:
         require_outputs(plots=plots, viewer=viewer)  # a missing extra is found before the run
-    inputs = scenario_inputs(scenario)
-    outputs = None if out_dir is None else OutputDirectory(out_dir, known=OUTPUT_FILES,
-                                                            inputs=[p for _, p in inputs])
     run = build_run(scenario)
-    if outputs is None:
+    if out_dir is None:
         return _execute(scenario, run, None, progress)
-    with outputs as tmp:
+    inputs = scenario_inputs(scenario)
+    with OutputDirectory(out_dir, known=OUTPUT_FILES, inputs=[p for _, p in inputs]) as tmp:
         result = _execute(scenario, run, tmp, progress)
         write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                       inputs=inputs)
