@@ -59,8 +59,8 @@ class OutputDirectory:
         self.path = Path(path)
         self.known = frozenset(known)
         self.announce = announce
+        _check_inputs_outside(self.path, inputs)  # first: the more specific slip
         _check_replaceable(self.path, self.known)
-        _check_inputs_outside(self.path, inputs)
         self._tmp: Path | None = None
         self._created: Path | None = None
         self._sigterm: Any = None
