@@ -210,7 +210,8 @@ def test_every_missing_extra_is_named_in_one_message(short_path, tmp_path, monke
     assert_clean_error(*run_cli(["fit", str(short_path), "--out", str(tmp_path / "c.json"), "--plot",
                                  str(tmp_path / "f.png")], capsys), 'matplotlib (figures, extra [plot]); ')
     argv = ["reach", str(tmp_path / "lesion.stl"), "--out", str(tmp_path / "r")]
-    assert_clean_error(*run_cli(argv, capsys), "matplotlib (figures, extra [plot]); trimesh (mesh, extra [mesh])")
+    assert_clean_error(*run_cli(argv, capsys),
+                       "matplotlib (figures, extra [plot]); trimesh (mesh, extra [mesh])")
 
 
 def test_the_all_extra_holds_every_optional_part_and_dev_holds_all():
