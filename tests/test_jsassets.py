@@ -266,3 +266,10 @@ def test_simulate_offline_without_npm_finishes_and_says_how_to_get_the_viewer(
     assert lines[0].startswith("rcmsnake: viewer.html not written: ")
     assert "python -m rcmsnake.viz.jsassets" in lines[0] and "rcmsnake view res" in lines[0]
     assert "outputs written to" in captured.out
+
+
+def test_ci_needs_no_node_js():
+    ci = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text(encoding="utf-8")
+    commands = [line for line in ci.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    assert not [line for line in commands if "npm" in line]
+    assert ".venv/bin/python -m rcmsnake.viz.jsassets" in commands

@@ -77,7 +77,7 @@ def require(*parts: str) -> None:
         return
     listed = "; ".join(f"{', '.join(dists)} ({name}, extra [{PARTS[name].extra}])"
                        for name, dists in gaps.items())
-    skips = [PARTS[name].skip for name in gaps if PARTS[name].skip]
+    skips = [skip for name in gaps if (skip := PARTS[name].skip)]
     extras = ",".join(dict.fromkeys(PARTS[name].extra for name in gaps))
     text = (f"missing optional packages: {listed}; install them with: pip install \"rcmsnake[all]\" "
             f"(or \"rcmsnake[{extras}]\")")
