@@ -146,7 +146,7 @@ def test_a_run_without_three_js_writes_everything_else_and_says_how_to_get_the_v
     assert rc == 0 and "outputs written to" in stdout
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
     assert stderr.startswith("rcmsnake: viewer.html not written: three.js")
-    assert "python -m rcmsnake.viz.jsassets" in stderr and "rcmsnake view res" in stderr
+    assert "python -m rcmsnake.viz.jsassets" in stderr and f"'rcmsnake view {out.resolve()}'" in stderr
     assert len(stderr.strip().splitlines()) == 1
 
 

@@ -264,7 +264,8 @@ def test_simulate_offline_without_npm_finishes_and_says_how_to_get_the_viewer(
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1, captured.err
     assert lines[0].startswith("rcmsnake: viewer.html not written: ")
-    assert "python -m rcmsnake.viz.jsassets" in lines[0] and "rcmsnake view res" in lines[0]
+    assert "python -m rcmsnake.viz.jsassets" in lines[0]
+    assert lines[0].endswith(f"'rcmsnake view {out.resolve()}'")
     assert "outputs written to" in captured.out
 
 

@@ -99,6 +99,7 @@ def test_metrics_json_records_the_scenario_files_with_their_hashes(short_path, t
                                   "sha256": sha256(short_path)}
     shipped = Path(roles["robot.sdm_calibration"]["path"])  # "default": the shipped fit
     assert shipped.name == "sdm_default.json" and roles["robot.sdm_calibration"]["sha256"] == sha256(shipped)
+    assert "plant.calibration_csv" not in roles  # the controller's plant reads no raw data
     assert prov["compiled_step"] in (True, False)
 
 

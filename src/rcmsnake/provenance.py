@@ -111,14 +111,14 @@ _SCENARIO_FILES = (("robot", "sdm_calibration", "sdm_default.json"), ("path", "f
 
 def scenario_inputs(scenario: Any) -> list[tuple[str, Path]]:
     """The files a scenario reads, as (role, path): the scenario file itself (none for the
-    embedded default) and every file key that is set (``default`` -> the shipped file)."""
+    embedded default) and every file key that is set and used (``default`` -> the shipped file)."""
     out: list[tuple[str, Path]] = []
     if getattr(scenario, "path", None):
         out.append(("scenario", Path(scenario.path)))
     data = getattr(scenario, "data", {})
     for section, key, shipped in _SCENARIO_FILES:
         value = data.get(section, {}).get(key)
-        if not value:
+        if not value or not _reads(data, section):
             continue
         if value == "default":
             if shipped is None or (p := _shipped(shipped)) is None:
@@ -127,6 +127,16 @@ def scenario_inputs(scenario: Any) -> list[tuple[str, Path]]:
         else:
             out.append((f"{section}.{key}", Path(value)))
     return out
+
+
+def _reads(data: dict[str, Any], section: str) -> bool:
+    """Whether the run reads the file keys of ``section``: a path file only for
+    ``path.kind = "csv"``, the raw calibration only for the data plant."""
+    if section == "path":
+        return data["path"].get("kind") == "csv"
+    if section == "plant":
+        return data["plant"].get("model") == "data"
+    return True
 
 
 def _compiled_step() -> bool | None:

@@ -28,6 +28,7 @@ import csv
 import gzip
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from importlib import resources
@@ -503,9 +504,22 @@ def write_viewer_or_explain(directory: Path, *, name: str | None = None) -> Path
     try:
         return write_viewer(directory, name=name)
     except AssetError as err:
-        later = f"rcmsnake view {name}" if name else "rcmsnake view RESULTS_DIR"
-        print(f"rcmsnake: viewer.html not written: {err}; then build it with '{later}'", file=sys.stderr)
+        print(f"rcmsnake: viewer.html not written: {err}; then build it with "
+              f"'rcmsnake view {_final_directory(Path(directory), name)}'", file=sys.stderr)
         return None
+
+
+def _final_directory(directory: Path, name: str | None) -> str:
+    """Where a run's outputs end up, for the user: ``directory`` itself, or the folder
+    ``name`` beside it when ``directory`` is a run's temporary ``.NAME.tmp-PID`` folder."""
+    final = directory
+    if name and directory.name.startswith(f".{name}.tmp-"):
+        final = directory.parent / name
+    try:
+        shown = os.path.relpath(final)
+    except ValueError:  # another drive (Windows)
+        return str(final)
+    return str(final.resolve()) if shown.startswith(os.pardir) else shown
 
 
 def write_viewer(directory: Path, out: Path | None = None, *, name: str | None = None) -> Path:
