@@ -207,6 +207,12 @@ def test_every_missing_extra_is_named_in_one_message(short_path, tmp_path, monke
                  'pip install "rcmsnake[all]"', "--no-plots", "--no-viewer"):
         assert name in err, name
     assert not out.exists()
+    scenario = tmp_path / "mj.toml"
+    scenario.write_text('[plant]\narm = "mujoco"\n')
+    absent.add("mujoco")
+    rc, stdout, err = run_cli(["simulate", str(scenario), "--out", str(out)], capsys)
+    assert_clean_error(rc, stdout, err, "matplotlib (figures, extra [plot]); trimesh, pycollada, "
+                       "example-robot-data (viewer, extra [viewer]); mujoco (mujoco, extra [mujoco])")
     # fit --plot and reach name theirs the same way
     assert_clean_error(*run_cli(["fit", str(short_path), "--out", str(tmp_path / "c.json"), "--plot",
                                  str(tmp_path / "f.png")], capsys), 'matplotlib (figures, extra [plot]); ')

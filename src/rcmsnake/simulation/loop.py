@@ -213,8 +213,9 @@ def simulate(scenario: Scenario, *, out_dir: str | Path | None = None, plots: bo
     Raises:
         ScenarioError / UnreachableError: the scenario cannot be run (nothing written).
     """
-    if out_dir is not None:
-        require_outputs(plots=plots, viewer=viewer)  # a missing extra is found before the run
+    if out_dir is not None:  # every missing extra is found before the run, in one message
+        physics = ("mujoco",) if scenario.data["plant"]["arm"] == "mujoco" else ()
+        require_outputs(plots=plots, viewer=viewer, parts=physics)
     run = build_run(scenario)
     if out_dir is None:
         return _execute(scenario, run, None, progress)
