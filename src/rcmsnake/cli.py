@@ -136,9 +136,8 @@ def _cmd_reach(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(lesion=lesion_keys)
     require_outputs(plots=not args.no_plots, viewer=False, parts=_lesion_parts(args.lesion))
     out = Path(args.out)
-    inputs = [("scenario", args.scenario)] if args.scenario else []
-    # checks --out before any work: a bad one (or one holding the lesion) writes nothing
-    OutputDirectory(out, known=REACH_FILES, inputs=[args.lesion, *(p for _, p in inputs)])
+    # checks --out before any work: a bad one (or one holding an input) writes nothing
+    OutputDirectory(out, known=REACH_FILES, inputs=[args.lesion, *(p for _, p in scenario_inputs(scenario))])
     opts = scenario.data["lesion"]
     start = time.perf_counter()
     lesion = load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
@@ -184,7 +183,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(**overrides)
     require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
                     parts=("sweep", *_lesion_parts(args.lesion)))
-    # checks before any work: a bad --out (or one holding the lesion) writes nothing
+    # checks before any work: a bad --out (or one holding an input) writes nothing
     OutputDirectory(args.out, known=KNOWN_FILES, announce=False,
                     inputs=[args.lesion, *(p for _, p in scenario_inputs(scenario))])
     if hole != "auto":

@@ -48,10 +48,9 @@ class OutputDirectory:
             not a directory, holds files rcmsnake did not write, or holds an input file
             (checked on construction, before any work).
 
-    While the ``with`` block runs in the main thread, SIGTERM raises :class:`Terminated`
-    (a ``SystemExit(143)``)
-    (unless the program installed its own handler), so a terminated run is cleaned up like
-    an interrupted one: no temporary directory is left behind.
+    While the ``with`` block runs in the main thread, SIGTERM raises :class:`Terminated`, a
+    ``SystemExit(143)`` (unless the program installed its own handler), so a terminated run
+    is cleaned up like an interrupted one: no temporary directory is left behind.
     """
 
     def __init__(self, path: str | os.PathLike[str], *, known: Iterable[str],
