@@ -40,8 +40,9 @@ class OutputDirectory:
             file is refused (a run replaces the whole directory).
         inputs: The files the run reads; one inside ``path`` is refused (the run would
             replace its own input).
-        announce: On entering, say on stderr which earlier run's outputs are being replaced
-            (``rcmsnake: replacing results/ from a run at ...``).
+        announce: When the run succeeded, say on stderr which earlier run's outputs it
+            replaces (``rcmsnake: replacing results/ from a run at ...``); a failed run
+            replaces nothing and says only its error.
 
     Raises:
         ScenarioError: ``path`` is the working directory or one of its parents, exists and is
@@ -65,8 +66,6 @@ class OutputDirectory:
         self._sigterm: Any = None
 
     def __enter__(self) -> Path:
-        if self.announce and self.path.is_dir():
-            print(f"rcmsnake: replacing {self.path}/ from a run at {_written_at(self.path)}", file=sys.stderr)
         self._sigterm = _terminate_as_exit()
         try:
             self._created = _first_missing(self.path.parent)
@@ -94,6 +93,9 @@ class OutputDirectory:
             return
         if exc_type is None:
             try:
+                if self.announce and self.path.is_dir():  # said only once the run succeeded
+                    print(f"rcmsnake: replacing {self.path}/ from a run at {_written_at(self.path)}",
+                          file=sys.stderr)
                 _move_into_place(tmp, self.path)
                 return
             except BaseException:
