@@ -40,33 +40,35 @@ RUN_METRIC_KEYS = [
     "settle_ticks", "control_rate_hz", "path_kind", "path_length_mm", "duration_s", "rcm_point_mm",
     "hole_axis", "tool_length_mm", "arm", "sdm_calibration", "plant", "solver", "scenario",
 ]
+PROVENANCE = "provenance"  # every output JSON's last key (issue 18 item 5)
 TRAJECTORY_HEADER = ("t_s,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,cable_mm,tip_x_mm,tip_y_mm,tip_z_mm,"
                      "target_x_mm,target_y_mm,target_z_mm,tip_error_mm,rcm_dist_mm,status")
 PIN = {
     "simulate": {
         "files": ["fig7_tracking.png", "fig8_configurations.png", "metrics.json", "tip_error.png",
                   "trajectory.csv", "viewer.html"],
-        "metrics.json": RUN_METRIC_KEYS,
+        "metrics.json": [*RUN_METRIC_KEYS, PROVENANCE],
         "fault_events": ["solver_fault", "sensor_jump", "sensor_rejected", "cable_stuck"],
         "trajectory.csv": TRAJECTORY_HEADER,
     },
     "reach": {
         "files": ["reach.json", "reach_holes.png", "reach_slices.png"],
-        "reach.json": ["lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union"],
+        "reach.json": ["lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking", "union",
+                       PROVENANCE],
         "holes[]": ["index", "rcm_mm", "axis", "workspace_volume_ml", "tip_reachable_fraction",
                     "reachable_fraction", "rigid_reachable_fraction", "arm_reachable", "arm_message"],
     },
     "sweep": {
         "files": ["coverage.json", "lesion.npz", "metrics.json", "path.csv", "sweep_coverage.png",
                   "sweep_tip_error.png", "trajectory.csv", "viewer.html"],
-        "metrics.json": [*RUN_METRIC_KEYS, "sweep"],
+        "metrics.json": [*RUN_METRIC_KEYS, "sweep", PROVENANCE],
         "sweep": ["layers", "lanes", "skipped_lanes", "waypoints", "speed_mm_s", "path_length_by_kind_mm",
                   "reach"],
         "coverage.json": [
             "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "lesion_volume_ml",
             "reachable_fraction", "planned_fraction", "achieved_fraction", "overcut_ml",
             "missed_reachable_ml", "path_length_mm", "duration_s", "ticks", "tip_error_p50_mm",
-            "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm"],
+            "tip_error_p95_mm", "tip_error_max_mm", "infeasible_ticks", "rcm_dist_max_mm", PROVENANCE],
         "lesion.npz": ["affine", "frame", "mask", "reachable", "removed_at_s"],
         "path.csv": ["# frame = world", "x_mm,y_mm,z_mm"],  # the frame record: issue 18 item 4
         "trajectory.csv": TRAJECTORY_HEADER,
@@ -253,10 +255,10 @@ def test_a_result_written_later_equals_the_streamed_run(tmp_path):
     for name in ("trajectory.csv", "metrics.json"):
         a = (tmp_path / "streamed" / name).read_text()
         b = (tmp_path / "later" / name).read_text()
-        if name == "metrics.json":  # the step times are measured, so they differ
+        if name == "metrics.json":  # the step times are measured, so they differ (and the dates)
             a, b = (json.loads(t) for t in (a, b))
             for doc in (a, b):
-                del doc["step_time_median_us"], doc["step_time_p95_us"]
+                del doc["step_time_median_us"], doc["step_time_p95_us"], doc[PROVENANCE]
         assert a == b, name
     assert streamed.out_dir == tmp_path / "streamed"
 
@@ -270,8 +272,11 @@ def test_a_sweep_result_written_later_equals_the_commands_output(swept, sweep_cl
     streamed = sweep_cli_run[0] / "out"
     assert sorted(p.name for p in out.iterdir()) == ["coverage.json", "lesion.npz", "metrics.json",
                                                     "path.csv", "trajectory.csv"]
-    for name in ("trajectory.csv", "path.csv", "coverage.json"):
+    for name in ("trajectory.csv", "path.csv"):
         assert (out / name).read_text() == (streamed / name).read_text(), name
+    a, b = (json.loads((d / "coverage.json").read_text()) for d in (out, streamed))
+    assert a.pop(PROVENANCE)["date_utc"] and b.pop(PROVENANCE)["date_utc"]  # written at other times
+    assert a == b
     with np.load(out / "lesion.npz") as a, np.load(streamed / "lesion.npz") as b:
         for key in b.files:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)

@@ -261,7 +261,7 @@ def test_simulate_offline_without_npm_finishes_and_says_how_to_get_the_viewer(
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
-    lines = captured.err.strip().splitlines()
+    lines = [line for line in captured.err.splitlines() if line.startswith("rcmsnake: ")]  # not the phases
     assert len(lines) == 1, captured.err
     assert lines[0].startswith("rcmsnake: viewer.html not written: ")
     assert "python -m rcmsnake.viz.jsassets" in lines[0]
