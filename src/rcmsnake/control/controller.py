@@ -28,11 +28,22 @@ Safety is never traded for tracking:
   does not simply hold. At a limit with no linearisation slack (e.g. an RCM polygon with
   ``safety_margin = 0``: the state sits on the circle, the curvature of the exact margin
   pushes every tracking step out) holding would repeat forever although a step away from
-  the limit exists. Instead the step is re-solved without the tracking term, as the least
-  motion (``min || W dq ||``) that moves the failing fixtures' linearised rows
-  ``INTERIOR_STEPS`` inward while no other row may get worse; it is taken only if the exact
-  check passes and the failing fixtures' exact margins rise (status ``interior``). A limit
-  is never traded: if no such step passes, the robot holds (``infeasible``).
+  the limit exists. Two verified steps are tried first (status ``interior``): the
+  tracking QP re-solved with the failing fixtures' rows tightened by twice the shortfall
+  the exact check saw (a few rounds; this is what moves on with ``max_backtracks = 0``),
+  then the least motion (``min || W dq ||``) that moves the failing fixtures' rows
+  ``INTERIOR_STEPS`` inward *from where the state is* (never the pull-back's ask, which
+  inside a wide safety band can be more than a tick allows) while no other row may get
+  worse; a second fixture whose exact check that step fails (a corner of two limits) is
+  moved off too, and the least motion is taken only if the failing fixtures' exact
+  margins rise. A limit is never traded: if no such step passes, the robot holds
+  (``infeasible``).
+- **solver fallback**: when the controller's own DAQP backend fails (its dual active set
+  can cycle on an ill-conditioned problem), the same problem goes to quadprog and its
+  answer is checked like any other. A replaced backend gets no fallback.
+
+The compiled step hands every interior step, recovery and solver failure to the Python
+path, so these modes behave the same on both paths.
 
 :meth:`Controller.step` first tries the compiled step (:mod:`rcmsnake.control.compiled`),
 which covers the built-in robot models, fixtures and tasks and gives the same results;
@@ -68,10 +79,20 @@ EXACT_TOLERANCE = 1e-12
 # high enough that a step asks back all but ~1e-6 of the excess, low enough that P stays
 # well conditioned for every backend.
 RECOVERY_GAIN = 10.0
+# A recovery step's regularisation uses W scaled down so its largest entry is at most this
+# (the default cable weight): the cut then stays ~all of the excess whatever the weights.
+RECOVERY_WEIGHT_CAP = 2e-2
 # How far [m or rad] an interior step asks the failing fixtures' rows to move inward,
 # tried in turn: small enough that one step's linearisation error (~ its square) is
 # negligible, large enough to leave room for the next tracking step.
 INTERIOR_STEPS = (1e-6, 1e-5, 1e-4)
+# How often an interior step re-solves after its exact check failed (each time tightening
+# the rows of the fixtures that failed by what the exact check saw).
+INTERIOR_ROUNDS = 4
+# A recovery step must cut the violated rows' total excess by this fraction of it.
+RECOVERY_PROGRESS = 1e-6
+# The backend a failing DAQP hands the same problem to.
+FALLBACK_SOLVER = "quadprog"
 
 
 class StepStatus(str, Enum):
@@ -79,7 +100,7 @@ class StepStatus(str, Enum):
 
     OK = "ok"  #: the QP step, verified on the exact model
     SCALED = "scaled"  #: the QP step shortened by the exact check
-    INTERIOR = "interior"  #: every halving failed at a limit; a least step into its interior
+    INTERIOR = "interior"  #: every halving failed at a limit; a re-solved or inward step
     RECOVERY = "recovery"  #: the state violated a fixture; the step reduces the violation
     INFEASIBLE = "infeasible"  #: no step keeps every fixture; holding (dq = 0)
     SOLVER_FAILED = "solver_failed"  #: the QP backend failed; holding (dq = 0)
@@ -253,6 +274,7 @@ class Controller(Frozen):
         self.weights = check_weights(weights)
         self.weights.setflags(write=False)
         self._w2 = np.diag(self.weights**2)
+        self._recovery_scale = min(1.0, (RECOVERY_WEIGHT_CAP / float(self.weights.max()))**2)
         self.task = TipPositionTask(max_tip_step)
         self.solver_name = solver
         self._backend = get_solver(solver)
@@ -372,7 +394,10 @@ class Controller(Frozen):
             rec_h = np.concatenate((h_raw[bad], box_h))
             # A high gain makes the regularisation negligible: the whole excess is asked
             # back, as far as the speed and the other fixtures allow.
-            P = RECOVERY_GAIN**2 * (rec_G.T @ rec_G) + self._w2
+            # W is capped at the default's scale (its ratios kept), so that heavy weights
+            # cannot shrink the step's cut to a fraction of the excess (with a cable weight
+            # 1000x the default the cut was 1/5 and a 4.9e-12 m excess never finished).
+            P = RECOVERY_GAIN**2 * (rec_G.T @ rec_G) + self._w2 * self._recovery_scale
             c = -RECOVERY_GAIN**2 * (rec_G.T @ rec_h)
         else:
             mode = "track"
@@ -387,9 +412,31 @@ class Controller(Frozen):
                          margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
     # ------------------------------------------------------------------ step
-    def _solve(self, problem: QPProblem, h: np.ndarray) -> QPSolution:
-        """The checked answer of the backend to ``problem`` with row bounds ``h``."""
-        return self._checked_solve(problem.P, problem.c, problem.G, h, problem.lb, problem.ub)
+    def _solve(self, problem: QPProblem, h: np.ndarray, P: np.ndarray | None = None,
+               c: np.ndarray | None = None) -> QPSolution:
+        """The backend's answer to the problem with row bounds ``h`` (and, if given, the
+        objective ``P``, ``c``); any error, or an answer that is not a finite 7-vector, is
+        reported as no solution (the step then holds).
+
+        When the controller's own DAQP backend fails (DAQP's dual active set can cycle, or
+        call a feasible problem infeasible, when P is ill-conditioned), the same problem
+        goes to quadprog (a core dependency through qpsolvers) and its answer is checked
+        the same way; "infeasible" is taken as it is where dq = 0 is not feasible either
+        (a pull-back ask). A replaced backend (a custom solver, fault injection) gets no
+        fallback: its failure is the answer."""
+        P = problem.P if P is None else P
+        c = problem.c if c is None else c
+        sol = self._checked_solve(P, c, problem.G, h, problem.lb, problem.ub)
+        if sol.found or self.solver_name != "daqp" or self.backend is not self._native_backend:
+            return sol
+        if sol.status == "infeasible" and not _zero_is_feasible(problem, h):
+            return sol  # e.g. a pull-back ask more than one tick allows: may well be right
+        second = _checked(_fallback_backend(), P, c, problem.G, h, problem.lb, problem.ub)
+        if not second.found:
+            return QPSolution(None, False, f"{sol.status}; {FALLBACK_SOLVER}: {second.status}",
+                              sol.solve_time + second.solve_time)
+        return QPSolution(second.x, True, f"{sol.status}; solved by {FALLBACK_SOLVER}",
+                          sol.solve_time + second.solve_time)
 
     def _checked_solve(self, P: np.ndarray, c: np.ndarray, G: np.ndarray, h: np.ndarray,
                        lb: np.ndarray, ub: np.ndarray) -> QPSolution:
@@ -397,29 +444,7 @@ class Controller(Frozen):
         answer that is not a :class:`QPSolution`, or a solution that is not a finite
         7-vector counts as no solution (the step then holds or tries its fallback); a
         solve time that is not a finite number >= 0 counts as 0."""
-        try:
-            sol = self.backend(P, c, G, h, lb, ub)
-        except Exception as err:  # a replaceable backend: whatever it raises, no solution
-            return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
-        if not isinstance(sol, QPSolution):
-            return QPSolution(None, False, f"backend returned a {type(sol).__name__}, not a "
-                              f"QPSolution", 0.0)
-        t = sol.solve_time
-        if isinstance(t, (int, float)) and math.isfinite(t) and t >= 0.0:
-            t = float(t)
-        else:
-            t = 0.0
-        try:
-            found = bool(sol.found)
-            status = str(sol.status)
-            x = None if not found or sol.x is None else np.asarray(sol.x, dtype=float)
-        except Exception:  # e.g. an array as `found`, or an x numpy cannot read
-            return QPSolution(None, False, "backend returned an unreadable answer", t)
-        if not found:
-            return QPSolution(None, False, status, t)
-        if x is None or x.shape != (7,) or not np.isfinite(x).all():
-            return QPSolution(None, False, "backend returned no finite 7-vector", t)
-        return QPSolution(x, True, status, t)
+        return _checked(self.backend, P, c, G, h, lb, ub)
 
     def step(self, q: object, target: object, *, tip: object = None) -> StepResult:
         """One control step from ``q`` towards ``target``; see the module docstring.
@@ -504,11 +529,11 @@ class Controller(Frozen):
             if backtracks == self.max_backtracks:
                 interior = self._interior_step(problem, failing)
                 if interior is not None:
-                    dq, new_state, extra = interior
+                    dq, new_state, extra, how = interior
                     return StepResult(dq, new_state.q, StepStatus.INTERIOR, new_state, err,
                                       problem.violated, (), backtracks,
                                       f"the step failed the exact check of {', '.join(failing)} "
-                                      f"after {backtracks} halvings; stepped into its interior",
+                                      f"after {backtracks} halvings; {how}",
                                       t1 - t0, solve_time + extra, time.perf_counter() - t0,
                                       problem)
                 return self._hold(problem, StepStatus.INFEASIBLE, err, t0, t1, solve_time,
@@ -530,36 +555,103 @@ class Controller(Frozen):
                           message, t1 - t0, solve_time, time.perf_counter() - t0, problem)
 
     def _interior_step(self, problem: QPProblem, failing: tuple[str, ...]
-                       ) -> tuple[np.ndarray, RobotState, float] | None:
-        """The least motion that moves the rows of the ``failing`` fixtures inward (see the
-        module docstring), with no other row getting worse; None if no such step passes
-        the exact check with every failing fixture's exact margin rising."""
+                       ) -> tuple[np.ndarray, RobotState, float, str] | None:
+        """A verified step for a track-mode state whose step failed the exact check of the
+        ``failing`` fixtures after every halving (see the module docstring); None if none
+        passes. Returns ``(dq, new state, solve time, how)``.
+
+        Two kinds, tried in turn:
+
+        1. *tightened*: the tracking QP re-solved with the failing fixtures' rows tightened
+           by the shortfall the exact check saw (twice it, accumulated over
+           ``INTERIOR_ROUNDS`` re-solves). It covers a step whose linearisation error
+           exceeded its rows' slack, e.g. every step with ``max_backtracks = 0``.
+        2. *inward*: the least motion ``min || W dq ||`` that moves the failing fixtures'
+           rows ``delta`` (``INTERIOR_STEPS``) inward from where the state is -- never
+           the pull-back's ask, which inside a wide safety band is far more than one tick
+           can do -- while no other row may get worse. A fixture whose exact check such a
+           step fails (a second limit at a corner, whose row the step kept but whose
+           curvature it crossed) has its rows moved inward too, and the step is
+           re-solved. It is taken only if the originally failing fixtures' exact margins
+           rise, so repeated interior steps climb away from the limit.
+        """
         if problem.mode != "track" or not problem.constraints:
             return None
-        mask = np.concatenate([np.full(r.h.shape[0], r.label in failing)
-                               for r in problem.constraints])
-        if not mask.any():
-            return None
         names = [f.name for f in self.fixtures]
-        index = [names.index(n) for n in failing if n in names]
-        zero = np.zeros(7)
+        if any(n not in names for n in failing):  # e.g. the model's cable range: no rows
+            return None
+        labels = np.concatenate([np.full(r.h.shape[0], r.label, dtype=object)
+                                 for r in problem.constraints])
+        owned = {n: labels == n for n in names}
+        if not any(owned[n].any() for n in failing):
+            return None
+        margins0 = problem.margins
         spent = 0.0
-        for delta in INTERIOR_STEPS:
-            h = problem.h_hold.copy()
-            h[mask] = problem.h[mask] - delta
-            sol = self._checked_solve(self._w2, zero, problem.G, h, problem.lb, problem.ub)
+
+        def attempt(h: np.ndarray, P: np.ndarray, c: np.ndarray):
+            nonlocal spent
+            sol = self._solve(problem, h, P, c)
             spent += sol.solve_time
             if not sol.found:
-                continue
+                return None
             dq = np.minimum(np.maximum(sol.x, problem.lb), problem.ub)
-            if dq.shape != (7,) or not np.isfinite(dq).all() or not dq.any():
-                continue
-            state = self._exact_failures(problem.margins, problem.state.q + dq, problem.state.q)
-            if not isinstance(state, RobotState):
-                continue
-            margins = state.cached_margins(self.fixtures)
-            if margins is not None and all(margins[i] > problem.margins[i] for i in index):
-                return dq, state, spent
+            if not dq.any():
+                return None
+            return dq, self._exact_failures(margins0, problem.state.q + dq, problem.state.q)
+
+        def shortfall(state_or_names, dq) -> dict[str, float]:
+            """How far each failing fixture's exact margin fell below what it must keep."""
+            trial = self.robot.state(problem.state.q + dq, measured=True)
+            out = {}
+            for i, f in enumerate(self.fixtures):
+                if f.name in state_or_names:
+                    need = min(-EXACT_TOLERANCE, margins0[i])
+                    out[f.name] = max(need - f.margin(trial), EXACT_TOLERANCE)
+            return out
+
+        # 1. the tracking step, its failing rows tightened by what the exact check saw
+        h = problem.h_hold.copy()
+        outcome = attempt(problem.h, problem.P, problem.c)
+        if outcome is None and problem.h is not problem.h_hold:
+            outcome = attempt(h, problem.P, problem.c)
+        for _ in range(INTERIOR_ROUNDS):
+            if outcome is None:
+                break
+            dq, checked = outcome
+            if isinstance(checked, RobotState):
+                return dq, checked, spent, "re-solved with its rows tightened"
+            if any(n not in names for n in checked):
+                break
+            try:
+                cut = shortfall(checked, dq)
+            except RcmSnakeError:
+                break
+            for n, e in cut.items():
+                h[owned[n]] -= 2.0 * e
+            outcome = attempt(h, problem.P, problem.c)
+
+        # 2. the least motion into the interior of the failing fixtures
+        zero = np.zeros(7)
+        index = [names.index(n) for n in failing]
+        for delta in INTERIOR_STEPS:
+            pushed = set(failing)
+            for _ in range(INTERIOR_ROUNDS):
+                h = problem.h_hold.copy()
+                for n in pushed:
+                    h[owned[n]] -= delta  # delta inward from the state, bounded
+                outcome = attempt(h, self._w2, zero)
+                if outcome is None:
+                    break
+                dq, checked = outcome
+                if isinstance(checked, RobotState):
+                    margins = checked.cached_margins(self.fixtures)
+                    if margins is not None and all(margins[i] > margins0[i] for i in index):
+                        return dq, checked, spent, "stepped into its interior"
+                    break
+                grown = set(checked) - pushed
+                if not grown or any(n not in names for n in grown):
+                    break
+                pushed |= grown  # a second limit's curvature: move off it too
         return None
 
     def _exact_failures(self, old_margins: tuple[float, ...], q_new: np.ndarray,
@@ -647,6 +739,47 @@ for _constant in (_MINUS_INF, _PLUS_INF):
     _constant.setflags(write=False)
 
 
+_FALLBACK: list = []  # the fallback backend, resolved when DAQP first fails
+
+
+def _fallback_backend():
+    if not _FALLBACK:
+        _FALLBACK.append(get_solver(FALLBACK_SOLVER))
+    return _FALLBACK[0]
+
+
+def _zero_is_feasible(problem: QPProblem, h: np.ndarray) -> bool:
+    """Does ``dq = 0`` satisfy the rows ``h`` and the box (so "infeasible" is wrong)?"""
+    return bool((h >= 0.0).all() and (problem.lb <= 0.0).all() and (problem.ub >= 0.0).all())
+
+
+def _checked(backend, P, c, G, h, lb, ub) -> QPSolution:
+    """``backend``'s answer to one QP, checked (see :meth:`Controller._checked_solve`)."""
+    try:
+        sol = backend(P, c, G, h, lb, ub)
+    except Exception as err:  # a replaceable backend: whatever it raises, no solution
+        return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
+    if not isinstance(sol, QPSolution):
+        return QPSolution(None, False, f"backend returned a {type(sol).__name__}, not a "
+                          f"QPSolution", 0.0)
+    t = sol.solve_time
+    if isinstance(t, (int, float)) and math.isfinite(t) and t >= 0.0:
+        t = float(t)
+    else:
+        t = 0.0
+    try:
+        found = bool(sol.found)
+        status = str(sol.status)
+        x = None if not found or sol.x is None else np.asarray(sol.x, dtype=float)
+    except Exception:  # e.g. an array as `found`, or an x numpy cannot read
+        return QPSolution(None, False, "backend returned an unreadable answer", t)
+    if not found:
+        return QPSolution(None, False, status, t)
+    if x is None or x.shape != (7,) or not np.isfinite(x).all():
+        return QPSolution(None, False, "backend returned no finite 7-vector", t)
+    return QPSolution(x, True, status, t)
+
+
 def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
     """Fixtures with a constraint active (within 1 nm / 1 nrad) at ``dq``."""
     active = []
@@ -669,7 +802,9 @@ def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
         return False
     excess = float(-problem.recovery_h.sum())
     reduction = float(-(problem.recovery_G @ dq).sum())
-    return reduction > max(1e-12, 1e-6 * excess)
+    # Relative progress, so that an excess of a few 1e-12 m can finish (an absolute 1e-12
+    # floor once stalled a recovery 4.9e-12 m outside); 1e-15 stays above rounding.
+    return reduction > max(RECOVERY_PROGRESS * excess, 1e-15)
 
 
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:
