@@ -150,6 +150,16 @@ def _read_lesion(args: argparse.Namespace, scenario: Scenario, margin: float = 0
                        transform=args.transform, label=opts["label"])
 
 
+def _read_free_space(args: argparse.Namespace, scenario: Scenario) -> Lesion:
+    """The --free-space mask of ``reach``: the lesion's formats, frame and CT transform (0/1 mask)."""
+    from .planning.lesion import load_lesion
+
+    opts = scenario.data["lesion"]
+    return load_lesion(args.free_space, frame=opts["frame"], hole=scenario.hole(),
+                       voxel=opts["voxel_mm"] * 1e-3, to_world=opts["to_world"] or None,
+                       transform=args.transform)
+
+
 def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
     """The lesion, the scenario and the [lesion] options that ``reach`` and ``sweep`` share."""
     parser.add_argument("lesion",
@@ -186,20 +196,24 @@ def _cmd_reach(args: argparse.Namespace) -> int:
     lesion_keys = _lesion_overrides(args)
     if lesion_keys:
         scenario = scenario.with_overrides(lesion=lesion_keys)
+    if args.collision or args.free_space:  # --free-space implies --collision
+        scenario = scenario.with_overrides(collision={"enabled": True})
     require_outputs(plots=not args.no_plots, viewer=False, parts=_lesion_parts(args.lesion),
                     reporter=reporter)
     out = Path(args.out)
-    transform = [args.transform] if getattr(args, "transform", None) else []
+    named = (("transform", "transform"), ("free space", "free_space"))  # the other files read
+    extra = [(role, getattr(args, key)) for role, key in named if getattr(args, key, None)]
     # checks --out before any work: a bad one (or one holding an input) writes nothing
     OutputDirectory(out, known=REACH_FILES,
-                    inputs=[args.lesion, *transform, *(p for _, p in scenario_inputs(scenario))])
+                    inputs=[args.lesion, *(p for _, p in (*extra, *scenario_inputs(scenario)))])
     start = time.perf_counter()
     reporter.phase("reading", f"lesion {args.lesion}")
     lesion = _read_lesion(args, scenario)
-    report = reach(scenario, lesion, reporter=reporter)
+    free_space = _read_free_space(args, scenario) if args.free_space else None
+    report = reach(scenario, lesion, reporter=reporter, free_space=free_space)
     elapsed = time.perf_counter() - start
     write_reach(report, out, plots=not args.no_plots, reporter=reporter,
-                inputs=[*scenario_inputs(scenario), *(("transform", t) for t in transform)])
+                inputs=[*scenario_inputs(scenario), *extra])
     if not args.quiet:
         print(reach_summary(report))
         print(f"reach computed in {elapsed:.2f} s; outputs written to {out}/")
@@ -311,6 +325,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lesion_arguments(rch)
     rch.add_argument("--voxel-mm", type=float, metavar="H",
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
+    rch.add_argument("--collision", action="store_true",
+                     help="also report collision-aware reach: shaft and SDM body in free space "
+                          "(collision.enabled)")
+    rch.add_argument("--free-space", metavar="MASK",
+                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
+                          "lesion's grid); implies --collision")
     rch.add_argument("--out", default="results-reach", help="output directory (default: results-reach)")
     rch.add_argument("--no-plots", action="store_true", help="skip the figures")
     rch.add_argument("--quiet", action="store_true",
