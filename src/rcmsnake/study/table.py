@@ -77,10 +77,13 @@ class ResultTable:
                                 "pass --resume to run what is missing, or choose another --out")
 
     def claim(self, description: dict[str, Any]) -> None:
-        """Create the folder and its ``study.json`` (``description`` holds ``study_hash``)."""
+        """Create the folder and its ``study.json`` (``description`` holds ``study_hash``;
+        the file also records its :mod:`~rcmsnake.provenance`)."""
+        from ..provenance import PROVENANCE_KEY, provenance
+
         self.parts.mkdir(parents=True, exist_ok=True)
         with atomic_file(self.folder / STUDY, what="the study description") as fh:
-            json.dump(description, fh, indent=2, sort_keys=True)
+            json.dump({PROVENANCE_KEY: provenance(), **description}, fh, indent=2, sort_keys=True)
             fh.write("\n")
 
     # -- rows -------------------------------------------------------------------------
