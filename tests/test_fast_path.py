@@ -1,11 +1,16 @@
 """The compiled step agrees with the Python path; whatever it does not cover falls back.
 
-Every comparison runs both paths on the same input: ``controller.step`` (compiled where
-covered) against ``controller._step_python`` (the reference). They must agree exactly on
-``dq`` (to 1e-12; bit for bit while ``compiled.formulas_exact()``), the status, the
+Every comparison runs both paths on the same input, in the same process: ``controller.step``
+(compiled where covered) against ``controller._step_python`` (the reference). They must agree
+exactly on ``dq`` (to 1e-12; bit for bit while ``compiled.formulas_exact()``), the status, the
 halvings, the message and the new state (its kinematics bit for bit, for both SDM models;
 ``tests/test_compiled_hardening.py``); the compiled path must really have run (a
-:class:`CompiledStepResult`), and a fallback really have fallen back.
+:class:`CompiledStepResult`), and a fallback really have fallen back. Bit identity holds
+within one process only: the C step reproduces the rounding of the numpy kernels that the
+same process selected for its CPU; nothing here compares with numbers made on another machine.
+
+The module skips (with the reason) when the compiled step is not built or is switched off
+with ``RCMSNAKE_FAST=0``.
 """
 
 from __future__ import annotations
@@ -34,7 +39,15 @@ from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import ConstantCurvatureSDM
 from rcmsnake.planning.paths import Reference
 
-pytestmark = pytest.mark.skipif(not compiled.available(), reason="compiled extension not built")
+# Every test here compares the compiled step with the Python path, so none has a meaning
+# without it: skip (CI separately fails when the extension was not built; see .ci/run).
+pytestmark = [
+    pytest.mark.skipif(not compiled.available(), reason="compiled extension not built (no C compiler at "
+                       "install): every step runs on the Python path"),
+    pytest.mark.skipif(compiled.available() and not compiled.enabled(),
+                       reason="compiled step switched off (RCMSNAKE_FAST=0): every step runs on the "
+                       "Python path"),
+]
 
 STATE_FIELDS = ("q", "tip", "axis", "axis_point", "snake_base", "tip_jacobian", "arm_jacobian")
 

@@ -40,20 +40,21 @@ RUN_METRIC_KEYS = [
     "settle_ticks", "control_rate_hz", "path_kind", "path_length_mm", "duration_s", "rcm_point_mm",
     "hole_axis", "tool_length_mm", "arm", "sdm_calibration", "plant", "solver", "scenario",
 ]
+PROVENANCE = "provenance"  # every output JSON's last key (issue 18 item 5)
 TRAJECTORY_HEADER = ("t_s,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,cable_mm,tip_x_mm,tip_y_mm,tip_z_mm,"
                      "target_x_mm,target_y_mm,target_z_mm,tip_error_mm,rcm_dist_mm,status")
 PIN = {
     "simulate": {
         "files": ["fig7_tracking.png", "fig8_configurations.png", "metrics.json", "tip_error.png",
                   "trajectory.csv", "viewer.html"],
-        "metrics.json": RUN_METRIC_KEYS,
+        "metrics.json": [*RUN_METRIC_KEYS, PROVENANCE],
         "fault_events": ["solver_fault", "sensor_jump", "sensor_rejected", "cable_stuck"],
         "trajectory.csv": TRAJECTORY_HEADER,
     },
     "reach": {
         "files": ["reach.json", "reach_holes.png", "reach_slices.png"],
         "reach.json": ["lesion_volume_ml", "voxel_mm", "cutter_radius_mm", "holes", "ranking",
-                       "overcut_tolerance_mm", "union"],
+                       "overcut_tolerance_mm", "union", PROVENANCE],
         "holes[]": ["index", "rcm_mm", "axis", "workspace_volume_ml", "tip_reachable_fraction",
                     "reachable_fraction", "rigid_reachable_fraction", "cuttable_fraction", "arm_reachable",
                     "arm_message"],
@@ -61,7 +62,7 @@ PIN = {
     "sweep": {
         "files": ["coverage.json", "lesion.npz", "metrics.json", "path.csv", "sweep_coverage.png",
                   "sweep_tip_error.png", "trajectory.csv", "viewer.html"],
-        "metrics.json": [*RUN_METRIC_KEYS, "segments", "sweep"],
+        "metrics.json": [*RUN_METRIC_KEYS, "segments", "sweep", PROVENANCE],
         "sweep": ["holes", "reach", "skipped_lanes"],  # issue 16: per hole of the sequence
         "coverage.json": [
             "hole_index", "cutter_radius_mm", "spacing_mm", "overcut_tolerance_mm", "min_hole_gain",
@@ -70,7 +71,7 @@ PIN = {
             "missed_reachable_ml", "missed_cuttable_ml", "path_length_mm", "transit_length_mm", "duration_s",
             "ticks", "transit_ticks", "tip_error_p50_mm", "tip_error_p95_mm", "tip_error_max_mm",
             "infeasible_ticks", "rcm_dist_max_mm", "holes_used", "components", "transits", "skipped_lanes",
-            "warnings"],
+            "warnings", PROVENANCE],
         "lesion.npz": ["affine", "frame", "mask", "reachable", "removed_at_s"],
         "path.csv": ["# frame = world", "x_mm,y_mm,z_mm"],  # the frame record: issue 18 item 4
         "trajectory.csv": TRAJECTORY_HEADER + ",phase,hole",  # issue 16: cutter on or off, the segment
@@ -257,10 +258,10 @@ def test_a_result_written_later_equals_the_streamed_run(tmp_path):
     for name in ("trajectory.csv", "metrics.json"):
         a = (tmp_path / "streamed" / name).read_text()
         b = (tmp_path / "later" / name).read_text()
-        if name == "metrics.json":  # the step times are measured, so they differ
+        if name == "metrics.json":  # the step times are measured, so they differ (and the dates)
             a, b = (json.loads(t) for t in (a, b))
             for doc in (a, b):
-                del doc["step_time_median_us"], doc["step_time_p95_us"]
+                del doc["step_time_median_us"], doc["step_time_p95_us"], doc[PROVENANCE]
         assert a == b, name
     assert streamed.out_dir == tmp_path / "streamed"
 
@@ -274,8 +275,11 @@ def test_a_sweep_result_written_later_equals_the_commands_output(swept, sweep_cl
     streamed = sweep_cli_run[0] / "out"
     assert sorted(p.name for p in out.iterdir()) == ["coverage.json", "lesion.npz", "metrics.json",
                                                     "path.csv", "trajectory.csv"]
-    for name in ("trajectory.csv", "path.csv", "coverage.json"):
+    for name in ("trajectory.csv", "path.csv"):
         assert (out / name).read_text() == (streamed / name).read_text(), name
+    a, b = (json.loads((d / "coverage.json").read_text()) for d in (out, streamed))
+    assert a.pop(PROVENANCE)["date_utc"] and b.pop(PROVENANCE)["date_utc"]  # written at other times
+    assert a == b
     with np.load(out / "lesion.npz") as a, np.load(streamed / "lesion.npz") as b:
         for key in b.files:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)

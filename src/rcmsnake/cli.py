@@ -82,9 +82,9 @@ _FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def _require_matplotlib() -> None:
-    from .viz.figures import matplotlib_figure
+    from .extras import require
 
-    matplotlib_figure()
+    require("figures")
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
@@ -100,7 +100,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         from .calibration.figures import plot_fig4
 
         plot_fig4(fit, fit.data, args.plot, constant_curvature=cc)
-    fit.model.save(args.out)  # last: a failure above leaves no calibration file behind
+    fit.model.save(args.out, inputs=[("calibration data", args.data)])  # last: a failure above leaves no file
     print(fit.summary())
     print(f"constant-curvature model (35 mm arc) for comparison: rms x {cc_x:.4f} mm, z {cc_z:.4f} mm")
     print(f"calibration written to {args.out}")
@@ -130,6 +130,14 @@ def _lesion_overrides(args: argparse.Namespace) -> dict[str, object]:
     if args.transform is not None and args.frame is None:
         keys["frame"] = "world"  # the transform maps the file into the world frame
     return {k: v for k, v in keys.items() if v is not None}
+
+
+def _lesion_parts(path: str) -> tuple[str, ...]:
+    """The optional part reading this lesion file needs (mesh, NIfTI), if any."""
+    from .extras import lesion_part
+
+    part = lesion_part(path)
+    return (part,) if part else ()
 
 
 def _read_lesion(args: argparse.Namespace, scenario: Scenario, margin: float = 0.0) -> Lesion:
@@ -181,6 +189,7 @@ def _cmd_reach(args: argparse.Namespace) -> int:
 
     from .outputs import REACH_FILES, OutputDirectory, require_outputs, write_reach
     from .planning.reach import reach, reach_summary
+    from .provenance import scenario_inputs
 
     reporter = _reporter(args)
     scenario = _load_scenario(args, reporter)
@@ -189,16 +198,22 @@ def _cmd_reach(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(lesion=lesion_keys)
     if args.collision or args.free_space:  # --free-space implies --collision
         scenario = scenario.with_overrides(collision={"enabled": True})
-    require_outputs(plots=not args.no_plots, viewer=False, reporter=reporter)
+    require_outputs(plots=not args.no_plots, viewer=False, parts=_lesion_parts(args.lesion),
+                    reporter=reporter)
     out = Path(args.out)
-    OutputDirectory(out, known=REACH_FILES)  # checks --out before any work: a bad one writes nothing
+    named = (("transform", "transform"), ("free space", "free_space"))  # the other files read
+    extra = [(role, getattr(args, key)) for role, key in named if getattr(args, key, None)]
+    # checks --out before any work: a bad one (or one holding an input) writes nothing
+    OutputDirectory(out, known=REACH_FILES,
+                    inputs=[args.lesion, *(p for _, p in (*extra, *scenario_inputs(scenario)))])
     start = time.perf_counter()
     reporter.phase("reading", f"lesion {args.lesion}")
     lesion = _read_lesion(args, scenario)
     free_space = _read_free_space(args, scenario) if args.free_space else None
     report = reach(scenario, lesion, reporter=reporter, free_space=free_space)
     elapsed = time.perf_counter() - start
-    write_reach(report, out, plots=not args.no_plots, reporter=reporter)
+    write_reach(report, out, plots=not args.no_plots, reporter=reporter,
+                inputs=[*scenario_inputs(scenario), *extra])
     if not args.quiet:
         print(reach_summary(report))
         print(f"reach computed in {elapsed:.2f} s; outputs written to {out}/")
@@ -219,6 +234,7 @@ def _hole_argument(text: str) -> int | str:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from .outputs import KNOWN_FILES, OutputDirectory, require_outputs, sweep
+    from .provenance import scenario_inputs
     from .simulation.sweep import sweep_summary
 
     hole = _hole_argument(args.hole)
@@ -232,8 +248,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["path"] = {"speed_mm_s": args.speed}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
-    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer, reporter=reporter)
-    OutputDirectory(args.out, known=KNOWN_FILES)  # checks before any work: a bad --out writes nothing
+    require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
+                    parts=("sweep", *_lesion_parts(args.lesion)), reporter=reporter)
+    # checks before any work: a bad --out (or one holding an input) writes nothing
+    transform = [args.transform] if getattr(args, "transform", None) else []
+    OutputDirectory(args.out, known=KNOWN_FILES, announce=False,
+                    inputs=[args.lesion, *transform, *(p for _, p in scenario_inputs(scenario))])
     if hole != "auto":
         scenario.hole_table(hole)
     opts = scenario.data["lesion"]
@@ -274,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="rcmsnake",
         description="Control of a UR5 + snake-like manipulator through a remote center of motion.",
     )
+    parser.add_argument("--version", action=_Version,
+                        help="print the version (and the git commit when run from a checkout)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="run a scenario (default: the paper's set-up)")
@@ -364,6 +386,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Version(argparse.Action):
+    """``--version``: the version line, computed only when asked for (it may run git)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from .provenance import version_line
+
+        print(version_line())
+        parser.exit()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rcmsnake`` console script."""
     parser = build_parser()
@@ -378,6 +415,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         _end_feedback(args)
         print("rcmsnake: interrupted", file=sys.stderr)
         return 130
+    except SystemExit as stop:
+        from .outputs.directory import Terminated
+
+        if isinstance(stop, Terminated):  # SIGTERM during a run: its outputs were cleaned up
+            print("rcmsnake: terminated", file=sys.stderr)
+            return 143
+        raise
 
 
 def _end_feedback(args: argparse.Namespace) -> None:
