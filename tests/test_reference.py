@@ -129,4 +129,5 @@ def test_the_chaotic_reference_catches_a_changed_fault():
 def test_ci_reruns_the_suite_under_an_emulated_older_cpu():
     """.ci/run runs the README's test command again with SSE-era numpy and OpenBLAS kernels."""
     ci = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+    ci = [line.strip() for line in ci]
     assert 'NPY_DISABLE_CPU_FEATURES="X86_V3" OPENBLAS_CORETYPE=Nehalem .venv/bin/python -m pytest' in ci
