@@ -74,8 +74,12 @@ def test_a_pickled_multi_hole_result_writes_the_streamed_files(streamed, job, tm
     # bounded: about 200 bytes a tick (the log) plus the lesion's grids (as tests/test_jobs.py)
     assert len(blob) < 20 * job.lesion.mask.size + 250 * ticks + 200_000, len(blob)
     later = write_sweep(back, tmp_path / "later", plots=False, viewer=False)
-    for name in ("trajectory.csv", "path.csv", "coverage.json"):
+    for name in ("trajectory.csv", "path.csv"):
         assert (later / name).read_bytes() == (out / name).read_bytes(), name
+    # coverage.json: the same bytes but for its provenance (the date; the CLI names the scenario too)
+    a, b = (json.loads((d / "coverage.json").read_text()) for d in (later, out))
+    assert a.pop("provenance")["date"] and b.pop("provenance")["date"]
+    assert json.dumps(a, indent=2) == json.dumps(b, indent=2)
     header = (later / "trajectory.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == SWEEP_COLUMNS
 

@@ -15,7 +15,7 @@ writes it:
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..provenance import scenario_inputs
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
 from ..simulation.loop import Run, SimulationResult, build_run, run_simulation
@@ -59,11 +60,14 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
     if out_dir is None:
         return run_simulation(scenario, run=run, plant=plant, sensors=sensors, recorders=recorders,
                               reporter=reporter)
-    require_outputs(plots=plots, viewer=viewer, reporter=reporter)  # a missing extra: before the run
+    physics = ("mujoco",) if scenario.data["plant"]["arm"] == "mujoco" else ()
+    # every missing extra, in one message, before the run
+    require_outputs(plots=plots, viewer=viewer, parts=physics, reporter=reporter)
     if run is None:  # a scenario that cannot be run is refused before out_dir is looked at
         reporter.phase("settling", "onto the path start")
         run = build_run(scenario)
-    outputs = OutputDirectory(out_dir, known=OUTPUT_FILES)
+    inputs = scenario_inputs(scenario)
+    outputs = OutputDirectory(out_dir, known=OUTPUT_FILES, inputs=[p for _, p in inputs])
     with outputs as tmp:
         log = TrajectoryCsv(tmp / "trajectory.csv")
         try:
@@ -72,13 +76,16 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
         finally:
             log.close()  # also when the run failed before its loop
         write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
-                      reporter=reporter)
+                      reporter=reporter, inputs=inputs)
     return replace(result, out_dir=Path(out_dir))
 
 
 def write_simulation(result: SimulationResult, out_dir: str | os.PathLike[str], *, plots: bool = True,
-                     viewer: bool = True, reporter: Reporter = SILENT) -> Path:
-    """Write a run's output directory from its result alone, whole or not at all.
+                     viewer: bool = True, reporter: Reporter = SILENT,
+                     inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> Path:
+    """Write a run's output directory from its result alone, whole or not at all
+    (``metrics.json``'s provenance names the ``inputs``, (role, path), e.g.
+    ``provenance.scenario_inputs(scenario)``).
 
     Raises:
         InputError: the result's log was thinned (a run of more than 20000 ticks): stream
@@ -86,10 +93,11 @@ def write_simulation(result: SimulationResult, out_dir: str | os.PathLike[str], 
         ScenarioError: ``out_dir`` cannot be replaced (see OutputDirectory).
     """
     require_outputs(plots=plots, viewer=viewer)
-    with OutputDirectory(out_dir, known=OUTPUT_FILES) as tmp:
+    inputs = list(inputs)
+    with OutputDirectory(out_dir, known=OUTPUT_FILES, inputs=[p for _, p in inputs]) as tmp:
         write_trajectory_csv(tmp / "trajectory.csv", result.samples, result.metrics["ticks"])
         write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
-                      reporter=reporter)
+                      reporter=reporter, inputs=inputs)
     return Path(out_dir)
 
 
@@ -115,19 +123,22 @@ def write_trajectory_csv(path: Path, samples: dict[str, Any], ticks: int) -> Non
 
 
 def write_outputs(result: SimulationResult, directory: Path, *, plots: bool = True,
-                  viewer: bool = False, name: str | None = None, reporter: Reporter = SILENT) -> None:
-    """Write ``metrics.json`` and (optionally) the figures and the viewer (titled ``name``) of
-    a run into ``directory`` (which already holds its ``trajectory.csv``)."""
+                  viewer: bool = False, name: str | None = None, reporter: Reporter = SILENT,
+                  inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> None:
+    """Write ``metrics.json`` (its provenance naming the ``inputs``, (role, path)) and
+    (optionally) the figures and the viewer (titled ``name``; without three.js, a line on
+    stderr says how to get it) of a run into ``directory`` (which already holds its
+    ``trajectory.csv``)."""
     reporter.phase("writing", "metrics.json")
-    write_json(directory / "metrics.json", result.metrics)
+    write_json(directory / "metrics.json", result.metrics, inputs=inputs)
     if plots:
         reporter.phase("figures", "fig7_tracking.png, fig8_configurations.png, tip_error.png")
         write_figures(result, directory)
     if viewer:
-        from ..viz.viewer import write_viewer
+        from ..viz.viewer import write_viewer_or_explain
 
         reporter.phase("viewer", "viewer.html")
-        write_viewer(directory, name=name)
+        write_viewer_or_explain(directory, name=name)
 
 
 def write_figures(result: SimulationResult, directory: Path) -> None:
@@ -146,17 +157,20 @@ def write_figures(result: SimulationResult, directory: Path) -> None:
     plot_tip_error(s, directory / "tip_error.png", rcm_radius_mm=setup.radius * 1e3)
 
 
-def require_outputs(*, plots: bool, viewer: bool, reporter: Reporter = SILENT) -> None:
-    """Check that the figures' and the viewer's libraries are there (before a run; the
-    viewer's three.js may be fetched now, once)."""
-    if plots or viewer:
-        parts = [name for name, wanted in (("matplotlib", plots), ("the viewer's assets", viewer)) if wanted]
-        reporter.phase("checking", " and ".join(parts))
-    if plots:
-        from ..viz.figures import matplotlib_figure
+def require_outputs(*, plots: bool, viewer: bool, parts: Iterable[str] = (),
+                    reporter: Reporter = SILENT) -> None:
+    """Check, before a run, that the figures', the viewer's and any other ``parts``'
+    packages are installed: one error names every missing one (:func:`rcmsnake.extras.require`).
+    three.js is not needed here: a run that cannot get it writes all but the viewer."""
+    from ..extras import require
 
-        matplotlib_figure()
-    if viewer:
+    parts = tuple(parts)
+    if plots or viewer:
+        names = [name for name, wanted in (("matplotlib", plots), ("the viewer's packages", viewer))
+                 if wanted]
+        reporter.phase("checking", " and ".join(names))
+    require(*(("figures",) if plots else ()), *(("viewer",) if viewer else ()), *parts)
+    if viewer:  # the packages are there: check that the arm meshes are in them
         from ..viz.viewer import require_viewer
 
         require_viewer()

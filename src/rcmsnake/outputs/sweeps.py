@@ -9,7 +9,7 @@ into an output directory (``trajectory.csv`` streamed during the run) and writes
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,6 +17,7 @@ import numpy as np
 
 from ..planning.lesion import Lesion
 from ..planning.paths import write_path_csv
+from ..provenance import scenario_inputs
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
 from ..simulation.plants import Plant
@@ -51,7 +52,8 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
     if out_dir is None:
         return run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
                          recorders=recorders, reporter=reporter)
-    outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
+    inputs: list[tuple[str, str | os.PathLike[str]]] = [*scenario_inputs(scenario), ("lesion", lesion.source)]
+    outputs = OutputDirectory(out_dir, known=KNOWN_FILES, inputs=[p for _, p in inputs])
     require_outputs(plots=plots, viewer=viewer)  # before any work (silent: the CLI has said so)
     with outputs as tmp:
         log = SweepCsv(tmp / "trajectory.csv")  # every segment, with its phase and hole
@@ -61,24 +63,27 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
         finally:
             log.finish()  # also when planning failed before the loop
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
-                          reporter=reporter)
+                          reporter=reporter, inputs=inputs)
     return replace(result, out_dir=Path(out_dir))
 
 
 def write_sweep(result: SweepResult, out_dir: str | os.PathLike[str], *, plots: bool = True,
-                viewer: bool = True, reporter: Reporter = SILENT) -> Path:
+                viewer: bool = True, reporter: Reporter = SILENT,
+                inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> Path:
     """Write a sweep's output directory from its result alone (``trajectory.csv`` from its
-    log, every segment, as streamed), whole or not at all.
+    log, every segment, as streamed), whole or not at all; the JSON files' provenance names
+    the lesion and the other ``inputs`` (role, path).
 
     Raises:
         InputError: the result's log is thinned (a very long sweep: stream it instead).
     """
-    outputs = OutputDirectory(out_dir, known=KNOWN_FILES)
+    inputs = [("lesion", result.lesion.source), *inputs]
+    outputs = OutputDirectory(out_dir, known=KNOWN_FILES, inputs=[p for _, p in inputs])
     require_outputs(plots=plots, viewer=viewer)
     with outputs as tmp:
         _write_sweep_csv(tmp / "trajectory.csv", result)
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
-                          reporter=reporter)
+                          reporter=reporter, inputs=inputs)
     return Path(out_dir)
 
 
@@ -103,7 +108,8 @@ def _write_sweep_csv(path: Path, result: SweepResult) -> None:
 
 
 def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = True, viewer: bool = True,
-                      name: str | None = None, reporter: Reporter = SILENT) -> None:
+                      name: str | None = None, reporter: Reporter = SILENT,
+                      inputs: Iterable[tuple[str, str | os.PathLike[str]]] = ()) -> None:
     """``path.csv``, ``metrics.json``, ``coverage.json``, ``lesion.npz``, the figures and the
     viewer of a sweep into ``directory`` (which already holds its ``trajectory.csv``)."""
     reporter.phase("writing", "path.csv, metrics.json, coverage.json, lesion.npz")
@@ -111,8 +117,8 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
     # One polyline per hole: the hole column tells them apart (simulate --path refuses more than one).
     write_path_csv(directory / "path.csv", np.vstack([p.points for p in plans]), frame="world",
                    holes=np.concatenate([np.full(len(p.points), p.hole_index) for p in plans]))
-    write_json(directory / "metrics.json", result.metrics)
-    write_json(directory / "coverage.json", result.coverage)
+    write_json(directory / "metrics.json", result.metrics, inputs=inputs)
+    write_json(directory / "coverage.json", result.coverage, inputs=inputs)
     write_sweep_lesion_npz(directory / "lesion.npz", result)
     if plots:
         from ..viz.sweep import plot_sweep_coverage, plot_sweep_tip_error
@@ -121,10 +127,10 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
         plot_sweep_coverage(result, directory / "sweep_coverage.png")
         plot_sweep_tip_error(result, directory / "sweep_tip_error.png")
     if viewer:
-        from ..viz.viewer import write_viewer
+        from ..viz.viewer import write_viewer_or_explain
 
         reporter.phase("viewer", "viewer.html")
-        write_viewer(directory, name=name)
+        write_viewer_or_explain(directory, name=name)
 
 
 def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
