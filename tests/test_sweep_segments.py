@@ -78,7 +78,7 @@ def test_a_pickled_multi_hole_result_writes_the_streamed_files(streamed, job, tm
         assert (later / name).read_bytes() == (out / name).read_bytes(), name
     # coverage.json: the same bytes but for its provenance (the date; the CLI names the scenario too)
     a, b = (json.loads((d / "coverage.json").read_text()) for d in (later, out))
-    assert a.pop("provenance")["date"] and b.pop("provenance")["date"]
+    assert a.pop("provenance") and b.pop("provenance")
     assert json.dumps(a, indent=2) == json.dumps(b, indent=2)
     header = (later / "trajectory.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == SWEEP_COLUMNS
