@@ -139,3 +139,14 @@ def test_write_path_csv_checks_its_holes(tmp_path):
         write_path_csv(tmp_path / "p.csv", pts, holes=[0.5, 1.0])
     write_path_csv(tmp_path / "p.csv", pts, holes=np.array([3, 3]))
     assert read_path_csv_file(tmp_path / "p.csv").points.shape == (2, 3)
+
+
+def test_the_viewer_draws_a_multi_hole_sweep(job, tmp_path):
+    """The viewer reads every hole's rows of path.csv (it draws the sweep, it does not run it)."""
+    from rcmsnake.viz.viewer import load_results
+
+    out = write_sweep(job, tmp_path / "v", plots=False, viewer=True)
+    assert (out / "viewer.html").stat().st_size > 0
+    data = load_results(out)
+    total = sum(len(p.points) for p in job.plans)  # (less consecutive repeats, which a reader drops)
+    assert data.path_source == "path.csv" and len(job.plans[0].points) < len(data.path) <= total

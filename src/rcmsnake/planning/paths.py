@@ -386,7 +386,7 @@ class PathCsv:
     frame: str | None
 
 
-def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
+def read_path_csv_file(path: str | os.PathLike[str], *, one_hole: bool = True) -> PathCsv:
     """Read a path CSV: its points in metres (N, 3), the file line of each point and its frame.
 
     Lines starting with ``#`` are comments; one before the header of the form
@@ -394,7 +394,8 @@ def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
     the points. The header is
     required; columns may come in any order, names are case-insensitive,
     extra columns are ignored (but a ``hole`` column, a sweep's, must hold one value: a path
-    is one hole's) and blank lines skipped. Consecutive duplicate points are
+    is one hole's, unless ``one_hole`` is False: the viewer draws a sweep's every hole) and
+    blank lines skipped. Consecutive duplicate points are
     dropped. Every problem raises :class:`DataFileError` naming the file and the line:
     unreadable or binary file, missing column, empty or non-numeric or non-finite cell,
     no points, more than 1e6 rows, values that look like metres (every |coordinate| <
@@ -418,7 +419,7 @@ def read_path_csv_file(path: str | os.PathLike[str]) -> PathCsv:
             line = head[: head.index(b"\x00")].count(b"\n") + 1
             raise _fail(p, line, "binary data (NUL byte); expected a UTF-8 text CSV")
         try:
-            coords, rows, last_line, frame = _parse(p, fh)
+            coords, rows, last_line, frame = _parse(p, fh, one_hole)
         except OSError as err:
             raise _fail(p, None, f"cannot read path file: {err.strerror or err}") from None
     pts = np.frombuffer(coords, dtype=float).reshape(-1, 3)
@@ -454,7 +455,7 @@ def _frame_record(p: Path, line: int, comment: str) -> str | None:
     return frame
 
 
-def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
+def _parse(p: Path, fh: BinaryIO, one_hole: bool = True) -> tuple[array, list[int], int, str | None]:
     """Parse the CSV body: (flat xyz in mm, source line of each point, last line number,
     recorded frame or None)."""
     reader = csv.reader(_text_lines(p, fh))
@@ -482,7 +483,7 @@ def _parse(p: Path, fh: BinaryIO) -> tuple[array, list[int], int, str | None]:
             if header is None:
                 header = [c.strip().lower() for c in cells]
                 cols = _columns(p, line, header)
-                hole_col = header.index("hole") if header.count("hole") == 1 else None
+                hole_col = header.index("hole") if one_hole and header.count("hole") == 1 else None
                 continue
             n_data += 1
             if n_data > MAX_CSV_ROWS:

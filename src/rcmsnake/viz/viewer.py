@@ -227,9 +227,9 @@ def load_results(directory: str | Path) -> ViewerData:
     scenario = _scenario(recorded, d / "metrics.json")
     holes = _holes(scenario)
     if (d / "path.csv").is_file():
-        from ..planning.paths import read_path_csv
+        from ..planning.paths import read_path_csv_file
 
-        path = read_path_csv(d / "path.csv")
+        path = read_path_csv_file(d / "path.csv", one_hole=False).points  # a sweep: every hole's
         source = "path.csv"
     else:
         path = np.column_stack([columns[f"target_{a}_mm"] for a in "xyz"]) * 1e-3
