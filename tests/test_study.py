@@ -285,7 +285,7 @@ def test_a_sweep_job_gives_its_coverage_and_keeps_its_run(tmp_path):
     m = out.metrics
     assert m["sweep.hole_index"] == 0 and m["sweep.cutter_radius_mm"] == 2.0
     assert 0.0 < m["sweep.achieved_fraction"] <= 1.0 and 0.0 < m["sweep.reachable_fraction"] <= 1.0
-    assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.lanes"] >= 1
+    assert m["sweep.run.path_kind"] == "sweep" and m["sweep.run.sweep.holes.0.lanes"] >= 1
     assert all(isinstance(v, (bool, int, float, str)) or v is None for v in m.values())
     assert out.result.coverage["achieved_fraction"] == m["sweep.achieved_fraction"]  # kept for the face
     from rcmsnake.outputs.sweeps import write_sweep
