@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import assert_clean_error, run_cli
 
-from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError, InputError, ScenarioError, UnreachableError
-from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.lesion import load_lesion, read_itk_transform
 from rcmsnake.planning.paths import (
     lesion_boundary,
@@ -26,22 +25,6 @@ SCENARIO = load_scenario()
 HOLE = SCENARIO.hole()
 F_RAS_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])  # RAS <-> LPS (its own inverse)
 
-
-def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
-    try:
-        rc = main(argv)
-    except SystemExit as exc:  # argparse
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, without_feedback(err)  # the phase lines (test_feedback.py) aside
-
-
-def assert_clean_error(rc: int, err: str, *fragments: str) -> None:
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("rcmsnake: error: "), err
-    for fragment in fragments:
-        assert fragment in lines[0], err
 
 
 def _rotation(axis: list[float], angle: float) -> np.ndarray:

@@ -11,34 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import assert_clean_error, run_cli
 
 from rcmsnake.calibration.fit import fit_sdm, read_calibration_csv
-from rcmsnake.cli import main
 from rcmsnake.errors import CalibrationError, InputError, ScenarioError
 from rcmsnake.kinematics.arm import UR5
 from rcmsnake.kinematics.robot import CoupledRobot
 from rcmsnake.kinematics.sdm import SDMModel
-from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.paths import HoleFrame
 from rcmsnake.scenario.schema import MAX_RUN_TICKS, PLAUSIBILITY_CHECKS, load_scenario
 from rcmsnake.validation import did_you_mean, straight_tip_problem
-
-
-def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
-    try:
-        rc = main(argv)
-    except SystemExit as exc:  # argparse
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, without_feedback(err)  # the phase lines (test_feedback.py) aside
-
-
-def assert_clean_error(rc: int, err: str, *fragments: str) -> None:
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("rcmsnake: error: "), err
-    for fragment in fragments:
-        assert fragment in lines[0], err
 
 
 def scenario_file(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
