@@ -405,6 +405,21 @@ def _is_tick(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """A TOML file's tables, or a one-line :class:`DataFileError` naming the file and the
+    problem (unreadable, not UTF-8, malformed); ``what`` names the kind of file."""
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise DataFileError(f"{path}: cannot read {what}: {err.strerror or err}") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise DataFileError(f"{path}: not a text (UTF-8) TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise DataFileError(f"{path}: malformed TOML: {err}") from None
+
+
 def load_scenario(path: str | Path | None = None, *, force: bool = False) -> Scenario:
     """Read a scenario TOML file over the embedded default (``None``: the default).
 
@@ -417,16 +432,7 @@ def load_scenario(path: str | Path | None = None, *, force: bool = False) -> Sce
             default["checks"]["allow"] = list(PLAUSIBILITY_CHECKS)
         return Scenario(default, None)
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as err:
-        raise DataFileError(f"{p}: cannot read scenario file: {err.strerror or err}") from None
-    try:
-        user = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise DataFileError(f"{p}: not a text (UTF-8) TOML file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise DataFileError(f"{p}: malformed TOML: {err}") from None
+    user = read_toml(p, "scenario file")
     version = user.get("schema_version", SCHEMA_VERSION)
     if not isinstance(version, int) or isinstance(version, bool):
         raise ScenarioError(f"{p}: 'schema_version' must be an integer, got {version!r}")

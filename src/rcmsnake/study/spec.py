@@ -33,7 +33,6 @@ import glob
 import itertools
 import math
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +41,7 @@ import numpy as np
 
 from ..errors import DataFileError, RcmSnakeError, ScenarioError
 from ..planning.lesion import MESH_SUFFIXES
+from ..scenario.schema import read_toml
 
 __all__ = ["JOB_KINDS", "KEEP", "LesionSource", "StudySpec", "load_study", "parse_study"]
 
@@ -111,16 +111,7 @@ class StudySpec:
 def load_study(path: str | os.PathLike[str]) -> StudySpec:
     """Read and check a study file (see the module docstring)."""
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as err:
-        raise DataFileError(f"{p}: cannot read study file: {err.strerror or err}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise DataFileError(f"{p}: not a text (UTF-8) TOML file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise DataFileError(f"{p}: malformed TOML: {err}") from None
+    data = read_toml(p, "study file")
     return parse_study(data, base_dir=p.resolve().parent, origin=str(p), path=p.resolve())
 
 
