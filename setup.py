@@ -1,4 +1,5 @@
-"""Builds the optional compiled control step (rcmsnake.control._compiled).
+"""Builds the optional compiled parts: the control step (rcmsnake.control._compiled) and the
+swept volume's inner loop (rcmsnake.planning._swept).
 
 Everything else is configured in pyproject.toml. The extension is ``optional``: where it
 cannot be built (no C compiler), the package installs without it and the controller runs
@@ -31,7 +32,9 @@ setup(
             ["src/rcmsnake/control/_compiled.c"],
             include_dirs=[numpy.get_include()],
             optional=True,
-        )
+        ),
+        # The swept volume's inner loop (planning/sweep_field.py has the numpy path too).
+        Extension("rcmsnake.planning._swept", ["src/rcmsnake/planning/_swept.c"], optional=True),
     ],
     cmdclass={"build_ext": _BuildExt},
 )

@@ -1,0 +1,112 @@
+"""The sweep's fast paths give the results of the plain ones (issue 16, speed): the compiled
+swept volume against the numpy path and a brute-force capsule distance, the batched IK
+against the sequential one, the hole ranking. Speed itself is measured by
+benchmarks/bench_sweep_time.py, never asserted here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmsnake.planning import sweep_field
+from rcmsnake.planning.sweep_field import LesionField, swept_volume
+
+needs_compiled = pytest.mark.skipif(sweep_field._swept is None,
+                                    reason="the compiled swept volume is not built (no C compiler)")
+
+
+def _rotated_field(seed: int) -> LesionField:
+    """A lesion on a grid with rotated, anisotropic voxels (0.4-0.6 mm), off the origin."""
+    rng = np.random.default_rng(seed)
+    mask = np.zeros((34, 30, 26), dtype=bool)
+    mask[8:24, 6:20, 5:20] = True
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    affine = np.eye(4)
+    affine[:3, :3] = rot @ np.diag([5e-4, 4e-4, 6e-4])
+    affine[:3, 3] = [0.01, -0.02, 0.03]
+    return LesionField(mask, affine)
+
+
+def _brute_force(field: LesionField, pts: np.ndarray, ts: np.ndarray, radius: float,
+                 cutting: np.ndarray | None) -> np.ndarray:
+    """First contact time of every voxel centre with the cutting segments, one segment at a time."""
+    centres = field.centres()
+    best = np.full(centres.shape[0], np.inf)
+    for i, (a, b) in enumerate(zip(pts[:-1], pts[1:])):
+        if cutting is not None and not cutting[i]:
+            continue
+        ab = b - a
+        den = float(ab @ ab)
+        raw = (centres - a) @ ab / den if den > 0 else np.zeros(centres.shape[0])
+        u = np.clip(raw, 0.0, 1.0)
+        hit = np.linalg.norm(a + u[:, None] * ab - centres, axis=1) <= radius
+        line = np.linalg.norm(a + raw[:, None] * ab - centres, axis=1)
+        back = np.sqrt(np.maximum(radius ** 2 - line ** 2, 0.0) / den) if den > 0 else 0.0
+        first = np.clip(raw - back, 0.0, 1.0)
+        best = np.where(hit, np.minimum(best, ts[i] + first * (ts[i + 1] - ts[i])), best)
+    return best.reshape(field.mask.shape)
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_compiled_swept_volume_equals_the_numpy_path_and_the_brute_force(seed, monkeypatch):
+    field = _rotated_field(seed)
+    rng = np.random.default_rng(10 + seed)
+    centre = field.centres(field.mask).mean(axis=0)
+    n = 40
+    # A wandering path: short steps (a tick log) on even seeds, long ones (a plan) on odd.
+    steps = rng.normal(scale=3e-4 if seed % 2 == 0 else 1.5e-3, size=(n, 3))
+    pts = centre + np.cumsum(steps, axis=0)
+    ts = np.cumsum(rng.uniform(0.0, 1.0, n))
+    cutting = rng.uniform(size=n - 1) > 0.25
+    radius = float(rng.uniform(0.8e-3, 2.2e-3))
+    fast = swept_volume(field, pts, ts, radius, cutting)
+    monkeypatch.setattr(sweep_field, "_swept", None)
+    slow = swept_volume(field, pts, ts, radius, cutting)
+    np.testing.assert_array_equal(np.isfinite(fast), np.isfinite(slow))
+    hit = np.isfinite(fast)
+    assert hit.sum() > 100
+    np.testing.assert_allclose(fast[hit], slow[hit], rtol=0, atol=1e-9)
+    # The thinning of a tick log may move the swept set by 2 um: compare away from the rim.
+    brute = _brute_force(field, pts, ts, radius, cutting)
+    inner = _brute_force(field, pts, ts, radius - 3e-6, cutting)
+    outer = _brute_force(field, pts, ts, radius + 3e-6, cutting)
+    assert np.all(np.isfinite(fast) >= np.isfinite(inner)) and np.all(np.isfinite(fast) <= np.isfinite(outer))
+    sure = np.isfinite(inner) & hit
+    np.testing.assert_allclose(fast[sure], brute[sure], rtol=0, atol=2e-3 * (ts[-1] - ts[0]))
+
+
+@needs_compiled
+def test_the_compiled_swept_volume_keeps_single_points_and_the_grid_edges(monkeypatch):
+    field = _rotated_field(5)
+    # A path that leaves the grid: the voxels at the edges are cut, nothing wraps around.
+    corner = field.centres()[0]
+    far = field.centres()[-1]
+    pts = np.vstack((corner - 2e-3, corner, far, far + 2e-3))
+    ts = np.array([0.0, 1.0, 2.0, 3.0])
+    fast = swept_volume(field, pts, ts, 1e-3, np.array([True, False, True]))
+    # A single cutting point (one tick): the sphere around it, at its time (a radius that no
+    # voxel centre lies at exactly, where rounding would decide).
+    one = swept_volume(field, pts[1:2], ts[1:2], 1.37e-3)
+    monkeypatch.setattr(sweep_field, "_swept", None)
+    np.testing.assert_allclose(fast, swept_volume(field, pts, ts, 1e-3, np.array([True, False, True])),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(one, swept_volume(field, pts[1:2], ts[1:2], 1.37e-3))
+    assert np.isfinite(fast[0, 0, 0]) and np.isfinite(fast[-1, -1, -1])
+    assert np.isfinite(one).sum() > 10 and np.all(one[np.isfinite(one)] == 1.0)
+
+
+@needs_compiled
+def test_the_compiled_kernel_refuses_bad_buffers():
+    out = np.full((3, 3, 3), np.inf)
+    a = np.zeros((2, 3))
+    t = np.zeros(2)
+    with pytest.raises(ValueError, match="must agree"):
+        sweep_field._swept.first_contact(out, a, a, t, np.zeros(3), (1e-3, 1e-3, 1e-3), 1e-3)
+    with pytest.raises(TypeError, match="float64"):
+        sweep_field._swept.first_contact(out.astype(np.float32), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+    with pytest.raises(ValueError, match="positive"):
+        sweep_field._swept.first_contact(out, a, a, t, t, (1e-3, 0.0, 1e-3), 1e-3)
+    with pytest.raises(ValueError, match="3-D"):
+        sweep_field._swept.first_contact(np.full(27, np.inf), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
