@@ -80,8 +80,8 @@ from .throughhole import Margins, ThroughHoleModel
 
 __all__ = [
     "KIND_CONTOUR", "KIND_LANE", "KIND_LINK", "KIND_NAMES", "KIND_TRANSIT", "JOINT_LIMIT_MARGIN",
-    "LesionField", "SPACING_FACTOR", "SPEED_HEADROOM", "SweepPlan", "SweepReference", "derived_spacing",
-    "plan_sweep", "swept_volume",
+    "LesionField", "SPACING_FACTOR", "SPEED_HEADROOM", "SweepEstimate", "SweepPlan", "SweepReference",
+    "derived_spacing", "estimate_sweep", "plan_sweep", "swept_volume",
 ]
 
 SPACING_FACTOR = 0.95
@@ -162,9 +162,11 @@ class SweepPlan:
         """Time the sweep takes [s]."""
         return float(self.times[-1])
 
-    def reference(self, posture: PostureTask | None = None) -> SweepReference:
-        """The plan as a run's tip reference; it sets ``posture``'s target every tick."""
-        return SweepReference(self, posture)
+    def reference(self, posture: PostureTask | None = None, dt: float | None = None) -> SweepReference:
+        """The plan as a run's tip reference; it sets ``posture``'s target every tick.
+        ``dt``: the run's tick [s], if known (the targets of whole blocks of ticks are
+        then interpolated at once, with the same formulas)."""
+        return SweepReference(self, posture, dt)
 
 
 class SweepReference:
@@ -174,15 +176,24 @@ class SweepReference:
     :class:`~rcmsnake.control.tasks.PostureTask` was given, sets its target to the
     planned configuration at ``t`` (linear between waypoints): the run loop needs no
     special case for sweeps.
+
+    With ``dt`` given, a time on the tick grid ``(k + 1) * dt`` is served from a block of
+    ``_BLOCK`` ticks interpolated at once (numpy over the block, operation for operation
+    the scalar formulas below, so the values are the same); any other time is
+    interpolated alone. The targets it returns are read-only.
     """
 
-    def __init__(self, plan: SweepPlan, posture: PostureTask | None = None) -> None:
+    _BLOCK = 4096
+
+    def __init__(self, plan: SweepPlan, posture: PostureTask | None = None, dt: float | None = None) -> None:
         self.plan = plan
         self.posture = posture
         self.points = plan.points
         self.length = plan.length
         self.duration = plan.duration
         self._times = plan.times.tolist()
+        self.dt = None if dt is None else finite_scalar(dt, "tick", lo=0.0, lo_open=True, unit="s")
+        self._block = (-1, None, None)  # first tick, tip targets, configurations
         if posture is not None:
             posture.set_target(plan.q[0])
 
@@ -196,9 +207,42 @@ class SweepReference:
         span = times[i + 1] - times[i]
         return i, (t - times[i]) / span if span > 0 else 0.0
 
+    def _interpolate(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tip targets (M, 3) and configurations (M, 7) at times ``ts``, as :meth:`_locate`
+        and the scalar formulas give them one at a time."""
+        times = self.plan.times
+        n = times.shape[0]
+        i = np.clip(np.searchsorted(times, ts, side="right") - 1, 0, n - 1)
+        nxt = np.minimum(i + 1, n - 1)
+        span = times[nxt] - times[i]
+        inside = (ts > 0.0) & (ts < times[-1]) & (span > 0)
+        f = np.where(inside, (ts - times[i]) / np.where(span > 0, span, 1.0), 0.0)
+        i = np.where(ts >= times[-1], n - 1, np.where(ts <= 0.0, 0, i))
+        nxt = np.minimum(i + 1, n - 1)
+        p, q = self.plan.points, self.plan.q
+        fc = f[:, None]
+        moving = (f != 0.0)[:, None]
+        tips = np.where(moving, p[i] + fc * (p[nxt] - p[i]), p[i])
+        qs = np.where(moving, q[i] + fc * (q[nxt] - q[i]), q[i])
+        tips.setflags(write=False)
+        qs.setflags(write=False)
+        return tips, qs
+
     def at(self, t: float) -> np.ndarray:
         """Tip target (3,) [m] at ``t`` [s] (clamped to the ends)."""
-        i, f = self._locate(float(t))
+        t = float(t)
+        if self.dt is not None and t > 0.0:
+            k = int(round(t / self.dt)) - 1
+            if k >= 0 and (k + 1) * self.dt == t:  # on the tick grid: from its block
+                first, tips, qs = self._block
+                if tips is None or not first <= k < first + self._BLOCK:
+                    first = k
+                    tips, qs = self._interpolate((np.arange(k, k + self._BLOCK) + 1) * self.dt)
+                    self._block = (first, tips, qs)
+                if self.posture is not None:
+                    self.posture.set_target(qs[k - first])
+                return tips[k - first]
+        i, f = self._locate(t)
         p, q = self.plan.points, self.plan.q
         if f == 0.0:
             if self.posture is not None:
@@ -207,8 +251,6 @@ class SweepReference:
         if self.posture is not None:
             self.posture.set_target(q[i] + f * (q[i + 1] - q[i]))
         return p[i] + f * (p[i + 1] - p[i])
-
-
 
 
 # ----------------------------------------------------------------------------- planning
@@ -235,6 +277,44 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         InputError: a bad value.
         UnreachableError: no part of the lesion can be swept through this hole.
     """
+    return estimate_sweep(scenario, lesion, hole_index=hole_index, cutter_radius=cutter_radius,
+                          spacing=spacing, overcut_tolerance=overcut_tolerance, speed=speed,
+                          margins=margins, todo=todo).plan(free)
+
+
+@dataclass(frozen=True, eq=False)
+class SweepEstimate:
+    """A sweep's lanes before they are executed: what the plan through a hole will sweep if
+    every lane is executed, at a fraction of the plan's cost (no configurations, no links).
+    :func:`estimate_sweep` makes it; :meth:`plan` executes it (the same plan as
+    :func:`plan_sweep`).
+
+    Attributes:
+        hole_index: The hole.
+        cut: The lesion grid's voxels the lanes sweep (bool, grid shape), the cutter sphere
+            along every lane (links and transits not counted).
+        wrist_turn: The azimuth about the hole axis the lanes turn through [rad] (the roll
+            follows the azimuth: the lanes' share of the plan's wrist travel).
+        lanes: How many lanes.
+    """
+
+    hole_index: int
+    cut: np.ndarray
+    wrist_turn: float
+    lanes: int
+    _stage: dict = field(repr=False)
+
+    def plan(self, free: FreeSpace | None = None) -> SweepPlan:
+        """The executable plan of these lanes (``free``: as for :func:`plan_sweep`)."""
+        return _execute(free=free, **self._stage)
+
+
+def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | None = None,
+                   spacing: float | None = None, overcut_tolerance: float | None = None,
+                   speed: float | None = None, margins: Margins | None = None,
+                   todo: np.ndarray | None = None) -> SweepEstimate:
+    """The lanes of the sweep through hole ``hole_index`` and what they sweep
+    (:class:`SweepEstimate`); the arguments and errors of :func:`plan_sweep`."""
     d = scenario.data["lesion"]
     r = finite_scalar(d["cutter_radius_mm"] * 1e-3 if cutter_radius is None else cutter_radius,
                       "cutter radius", lo=0.0, lo_open=True, unit="m")
@@ -296,6 +376,34 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         layered.append((label, layers))
     if not layered:
         raise UnreachableError(f"no part of the lesion can be swept through hole {hole_index}")
+    pieces = [piece for _, layers in layered for pcs in layers for piece in pcs]
+    cut, turn = _lanes_swept(field_, hole, pieces, r)
+    stage = dict(hole_index=hole_index, r=r, tol=tol, a=a, v=v, setup=setup, model=model, g=g,
+                 parts=parts, clearance=clearance, layered=layered, info=info)
+    return SweepEstimate(hole_index, cut, turn, len(pieces), stage)
+
+
+def _lanes_swept(field_: LesionField, hole, pieces: list[_Piece], radius: float) -> tuple[np.ndarray, float]:
+    """The voxels the cutter sweeps along every piece (one swept-volume call, the cutter off
+    between pieces) and the azimuth the pieces turn through [rad]."""
+    pts, on, turn = [], [], 0.0
+    for piece in pieces:
+        p = np.vstack((piece.points, piece.points[:1])) if piece.closed else piece.points
+        pts.append(p)
+        on.append(np.concatenate(([False], np.ones(p.shape[0] - 1, dtype=bool))))
+        if p.shape[0] > 1:
+            turn += float(np.abs(np.diff(np.unwrap(np.arctan2(p[:, 1], p[:, 0])))).sum())
+    path = np.vstack(pts)
+    cutting = np.concatenate(on)[1:]
+    removed = swept_volume(field_, hole.to_world(path), np.arange(path.shape[0], dtype=float), radius, cutting)
+    return np.isfinite(removed), turn
+
+
+def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, layered, info,
+             free: FreeSpace | None) -> SweepPlan:
+    """The plan of an estimate's lanes: order, links, transits, configurations, timing."""
+    info = {k: dict(c) for k, c in info.items()}  # an estimate may be executed more than once
+    hole = setup.hole
     builder = PathBuilder(model, setup.q0)
     linker = Linker(g, a)
     transit = TransitPlanner(model, clearance, free, reach=g.reach)

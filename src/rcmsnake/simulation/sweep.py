@@ -4,9 +4,11 @@ closed loop, prove what it removed.
 One call of :func:`run_sweep`:
 
 1. the reach of the lesion through every hole (:func:`rcmsnake.planning.reach.reach`);
-2. the holes (:func:`plan_holes`): ``"auto"`` plans every usable hole, takes the one whose
-   *plan* sweeps most (ties: less wrist travel), then re-plans the others for what is
-   left and adds the one that removes most, while a hole adds at least
+2. the holes (:func:`plan_holes`): ``"auto"`` ranks every usable hole by its plan's lanes
+   (what they sweep before they are executed; ties: less wrist turn), executes the best
+   (and the next while an executed plan sweeps less than the next hole's lanes), takes
+   the executed plan that sweeps most, then re-plans the others for what is left and
+   adds the one that removes most, while a hole adds at least
    ``[lesion] min_hole_gain`` of the lesion; ``N`` keeps hole N;
 3. every hole's plan (a *segment*) is executed by the scenario's run loop: its plant,
    sensing, faults and limits, the controller with the scenario's tasks plus a
@@ -43,7 +45,15 @@ from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
-from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..planning.sweep import (
+    KIND_TRANSIT,
+    LesionField,
+    SweepEstimate,
+    SweepPlan,
+    estimate_sweep,
+    plan_sweep,
+    swept_volume,
+)
 from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
 from . import loop
@@ -59,6 +69,12 @@ __all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", 
 SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
 """``trajectory.csv`` of a sweep: ``simulate``'s columns, the tick's phase (``cut`` or
 ``transit``: the cutter off) and the hole of its segment."""
+
+
+RANK_TIE = 0.002
+"""Holes whose lanes sweep within this share of the lesion of each other tie (the lanes'
+sweep differs from the executed plan's by links and fillets, a few hundredths of a
+percent): the one that turns the wrist less is planned first."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,41 +267,68 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
 def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int | str, report, *,
                speed: float | None = None) -> list[SweepPlan]:
-    """The plans of the holes to use, in order (see the module docstring)."""
+    """The plans of the holes to use, in order (see the module docstring).
+
+    ``"auto"`` ranks the usable holes by their plans' lanes before executing them
+    (:func:`~rcmsnake.planning.sweep.estimate_sweep`: what the lanes sweep; within
+    :data:`RANK_TIE` of the lesion of the best, less wrist turn first) and executes the
+    best. If its plan sweeps less than the next hole's lanes would, by more than
+    :data:`RANK_TIE` (lanes left out), that hole is executed too, and so on: of the
+    executed plans, the one that sweeps most goes first (ties: less wrist travel). Then the holes whose lanes would add most
+    of what is left are re-planned for it in turn, and the first that adds at least
+    ``min_hole_gain`` of the lesion is added, until none does.
+    """
     if hole != "auto":
         return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
     gain_min = float(scenario.data["lesion"]["min_hole_gain"])
     mask = lesion.mask
     total = max(1, int(np.count_nonzero(mask)))
-    plans: dict[int, SweepPlan] = {}
+    slack = RANK_TIE * total
+    estimates: dict[int, SweepEstimate] = {}
     errors = []
     for i in report.ranking:
         h = report.holes[i]
         if not h.arm_reachable or not h.reachable.any():
             continue
         try:
-            plans[i] = plan_sweep(scenario, field, hole_index=i, speed=speed)
+            estimates[i] = estimate_sweep(scenario, field, hole_index=i, speed=speed)
         except UnreachableError as err:
             errors.append(str(err))
-    if not plans:
+    if not estimates:
         raise UnreachableError(f"{lesion.source}: " + "; ".join(errors))
-    if len(plans) == 1:
-        return list(plans.values())
-    cut = {i: _planned(field, p) & mask for i, p in plans.items()}
+    est = {i: e.cut & mask for i, e in estimates.items()}
+    n_est = {i: int(np.count_nonzero(c)) for i, c in est.items()}
+    best_n = max(n_est.values())
+    # Ranked by the lanes' sweep; within RANK_TIE of the best, by less wrist turn.
+    ranked = sorted(estimates, key=lambda i: (0, estimates[i].wrist_turn, -n_est[i]) if n_est[i] >= best_n - slack
+                    else (1, -n_est[i], estimates[i].wrist_turn))
 
     def travel(p: SweepPlan) -> float:
         return float(np.abs(np.diff(p.q[:, 5])).sum())
 
-    first = max(plans, key=lambda i: (int(np.count_nonzero(cut[i])), -travel(plans[i])))
-    order, covered = [plans[first]], cut[first].copy()
-    left = [i for i in plans if i != first]
+    executed: dict[int, tuple[SweepPlan, np.ndarray]] = {}
+    for i in ranked:
+        done = [(int(np.count_nonzero(c)), -travel(p)) for p, c in executed.values()]
+        if done and max(done)[0] >= n_est[i] - slack:
+            break  # no hole left whose lanes would sweep more than a plan already executed
+        try:
+            plan = estimates[i].plan()
+        except UnreachableError as err:
+            errors.append(str(err))
+            continue
+        executed[i] = (plan, _planned(field, plan) & mask)
+    if not executed:
+        raise UnreachableError(f"{lesion.source}: " + "; ".join(errors))
+    first = max(executed, key=lambda i: (int(np.count_nonzero(executed[i][1])), -travel(executed[i][0])))
+    order, covered = [executed[first][0]], executed[first][1].copy()
+    left = [i for i in estimates if i != first]
     while left:
-        # The estimate: each hole's full plan; the chosen one is re-planned for what is left.
-        left.sort(key=lambda i: -int(np.count_nonzero(cut[i] & ~covered)))
+        # The estimate: each hole's lanes; the chosen one is re-planned for what is left.
+        left.sort(key=lambda i: -int(np.count_nonzero(est[i] & ~covered)))
         added = False
         for i in list(left):
-            if np.count_nonzero(cut[i] & ~covered) < gain_min * total or gain_min * total == 0 and \
-                    not np.count_nonzero(cut[i] & ~covered):
+            if np.count_nonzero(est[i] & ~covered) < gain_min * total or gain_min * total == 0 and \
+                    not np.count_nonzero(est[i] & ~covered):
                 break
             left.remove(i)
             try:
@@ -353,8 +396,9 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                 rec.segment(offset, plan.hole_index, tips)
         reporter.phase("simulating", f"hole {plan.hole_index}: {run.ticks} ticks at "
                        f"{1.0 / run.controller.dt:g} Hz")
-        stats, _, standard = standard_recorders(run, reporter, tips, log, *recorders)
-        run_loop(run, standard)
+        stats, samples, standard = standard_recorders(run, reporter, tips, log, *recorders)
+        # The sweep keeps its own log (SweepLog, all segments): the run's is not needed.
+        run_loop(run, [r for r in standard if r is not samples])
         metrics = run_metrics(sc, run, stats)
         segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
                                 np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
@@ -394,7 +438,7 @@ def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
     controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
                             max_tip_step=base.task.max_step, solver=base.solver_name,
                             max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
-    run = build_run(sc, reference=plan.reference(posture),
+    run = build_run(sc, reference=plan.reference(posture, base.dt),
                     setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
     return sc, with_parts(run, plant=plant, sensors=sensors)
 
