@@ -110,3 +110,36 @@ def test_the_compiled_kernel_refuses_bad_buffers():
         sweep_field._swept.first_contact(out, a, a, t, t, (1e-3, 0.0, 1e-3), 1e-3)
     with pytest.raises(ValueError, match="3-D"):
         sweep_field._swept.first_contact(np.full(27, np.inf), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+
+
+def test_running_stats_in_blocks_equal_one_at_a_time():
+    """The run statistics fold buffered ticks a block at a time (RunStatistics): the same
+    mean, std, min, max and time of the (first) max as tick by tick, NaN included."""
+    from rcmsnake.simulation.metrics import RunningStats, TimeHistogram
+
+    rng = np.random.default_rng(4)
+    xs = np.round(rng.gamma(2.0, 1e-4, size=9000), 7)  # rounded: equal maxima occur
+    xs[4000] = xs.max()  # a second, later maximum: the first one's time is kept
+    ts = np.arange(xs.shape[0]) * 0.008
+    for values in (xs, np.concatenate((xs[:10], [np.nan], xs[10:]))):
+        times = np.arange(values.shape[0]) * 0.008
+        one, block = RunningStats(), RunningStats()
+        for x, t in zip(values.tolist(), times.tolist()):
+            one.add(x, t)
+        cuts = [0, 1, 700, 4096, 4097, values.shape[0]]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            block.add_many(values[a:b], times[a:b])
+        assert block.n == one.n
+        assert block.max == one.max and block.min == one.min and block.max_at == one.max_at
+        if np.isnan(one.mean):
+            assert np.isnan(block.mean)
+        else:
+            assert block.mean == pytest.approx(one.mean, rel=1e-12)
+            assert block.std == pytest.approx(one.std, rel=1e-9)
+    assert one.max_at != ts[4000] or xs[:4000].max() < xs[4000]
+    h1, h2 = TimeHistogram(), TimeHistogram()
+    durations = rng.uniform(1e-6, 1e-4, size=500)
+    for d in durations.tolist():
+        h1.add(d)
+    h2.add_many(durations)
+    assert h2.n == h1.n and abs(h2.quantile(0.5) / h1.quantile(0.5) - 1) < 0.006

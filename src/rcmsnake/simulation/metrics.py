@@ -41,6 +41,31 @@ class RunningStats:
             self.max = x
             self.max_at = at
 
+    def add_many(self, xs: np.ndarray, at: np.ndarray | None = None) -> None:
+        """Add a block of values (and their times), as many :meth:`add` calls would, to
+        rounding (Chan et al.'s pairwise update of the mean and the squared deviations)."""
+        xs = np.asarray(xs, dtype=float)
+        m = xs.shape[0]
+        if not m:
+            return
+        if not np.isfinite(xs).all():  # NaN or inf: the scalar path's exact semantics
+            for k, x in enumerate(xs.tolist()):
+                self.add(x, math.nan if at is None else float(at[k]))
+            return
+        mean_b = float(xs.mean())
+        m2_b = float(np.square(xs - mean_b).sum())
+        n = self.n + m
+        delta = mean_b - self._mean
+        self._m2 += m2_b + delta * delta * self.n * m / n
+        self._mean += delta * m / n
+        self.n = n
+        lo, k = float(xs.min()), int(np.argmax(xs))
+        if lo < self.min:
+            self.min = lo
+        if xs[k] > self.max:  # the first of equal maxima, as add keeps it
+            self.max = float(xs[k])
+            self.max_at = math.nan if at is None else float(at[k])
+
     @property
     def mean(self) -> float:
         return self._mean if self.n else math.nan
@@ -66,6 +91,13 @@ class TimeHistogram:
         s = min(max(seconds, self._LO), self._HI)
         self.counts[int(math.log(s / self._LO) / self._LOG_RATIO)] += 1
         self.n += 1
+
+    def add_many(self, seconds: np.ndarray) -> None:
+        """Add a block of durations (as many :meth:`add` calls)."""
+        s = np.clip(np.asarray(seconds, dtype=float), self._LO, self._HI)
+        if s.shape[0]:
+            np.add.at(self.counts, (np.log(s / self._LO) / self._LOG_RATIO).astype(np.int64), 1)
+            self.n += int(s.shape[0])
 
     def quantile(self, q: float) -> float:
         """The q-quantile [s] (bin centre), NaN when empty."""

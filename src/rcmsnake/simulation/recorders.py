@@ -159,6 +159,10 @@ class TrajectoryCsv:
 class RunStatistics:
     """The running statistics of a run (constant memory), the figures of ``metrics.json``.
 
+    Each tick's values are buffered and folded into the statistics a block of ticks at a
+    time (numpy; :meth:`metrics` and :meth:`close` fold the rest): the statistics'
+    attributes are current after them.
+
     Args:
         rcm: The RCM point [m] (for the insertion depth).
         cone: The controller's cone fixture (its exact shaft angle), or None.
@@ -169,13 +173,15 @@ class RunStatistics:
             controller's reach, e.g. a too slow servo).
     """
 
+    _BLOCK = 4096  # ticks buffered before their statistics are folded in at once (numpy)
+
     def __init__(self, rcm: np.ndarray, cone: ShaftConeFixture | None, speed_step: np.ndarray,
                  encoders: np.ndarray, *, radius: float = math.inf) -> None:
         self.rcm = rcm
         self.radius = radius
         self.rcm_exceeded = 0
         self.cone = cone
-        self.speed_step = speed_step
+        self.speed_step = np.asarray(speed_step, dtype=float)
         self._q_prev = encoders.copy()
         self.tip_error, self.rcm_distance, self.cable = RunningStats(), RunningStats(), RunningStats()
         self.depth, self.shaft_angle, self.speed_fraction = RunningStats(), RunningStats(), RunningStats()
@@ -184,6 +190,11 @@ class RunStatistics:
         self.events = dict.fromkeys(FAULT_EVENTS, 0)
         self.infeasible = 0
         self.ticks = 0
+        # Per tick: t, tip error, RCM distance, true cable, depth, shaft angle, step time; the
+        # encoders.
+        self._rows: list[tuple[float, ...]] = []
+        self._encoders: list[np.ndarray] = []
+        self._exact_cone = cone is not None and type(cone) is ShaftConeFixture
 
     def record(self, rec: TickRecord) -> None:
         status = rec.step.status
@@ -196,29 +207,43 @@ class RunStatistics:
             self.events[tag] = self.events.get(tag, 0) + 1
         true_state = rec.true_state
         cone = self.cone
-        exact_cone = cone is not None and type(cone) is ShaftConeFixture
+        exact_cone = self._exact_cone
         _, _, depth, angle = geometry(true_state, rec.target, self.rcm,
                                       cone.hole_axis if exact_cone else None)
-        self.tip_error.add(rec.tip_error, rec.t)
-        self.rcm_distance.add(rec.rcm_distance, rec.t)
-        if rec.rcm_distance > self.radius:
-            self.rcm_exceeded += 1
-        self.cable.add(float(true_state.q[6]))
-        self.depth.add(depth)
-        if cone is not None:
-            self.shaft_angle.add(angle if exact_cone else cone.angle(true_state))
-        # max |dq_i| / limit_i, as np.max(np.abs(...) / ...) would give it
-        fraction = max([abs(a - b) / s for a, b, s in
-                        zip(rec.encoders.tolist(), self._q_prev.tolist(), self.speed_step.tolist())])
-        self.speed_fraction.add(fraction)
-        self._q_prev = rec.encoders
-        self.step_time.add(rec.step.step_time)
+        if cone is not None and not exact_cone:
+            angle = cone.angle(true_state)
+        self._rows.append((rec.t, rec.tip_error, rec.rcm_distance, float(true_state.q[6]), depth, angle,
+                           rec.step.step_time))
+        self._encoders.append(rec.encoders)
+        if len(self._rows) >= self._BLOCK:
+            self._fold()
+
+    def _fold(self) -> None:
+        """The buffered ticks into the running statistics, a block at a time."""
+        if not self._rows:
+            return
+        t, err, rcm, cable, depth, angle, step_time = np.array(self._rows, dtype=float).T
+        q = np.array(self._encoders, dtype=float)
+        self._rows, self._encoders = [], []
+        self.tip_error.add_many(err, t)
+        self.rcm_distance.add_many(rcm, t)
+        self.rcm_exceeded += int(np.count_nonzero(rcm > self.radius))
+        self.cable.add_many(cable)
+        self.depth.add_many(depth)
+        if self.cone is not None:
+            self.shaft_angle.add_many(angle)
+        # max |dq_i| / limit_i per tick, as np.max(np.abs(...) / ...) gives it
+        prev = np.vstack((self._q_prev[None, :], q[:-1]))
+        self.speed_fraction.add_many(np.max(np.abs(q - prev) / self.speed_step, axis=1))
+        self._q_prev = q[-1].copy()
+        self.step_time.add_many(step_time)
 
     def close(self) -> None:
-        pass
+        self._fold()
 
     def metrics(self) -> dict[str, Any]:
         """The tracking and safety figures [mm, deg] (the run's other metrics come from its set-up)."""
+        self._fold()
         return {
             "tip_error_mean_mm": self.tip_error.mean * 1e3,
             "tip_error_std_mm": self.tip_error.std * 1e3,
