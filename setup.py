@@ -1,5 +1,5 @@
 """Builds the optional compiled parts: the control step (rcmsnake.control._compiled) and the
-swept volume's inner loop (rcmsnake.planning._swept).
+sweep planner's inner loops (rcmsnake.planning._sweep).
 
 Everything else is configured in pyproject.toml. The extension is ``optional``: where it
 cannot be built (no C compiler), the package installs without it and the controller runs
@@ -33,8 +33,8 @@ setup(
             include_dirs=[numpy.get_include()],
             optional=True,
         ),
-        # The swept volume's inner loop (planning/sweep_field.py has the numpy path too).
-        Extension("rcmsnake.planning._swept", ["src/rcmsnake/planning/_swept.c"], optional=True),
+        # The sweep planner's inner loops (each has its Python path too).
+        Extension("rcmsnake.planning._sweep", ["src/rcmsnake/planning/_sweep.c"], optional=True),
     ],
     cmdclass={"build_ext": _BuildExt},
 )

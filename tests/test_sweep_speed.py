@@ -9,11 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcmsnake.planning import sweep_field
+from rcmsnake.planning import sweep_kernel
 from rcmsnake.planning.sweep_field import LesionField, swept_volume
 
-needs_compiled = pytest.mark.skipif(sweep_field._swept is None,
-                                    reason="the compiled swept volume is not built (no C compiler)")
+KERNEL = sweep_kernel.kernel
+needs_compiled = pytest.mark.skipif(KERNEL is None, reason="the compiled sweep kernel is not built (no C "
+                                    "compiler) or is switched off (RCMSNAKE_FAST=0)")
 
 
 def _rotated_field(seed: int) -> LesionField:
@@ -62,7 +63,7 @@ def test_the_compiled_swept_volume_equals_the_numpy_path_and_the_brute_force(see
     cutting = rng.uniform(size=n - 1) > 0.25
     radius = float(rng.uniform(0.8e-3, 2.2e-3))
     fast = swept_volume(field, pts, ts, radius, cutting)
-    monkeypatch.setattr(sweep_field, "_swept", None)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
     slow = swept_volume(field, pts, ts, radius, cutting)
     np.testing.assert_array_equal(np.isfinite(fast), np.isfinite(slow))
     hit = np.isfinite(fast)
@@ -89,7 +90,7 @@ def test_the_compiled_swept_volume_keeps_single_points_and_the_grid_edges(monkey
     # A single cutting point (one tick): the sphere around it, at its time (a radius that no
     # voxel centre lies at exactly, where rounding would decide).
     one = swept_volume(field, pts[1:2], ts[1:2], 1.37e-3)
-    monkeypatch.setattr(sweep_field, "_swept", None)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
     np.testing.assert_allclose(fast, swept_volume(field, pts, ts, 1e-3, np.array([True, False, True])),
                                rtol=0, atol=1e-12)
     np.testing.assert_array_equal(one, swept_volume(field, pts[1:2], ts[1:2], 1.37e-3))
@@ -103,13 +104,13 @@ def test_the_compiled_kernel_refuses_bad_buffers():
     a = np.zeros((2, 3))
     t = np.zeros(2)
     with pytest.raises(ValueError, match="must agree"):
-        sweep_field._swept.first_contact(out, a, a, t, np.zeros(3), (1e-3, 1e-3, 1e-3), 1e-3)
+        KERNEL.first_contact(out, a, a, t, np.zeros(3), (1e-3, 1e-3, 1e-3), 1e-3)
     with pytest.raises(TypeError, match="float64"):
-        sweep_field._swept.first_contact(out.astype(np.float32), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+        KERNEL.first_contact(out.astype(np.float32), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
     with pytest.raises(ValueError, match="positive"):
-        sweep_field._swept.first_contact(out, a, a, t, t, (1e-3, 0.0, 1e-3), 1e-3)
+        KERNEL.first_contact(out, a, a, t, t, (1e-3, 0.0, 1e-3), 1e-3)
     with pytest.raises(ValueError, match="3-D"):
-        sweep_field._swept.first_contact(np.full(27, np.inf), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+        KERNEL.first_contact(np.full(27, np.inf), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
 
 
 def test_running_stats_in_blocks_equal_one_at_a_time():
@@ -143,3 +144,53 @@ def test_running_stats_in_blocks_equal_one_at_a_time():
         h1.add(d)
     h2.add_many(durations)
     assert h2.n == h1.n and abs(h2.quantile(0.5) / h1.quantile(0.5) - 1) < 0.006
+
+
+def _model_and_path():
+    """The default scenario's through-hole model and a ring of waypoints in its reach."""
+    import math
+
+    from rcmsnake.planning.throughhole import Margins, ThroughHoleModel
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    setup = sc.build()
+    model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
+    phi = np.linspace(0.0, 1.5 * math.pi, 240)
+    ring = np.column_stack((8e-3 * np.cos(phi), 8e-3 * np.sin(phi), np.full(phi.shape, 0.06)))
+    return model, setup, ring
+
+
+@needs_compiled
+def test_the_compiled_arm_path_and_cables_equal_the_model_s_own(monkeypatch):
+    from rcmsnake.planning.sweep_ik import configurations
+
+    model, setup, ring = _model_and_path()
+    cables = model.choose_cables(ring)
+    first = model.configurations(ring[:1], cables[:1], setup.q0)[0]
+    fast = configurations(model, ring[1:], cables[1:], first, continuing=True)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    np.testing.assert_array_equal(cables, model.choose_cables(ring))
+    reference = model.configurations(ring[1:], cables[1:], first, continuing=True)
+    np.testing.assert_allclose(fast, reference, rtol=0, atol=1e-8)
+
+
+@needs_compiled
+def test_the_compiled_arm_path_raises_the_model_s_errors(monkeypatch):
+    """A jump (a path that leaves the ring for the far side at once) and a point out of the
+    arm's reach give the model's own errors, compiled or not."""
+    from rcmsnake.errors import UnreachableError
+    from rcmsnake.planning.sweep_ik import configurations
+
+    model, setup, ring = _model_and_path()
+    cables = model.choose_cables(ring)
+    first = model.configurations(ring[:1], cables[:1], setup.q0)[0]
+    jump = np.vstack((ring[1:20], -ring[20:40]))
+    cj = np.concatenate((cables[1:20], cables[20:40]))
+    messages = []
+    for kernel in (KERNEL, None):
+        monkeypatch.setattr(sweep_kernel, "kernel", kernel)
+        with pytest.raises(UnreachableError) as err:
+            configurations(model, jump, cj, first, continuing=True)
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "jump" in messages[0]

@@ -8,22 +8,14 @@ share and, after a run, the plant's true tip's share with the same code.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
 from ..errors import InputError
 from ..validation import finite_scalar
+from . import sweep_kernel
 
 __all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
-
-try:
-    from . import _swept  # the compiled inner loop (setup.py); without it, the numpy path below
-except ImportError:  # built without a C compiler
-    _swept = None
-if os.environ.get("RCMSNAKE_FAST", "1").strip() == "0":  # as for the controller: the Python path
-    _swept = None
-
 
 class LesionField:
     """The lesion's signed distance [m] (> 0 inside) anywhere in the world.
@@ -116,14 +108,15 @@ def swept_volume(field: LesionField, points_world: object, times: object, radius
         if not runs:
             return out
     pieces = [_thin(pts[i0:i1], ts[i0:i1]) for i0, i1 in runs]
-    if _swept is not None:
+    kernel = sweep_kernel.kernel
+    if kernel is not None:
         # The compiled loop: every piece of the polyline against its capsule's voxels (no
         # resampling needed: each piece is tested exactly).
         a, b, ta, tb = (np.ascontiguousarray(np.concatenate(
             [(p, p, t, t)[k] if p.shape[0] == 1 else (p[:-1], p[1:], t[:-1], t[1:])[k] for p, t in pieces]))
             for k in range(4))
         sp = field.spacing
-        _swept.first_contact(out, np.ascontiguousarray(field.index(a) * sp), np.ascontiguousarray(field.index(b) * sp),
+        kernel.first_contact(out, np.ascontiguousarray(field.index(a) * sp), np.ascontiguousarray(field.index(b) * sp),
                              ta, tb, tuple(float(x) for x in sp), radius)
         return out
     step = 0.25 * float(field.spacing.min())

@@ -1,13 +1,15 @@
-"""Arm joints for a sweep's waypoints, many at once (the plan's hot loop, vectorised).
+"""Arm joints for a sweep's waypoints, many at once (the plan's hot loop).
 
 This module's one job: :func:`configurations` gives the same configurations as
 :meth:`ThroughHoleModel.configurations` (one continuous IK branch, seeded by the previous
-configuration) in far fewer Python steps. Every ``stride``-th waypoint is solved in turn
-by Newton's method from the previous one (continuation keeps the branch); the waypoints
-between get the interpolated joints of their neighbours as seeds and are solved together
-by a batched Newton's method (the arm's D-H chain and Jacobian in numpy over the batch).
-Anything unusual — a waypoint that does not converge, a joint jump, the first waypoint of
-a plan — is handed to the model's own sequential method, which raises its errors.
+configuration) in far fewer Python steps. Where the sweep kernel is built
+(:mod:`.sweep_kernel`), the whole continuation runs in C (the model's algorithm, step for
+step). Else every ``stride``-th waypoint is solved in turn by Newton's method from the
+previous one (continuation keeps the branch); the waypoints between get the interpolated
+joints of their neighbours as seeds and are solved together by a batched Newton's method
+(the arm's D-H chain and Jacobian in numpy over the batch). Anything unusual — a waypoint
+that does not converge, a joint jump, the first waypoint of a plan — is handed to the
+model's own sequential method, which raises its errors.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import math
 
 import numpy as np
 
+from . import sweep_kernel
 from .throughhole import ThroughHoleModel
 
 _TOL = 1e-10
@@ -81,6 +84,9 @@ def configurations(model: ThroughHoleModel, points_hole: np.ndarray, cables: np.
     """Full configurations (N, 7) along a path (see the module docstring); the contract and
     the errors (``UnreachableError``) of :meth:`ThroughHoleModel.configurations`."""
     n = np.asarray(points_hole).reshape(-1, 3).shape[0]
+    kernel = sweep_kernel.kernel
+    if continuing and kernel is not None and n:
+        return _compiled_path(kernel, model, points_hole, cables, seed, max_joint_step)
     if not continuing or n < 3 * stride:
         return model.configurations(points_hole, cables, seed, continuing=continuing,
                                     max_joint_step=max_joint_step)
@@ -114,5 +120,26 @@ def configurations(model: ThroughHoleModel, points_hole: np.ndarray, cables: np.
     steps = np.abs(np.diff(np.vstack((np.asarray(seed, dtype=float)[:6], q)), axis=0))
     if float(steps.max()) > max_joint_step or np.any(q < arm.q_min) or np.any(q > arm.q_max) or \
             not math.isfinite(float(q.sum())):
+        return model.configurations(points_hole, cables, seed, continuing=True, max_joint_step=max_joint_step)
+    return np.column_stack((q, cables))
+
+
+def _compiled_path(kernel, model: ThroughHoleModel, points_hole: np.ndarray, cables: np.ndarray,
+                   seed: np.ndarray, max_joint_step: float) -> np.ndarray:
+    """:meth:`ThroughHoleModel.configurations` (``continuing=True``) in C: the same
+    continuation, predictor and Newton steps (the arm's D-H chain and Jacobian with the
+    same operations, a 6x6 solve by partial pivoting); where it stops, the model's own
+    method runs the path and raises its error."""
+    arm = model.robot.arm
+    poses = np.ascontiguousarray(model.flange_poses(points_hole, cables)[0])
+    n = poses.shape[0]
+    q = np.zeros((n, 6))
+    dh = [np.ascontiguousarray(x, dtype=float) for x in (arm._d, arm._a, arm._ca, arm._sa)]
+    start = np.ascontiguousarray(np.asarray(seed, dtype=float)[:6])
+    status, index, _ = kernel.arm_path(poses, start, q, *dh, np.ascontiguousarray(arm.q_min, dtype=float),
+                                       np.ascontiguousarray(arm.q_max, dtype=float), float(max_joint_step))
+    if status:
+        # No convergence, a limit, a jump or a singular Jacobian: the model's own method
+        # says which (its error), or gets past it (least squares).
         return model.configurations(points_hole, cables, seed, continuing=True, max_joint_step=max_joint_step)
     return np.column_stack((q, cables))

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import UnreachableError
 from ..kinematics.robot import CoupledRobot
+from . import sweep_kernel
 from .paths import HoleFrame
 
 __all__ = ["Margins", "ThroughHoleModel"]
@@ -153,6 +154,12 @@ class ThroughHoleModel:
                 score = (np.log(np.maximum(ms, 1e-12) / scale_s) + np.log(np.maximum(mp, 1e-12) / self.cone)
                          + 0.25 * np.log(mc / (self.cables[-1] - self.cables[0]))[None, :])
             score = np.where(margin >= 0.0, score, -np.inf)
+            kernel = sweep_kernel.kernel
+            if kernel is not None:  # the same row loop in C (the same operations, in order)
+                last = kernel.cable_path(np.ascontiguousarray(score), self.cables, out[i0:i0 + score.shape[0]],
+                                         math.nan if prev is None else float(prev), float(smooth))
+                prev = None if math.isnan(last) else last
+                continue
             for j in range(score.shape[0]):
                 row = score[j]
                 if not np.isfinite(row.max()):

@@ -1,0 +1,352 @@
+/* The sweep planner's inner loops in C (each has a Python path that stays the reference):
+ *
+ * - first_contact: the swept volume (rcmsnake/planning/sweep_field.py, swept_volume);
+ * - cable_path: the cable of every waypoint (ThroughHoleModel.choose_cables' row loop);
+ * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations).
+ *
+ * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
+ * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
+ * `radius` of the voxel centre (i, j, k), for every piece and every voxel centre of the
+ * piece's capsule. Coordinates are the grid's scaled index coordinates: x_d = index_d *
+ * spacing_d [m], so Euclidean distances are world distances (the grid's axes are
+ * orthogonal). The formulas are those of the numpy path of swept_volume (exact distance to
+ * the segment; first contact where the piece's line enters the sphere), so the two agree
+ * to rounding. Each piece visits only the voxels of its bounding box whose (i, j) column
+ * is within the radius of the piece's shadow on the (i, j) plane.
+ */
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+static int get(PyObject *obj, Py_buffer *view, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
+    if (view->itemsize != 8 || view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 array", name);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+static double clamp01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : x); }
+
+static void sweep(double *out, const Py_ssize_t *shape, const double *a, const double *b,
+                  const double *ta, const double *tb, Py_ssize_t m, const double *sp, double r) {
+    const double r2 = r * r;
+    const Py_ssize_t nj = shape[1], nk = shape[2];
+    for (Py_ssize_t s = 0; s < m; s++) {
+        const double *pa = a + 3 * s, *pb = b + 3 * s;
+        const double ab0 = pb[0] - pa[0], ab1 = pb[1] - pa[1], ab2 = pb[2] - pa[2];
+        const double den = ab0 * ab0 + ab1 * ab1 + ab2 * ab2;
+        const double den2 = ab0 * ab0 + ab1 * ab1;
+        Py_ssize_t lo[3], hi[3];
+        int empty = 0;
+        for (int d = 0; d < 3; d++) {
+            double mn = pa[d] < pb[d] ? pa[d] : pb[d], mx = pa[d] < pb[d] ? pb[d] : pa[d];
+            double l = ceil((mn - r) / sp[d]), h = floor((mx + r) / sp[d]);
+            if (l < 0.0) l = 0.0;
+            if (h > (double)(shape[d] - 1)) h = (double)(shape[d] - 1);
+            if (h < l) { empty = 1; break; }
+            lo[d] = (Py_ssize_t)l;
+            hi[d] = (Py_ssize_t)h;
+        }
+        if (empty) continue;
+        const double t0 = ta[s], dt = tb[s] - ta[s];
+        for (Py_ssize_t i = lo[0]; i <= hi[0]; i++) {
+            const double w0 = (double)i * sp[0] - pa[0];
+            for (Py_ssize_t j = lo[1]; j <= hi[1]; j++) {
+                const double w1 = (double)j * sp[1] - pa[1];
+                /* The column's distance to the piece's shadow bounds its voxels' distance. */
+                double u2 = den2 > 0.0 ? clamp01((w0 * ab0 + w1 * ab1) / den2) : 0.0;
+                double e0 = u2 * ab0 - w0, e1 = u2 * ab1 - w1;
+                if (e0 * e0 + e1 * e1 > r2) continue;
+                double *row = out + (i * nj + j) * nk;
+                for (Py_ssize_t k = lo[2]; k <= hi[2]; k++) {
+                    const double w2 = (double)k * sp[2] - pa[2];
+                    const double dot = w0 * ab0 + w1 * ab1 + w2 * ab2;
+                    const double raw = den > 0.0 ? dot / den : 0.0;
+                    const double u = clamp01(raw);
+                    const double o0 = u * ab0 - w0, o1 = u * ab1 - w1, o2 = u * ab2 - w2;
+                    if (o0 * o0 + o1 * o1 + o2 * o2 > r2) continue;
+                    double first = 0.0;
+                    if (den > 0.0) {
+                        const double l0 = raw * ab0 - w0, l1 = raw * ab1 - w1, l2 = raw * ab2 - w2;
+                        double q = r2 - (l0 * l0 + l1 * l1 + l2 * l2);
+                        double back = sqrt((q > 0.0 ? q : 0.0) / den);
+                        first = clamp01(raw - back);
+                    }
+                    const double t = t0 + first * dt;
+                    if (t < row[k]) row[k] = t;
+                }
+            }
+        }
+    }
+}
+
+static PyObject *first_contact(PyObject *self, PyObject *args) {
+    PyObject *oout, *oa, *ob, *ota, *otb;
+    double s0, s1, s2, r;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOO(ddd)d", &oout, &oa, &ob, &ota, &otb, &s0, &s1, &s2, &r)) return NULL;
+    if (!(s0 > 0.0 && s1 > 0.0 && s2 > 0.0 && r > 0.0 && isfinite(r))) {
+        PyErr_SetString(PyExc_ValueError, "spacing and radius must be positive");
+        return NULL;
+    }
+    Py_buffer vout, va, vb, vta, vtb;
+    if (get(oout, &vout, 1, "out") < 0) return NULL;
+    if (get(oa, &va, 0, "a") < 0) { PyBuffer_Release(&vout); return NULL; }
+    if (get(ob, &vb, 0, "b") < 0) { PyBuffer_Release(&vout); PyBuffer_Release(&va); return NULL; }
+    if (get(ota, &vta, 0, "ta") < 0) {
+        PyBuffer_Release(&vout); PyBuffer_Release(&va); PyBuffer_Release(&vb); return NULL;
+    }
+    if (get(otb, &vtb, 0, "tb") < 0) {
+        PyBuffer_Release(&vout); PyBuffer_Release(&va); PyBuffer_Release(&vb); PyBuffer_Release(&vta);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t m = vta.len / 8;
+    if (vout.ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "out must be 3-D");
+    } else if (va.len != 24 * m || vb.len != 24 * m || vtb.len != 8 * m) {
+        PyErr_SetString(PyExc_ValueError, "a, b (M, 3), ta, tb (M,) must agree");
+    } else {
+        double sp[3] = {s0, s1, s2};
+        Py_BEGIN_ALLOW_THREADS
+        sweep((double *)vout.buf, vout.shape, (const double *)va.buf, (const double *)vb.buf,
+              (const double *)vta.buf, (const double *)vtb.buf, m, sp, r);
+        Py_END_ALLOW_THREADS
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    PyBuffer_Release(&vout); PyBuffer_Release(&va); PyBuffer_Release(&vb);
+    PyBuffer_Release(&vta); PyBuffer_Release(&vtb);
+    return result;
+}
+
+/* ------------------------------------------------------------------ cable_path
+ * cable_path(score, cables, out, start, smooth): for each row j of score (N, K), skipping
+ * rows with no finite maximum (out[j] stays as it is), out[j] = cables[k] with k the first
+ * argmax of score[j, k] - ((cables[k] - prev) / smooth)^2 * 1e-2 (no penalty while prev is
+ * NaN), prev = out[j]: the operations of ThroughHoleModel.choose_cables, in its order. */
+static PyObject *cable_path(PyObject *self, PyObject *args) {
+    PyObject *oscore, *ocables, *oout;
+    double prev, smooth;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOdd", &oscore, &ocables, &oout, &prev, &smooth)) return NULL;
+    Py_buffer vs, vc, vo;
+    if (get(oscore, &vs, 0, "score") < 0) return NULL;
+    if (get(ocables, &vc, 0, "cables") < 0) { PyBuffer_Release(&vs); return NULL; }
+    if (get(oout, &vo, 1, "out") < 0) { PyBuffer_Release(&vs); PyBuffer_Release(&vc); return NULL; }
+    PyObject *result = NULL;
+    Py_ssize_t k = vc.len / 8, n = vo.len / 8;
+    if (vs.len != 8 * n * k || k == 0) {
+        PyErr_SetString(PyExc_ValueError, "score must be (N, K) for N outputs and K cables");
+    } else {
+        const double *score = (const double *)vs.buf, *c = (const double *)vc.buf;
+        double *out = (double *)vo.buf;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            const double *row = score + j * k;
+            double mx = -INFINITY;
+            int any_nan = 0;
+            for (Py_ssize_t i = 0; i < k; i++) {
+                if (isnan(row[i])) { any_nan = 1; break; }
+                if (row[i] > mx) mx = row[i];
+            }
+            if (any_nan || !isfinite(mx)) continue;  /* numpy's max is NaN or -inf: skipped */
+            Py_ssize_t best = 0;
+            double bv = 0.0;
+            for (Py_ssize_t i = 0; i < k; i++) {
+                double v = row[i];
+                if (!isnan(prev)) {
+                    double d = (c[i] - prev) / smooth;
+                    v = v - d * d * 1e-2;
+                }
+                if (i == 0 || v > bv) { bv = v; best = i; }
+            }
+            out[j] = c[best];
+            prev = c[best];
+        }
+        result = PyFloat_FromDouble(prev);
+    }
+    PyBuffer_Release(&vs); PyBuffer_Release(&vc); PyBuffer_Release(&vo);
+    return result;
+}
+
+/* ------------------------------------------------------------------ arm_path
+ * The arm's D-H chain and Jacobian (DHArm.chain / fk_jacobian, the same operations), Newton's
+ * method on a flange pose (ThroughHoleModel.arm_ik) and the continuation along a path
+ * (ThroughHoleModel.configurations with continuing=True). */
+typedef struct { double d[6], a[6], ca[6], sa[6]; } Dh;
+
+static void fk_jac(const Dh *dh, const double *q, double *rot, double *pos, double jac[6][6]) {
+    double r[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, px = 0, py = 0, pz = 0;
+    double zs[6][3], ps[6][3];
+    for (int k = 0; k < 6; k++) {
+        zs[k][0] = r[2]; zs[k][1] = r[5]; zs[k][2] = r[8];
+        ps[k][0] = px; ps[k][1] = py; ps[k][2] = pz;
+        double ct = cos(q[k]), st = sin(q[k]);
+        double r00 = r[0], r01 = r[1], r02 = r[2], r10 = r[3], r11 = r[4], r12 = r[5];
+        double r20 = r[6], r21 = r[7], r22 = r[8];
+        double x0 = r00 * ct + r01 * st, x1 = r10 * ct + r11 * st, x2 = r20 * ct + r21 * st;
+        double y0 = r01 * ct - r00 * st, y1 = r11 * ct - r10 * st, y2 = r21 * ct - r20 * st;
+        double ca = dh->ca[k], sa = dh->sa[k], di = dh->d[k], ai = dh->a[k];
+        double ny0 = y0 * ca + r02 * sa, ny1 = y1 * ca + r12 * sa, ny2 = y2 * ca + r22 * sa;
+        double nz0 = r02 * ca - y0 * sa, nz1 = r12 * ca - y1 * sa, nz2 = r22 * ca - y2 * sa;
+        px += r02 * di + x0 * ai;
+        py += r12 * di + x1 * ai;
+        pz += r22 * di + x2 * ai;
+        r[0] = x0; r[1] = ny0; r[2] = nz0; r[3] = x1; r[4] = ny1; r[5] = nz1;
+        r[6] = x2; r[7] = ny2; r[8] = nz2;
+    }
+    for (int i = 0; i < 9; i++) rot[i] = r[i];
+    pos[0] = px; pos[1] = py; pos[2] = pz;
+    for (int k = 0; k < 6; k++) {
+        double zx = zs[k][0], zy = zs[k][1], zz = zs[k][2];
+        double dx = px - ps[k][0], dy = py - ps[k][1], dz = pz - ps[k][2];
+        jac[0][k] = zy * dz - zz * dy;
+        jac[1][k] = zz * dx - zx * dz;
+        jac[2][k] = zx * dy - zy * dx;
+        jac[3][k] = zx; jac[4][k] = zy; jac[5][k] = zz;
+    }
+}
+
+/* Solve a x = b (6x6) by Gaussian elimination with partial pivoting; 0 if singular. */
+static int solve6(double a[6][6], double *b, double *x) {
+    for (int c = 0; c < 6; c++) {
+        int p = c;
+        for (int r = c + 1; r < 6; r++) if (fabs(a[r][c]) > fabs(a[p][c])) p = r;
+        if (a[p][c] == 0.0 || !isfinite(a[p][c])) return 0;
+        if (p != c) {
+            for (int k = 0; k < 6; k++) { double t = a[c][k]; a[c][k] = a[p][k]; a[p][k] = t; }
+            double t = b[c]; b[c] = b[p]; b[p] = t;
+        }
+        for (int r = c + 1; r < 6; r++) {
+            double f = a[r][c] / a[c][c];
+            for (int k = c; k < 6; k++) a[r][k] -= f * a[c][k];
+            b[r] -= f * b[c];
+        }
+    }
+    for (int r = 5; r >= 0; r--) {
+        double s = b[r];
+        for (int k = r + 1; k < 6; k++) s -= a[r][k] * x[k];
+        x[r] = s / a[r][r];
+    }
+    return 1;
+}
+
+/* Newton on one flange pose (row-major 4x4) from seed: 1 converged (q set), 0 not, -1 singular. */
+static int newton(const Dh *dh, const double *pose, const double *seed, double *q, int iterations, double tol) {
+    double rot[9], pos[3], jac[6][6], err[6], dq[6];
+    for (int k = 0; k < 6; k++) q[k] = seed[k];
+    for (int it = 0; it < iterations; it++) {
+        fk_jac(dh, q, rot, pos, jac);
+        err[0] = pose[3] - pos[0];
+        err[1] = pose[7] - pos[1];
+        err[2] = pose[11] - pos[2];
+        /* m = r t^T: m[i][j] = sum_k r[i][k] t[j][k] */
+        double m[3][3];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                m[i][j] = rot[3 * i] * pose[4 * j] + rot[3 * i + 1] * pose[4 * j + 1] + rot[3 * i + 2] * pose[4 * j + 2];
+        err[3] = 0.5 * (m[1][2] - m[2][1]);
+        err[4] = 0.5 * (m[2][0] - m[0][2]);
+        err[5] = 0.5 * (m[0][1] - m[1][0]);
+        double e = 0.0;
+        for (int k = 0; k < 6; k++) { double v = fabs(err[k]); if (!(v <= e)) e = v; }
+        if (e < tol) return 1;
+        if (!solve6(jac, err, dq)) return -1;
+        double norm = 0.0;
+        for (int k = 0; k < 6; k++) { double v = fabs(dq[k]); if (!(v <= norm)) norm = v; }
+        if (norm > 0.3) for (int k = 0; k < 6; k++) dq[k] *= 0.3 / norm;
+        for (int k = 0; k < 6; k++) q[k] += dq[k];
+    }
+    return 0;
+}
+
+/* arm_path(poses (N,4,4), seed (6,), out (N,6), d, a, ca, sa, q_min, q_max (6,), max_step)
+ * -> (status, index, joint): status 0 all solved; 1 no convergence at index; 2 joint
+ * outside its limits at index; 3 a jump larger than max_step at index; 4 a singular
+ * Jacobian at index (the caller's Python path decides). out holds the rows solved. */
+static PyObject *arm_path(PyObject *self, PyObject *args) {
+    PyObject *op, *os, *oo, *od, *oa, *oca, *osa, *olo, *ohi;
+    double max_step;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOd", &op, &os, &oo, &od, &oa, &oca, &osa, &olo, &ohi, &max_step))
+        return NULL;
+    PyObject *objs[9] = {op, os, oo, od, oa, oca, osa, olo, ohi};
+    const char *names[9] = {"poses", "seed", "out", "d", "a", "ca", "sa", "q_min", "q_max"};
+    Py_buffer v[9];
+    int got = 0;
+    for (; got < 9; got++)
+        if (get(objs[got], &v[got], got == 2, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 9) {
+        Py_ssize_t n = v[0].len / 128;
+        int ok = v[0].len == 128 * n && v[2].len == 48 * n;
+        for (int i = 3; i < 9; i++) ok = ok && v[i].len == 48;
+        ok = ok && v[1].len >= 48;
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "arm_path: poses (N, 4, 4), out (N, 6), seed and D-H (6,)");
+        } else {
+            Dh dh;
+            const double *lo = (const double *)v[7].buf, *hi = (const double *)v[8].buf;
+            for (int k = 0; k < 6; k++) {
+                dh.d[k] = ((const double *)v[3].buf)[k]; dh.a[k] = ((const double *)v[4].buf)[k];
+                dh.ca[k] = ((const double *)v[5].buf)[k]; dh.sa[k] = ((const double *)v[6].buf)[k];
+            }
+            const double *poses = (const double *)v[0].buf;
+            double *out = (double *)v[2].buf;
+            double q[6], qprev[6], guess[6], qn[6];
+            for (int k = 0; k < 6; k++) q[k] = qprev[k] = ((const double *)v[1].buf)[k];
+            long status = 0, index = -1, joint = -1;
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t i = 0; i < n && status == 0; i++) {
+                const double *pose = poses + 16 * i;
+                int r;
+                if (i > 1) {
+                    for (int k = 0; k < 6; k++) guess[k] = 2 * q[k] - qprev[k];
+                    r = newton(&dh, pose, guess, qn, 30, 1e-10);
+                    if (r == 0) r = newton(&dh, pose, q, qn, 30, 1e-10);
+                } else {
+                    r = newton(&dh, pose, q, qn, 30, 1e-10);
+                }
+                if (r < 0) { status = 4; index = (long)i; break; }
+                if (r == 0) { status = 1; index = (long)i; break; }
+                for (int k = 0; k < 6; k++) {
+                    if (qn[k] < lo[k] || qn[k] > hi[k]) { status = 2; index = (long)i; joint = k; break; }
+                }
+                if (status) break;
+                double jump = 0.0;
+                for (int k = 0; k < 6; k++) { double d = fabs(qn[k] - q[k]); if (!(d <= jump)) jump = d; }
+                if (jump > max_step) { status = 3; index = (long)i; break; }
+                for (int k = 0; k < 6; k++) { out[6 * i + k] = qn[k]; qprev[k] = q[k]; q[k] = qn[k]; }
+            }
+            Py_END_ALLOW_THREADS
+            result = Py_BuildValue("(lll)", status, index, joint);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"first_contact", first_contact, METH_VARARGS,
+     "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
+     "contact time with the pieces a -> b (scaled index coordinates)."},
+    {"cable_path", cable_path, METH_VARARGS,
+     "cable_path(score, cables, out, start, smooth) -> last cable: choose_cables' row loop."},
+    {"arm_path", arm_path, METH_VARARGS,
+     "arm_path(poses, seed, out, d, a, ca, sa, q_min, q_max, max_step) -> (status, index, joint)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "rcmsnake.planning._sweep",
+    "The sweep planner's inner loops (see rcmsnake.planning.sweep_field, throughhole, sweep_ik).", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__sweep(void) { return PyModule_Create(&module_def); }

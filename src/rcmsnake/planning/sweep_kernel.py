@@ -1,0 +1,22 @@
+"""The sweep planner's compiled inner loops, where they are built.
+
+:data:`kernel` is the C extension ``rcmsnake.planning._sweep`` (``setup.py``; optional) or
+None: built without a C compiler, or switched off by ``RCMSNAKE_FAST=0`` in the
+environment (as the compiled control step is). Its callers read ``sweep_kernel.kernel``
+at each call and keep their Python path, which stays the reference: the swept volume
+(:func:`~rcmsnake.planning.sweep_field.swept_volume`), the cable choice
+(:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`) and the arm's
+joints along a path (:func:`~rcmsnake.planning.sweep_ik.configurations`).
+"""
+
+from __future__ import annotations
+
+import os
+from types import ModuleType
+
+try:
+    from . import _sweep as _built
+except ImportError:  # built without a C compiler
+    _built = None
+
+kernel: ModuleType | None = _built if os.environ.get("RCMSNAKE_FAST", "1").strip() != "0" else None
