@@ -567,7 +567,7 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     tolerance = scenario.data["lesion"]["overcut_tolerance_mm"] * 1e-3
     from .sweep_field import LesionField, cuttable_voxels
 
-    lesion_field = LesionField(lesion.mask, lesion.affine)
+    lesion_field = LesionField.of(lesion)
     inside = tuple(lesion.indices.T)
     robot = scenario.robot()
     d = scenario.data

@@ -8,6 +8,7 @@ share and, after a run, the plant's true tip's share with the same code.
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 
@@ -16,6 +17,9 @@ from ..validation import finite_scalar
 from . import sweep_kernel
 
 __all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
+
+_FIELDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # lesion -> its field (LesionField.of)
+
 
 class LesionField:
     """The lesion's signed distance [m] (> 0 inside) anywhere in the world.
@@ -52,7 +56,17 @@ class LesionField:
         inside = distance_transform_edt(self.mask, sampling=self.spacing)
         outside = distance_transform_edt(~self.mask, sampling=self.spacing)
         self.sdf = np.where(self.mask, inside - half, half - outside)
+        self.sdf.setflags(write=False)  # a field may be shared (LesionField.of)
         self.voxel_volume = float(abs(np.linalg.det(lin)))
+
+    @classmethod
+    def of(cls, lesion) -> LesionField:
+        """The field of a :class:`~rcmsnake.planning.lesion.Lesion` (immutable), computed
+        once per lesion object while it lives (reach and the sweep both need it)."""
+        field = _FIELDS.get(lesion)
+        if field is None:
+            field = _FIELDS[lesion] = cls(lesion.mask, lesion.affine)
+        return field
 
     def index(self, points_world: np.ndarray) -> np.ndarray:
         """Fractional voxel indices (N, 3) of world points."""

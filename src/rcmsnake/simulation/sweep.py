@@ -382,7 +382,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     """
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
     which, report = select_hole(scenario, lesion, hole)
-    field = LesionField(lesion.mask, lesion.affine)
+    field = LesionField.of(lesion)  # reach computed it
     reporter.phase("planning", "through " + ("the usable holes" if which == "auto" else f"hole {which}"))
     plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
     reporter.phase("settling", "onto each plan's start")

@@ -115,7 +115,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     labels, n_comp = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     parts, n_parts = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     owner = np.zeros(mask.shape, dtype=np.int32)
-    if n_comp:
+    if n_comp == 1:
+        owner[:] = 1  # every lesion voxel is nearest to the one component
+    elif n_comp:
         nearest = ndimage.distance_transform_edt(
             labels == 0, sampling=field.spacing, return_indices=True, return_distances=False
         )
@@ -124,9 +126,14 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     owner[~np.isin(parts, with_adm)] = 0
     owner[~mask] = 0
 
+    firsts: dict[int, dict[int, int]] = {}  # per plan: its label -> the union's label
+
     def union_label(plan: SweepPlan, label: int) -> int:
-        where = np.argwhere(plan.admissible.labels == label)
-        return int(labels[tuple(where[0])]) if where.size else 0
+        if id(plan) not in firsts:
+            flat = plan.admissible.labels.reshape(-1)
+            own, at = np.unique(flat, return_index=True)
+            firsts[id(plan)] = {int(k): int(labels.reshape(-1)[i]) for k, i in zip(own, at) if k}
+        return firsts[id(plan)].get(int(label), 0)
 
     reasons: dict[int, list[str]] = {}
     for s in segments:
@@ -179,8 +186,8 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
             transits.append(
                 {
                     "hole_index": p.hole_index,
-                    "from": union_label_of(p, t["from"], labels),
-                    "to": union_label_of(p, t["to"], labels),
+                    "from": union_label(p, t["from"]) or None if t["from"] else None,
+                    "to": union_label(p, t["to"]) or None if t["to"] else None,
                     "length_mm": t["length"] * 1e3,
                     "ticks": ticks,
                 }
@@ -260,13 +267,6 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     }
     c["warnings"] = _warnings(c, segments)
     return Report(c, removed, planned, reachable, cuttable)
-
-
-def union_label_of(plan: SweepPlan, label: int, labels: np.ndarray) -> int | None:
-    if not label:
-        return None
-    where = np.argwhere(plan.admissible.labels == label)
-    return int(labels[tuple(where[0])]) if where.size else None
 
 
 def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
