@@ -122,9 +122,12 @@ class _PhaseOf:
     def __init__(self, plan: SweepPlan) -> None:
         self.times = plan.times.tolist()
         self.transit = (plan.kinds == KIND_TRANSIT).tolist()
+        self._i = 0  # the segment of the last query: a run's times only grow
 
     def cutting(self, t: float) -> bool:
-        i = min(max(bisect_right(self.times, t) - 1, 0), len(self.times) - 1)
+        times, i = self.times, self._i
+        if not (times[i] <= t and (i + 1 == len(times) or t < times[i + 1])):
+            i = self._i = min(max(bisect_right(times, t) - 1, 0), len(times) - 1)
         return not self.transit[i]
 
 
