@@ -7,7 +7,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from .errors import DataFileError
 
@@ -24,7 +24,7 @@ _FILE_MODE = 0o666 & ~_umask()  # what open() would give a new file
 
 
 @contextmanager
-def atomic_file(path: str | os.PathLike[str], *, what: str, binary: bool = False) -> Iterator[IO]:
+def atomic_file(path: str | os.PathLike[str], *, what: str, binary: bool = False) -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path`` for writing; on success move it into place.
 
     The file is flushed, synced and given ordinary permissions before ``os.replace``; on
@@ -35,8 +35,8 @@ def atomic_file(path: str | os.PathLike[str], *, what: str, binary: bool = False
     tmp = ""
     try:
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-        mode = "wb" if binary else "w"
-        with os.fdopen(fd, mode, **({} if binary else {"encoding": "utf-8", "newline": ""})) as fh:
+        fh: IO[Any] = os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", encoding="utf-8", newline="")
+        with fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())

@@ -209,8 +209,8 @@ class _CableModel:
         c = cable if type(cable) is float else _cable_scalar(cable)
         lo, hi = self._bounds
         if not (lo <= c <= hi):  # also False for NaN
-            _refuse_cable(c, *self.cable_range, self._what)  # type: ignore[arg-type]
-        return c  # type: ignore[return-value]
+            _refuse_cable(c, *self.cable_range, self._what)
+        return c
 
     def tip(self, cable: float) -> FloatArray:
         """Tip position (x, 0, z) [m] in the snake-base frame for a cable pull [m]."""

@@ -89,7 +89,7 @@ class Lesion:
     @property
     def shape(self) -> tuple[int, int, int]:
         """Grid shape (nx, ny, nz)."""
-        return self.mask.shape  # type: ignore[return-value]
+        return self.mask.shape
 
     @property
     def voxel_volume(self) -> float:
@@ -564,6 +564,8 @@ def _load_nifti(read: _Read) -> Lesion:
         ) from err
     try:
         img = nibabel.load(str(p))
+        if not isinstance(img, nibabel.spatialimages.SpatialImage):  # the voxel grid and its affine
+            raise TypeError(f"a {type(img).__name__} is not a voxel image")
         raw_mask = np.asanyarray(img.dataobj)
         raw_affine = np.asarray(img.affine)
     except Exception as err:  # noqa: BLE001  (nibabel raises many types for a bad file)

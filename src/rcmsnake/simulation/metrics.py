@@ -13,7 +13,7 @@ import numpy as np
 __all__ = ["PAPER", "RunningStats", "TimeHistogram", "comparison_table"]
 
 # The paper's reported tracking errors [mm] (section IV and V).
-PAPER = {
+PAPER: dict[str, dict[str, float | None]] = {
     "lesion": {"mean": 4.2, "std": 2.1, "max": 10.0},
     "smooth": {"mean": 1.5, "std": 1.03, "max": None},
 }
@@ -85,9 +85,9 @@ def comparison_table(metrics: dict, path_kind: str) -> str:
         return f"{x:.{nd}g}" if 0 < abs(x) < 0.01 else f"{x:.{nd}f}"
 
     rows = [
-        ("tip error mean [mm]", metrics["tip_error_mean_mm"], paper and paper["mean"]),
-        ("tip error std [mm]", metrics["tip_error_std_mm"], paper and paper["std"]),
-        ("tip error max [mm]", metrics["tip_error_max_mm"], paper and paper["max"]),
+        ("tip error mean [mm]", metrics["tip_error_mean_mm"], paper["mean"] if paper else None),
+        ("tip error std [mm]", metrics["tip_error_std_mm"], paper["std"] if paper else None),
+        ("tip error max [mm]", metrics["tip_error_max_mm"], paper["max"] if paper else None),
         ("RCM distance max [mm]", metrics["rcm_dist_max_mm"], None),
         ("RCM radius eps [mm]", metrics["rcm_radius_mm"], 5.0),
         ("cable range [mm]", None, None),

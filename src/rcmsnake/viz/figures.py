@@ -108,7 +108,7 @@ def _xyz(traj: Mapping[str, Any], prefix: str, n: int) -> np.ndarray:
 
 
 def _times(traj: Mapping[str, Any]) -> np.ndarray:
-    if not isinstance(traj, Mapping) and not hasattr(traj, "__getitem__"):
+    if not hasattr(traj, "__getitem__"):  # a mapping, an npz file or a record array
         raise InputError("trajectory must be a mapping of column name -> array, "
                          f"got {type(traj).__name__}")
     t = _column(traj, "t_s")

@@ -130,13 +130,13 @@ def _read_urdf(path: Path, package_root: Path) -> _Urdf:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as err:
         raise MeshSetError(f"{path}: unreadable URDF: {err}") from None
-    by_child = {(j.find("child").get("link") if j.find("child") is not None else ""): j
+    by_child = {(c.get("link") if (c := j.find("child")) is not None else ""): j
                 for j in root.iter("joint")}
     links = {link.get("name"): link for link in root.iter("link")}
     joints = []
     for parent, child in zip(_LINKS[:-1], _LINKS[1:]):
         j = by_child.get(child)
-        if j is None or j.find("parent") is None or j.find("parent").get("link") != parent:
+        if j is None or (jp := j.find("parent")) is None or jp.get("link") != parent:
             raise MeshSetError(f"{path}: no joint from {parent} to {child}")
         if j.get("type") not in ("revolute", "continuous"):
             raise MeshSetError(f"{path}: joint {j.get('name')} is not revolute")
@@ -180,7 +180,7 @@ def link_offsets(arm: DHArm, urdf: _Urdf, trials: int = 6) -> np.ndarray:
     and the D-H table describe different arms (or joint conventions).
     """
     rng = np.random.default_rng(12)
-    found = []
+    found: list[list[np.ndarray]] = []
     for _ in range(trials):
         q = rng.uniform(-math.pi, math.pi, 6)
         frames = arm.frames(q)
@@ -202,6 +202,8 @@ def _load_parts(file: Path, origin: np.ndarray) -> list[LinkPart]:
         scene = trimesh.load(file, force="scene", process=False)
     except Exception as err:  # trimesh raises many kinds; any is "unreadable mesh"
         raise MeshSetError(f"{file}: unreadable mesh ({type(err).__name__}: {err})") from None
+    if not isinstance(scene, trimesh.Scene):  # what force="scene" promises
+        raise MeshSetError(f"{file}: not a mesh scene ({type(scene).__name__})")
     scale = {"meters": 1.0, "m": 1.0, "millimeters": 1e-3, "mm": 1e-3}.get(str(scene.units or "meters"))
     if scale is None:
         raise MeshSetError(f"{file}: unknown mesh units {scene.units!r}")
@@ -231,7 +233,8 @@ def _load_parts(file: Path, origin: np.ndarray) -> list[LinkPart]:
 def _merge_by_colour(parts: list[LinkPart]) -> tuple[LinkPart, ...]:
     groups: dict[tuple[float, float, float], list[LinkPart]] = {}
     for part in parts:
-        groups.setdefault(tuple(round(c, 3) for c in part.color), []).append(part)
+        r, g, b = part.color
+        groups.setdefault((round(r, 3), round(g, 3), round(b, 3)), []).append(part)
     out = []
     for colour, members in groups.items():
         offset = 0
