@@ -568,8 +568,9 @@ class Scenario:
         """Number of screw holes: [hole] (hole 0) and ``implant.holes`` (1, 2, ...)."""
         return 1 + len(self.data["implant"]["holes"])
 
-    def hole_table(self, index: int) -> dict[str, Any]:
-        """Hole ``index`` as a table {rcm_mm, axis, radius_mm} (world frame)."""
+    def hole_table(self, index: object) -> dict[str, Any]:
+        """Hole ``index`` as a table {rcm_mm, axis, radius_mm} (world frame); any other index
+        (not a whole number of an existing hole) raises ScenarioError."""
         if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < self.hole_count:
             raise ScenarioError(
                 f"{self.origin}: there is no hole {index!r}: the cup has holes 0-{self.hole_count - 1} "

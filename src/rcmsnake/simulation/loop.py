@@ -67,9 +67,13 @@ class TipReference(Protocol):
     """Where the tip should be: ``at(t)`` [m] for t in [0, duration] [s]; ``points`` (N, 3)
     the path's vertices (figures, reachability), ``length`` [m]."""
 
-    points: np.ndarray
-    length: float
-    duration: float
+    # Read-only (properties): a Reference exposes them so, and nothing here assigns them.
+    @property
+    def points(self) -> np.ndarray: ...
+    @property
+    def length(self) -> float: ...
+    @property
+    def duration(self) -> float: ...
 
     def at(self, t: float) -> np.ndarray: ...
 

@@ -198,7 +198,7 @@ class RunStatistics:
         cone = self.cone
         exact_cone = cone is not None and type(cone) is ShaftConeFixture
         _, _, depth, angle = geometry(true_state, rec.target, self.rcm,
-                                      cone.hole_axis if exact_cone else None)
+                                      cone.hole_axis if cone is not None and exact_cone else None)
         self.tip_error.add(rec.tip_error, rec.t)
         self.rcm_distance.add(rec.rcm_distance, rec.t)
         if rec.rcm_distance > self.radius:

@@ -144,7 +144,8 @@ class SweepLog(FigureSamples):
         self.k = 0  # ticks of the sweep so far (a segment's ``rec.k`` restarts at 0)
         self.holes: list[int] = []
         self.cuts: list[bool] = []
-        self.offset, self.hole, self.tips = 0.0, 0, None
+        self.offset, self.hole = 0.0, 0
+        self.tips: TipPath | None = None  # set by segment(), before the segment's first tick
 
     def segment(self, offset: float, hole: int, tips: TipPath) -> SweepLog:
         self.offset, self.hole, self.tips = offset, hole, tips
@@ -158,7 +159,7 @@ class SweepLog(FigureSamples):
         self.rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
         self.qs.append(rec.true_state.q)
         self.holes.append(self.hole)
-        self.cuts.append(self.tips.cut[-1])
+        self.cuts.append(_segment_tips(self).cut[-1])
         if len(self.rows) >= self.limit:
             self.rows, self.qs = self.rows[::2], self.qs[::2]
             self.holes, self.cuts = self.holes[::2], self.cuts[::2]
@@ -169,6 +170,12 @@ class SweepLog(FigureSamples):
         out["hole"] = np.array(self.holes, dtype=np.int16)
         out["cut"] = np.array(self.cuts, dtype=bool)
         return out
+
+
+def _segment_tips(recorder: SweepLog | SweepCsv) -> TipPath:
+    if recorder.tips is None:
+        raise RuntimeError(f"{type(recorder).__name__}.segment() must be called before a segment's ticks")
+    return recorder.tips
 
 
 class SweepCsv:
@@ -184,7 +191,8 @@ class SweepCsv:
         self._block = block
         self._rows: list[tuple] = []
         self._tail: list[str] = []
-        self.offset, self.hole, self.tips = 0.0, 0, None
+        self.offset, self.hole = 0.0, 0
+        self.tips: TipPath | None = None  # set by segment(), before the segment's first tick
 
     def segment(self, offset: float, hole: int, tips: TipPath) -> SweepCsv:
         self.offset, self.hole, self.tips = offset, hole, tips
@@ -192,7 +200,8 @@ class SweepCsv:
 
     def record(self, rec: TickRecord) -> None:
         row = rec.row
-        self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row, self.tips.cut[-1])
+        self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row,
+                     _segment_tips(self).cut[-1])
 
     def add_row(self, row: tuple, cut: bool) -> None:
         """One row of :data:`~rcmsnake.simulation.recorders.COLUMNS` and its phase."""
