@@ -57,7 +57,7 @@ import numpy as np
 from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
-from .sweep_components import components
+from .sweep_components import Components, components
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -118,7 +118,8 @@ class SweepPlan:
         transits: One entry per transit: ``{"from", "to"}`` (component labels), ``length``
             [m], ``first``/``last`` (its waypoints).
         link_budget_hits: Link searches that gave up (a transit took their place).
-        admissible: The admissible components on the lesion's grid (labels per voxel).
+        admissible: The admissible components on the lesion's grid (labels per voxel); None
+            in a sweep result's plans (dropped once the coverage is computed).
     """
 
     points: np.ndarray
@@ -137,7 +138,7 @@ class SweepPlan:
     skipped: tuple = ()
     transits: tuple = ()
     link_budget_hits: int = 0
-    admissible: object = field(default=None, repr=False)
+    admissible: Components | None = field(default=None, repr=False)
     _cum: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..planning.lesion import Lesion
 from ..planning.sweep import LesionField, SweepPlan, swept_volume
 
@@ -111,7 +112,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     # Components: of the union of the holes' admissible sets; lesion voxels go to the nearest.
     adm = np.zeros(mask.shape, dtype=bool)
     for s in segments:
-        adm |= s.plan.admissible.labels > 0
+        adm |= admissible_labels(s.plan) > 0
     labels, n_comp = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     parts, n_parts = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     owner = np.zeros(mask.shape, dtype=np.int32)
@@ -125,7 +126,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     owner[~mask] = 0
 
     def union_label(plan: SweepPlan, label: int) -> int:
-        where = np.argwhere(plan.admissible.labels == label)
+        where = np.argwhere(admissible_labels(plan) == label)
         return int(labels[tuple(where[0])]) if where.size else 0
 
     reasons: dict[int, list[str]] = {}
@@ -141,7 +142,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         own = owner == k
         vol, cut_k, ach_k = (int(np.count_nonzero(x)) for x in (own, own & cuttable, own & achieved))
         per_hole = [int(np.count_nonzero(own & mask & np.isfinite(rb))) for rb in removed_by]
-        best = int(np.argmax(per_hole)) if per_hole and max(per_hole) else None
+        best = int(np.argmax(per_hole)) if any(per_hole) else None  # counts: >= 0
         reason = None
         if ach_k < _WARN_EFFICIENCY * cut_k:
             reason = "; ".join(reasons.get(k, [])) or "not swept"
@@ -262,10 +263,18 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     return Report(c, removed, planned, reachable, cuttable)
 
 
+def admissible_labels(plan: SweepPlan) -> np.ndarray:
+    """The plan's admissible component of every voxel: a fresh plan has them, a result's has not."""
+    if plan.admissible is None:
+        raise InputError(f"the plan of hole {plan.hole_index} has no admissible grid (a sweep "
+                         "result's plans drop it): give the plan that plan_sweep returned")
+    return plan.admissible.labels
+
+
 def union_label_of(plan: SweepPlan, label: int, labels: np.ndarray) -> int | None:
     if not label:
         return None
-    where = np.argwhere(plan.admissible.labels == label)
+    where = np.argwhere(admissible_labels(plan) == label)
     return int(labels[tuple(where[0])]) if where.size else None
 
 
