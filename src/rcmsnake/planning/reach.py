@@ -41,6 +41,7 @@ of the same length.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -435,11 +436,9 @@ class HoleReach:
     reachable: np.ndarray
     rigid_reachable: np.ndarray
     workspace_volume: float
-    cuttable: np.ndarray | None = None
+    cuttable: np.ndarray
 
     def __post_init__(self) -> None:
-        if self.cuttable is None:
-            object.__setattr__(self, "cuttable", np.zeros_like(np.asarray(self.reachable, dtype=bool)))
         for name in ("tip_reachable", "reachable", "rigid_reachable", "cuttable"):
             arr = np.asarray(getattr(self, name), dtype=bool).copy()
             arr.setflags(write=False)
@@ -474,6 +473,11 @@ class HoleReach:
             "arm_reachable": self.arm_reachable,
             "arm_message": self.arm_message,
         }
+
+
+def _reaches_through(ws: TipWorkspace, hole: HoleFrame) -> Callable[[np.ndarray], np.ndarray]:
+    """World points (N, 3) -> bool (N,): the tip centre reaches them through ``hole``."""
+    return lambda p: ws.contains(hole.to_hole(p))
 
 
 def _fraction(mask: np.ndarray) -> float:
@@ -585,7 +589,7 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
             message = f"hole {index}: {err}"
         local = hole.to_hole(points)
         within = ws.within(local, cutter_radius)
-        cuttable = within & cuttable_voxels(lesion_field, lambda p, h=hole: ws.contains(h.to_hole(p)),
+        cuttable = within & cuttable_voxels(lesion_field, _reaches_through(ws, hole),
                                             cutter_radius, min(tolerance, 0.999 * cutter_radius))[inside]
         results.append(HoleReach(
             index=index, hole=hole, radius=radius, arm_reachable=message is None, arm_message=message,

@@ -8,6 +8,7 @@ share and, after a run, the plant's true tip's share with the same code.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -194,7 +195,8 @@ def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.nd
 
 
 
-def cuttable_voxels(field: LesionField, reachable: object, radius: float, tolerance: float) -> np.ndarray:
+def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray], radius: float,
+                    tolerance: float) -> np.ndarray:
     """The lesion voxels a cutter sphere of ``radius`` can cut while never cutting more than
     ``tolerance`` outside the lesion: within ``radius`` of a voxel centre that is at least
     ``radius - tolerance`` inside the lesion and that the tip can reach (``reachable``:

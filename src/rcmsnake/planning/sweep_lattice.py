@@ -125,7 +125,7 @@ class Admissible:
 
 
 
-def _extreme(sampler: _LayerSampler, z_in: float, reach: float) -> float:
+def _extreme(sampler: _ComponentSampler, z_in: float, reach: float) -> float:
     """The depth between ``z_in`` (admissible somewhere) and ``z_in + reach`` where the
     admissible set ends, by bisection (to 1/64 of ``reach``)."""
     inside, outside = z_in, z_in + reach
@@ -165,7 +165,7 @@ class _LayerSampler:
         self._xy = np.column_stack((gx.ravel(), gy.ravel()))
         self.shape = gx.shape
         self.step = step
-        self._cache: dict[float, np.ndarray] = {}
+        self._cache: dict[float | tuple[str, float], np.ndarray] = {}  # g by z, labels by ("labels", z)
 
     def values(self, z: float) -> np.ndarray:
         if z not in self._cache:
@@ -262,7 +262,7 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
     return [pieces[z] for z in sorted(pieces) if pieces[z]]
 
 
-def _rings(sampler: _LayerSampler, z: float, a: float, offset: float, lateral: float) -> list[_Piece]:
+def _rings(sampler: _ComponentSampler, z: float, a: float, offset: float, lateral: float) -> list[_Piece]:
     """Rings about the hole axis at radii (j + offset) a: circles where g holds all round,
     else its arcs."""
     if not (sampler.values(z) >= _LEVEL).any():
@@ -284,7 +284,7 @@ def _rings(sampler: _LayerSampler, z: float, a: float, offset: float, lateral: f
     return pieces
 
 
-def _contours(sampler: _LayerSampler, z: float, clearance: float) -> list[_Piece]:
+def _contours(sampler: _ComponentSampler, z: float, clearance: float) -> list[_Piece]:
     """The boundary of the admissible set in one layer, clear of the hole axis; where the
     set is too small for a contour, one point of it (a dab)."""
     contourpy = _import_contourpy()

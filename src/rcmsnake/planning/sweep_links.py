@@ -80,14 +80,14 @@ class Linker:
 
         def cell(x: np.ndarray) -> tuple[int, int, int] | None:
             idx = np.round((x - lo) / h).astype(int)
-            best = None
+            best: tuple[float, tuple[int, int, int]] | None = None
             for off in np.ndindex(3, 3, 3):  # the admissible cell nearest x, around it
                 c = idx + np.array(off) - 1
                 if np.any(c < 0) or np.any(c >= shape) or not ok[tuple(c)]:
                     continue
                 dist = float(np.linalg.norm(lo + c * h - x))
                 if best is None or dist < best[0]:
-                    best = (dist, tuple(int(v) for v in c))
+                    best = (dist, (int(c[0]), int(c[1]), int(c[2])))
             return None if best is None else best[1]
 
         start, goal = cell(p), cell(q)

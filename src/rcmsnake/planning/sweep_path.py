@@ -90,7 +90,7 @@ class PathBuilder:
         """Waypoints, kinds and configurations of a piece that continues the path (its
         first point is not the path's current end), or None if it cannot be executed."""
         if self.points:
-            pts = np.vstack((self.end, pts))
+            pts = np.vstack((self.points[-1][-1], pts))  # self.end
             kinds = np.concatenate((kinds[:1], kinds))
         wp, wk = _waypoints(pts, kinds)
         start_cable = float(self.q[-1][-1, 6]) if self.q else None
