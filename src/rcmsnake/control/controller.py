@@ -149,7 +149,8 @@ class QPProblem:
 
     def block(self, label: str) -> Constraint | Bounds:
         """The constraint or bounds block made by the fixture named ``label``."""
-        for blk in (*self.constraints, *self.bounds):
+        blocks: tuple[Constraint | Bounds, ...] = (*self.constraints, *self.bounds)
+        for blk in blocks:
             if blk.label == label:
                 return blk
         raise KeyError(label)
@@ -508,7 +509,7 @@ class Controller(Frozen):
         if not sol.found and problem.h is not problem.h_hold and (problem.h < problem.h_hold).any():
             sol = self._solve(problem, problem.h_hold)  # no pull-back: dq = 0 is feasible
             solve_time += sol.solve_time
-        if not sol.found:
+        if not sol.found or sol.x is None:
             return self._hold(problem, StepStatus.SOLVER_FAILED, err, t0, t1, solve_time, (),
                               f"QP backend {self.solver_name!r} failed on a feasible problem: "
                               f"{sol.status}")
@@ -592,7 +593,7 @@ class Controller(Frozen):
             nonlocal spent
             sol = self._solve(problem, h, P, c)
             spent += sol.solve_time
-            if not sol.found:
+            if not sol.found or sol.x is None:
                 return None
             dq = np.minimum(np.maximum(sol.x, problem.lb), problem.ub)
             if not dq.any():
@@ -718,7 +719,8 @@ class Controller(Frozen):
                 blockers.append(f.name)
                 continue
             sol = self._solve(trial, trial.h_hold)
-            if sol.found and _reduces(trial, np.minimum(np.maximum(sol.x, trial.lb), trial.ub)):
+            if sol.found and sol.x is not None and _reduces(trial, np.minimum(np.maximum(sol.x, trial.lb),
+                                                                               trial.ub)):
                 blockers.append(f.name)
         return problem.violated + tuple(blockers)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,7 @@ def _daqp_direct() -> Backend:
 def _via_qpsolvers(name: str) -> Backend:
     import qpsolvers
 
-    settings = {"primal_tol": _DAQP_PRIMAL_TOL} if name == "daqp" else {}
+    settings: dict[str, Any] = {"primal_tol": _DAQP_PRIMAL_TOL} if name == "daqp" else {}
     if name not in qpsolvers.available_solvers:
         raise SolverError(
             f"QP backend {name!r} is not installed (available: "
