@@ -155,11 +155,12 @@ class SweepLog(FigureSamples):
         k, self.k = self.k, self.k + 1
         if k % self.stride:
             return
+        cut = _segment_tips(self).cut[-1]
         row = rec.row
         self.rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
         self.qs.append(rec.true_state.q)
         self.holes.append(self.hole)
-        self.cuts.append(_segment_tips(self).cut[-1])
+        self.cuts.append(cut)
         if len(self.rows) >= self.limit:
             self.rows, self.qs = self.rows[::2], self.qs[::2]
             self.holes, self.cuts = self.holes[::2], self.cuts[::2]
