@@ -57,7 +57,7 @@ import numpy as np
 from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
-from .sweep_components import components
+from .sweep_components import Components, components
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -118,7 +118,8 @@ class SweepPlan:
         transits: One entry per transit: ``{"from", "to"}`` (component labels), ``length``
             [m], ``first``/``last`` (its waypoints).
         link_budget_hits: Link searches that gave up (a transit took their place).
-        admissible: The admissible components on the lesion's grid (labels per voxel).
+        admissible: The admissible components on the lesion's grid (labels per voxel); None
+            in a sweep result's plans (dropped once the coverage is computed).
     """
 
     points: np.ndarray
@@ -137,7 +138,7 @@ class SweepPlan:
     skipped: tuple = ()
     transits: tuple = ()
     link_budget_hits: int = 0
-    admissible: object = field(default=None, repr=False)
+    admissible: Components | None = field(default=None, repr=False)
     _cum: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -193,7 +194,8 @@ class SweepReference:
         self.duration = plan.duration
         self._times = plan.times.tolist()
         self.dt = None if dt is None else finite_scalar(dt, "tick", lo=0.0, lo_open=True, unit="s")
-        self._block = (-1, None, None)  # first tick, tip targets, configurations
+        # The block served last: its first tick, tip targets and configurations.
+        self._block: tuple[int, np.ndarray | None, np.ndarray | None] = (-1, None, None)
         if posture is not None:
             posture.set_target(plan.q[0])
 
@@ -235,7 +237,7 @@ class SweepReference:
             k = int(round(t / self.dt)) - 1
             if k >= 0 and (k + 1) * self.dt == t:  # on the tick grid: from its block
                 first, tips, qs = self._block
-                if tips is None or not first <= k < first + self._BLOCK:
+                if tips is None or qs is None or not first <= k < first + self._BLOCK:
                     first = k
                     tips, qs = self._interpolate((np.arange(k, k + self._BLOCK) + 1) * self.dt)
                     self._block = (first, tips, qs)

@@ -11,11 +11,13 @@ joints along a path (:func:`~rcmsnake.planning.sweep_ik.configurations`).
 
 from __future__ import annotations
 
+import importlib
 import os
 from types import ModuleType
 
+_built: ModuleType | None
 try:
-    from . import _sweep as _built
+    _built = importlib.import_module("rcmsnake.planning._sweep")
 except ImportError:  # built without a C compiler
     _built = None
 

@@ -209,7 +209,7 @@ class RunStatistics:
         cone = self.cone
         exact_cone = self._exact_cone
         _, _, depth, angle = geometry(true_state, rec.target, self.rcm,
-                                      cone.hole_axis if exact_cone else None)
+                                      cone.hole_axis if cone is not None and exact_cone else None)
         if cone is not None and not exact_cone:
             angle = cone.angle(true_state)
         self._rows.append((rec.t, rec.tip_error, rec.rcm_distance, float(true_state.q[6]), depth, angle,

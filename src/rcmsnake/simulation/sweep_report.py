@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..planning.lesion import Lesion
 from ..planning.sweep import LesionField, SweepPlan, swept_volume
 
@@ -111,7 +112,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     # Components: of the union of the holes' admissible sets; lesion voxels go to the nearest.
     adm = np.zeros(mask.shape, dtype=bool)
     for s in segments:
-        adm |= s.plan.admissible.labels > 0
+        adm |= admissible_labels(s.plan) > 0
     labels, n_comp = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     parts, n_parts = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     owner = np.zeros(mask.shape, dtype=np.int32)
@@ -130,7 +131,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
 
     def union_label(plan: SweepPlan, label: int) -> int:
         if id(plan) not in firsts:
-            flat = plan.admissible.labels.reshape(-1)
+            flat = admissible_labels(plan).reshape(-1)
             own, at = np.unique(flat, return_index=True)
             firsts[id(plan)] = {int(k): int(labels.reshape(-1)[i]) for k, i in zip(own, at) if k}
         return firsts[id(plan)].get(int(label), 0)
@@ -148,7 +149,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         own = owner == k
         vol, cut_k, ach_k = (int(np.count_nonzero(x)) for x in (own, own & cuttable, own & achieved))
         per_hole = [int(np.count_nonzero(own & mask & np.isfinite(rb))) for rb in removed_by]
-        best = int(np.argmax(per_hole)) if per_hole and max(per_hole) else None
+        best = int(np.argmax(per_hole)) if any(per_hole) else None  # counts: >= 0
         reason = None
         if ach_k < _WARN_EFFICIENCY * cut_k:
             reason = "; ".join(reasons.get(k, [])) or "not swept"
@@ -267,6 +268,14 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     }
     c["warnings"] = _warnings(c, segments)
     return Report(c, removed, planned, reachable, cuttable)
+
+
+def admissible_labels(plan: SweepPlan) -> np.ndarray:
+    """The plan's admissible component of every voxel: a fresh plan has them, a result's has not."""
+    if plan.admissible is None:
+        raise InputError(f"the plan of hole {plan.hole_index} has no admissible grid (a sweep "
+                         "result's plans drop it): give the plan that plan_sweep returned")
+    return plan.admissible.labels
 
 
 def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
