@@ -194,3 +194,31 @@ def test_the_compiled_arm_path_raises_the_model_s_errors(monkeypatch):
             configurations(model, jump, cj, first, continuing=True)
         messages.append(str(err.value))
     assert messages[0] == messages[1] and "jump" in messages[0]
+
+
+def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
+    """estimate_sweep is plan_sweep's first stage: executing it gives plan_sweep's plan (twice
+    the same), and what its lanes sweep is what the executed plan sweeps, to the links and
+    fillets (the ranking's tie, RANK_TIE, is well above the difference)."""
+    from pathlib import Path
+
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import estimate_sweep, plan_sweep
+    from rcmsnake.scenario.schema import load_scenario
+    from rcmsnake.simulation.sweep import RANK_TIE
+
+    cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+    lesion = class_lesion("ellipsoid", cup.hole(), seed=2, voxel_mm=1.0, scale=0.8)
+    field = LesionField.of(lesion)
+    assert LesionField.of(lesion) is field
+    mask = lesion.mask
+    est = estimate_sweep(cup, field, hole_index=1, speed=0.05)
+    plan, again, direct = est.plan(), est.plan(), plan_sweep(cup, field, hole_index=1, speed=0.05)
+    for other in (again, direct):
+        np.testing.assert_array_equal(plan.points, other.points)
+        assert plan.components == other.components
+    planned = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)) & mask
+    lanes = est.cut & mask
+    assert est.lanes == plan.lanes + plan.skipped_lanes and est.wrist_turn > 0
+    assert lanes.sum() > 0.9 * mask.sum()
+    assert np.count_nonzero(lanes ^ planned) <= 0.5 * RANK_TIE * mask.sum()

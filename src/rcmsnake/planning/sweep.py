@@ -51,6 +51,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -293,18 +294,30 @@ class SweepEstimate:
 
     Attributes:
         hole_index: The hole.
+        lanes: How many lanes.
         cut: The lesion grid's voxels the lanes sweep (bool, grid shape), the cutter sphere
-            along every lane (links and transits not counted).
+            along every lane (links and transits not counted); computed on first use.
         wrist_turn: The azimuth about the hole axis the lanes turn through [rad] (the roll
             follows the azimuth: the lanes' share of the plan's wrist travel).
-        lanes: How many lanes.
     """
 
     hole_index: int
-    cut: np.ndarray
-    wrist_turn: float
     lanes: int
     _stage: dict = field(repr=False)
+
+    @cached_property
+    def _swept(self) -> tuple[np.ndarray, float]:
+        st = self._stage
+        pieces = [piece for _, layers in st["layered"] for pcs in layers for piece in pcs]
+        return _lanes_swept(st["g"].field, st["setup"].hole, pieces, st["r"])
+
+    @property
+    def cut(self) -> np.ndarray:
+        return self._swept[0]
+
+    @property
+    def wrist_turn(self) -> float:
+        return self._swept[1]
 
     def plan(self, free: FreeSpace | None = None) -> SweepPlan:
         """The executable plan of these lanes (``free``: as for :func:`plan_sweep`)."""
@@ -378,11 +391,9 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
         layered.append((label, layers))
     if not layered:
         raise UnreachableError(f"no part of the lesion can be swept through hole {hole_index}")
-    pieces = [piece for _, layers in layered for pcs in layers for piece in pcs]
-    cut, turn = _lanes_swept(field_, hole, pieces, r)
     stage = dict(hole_index=hole_index, r=r, tol=tol, a=a, v=v, setup=setup, model=model, g=g,
                  parts=parts, clearance=clearance, layered=layered, info=info)
-    return SweepEstimate(hole_index, cut, turn, len(pieces), stage)
+    return SweepEstimate(hole_index, sum(len(pcs) for _, layers in layered for pcs in layers), stage)
 
 
 def _lanes_swept(field_: LesionField, hole, pieces: list[_Piece], radius: float) -> tuple[np.ndarray, float]:
