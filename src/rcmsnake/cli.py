@@ -144,20 +144,18 @@ def _read_lesion(args: argparse.Namespace, scenario: Scenario, margin: float = 0
     """The lesion file of ``reach`` / ``sweep``, with the scenario's [lesion] keys and --transform."""
     from .planning.lesion import load_lesion
 
-    opts = scenario.data["lesion"]
-    return load_lesion(args.lesion, frame=opts["frame"], hole=scenario.hole(),
-                       voxel=opts["voxel_mm"] * 1e-3, margin=margin, to_world=opts["to_world"] or None,
-                       transform=args.transform, label=opts["label"])
+    opts = scenario.settings.lesion
+    return load_lesion(args.lesion, frame=opts.frame, hole=scenario.hole(), voxel=opts.voxel,
+                       margin=margin, to_world=opts.to_world_mm, transform=args.transform, label=opts.label)
 
 
 def _read_free_space(args: argparse.Namespace, scenario: Scenario) -> Lesion:
     """The --free-space mask of ``reach``: the lesion's formats, frame and CT transform (0/1 mask)."""
     from .planning.lesion import load_lesion
 
-    opts = scenario.data["lesion"]
-    return load_lesion(args.free_space, frame=opts["frame"], hole=scenario.hole(),
-                       voxel=opts["voxel_mm"] * 1e-3, to_world=opts["to_world"] or None,
-                       transform=args.transform)
+    opts = scenario.settings.lesion
+    return load_lesion(args.free_space, frame=opts.frame, hole=scenario.hole(), voxel=opts.voxel,
+                       to_world=opts.to_world_mm, transform=args.transform)
 
 
 def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
@@ -256,10 +254,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                     inputs=[args.lesion, *transform, *(p for _, p in scenario_inputs(scenario))])
     if hole != "auto":
         scenario.hole_table(hole)
-    opts = scenario.data["lesion"]
-    margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"]) * 1e-3 + 2 * opts["voxel_mm"] * 1e-3
     reporter.phase("reading", f"lesion {args.lesion}")
-    lesion = _read_lesion(args, scenario, margin)
+    lesion = _read_lesion(args, scenario, scenario.settings.lesion.sweep_margin)
     result = sweep(scenario, lesion, hole=hole, out_dir=args.out, plots=not args.no_plots,
                    viewer=not args.no_viewer, reporter=reporter)
     if not args.quiet:

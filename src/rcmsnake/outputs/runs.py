@@ -60,7 +60,7 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
     if out_dir is None:
         return run_simulation(scenario, run=run, plant=plant, sensors=sensors, recorders=recorders,
                               reporter=reporter)
-    physics = ("mujoco",) if scenario.data["plant"]["arm"] == "mujoco" else ()
+    physics = ("mujoco",) if scenario.settings.plant.arm == "mujoco" else ()
     # every missing extra, in one message, before the run
     require_outputs(plots=plots, viewer=viewer, parts=physics, reporter=reporter)
     if run is None:  # a scenario that cannot be run is refused before out_dir is looked at

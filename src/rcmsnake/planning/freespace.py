@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -57,6 +57,7 @@ from .paths import HoleFrame
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..scenario.schema import Scenario
+    from ..scenario.settings import ScenarioSettings
 
 __all__ = ["BODY_IN", "CollisionSettings", "FreeSpace", "check_same_grid"]
 
@@ -110,26 +111,22 @@ class CollisionSettings:
                 f"({2e3 * self.channel_radius:g} mm = shaft + 2 x clearance): it cannot follow the shaft")
 
     @classmethod
-    def from_data(cls, data: dict[str, Any], origin: str) -> CollisionSettings:
-        """From a scenario's data (checked by the schema's ranges), cross-key checks here."""
-        c = data["collision"]
-        sdm_r = 0.5e-3 * c["sdm_diameter_mm"]
-        shaft_r = 0.5e-3 * c["shaft_diameter_mm"] if c["shaft_diameter_mm"] > 0 else sdm_r
-        bores = [data["hole"]["bore_diameter_mm"]] + [
-            float(h.get("bore_diameter_mm", DEFAULT_BORE_MM)) for h in data["implant"]["holes"]]
+    def from_settings(cls, settings: ScenarioSettings, origin: str) -> CollisionSettings:
+        """From a scenario's settings (checked by the schema's ranges), cross-key checks here."""
+        c = settings.collision
+        sdm_r = 0.5 * c.sdm_diameter
+        shaft_r = 0.5 * c.shaft_diameter if c.shaft_diameter is not None else sdm_r
         try:
-            return cls(enabled=bool(c["enabled"]), sdm_radius=sdm_r, sdm_length=c["sdm_length_mm"] * 1e-3,
-                       shaft_radius=shaft_r, body_in=c["body_in"],
-                       channel_clearance=c["channel_clearance_mm"] * 1e-3,
-                       channel_depth=c["channel_depth_mm"] * 1e-3 if c["channel_depth_mm"] > 0 else None,
-                       cup_thickness=c["cup_thickness_mm"] * 1e-3,
-                       bore_radii=tuple(0.5e-3 * b for b in bores))
+            return cls(enabled=c.enabled, sdm_radius=sdm_r, sdm_length=c.sdm_length,
+                       shaft_radius=shaft_r, body_in=c.body_in, channel_clearance=c.channel_clearance,
+                       channel_depth=c.channel_depth, cup_thickness=c.cup_thickness,
+                       bore_radii=tuple(0.5 * h.bore_diameter for h in settings.holes))
         except (ScenarioError, InputError) as err:
             raise ScenarioError(f"{origin}: [collision]: {err}") from None
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> CollisionSettings:
-        return cls.from_data(scenario.data, scenario.origin)
+        return cls.from_settings(scenario.settings, scenario.origin)
 
     @property
     def channel_radius(self) -> float:

@@ -94,10 +94,8 @@ class ReachLimits:
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> ReachLimits:
         """The insertion window, shaft cone and cable range of a scenario."""
-        d = scenario.data
-        ins, fx = d["insertion"], d["fixtures"]
-        return cls(ins["min_depth_mm"] * 1e-3, ins["max_depth_mm"] * 1e-3, math.radians(fx["cone_max_deg"]),
-                   fx["cable_min_mm"] * 1e-3, fx["cable_max_mm"] * 1e-3)
+        ins, fx = scenario.settings.insertion, scenario.settings.fixtures
+        return cls(ins.min_depth, ins.max_depth, fx.cone_max, fx.cable_min, fx.cable_max)
 
 
 def straight_cable(sdm: SDM, cable_lo: float, cable_hi: float, samples: int = 1001) -> float:
@@ -557,23 +555,23 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     if not isinstance(lesion, Lesion):
         raise InputError(f"lesion must be a Lesion, got {type(lesion).__name__}")
     if cutter_radius is None:
-        cutter_radius = scenario.data["lesion"]["cutter_radius_mm"] * 1e-3
+        cutter_radius = scenario.settings.lesion.cutter_radius
     cutter_radius = finite_scalar(cutter_radius, "cutter radius", lo=0.0, lo_open=True, hi=0.02, unit="m")
     holes = scenario.holes()
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {len(holes)} hole(s)")
     ws = workspace or TipWorkspace.from_scenario(scenario)
     rigid = rigid_workspace or TipWorkspace.from_scenario(scenario, rigid=True)
     points = lesion.points()
-    tolerance = scenario.data["lesion"]["overcut_tolerance_mm"] * 1e-3
+    tolerance = scenario.settings.lesion.overcut_tolerance
     from .sweep_field import LesionField, cuttable_voxels
 
     lesion_field = LesionField(lesion.mask, lesion.affine)
     inside = tuple(lesion.indices.T)
     robot = scenario.robot()
-    d = scenario.data
-    seed = np.radians(d["robot"]["seed_joints_deg"])
-    depth0 = d["insertion"]["initial_depth_mm"] * 1e-3
-    cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
+    st = scenario.settings
+    seed = np.array(st.robot.seed_joints)
+    depth0 = st.insertion.initial_depth
+    cable0 = st.fixtures.cable_min
     results = []
     for index, (hole, radius) in enumerate(holes):
         message = None
@@ -623,7 +621,7 @@ def _collision(scenario: Scenario, lesion: Lesion, results: list[HoleReach], cut
     from .collision_reach import collision_reach
     from .freespace import CollisionSettings
 
-    on = scenario.data["collision"]["enabled"] if collision is None else bool(collision)
+    on = scenario.settings.collision.enabled if collision is None else bool(collision)
     if free_space is not None and not on:
         raise InputError("a free-space mask needs collision-aware reach: pass collision=True")
     if not on:

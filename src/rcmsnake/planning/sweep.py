@@ -235,15 +235,15 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         InputError: a bad value.
         UnreachableError: no part of the lesion can be swept through this hole.
     """
-    d = scenario.data["lesion"]
-    r = finite_scalar(d["cutter_radius_mm"] * 1e-3 if cutter_radius is None else cutter_radius,
+    d = scenario.settings.lesion
+    r = finite_scalar(d.cutter_radius if cutter_radius is None else cutter_radius,
                       "cutter radius", lo=0.0, lo_open=True, unit="m")
-    tol = finite_scalar(d["overcut_tolerance_mm"] * 1e-3 if overcut_tolerance is None
+    tol = finite_scalar(d.overcut_tolerance if overcut_tolerance is None
                         else overcut_tolerance, "over-cut tolerance", lo=0.0, unit="m")
     if spacing is None:
-        spacing = d["spacing_mm"] * 1e-3 or derived_spacing(r)
+        spacing = d.spacing or derived_spacing(r)
     a = finite_scalar(spacing, "spacing", lo=0.0, lo_open=True, unit="m")
-    v = finite_scalar(scenario.data["path"]["speed_mm_s"] * 1e-3 if speed is None else speed,
+    v = finite_scalar(scenario.settings.path.speed if speed is None else speed,
                       "sweep speed", lo=0.0, lo_open=True, unit="m/s")
     if tol >= r:
         raise InputError(f"the over-cut tolerance ({tol * 1e3:g} mm) must be below the cutter radius "

@@ -85,12 +85,9 @@ class ThroughHoleModel:
     @classmethod
     def from_scenario(cls, scenario, robot: CoupledRobot, hole: HoleFrame,
                       margins: Margins = Margins()) -> ThroughHoleModel:
-        d = scenario.data
-        return cls(robot, hole, min_depth=d["insertion"]["min_depth_mm"] * 1e-3,
-                   max_depth=d["insertion"]["max_depth_mm"] * 1e-3,
-                   cone=math.radians(d["fixtures"]["cone_max_deg"]),
-                   cable_lo=d["fixtures"]["cable_min_mm"] * 1e-3,
-                   cable_hi=d["fixtures"]["cable_max_mm"] * 1e-3, margins=margins)
+        ins, fx = scenario.settings.insertion, scenario.settings.fixtures
+        return cls(robot, hole, min_depth=ins.min_depth, max_depth=ins.max_depth, cone=fx.cone_max,
+                   cable_lo=fx.cable_min, cable_hi=fx.cable_max, margins=margins)
 
     # ------------------------------------------------------------------ margins
     def _table(self, rho: np.ndarray, theta: np.ndarray, which: slice = slice(None)

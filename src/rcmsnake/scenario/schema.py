@@ -38,6 +38,7 @@ from ..kinematics.robot import CoupledRobot
 from ..kinematics.sdm import SDMModel
 from ..planning.paths import BUILTIN_PATHS, HoleFrame, read_path_csv_file
 from ..validation import did_you_mean, rigid_transform, straight_tip_problem
+from .settings import MS, HoleSettings, ScenarioSettings, settings_from_data
 
 __all__ = [
     "PLAUSIBILITY_CHECKS",
@@ -237,10 +238,6 @@ def _validate(data: dict[str, Any], origin: str) -> None:
                 f"got {_section(data, section)[key]!r}"
             )
     _validate_holes(data["implant"]["holes"], origin)
-    if data["collision"]["enabled"]:  # cross-key geometry: the body must pass the bores
-        from ..planning.freespace import CollisionSettings
-
-        CollisionSettings.from_data(data, origin)
     if data["plant"]["arm"] == "mujoco":
         _validate_servo(data, origin)
     fx, ins = data["fixtures"], data["insertion"]
@@ -359,7 +356,7 @@ def _validate_servo(data: dict[str, Any], origin: str) -> None:
     control period, simulation/mujoco_plant.py): ``2 pi f h <= 1``."""
     mj = data["plant"]["mujoco"]
     dt = 1.0 / data["control"]["rate_hz"]
-    h = dt / max(1, math.ceil(dt / (mj["physics_dt_ms"] * 1e-3) - 1e-9))
+    h = dt / max(1, math.ceil(dt / (mj["physics_dt_ms"] * MS) - 1e-9))
     wn_h = 2.0 * math.pi * mj["servo_bandwidth_hz"] * h
     if wn_h > MAX_SERVO_STEP:
         raise ScenarioError(
@@ -539,12 +536,26 @@ class Setup:
 
 
 class Scenario:
-    """A resolved scenario: ``data`` holds every key (the default where not given)."""
+    """A resolved scenario, checked once when made.
+
+    Attributes:
+        settings: Every setting in SI units (:class:`~rcmsnake.scenario.settings.ScenarioSettings`):
+            what the rest of rcmsnake computes from.
+        data: The scenario document, every key (the default where not given) as in the file
+            (mm, deg): for dumping, recording, hashing and :meth:`with_overrides`, not for
+            computing.
+        path: The scenario file (None: the embedded default).
+    """
 
     def __init__(self, data: dict[str, Any], path: Path | None) -> None:
         self.data = data
         self.path = path
         _validate(data, self.origin)
+        self.settings: ScenarioSettings = settings_from_data(data)
+        if self.settings.collision.enabled:  # cross-key geometry: the body must pass the bores
+            from ..planning.freespace import CollisionSettings
+
+            CollisionSettings.from_settings(self.settings, self.origin)
 
     # -- helpers -------------------------------------------------------------------
     @property
@@ -556,7 +567,7 @@ class Scenario:
         """Whether the plausibility check ``check`` is skipped ([checks] allow, or --force)."""
         if check not in PLAUSIBILITY_CHECKS:
             raise ScenarioError(f"unknown plausibility check {check!r} ({', '.join(PLAUSIBILITY_CHECKS)})")
-        return check in self.data["checks"]["allow"]
+        return check in self.settings.checks.allow
 
     def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A copy with some keys replaced, checked like a file's (e.g. path={"speed_mm_s": 8})."""
@@ -586,12 +597,7 @@ class Scenario:
 
     def holes(self) -> list[tuple[HoleFrame, float]]:
         """Every hole's frame and radius epsilon [m], hole 0 first."""
-        out = []
-        for i in range(self.hole_count):
-            t = self.hole_table(i)
-            out.append((HoleFrame(np.array(t["rcm_mm"]) * 1e-3, np.array(t["axis"], dtype=float)),
-                        t["radius_mm"] * 1e-3))
-        return out
+        return [(_frame(h), h.radius) for h in self.settings.holes]
 
     def through_hole(self, index: int) -> Scenario:
         """A copy whose run goes through hole ``index``: it becomes [hole] and the old [hole]
@@ -611,10 +617,10 @@ class Scenario:
 
     # -- building ------------------------------------------------------------------
     def arm(self) -> DHArm:
-        return ARM_PRESETS[self.data["robot"]["arm"]]()
+        return ARM_PRESETS[self.settings.robot.arm]()
 
     def sdm(self) -> SDMModel:
-        name = self.data["robot"]["sdm_calibration"]
+        name = self.settings.robot.sdm_calibration
         if name == "default":
             return SDMModel.default()
         model = SDMModel.load(name)
@@ -628,56 +634,51 @@ class Scenario:
         return model
 
     def robot(self) -> CoupledRobot:
-        r = self.data["robot"]
-        return CoupledRobot(self.arm(), self.sdm(), tool_length=r["tool_length_mm"] * 1e-3,
-                            roll=math.radians(r["roll_deg"]))
+        r = self.settings.robot
+        return CoupledRobot(self.arm(), self.sdm(), tool_length=r.tool_length, roll=r.roll)
 
     def _check_plant_calibration(self) -> None:
         """The raw calibration data of the "data" plant has a straight tip on the shaft axis
         (the ``bent_calibration`` check, as for the controller's calibration JSON)."""
-        pl = self.data["plant"]
-        if pl["model"] != "data" or pl["calibration_csv"] == "default" or self.allows("bent_calibration"):
+        pl = self.settings.plant
+        if pl.model != "data" or pl.calibration_csv == "default" or self.allows("bent_calibration"):
             return
         from ..calibration.fit import read_calibration_csv, straight_tip_check
 
-        problem = straight_tip_check(read_calibration_csv(pl["calibration_csv"]))
+        problem = straight_tip_check(read_calibration_csv(pl.calibration_csv))
         if problem:
-            raise ScenarioError(f"{self.origin}: 'plant.calibration_csv' {pl['calibration_csv']}: {problem}"
+            raise ScenarioError(f"{self.origin}: 'plant.calibration_csv' {pl.calibration_csv}: {problem}"
                                 + _override("bent_calibration"))
 
     def hole(self) -> HoleFrame:
-        h = self.data["hole"]
-        return HoleFrame(np.array(h["rcm_mm"]) * 1e-3, np.array(h["axis"], dtype=float))
+        return _frame(self.settings.hole)
 
     def fixtures(self, robot: CoupledRobot, hole: HoleFrame) -> list[Fixture]:
-        d = self.data
-        h, ins, fx, lim = d["hole"], d["insertion"], d["fixtures"], d["limits"]
+        st = self.settings
+        h, ins, fx, lim = st.hole, st.insertion, st.fixtures, st.limits
         rcm = hole.origin
         out: list[Fixture] = [
-            VirtualRCM(rcm, h["radius_mm"] * 1e-3, sides=h["polygon_sides"],
-                       safety_margin=h["safety_margin_mm"] * 1e-3),
-            InsertionLimits(rcm, ins["min_depth_mm"] * 1e-3, ins["max_depth_mm"] * 1e-3),
-            CableLimits(robot, fx["cable_min_mm"] * 1e-3, fx["cable_max_mm"] * 1e-3),
+            VirtualRCM(rcm, h.radius, sides=h.polygon_sides, safety_margin=h.safety_margin),
+            InsertionLimits(rcm, ins.min_depth, ins.max_depth),
+            CableLimits(robot, fx.cable_min, fx.cable_max),
             JointPositionLimits(robot),
-            JointVelocityLimits(robot, cable_speed=lim["cable_speed_mm_s"] * 1e-3,
-                                arm_speeds=np.radians(lim["joint_speed_deg_s"])
-                                if lim["joint_speed_deg_s"] else None,
-                                scale=lim["speed_scale"]),
-            ShaftConeFixture(hole.axis, math.radians(fx["cone_max_deg"])),
+            JointVelocityLimits(robot, cable_speed=lim.cable_speed,
+                                arm_speeds=np.array(lim.joint_speeds) if lim.joint_speeds else None,
+                                scale=lim.speed_scale),
+            ShaftConeFixture(hole.axis, fx.cone_max),
         ]
-        for k, plane in enumerate(fx["planes"]):  # checked by _validate
-            out.append(PlaneFixture(np.array(plane["point_mm"], dtype=float) * 1e-3,
-                                    np.array(plane["normal"], dtype=float),
-                                    body=plane.get("body", "tip"), name=f"plane{k}"))
+        for k, plane in enumerate(fx.planes):
+            out.append(PlaneFixture(np.array(plane.point), np.array(plane.normal), body=plane.body,
+                                    name=f"plane{k}"))
         return out
 
     def controller(self, robot: CoupledRobot, hole: HoleFrame) -> Controller:
-        c = self.data["control"]
-        weights = [c["weight_arm_mm_per_rad"] * 1e-3] * 6 + [c["weight_cable"]]
-        tasks = [ShaftCenteringTask(hole.origin, c["centering_gain"])] if c["centering_gain"] > 0 else []
-        return Controller(robot, self.fixtures(robot, hole), dt=1.0 / c["rate_hz"], weights=weights,
-                          max_tip_step=c["max_tip_step_mm"] * 1e-3, solver=c["solver"],
-                          max_backtracks=c["max_backtracks"], tasks=tasks)
+        c = self.settings.control
+        weights = [c.weight_arm] * 6 + [c.weight_cable]
+        tasks = [ShaftCenteringTask(hole.origin, c.centering_gain)] if c.centering_gain > 0 else []
+        return Controller(robot, self.fixtures(robot, hole), dt=c.dt, weights=weights,
+                          max_tip_step=c.max_tip_step, solver=c.solver,
+                          max_backtracks=c.max_backtracks, tasks=tasks)
 
     def path_points(self, hole: HoleFrame) -> tuple[np.ndarray, list[int] | None]:
         """The path in the world frame [m], (N, 3), and each point's line in the path file
@@ -692,15 +693,15 @@ class Scenario:
         ``path.frame = "auto"`` takes the frame a path CSV records (``# frame = world``), else
         the hole frame; an explicit frame that contradicts the file's record is an error.
         """
-        p = self.data["path"]
-        kind, frame = p["kind"], p["frame"]
+        p = self.settings.path
+        kind, frame = p.kind, p.frame
         lines = None
         if kind == "csv":
-            csv = read_path_csv_file(p["file"])
+            csv = read_path_csv_file(p.file)
             points, lines = csv.points, csv.lines
             if csv.frame is not None and frame not in ("auto", csv.frame):
                 raise ScenarioError(
-                    f"{p['file']}: the file records frame {csv.frame!r} ('# frame = {csv.frame}') but "
+                    f"{p.file}: the file records frame {csv.frame!r} ('# frame = {csv.frame}') but "
                     f"path.frame = {frame!r} was asked (--path-frame {frame}): drop the option, or "
                     "fix the file's frame line"
                 )
@@ -717,7 +718,7 @@ class Scenario:
         check): ``duration`` [s] of ``what`` at ``control.rate_hz``."""
         if self.allows("long_run"):
             return
-        rate = self.data["control"]["rate_hz"]
+        rate = self.settings.control.rate
         ticks = duration * rate
         if ticks <= MAX_RUN_TICKS and duration <= MAX_RUN_S:
             return
@@ -742,9 +743,9 @@ class Scenario:
             raise
         except RcmSnakeError as err:
             raise ScenarioError(f"{self.origin}: {err}") from None
-        d = self.data
-        cable0 = d["fixtures"]["cable_min_mm"] * 1e-3
-        seed = np.radians(d["robot"]["seed_joints_deg"])
+        d, st = self.data, self.settings
+        cable0 = st.fixtures.cable_min
+        seed = np.array(st.robot.seed_joints)
         arm = robot.arm
         if np.any(seed < arm.q_min) or np.any(seed > arm.q_max):
             raise ScenarioError(
@@ -752,16 +753,19 @@ class Scenario:
                 f"outside the {arm.name}'s joint limits "
                 f"[{np.degrees(arm.q_min[0]):.0f}, {np.degrees(arm.q_max[0]):.0f}] deg"
             )
-        depth = d["insertion"]["initial_depth_mm"] * 1e-3
+        depth = st.insertion.initial_depth
         try:
             q0 = initial_configuration(robot, hole.origin, hole.axis, depth, seed, cable0,
                                        allow_below_base=self.allows("below_base"))
         except ScenarioError as err:
             raise ScenarioError(f"{self.origin}: {err}") from None
         self._check_plant_calibration()
-        speed = d["path"]["speed_mm_s"] * 1e-3
+        speed = st.path.speed
         path, lines, frame = self.path_and_frame(hole)
         length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
         self.check_run_length(length / speed, f"the path ({length * 1e3:.0f} mm at path.speed_mm_s)")
-        return Setup(robot, controller, hole, q0, path, lines, speed, d["hole"]["radius_mm"] * 1e-3,
-                     frame)
+        return Setup(robot, controller, hole, q0, path, lines, speed, st.hole.radius, frame)
+
+
+def _frame(hole: HoleSettings) -> HoleFrame:
+    return HoleFrame(np.array(hole.rcm), np.array(hole.axis, dtype=float))

@@ -15,12 +15,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..control.controller import Controller
 from ..control.solvers import QPSolution
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..scenario.settings import FaultSettings
 
 __all__ = ["FaultInjector"]
 
@@ -50,12 +53,10 @@ class FaultInjector:
         self._backend: Any = None
 
     @classmethod
-    def from_scenario(cls, faults: dict[str, Any]) -> FaultInjector:
-        """From a scenario's ``[faults]`` table (its values checked with the scenario)."""
-        return cls(solver_fail_ticks=faults["solver_fail_ticks"],
-                   sensor_jump_ticks=faults["sensor_jump_ticks"],
-                   sensor_jump=faults["sensor_jump_mm"] * 1e-3,
-                   cable_stick_ticks=faults["cable_stick_ticks"])
+    def from_settings(cls, faults: FaultSettings) -> FaultInjector:
+        """From a scenario's ``settings.faults`` (its values checked with the scenario)."""
+        return cls(solver_fail_ticks=faults.solver_fail_ticks, sensor_jump_ticks=faults.sensor_jump_ticks,
+                   sensor_jump=faults.sensor_jump, cable_stick_ticks=faults.cable_stick_ticks)
 
     @contextmanager
     def installed(self, controller: Controller) -> Iterator[None]:

@@ -204,7 +204,7 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
         ScenarioError / UnreachableError: the scenario cannot be run.
     """
     setup = scenario.build() if setup is None else setup
-    d = scenario.data
+    st = scenario.settings
     if reference is None:
         check_reachable(scenario, setup)
         reference = Reference(setup.path_world, setup.speed)
@@ -214,35 +214,34 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
     dt = controller.dt
     ticks = _tick_count(reference.duration / dt,
                         f"{scenario.origin}: the path's duration (length / path.speed_mm_s)")
-    settle_max = _tick_count(d["path"]["settle_max_s"] / dt, f"{scenario.origin}: path.settle_max_s")
+    settle_max = _tick_count(st.path.settle_max / dt, f"{scenario.origin}: path.settle_max_s")
     q_start, settle_ticks = _settle(controller, setup.q0, reference.at(0.0), settle_max)
     plant = make_plant(scenario, setup, q_start)
-    faults = FaultInjector.from_scenario(d["faults"])
+    faults = FaultInjector.from_settings(st.faults)
     sensors: list[Sensor] = []
-    sensing = d["sensing"]
-    if sensing["xray_period_s"] > 0:  # before the tip sensor: a tip measurement wins
-        rng = np.random.default_rng(d["plant"]["seed"] + 2)
-        sensors.append(XraySensor(sensing["xray_period_s"], sensing["xray_latency_s"],
-                                  sensing["xray_error_mm"] * 1e-3, sensing["gate_mm"] * 1e-3, rng, dt,
-                                  bias_prior=sensing["xray_bias_prior_mm"] * 1e-3,
-                                  backlash_prior=sensing["xray_backlash_prior_mm"] * 1e-3))
-    if sensing["tip_sensor"]:
-        rng = np.random.default_rng(d["plant"]["seed"] + 1)
-        sensors.append(TipSensor(sensing["tip_noise_mm"] * 1e-3, sensing["gate_mm"] * 1e-3, rng, faults))
+    sensing = st.sensing
+    if sensing.xray_period > 0:  # before the tip sensor: a tip measurement wins
+        rng = np.random.default_rng(st.plant.seed + 2)
+        sensors.append(XraySensor(sensing.xray_period, sensing.xray_latency, sensing.xray_error,
+                                  sensing.gate, rng, dt, bias_prior=sensing.xray_bias_prior,
+                                  backlash_prior=sensing.xray_backlash_prior))
+    if sensing.tip_sensor:
+        rng = np.random.default_rng(st.plant.seed + 1)
+        sensors.append(TipSensor(sensing.tip_noise, sensing.gate, rng, faults))
     return Run(setup, plant, reference, ticks, tuple(sensors), faults, settle_ticks)
 
 
 def make_plant(scenario: Scenario, setup: Setup, q_start: np.ndarray) -> Plant:
     """The scenario's plant (``[plant]``), starting at ``q_start``."""
-    pl = scenario.data["plant"]
+    pl = scenario.settings.plant
     common = dict(speed_limits=controller_speed_limits(setup.controller), dt=setup.controller.dt,
-                  backlash=pl["backlash_mm"] * 1e-3, joint_noise=pl["joint_noise_rad"],
-                  cable_noise=pl["cable_noise_mm"] * 1e-3, lag_ticks=pl["lag_ticks"], seed=pl["seed"])
+                  backlash=pl.backlash, joint_noise=pl.joint_noise, cable_noise=pl.cable_noise,
+                  lag_ticks=pl.lag_ticks, seed=pl.seed)
     robot = _plant_robot(scenario, setup.robot)
-    if pl["arm"] == "mujoco":
-        from .mujoco_plant import MujocoPlant, MujocoSettings
+    if pl.arm == "mujoco":
+        from .mujoco_plant import MujocoPlant
 
-        return MujocoPlant(robot, q_start, settings=MujocoSettings.from_table(pl["mujoco"]), **common)
+        return MujocoPlant(robot, q_start, settings=pl.mujoco, **common)
     return KinematicPlant(robot, q_start, **common)
 
 
@@ -307,17 +306,17 @@ def standard_recorders(run: Run, reporter: Reporter = SILENT, *extra: Recorder
 
 def run_metrics(scenario: Scenario, run: Run, stats: RunStatistics) -> dict[str, Any]:
     """``metrics.json``: the run's statistics and its set-up."""
-    setup, d = run.setup, scenario.data
+    setup, st = run.setup, scenario.settings
     rcm = setup.hole.origin
     m = stats.metrics()
     m["rcm_radius_mm"] = setup.radius * 1e3
     m.update(
         ticks=run.ticks, settle_ticks=run.settle_ticks, control_rate_hz=1.0 / run.controller.dt,
-        path_kind=d["path"]["kind"], path_length_mm=run.reference.length * 1e3,
+        path_kind=st.path.kind, path_length_mm=run.reference.length * 1e3,
         duration_s=run.ticks * run.controller.dt, rcm_point_mm=(rcm * 1e3).tolist(),
         hole_axis=setup.hole.axis.tolist(), tool_length_mm=setup.robot.tool_length * 1e3,
-        arm=setup.robot.arm.name, sdm_calibration=d["robot"]["sdm_calibration"],
-        plant=d["plant"]["model"], solver=run.controller.solver_name, scenario=d,
+        arm=setup.robot.arm.name, sdm_calibration=st.robot.sdm_calibration,
+        plant=st.plant.model, solver=run.controller.solver_name, scenario=scenario.data,
     )
     plant_metrics = getattr(run.plant, "metrics", None)
     if callable(plant_metrics):  # a plant's own figures, e.g. the MuJoCo arm's physics time
@@ -344,9 +343,9 @@ def _tick_count(periods: float, what: str) -> int:
 
 
 def _plant_robot(scenario: Scenario, robot: CoupledRobot) -> CoupledRobot:
-    if scenario.data["plant"]["model"] == "controller":
+    if scenario.settings.plant.model == "controller":
         return robot
-    name = scenario.data["plant"]["calibration_csv"]
+    name = scenario.settings.plant.calibration_csv
     if name == "default":
         with resources.as_file(resources.files("rcmsnake") / "data/sdm_calibration.csv") as p:
             data = read_calibration_csv(p)
@@ -357,15 +356,13 @@ def _plant_robot(scenario: Scenario, robot: CoupledRobot) -> CoupledRobot:
 
 def check_reachable(scenario: Scenario, setup: Setup) -> None:
     """Raise UnreachableError naming the first path point the SDM cannot reach."""
-    d = scenario.data
-    cone = math.radians(d["fixtures"]["cone_max_deg"])
+    d, ins, fx = scenario.data, scenario.settings.insertion, scenario.settings.fixtures
     points_hole = setup.hole.to_hole(setup.path_world)
 
     def unreachable(points: np.ndarray) -> np.ndarray:
         return unreachable_points(
-            setup.robot.sdm, points, min_depth=d["insertion"]["min_depth_mm"] * 1e-3,
-            max_depth=d["insertion"]["max_depth_mm"] * 1e-3, cone=cone, radius=setup.radius,
-            cable_lo=d["fixtures"]["cable_min_mm"] * 1e-3, cable_hi=d["fixtures"]["cable_max_mm"] * 1e-3,
+            setup.robot.sdm, points, min_depth=ins.min_depth, max_depth=ins.max_depth, cone=fx.cone_max,
+            radius=setup.radius, cable_lo=fx.cable_min, cable_hi=fx.cable_max,
         )
 
     bad = unreachable(points_hole)

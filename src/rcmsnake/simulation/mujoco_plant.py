@@ -46,7 +46,6 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,13 +53,13 @@ import numpy as np
 from ..errors import InputError, RcmSnakeError
 from ..kinematics.dynamics import ArmDynamics, arm_dynamics
 from ..kinematics.robot import CoupledRobot, RobotState
+from ..scenario.settings import MujocoSettings  # [plant.mujoco], SI: the loader builds it
 from ..validation import as_vector, finite_scalar
 from .metrics import TimeHistogram
 from .plants import JointCommand
 
 __all__ = ["MujocoPlant", "MujocoSettings", "build_model", "build_spec", "import_mujoco"]
 
-PLAN_FROM = ("command", "encoder")
 MAX_SERVO_STEP = 1.0  # wn h above this and the servo goes unstable (scenario/schema.py checks it too)
 # The tool's geometry (see the module docstring) [m].
 UNIT_RADIUS, UNIT_LENGTH = 0.04, 0.10
@@ -78,65 +77,6 @@ def import_mujoco() -> Any:
             "pip install 'rcmsnake[mujoco]'"
         ) from err
     return mujoco
-
-
-@dataclass(frozen=True)
-class MujocoSettings:
-    """Servo and tool of the MuJoCo arm (the scenario's ``[plant.mujoco]``, in SI units).
-
-    Attributes:
-        servo_bandwidth: Natural frequency of each joint's position servo [Hz].
-        damping_ratio: The servo's damping ratio.
-        velocity_feedforward: Feed the command's joint velocity to the servo.
-        physics_dt: Physics step [s] (rounded so that it divides the control period).
-        gravity_compensation: Compensate gravity through the actuators.
-        decoupling: Cancel the joints' inertial coupling (a computed-torque servo,
-            ``tau = M(q) (wn^2 e + 2 zeta wn e')``); off: independent joint servos, each
-            disturbed by the others' accelerations.
-        plan_from: What :meth:`MujocoPlant.predicted_q` returns: ``"command"`` (the servo
-            reference the arm is driven to, as RTDE's target q) or ``"encoder"`` (the
-            measured joints); both plus the commands still in flight.
-        shaft_mass, unit_mass, sdm_mass: The tool's masses [kg].
-    """
-
-    servo_bandwidth: float = 10.0
-    damping_ratio: float = 1.0
-    velocity_feedforward: bool = True
-    physics_dt: float = 1e-3
-    gravity_compensation: bool = True
-    decoupling: bool = True
-    plan_from: str = "command"
-    shaft_mass: float = 0.15
-    unit_mass: float = 0.5
-    sdm_mass: float = 0.005
-
-    def __post_init__(self) -> None:
-        finite_scalar(self.servo_bandwidth, "servo_bandwidth", lo=0.0, lo_open=True, unit="Hz")
-        finite_scalar(self.damping_ratio, "damping_ratio", lo=0.0, lo_open=True)
-        finite_scalar(self.physics_dt, "physics_dt", lo=0.0, lo_open=True, unit="s")
-        for name in ("shaft_mass", "unit_mass", "sdm_mass"):
-            finite_scalar(getattr(self, name), name, lo=0.0, unit="kg")
-        for name in ("velocity_feedforward", "gravity_compensation", "decoupling"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        if self.plan_from not in PLAN_FROM:
-            raise InputError(f"plan_from must be one of {', '.join(PLAN_FROM)}, got {self.plan_from!r}")
-
-    @classmethod
-    def from_table(cls, table: dict[str, Any]) -> MujocoSettings:
-        """From a scenario's ``[plant.mujoco]`` table (units in the key names)."""
-        return cls(
-            servo_bandwidth=float(table["servo_bandwidth_hz"]),
-            damping_ratio=float(table["damping_ratio"]),
-            velocity_feedforward=bool(table["velocity_feedforward"]),
-            physics_dt=float(table["physics_dt_ms"]) * 1e-3,
-            gravity_compensation=bool(table["gravity_compensation"]),
-            decoupling=bool(table["decoupling"]),
-            plan_from=str(table["plan_from"]),
-            shaft_mass=float(table["shaft_mass_kg"]),
-            unit_mass=float(table["unit_mass_kg"]),
-            sdm_mass=float(table["sdm_mass_kg"]),
-        )
 
 
 def _quat_rx(angle: float) -> list[float]:

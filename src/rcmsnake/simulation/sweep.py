@@ -254,7 +254,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     """The plans of the holes to use, in order (see the module docstring)."""
     if hole != "auto":
         return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
-    gain_min = float(scenario.data["lesion"]["min_hole_gain"])
+    gain_min = float(scenario.settings.lesion.min_hole_gain)
     mask = lesion.mask
     total = max(1, int(np.count_nonzero(mask)))
     plans: dict[int, SweepPlan] = {}

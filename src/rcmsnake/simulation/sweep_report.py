@@ -232,7 +232,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         "cutter_radius_mm": r * 1e3,
         "spacing_mm": first.spacing * 1e3,
         "overcut_tolerance_mm": tol * 1e3,
-        "min_hole_gain": float(scenario.data["lesion"]["min_hole_gain"]),
+        "min_hole_gain": float(scenario.settings.lesion.min_hole_gain),
         "lesion_volume_ml": lesion.volume * _ML,
         "reachable_fraction": n_reach / count,
         "cuttable_fraction": n_cut / count,

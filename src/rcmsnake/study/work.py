@@ -112,14 +112,13 @@ def _run(job: Job, folder: Path, lesion_bytes: bytes, files: dict[str, bytes],
     scenario = Scenario(data, Path(job.scenario_path) if job.scenario_path else None)
     lesion_path = folder / f"lesion{job.lesion_suffix}"
     lesion_path.write_bytes(lesion_bytes)
-    opts = scenario.data["lesion"]
-    margin = 0.0
-    if job.kind == "sweep":  # room for the over-cut accounting, as `rcmsnake sweep` gives it
-        margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"] + 2 * opts["voxel_mm"]) * 1e-3
-    lesion = load_lesion(lesion_path, frame=opts["frame"], hole=scenario.hole(),
-                         voxel=opts["voxel_mm"] * 1e-3, margin=margin)
+    opts = scenario.settings.lesion
+    # room for the over-cut accounting, as `rcmsnake sweep` gives it
+    margin = opts.sweep_margin if job.kind == "sweep" else 0.0
+    lesion = load_lesion(lesion_path, frame=opts.frame, hole=scenario.hole(), voxel=opts.voxel,
+                         margin=margin)
     if job.kind == "reach":
-        sdm = job.files.get("robot.sdm_calibration", scenario.data["robot"]["sdm_calibration"])
+        sdm = job.files.get("robot.sdm_calibration", scenario.settings.robot.sdm_calibration)
         return _reach(scenario, lesion, sdm, keep_runs)
     return _sweep(scenario, lesion, job.sweep_hole, keep_runs)
 
