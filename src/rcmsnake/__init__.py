@@ -49,6 +49,7 @@ from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .reporting import SILENT, Reporter
 from .scenario.schema import Scenario, Setup, load_scenario
+from .scenario.settings import ScenarioSettings
 from .simulation import (
     FaultInjector,
     JointCommand,
@@ -79,7 +80,7 @@ __all__ = [
     "Constraint", "Controller", "CoupledRobot", "DHArm", "DataFileError", "Fixture",
     "InputError", "InsertionLimits", "JointPositionLimits", "JointVelocityLimits",
     "PlaneFixture", "PostureTask", "QPProblem", "RcmSnakeError", "RobotState", "SDMModel",
-    "Scenario", "ScenarioError", "Setup", "ShaftCenteringTask", "ShaftConeFixture",
+    "Scenario", "ScenarioError", "ScenarioSettings", "Setup", "ShaftCenteringTask", "ShaftConeFixture",
     "SimulationResult", "SolverError", "StepResult", "StepStatus", "TipPositionTask", "UR3",
     "UR5", "UR10", "UR5e", "UnreachableError", "VirtualRCM", "__version__", "load_scenario",
     "rcm_distance", "simulate",

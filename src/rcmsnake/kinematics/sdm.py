@@ -634,7 +634,7 @@ def _model_from_json(text: str, origin: str) -> SDMModel:
 
     string_length = number(get(doc, "string_length_mm"), "string_length_mm", -3)
     cable_range = numbers(get(doc, "cable_range_mm"), "cable_range_mm", -3, count=2)
-    if 0.0 <= cable_range[0] < cable_range[1] < METRES_LOOK_MM * 1e-3:
+    if 0.0 <= cable_range[0] < cable_range[1] and cable_range[1] * 1e3 < METRES_LOOK_MM:  # file mm
         raise fail(
             f"key 'cable_range_mm' = {[c * 1e3 for c in cable_range]} spans under "
             f"{METRES_LOOK_MM} mm: the values look like metres; this key is in mm"
