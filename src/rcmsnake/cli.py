@@ -48,7 +48,7 @@ def _load_scenario(args: argparse.Namespace, reporter: Reporter):
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from .outputs.runs import simulate
-    from .simulation.loop import summary
+    from .simulation.summary import summary
 
     reporter = _reporter(args)
     scenario = _load_scenario(args, reporter)
@@ -113,7 +113,7 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     from .scenario.schema import default_scenario_text, load_scenario
 
     if args.check:
-        from .simulation.loop import check_reachable
+        from .simulation.reachability import check_reachable
 
         scenario = load_scenario(args.check, force=args.force)
         check_reachable(scenario, scenario.build())

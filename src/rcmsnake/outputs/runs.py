@@ -26,9 +26,12 @@ from ..errors import InputError
 from ..provenance import scenario_inputs
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
-from ..simulation.loop import Run, SimulationResult, build_run, run_simulation
+from ..simulation.loop import run_simulation
+from ..simulation.parts import build_run
 from ..simulation.plants import Plant
 from ..simulation.recorders import COLUMNS, Recorder, TrajectoryCsv
+from ..simulation.result import SimulationResult
+from ..simulation.run import Run
 from ..simulation.sensing import Sensor
 from .directory import OutputDirectory, write_json
 

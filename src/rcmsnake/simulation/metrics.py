@@ -1,4 +1,5 @@
-"""Streaming run statistics and the comparison with the paper's figures.
+"""Streaming run statistics, a run's ``metrics.json`` figures and the comparison with the
+paper's figures.
 
 Everything here keeps constant memory, so a run of any length can be summarised while
 its log streams to disk.
@@ -7,10 +8,16 @@ its log streams to disk.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-__all__ = ["PAPER", "RunningStats", "TimeHistogram", "comparison_table"]
+if TYPE_CHECKING:  # pragma: no cover (the run's types; this module stays import-light)
+    from ..scenario import Scenario
+    from .recorders import RunStatistics
+    from .run import Run
+
+__all__ = ["PAPER", "RunningStats", "TimeHistogram", "comparison_table", "run_metrics"]
 
 # The paper's reported tracking errors [mm] (section IV and V).
 PAPER = {
@@ -106,3 +113,23 @@ def comparison_table(metrics: dict, path_kind: str) -> str:
     if paper is None:
         lines.append(f"(the paper reports no figures for a '{path_kind}' path)")
     return "\n".join(lines)
+
+
+def run_metrics(scenario: Scenario, run: Run, stats: RunStatistics) -> dict[str, Any]:
+    """``metrics.json``: the run's statistics and its set-up."""
+    setup, st = run.setup, scenario.settings
+    rcm = setup.hole.origin
+    m = stats.metrics()
+    m["rcm_radius_mm"] = setup.radius * 1e3
+    m.update(
+        ticks=run.ticks, settle_ticks=run.settle_ticks, control_rate_hz=1.0 / run.controller.dt,
+        path_kind=st.path.kind, path_length_mm=run.reference.length * 1e3,
+        duration_s=run.ticks * run.controller.dt, rcm_point_mm=(rcm * 1e3).tolist(),
+        hole_axis=setup.hole.axis.tolist(), tool_length_mm=setup.robot.tool_length * 1e3,
+        arm=setup.robot.arm.name, sdm_calibration=st.robot.sdm_calibration,
+        plant=st.plant.model, solver=run.controller.solver_name, scenario=scenario.data,
+    )
+    plant_metrics = getattr(run.plant, "metrics", None)
+    if callable(plant_metrics):  # a plant's own figures, e.g. the MuJoCo arm's physics time
+        m["plant_arm"] = plant_metrics()
+    return m
