@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from importlib import resources
+from typing import Any
 
 import numpy as np
 
@@ -70,9 +71,10 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
 def make_plant(scenario: Scenario, setup: Setup, q_start: np.ndarray) -> Plant:
     """The scenario's plant (``[plant]``), starting at ``q_start``."""
     pl = scenario.settings.plant
-    common = dict(speed_limits=controller_speed_limits(setup.controller), dt=setup.controller.dt,
-                  backlash=pl.backlash, joint_noise=pl.joint_noise, cable_noise=pl.cable_noise,
-                  lag_ticks=pl.lag_ticks, seed=pl.seed)
+    common: dict[str, Any] = dict(
+        speed_limits=controller_speed_limits(setup.controller), dt=setup.controller.dt,
+        backlash=pl.backlash, joint_noise=pl.joint_noise, cable_noise=pl.cable_noise,
+        lag_ticks=pl.lag_ticks, seed=pl.seed)
     robot = _plant_robot(scenario, setup.robot)
     if pl.arm == "mujoco":
         from .mujoco_plant import MujocoPlant
