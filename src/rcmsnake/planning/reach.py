@@ -62,6 +62,8 @@ __all__ = ["HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "
            "straight_cable"]
 
 _ML = 1e6  # [mL per m^3]
+# [m] The coarsest row step and raster cell accepted (finer by far than the tip set they sample).
+_MAX_GRID_STEP = 1e-3
 
 
 @dataclass(frozen=True)
@@ -136,8 +138,8 @@ class TipWorkspace:
             raise InputError(f"limits must be ReachLimits, got {type(limits).__name__}")
         if isinstance(cables, bool) or not isinstance(cables, int) or cables < 2:
             raise InputError(f"cables must be an integer >= 2, got {cables!r}")
-        self.row_step = finite_scalar(row_step, "row_step", lo=0.0, lo_open=True, hi=1e-3, unit="m")
-        self.cell = finite_scalar(cell, "cell", lo=0.0, lo_open=True, hi=1e-3, unit="m")
+        self.row_step = finite_scalar(row_step, "row_step", lo=0.0, lo_open=True, hi=_MAX_GRID_STEP, unit="m")
+        self.cell = finite_scalar(cell, "cell", lo=0.0, lo_open=True, hi=_MAX_GRID_STEP, unit="m")
         self.limits = limits
         self.rigid = bool(rigid)
         straight = straight_cable(sdm, limits.cable_lo, limits.cable_hi)

@@ -410,7 +410,7 @@ def _check_designs(base, fixed: dict[str, Any], designs: list[dict[str, Any]], o
             text = str(err).removeprefix(f"{base.origin}: ")
             shown = ", ".join(f"{key}={value!r}" for key, value in design.items()) or "the base scenario"
             raise ScenarioError(f"{origin}: design {k} ({shown}): {text}") from None
-        calibrations.add(scenario.data["robot"]["sdm_calibration"])
+        calibrations.add(scenario.settings.robot.sdm_calibration)
     for name in sorted(calibrations - {"default"}):
         try:
             SDMModel.load(name)
