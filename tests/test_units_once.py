@@ -26,7 +26,7 @@ CONVERSION = re.compile(
 LOADER = {"scenario/settings.py", "scenario/schema.py"}
 # (file, the code that converts, why it is not a scenario setting read in mm)
 ALLOWED = [
-    ("planning/lesion.py", "v_m = v_mm * 1e-3", "lesion reader: the mesh file's mm"),
+    ("planning/lesion_mesh.py", "v_m = v_mm * 1e-3", "lesion mesh reader: the file's mm"),
     ("planning/lesion.py", "axis=0) * 1e-3)", "lesion reader: the mask file's mm affine"),
     ("planning/lesion.py", "affine[:3, :] *= 1e-3", "lesion reader: the mask file's mm affine"),
     ("planning/paths.py", "pts / 1000.0", "path CSV reader: x_mm, y_mm, z_mm columns"),

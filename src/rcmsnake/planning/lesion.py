@@ -4,11 +4,8 @@ This module's one job is to read a lesion and hold it as a :class:`Lesion`: a bo
 grid with a 4x4 affine (voxel index -> world position [m] of the voxel centre), on which the
 volume computations of ``rcmsnake reach`` and ``rcmsnake sweep`` run.
 
-* Meshes (STL, OBJ, PLY) are read with ``trimesh`` (the ``[mesh]`` extra). A mesh that is
-  not watertight, or whose faces are not consistently oriented, is refused. It is voxelised
-  on a grid aligned with the hole frame: a voxel is inside when its centre is, by the
-  winding number of the surface along the grid's z columns (exact for voxel centres, not a
-  surface rasterisation).
+* Meshes (STL, OBJ, PLY) are read with ``trimesh`` (the ``[mesh]`` extra) and voxelised on
+  a grid aligned with the hole frame by :mod:`~rcmsnake.planning.lesion_mesh`.
 * Voxel masks are ``.npz`` files with ``mask`` (3-D, bool or 0/1) and ``affine`` (4x4, voxel
   index -> position in mm), or NIfTI images (``.nii``, ``.nii.gz``, read with ``nibabel``, the
   ``[nifti]`` extra; 0/1 values, the image's affine in mm), used on their own grid.
@@ -16,7 +13,8 @@ volume computations of ``rcmsnake reach`` and ``rcmsnake sweep`` run.
 File coordinates are in mm, in the frame of hole 0 (``frame="hole"``, like paths) or in the
 world (``frame="world"``). A lesion segmented on a CT in scanner coordinates is brought into the
 world by a rigid CT-to-robot registration: ``to_world`` (a 4x4 matrix [mm], file -> world) or
-``transform`` (an ITK transform file, see :func:`read_itk_transform`). A label map (integer
+``transform`` (an ITK transform file, see :func:`read_itk_transform`,
+:mod:`~rcmsnake.planning.itk_transform`). A label map (integer
 labels) gives one lesion with ``label=N``. The API is SI: positions [m], volumes [m^3].
 """
 
@@ -34,6 +32,7 @@ import numpy as np
 from ..errors import DataFileError, InputError, RcmSnakeError
 from ..fileio import atomic_file
 from ..validation import METRES_LOOK_MM, finite_scalar, rigid_transform
+from .itk_transform import read_itk_transform
 from .paths import HoleFrame
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -48,7 +47,6 @@ MAX_VOXELS = 1 << 25
 """A lesion grid with more voxels than this (33.5 million, 0.5 mm voxels over a 16 cm cube)
 is refused: its masks and point lists would not fit in memory alongside a run."""
 _IMPLAUSIBLE_MM = 2000.0  # [mm]: a lesion wider than the arm's reach is a unit mistake
-_PAIR_CHUNK = 1 << 22  # triangle x column pairs tested at once while voxelising
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,8 +217,10 @@ def load_lesion(path: str | os.PathLike[str], *, frame: str | None = None, hole:
         return _load_npz(read)
     if nifti:
         return _load_nifti(read)
-    if suffix in MESH_SUFFIXES:
-        return _load_mesh(read)
+    if suffix in MESH_SUFFIXES:  # the mesh reader needs the optional trimesh: loaded on use
+        from .lesion_mesh import load_mesh
+
+        return load_mesh(read)
     raise DataFileError(
         f"{p}: unknown lesion format {suffix or '(no suffix)'!r}; expected a mesh "
         f"({', '.join(MESH_SUFFIXES)}) or a voxel mask (.npz, .nii, .nii.gz)"
@@ -250,168 +250,6 @@ class _Read:
         return points_mm @ self.to_world[:3, :3].T + self.to_world[:3, 3]
 
 
-# ITK's rigid and affine 3-D transform types, and how many parameters each has.
-_ITK_TYPES = {"AffineTransform": 12, "MatrixOffsetTransformBase": 12, "Euler3DTransform": 6,
-              "VersorRigid3DTransform": 6}
-
-
-def _itk_rotation(name: str, params: list[float], fixed: list[float]) -> np.ndarray:
-    """The 3x3 matrix of an ITK transform's parameters (ITK's own conventions)."""
-    if name in ("AffineTransform", "MatrixOffsetTransformBase"):
-        return np.array(params[:9]).reshape(3, 3)  # row-major
-    if name == "Euler3DTransform":  # angles about x, y, z [rad]; R = Rz Rx Ry (Rz Ry Rx if ZYX)
-        cx, cy, cz = (math.cos(a) for a in params[:3])
-        sx, sy, sz = (math.sin(a) for a in params[:3])
-        rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-        ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-        rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-        zyx = len(fixed) > 3 and fixed[3] != 0.0
-        return rz @ ry @ rx if zyx else rz @ rx @ ry
-    # VersorRigid3DTransform: the versor's vector part (x, y, z) of a unit quaternion
-    x, y, z = params[:3]
-    w2 = 1.0 - (x * x + y * y + z * z)
-    if w2 < -1e-9:
-        raise ValueError("the versor's vector part is longer than 1")
-    w = math.sqrt(max(w2, 0.0))
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def read_itk_transform(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read an ITK text transform file (``.tfm``, ``.txt``) as a rigid 4x4 matrix [mm].
-
-    One 3-D transform of the types ITK, SimpleITK, 3D Slicer, ANTs and elastix write for
-    a rigid registration: ``AffineTransform_double_3_3`` (or ``MatrixOffsetTransformBase``;
-    ``Parameters``: the matrix, row-major, then the translation), ``Euler3DTransform``
-    (angles about x, y, z [rad], translation) or ``VersorRigid3DTransform`` (the versor's
-    x, y, z, translation), ``_double_`` or ``_float_``, alone or as the one member of a
-    ``CompositeTransform``. ``FixedParameters`` is the centre of rotation ``c``.
-
-    ITK's convention: the transform maps points of the *fixed* space to the *moving* space,
-    ``p_moving = R (p_fixed - c) + c + t``, both in LPS mm. For a CT-to-robot registration
-    (the robot frame fixed, the CT moving) its inverse brings the CT into the robot's frame.
-
-    Raises:
-        DataFileError: unreadable or binary file, not exactly one 3-D rigid or affine
-            transform, wrong parameter counts, non-finite numbers, a non-rigid matrix.
-    """
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as err:
-        raise DataFileError(f"{p}: cannot read the transform file: {err.strerror or err}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise DataFileError(f"{p}: not a text ITK transform file (.tfm, .txt); convert a binary "
-                            "(.h5, .mat) transform to text first") from None
-    transforms: list[dict[str, Any]] = []
-    for line in text.splitlines():
-        key, sep, value = line.partition(":")
-        key = key.strip()
-        if not sep or key.startswith("#"):
-            continue
-        if key == "Transform":
-            kind = value.strip()
-            if not kind.startswith("CompositeTransform"):  # a container: its members follow
-                transforms.append({"kind": kind})
-        elif key in ("Parameters", "FixedParameters") and transforms:
-            try:
-                transforms[-1][key] = [float(v) for v in value.split()]
-            except ValueError:
-                raise DataFileError(f"{p}: {key}: not a list of numbers: {value.strip()[:60]!r}") from None
-    if len(transforms) != 1:
-        kinds = ", ".join(t["kind"] for t in transforms)
-        raise DataFileError(
-            f"{p}: an ITK transform file with exactly one transform is needed, found {len(transforms)}"
-            f"{' (' + kinds + ')' if kinds else ''}"
-        )
-    t = transforms[0]
-    name, _, dims = t["kind"].partition("_")
-    if name not in _ITK_TYPES or not dims.endswith("_3_3"):
-        raise DataFileError(f"{p}: transform type {t['kind']!r} is not a 3-D rigid or affine transform "
-                            f"({', '.join(k + '_double_3_3' for k in _ITK_TYPES)})")
-    params, fixed = t.get("Parameters"), t.get("FixedParameters", [0.0, 0.0, 0.0])
-    need = _ITK_TYPES[name]
-    if params is None or len(params) != need:
-        raise DataFileError(f"{p}: {name} Parameters must hold {need} numbers, got "
-                            f"{0 if params is None else len(params)}")
-    if len(fixed) not in (3, 4):
-        raise DataFileError(f"{p}: FixedParameters must hold the 3 coordinates of the centre, "
-                            f"got {len(fixed)}")
-    if not all(map(math.isfinite, params + fixed)):
-        raise DataFileError(f"{p}: the transform holds NaN or inf")
-    try:
-        m = _itk_rotation(name, params, fixed)
-    except ValueError as err:
-        raise DataFileError(f"{p}: {err}") from None
-    shift, c = np.array(params[-3:]), np.array(fixed[:3])
-    out = np.eye(4)
-    out[:3, :3] = m
-    out[:3, 3] = shift + c - m @ c
-    try:
-        return rigid_transform(out, f"{p}: the transform")
-    except InputError as err:
-        raise DataFileError(str(err)) from None
-
-
-def _import_trimesh() -> Any:
-    try:
-        import trimesh
-    except ImportError as err:
-        raise RcmSnakeError(
-            f"reading lesion meshes needs trimesh ({err}); install it with: pip install 'rcmsnake[mesh]', "
-            "or give the lesion as a voxel mask (.npz)"
-        ) from err
-    return trimesh
-
-
-def _load_mesh(read: _Read) -> Lesion:
-    p, frame, hole, voxel, margin = read.path, read.frame, read.hole, read.voxel, read.margin
-    if read.label:
-        raise DataFileError(f"{p}: a mesh has no labels: --label (lesion.label) is for voxel label maps")
-    trimesh = _import_trimesh()
-    try:
-        # process=False: check the raw numbers first, then merge the vertices ourselves.
-        mesh = trimesh.load(str(p), force="mesh", process=False)
-    except Exception as err:  # noqa: BLE001  (trimesh raises many types for a bad file)
-        detail = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise DataFileError(f"{p}: cannot read the lesion mesh: {detail}") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise DataFileError(f"{p}: the lesion mesh holds no triangles")
-    vertices = np.asarray(mesh.vertices, dtype=float)
-    if not np.all(np.isfinite(vertices)):
-        raise DataFileError(f"{p}: the lesion mesh has non-finite (NaN or inf) vertex coordinates")
-    mesh.merge_vertices()
-    mesh.update_faces(mesh.nondegenerate_faces())
-    mesh.remove_unreferenced_vertices()
-    if len(mesh.faces) == 0:
-        raise DataFileError(f"{p}: the lesion mesh has only degenerate triangles")
-    if not mesh.is_watertight:
-        raise DataFileError(
-            f"{p}: the lesion mesh is not watertight (it has open edges or edges shared by more "
-            "than two faces); close the surface before reading it as a volume"
-        )
-    if not mesh.is_winding_consistent:
-        raise DataFileError(f"{p}: the lesion mesh's faces are not consistently oriented; fix the normals")
-    v_mm = read.file_to_frame(np.asarray(mesh.vertices, dtype=float))
-    _check_extent(p, v_mm.max(axis=0) - v_mm.min(axis=0))
-    v_m = v_mm * 1e-3
-    v_world = hole.to_world(v_m) if frame == "hole" else v_m
-    v_hole = hole.to_hole(v_world)
-    faces = np.asarray(mesh.faces, dtype=np.intp)
-    mask, lower = _voxelise(v_hole, faces, voxel, margin, p)
-    affine = np.eye(4)
-    affine[:3, :3] = hole.rotation * voxel
-    affine[:3, 3] = hole.to_world(lower)
-    world_mesh = trimesh.Trimesh(vertices=v_world, faces=faces, process=False)
-    return _checked(Lesion(mask, affine, str(p), world_mesh, read.recorded_frame), p,
-                    f"at {voxel * 1e3:g} mm voxels")
-
-
 def _check_extent(p: Path, extent_mm: np.ndarray) -> None:
     span = float(np.max(extent_mm))
     if span < METRES_LOOK_MM:
@@ -431,96 +269,6 @@ def _grid_count(count: int, p: Path, what: str) -> None:
             f"{p}: the lesion's grid would have {count} voxels (at most {MAX_VOXELS}) {what}: "
             "use coarser voxels (--voxel-mm) or a smaller margin"
         )
-
-
-def _voxelise(v: np.ndarray, faces: np.ndarray, h: float, margin: float,
-              p: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Inside voxels of a closed, consistently oriented triangle mesh ``v[faces]`` [m].
-
-    Voxel centres lie at ``(n + 1/2) h`` on each axis, so voxel faces fall on multiples
-    of ``h``. A centre is inside when the surface's winding number there is non-zero,
-    counted along the z column through it: each triangle whose xy projection contains
-    the column adds its orientation (the sign of its normal's z) at the height where the
-    column meets it. A column through a shared edge or vertex is counted by exactly one
-    triangle: ties in the edge tests are broken as if the column were moved by an
-    infinitesimal step along +y (then -x), the same for every triangle.
-
-    Returns:
-        (mask (nx, ny, nz) bool, hole-frame position [m] of voxel (0, 0, 0)).
-    """
-    pad = math.ceil(margin / h - 1e-6)  # a margin of whole voxels, up to round-off
-    lo = np.ceil(v.min(axis=0) / h - 0.5).astype(np.int64) - pad
-    hi = np.floor(v.max(axis=0) / h - 0.5).astype(np.int64) + pad
-    shape = np.maximum(hi - lo + 1, 1)
-    _grid_count(int(np.prod(shape)), p, f"at {h * 1e3:g} mm voxels")
-    nx, ny, nz = (int(s) for s in shape)
-    grid_lo = (lo + 0.5) * h  # centre of voxel (0, 0, 0)
-    # Work in voxel units, centres at integers: exact grid coordinates.
-    u = v / h - (lo + 0.5)
-    tri = u[faces]  # (T, 3 vertices, 3)
-    ax, ay = tri[:, 0, 0], tri[:, 0, 1]
-    bx, by = tri[:, 1, 0], tri[:, 1, 1]
-    cx, cy = tri[:, 2, 0], tri[:, 2, 1]
-    area2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-    keep = area2 != 0.0  # a face seen edge-on contains no column
-    tri, area2 = tri[keep], area2[keep]
-    xy = tri[:, :, :2]
-    i0 = np.clip(np.ceil(xy[:, :, 0].min(axis=1)), 0, nx).astype(np.int64)
-    i1 = np.clip(np.floor(xy[:, :, 0].max(axis=1)), -1, nx - 1).astype(np.int64)
-    j0 = np.clip(np.ceil(xy[:, :, 1].min(axis=1)), 0, ny).astype(np.int64)
-    j1 = np.clip(np.floor(xy[:, :, 1].max(axis=1)), -1, ny - 1).astype(np.int64)
-    ni = np.maximum(i1 - i0 + 1, 0)
-    nj = np.maximum(j1 - j0 + 1, 0)
-    counts = ni * nj
-    winding = np.zeros((nx, ny, nz + 1), dtype=np.int16)
-    # Chunks of triangles with a bounded number of (triangle, column) pairs.
-    ends = np.cumsum(counts)
-    start = 0
-    while start < len(counts):
-        base = ends[start - 1] if start else 0
-        stop = int(np.searchsorted(ends, base + _PAIR_CHUNK, side="right"))
-        stop = max(stop, start + 1)
-        sl = slice(start, stop)
-        c = counts[sl]
-        t = np.repeat(np.arange(start, stop), c)
-        if len(t):
-            offs = np.arange(len(t)) - np.repeat(np.cumsum(c) - c, c)
-            njt = nj[t]
-            ci = i0[t] + offs // njt
-            cj = j0[t] + offs % njt
-            _add_crossings(winding, tri[t], area2[t], ci.astype(float), cj.astype(float),
-                           ci, cj, nz)
-        start = stop
-    inside = np.cumsum(winding, axis=2, dtype=np.int32)[:, :, :nz] != 0
-    return inside, grid_lo
-
-
-def _add_crossings(winding: np.ndarray, tri: np.ndarray, area2: np.ndarray, px: np.ndarray,
-                   py: np.ndarray, ci: np.ndarray, cj: np.ndarray, nz: int) -> None:
-    """Add the crossings of the columns (px, py) with their triangles to ``winding``."""
-    orient = np.sign(area2)
-    inside = np.ones(len(px), dtype=bool)
-    lam = []
-    for a, b in ((1, 2), (2, 0), (0, 1)):  # edge opposite vertex 0, 1, 2
-        p_, q_ = tri[:, a, :2], tri[:, b, :2]
-        # Canonical direction (lexicographic), so a shared edge is evaluated identically.
-        swap = (q_[:, 0] < p_[:, 0]) | ((q_[:, 0] == p_[:, 0]) & (q_[:, 1] < p_[:, 1]))
-        s = np.where(swap, -1.0, 1.0)
-        P = np.where(swap[:, None], q_, p_)
-        Q = np.where(swap[:, None], p_, q_)
-        e = (Q[:, 0] - P[:, 0]) * (py - P[:, 1]) - (Q[:, 1] - P[:, 1]) * (px - P[:, 0])
-        side = s * orient  # the triangle lies where side * e > 0
-        # Tie (e == 0): the column moved by +y then -x lands on the e > 0 side of the
-        # canonical edge, P -> Q pointing to +x (or +y when vertical).
-        inside &= (side * e > 0) | ((e == 0) & (side > 0))
-        lam.append(s * e)
-    if not inside.any():
-        return
-    w = np.stack(lam, axis=1)[inside] / area2[inside, None]  # barycentric weights
-    z = np.einsum("nk,nk->n", w, tri[inside, :, 2])
-    k = np.clip(np.ceil(z), 0, nz).astype(np.intp)  # first centre at or above the crossing
-    # An upward ray enters through a face whose normal points down (orient < 0).
-    np.add.at(winding, (ci[inside], cj[inside], k), (-orient[inside]).astype(np.int16))
 
 
 def _load_npz(read: _Read) -> Lesion:

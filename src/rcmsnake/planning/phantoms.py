@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..validation import as_vector, finite_scalar
-from .lesion import _import_trimesh
+from .lesion_mesh import _import_trimesh
 
 __all__ = ["SHAPES", "lesion_mesh"]
 
