@@ -138,10 +138,10 @@ def test_a_hostile_path_csv_is_one_clean_line_and_writes_nothing(case, tmp_path,
 def test_a_path_csv_with_more_rows_than_the_cap_is_refused(tmp_path, capsys, monkeypatch):
     """The reader refuses more than ``MAX_CSV_ROWS`` (1e6) rows, naming the line. The cap is
     lowered to 1000 here: parsing a real 1e6-row file takes ~6 s."""
-    from rcmsnake.planning import paths
+    from rcmsnake.planning import path_csv
 
-    assert paths.MAX_CSV_ROWS == 1_000_000
-    monkeypatch.setattr(paths, "MAX_CSV_ROWS", 1000)
+    assert path_csv.MAX_CSV_ROWS == 1_000_000
+    monkeypatch.setattr(path_csv, "MAX_CSV_ROWS", 1000)
     path_file = write(tmp_path / "huge.csv", "x_mm,y_mm,z_mm\n" + "1,0,65\n2,0,65\n" * 501)
     rc, err, out = simulate_path(capsys, tmp_path, path_file)
     assert_clean_error(rc, err, "huge.csv", "line 1002", "1000")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rcmsnake.errors import DataFileError, InputError, RcmSnakeError
-from rcmsnake.planning import paths
+from rcmsnake.planning import path_csv
 from rcmsnake.planning.paths import (
     BUILTIN_PATHS,
     HoleFrame,
@@ -244,7 +244,7 @@ def test_missing_unreadable_and_directory_paths(tmp_path):
 
 def test_huge_csv_is_refused(tmp_path, monkeypatch):
     # The limit is 1e6 rows; lower it rather than write a 30 MB file in a unit test.
-    monkeypatch.setattr(paths, "MAX_CSV_ROWS", 50)
+    monkeypatch.setattr(path_csv, "MAX_CSV_ROWS", 50)
     rows = "".join(f"{i},0,60\n" for i in range(60))
     f = _hostile(tmp_path, "x_mm,y_mm,z_mm\n" + rows)
     with pytest.raises(DataFileError, match=r"hostile_path.csv: line 52: more than 50 data rows"):

@@ -29,7 +29,7 @@ ALLOWED = [
     ("planning/lesion_mesh.py", "v_m = v_mm * 1e-3", "lesion mesh reader: the file's mm"),
     ("planning/lesion.py", "axis=0) * 1e-3)", "lesion reader: the mask file's mm affine"),
     ("planning/lesion.py", "affine[:3, :] *= 1e-3", "lesion reader: the mask file's mm affine"),
-    ("planning/paths.py", "pts / 1000.0", "path CSV reader: x_mm, y_mm, z_mm columns"),
+    ("planning/path_csv.py", "pts / 1000.0", "path CSV reader: x_mm, y_mm, z_mm columns"),
     ("planning/paths.py", "(origin * 1e-3).tolist()", "unit-slip hint of an error message"),
     ("validation.py", "{value * 1e-3:.6g} m?", "unit-slip hint of an error message"),
     ("validation.py", "(by default x1000, /1000, x10, /10)", "a docstring"),

@@ -16,6 +16,8 @@ __all__ = [
     "finite_1d",
     "finite_scalar",
     "not_millimetres",
+    "points_array",
+    "polyline_array",
     "rigid_transform",
     "straight_tip_problem",
     "unit_vector",
@@ -86,6 +88,27 @@ def unit_vector(value: object, name: str) -> np.ndarray:
 
 # Unit slips: a value off by 1000 (metres in a mm key, mm in a metres argument) or by 10 (cm).
 _SLIP_FACTORS = (1e3, 1e-3, 10.0, 0.1)
+
+
+def points_array(points: object, name: str) -> np.ndarray:
+    """``points`` as a finite float array of shape (N, 3) or (3,), else InputError naming ``name``."""
+    try:
+        arr = np.asarray(points, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{name} must be a numeric (N, 3) array: {err}") from None
+    if arr.ndim not in (1, 2) or arr.shape[-1] != 3:
+        raise InputError(f"{name} must have shape (N, 3) or (3,), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite")
+    return arr
+
+
+def polyline_array(points: object, name: str, min_points: int = 2) -> np.ndarray:
+    """``points`` as a finite (N, 3) float array with N >= ``min_points``."""
+    arr = points_array(points, name)
+    if arr.ndim != 2 or arr.shape[0] < min_points:
+        raise InputError(f"{name} must have shape (N, 3) with N >= {min_points}, got {arr.shape}")
+    return arr
 
 
 def did_you_mean(value: float, lo: float, hi: float, unit: str,
