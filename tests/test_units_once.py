@@ -1,8 +1,8 @@
 """The scenario's mm -> m conversion happens once, in the settings loader (issue 20, item 2).
 
 Every module computes in SI from ``scenario.settings``; a length in mm is converted only
-where it enters: the scenario loader (``scenario/settings.py``, ``scenario/schema.py``) and
-the readers of files whose columns are in mm. This test greps ``src/`` for unit
+where it enters: the scenario's settings loader (``scenario/settings.py``) and the readers
+of files whose columns are in mm. This test greps ``src/`` for unit
 conversions by a thousand (``x * 1e-3``, ``1e-3 * x``, ``x *= 1e-3``, ``x / 1e3``,
 ``x / 1000``) and allows only the loader and the explicit list below, each with its reason.
 A new conversion elsewhere fails here: read the value from ``scenario.settings`` instead.
@@ -23,7 +23,7 @@ CONVERSION = re.compile(
     r"|(?<![\w.])\d*\.?\d+e-3\s*\*"     # 1e-3 * x
     r"|/=?\s*(?:1e3|1000(?:\.0*)?)\b"   # x / 1e3, x / 1000.0
 )
-LOADER = {"scenario/settings.py", "scenario/schema.py"}
+LOADER = {"scenario/settings.py"}
 # (file, the code that converts, why it is not a scenario setting read in mm)
 ALLOWED = [
     ("planning/lesion_mesh.py", "v_m = v_mm * 1e-3", "lesion mesh reader: the file's mm"),
