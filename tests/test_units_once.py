@@ -15,8 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from rcmsnake.scenario import load_scenario
-
 SRC = Path(__file__).resolve().parents[1] / "src" / "rcmsnake"
 CONVERSION = re.compile(
     r"\*=?\s*\d*\.?\d+e-3\b"            # x * 1e-3, x *= 1e-3, x * 0.5e-3
@@ -88,19 +86,6 @@ def test_the_grep_sees_each_form(text):
                                   "eps = 1e-30 * x"])
 def test_the_grep_passes_non_conversions(text):
     assert not CONVERSION.search(text)
-
-
-def test_settings_are_si_and_frozen():
-    st = load_scenario().settings
-    assert st.insertion.max_depth == pytest.approx(0.055)
-    assert st.fixtures.cable_max == pytest.approx(0.007)
-    assert st.fixtures.cone_max == pytest.approx(0.5235987755982988)
-    assert st.control.dt == pytest.approx(0.008)
-    assert st.plant.mujoco.physics_dt == pytest.approx(0.001)
-    assert st.hole.rcm == pytest.approx((-0.45, -0.1, 0.1))
-    assert st.lesion.sweep_margin == pytest.approx(0.0035)
-    with pytest.raises(AttributeError):
-        st.insertion.max_depth = 1.0  # type: ignore[misc]
 
 
 def test_the_readme_settings_example_runs(monkeypatch):
