@@ -82,9 +82,9 @@ def _last_image_run() -> dict:
     """x-ray every 1 s whose correction is the last registration's offset alone."""
     scenario = load_scenario().with_overrides(plant=BACKLASH, sensing={"xray_period_s": 1.0})
     run = build_run(scenario)
-    s = scenario.data["sensing"]
-    run.sensors = (XraySensor(1.0, s["xray_latency_s"], s["xray_error_mm"] * 1e-3, s["gate_mm"] * 1e-3,
-                              np.random.default_rng(scenario.data["plant"]["seed"] + 2), run.controller.dt,
+    s = scenario.settings.sensing
+    run.sensors = (XraySensor(1.0, s.xray_latency, s.xray_error, s.gate,
+                              np.random.default_rng(scenario.settings.plant.seed + 2), run.controller.dt,
                               bias_prior=1.0, backlash_prior=0.0, window=1),)
     stats = RunStatistics(run.setup.hole.origin, None, np.ones(7), run.plant.read())
     run_loop(run, [stats])

@@ -77,7 +77,7 @@ def accuracy(scenario, tmp: Path) -> None:
     rg = TipWorkspace.from_scenario(scenario, rigid=True)
     dense = DenseCheck(scenario.sdm(), lim)
     dense_rigid = DenseCheck(scenario.sdm(), lim, cables=rg.cables)
-    radius = scenario.data["lesion"]["cutter_radius_mm"] * 1e-3
+    radius = scenario.settings.lesion.cutter_radius
     cases = [("example lobed", EXAMPLE)]
     for n, (shape, centre, volume, seed, tilt) in enumerate(UNSEEN):
         path = tmp / f"unseen{n}.stl"
