@@ -55,6 +55,7 @@ import sys
 from dataclasses import fields
 from operator import attrgetter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,7 @@ from .fixtures import (
 from .tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 
 try:
-    from . import _compiled
+    from . import _compiled  # type: ignore[attr-defined]  # a C extension, no stub: Any
 except ImportError:  # built without a C compiler: every step runs on the Python path
     _compiled = None
 
@@ -119,6 +120,7 @@ class KernelState(RobotState):
     """
 
     __slots__ = ("_kin",)
+    _kin: Any  # the extension's kinematics object (set by the compiled step, not in Python)
 
     q = property(attrgetter("_kin.q"))
     arm_jacobian = property(attrgetter("_kin.arm_jacobian"))
@@ -165,7 +167,7 @@ class CompiledStepResult(StepResult):
     controller as it is then)."""
 
     @property
-    def problem(self):  # type: ignore[override]
+    def problem(self):
         d = self.__dict__
         lazy = d.get("_lazy")
         if lazy is not None:
@@ -383,7 +385,7 @@ def _probe_problems():
 # numpy's to the last bit. An entry no formula reproduces gets plain arithmetic (agreement
 # to rounding); :func:`formulas_exact` tells.
 _TRIALS = 40
-_formulas: dict[object, tuple[int, ...]] = {}
+_formulas: dict[object, tuple[Any, ...]] = {}  # ("rcm", m): codes; "objective": see below
 _inexact: set[object] = set()
 
 
@@ -410,7 +412,11 @@ def _objective_formulas() -> tuple:
     if "objective" in _formulas:
         return _formulas["objective"]
     rng = np.random.default_rng(20240611)
-    dot, rtr, rtx, vj, skew = ([], []) , ([], []), ([], []), ([], []), ([], [])
+    dot: tuple[list[Any], list[Any]] = ([], [])  # (operand pairs, numpy's results) per product
+    rtr: tuple[list[Any], list[Any]] = ([], [])
+    rtx: tuple[list[Any], list[Any]] = ([], [])
+    vj: tuple[list[Any], list[Any]] = ([], [])
+    skew: tuple[list[Any], list[Any]] = ([], [])
     for _ in range(_TRIALS):
         a, b = _operands(rng, 3), _operands(rng, 3)
         dot[0].append([(a, b)])
@@ -427,7 +433,7 @@ def _objective_formulas() -> tuple:
         J6 = arm[3:]  # RobotState.point_jacobian: skew(offset) @ arm_jacobian[3:]
         skew[0].append([(S[i], J6[:, j]) for i in range(3) for j in range(6)])
         skew[1].append((S @ J6).ravel())
-    out = []
+    out: list[int | tuple[int, ...]] = []
     for key, (pairs, outs) in zip(("dot", "rtr", "rtx", "vj", "skew"), (dot, rtr, rtx, vj, skew)):
         codes = _match(key, [list(zip(*entry)) for entry in pairs], outs)
         out.append(codes[0] if key == "dot" else codes)
@@ -458,8 +464,8 @@ def _rcm_formulas(m: int) -> tuple[int, ...]:
             parts[part][1].append(b)
             parts[part][2].append(out.ravel())
     codes: tuple[int, ...] = ()
-    for part, (a, b, out) in parts.items():
-        found = _compiled.formula_codes(np.array(a), np.array(b), np.array(out))
+    for part, (lefts, rights, outs) in parts.items():
+        found = _compiled.formula_codes(np.array(lefts), np.array(rights), np.array(outs))
         if -1 in found:
             _inexact.add((key, part))
         codes += tuple(max(c, 0) for c in found)
@@ -474,6 +480,7 @@ def _pack_robot(robot: object, *, external_sdm: bool = False) -> tuple | str:
     arm, sdm = robot.arm, robot.sdm
     if type(arm) is not DHArm or arm.dof != 6:
         return f"arm {getattr(arm, 'name', type(arm).__name__)} (not a 6-joint DHArm)"
+    params: tuple[Any, ...]
     if type(sdm) is SDMModel:
         hot = sdm._hot
         w = [pair[0] for pair in hot.horner]
@@ -507,7 +514,7 @@ def pack(controller) -> tuple[object | None, str]:
         return None, f"python: {robot}"
     if type(controller.task) is not TipPositionTask:
         return None, f"python: tip task of type {type(controller.task).__name__}"
-    tasks = []
+    tasks: list[tuple[int, object, object, float]] = []  # (kind, task, its arrays, gain)
     for task in controller.tasks:
         if type(task) is ShaftCenteringTask:
             tasks.append((0, task.point.tolist(), None, task.gain))
