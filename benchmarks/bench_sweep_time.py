@@ -81,9 +81,8 @@ class PhaseClock:
 def lesion_of(case: str, scenario):
     kind, scale, _ = CASES[case]
     if kind == "example":
-        opts = scenario.data["lesion"]
-        margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"] + 2 * opts["voxel_mm"]) * 1e-3
-        return load_lesion(EXAMPLE, hole=scenario.hole(), voxel=opts["voxel_mm"] * 1e-3, margin=margin)
+        opts = scenario.settings.lesion  # as `rcmsnake sweep` reads it
+        return load_lesion(EXAMPLE, hole=scenario.hole(), voxel=opts.voxel, margin=opts.sweep_margin)
     return class_lesion(kind, scenario.hole(), seed=7, scale=scale, voxel_mm=0.5)
 
 

@@ -293,7 +293,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     """
     if hole != "auto":
         return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
-    gain_min = float(scenario.data["lesion"]["min_hole_gain"])
+    gain_min = float(scenario.settings.lesion.min_hole_gain)
     mask = lesion.mask
     total = max(1, int(np.count_nonzero(mask)))
     slack = RANK_TIE * total
