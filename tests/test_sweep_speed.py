@@ -222,3 +222,28 @@ def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
     assert est.lanes == plan.lanes + plan.skipped_lanes and est.wrist_turn > 0
     assert lanes.sum() > 0.9 * mask.sum()
     assert np.count_nonzero(lanes ^ planned) <= 0.5 * RANK_TIE * mask.sum()
+
+
+def test_the_sweep_reference_s_blocks_equal_its_scalar_formulas():
+    """With the run's tick, the reference serves tick-grid times from blocks interpolated at
+    once: the same targets and posture targets as one at a time, bit for bit, off-grid
+    times and the ends included; the targets it hands out are read-only."""
+    from rcmsnake.control.tasks import PostureTask
+    from rcmsnake.planning.sweep import SweepPlan
+
+    rng = np.random.default_rng(8)
+    n = 300
+    times = np.concatenate(([0.0], np.cumsum(rng.uniform(0.0, 0.05, n - 1))))
+    times[50] = times[49]  # a zero-length segment
+    plan = SweepPlan(np.cumsum(rng.normal(scale=1e-4, size=(n, 3)), axis=0), rng.normal(size=(n, 7)), times,
+                     np.zeros(n, dtype=np.int8), 0, 2e-3, 3e-3, 5e-4, 5e-3, 1, 1)
+    dt = 0.008
+    ticks = (np.arange(int(times[-1] / dt) + 20) + 1) * dt  # past the end too
+    queries = np.concatenate((ticks, [0.0, -1.0, 0.5 * dt, times[-1], 1e9])).tolist()
+    pa, pb = PostureTask(), PostureTask()
+    scalar, block = plan.reference(pa), plan.reference(pb, dt)
+    for t in queries:
+        a, b = scalar.at(t), block.at(t)
+        assert np.array_equal(a, b) and np.array_equal(pa.target, pb.target), t
+    served = block.at(ticks[3])
+    assert not served.flags.writeable
