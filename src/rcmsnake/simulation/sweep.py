@@ -285,11 +285,11 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     ``"auto"`` ranks the usable holes by their plans' lanes before executing them
     (:func:`~rcmsnake.planning.sweep.estimate_sweep`: what the lanes sweep; within
     :data:`RANK_TIE` of the lesion of the best, less wrist turn first) and executes the
-    best. If its plan sweeps less than the next hole's lanes would, by more than
-    :data:`RANK_TIE` (lanes left out), that hole is executed too, and so on: of the
-    executed plans, the one that sweeps most goes first (ties: less wrist travel). Then the holes whose lanes would add most
-    of what is left are re-planned for it in turn, and the first that adds at least
-    ``min_hole_gain`` of the lesion is added, until none does.
+    best; every other hole whose lanes would sweep more than the executed plans, by more
+    than :data:`RANK_TIE` (lanes were left out), is executed too. Of the executed plans,
+    the one that sweeps most goes first (ties: less wrist travel). Then the holes whose
+    lanes would add most of what is left are re-planned for it in turn, and the first that
+    adds at least ``min_hole_gain`` of the lesion is added, until none does.
     """
     if hole != "auto":
         return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
@@ -323,7 +323,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     for i in ranked:
         done = [(int(np.count_nonzero(c)), -travel(p)) for p, c in executed.values()]
         if done and max(done)[0] >= n_est[i] - slack:
-            break  # no hole left whose lanes would sweep more than a plan already executed
+            continue  # its lanes would not sweep more than a plan already executed
         try:
             plan = estimates[i].plan()
         except UnreachableError as err:
