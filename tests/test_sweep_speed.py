@@ -247,3 +247,53 @@ def test_the_sweep_reference_s_blocks_equal_its_scalar_formulas():
         assert np.array_equal(a, b) and np.array_equal(pa.target, pb.target), t
     served = block.at(ticks[3])
     assert not served.flags.writeable
+
+
+def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_executed_plans(monkeypatch):
+    """plan_holes ranks by the lanes (ties within RANK_TIE: less wrist turn first), executes
+    the best, and executes another hole only if its lanes would sweep more than every plan
+    executed so far: here the tied best (A, least wrist turn) drops lanes when executed,
+    so B is executed too and goes first; C (lanes well below) is never executed."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from rcmsnake.scenario.schema import load_scenario
+    from rcmsnake.simulation import sweep as sweep_job
+
+    cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+    mask = np.ones((10, 10, 10), dtype=bool)
+    lesion = SimpleNamespace(mask=mask, source="test")
+
+    def share(f: float) -> np.ndarray:
+        out = np.zeros(mask.size, dtype=bool)
+        out[: int(round(f * mask.size))] = True
+        return out.reshape(mask.shape)
+
+    executed = []
+
+    class Fake:
+        def __init__(self, index, lanes, turn, swept):
+            self.hole_index, self.cut, self.wrist_turn, self._swept = index, share(lanes), turn, swept
+
+        def plan(self):
+            executed.append(self.hole_index)
+            return SimpleNamespace(hole_index=self.hole_index, swept=share(self._swept),
+                                   q=np.zeros((2, 7)))
+
+    def run(fakes):
+        executed.clear()
+        monkeypatch.setattr(sweep_job, "estimate_sweep", lambda sc, field, hole_index, speed: fakes[hole_index])
+        monkeypatch.setattr(sweep_job, "_planned", lambda field, plan: plan.swept)
+        holes = [SimpleNamespace(arm_reachable=True, reachable=np.ones(1, dtype=bool)) for _ in fakes]
+        report = SimpleNamespace(ranking=(0, 1, 2), holes=holes)
+        return [p.hole_index for p in sweep_job.plan_holes(cup, lesion, None, "auto", report)]
+
+    # A and B tie (within 0.2 %), A turns the wrist less but its plan drops lanes.
+    assert run([Fake(0, 1.0, 10.0, 0.80), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]
+    assert executed == [0, 1]
+    # The same, A executing all its lanes: only A is executed.
+    assert run([Fake(0, 1.0, 10.0, 1.0), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [0]
+    assert executed == [0]
+    # Outside the tie, the lanes' volume decides before the wrist turn.
+    assert run([Fake(0, 0.95, 1.0, 0.95), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]
+    assert executed == [1]
