@@ -261,7 +261,7 @@ def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_exe
     from rcmsnake.simulation import sweep as sweep_job
 
     cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
-    mask = np.ones((10, 10, 10), dtype=bool)
+    mask = np.ones((20, 20, 20), dtype=bool)  # 8000 voxels: RANK_TIE is 4 of them
     lesion = SimpleNamespace(mask=mask, source="test")
 
     def share(f: float) -> np.ndarray:
@@ -288,11 +288,11 @@ def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_exe
         report = SimpleNamespace(ranking=(0, 1, 2), holes=holes)
         return [p.hole_index for p in sweep_job.plan_holes(cup, lesion, None, "auto", report)]
 
-    # A and B tie (within 0.2 %), A turns the wrist less but its plan drops lanes.
-    assert run([Fake(0, 1.0, 10.0, 0.80), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]
+    # A and B tie (within RANK_TIE), A turns the wrist less but its plan drops lanes.
+    assert run([Fake(0, 1.0, 10.0, 0.80), Fake(1, 0.9997, 20.0, 0.9997), Fake(2, 0.90, 5.0, 0.90)]) == [1]
     assert executed == [0, 1]
     # The same, A executing all its lanes: only A is executed.
-    assert run([Fake(0, 1.0, 10.0, 1.0), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [0]
+    assert run([Fake(0, 1.0, 10.0, 1.0), Fake(1, 0.9997, 20.0, 0.9997), Fake(2, 0.90, 5.0, 0.90)]) == [0]
     assert executed == [0]
     # Outside the tie, the lanes' volume decides before the wrist turn.
     assert run([Fake(0, 0.95, 1.0, 0.95), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]

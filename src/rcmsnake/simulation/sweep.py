@@ -71,10 +71,11 @@ SWEEP_COLUMNS = (*COLUMNS, "phase", "hole")
 ``transit``: the cutter off) and the hole of its segment."""
 
 
-RANK_TIE = 0.002
-"""Holes whose lanes sweep within this share of the lesion of each other tie (the lanes'
-sweep differs from the executed plan's by links and fillets, a few hundredths of a
-percent): the one that turns the wrist less is planned first."""
+RANK_TIE = 0.0005
+"""Holes whose lanes sweep within this share of the lesion of each other tie: the lanes'
+sweep is the executed plan's to the links and fillets (measured: within 0.04 % of the
+lesion), so closer than this the estimate cannot tell them apart; the one that turns the
+wrist less is executed first."""
 
 
 @dataclass(frozen=True, eq=False)
