@@ -17,10 +17,17 @@ failure causes of issue 16, not particular lesions:
 * ``pocket``: a body with a concave pocket cut into it;
 * ``finger``: a thin tilted finger (a capsule a little thicker than the cutter);
 * ``tilted-pancake``: a flat ellipsoid tilted to the hole axis;
-* ``small-offaxis``: a small sphere far off the axis.
+* ``small-offaxis``: a small sphere far off the axis;
+* ``tilted-disc``: a thin disc (3.2-3.8 mm: the admissible set is about a voxel thick)
+  tilted by a random 8-60 deg to the hole axis: on the voxel grid the admissible set
+  splits into strips at different depths;
+* ``parallel-slab``: a flat slab 4.5-5.5 mm thick whose faces are normal to the hole axis
+  (parallel to the layers), a random outline;
+* ``strips``: 2-4 thin bars (3.4-4.2 mm thick) at random depths and directions, apart.
 
 Absolute features (the neck, the slab's thickness, the finger's radius) are in mm and do
-not scale with ``scale``, which scales the rest of the body.
+not scale with ``scale``, which scales the rest of the body. The last three classes draw
+their shape parameters (tilt, thickness, outline, count) from the seed too.
 """
 
 from __future__ import annotations
@@ -38,7 +45,8 @@ from .paths import HoleFrame
 __all__ = ["LESION_CLASSES", "class_lesion"]
 
 LESION_CLASSES = ("ellipsoid", "dumbbell", "two-parts", "thin-layer", "torus", "crescent", "blob",
-                  "deadzone-shell", "pocket", "finger", "tilted-pancake", "small-offaxis")
+                  "deadzone-shell", "pocket", "finger", "tilted-pancake", "small-offaxis", "tilted-disc",
+                  "parallel-slab", "strips")
 
 _Sdf = Callable[[np.ndarray], np.ndarray]  # points (N, 3) [mm], local frame -> < 0 inside
 
@@ -229,9 +237,51 @@ def _c_small_offaxis(s, rng):
     return _ellipsoid((0, 0, 0), np.array([4.0, 4.0, 4.0]) * s), 4.0 * s, 60.0, (16.0, 0.0)
 
 
+def _slab(half: float, semi: np.ndarray, rot: np.ndarray | None = None) -> _Sdf:
+    """A flat elliptic slab of half thickness ``half`` [mm] (normal: local z, turned by ``rot``)."""
+    m = np.eye(3) if rot is None else rot
+
+    def f(p: np.ndarray) -> np.ndarray:
+        q = p @ m
+        lateral = (np.linalg.norm(q[:, :2] / semi, axis=1) - 1.0) * float(semi.min())
+        return np.maximum(lateral, np.abs(q[:, 2]) - half)
+
+    return f
+
+
+def _c_tilted_disc(s, rng):
+    half = 0.5 * rng.uniform(3.2, 3.8)  # [mm]: 0.1-0.7 mm of admissible thickness (2 mm cutter)
+    radius = rng.uniform(7.0, 10.0) * s
+    tilt = math.radians(rng.uniform(8.0, 60.0))
+    rot = _rot_z(rng.uniform(0.0, 2 * math.pi)) @ _rot_x(tilt)
+    return _slab(half, np.array([radius, radius * rng.uniform(0.75, 1.0)]), rot), radius + half, 62.0, (2.0, 1.0)
+
+
+def _c_parallel_slab(s, rng):
+    half = 0.5 * rng.uniform(4.5, 5.5)  # [mm]: an admissible depth range of 1.4-2.4 mm
+    semi = np.array([rng.uniform(8.0, 11.0), rng.uniform(6.0, 9.0)]) * s
+    return _slab(half, semi), float(semi.max()) + half, 62.0, (rng.uniform(-3, 3), rng.uniform(-3, 3))
+
+
+def _c_strips(s, rng):
+    n = int(rng.integers(2, 5))
+    bars = []
+    for k in range(n):
+        half = 0.5 * rng.uniform(3.4, 4.2)  # [mm] radius of a bar: thinner than two cutter radii
+        depth = rng.uniform(-6.0, 6.0)
+        lateral = (k - 0.5 * (n - 1)) * 7.0 * s
+        direction = _rot_z(rng.uniform(-0.4, 0.4)) @ np.array([0.0, 1.0, math.tan(math.radians(rng.uniform(-15, 15)))])
+        direction /= np.linalg.norm(direction)
+        length = rng.uniform(5.0, 9.0) * s
+        c = np.array([lateral, 0.0, depth])
+        bars.append(_capsule(c - length * direction, c + length * direction, half))
+    return _union(*bars), 0.5 * (n - 1) * 7.0 * s + 11.0 * s, 62.0, (3.0, 0.0)
+
+
 _CLASSES = {
     "ellipsoid": _c_ellipsoid, "dumbbell": _c_dumbbell, "two-parts": _c_two_parts,
     "thin-layer": _c_thin_layer, "torus": _c_torus, "crescent": _c_crescent, "blob": _c_blob,
     "deadzone-shell": _c_deadzone, "pocket": _c_pocket, "finger": _c_finger,
-    "tilted-pancake": _c_tilted_pancake, "small-offaxis": _c_small_offaxis,
+    "tilted-pancake": _c_tilted_pancake, "small-offaxis": _c_small_offaxis, "tilted-disc": _c_tilted_disc,
+    "parallel-slab": _c_parallel_slab, "strips": _c_strips,
 }

@@ -58,6 +58,7 @@ from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
 from .sweep_components import components
+from .sweep_cover import complete
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -266,7 +267,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
     g = Admissible(field_, model, hole, inner, clearance)
-    parts = components(field_, g.reach, hole, inner)
+    parts = components(field_, g.reach, hole, inner, r)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
@@ -282,14 +283,16 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     layered: list[tuple[int, list[list[_Piece]]]] = []
     info: dict[int, dict] = {}
     for label in range(1, parts.count + 1):
-        info[label] = {"label": label, "admissible_voxels": int(parts.sizes[label]), "lanes": 0,
-                       "skipped": 0, "reason": None}
+        info[label] = {"label": label, "admissible_voxels": int(parts.sizes[label]),
+                       "cuttable_voxels": int(parts.removable[label]), "lanes": 0, "skipped": 0, "reason": None}
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue
         layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin)
         if wanted is not None:
             layers = [kept for kept in (wanted.filter(p) for p in layers) if kept]
+        # What the lattice leaves uncut gets lanes at the set's own depths (sweep_cover).
+        layers = complete(layers, g, parts, label, hole, radius=r, a=a, todo=todo)
         if not layers:
             info[label]["reason"] = "no lane fits in it"
             continue

@@ -2,9 +2,11 @@
 
 This module's one job: the admissible voxel centres (deep enough inside the lesion and
 reachable) split into connected components (:func:`components`, ``scipy.ndimage.label``,
-26-neighbours), largest first, with a lookup from any point to its component
-(:class:`Components`). The set splits at a neck thinner than the cutter or across
-separate parts of a lesion; every component is planned.
+26-neighbours), with a lookup from any point to its component (:class:`Components`) and
+the lesion voxels each can cut. The set splits at a neck thinner than the cutter or across
+separate parts of a lesion; every component is planned. Components are numbered by the
+lesion volume they can remove, largest first (not by their admissible voxels: a thin
+component that removes much has few admissible voxels).
 """
 
 from __future__ import annotations
@@ -22,17 +24,24 @@ class Components:
     """The connected components of the admissible set, on the lesion's voxel grid.
 
     Attributes:
-        labels: Per voxel, its component (1 = the largest, ...; 0: not admissible).
+        labels: Per voxel, its component (1 = the one that can remove most, ...; 0: not
+            admissible).
         near: Per voxel, the component of the nearest admissible voxel within two voxels
             (0: none), so points between voxel centres find their component.
         sizes: Admissible voxels per component (index 0 unused).
         field: The lesion field the grid belongs to.
+        owner: Per voxel, the component that can cut it (0: none): the lesion voxels within
+            the cutter radius of the continuous admissible set, given to the component of
+            the nearest admissible voxel centre.
+        removable: Lesion voxels each component can cut (``owner`` counts; index 0 unused).
     """
 
     labels: np.ndarray
     near: np.ndarray
     sizes: np.ndarray
     field: LesionField
+    owner: np.ndarray
+    removable: np.ndarray
 
     @property
     def count(self) -> int:
@@ -51,9 +60,10 @@ class Components:
         return hole.to_hole(self.field.centres(self.labels == label))
 
 
-def components(field: LesionField, reach, hole: HoleFrame, inner: float) -> Components:
+def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius: float) -> Components:
     """The admissible voxel centres (at least ``inner`` inside the lesion, ``reach`` (hole
-    frame points -> margin) >= 0) and their connected components (26-neighbours), largest first."""
+    frame points -> margin) >= 0) and their connected components (26-neighbours), the one
+    that can cut most of the lesion (a cutter of ``radius``) first."""
     from scipy import ndimage
 
     adm = field.sdf >= inner
@@ -63,18 +73,25 @@ def components(field: LesionField, reach, hole: HoleFrame, inner: float) -> Comp
         ok = reach(centres) >= 0.0
         adm[tuple(idx[~ok].T)] = False
     lab, n = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
+    if not n:
+        zero = np.zeros(1, dtype=np.int64)
+        return Components(lab, lab, zero, field, np.zeros_like(lab), zero)
+    dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
+    nearest = tuple(nearest)
+    # An admissible centre with signed distance inner + e has all points within e of it
+    # admissible (the signed distance is 1-Lipschitz): the cutter reaches up to e farther.
+    excess = np.clip(field.sdf - inner, 0.0, float(field.spacing.min()))
+    owner = np.where(field.mask & (dist <= radius + excess[nearest] + 1e-12), lab[nearest], 0)
+    removable = np.bincount(owner.ravel(), minlength=n + 1)
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    order = np.argsort(-sizes[1:], kind="stable") + 1  # old labels, largest first
+    # Old labels by the volume they can remove, then by admissible voxels, largest first.
+    order = np.lexsort((-sizes[1:], -removable[1:])) + 1
     relabel = np.zeros(n + 1, dtype=np.int32)
     relabel[order] = np.arange(1, n + 1, dtype=np.int32)
-    lab = relabel[lab]
-    sizes = np.concatenate(([0], sizes[order]))
-    if n:
-        dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
-        near = lab[tuple(nearest)]
-        near[dist > 2.0 * float(field.spacing.max())] = 0
-    else:
-        near = lab
-    return Components(lab, near, sizes, field)
+    lab, owner = relabel[lab], relabel[owner]
+    near = lab[nearest]
+    near[dist > 2.0 * float(field.spacing.max())] = 0
+    return Components(lab, near, np.concatenate(([0], sizes[order])), field, owner,
+                      np.concatenate(([0], removable[order])))
 
 

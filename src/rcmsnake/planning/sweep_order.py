@@ -79,8 +79,12 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
     was appended, else the reason it could not be."""
     current = builder.end
     reason = "no orientation of it is admissible"
-    options = (_orientations(piece, current, builder.wrist, builder.seam()) if not piece.axial
-               else _axial_dab(piece, current, g))
+    if piece.axial:
+        options = _axial_dab(piece, current, g)
+    elif piece.points.shape[0] == 1:
+        options = [_dab(piece.points[0], g)]
+    else:
+        options = _orientations(piece, current, builder.wrist, builder.seam())
     for pts in options:
         if current is None:
             solved = builder.solve(pts, np.full(pts.shape[0], piece.kind, dtype=np.uint8))
@@ -203,6 +207,15 @@ def _axial_dab(piece: _Piece, near: np.ndarray | None, g: Admissible) -> list[np
     radii = np.linspace(1e-4, 1.05 * g.axis_clearance, 12)
     pts = radii[:, None] * u + np.array([0.0, 0.0, z])
     return [pts[[0, -1]]] if np.all(g(pts) >= 0.0) else []
+
+
+def _dab(p: np.ndarray, g: Admissible, step: float = 3e-5) -> np.ndarray:
+    """A one-point piece as a short out-and-back (``step`` [m] towards where the set is
+    deepest): a waypoint's kind is that of the segment leaving it, so a lone point reached
+    and left by transits would never have the cutter on."""
+    dirs = np.vstack((np.eye(3), -np.eye(3)))
+    best = dirs[int(np.argmax(g.clear(p + step * dirs)))]
+    return np.vstack((p, p + step * best, p))
 
 
 def _nearest(todo: list[_Piece], current: np.ndarray) -> int:

@@ -1,0 +1,169 @@
+"""What a component's lattice leaves uncut, and the lanes that cut it.
+
+This module's one job is completing a component's pattern (:func:`complete`). The
+lattice (:mod:`.sweep_lattice`) puts lanes on planes normal to the hole axis; where the
+admissible set is thin and not parallel to them (a tilted sheet about a voxel thick, which
+the voxel grid splits into strips at different depths), or where its faces are parallel
+to them but not flat on the grid (a slab's faces between two layers), no plane holds the
+set and the lattice misses what the cutter could cut. Rather than more planes, the
+pattern is measured: the lesion voxels the component can cut (within the cutter radius
+of its continuous admissible set) that no lattice point comes within the cutter radius
+of are covered by cutter centres chosen greedily among the component's admissible voxel
+centres (and points moved towards an uncovered voxel as far as the set allows), and the
+centres are chained into open lanes along straight admissible segments. Those lanes
+follow the set wherever it goes, at its own depths.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .paths import HoleFrame
+from .sweep_components import Components
+from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece
+
+COVER_MARGIN = 2e-5  # [m] a lattice point covers a voxel centre within radius - this
+MIN_GAIN_M3 = 0.3e-9  # [m^3] a lane is added for at least this much uncut volume (0.3 mm^3)
+
+
+def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label: int, hole: HoleFrame, *,
+             radius: float, a: float, todo: np.ndarray | None = None) -> list[list[_Piece]]:
+    """``layers`` (the component's lattice, shallow to deep) with lanes added where it leaves
+    cuttable voxels (of ``todo`` if given) uncut; each added lane goes to the layer nearest
+    its depth (a new layer if there is none). See the module docstring."""
+    from scipy.spatial import cKDTree
+
+    field = parts.field
+    want = parts.owner == label
+    if todo is not None:
+        want &= todo
+    if not want.any():
+        return layers
+    target = hole.to_hole(field.centres(want))
+    rc = radius - COVER_MARGIN
+    pieces = [p for layer in layers for p in layer]
+    if pieces:
+        lattice = cKDTree(np.vstack([p.points for p in pieces]))
+        left = ~np.isfinite(lattice.query(target, distance_upper_bound=rc)[0])
+        target = target[left]
+    min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
+    if target.shape[0] < min_gain:
+        return layers
+    centres = _candidates(g, parts, label, hole, target, rc)
+    if centres.shape[0] == 0:
+        return layers
+    chosen = _greedy_cover(centres, target, rc, min_gain)
+    if not chosen.size:
+        return layers
+    lanes = _chain(centres[chosen], g, parts, label, hole, a)
+    return _place(layers, lanes)
+
+
+def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, target: np.ndarray,
+                rc: float) -> np.ndarray:
+    """Cutter centres that may cover the ``target`` voxels: the component's admissible voxel
+    centres clear of the axis, and for each target voxel beyond ``rc`` of them, its nearest
+    centre moved towards it as far as needed where that stays admissible in the component."""
+    from scipy.spatial import cKDTree
+
+    own = hole.to_hole(parts.field.centres(parts.labels == label))
+    own = own[g.clear(own) >= 0.0]
+    if own.shape[0] == 0:
+        return own
+    dist, idx = cKDTree(own).query(target)
+    far = dist > rc
+    if not far.any():
+        return own
+    base, d = own[idx[far]], dist[far][:, None]
+    moved = base + (target[far] - base) / d * np.minimum(d - rc + 1e-5, float(parts.field.spacing.min()))
+    ok = (g.clear(moved) >= 0.0) & (parts.label_at(hole.to_world(moved)) == label)
+    return np.vstack((own, moved[ok]))
+
+
+def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int) -> np.ndarray:
+    """Indices of centres, picked greedily (most uncovered target voxels within ``rc``
+    first) until none adds ``min_gain``."""
+    from scipy.sparse import csr_matrix
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(centres).sparse_distance_matrix(cKDTree(target), rc, output_type="ndarray")
+    if not pairs.shape[0]:
+        return np.zeros(0, dtype=np.intp)
+    m = csr_matrix((np.ones(pairs.shape[0], dtype=np.float64), (pairs["i"], pairs["j"])),
+                   shape=(centres.shape[0], target.shape[0]))
+    mt = m.T.tocsr()
+    left = np.ones(target.shape[0], dtype=np.float64)
+    gains = m @ left
+    chosen = []
+    while True:
+        best = int(np.argmax(gains))
+        if gains[best] < min_gain:
+            break
+        chosen.append(best)
+        newly = m.indices[m.indptr[best]:m.indptr[best + 1]]
+        newly = newly[left[newly] > 0]
+        left[newly] = 0.0
+        # The centres that covered the newly covered voxels lose them.
+        sub = mt[newly]
+        gains -= np.bincount(sub.indices, minlength=centres.shape[0])
+    return np.array(chosen, dtype=np.intp)
+
+
+def _chain(points: np.ndarray, g: Admissible, parts: Components, label: int, hole: HoleFrame,
+           a: float) -> list[_Piece]:
+    """Open lanes through ``points``: from the shallowest point left, on to the nearest
+    point left within ``a`` that a straight admissible segment (clear of the axis, in the
+    component) reaches, until none does; then a new lane."""
+    left = np.ones(points.shape[0], dtype=bool)
+    lanes = []
+    while left.any():
+        idx = np.flatnonzero(left)
+        cur = int(idx[np.argmin(points[idx, 2])])
+        left[cur] = False
+        chain = [points[cur]]
+        while left.any():
+            idx = np.flatnonzero(left)
+            d = np.linalg.norm(points[idx] - points[cur], axis=1)
+            near = idx[d <= a][np.argsort(d[d <= a])]
+            nxt = next((int(j) for j in near[:8] if _segment_ok(points[cur], points[j], g, parts, label, hole)),
+                       None)
+            if nxt is None:
+                break
+            left[nxt] = False
+            chain.append(points[nxt])
+            cur = nxt
+        lanes.append(_Piece(_densify(np.array(chain)), False, KIND_LANE))
+    return lanes
+
+
+def _segment_ok(p: np.ndarray, q: np.ndarray, g: Admissible, parts: Components, label: int,
+                hole: HoleFrame) -> bool:
+    n = max(2, int(math.ceil(np.linalg.norm(q - p) / _SAMPLE)) + 1)
+    pts = p + np.linspace(0.0, 1.0, n)[:, None] * (q - p)
+    if not np.all(g.clear(pts) >= 0.0):
+        return False
+    return bool(np.all(parts.label_at(hole.to_world(pts)) == label))
+
+
+def _densify(chain: np.ndarray) -> np.ndarray:
+    if chain.shape[0] < 2:
+        return chain
+    out = [chain[:1]]
+    for p, q in zip(chain[:-1], chain[1:]):
+        n = max(2, int(math.ceil(np.linalg.norm(q - p) / _SAMPLE)) + 1)
+        out.append(p + np.linspace(0.0, 1.0, n)[1:, None] * (q - p))
+    return np.vstack(out)
+
+
+def _place(layers: list[list[_Piece]], lanes: list[_Piece]) -> list[list[_Piece]]:
+    """The lanes added to the layer nearest their mean depth (new layers if there are none)."""
+    if not layers:
+        lanes = sorted(lanes, key=lambda p: float(p.points[:, 2].mean()))
+        return [lanes]
+    depth = np.array([np.mean(np.concatenate([p.points[:, 2] for p in layer])) for layer in layers])
+    out = [list(layer) for layer in layers]
+    for lane in lanes:
+        out[int(np.argmin(np.abs(depth - float(lane.points[:, 2].mean()))))].append(lane)
+    return out
