@@ -7,7 +7,8 @@
 Every class of :mod:`rcmsnake.planning.lesion_classes` (the failure causes of issue 16:
 split admissible sets, a small shallow part, a layer thinner than the spacing, rings
 around the axis, a large blob, the dead zone, a pocket, a finger, a tilted pancake, a
-small off-axis sphere), seeded, through the default scenario's hole (``--hole 0``) and
+small off-axis sphere, a thin tilted disc, a slab parallel to the layers, thin strips at
+several depths), seeded, through the default scenario's hole (``--hole 0``) and
 through ``examples/cup_3holes.toml`` with ``--hole auto``. For each: reach, plan, execute
 closed loop, and the issue's targets: achieved / cuttable >= 0.97 (median >= 0.99),
 achieved / reachable median >= 0.97, over-cut <= 1 % of the lesion, tip error p95 <=
@@ -36,7 +37,7 @@ CUP = ROOT / "examples" / "cup_3holes.toml"
 # blob, its 0.5 mL shallow part beside a 4.9 mL body, a 2.5 mm admissible layer.
 SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1.67, "torus": 1.19,
           "crescent": 1.17, "blob": 1.05, "deadzone-shell": 1.52, "pocket": 1.47, "finger": 1.5,
-          "tilted-pancake": 1.55, "small-offaxis": 1.23}
+          "tilted-pancake": 1.55, "small-offaxis": 1.23, "tilted-disc": 1.4, "parallel-slab": 1.5, "strips": 1.5}
 
 
 def main() -> int:

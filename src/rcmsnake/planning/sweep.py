@@ -266,8 +266,11 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     model = ThroughHoleModel.from_scenario(sc, setup.robot, hole, margins or Margins())
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
-    g = Admissible(field_, model, hole, inner, clearance)
-    parts = components(field_, g.reach, hole, inner, r)
+    g = Admissible(field_, model, hole, inner, clearance, bound=r - tol)
+    # Components and what each can cut are the cuttable set's (the over-cut bound without
+    # the plan's margin): a grid whose signed distances fall on the bound (1 mm voxels:
+    # 1.5 mm exactly) is cuttable, and sweep_cover's lanes may go there.
+    parts = components(field_, g.reach, hole, r - tol, r)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "

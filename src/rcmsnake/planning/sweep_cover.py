@@ -25,6 +25,7 @@ from .sweep_components import Components
 from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece
 
 COVER_MARGIN = 2e-5  # [m] a lattice point covers a voxel centre within radius - this
+_AXIS_MIN = 1e-4  # [m] added lanes keep this far from the hole axis (an axial dab's)
 MIN_GAIN_M3 = 0.3e-9  # [m^3] a lane is added for at least this much uncut volume (0.3 mm^3)
 
 
@@ -54,10 +55,11 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     centres = _candidates(g, parts, label, hole, target, rc)
     if centres.shape[0] == 0:
         return layers
-    chosen = _greedy_cover(centres, target, rc, min_gain)
-    if not chosen.size:
+    chosen = centres[_greedy_cover(centres, target, rc, min_gain)]
+    if not chosen.shape[0]:
         return layers
-    lanes = _chain(centres[chosen], g, parts, label, hole, a)
+    axial = np.hypot(chosen[:, 0], chosen[:, 1]) < g.axis_clearance
+    lanes = _chain(chosen[~axial], g, parts, label, hole, a) + _radial(chosen[axial], g)
     return _place(layers, lanes)
 
 
@@ -69,7 +71,7 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
     from scipy.spatial import cKDTree
 
     own = hole.to_hole(parts.field.centres(parts.labels == label))
-    own = own[g.clear(own) >= 0.0]
+    own = own[_admissible(g, own, axis=False)]
     if own.shape[0] == 0:
         return own
     dist, idx = cKDTree(own).query(target)
@@ -78,7 +80,7 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
         return own
     base, d = own[idx[far]], dist[far][:, None]
     moved = base + (target[far] - base) / d * np.minimum(d - rc + 1e-5, float(parts.field.spacing.min()))
-    ok = (g.clear(moved) >= 0.0) & (parts.label_at(hole.to_world(moved)) == label)
+    ok = _admissible(g, moved, axis=False) & (parts.label_at(hole.to_world(moved)) == label)
     return np.vstack((own, moved[ok]))
 
 
@@ -142,9 +144,36 @@ def _segment_ok(p: np.ndarray, q: np.ndarray, g: Admissible, parts: Components, 
                 hole: HoleFrame) -> bool:
     n = max(2, int(math.ceil(np.linalg.norm(q - p) / _SAMPLE)) + 1)
     pts = p + np.linspace(0.0, 1.0, n)[:, None] * (q - p)
-    if not np.all(g.clear(pts) >= 0.0):
+    if not np.all(_admissible(g, pts)):
         return False
     return bool(np.all(parts.label_at(hole.to_world(pts)) == label))
+
+
+def _admissible(g: Admissible, pts: np.ndarray, axis: bool = True) -> np.ndarray:
+    """Admissible for an added lane: the reach (with the plan's margins), the axis clearance
+    (``axis``; else only 0.1 mm from the axis, where the roll is still defined) and the
+    lesion's signed distance at least the over-cut bound itself (``g.bound``, the cuttable
+    set's; the lattice keeps the plan's 50 um margin more)."""
+    lesion = g.lesion_margin(pts) >= g.bound - g.inner - 1e-9  # a centre on the bound, rounding
+    clear = np.hypot(pts[:, 0], pts[:, 1]) >= (g.axis_clearance if axis else _AXIS_MIN)
+    return lesion & clear & (g.reach(pts) >= 0.0)
+
+
+def _radial(points: np.ndarray, g: Admissible) -> list[_Piece]:
+    """Centres inside the axis clearance, each as an out-and-back along its own azimuth
+    from as far out as the set allows (up to the clearance): the roll follows the azimuth,
+    which stays constant, and the links to it and from it stay clear of the axis."""
+    lanes = []
+    for p in points:
+        rho = math.hypot(p[0], p[1])
+        u = np.array([p[0] / rho, p[1] / rho, 0.0])
+        radii = np.arange(rho, 1.05 * g.axis_clearance + _SAMPLE, _SAMPLE)
+        ray = p + (radii - rho)[:, None] * u
+        ok = _admissible(g, ray, axis=False)
+        n = int(np.argmin(ok)) if not ok.all() else ok.shape[0]
+        ray = ray[:max(n, 2)] if n >= 2 else np.vstack((p, p + 3e-5 * u))
+        lanes.append(_Piece(np.vstack((ray[::-1], ray[1:])), False, KIND_LANE))
+    return lanes
 
 
 def _densify(chain: np.ndarray) -> np.ndarray:

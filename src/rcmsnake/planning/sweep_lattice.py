@@ -98,9 +98,12 @@ class Admissible:
     """Where the cutter centre may go (hole frame): g(p) >= 0."""
 
     def __init__(self, field: LesionField, model: ThroughHoleModel, hole: HoleFrame, inner: float,
-                 axis_clearance: float) -> None:
+                 axis_clearance: float, bound: float | None = None) -> None:
         self.field, self.model, self.hole = field, model, hole
         self.inner = inner  # required signed distance to the lesion boundary [m]
+        # The over-cut bound itself (r - tolerance; inner less the plan's margin): the
+        # cuttable set's, which the lanes added by sweep_cover may reach.
+        self.bound = inner if bound is None else bound
         self.axis_clearance = axis_clearance
         # The reach margin, tabulated over the lesion's grid (in the hole frame).
         corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * \

@@ -62,7 +62,7 @@ class Linker:
 
     def _build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._grid is None:
-            c = self.g.field.centres(self.g.field.sdf >= self.g.inner)
+            c = self.g.field.centres(self.g.field.sdf >= self.g.bound)
             c = self.g.hole.to_hole(c)
             lo = c.min(axis=0) - 2 * self.step
             hi = c.max(axis=0) + 2 * self.step

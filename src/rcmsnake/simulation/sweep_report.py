@@ -206,6 +206,16 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
                 }
             )
 
+    # Parts are numbered by the lesion volume they can remove (cuttable), largest first, as
+    # the planner orders its components; the parts with no admissible point stay last.
+    rank = sorted(range(n_comp), key=lambda k: (-components[k]["cuttable_ml"], -components[k]["volume_ml"]))
+    components[:n_comp] = [components[k] for k in rank]
+    new_label = {old + 1: new + 1 for new, old in enumerate(rank)}
+    for entry in transits:
+        entry["from"], entry["to"] = (new_label.get(entry[k], entry[k]) for k in ("from", "to"))
+    for entry in skipped:
+        entry["component"] = new_label.get(entry["component"], entry["component"])
+
     e = np.concatenate([s.errors for s in segments]) * 1e3
     e = e if e.size else np.zeros(1)
     holes_used = []
