@@ -1,6 +1,7 @@
 """Sweeps on the lesion classes that broke them (issue 16): a split admissible set, a small
 shallow part first, a layer thinner than the spacing, a ring around the hole axis that
-needs more than a turn of the wrist, and a sequence of holes. Small lesions on 1 mm voxels
+needs more than a turn of the wrist, a thin tilted disc (strips at different depths), a
+slab parallel to the layers, thin strips, and a sequence of holes. Small lesions on 1 mm voxels
 keep this file to seconds per case; benchmarks/bench_sweep.py runs the full-size cohort.
 """
 
@@ -28,6 +29,68 @@ def _planned_share(kind, *, scale=1.0, voxel_mm=1.0, seed=1, scenario=SCENARIO):
     cut = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))
     cut = cut[tuple(lesion.indices.T)]
     return plan, np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable), lesion
+
+
+def test_a_thin_tilted_disc_split_into_strips_gets_lanes_at_every_depth():
+    """A disc about two cutter radii thick, tilted to the hole axis: on the grid its
+    admissible set is strips about a voxel thick at different depths, which the planar
+    layers missed (0.367 of the cuttable volume; "no lane fits in it")."""
+    plan, share, _ = _planned_share("tilted-disc", seed=1, voxel_mm=0.5, scale=0.6)
+    assert len(plan.components) >= 2
+    assert all(c["lanes"] > 0 and c["reason"] is None for c in plan.components)
+    assert share >= 0.97
+
+
+def test_a_slab_parallel_to_the_layers_has_its_faces_cut():
+    """Faces normal to the hole axis lie between layers wherever the grid steps them."""
+    plan, share, _ = _planned_share("parallel-slab", seed=2, voxel_mm=0.5, scale=0.6)
+    assert plan.skipped_lanes == 0
+    assert share >= 0.98
+
+
+def test_strips_at_several_depths_are_all_swept_largest_cuttable_first():
+    """Many small components, some a voxel or two (one-point pieces); numbered by the
+    lesion volume each can cut, not by its admissible voxels."""
+    plan, share, _ = _planned_share("strips", seed=2, voxel_mm=0.5, scale=0.6)
+    assert len(plan.components) >= 5
+    assert all(c["lanes"] > 0 for c in plan.components)
+    cut = [c["cuttable_voxels"] for c in plan.components]
+    adm = [c["admissible_voxels"] for c in plan.components]
+    assert cut == sorted(cut, reverse=True) and adm != sorted(adm, reverse=True)
+    assert share >= 0.97
+
+
+def test_a_grid_whose_distances_fall_on_the_over_cut_bound_is_swept():
+    """On 1 mm voxels a 3.2-3.8 mm disc has signed distances of exactly r - tolerance: the
+    cuttable set's, once refused as "no point at least 1.50 mm inside the lesion"."""
+    plan, share, _ = _planned_share("tilted-disc", seed=1, voxel_mm=1.0)
+    assert share >= 0.97
+
+
+def test_the_completion_alone_covers_what_a_component_can_cut():
+    """Without the lattice, sweep_cover's lanes come within the cutter radius of every
+    cuttable voxel of the component they can reach (checked on the lanes' points)."""
+    from scipy.spatial import cKDTree
+
+    from rcmsnake.planning.sweep_components import components
+    from rcmsnake.planning.sweep_cover import complete
+    from rcmsnake.planning.sweep_lattice import Admissible
+    from rcmsnake.planning.throughhole import ThroughHoleModel
+
+    lesion = class_lesion("parallel-slab", HOLE, seed=4, voxel_mm=0.5, scale=0.5)
+    field = LesionField(lesion.mask, lesion.affine)
+    setup = SCENARIO.build()
+    model = ThroughHoleModel.from_scenario(SCENARIO, setup.robot, HOLE)
+    r, tol, a = 2e-3, 5e-4, 3.29e-3
+    g = Admissible(field, model, HOLE, r - tol + 5e-5, 0.25 * a, bound=r - tol)
+    parts = components(field, g.reach, HOLE, r - tol, r)
+    assert parts.count >= 1 and parts.removable[1] > 100
+    layers = complete([], g, parts, 1, HOLE, radius=r, a=a)
+    pts = np.vstack([p.points for layer in layers for p in layer])
+    assert np.all(g.reach(pts) >= 0.0) and np.all(g.lesion_margin(pts) >= -5e-5 - 1e-9)
+    target = HOLE.to_hole(field.centres(parts.owner == 1))
+    covered = np.isfinite(cKDTree(pts).query(target, distance_upper_bound=r)[0])
+    assert covered.mean() >= 0.98
 
 
 def test_every_class_makes_a_nonempty_seeded_lesion():
@@ -134,6 +197,9 @@ def test_hole_auto_plans_a_sequence_and_reports_every_segment(cup_sweep):
     assert c["overcut_ml"] <= 0.01 * c["lesion_volume_ml"] and c["infeasible_ticks"] == 0
     assert c["cuttable_fraction"] <= c["reachable_fraction"] + 1e-12
     assert sum(p["volume_ml"] for p in c["components"]) == pytest.approx(c["lesion_volume_ml"], rel=1e-6)
+    # Parts are numbered by the volume they can remove (the parts with no admissible point last).
+    swept = [p["cuttable_ml"] for p in c["components"] if not (p["reason"] or "").startswith("no point")]
+    assert swept == sorted(swept, reverse=True)
     for h in c["holes_used"]:
         assert h["tip_error_p95_mm"] <= 0.2 and h["rcm_dist_max_mm"] <= 5.0
     for t in c["transits"]:
