@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_sweep.py                      # every class, both scenarios
     .venv/bin/python benchmarks/bench_sweep.py --classes dumbbell,torus --scenarios cup
     .venv/bin/python benchmarks/bench_sweep.py --scale 0.7 --voxel-mm 1 --speed 20   # a quick look
+    .venv/bin/python benchmarks/bench_sweep.py --draw 6 --seed 2027 --scenarios default  # unseen lesions
 
 Every class of :mod:`rcmsnake.planning.lesion_classes` (the failure causes of issue 16:
 split admissible sets, a small shallow part, a layer thinner than the spacing, rings
@@ -19,6 +20,7 @@ warning. Times are wall times of ``run_sweep`` (reach, plan, run, coverage) on t
 from __future__ import annotations
 
 import argparse
+import random
 import statistics
 import sys
 import time
@@ -39,6 +41,9 @@ SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1
           "crescent": 1.17, "blob": 1.05, "deadzone-shell": 1.52, "pocket": 1.47, "finger": 1.5,
           "tilted-pancake": 1.55, "small-offaxis": 1.23, "tilted-disc": 1.4, "parallel-slab": 1.5, "strips": 1.5}
 
+# The classes' default depths [mm] (lesion_classes), around which --draw varies them.
+DEPTHS = {"torus": 64.0, "blob": 64.0, "deadzone-shell": 47.0, "pocket": 63.0, "small-offaxis": 60.0}
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -48,8 +53,26 @@ def main() -> int:
     parser.add_argument("--voxel-mm", type=float, default=0.5)
     parser.add_argument("--speed", type=float, help="sweep speed [mm/s] (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument(
+        "--draw",
+        type=int,
+        default=0,
+        help="instead of one lesion per class: N lesions of random classes (of --classes), each "
+        "with a random seed, size (0.7-1.3 x the cohort's) and depth (+-5 mm), drawn from --seed",
+    )
     args = parser.parse_args()
     names = args.classes.split(",") if args.classes else list(LESION_CLASSES)
+    # (row label, class, seed, scale, depth [mm] or None: the class's)
+    cases = [(name, name, args.seed, args.scale * SCALES.get(name, 1.0), None) for name in names]
+    if args.draw:
+        rng = random.Random(args.seed)
+        cases = []
+        for _ in range(args.draw):
+            name = rng.choice(names)
+            seed, factor = rng.randrange(1000, 1_000_000), rng.uniform(0.7, 1.3)
+            depth = DEPTHS.get(name, 62.0) + rng.uniform(-5.0, 5.0)
+            label = f"{name} (seed {seed}, x{factor:.2f}, {depth:.1f} mm)"
+            cases.append((label, name, seed, args.scale * factor * SCALES.get(name, 1.0), depth))
     scenarios = {"default": (load_scenario(), 0), "cup": (load_scenario(CUP), "auto")}
     head = (
         "| lesion | scenario | mL | holes | reachable | cuttable | achieved | achieved / reachable | "
@@ -59,15 +82,11 @@ def main() -> int:
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
     eff, ratio, bad = [], [], []
-    for name in names:
+    for label, name, seed, scale, depth in cases:
         for which in args.scenarios.split(","):
             scenario, hole = scenarios[which]
             lesion = class_lesion(
-                name,
-                scenario.hole(),
-                seed=args.seed,
-                voxel_mm=args.voxel_mm,
-                scale=args.scale * SCALES.get(name, 1.0),
+                name, scenario.hole(), seed=seed, voxel_mm=args.voxel_mm, scale=scale, depth_mm=depth
             )
             t0 = time.perf_counter()
             result = run_sweep(
@@ -86,10 +105,10 @@ def main() -> int:
                 or c["infeasible_ticks"]
                 or (e < 0.9 and not c["warnings"])
             ):
-                bad.append(f"{name}/{which}")
+                bad.append(f"{label}/{which}")
             holes = "+".join(str(h["hole_index"]) for h in c["holes_used"])
             print(
-                f"| {name} | {which} | {c['lesion_volume_ml']:.2f} | {holes} | "
+                f"| {label} | {which} | {c['lesion_volume_ml']:.2f} | {holes} | "
                 f"{100 * c['reachable_fraction']:.1f} % | {100 * c['cuttable_fraction']:.1f} % | "
                 f"{100 * c['achieved_fraction']:.1f} % | {q:.3f} | {e:.3f} | "
                 f"{over:.3f} | {len(c['skipped_lanes'])} | {len(c['components'])} / {len(c['transits'])} | "

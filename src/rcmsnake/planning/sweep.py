@@ -24,9 +24,10 @@ which a sphere of radius ``a / sqrt(3)`` covers without gaps. The default
 ``a = 0.95 sqrt(3) r`` leaves 5 % for the voxel grid and tracking.
 
 **Components.** The admissible set can split (at a neck thinner than the cutter, or
-across separate parts of a lesion); every connected component is planned, largest first
-(:mod:`.sweep_lattice`), with its own layers (a full layer where it is thinner than the
-spacing).
+across separate parts of a lesion); every connected component is planned, the one that
+can cut most of the lesion first (:mod:`.sweep_components`), with its own layers (a full
+layer where it is thinner than the spacing; :mod:`.sweep_lattice`), and lanes at the
+set's own depths wherever the layers leave cuttable voxels uncut (:mod:`.sweep_cover`).
 
 **Order, links and transits** (:mod:`.sweep_order`, :mod:`.sweep_links`). In a component,
 layers from shallow to deep; in a layer the nearest lane next (closed lanes start where
