@@ -218,9 +218,11 @@ def ellipsoid_npz(path, centre_mm=(2.0, -1.0, 66.0), semi_mm=(6.0, 5.0, 4.0), vo
 
 
 def two_hole_lesion_npz(path):
-    """A ``pocket`` lesion (seed 0, scale 0.7, 1 mm voxels) as a world-frame ``.npz`` that
-    ``--hole auto`` sweeps through two holes (1 then 2) of ``examples/cup_3holes.toml``, in
-    a few seconds (tests/test_sweep_segments.py checks that it takes two)."""
+    """A ``deadzone-shell`` lesion (seed 4, scale 0.75, 42 mm deep, 1 mm voxels: most of it
+    in hole 0's dead zone, hole 2 reaching 82 % of what can be cut, hole 1 5 % more) as a
+    world-frame ``.npz`` that ``--hole auto`` sweeps through two holes (2 then 1) of
+    ``examples/cup_3holes.toml``, in seconds (tests/test_sweep_segments.py checks that it
+    takes two). (A ``pocket`` took two holes only while one hole's plan left part of it.)"""
     from pathlib import Path
 
     from rcmsnake.planning.lesion import write_lesion_npz
@@ -228,5 +230,6 @@ def two_hole_lesion_npz(path):
     from rcmsnake.scenario.schema import load_scenario
 
     cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
-    write_lesion_npz(path, class_lesion("pocket", cup.hole(), seed=0, scale=0.7, voxel_mm=1.0))
+    write_lesion_npz(path, class_lesion("deadzone-shell", cup.hole(), seed=4, scale=0.75, voxel_mm=1.0,
+                                        depth_mm=42.0))
     return path

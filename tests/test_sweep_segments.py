@@ -2,8 +2,8 @@
 of a result that came back pickled writes the streamed files), and its ``path.csv`` tells
 the holes apart (``simulate --path`` refuses a file of several holes in one line).
 
-The lesion: a ``pocket`` (seed 0, scale 0.7, 1 mm voxels) that ``--hole auto`` sweeps
-through holes 1 then 2 of ``examples/cup_3holes.toml`` in a few seconds.
+The lesion: a ``deadzone-shell`` (``conftest.two_hole_lesion_npz``) that ``--hole auto``
+sweeps through holes 2 then 1 of ``examples/cup_3holes.toml`` in seconds.
 """
 
 from __future__ import annotations
