@@ -39,7 +39,8 @@ CUP = ROOT / "examples" / "cup_3holes.toml"
 # blob, its 0.5 mL shallow part beside a 4.9 mL body, a 2.5 mm admissible layer.
 SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1.67, "torus": 1.19,
           "crescent": 1.17, "blob": 1.05, "deadzone-shell": 1.52, "pocket": 1.47, "finger": 1.5,
-          "tilted-pancake": 1.55, "small-offaxis": 1.23, "tilted-disc": 1.4, "parallel-slab": 1.5, "strips": 1.5}
+          "tilted-pancake": 1.55, "small-offaxis": 1.23, "tilted-disc": 1.4, "parallel-slab": 1.5,
+          "strips": 1.5}
 
 # The classes' default depths [mm] (lesion_classes), around which --draw varies them.
 DEPTHS = {"torus": 64.0, "blob": 64.0, "deadzone-shell": 47.0, "pocket": 63.0, "small-offaxis": 60.0}

@@ -254,7 +254,8 @@ def _c_tilted_disc(s, rng):
     radius = rng.uniform(7.0, 10.0) * s
     tilt = math.radians(rng.uniform(8.0, 60.0))
     rot = _rot_z(rng.uniform(0.0, 2 * math.pi)) @ _rot_x(tilt)
-    return _slab(half, np.array([radius, radius * rng.uniform(0.75, 1.0)]), rot), radius + half, 62.0, (2.0, 1.0)
+    semi = np.array([radius, radius * rng.uniform(0.75, 1.0)])
+    return _slab(half, semi, rot), radius + half, 62.0, (2.0, 1.0)
 
 
 def _c_parallel_slab(s, rng):
@@ -270,7 +271,8 @@ def _c_strips(s, rng):
         half = 0.5 * rng.uniform(3.4, 4.2)  # [mm] radius of a bar: thinner than two cutter radii
         depth = rng.uniform(-6.0, 6.0)
         lateral = (k - 0.5 * (n - 1)) * 7.0 * s
-        direction = _rot_z(rng.uniform(-0.4, 0.4)) @ np.array([0.0, 1.0, math.tan(math.radians(rng.uniform(-15, 15)))])
+        turn = _rot_z(rng.uniform(-0.4, 0.4))
+        direction = turn @ np.array([0.0, 1.0, math.tan(math.radians(rng.uniform(-15.0, 15.0)))])
         direction /= np.linalg.norm(direction)
         length = rng.uniform(5.0, 9.0) * s
         c = np.array([lateral, 0.0, depth])

@@ -288,7 +288,8 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     info: dict[int, dict] = {}
     for label in range(1, parts.count + 1):
         info[label] = {"label": label, "admissible_voxels": int(parts.sizes[label]),
-                       "cuttable_voxels": int(parts.removable[label]), "lanes": 0, "skipped": 0, "reason": None}
+                       "cuttable_voxels": int(parts.removable[label]), "lanes": 0, "skipped": 0,
+                       "reason": None}
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue

@@ -129,8 +129,8 @@ def _chain(points: np.ndarray, g: Admissible, parts: Components, label: int, hol
             idx = np.flatnonzero(left)
             d = np.linalg.norm(points[idx] - points[cur], axis=1)
             near = idx[d <= a][np.argsort(d[d <= a])]
-            nxt = next((int(j) for j in near[:8] if _segment_ok(points[cur], points[j], g, parts, label, hole)),
-                       None)
+            nxt = next((int(j) for j in near[:8]
+                        if _segment_ok(points[cur], points[j], g, parts, label, hole)), None)
             if nxt is None:
                 break
             left[nxt] = False
