@@ -26,9 +26,12 @@ from ..errors import InputError
 from ..provenance import scenario_inputs
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
-from ..simulation.loop import Run, SimulationResult, build_run, run_simulation
+from ..simulation.loop import run_simulation
+from ..simulation.parts import build_run
 from ..simulation.plants import Plant
 from ..simulation.recorders import COLUMNS, Recorder, TrajectoryCsv
+from ..simulation.result import SimulationResult
+from ..simulation.run import Run
 from ..simulation.sensing import Sensor
 from .directory import OutputDirectory, write_json
 
@@ -60,7 +63,7 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
     if out_dir is None:
         return run_simulation(scenario, run=run, plant=plant, sensors=sensors, recorders=recorders,
                               reporter=reporter)
-    physics = ("mujoco",) if scenario.data["plant"]["arm"] == "mujoco" else ()
+    physics = ("mujoco",) if scenario.settings.plant.arm == "mujoco" else ()
     # every missing extra, in one message, before the run
     require_outputs(plots=plots, viewer=viewer, parts=physics, reporter=reporter)
     if run is None:  # a scenario that cannot be run is refused before out_dir is looked at
