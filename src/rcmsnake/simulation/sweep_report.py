@@ -138,9 +138,11 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
                     f"hole {p.hole_index}: {c['reason']}"
                 )
     components = []
+    sizes: list[tuple[int, int]] = []  # (cuttable, volume) voxels of each part
     for k in range(1, n_comp + 1):
         own = owner == k
         vol, cut_k, ach_k = (int(np.count_nonzero(x)) for x in (own, own & cuttable, own & achieved))
+        sizes.append((cut_k, vol))
         per_hole = [int(np.count_nonzero(own & mask & np.isfinite(rb))) for rb in removed_by]
         best = int(np.argmax(per_hole)) if any(per_hole) else None  # counts: >= 0
         reason = None
@@ -209,7 +211,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
 
     # Parts are numbered by the lesion volume they can remove (cuttable), largest first, as
     # the planner orders its components; the parts with no admissible point stay last.
-    rank = sorted(range(n_comp), key=lambda k: (-components[k]["cuttable_ml"], -components[k]["volume_ml"]))
+    rank = sorted(range(n_comp), key=lambda k: (-sizes[k][0], -sizes[k][1]))
     components[:n_comp] = [components[k] for k in rank]
     new_label = {old + 1: new + 1 for new, old in enumerate(rank)}
     for entry in transits:
