@@ -68,6 +68,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         overrides["plant"] = {"model": args.plant}
     if args.tip_sensor:
         overrides["sensing"] = {"tip_sensor": True}
+    collision = {key: str(Path(value).resolve()) for key, value in
+                 (("lesion", args.lesion), ("free_space", args.free_space)) if value}
+    if collision:  # --lesion / --free-space: the run keeps the tool in that free space
+        overrides["collision"] = {"enabled": True, **collision}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
     result = simulate(scenario, out_dir=args.out, plots=not args.no_plots, viewer=not args.no_viewer,
@@ -311,6 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plant", choices=["controller", "data"],
                      help="plant SDM: the controller's model or the raw-data interpolant")
     sim.add_argument("--tip-sensor", action="store_true", help="close the loop on a measured tip")
+    sim.add_argument("--lesion", metavar="FILE",
+                     help="lesion (mesh or mask, [lesion] keys) whose voxels are free space: the shaft and "
+                          "SDM body are kept in bore, channel and lesion (collision.lesion; implies "
+                          "collision.enabled; writes body.csv)")
+    sim.add_argument("--free-space", metavar="MASK",
+                     help="CT free-space mask (other voids; on the lesion's grid, or alone) "
+                          "(collision.free_space; implies collision.enabled)")
     sim.add_argument("--out", default="results", help="output directory (default: results)")
     sim.add_argument("--no-plots", action="store_true", help="skip the figures")
     sim.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")

@@ -106,7 +106,8 @@ def _shipped(name: str) -> Path | None:
 
 # Scenario keys naming a file, and the shipped file a value of "default" stands for.
 _SCENARIO_FILES = (("robot", "sdm_calibration", "sdm_default.json"), ("path", "file", None),
-                   ("plant", "calibration_csv", "sdm_calibration.csv"))
+                   ("plant", "calibration_csv", "sdm_calibration.csv"),
+                   ("collision", "lesion", None), ("collision", "free_space", None))
 
 
 def scenario_inputs(scenario: Any) -> list[tuple[str, Path]]:
@@ -136,6 +137,8 @@ def _reads(data: dict[str, Any], section: str) -> bool:
         return data["path"].get("kind") == "csv"
     if section == "plant":
         return data["plant"].get("model") == "data"
+    if section == "collision":  # the free space of a simulate run
+        return bool(data["collision"].get("enabled"))
     return True
 
 

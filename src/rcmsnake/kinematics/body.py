@@ -21,11 +21,21 @@ tube's radius on the backbone from the snake base to one radius before the tip (
 lie inside the flat-ended tube), plus points on the rim of the tube's flat end at the tip,
 which need clearance >= 0. Balls ``spacing`` apart cover the tube's wall to within
 ``r - sqrt(r^2 - (spacing/2)^2)`` (0.04 mm for a 3 mm tube at 1 mm).
+
+The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
+fixture): each sample is rigid to the snake base for the six arm joints
+(``v = v_f + w x (p - f)``, exact) and moves with the cable through the tip. Its cable
+column is ``R_base (dp/dx_b dx_b/dc + dp/dz_b dz_b/dc)``: the tip's derivative is the SDM
+model's own (analytic), the sample's derivative in the tip a central difference of
+:meth:`BodyModel.samples_from_tips` with a ``TIP_STEP`` = 1e-7 m step, whose error is about
+``h^2 |d3p| / 6 + eps |p| / h``: below 1e-8 relative (tested against a finite difference
+of the world samples in q, ``tests/test_freespace_fixture.py``).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,7 +43,13 @@ from ..errors import InputError
 from ..validation import finite_scalar
 from .sdm import SDM, SNAKE_LENGTH
 
-__all__ = ["BodyModel", "arc_points"]
+if TYPE_CHECKING:  # pragma: no cover
+    from .robot import CoupledRobot, RobotState
+
+__all__ = ["TIP_STEP", "BodyModel", "arc_points", "rigid_point_jacobians"]
+
+TIP_STEP = 1e-7
+"""[m] Step of the central difference of the body samples in the tip (see the module doc)."""
 
 
 def _sinc(x: np.ndarray) -> np.ndarray:
@@ -149,3 +165,46 @@ class BodyModel:
         points = np.concatenate([balls, rim], axis=1)
         clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
         return points, clearance
+
+    def sample_tip_derivatives(self, tip_x: float, tip_z: float, step: float = TIP_STEP
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The samples of the body with tip ``(tip_x, tip_z)`` [m] (snake-base frame) and their
+        derivatives in the tip: ``(points (K, 3), clearances (K,), dp/dx_b (K, 3),
+        dp/dz_b (K, 3))``, the derivatives by a central difference of ``step`` [m] (one
+        vectorised evaluation of five bodies)."""
+        x = np.array([tip_x, tip_x + step, tip_x - step, tip_x, tip_x])
+        z = np.array([tip_z, tip_z, tip_z, tip_z + step, tip_z - step])
+        pts, clearance = self.samples_from_tips(x, z)
+        inv = 0.5 / step
+        return pts[0], clearance, (pts[1] - pts[2]) * inv, (pts[3] - pts[4]) * inv
+
+    def world_samples(self, robot: CoupledRobot, state: RobotState
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The body's clearance samples at ``state`` in the world and their Jacobians:
+        ``(points (K, 3) [m], clearances (K,) [m], jacobians (K, 3, 7))`` with
+        ``jacobians[k] = d points[k] / d q`` (see the module doc for its error).
+
+        ``robot`` is the state's robot (its roll); the cable is clamped to the calibrated
+        range as the state's tip is.
+        """
+        lo, hi = robot.sdm.cable_range
+        cable = min(max(float(state.q[6]), lo), hi)
+        tip, dtip = robot.sdm.tip_and_derivative(cable)
+        local, clearance, d_dx, d_dz = self.sample_tip_derivatives(float(tip[0]), float(tip[2]))
+        cr, sr = math.cos(robot.roll), math.sin(robot.roll)
+        base = state.flange[:3, :3] @ np.array(((cr, -sr, 0.0), (sr, cr, 0.0), (0.0, 0.0, 1.0)))
+        points = state.snake_base + local @ base.T
+        jac = rigid_point_jacobians(state, points)
+        jac[:, :, 6] = (d_dx * float(dtip[0]) + d_dz * float(dtip[2])) @ base.T
+        return points, clearance, jac
+
+
+def rigid_point_jacobians(state: RobotState, points: np.ndarray) -> np.ndarray:
+    """Linear Jacobians (K, 3, 7) of world points (K, 3) rigidly attached to the flange at
+    ``state``: ``J[:, :, j] = v_j + w_j x (p - f)`` for the arm joints, a zero cable column."""
+    jac_arm = state.arm_jacobian
+    offsets = np.asarray(points, dtype=float).reshape(-1, 3) - state.axis_point
+    out = np.zeros((offsets.shape[0], 3, 7))
+    cross = np.cross(jac_arm[3:].T[None, :, :], offsets[:, None, :])  # w_j x r: (K, 6, 3)
+    out[:, :, :6] = jac_arm[:3][None, :, :] + cross.transpose(0, 2, 1)
+    return out

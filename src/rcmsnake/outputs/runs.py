@@ -26,6 +26,7 @@ from ..errors import InputError
 from ..provenance import scenario_inputs
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario
+from ..simulation.freespace_run import body_recorders
 from ..simulation.loop import Run, SimulationResult, build_run, run_simulation
 from ..simulation.plants import Plant
 from ..simulation.recorders import COLUMNS, Recorder, TrajectoryCsv
@@ -36,7 +37,7 @@ __all__ = ["OUTPUT_FILES", "require_outputs", "simulate", "write_figures", "writ
            "write_simulation", "write_trajectory_csv"]
 
 OUTPUT_FILES = ("trajectory.csv", "metrics.json", "fig7_tracking.png", "fig8_configurations.png",
-                "tip_error.png", "viewer.html")
+                "tip_error.png", "viewer.html", "body.csv")
 """The files of a run's output directory."""
 
 
@@ -70,11 +71,14 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
     outputs = OutputDirectory(out_dir, known=OUTPUT_FILES, inputs=[p for _, p in inputs])
     with outputs as tmp:
         log = TrajectoryCsv(tmp / "trajectory.csv")
+        body = body_recorders(run.controller, tmp)  # body.csv with a free-space fixture
         try:
             result = run_simulation(scenario, run=run, plant=plant, sensors=sensors,
-                                    recorders=(log, *recorders), reporter=reporter)
+                                    recorders=(log, *body, *recorders), reporter=reporter)
         finally:
             log.close()  # also when the run failed before its loop
+            for b in body:
+                b.close()
         write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                       reporter=reporter, inputs=inputs)
     return replace(result, out_dir=Path(out_dir))

@@ -74,7 +74,8 @@ MAX_RUN_TICKS = 1_000_000
 MAX_RUN_S = 3600.0
 PLAUSIBLE_TIP_SPEED_MM_S = 100.0  # [mm/s] the fastest tip speed a "did you mean" suggests
 # Keys naming a file: resolved against the scenario file's folder when read.
-_FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"))
+_FILE_KEYS = (("robot", "sdm_calibration"), ("path", "file"), ("plant", "calibration_csv"),
+              ("collision", "lesion"), ("collision", "free_space"))
 # (section, key) -> (lowest, highest, lowest excluded); None = unbounded.
 _RANGES: dict[tuple[str, str], tuple[float | None, float | None, bool]] = {
     ("robot", "tool_length_mm"): (0.0, None, True),

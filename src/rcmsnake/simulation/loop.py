@@ -50,6 +50,7 @@ from ..planning.workspace import out_of_reach_hint, unreachable_points
 from ..reporting import SILENT, Reporter
 from ..scenario import Scenario, Setup
 from .faults import FaultInjector
+from .freespace_run import with_free_space
 from .metrics import comparison_table
 from .plants import DataSDM, JointCommand, KinematicPlant, Plant
 from .recorders import COLUMNS, FigureSamples, Progress, Recorder, RunStatistics, TickRecord
@@ -203,7 +204,8 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
     Raises:
         ScenarioError / UnreachableError: the scenario cannot be run.
     """
-    setup = scenario.build() if setup is None else setup
+    if setup is None:  # [collision]: the free-space fixture (simulation/freespace_run.py)
+        setup = with_free_space(scenario, scenario.build())
     d = scenario.data
     if reference is None:
         check_reachable(scenario, setup)

@@ -1,0 +1,153 @@
+"""A run kept in free space: the ``[collision]`` free-space fixture of ``simulate``, and ``body.csv``.
+
+This module's one job is the collision plumbing of a closed-loop run:
+
+* :func:`with_free_space`: with ``[collision] enabled = true`` the scenario's set-up gets a
+  :class:`~rcmsnake.control.fixtures.freespace.FreeSpaceFixture` for hole 0, built from
+  ``F = cavity ∪ bore ∪ drilled channel ∪ lesion ∪ free-space mask``
+  (:class:`~rcmsnake.planning.freespace.FreeSpace`): the lesion is ``collision.lesion``
+  (``simulate --lesion``), the mask ``collision.free_space`` (``simulate --free-space``),
+  both read with the ``[lesion]`` keys (frame, voxel, to_world; the lesion's label). A mask
+  without a lesion is the grid itself (the channel is drilled to it). Its initial
+  configuration must lie in F (else an error names the deepest sample), so a run starts
+  outside bone and the fixture keeps it there;
+* :class:`BodyCsv`: ``body.csv``, the tool's samples on every tick (the plant's true
+  configuration through the controller's body model), so the guarantee can be checked from
+  outside the controller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
+from ..errors import ScenarioError
+from ..kinematics.body import BodyModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..control.controller import Controller
+    from ..kinematics.robot import CoupledRobot
+    from ..planning.lesion import Lesion
+    from ..planning.paths import HoleFrame
+    from ..scenario import Scenario, Setup
+    from .recorders import TickRecord
+
+__all__ = ["BODY_COLUMNS", "BodyCsv", "body_recorders", "free_space_fixture", "free_space_of",
+           "with_free_space"]
+
+BODY_COLUMNS = ("tick", "sample", "part", "x_mm", "y_mm", "z_mm", "radius_mm", "clearance_mm")
+"""``body.csv``: per tick (0-based, as trajectory.csv's rows) and sample (0 = the first shaft
+ball), ``part`` 0 shaft / 1 body ball / 2 rim of the tip's end, the sample's world position,
+its required clearance (the tube's radius, 0 on the rim) and its clearance to bone."""
+
+INSIDE_TOLERANCE = 1e-9  # [m] how far a set-up's start may lie outside F (rounding)
+
+
+def free_space_fixture(scenario: Scenario, robot: CoupledRobot, hole: HoleFrame, lesion: Lesion, *,
+                       free_space: Lesion | None = None, index: int = 0) -> FreeSpaceFixture:
+    """The free-space fixture of hole ``index`` (frame ``hole``) for a lesion (and mask)."""
+    from ..planning.freespace import CollisionSettings, FreeSpace
+
+    settings = CollisionSettings.from_scenario(scenario)
+    space = FreeSpace(settings, index, hole, lesion, free_space=free_space)
+    body = BodyModel(robot.sdm, settings.sdm_radius, nominal_length=settings.sdm_length)
+    return FreeSpaceFixture(FreeSpaceDistance(space, settings.shaft_radius), robot, body,
+                            shaft_radius=settings.shaft_radius)
+
+
+def free_space_of(scenario: Scenario) -> tuple[Lesion, Lesion | None]:
+    """The lesion and the free-space mask a run's F is made of (``collision.lesion``,
+    ``collision.free_space``); a mask alone is the lesion's place."""
+    from ..planning.lesion import load_lesion
+
+    c, opts = scenario.data["collision"], scenario.data["lesion"]
+    if not c["lesion"] and not c["free_space"]:
+        raise ScenarioError(
+            f"{scenario.origin}: collision.enabled: a run needs its free space: a lesion "
+            "(collision.lesion, simulate --lesion) or a CT free-space mask (collision.free_space, "
+            "simulate --free-space)")
+    common = dict(frame=opts["frame"], hole=scenario.hole(), voxel=opts["voxel_mm"] * 1e-3,
+                  to_world=opts["to_world"] or None)
+    mask = load_lesion(c["free_space"], **common) if c["free_space"] else None
+    if not c["lesion"]:
+        return mask, None  # type: ignore[return-value]
+    return load_lesion(c["lesion"], label=opts["label"], **common), mask
+
+
+def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
+    """``setup`` with the free-space fixture added to its controller when
+    ``[collision] enabled`` (else ``setup`` itself); see the module doc.
+
+    Raises:
+        ScenarioError / InputError / DataFileError: no free space given, a file that cannot
+            be read, a mask on another grid, a body wider than the bore, a channel that
+            misses the lesion, or a start outside F (one line each).
+    """
+    if not scenario.data["collision"]["enabled"]:
+        return setup
+    lesion, mask = free_space_of(scenario)
+    fixture = free_space_fixture(scenario, setup.robot, setup.hole, lesion, free_space=mask)
+    state = setup.robot.state(setup.q0)
+    smp = fixture.samples(state)
+    worst = int(np.argmin(smp.clearance))
+    if smp.clearance[worst] < -INSIDE_TOLERANCE:
+        part = ("shaft", "SDM body", "SDM tip's rim")[int(smp.parts[worst])]
+        where = np.round(setup.hole.to_hole(smp.points[worst]) * 1e3, 2).tolist()
+        raise ScenarioError(
+            f"{scenario.origin}: [collision]: the initial set-up (insertion.initial_depth_mm "
+            f"{scenario.data['insertion']['initial_depth_mm']:g} mm, SDM straight) puts the {part} "
+            f"{-smp.clearance[worst] * 1e3:.2f} mm into bone at {where} mm (hole frame): the free "
+            "space must hold the start (a channel or mask reaching it)")
+    controller = _with_fixture(setup.controller, fixture)
+    return replace(setup, controller=controller)
+
+
+def _with_fixture(controller: Controller, fixture: FreeSpaceFixture) -> Controller:
+    from ..control.controller import CABLE_GUARD, Controller
+
+    given = tuple(f for f in controller.fixtures if f.name != CABLE_GUARD)
+    return Controller(controller.robot, (*given, fixture), dt=controller.dt, weights=controller.weights,
+                      max_tip_step=controller.task.max_step, solver=controller.solver_name,
+                      max_backtracks=controller.max_backtracks, tasks=controller.tasks,
+                      pull_back=controller.pull_back)
+
+
+def free_space_fixture_of(controller: Controller) -> FreeSpaceFixture | None:
+    """The controller's free-space fixture, if any."""
+    return next((f for f in controller.fixtures if isinstance(f, FreeSpaceFixture)), None)
+
+
+class BodyCsv:
+    """``body.csv`` (:data:`BODY_COLUMNS`): the tool's samples on every tick, from the
+    plant's true configuration and the fixture's body model, ``%.6f`` mm (1 nm)."""
+
+    def __init__(self, path: Path, fixture: FreeSpaceFixture) -> None:
+        self.fixture = fixture
+        self.min_clearance = np.inf
+        self._fh = open(path, "w", encoding="utf-8", newline="")
+        self._fh.write(",".join(BODY_COLUMNS) + "\n")
+
+    def record(self, rec: TickRecord) -> None:
+        f = self.fixture
+        state = f.robot.state(rec.true_state.q, measured=True)
+        smp = f.samples(state)
+        n = len(smp.radii)
+        clearance = smp.clearance
+        self.min_clearance = min(self.min_clearance, float(clearance.min()))
+        cols = np.column_stack((np.full(n, rec.k), np.arange(n), smp.parts, smp.points * 1e3,
+                                smp.radii * 1e3, clearance * 1e3))
+        np.savetxt(self._fh, cols, fmt=("%d", "%d", "%d") + ("%.6f",) * 5, delimiter=",")
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+def body_recorders(controller: Controller, directory: Path) -> list[BodyCsv]:
+    """``[BodyCsv(directory / "body.csv")]`` when the controller keeps a free space, else []."""
+    fixture = free_space_fixture_of(controller)
+    return [] if fixture is None else [BodyCsv(Path(directory) / "body.csv", fixture)]
