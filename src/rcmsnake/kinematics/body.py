@@ -178,11 +178,12 @@ class BodyModel:
         inv = 0.5 / step
         return pts[0], clearance, (pts[1] - pts[2]) * inv, (pts[3] - pts[4]) * inv
 
-    def world_samples(self, robot: CoupledRobot, state: RobotState
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def world_samples(self, robot: CoupledRobot, state: RobotState, *, jacobians: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The body's clearance samples at ``state`` in the world and their Jacobians:
         ``(points (K, 3) [m], clearances (K,) [m], jacobians (K, 3, 7))`` with
-        ``jacobians[k] = d points[k] / d q`` (see the module doc for its error).
+        ``jacobians[k] = d points[k] / d q`` (see the module doc for its error; None
+        without ``jacobians``).
 
         ``robot`` is the state's robot (its roll); the cable is clamped to the calibrated
         range as the state's tip is.
@@ -190,9 +191,12 @@ class BodyModel:
         lo, hi = robot.sdm.cable_range
         cable = min(max(float(state.q[6]), lo), hi)
         tip, dtip = robot.sdm.tip_and_derivative(cable)
-        local, clearance, d_dx, d_dz = self.sample_tip_derivatives(float(tip[0]), float(tip[2]))
         cr, sr = math.cos(robot.roll), math.sin(robot.roll)
         base = state.flange[:3, :3] @ np.array(((cr, -sr, 0.0), (sr, cr, 0.0), (0.0, 0.0, 1.0)))
+        if not jacobians:
+            pts, clearance = self.samples_from_tips(tip[0:1], tip[2:3])
+            return state.snake_base + pts[0] @ base.T, clearance, None
+        local, clearance, d_dx, d_dz = self.sample_tip_derivatives(float(tip[0]), float(tip[2]))
         points = state.snake_base + local @ base.T
         jac = rigid_point_jacobians(state, points)
         jac[:, :, 6] = (d_dx * float(dtip[0]) + d_dz * float(dtip[2])) @ base.T
@@ -205,6 +209,9 @@ def rigid_point_jacobians(state: RobotState, points: np.ndarray) -> np.ndarray:
     jac_arm = state.arm_jacobian
     offsets = np.asarray(points, dtype=float).reshape(-1, 3) - state.axis_point
     out = np.zeros((offsets.shape[0], 3, 7))
-    cross = np.cross(jac_arm[3:].T[None, :, :], offsets[:, None, :])  # w_j x r: (K, 6, 3)
-    out[:, :, :6] = jac_arm[:3][None, :, :] + cross.transpose(0, 2, 1)
+    w = jac_arm[3:]  # (3, 6): joint j's angular velocity; w_j x r row by row
+    rx, ry, rz = offsets[:, 0:1], offsets[:, 1:2], offsets[:, 2:3]
+    out[:, 0, :6] = jac_arm[0] + w[1] * rz - w[2] * ry
+    out[:, 1, :6] = jac_arm[1] + w[2] * rx - w[0] * rz
+    out[:, 2, :6] = jac_arm[2] + w[0] * ry - w[1] * rx
     return out
