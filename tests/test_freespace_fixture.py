@@ -1,0 +1,279 @@
+"""The free-space fixture (control/fixtures/freespace.py): the shaft and the SDM body never
+enter bone, on the exact model; its body Jacobian; ``simulate --lesion / --free-space`` and
+``body.csv``; the bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli_helpers import assert_clean_error, run_cli
+from rcmsnake.control.controller import EXACT_TOLERANCE, StepStatus
+from rcmsnake.control.solvers import get_solver
+from rcmsnake.control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
+from rcmsnake.kinematics.body import BodyModel
+from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
+from rcmsnake.planning.lesion import load_lesion
+from rcmsnake.scenario.schema import load_scenario
+from rcmsnake.simulation.freespace_run import BODY_COLUMNS
+from rcmsnake.simulation.loop import build_run
+
+HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0") or 0)  # > 0: more random states
+CENTRE_MM = (0.0, 0.0, 65.0)  # the ball lesion, hole frame: the default path's depth
+RADIUS_MM = 20.0
+
+
+def write_ball(path: Path, radius: float = RADIUS_MM, centre=CENTRE_MM, h: float = 0.5,
+               origin_shift: float = 0.0) -> Path:
+    """A ball lesion (0/1 mask, hole frame, ``h`` mm voxels) as an .npz."""
+    n = int(np.ceil(2 * radius / h)) + 3
+    o = np.array(centre) - h * (n - 1) / 2 + origin_shift
+    idx = np.indices((n, n, n)).reshape(3, -1).T
+    mask = (np.linalg.norm(o + idx * h - np.array(centre), axis=1) <= radius).reshape(n, n, n)
+    aff = np.eye(4)
+    aff[:3, :3] *= h
+    aff[:3, 3] = o
+    np.savez(path, mask=mask, affine=aff, frame="hole")
+    return path
+
+
+@pytest.fixture(scope="module")
+def ball(tmp_path_factory) -> Path:
+    return write_ball(tmp_path_factory.mktemp("freespace") / "ball.npz")
+
+
+def write_path(path: Path, points_mm) -> Path:
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("# frame = hole\nx_mm,y_mm,z_mm\n")
+        for p in points_mm:
+            fh.write(",".join(f"{v:g}" for v in p) + "\n")
+    return path
+
+
+def scenario_with(ball: Path, **path):
+    return load_scenario(None).with_overrides(
+        collision={"enabled": True, "lesion": str(ball)},
+        path={"kind": "csv", "frame": "hole", **path})
+
+
+@pytest.fixture(scope="module")
+def run(ball, tmp_path_factory):
+    """A settled run of the default set-up in the ball's free space (a short path)."""
+    p = write_path(tmp_path_factory.mktemp("path") / "p.csv", [(0, 0, 68), (8, 0, 66)])
+    return build_run(scenario_with(ball, file=str(p), speed_mm_s=20.0))
+
+
+def independent_clearance(fixture: FreeSpaceFixture, q: np.ndarray) -> float:
+    """The least clearance of the tool at ``q``, recomputed from scratch: a new state, the
+    body model's own samples placed by the snake-base pose, the shaft's balls by the axis."""
+    robot = fixture.robot
+    state = robot.state(q, measured=True)
+    pose = robot.snake_base_pose(np.clip(q, robot.q_min, robot.q_max))
+    tip = robot.sdm.tip(float(np.clip(q[6], *robot.sdm.cable_range)))
+    local, radii = fixture.body.samples_from_tips(tip[0:1], tip[2:3])
+    body = local[0] @ pose[:3, :3].T + pose[:3, 3]
+    hole = fixture.field.hole
+    a, f, length = state.axis, state.axis_point, robot.tool_length
+    s = length - 1e-3 * np.arange(200)
+    shaft = f + s[:, None] * a
+    shaft = shaft[hole.to_hole(shaft)[:, 2] >= fixture.field.shaft_start - 1e-3]
+    d = np.concatenate((fixture.field.distance(shaft) - fixture.shaft_radius,
+                        fixture.field.distance(body) - radii))
+    return float(d.min())
+
+
+def test_body_jacobian_matches_finite_differences(run):
+    """d(sample)/dq of the body (FD in the tip inside) and of the shaft's rigid points against
+    central differences of the world samples in q (1e-6 rad / m)."""
+    fixture = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    robot = fixture.robot
+    rng = np.random.default_rng(7)
+    q0 = run.plant.read()
+    for _ in range(4):
+        q = q0 + rng.normal(scale=[0.02] * 6 + [0.0])
+        q[6] = rng.uniform(0.5e-3, 6.5e-3)
+        state = robot.state(q)
+        pts, _, jac = fixture.body.world_samples(robot, state)
+        fd = np.zeros_like(jac)
+        for j in range(7):
+            e = np.zeros(7)
+            e[j] = 1e-6
+            plus = fixture.body.world_samples(robot, robot.state(q + e), jacobians=False)[0]
+            minus = fixture.body.world_samples(robot, robot.state(q - e), jacobians=False)[0]
+            fd[:, :, j] = (plus - minus) / 2e-6
+        assert np.abs(jac - fd).max() <= 1e-6 * max(1.0, np.abs(fd).max())
+        assert np.allclose(jac[:, :, 6], fd[:, :, 6], rtol=1e-5, atol=1e-8)  # the cable column
+        # The whole tool's Jacobians (shaft too) through the fixture's samples.
+        smp = fixture.samples(state, jacobians=True)
+        e = np.zeros(7)
+        e[2] = 1e-6
+        moved = FreeSpaceFixture(fixture.field, robot, fixture.body,
+                                 shaft_radius=fixture.shaft_radius).samples(robot.state(q + e))
+        n = min(len(moved.points), len(smp.points))
+        assert np.allclose((moved.points[-n:] - smp.points[-n:]) / 1e-6, smp.jacobians[-n:, :, 2],
+                           atol=1e-5)
+
+
+class GradientOnly:
+    """The fixture's distance field without its cylinders: every row a gradient row."""
+
+    def __init__(self, field) -> None:
+        self._field = field
+        self.hole, self.shaft_start = field.hole, field.shaft_start
+        self.distance, self.gradient = field.distance, field.gradient
+
+
+def test_rows_are_the_linearised_clearances(run):
+    """Each gradient row is clearance + grad d . J dq >= margin: for a small dq its prediction
+    matches the exact change of the sample's distance to first order."""
+    c = run.controller
+    real = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
+    fixture = FreeSpaceFixture(GradientOnly(real.field), c.robot, real.body, shaft_radius=real.shaft_radius)
+    q = run.plant.read()
+    q[:6] += np.array([2e-3, -1e-3, 1e-3, 0.0, 2e-3, 0.0])  # the shaft off the hole's axis
+    state = c.robot.state(q, measured=True)
+    rows = fixture.constraint(state, c._ctx)
+    smp = fixture.samples(state)
+    near = (smp.distance - smp.radii) <= fixture.influence
+    assert rows.G.shape == (int(near.sum()), 7) and rows.G.shape[0] > 0
+    assert np.allclose(rows.h, (smp.distance - smp.radii)[near] - fixture.safety_margin)
+    dq = np.random.default_rng(3).normal(scale=1e-5, size=7)
+    dq[6] = abs(dq[6])  # the run starts at the cable's lower limit
+    moved = FreeSpaceFixture(fixture.field, c.robot, fixture.body,
+                             shaft_radius=fixture.shaft_radius).samples(c.robot.state(state.q + dq))
+    n_shaft = int(np.count_nonzero(smp.parts == 0))
+    assert int(np.count_nonzero(moved.parts == 0)) == n_shaft  # the same material points
+    predicted = smp.distance[near] - rows.G @ dq
+    error = np.abs(predicted - moved.distance[near])
+    moved_by = np.linalg.norm(moved.points[near] - smp.points[near], axis=1)
+    # The field's gradient is a mean slope over a quarter cell: within half the motion (a
+    # wrong sign or Jacobian would be off by twice it); in the bore, exact geometry, exact
+    # but where R_b - rho has its cone point (rho = 0: the shaft on the hole's axis).
+    local = fixture.field.hole.to_hole(smp.points[near])
+    bore = local[:, 2] < real.field.half
+    rho = np.hypot(local[:, 0], local[:, 1])
+    smooth = rho > 1e-4
+    assert np.all(error[smooth] <= 0.5 * moved_by[smooth] + 1e-12)
+    k = bore & smooth
+    assert k.any()  # second order: the bore's curvature 1 / rho
+    assert np.all(error[k] <= moved_by[k] ** 2 / rho[k] + 1e-12)
+
+
+def test_the_bore_and_channel_rows_are_an_inscribed_polygon(run):
+    """Samples held by the bore's or the channel's wall get polygon rows: every small step
+    the rows admit keeps the exact clearance to second order (a single tangent row would
+    admit steps sliding out by |step|^2 / 2 rho)."""
+    c = run.controller
+    fixture = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
+    # A state the controller drove to the bore's limit (a target the shaft must tilt to).
+    state = c.robot.state(run.plant.read(), measured=True)
+    target = run.setup.hole.to_world(np.array([0.012, 0.0, 0.068]))
+    for _ in range(40):
+        state = c.step(state, target).state
+    assert fixture.margin(state) >= 0.0
+    smp = fixture.samples(state)
+    near = np.nonzero(smp.distance - smp.radii <= fixture.influence)[0]
+    cyl = ~np.isnan(fixture.field.cylinders(smp.points[near], smp.distance[near]))
+    assert cyl.sum() >= 4
+    rows = fixture.constraint(state, c._ctx)
+    assert rows.G.shape[0] > len(near)  # several faces per held sample
+    # Random steps projected onto the rows (the QP the controller solves, with a random
+    # objective): each keeps the exact clearance to second order in its ~0.1 mm motion.
+    solve = get_solver("daqp")
+    rng = np.random.default_rng(11)
+    inf = np.full(7, np.inf)
+    worst = np.inf
+    for _ in range(40):
+        wish = rng.normal(scale=[3e-4] * 6 + [5e-5])
+        sol = solve(np.eye(7), -wish, rows.G, np.maximum(rows.h, 0.0), -inf, inf)
+        assert sol.found
+        worst = min(worst, fixture.margin(c.robot.state(state.q + sol.x, measured=True)))
+    assert worst >= -3e-5
+
+
+def read_body_csv(path: Path) -> np.ndarray:
+    with open(path, encoding="utf-8") as fh:
+        assert next(csv.reader(fh)) == list(BODY_COLUMNS)
+    return np.loadtxt(path, delimiter=",", skiprows=1)
+
+
+def test_a_path_into_the_bone_wall_holds_or_slides_and_never_enters(ball, tmp_path, capsys):
+    """``simulate --lesion``: a path out of the lesion through its wall (y = -30 mm is 10 mm
+    into bone; the SDM bends towards hole -y), then along the wall (x): the tip stops at the
+    wall and slides; ``body.csv`` logs every tick's samples, and checked from outside -- each
+    logged ball's sphere, shrunk by 0.05 mm, inside the voxelised F -- none enters."""
+    path = write_path(tmp_path / "into_bone.csv", [(0, 0, 68), (0, -30, 66), (15, -30, 66)])
+    out = tmp_path / "out"
+    rc, _, err = run_cli(["simulate", "--lesion", str(ball), "--path", str(path), "--speed", "20",
+                          "--out", str(out), "--no-plots", "--no-viewer", "--quiet"], capsys)
+    assert rc == 0, err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["status_counts"]) <= {"ok", "scaled", "interior", "infeasible"}
+    body = read_body_csv(out / "body.csv")
+    ticks = np.unique(body[:, 0])
+    assert ticks.tolist() == list(range(metrics["ticks"]))  # every tick
+    assert body[:, 7].min() >= -1e-6 * 1e3  # logged clearance [mm] >= 0 (the model)
+    # From outside: the voxelised F (lesion voxels, bore, channel) holds every logged ball.
+    scenario = load_scenario(None).with_overrides(collision={"enabled": True})
+    hole = scenario.hole()
+    space = FreeSpace(CollisionSettings.from_scenario(scenario), 0, hole,
+                      load_lesion(ball, hole=hole, frame="hole"))
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(48, 3))
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    pick = rng.choice(len(body), size=min(len(body), 4000), replace=False)
+    centres = hole.to_hole(body[pick, 3:6] * 1e-3)
+    shrunk = np.maximum(body[pick, 6] * 1e-3 - 0.05e-3, 0.0)
+    surface = centres[:, None, :] + shrunk[:, None, None] * dirs[None]
+    assert space.contains(surface.reshape(-1, 3)).all()
+    # The tip held at the wall: far from the target in bone, inside the ball; and it slid
+    # along the wall in y during the last leg.
+    traj = np.genfromtxt(out / "trajectory.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    tip = hole.to_hole(np.column_stack([traj["tip_x_mm"], traj["tip_y_mm"], traj["tip_z_mm"]]) * 1e-3)
+    assert np.linalg.norm(tip - np.array(CENTRE_MM) * 1e-3, axis=1).max() < RADIUS_MM * 1e-3
+    assert traj["tip_error_mm"][-1] > 5.0  # the target is 10 mm into bone
+    target = hole.to_hole(np.column_stack([traj["target_x_mm"], traj["target_y_mm"],
+                                           traj["target_z_mm"]]) * 1e-3)
+    last = int(np.argmax(target[:, 0] > 1e-4))  # the first tick of the last leg
+    assert 0 < last < len(tip) - 20
+    assert np.all(tip[last:, 1] < -12e-3)  # at the wall while it slides,
+    assert tip[-1, 0] - tip[last, 0] > 1e-3  # along it in x
+
+
+def test_the_fixture_runs_on_the_python_path(run):
+    assert "free_space" in run.controller.fast_path
+    assert run.controller.fast_path != "compiled"
+
+
+def test_bad_free_space_inputs_get_one_line_and_write_nothing(ball, tmp_path, capsys):
+    """A mask on another grid, a body wider than the bore, a channel that misses the lesion,
+    no free space, a start in bone: one line, exit 2, no output directory."""
+    path = write_path(tmp_path / "p.csv", [(0, 0, 68), (5, 0, 66)])
+    shifted = write_ball(tmp_path / "shifted.npz", origin_shift=0.2)  # off the lesion's lattice
+    far = write_ball(tmp_path / "far.npz", radius=5.0, centre=(30.0, 0.0, 65.0))  # off the axis
+    base = ["simulate", "--path", str(path), "--no-plots", "--no-viewer", "--quiet"]
+
+    def scenario_file(name: str, text: str) -> str:
+        p = tmp_path / name
+        p.write_text(text)
+        return str(p)
+
+    cases = [
+        (["--lesion", str(ball), "--free-space", str(shifted)], "another grid"),
+        ([scenario_file("wide.toml", "[collision]\nenabled = true\nsdm_diameter_mm = 9.0\n"),
+          "--lesion", str(ball)], "wider than the hole"),
+        ([scenario_file("miss.toml", "[collision]\nenabled = true\nchannel_depth_mm = 20.0\n"),
+          "--lesion", str(ball)], "misses the lesion"),
+        ([scenario_file("none.toml", "[collision]\nenabled = true\n")], "needs its free space"),
+        (["--free-space", str(far)], "into bone"),
+    ]
+    for k, (extra, fragment) in enumerate(cases):
+        out = tmp_path / f"out{k}"
+        rc, _, err = run_cli([*base, *extra, "--out", str(out)], capsys)
+        assert_clean_error(rc, err, fragment)
+        assert not out.exists()
