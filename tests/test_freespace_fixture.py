@@ -196,6 +196,40 @@ def test_the_bore_and_channel_rows_are_an_inscribed_polygon(run):
     assert worst >= -3e-5
 
 
+def test_random_states_and_targets_keep_the_exact_guarantee(run):
+    """Property: from random states in F (perturbed along the run) towards random targets,
+    every ok / scaled step ends with every sample's clearance >= -EXACT_TOLERANCE,
+    recomputed independently of the fixture."""
+    c = run.controller
+    fixture = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
+    rng = np.random.default_rng(20261217)
+    hole = run.setup.hole
+    state = c.robot.state(run.plant.read(), measured=True)
+    checked = statuses = 0
+    seen: set[str] = set()
+    for _ in range(60 * (1 + 4 * HEAVY)):
+        # a random target: near the ball's wall or beyond it, into bone
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        target = hole.to_world(np.array(CENTRE_MM) * 1e-3 + rng.uniform(0.0, 0.03) * direction)
+        # a random state in F: a perturbation of the current one, kept only inside F
+        trial = state.q + rng.normal(scale=[2e-3] * 6 + [3e-4])
+        trial[6] = np.clip(trial[6], *c.robot.sdm.cable_range)
+        if independent_clearance(fixture, trial) >= 0.0 and fixture.margin(c.robot.state(trial)) >= 0.0:
+            state = c.robot.state(trial, measured=True)
+        for _ in range(3):
+            result = c.step(state, target)
+            seen.add(result.status.value)
+            statuses += 1
+            if result.status in (StepStatus.OK, StepStatus.SCALED):
+                assert independent_clearance(fixture, result.q) >= -EXACT_TOLERANCE
+                assert fixture.margin(result.state) >= -EXACT_TOLERANCE
+                checked += 1
+            state = result.state
+    assert checked >= 0.5 * statuses  # most steps moved, the check is not vacuous
+    assert "scaled" in seen  # the wall was met: the exact check had to halve some steps
+
+
 def read_body_csv(path: Path) -> np.ndarray:
     with open(path, encoding="utf-8") as fh:
         assert next(csv.reader(fh)) == list(BODY_COLUMNS)
