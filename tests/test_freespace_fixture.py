@@ -311,3 +311,17 @@ def test_bad_free_space_inputs_get_one_line_and_write_nothing(ball, tmp_path, ca
         rc, _, err = run_cli([*base, *extra, "--out", str(out)], capsys)
         assert_clean_error(rc, err, fragment)
         assert not out.exists()
+
+
+def test_one_body_samples_are_the_vectorised_ones():
+    """BodyModel.local_samples (the control step's closed form) against samples_from_tips,
+    bent both ways, straight and nearly straight."""
+    from rcmsnake.kinematics.sdm import SDMModel
+
+    body = BodyModel(SDMModel.default(), 3e-3)
+    tips = body.sdm.tips(np.concatenate([np.linspace(*body.sdm.cable_range, 29), [1e-12]]))
+    tips = np.vstack([tips, tips * [-1, 1, 1], [[0.0, 0.0, 0.035]]])
+    many, clearance = body.samples_from_tips(tips[:, 0], tips[:, 2])
+    for tip, ref in zip(tips, many):
+        pts, c = body.local_samples(tip[0], tip[2])
+        assert np.abs(pts - ref).max() < 1e-15 and np.array_equal(c, clearance)

@@ -106,6 +106,13 @@ class BodyModel:
                 f"({2e3 * self.radius:g} mm)")
         # A fixed number of balls for every cable: the longest arc at `spacing` at most.
         self.balls = int(math.ceil((float(lengths.max()) - self.radius) / self.spacing)) + 1
+        # The fixed parts of one body's samples (local_samples, the control step's hot path).
+        self._fractions = np.linspace(0.0, 1.0, self.balls)
+        a = 2.0 * math.pi * np.arange(self.rim_points) / self.rim_points
+        self._rim_cos, self._rim_sin = np.cos(a), np.sin(a)
+        self._clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
+        for arr in (self._fractions, self._rim_cos, self._rim_sin, self._clearance):
+            arr.setflags(write=False)
 
     def _tips(self, cables: object) -> tuple[np.ndarray, np.ndarray]:
         c = np.atleast_1d(np.asarray(cables, dtype=float))
@@ -166,17 +173,49 @@ class BodyModel:
         clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
         return points, clearance
 
+    def local_samples(self, tip_x: float, tip_z: float) -> tuple[np.ndarray, np.ndarray]:
+        """The samples of one body with tip ``(tip_x, tip_z)`` [m] (snake-base frame): as
+        :meth:`samples_from_tips` for one tip (to rounding), in closed form with scalar
+        arithmetic for the control step's exact check. ``x = (2 L / theta) sin^2(theta f / 2)``
+        and ``z = (L / theta) sin(theta f)`` at the fraction ``f`` of the arc (``s / phi`` is
+        ``L / theta``), ``z = L f`` when straight."""
+        x, z = float(tip_x), float(tip_z)
+        alpha = math.atan2(abs(x), z)
+        chord = math.hypot(x, z)
+        length = chord * alpha / math.sin(alpha) if alpha > 0.0 else chord
+        f = self._fractions * ((length - self.radius) / length)
+        theta = 2.0 * alpha
+        if theta > 0.0:
+            half = np.sin(0.5 * theta * f)
+            bx = math.copysign(2.0 * length / theta, x) * half * half
+            bz = (length / theta) * np.sin(theta * f)
+        else:
+            bx = np.zeros_like(f)
+            bz = length * f
+        t = math.copysign(theta, x)
+        ct, st = math.cos(t), math.sin(t)
+        r = self.radius
+        points = np.empty((self.balls + self.rim_points, 3))
+        points[: self.balls, 0] = bx
+        points[: self.balls, 1] = 0.0
+        points[: self.balls, 2] = bz
+        points[self.balls:, 0] = x + (r * ct) * self._rim_cos
+        points[self.balls:, 1] = r * self._rim_sin
+        points[self.balls:, 2] = z - (r * st) * self._rim_cos
+        return points, self._clearance
+
     def sample_tip_derivatives(self, tip_x: float, tip_z: float, step: float = TIP_STEP
                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The samples of the body with tip ``(tip_x, tip_z)`` [m] (snake-base frame) and their
         derivatives in the tip: ``(points (K, 3), clearances (K,), dp/dx_b (K, 3),
-        dp/dz_b (K, 3))``, the derivatives by a central difference of ``step`` [m] (one
-        vectorised evaluation of five bodies)."""
-        x = np.array([tip_x, tip_x + step, tip_x - step, tip_x, tip_x])
-        z = np.array([tip_z, tip_z, tip_z, tip_z + step, tip_z - step])
-        pts, clearance = self.samples_from_tips(x, z)
+        dp/dz_b (K, 3))``, the derivatives by a central difference of ``step`` [m]
+        (:meth:`local_samples`)."""
+        x, z = float(tip_x), float(tip_z)
+        pts, clearance = self.local_samples(x, z)
         inv = 0.5 / step
-        return pts[0], clearance, (pts[1] - pts[2]) * inv, (pts[3] - pts[4]) * inv
+        d_dx = (self.local_samples(x + step, z)[0] - self.local_samples(x - step, z)[0]) * inv
+        d_dz = (self.local_samples(x, z + step)[0] - self.local_samples(x, z - step)[0]) * inv
+        return pts, clearance, d_dx, d_dz
 
     def world_samples(self, robot: CoupledRobot, state: RobotState, *, jacobians: bool = True
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -194,8 +233,8 @@ class BodyModel:
         cr, sr = math.cos(robot.roll), math.sin(robot.roll)
         base = state.flange[:3, :3] @ np.array(((cr, -sr, 0.0), (sr, cr, 0.0), (0.0, 0.0, 1.0)))
         if not jacobians:
-            pts, clearance = self.samples_from_tips(tip[0:1], tip[2:3])
-            return state.snake_base + pts[0] @ base.T, clearance, None
+            pts, clearance = self.local_samples(float(tip[0]), float(tip[2]))
+            return state.snake_base + pts @ base.T, clearance, None
         local, clearance, d_dx, d_dz = self.sample_tip_derivatives(float(tip[0]), float(tip[2]))
         points = state.snake_base + local @ base.T
         jac = rigid_point_jacobians(state, points)
