@@ -31,6 +31,7 @@ from .errors import (
     UnreachableError,
 )
 from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
+from .control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
 from .kinematics.body import BodyModel
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
@@ -45,6 +46,7 @@ from .outputs import (
 )
 from .planning.collision_reach import CollisionReach, collision_reach
 from .planning.freespace import CollisionSettings, FreeSpace
+from .simulation.freespace_run import free_space_fixture
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .reporting import SILENT, Reporter
@@ -95,4 +97,6 @@ __all__ = [
     "sweep", "write_reach", "write_simulation", "write_sweep",
     # collision-aware reach (the body in free space)
     "BodyModel", "CollisionReach", "CollisionSettings", "FreeSpace", "collision_reach",
+    # the free-space fixture (the body kept in F by the controller)
+    "FreeSpaceDistance", "FreeSpaceFixture", "free_space_fixture",
 ]
