@@ -15,7 +15,7 @@ import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -168,7 +168,7 @@ def _merge(default: dict[str, Any], user: dict[str, Any], where: str, origin: st
     return out
 
 
-def _is_number(x: object) -> bool:
+def _is_number(x: object) -> TypeGuard[int | float]:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
@@ -569,8 +569,9 @@ class Scenario:
         """Number of screw holes: [hole] (hole 0) and ``implant.holes`` (1, 2, ...)."""
         return 1 + len(self.data["implant"]["holes"])
 
-    def hole_table(self, index: int) -> dict[str, Any]:
-        """Hole ``index`` as a table {rcm_mm, axis, radius_mm} (world frame)."""
+    def hole_table(self, index: object) -> dict[str, Any]:
+        """Hole ``index`` as a table {rcm_mm, axis, radius_mm} (world frame); any other index
+        (not a whole number of an existing hole) raises ScenarioError."""
         if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < self.hole_count:
             raise ScenarioError(
                 f"{self.origin}: there is no hole {index!r}: the cup has holes 0-{self.hole_count - 1} "
