@@ -100,7 +100,7 @@ def main() -> None:
     with_fs = load_scenario(None).with_overrides(collision={"enabled": True, "lesion": str(ball)}, path=path)
     without = load_scenario(None).with_overrides(path=path)
 
-    print("1. step time per tick of the into-bone run (best of %d repetitions)" % repeats)
+    print(f"1. step time per tick of the into-bone run (best of {repeats} repetitions)")
     rows = []
     t, status, fast = time_run(with_fs, repeats)
     rows.append(("free-space fixture", fast, t, status))
@@ -139,7 +139,8 @@ def main() -> None:
     result = simulate(with_fs, out_dir=out, plots=False, viewer=False)
     body = np.loadtxt(out / "body.csv", delimiter=",", skiprows=1)
     hole = with_fs.hole()
-    space = FreeSpace(CollisionSettings.from_scenario(with_fs), 0, hole, load_lesion(ball, hole=hole, frame="hole"))
+    lesion = load_lesion(ball, hole=hole, frame="hole")
+    space = FreeSpace(CollisionSettings.from_scenario(with_fs), 0, hole, lesion)
     rng = np.random.default_rng(0)
     dirs = rng.normal(size=(48, 3))
     dirs /= np.linalg.norm(dirs, axis=1)[:, None]

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cli_helpers import assert_clean_error, run_cli
+
 from rcmsnake.control.controller import EXACT_TOLERANCE, StepStatus
+from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
 from rcmsnake.control.solvers import get_solver
-from rcmsnake.control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
 from rcmsnake.kinematics.body import BodyModel
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import load_lesion

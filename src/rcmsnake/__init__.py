@@ -19,6 +19,7 @@ from .control.fixtures import (
     VirtualRCM,
     rcm_distance,
 )
+from .control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
 from .control.tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 from .errors import (
     CableRangeError,
@@ -31,7 +32,6 @@ from .errors import (
     UnreachableError,
 )
 from .kinematics.arm import UR3, UR5, UR10, DHArm, UR5e
-from .control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
 from .kinematics.body import BodyModel
 from .kinematics.robot import CoupledRobot, RobotState
 from .kinematics.sdm import ConstantCurvatureSDM, SDMModel
@@ -46,7 +46,6 @@ from .outputs import (
 )
 from .planning.collision_reach import CollisionReach, collision_reach
 from .planning.freespace import CollisionSettings, FreeSpace
-from .simulation.freespace_run import free_space_fixture
 from .planning.lesion import Lesion, load_lesion, write_lesion_npz
 from .planning.reach import HoleReach, ReachLimits, ReachReport, TipWorkspace, reach
 from .reporting import SILENT, Reporter
@@ -72,6 +71,7 @@ from .simulation import (
     run_loop,
     run_simulation,
 )
+from .simulation.freespace_run import free_space_fixture
 from .simulation.sweep import SweepResult, run_sweep
 
 __version__ = "0.1.0"
