@@ -252,6 +252,8 @@ def test_a_path_into_the_bone_wall_holds_or_slides_and_never_enters(ball, tmp_pa
     ticks = np.unique(body[:, 0])
     assert ticks.tolist() == list(range(metrics["ticks"]))  # every tick
     assert body[:, 7].min() >= -1e-6 * 1e3  # logged clearance [mm] >= 0 (the model)
+    assert metrics["free_space"]["min_clearance_mm"] == pytest.approx(body[:, 7].min(), abs=1e-6)
+    assert metrics["free_space"]["ticks"] == metrics["ticks"]
     # From outside: the voxelised F (lesion voxels, bore, channel) holds every logged ball.
     scenario = load_scenario(None).with_overrides(collision={"enabled": True})
     hole = scenario.hole()

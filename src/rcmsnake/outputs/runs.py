@@ -79,6 +79,8 @@ def simulate(scenario: Scenario, *, out_dir: str | os.PathLike[str] | None = Non
             log.close()  # also when the run failed before its loop
             for b in body:
                 b.close()
+        for b in body:  # metrics.json: the least clearance body.csv logged
+            result.metrics["free_space"] = b.summary()
         write_outputs(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                       reporter=reporter, inputs=inputs)
     return replace(result, out_dir=Path(out_dir))

@@ -128,6 +128,7 @@ class BodyCsv:
     def __init__(self, path: Path, fixture: FreeSpaceFixture) -> None:
         self.fixture = fixture
         self.min_clearance = np.inf
+        self.ticks = self.samples = 0
         self._fh = open(path, "w", encoding="utf-8", newline="")
         self._fh.write(",".join(BODY_COLUMNS) + "\n")
 
@@ -138,9 +139,17 @@ class BodyCsv:
         n = len(smp.radii)
         clearance = smp.clearance
         self.min_clearance = min(self.min_clearance, float(clearance.min()))
+        self.ticks += 1
+        self.samples = n
         cols = np.column_stack((np.full(n, rec.k), np.arange(n), smp.parts, smp.points * 1e3,
                                 smp.radii * 1e3, clearance * 1e3))
         np.savetxt(self._fh, cols, fmt=("%d", "%d", "%d") + ("%.6f",) * 5, delimiter=",")
+
+    def summary(self) -> dict[str, float | int | None]:
+        """``metrics.json``'s ``free_space``: the least logged clearance [mm] (None before a
+        tick), the ticks and the samples a tick."""
+        return {"min_clearance_mm": float(self.min_clearance) * 1e3 if self.ticks else None,
+                "ticks": self.ticks, "samples_per_tick": self.samples}
 
     def close(self) -> None:
         if not self._fh.closed:
