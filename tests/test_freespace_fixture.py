@@ -327,3 +327,13 @@ def test_one_body_samples_are_the_vectorised_ones():
     for tip, ref in zip(tips, many):
         pts, c = body.local_samples(tip[0], tip[2])
         assert np.abs(pts - ref).max() < 1e-15 and np.array_equal(c, clearance)
+
+
+def test_a_free_space_mask_alone_is_the_grid(ball):
+    """``collision.free_space`` without a lesion: the mask is F's grid and the channel is
+    drilled to it; the run's controller keeps the tool in it from a start inside."""
+    scenario = load_scenario(None).with_overrides(collision={"enabled": True, "free_space": str(ball)})
+    run = build_run(scenario)
+    fixture = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    assert fixture.field.space.channel_depth is not None
+    assert fixture.margin(run.controller.robot.state(run.plant.read(), measured=True)) >= 0.0
