@@ -36,8 +36,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..scenario import Scenario, Setup
     from .recorders import TickRecord
 
-__all__ = ["BODY_COLUMNS", "BodyCsv", "body_recorders", "free_space_fixture", "free_space_of",
-           "with_free_space"]
+__all__ = ["BODY_COLUMNS", "BodyCsv", "body_recorders", "free_space_fixture", "free_space_fixture_of",
+           "free_space_of", "with_free_space"]
 
 BODY_COLUMNS = ("tick", "sample", "part", "x_mm", "y_mm", "z_mm", "radius_mm", "clearance_mm")
 """``body.csv``: per tick (0-based, as trajectory.csv's rows) and sample (0 = the first shaft
