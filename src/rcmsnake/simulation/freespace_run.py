@@ -100,8 +100,8 @@ def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
         raise ScenarioError(
             f"{scenario.origin}: [collision]: the initial set-up (insertion.initial_depth_mm "
             f"{scenario.data['insertion']['initial_depth_mm']:g} mm, SDM straight) puts the {part} "
-            f"{-smp.clearance[worst] * 1e3:.2f} mm into bone at {where} mm (hole frame): the free "
-            "space must hold the start (a channel or mask reaching it)")
+            f"into bone at {where} mm (hole frame; clearance {smp.clearance[worst] * 1e3:.2f} mm): "
+            "the free space must hold the start (a channel or mask reaching it)")
     controller = _with_fixture(setup.controller, fixture)
     return replace(setup, controller=controller)
 
