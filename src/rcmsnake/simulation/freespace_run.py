@@ -64,18 +64,20 @@ def free_space_of(scenario: Scenario) -> tuple[Lesion, Lesion | None]:
     ``collision.free_space``); a mask alone is the lesion's place."""
     from ..planning.lesion import load_lesion
 
-    c, opts = scenario.data["collision"], scenario.data["lesion"]
-    if not c["lesion"] and not c["free_space"]:
+    c, opts = scenario.settings.collision, scenario.settings.lesion
+    hole = scenario.hole()
+    if c.lesion is None and c.free_space is None:
         raise ScenarioError(
             f"{scenario.origin}: collision.enabled: a run needs its free space: a lesion "
             "(collision.lesion, simulate --lesion) or a CT free-space mask (collision.free_space, "
             "simulate --free-space)")
-    common = dict(frame=opts["frame"], hole=scenario.hole(), voxel=opts["voxel_mm"] * 1e-3,
-                  to_world=opts["to_world"] or None)
-    mask = load_lesion(c["free_space"], **common) if c["free_space"] else None
-    if not c["lesion"]:
-        return mask, None  # type: ignore[return-value]
-    return load_lesion(c["lesion"], label=opts["label"], **common), mask
+    mask = (load_lesion(c.free_space, frame=opts.frame, hole=hole, voxel=opts.voxel,
+                        to_world=opts.to_world_mm) if c.free_space is not None else None)
+    if c.lesion is None:
+        assert mask is not None
+        return mask, None
+    return load_lesion(c.lesion, frame=opts.frame, hole=hole, voxel=opts.voxel, to_world=opts.to_world_mm,
+                       label=opts.label), mask
 
 
 def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
@@ -87,7 +89,7 @@ def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
             be read, a mask on another grid, a body wider than the bore, a channel that
             misses the lesion, or a start outside F (one line each).
     """
-    if not scenario.data["collision"]["enabled"]:
+    if not scenario.settings.collision.enabled:
         return setup
     lesion, mask = free_space_of(scenario)
     fixture = free_space_fixture(scenario, setup.robot, setup.hole, lesion, free_space=mask)
@@ -99,7 +101,7 @@ def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
         where = np.round(setup.hole.to_hole(smp.points[worst]) * 1e3, 2).tolist()
         raise ScenarioError(
             f"{scenario.origin}: [collision]: the initial set-up (insertion.initial_depth_mm "
-            f"{scenario.data['insertion']['initial_depth_mm']:g} mm, SDM straight) puts the {part} "
+            f"{scenario.settings.insertion.initial_depth * 1e3:g} mm, SDM straight) puts the {part} "
             f"into bone at {where} mm (hole frame; clearance {smp.clearance[worst] * 1e3:.2f} mm): "
             "the free space must hold the start (a channel or mask reaching it)")
     controller = _with_fixture(setup.controller, fixture)
