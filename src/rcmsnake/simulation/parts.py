@@ -17,6 +17,7 @@ from ..kinematics.robot import CoupledRobot
 from ..planning.paths import Reference
 from ..scenario import Scenario, Setup
 from .faults import FaultInjector
+from .freespace_run import with_free_space
 from .plants import DataSDM, KinematicPlant, Plant
 from .reachability import check_reachable
 from .run import Run, TipReference
@@ -40,7 +41,8 @@ def build_run(scenario: Scenario, *, reference: TipReference | None = None,
     Raises:
         ScenarioError / UnreachableError: the scenario cannot be run.
     """
-    setup = scenario.build() if setup is None else setup
+    if setup is None:  # [collision]: the free-space fixture (simulation/freespace_run.py)
+        setup = with_free_space(scenario, scenario.build())
     st = scenario.settings
     if reference is None:
         check_reachable(scenario, setup)
