@@ -199,13 +199,12 @@ def test_the_compiled_arm_path_raises_the_model_s_errors(monkeypatch):
 def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
     """estimate_sweep is plan_sweep's first stage: executing it gives plan_sweep's plan (twice
     the same), and what its lanes sweep is what the executed plan sweeps, to the links and
-    fillets (the ranking's tie, RANK_TIE, is well above the difference)."""
+    fillets."""
     from pathlib import Path
 
     from rcmsnake.planning.lesion_classes import class_lesion
     from rcmsnake.planning.sweep import estimate_sweep, plan_sweep
     from rcmsnake.scenario.schema import load_scenario
-    from rcmsnake.simulation.sweep import RANK_TIE
 
     cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
     lesion = class_lesion("ellipsoid", cup.hole(), seed=2, voxel_mm=1.0, scale=0.8)
@@ -221,7 +220,8 @@ def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
     lanes = est.cut & mask
     assert est.lanes == plan.lanes + plan.skipped_lanes and est.wrist_turn > 0
     assert lanes.sum() > 0.9 * mask.sum()
-    assert np.count_nonzero(lanes ^ planned) <= 0.5 * RANK_TIE * mask.sum()
+    # 1 mm voxels, 0.5 mL: a few rim voxels (on 0.5 mm voxels and 10 mL, within 0.04 %).
+    assert np.count_nonzero(lanes ^ planned) <= 0.01 * mask.sum()
 
 
 def test_the_sweep_reference_s_blocks_equal_its_scalar_formulas():
