@@ -157,9 +157,9 @@ def fig4_figure(
     return fig
 
 
-def _save_atomic(fig: object, path: Path, dpi: int) -> Path:
+def _save_atomic(fig: Any, path: Path, dpi: int) -> Path:  # a matplotlib Figure (imported lazily)
     """Save through a temporary file in the target directory, then os.replace."""
     fmt = path.suffix.lstrip(".").lower() or "png"
     with atomic_file(path, what="figure", binary=True) as fh:
-        fig.savefig(fh, format=fmt, dpi=dpi)  # type: ignore[attr-defined]
+        fig.savefig(fh, format=fmt, dpi=dpi)
     return path

@@ -403,7 +403,7 @@ def fit_sdm(
     }
     if data.sha256:
         info["data_sha256"] = data.sha256
-    model_args = {
+    model_args: dict[str, Any] = {  # SDMModel's keyword arguments
         "bernstein": tuple(float(b) * 1e-3 for b in beta_mm),
         "sines": tuple((a * 1e-3, b * 1e3, c) for a, b, c in sines_mm.reshape(3, 3)),
         "cable_range": (float(np.min(data.cable)), float(np.max(data.cable))),
@@ -411,7 +411,7 @@ def fit_sdm(
         "source": source,
     }
     try:
-        provisional = SDMModel(**model_args)  # type: ignore[arg-type]
+        provisional = SDMModel(**model_args)
     except InputError as err:
         raise CalibrationError(f"the fit produced an invalid model: {err}") from err
     tips = provisional.tips(data.cable)
