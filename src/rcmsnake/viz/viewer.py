@@ -6,7 +6,10 @@ scenario recorded in ``metrics.json`` with rcmsnake's own kinematics, and writes
 ``viewer.html``: the arm with its real meshes placed by the logged joint angles, the
 actuation unit, the SDM body, every screw hole with its epsilon cylinder, the desired path
 and the achieved tip trace, and for a sweep the lesion, its unreachable part and the
-removed volume growing with time.
+removed volume growing with time. With ``[collision] enabled`` in the recorded scenario,
+the boundary of the free space F of hole 0 (bone and the cup around bore, channel, lesion
+and mask; :mod:`rcmsnake.planning.freespace`) as a translucent surface, and, from
+``body.csv``, every frame's shaft and body samples coloured by their clearance to bone.
 
 The page embeds three.js (npm, MIT; see :mod:`.jsassets`) and all scene data as one
 gzip-compressed, base64-encoded block; a Content-Security-Policy meta tag forbids every
@@ -55,6 +58,10 @@ SDM_SAMPLES = 24
 """Points along each drawn SDM body."""
 MAX_LESION_VOXELS = 2_000_000
 """A lesion grid with more voxels in its mask than this is refused (the page would crawl)."""
+MAX_BONE_FACES = 600_000
+"""At most this many faces of the bone surface are drawn (more: the surface is left out, said so)."""
+CLEARANCE_SCALE_MM = 3.0
+"""Clearance [mm] at the top of the body's colour scale (a tube's radius: 0 is touching bone)."""
 
 REQUIRED_COLUMNS = ("t_s", "q1_rad", "q2_rad", "q3_rad", "q4_rad", "q5_rad", "q6_rad", "cable_mm",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "target_x_mm", "target_y_mm", "target_z_mm",
@@ -80,6 +87,10 @@ class ViewerData:
         path_source: Where ``path`` came from.
         coverage: coverage.json, if present.
         lesion: lesion.npz's arrays, if present.
+        holes: Every screw hole of the cup (hole 0 first).
+        body: body.csv (a run with collisions on), if present (see :func:`_read_body`):
+            ``tick`` (T,), ``start`` (T + 1,), ``parts`` (N,), ``points`` (N, 3) [m, world],
+            ``clearance`` (N,) [m].
     """
 
     directory: Path
@@ -92,6 +103,7 @@ class ViewerData:
     coverage: dict[str, Any] | None = None
     lesion: dict[str, np.ndarray] | None = None
     holes: list[dict[str, Any]] = field(default_factory=list)
+    body: dict[str, np.ndarray] | None = None
 
 
 def _read_trajectory(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
@@ -210,6 +222,34 @@ def _read_lesion(path: Path) -> dict[str, np.ndarray]:
             "reachable": reachable}
 
 
+def _read_body(path: Path, ticks: int) -> dict[str, np.ndarray]:
+    """body.csv (:data:`rcmsnake.simulation.freespace_run.BODY_COLUMNS`), checked: ticks
+    of trajectory.csv's rows, finite numbers. Samples sorted by tick, part, sample; tick
+    ``tick[i]``'s rows are ``start[i]:start[i + 1]`` (a tick's sample count varies with depth)."""
+    from ..simulation.freespace_run import BODY_COLUMNS
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            header = [h.strip() for h in fh.readline().split(",")]
+            if header != list(BODY_COLUMNS):
+                raise DataFileError(f"{path}: line 1: expected the columns {','.join(BODY_COLUMNS)}")
+            rows = np.loadtxt(fh, delimiter=",", ndmin=2)
+    except OSError as err:
+        raise DataFileError(f"{path}: cannot read the body samples: {err.strerror or err}") from None
+    except (ValueError, UnicodeDecodeError) as err:
+        raise DataFileError(f"{path}: not a table of {len(BODY_COLUMNS)} numbers a row ({err})") from None
+    if rows.shape[0] == 0 or rows.shape[1] != len(BODY_COLUMNS) or not np.all(np.isfinite(rows)):
+        raise DataFileError(f"{path}: expected rows of {len(BODY_COLUMNS)} finite numbers")
+    tick = rows[:, 0].astype(np.int64)
+    if np.any(rows[:, 0] != tick) or tick.min() < 0 or tick.max() >= ticks:
+        raise DataFileError(f"{path}: column tick must hold trajectory.csv's row numbers 0..{ticks - 1}")
+    order = np.lexsort((rows[:, 1], rows[:, 2], tick))  # per tick: shaft, body, rim; by sample
+    rows, tick = rows[order], tick[order]
+    uniq, start = np.unique(tick, return_index=True)
+    return {"tick": uniq, "start": np.append(start, len(tick)), "parts": rows[:, 2].astype(np.uint8),
+            "points": rows[:, 3:6] * 1e-3, "clearance": rows[:, 7] * 1e-3}
+
+
 def load_results(directory: str | Path) -> ViewerData:
     """Read and check the files of a results directory (see the module docstring)."""
     d = Path(directory)
@@ -237,7 +277,8 @@ def load_results(directory: str | Path) -> ViewerData:
         source = "logged targets"
     coverage = _read_json(d / "coverage.json", "coverage") if (d / "coverage.json").is_file() else None
     lesion = _read_lesion(d / "lesion.npz") if (d / "lesion.npz").is_file() else None
-    return ViewerData(d, columns, status, scenario, metrics, path, source, coverage, lesion, holes)
+    body = _read_body(d / "body.csv", len(status)) if (d / "body.csv").is_file() else None
+    return ViewerData(d, columns, status, scenario, metrics, path, source, coverage, lesion, holes, body)
 
 
 def _robot(data: ViewerData) -> CoupledRobot:
@@ -322,15 +363,17 @@ def _mesh_parts(blob: _Blob, arm: Any) -> tuple[list[list[dict[str, Any]]], list
     return links, offsets, meshes.source
 
 
-def _voxel_surface(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _voxel_surface(mask: np.ndarray, *, outside: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Outer faces of a voxel set as quads: corner grid coordinates (4F, 3) uint16 and
-    triangle indices (2F, 3) uint32, wound counter-clockwise seen from outside."""
-    padded = np.pad(mask, 1)
+    triangle indices (2F, 3) uint32, wound counter-clockwise seen from outside. ``outside``:
+    what lies beyond the grid (True: the set goes on, no faces on the grid's walls)."""
+    padded_set = np.pad(mask, 1)
+    padded = np.pad(mask, 1, constant_values=outside)  # the neighbours, beyond the grid too
     corners = []
     for axis in range(3):
         for sign in (1, -1):
             nb = np.roll(padded, -sign, axis=axis)
-            face = padded & ~nb
+            face = padded_set & ~nb
             ijk = np.argwhere(face[1:-1, 1:-1, 1:-1])  # voxel indices of faces on this side
             if ijk.shape[0] == 0:
                 continue
@@ -370,6 +413,59 @@ def _lesion_meta(blob: _Blob, lesion: dict[str, np.ndarray]) -> dict[str, Any]:
                       "count": int(ijk.shape[0])}
     out["unreachable_voxels"] = int((mask & ~reachable).sum())
     return out
+
+
+def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, str | None]:
+    """With collisions on: the boundary of hole 0's free space F (the faces between F's
+    cells and bone or the cup; none on the field's box, beyond which lies bone), world
+    vertices [m] and triangles, rebuilt from the recorded scenario's lesion and mask as the
+    run's fixture was. Returns (meta or None, why not shown or None)."""
+    scenario = data.scenario
+    if not scenario.settings.collision.enabled:
+        return None, None
+    from ..planning.freespace import CollisionSettings, FreeSpace
+    from ..simulation.freespace_run import free_space_of
+
+    try:
+        lesion, mask = free_space_of(scenario)
+        space = FreeSpace(CollisionSettings.from_scenario(scenario), 0, scenario.hole(), lesion,
+                          free_space=mask)
+    except RcmSnakeError as err:  # e.g. the lesion moved since the run: the rest still shows
+        return None, f"bone surface not shown: {err}"
+    # Beyond the field's box lies bone too, but faces on the box's walls would hide the rest.
+    corners, tris = _voxel_surface(space.free, outside=True)
+    faces = len(tris)
+    if faces > MAX_BONE_FACES:
+        return None, f"bone surface not shown: {faces} triangles, more than {MAX_BONE_FACES}"
+    used, inverse = np.unique(tris.ravel(), return_inverse=True)
+    grid = corners[used].astype(np.float64) - 0.5  # a corner sits half a cell before its cell's centre
+    a = space.affine_hole
+    world = space.hole.to_world(grid @ a[:3, :3].T + a[:3, 3])
+    meta = {"positions": blob.add("bone_p", world.astype(np.float32)),
+            "indices": blob.add("bone_i", inverse.reshape(-1, 3).astype(np.uint32)),
+            "triangles": faces, "cell_mm": float(space.cell.max() * 1e3),
+            "channel_depth_mm": None if space.channel_depth is None else space.channel_depth * 1e3,
+            "note": space.channel_message}
+    return meta, None
+
+
+def _body_meta(blob: _Blob, body: dict[str, np.ndarray], frames: np.ndarray) -> dict[str, Any]:
+    """The logged shaft and body samples of each animation frame's tick, with clearances:
+    frame f's samples are ``offsets[f]:offsets[f + 1]`` (shaft, body, then the tip's rim)."""
+    where = np.minimum(np.searchsorted(body["tick"], frames), len(body["tick"]) - 1)
+    missing = body["tick"][where] != frames
+    if missing.any():
+        raise DataFileError(f"body.csv: has no samples of tick {int(frames[missing][0])}")
+    rows = [np.arange(body["start"][w], body["start"][w + 1]) for w in where.tolist()]
+    take = np.concatenate(rows)
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.uint32)
+    return {"points": blob.add("body_points", body["points"][take].astype(np.float32)),
+            "clearance_mm": blob.add("body_clearance", (body["clearance"][take] * 1e3).astype(np.float32)),
+            "parts": blob.add("body_parts", body["parts"][take]),
+            "offsets": blob.add("body_offsets", offsets),
+            "max_samples": int(max(len(r) for r in rows)),
+            "min_clearance_mm": float(body["clearance"].min() * 1e3),
+            "scale_mm": CLEARANCE_SCALE_MM}
 
 
 def _summary_numbers(doc: dict[str, Any], limit: int = 12) -> list[list[Any]]:
@@ -423,6 +519,8 @@ def _scene(data: ViewerData) -> tuple[bytes, dict[str, Any]]:
     blob.add("path", path.astype(np.float32))
     links, offsets, mesh_source = _mesh_parts(blob, robot.arm)
     lesion = _lesion_meta(blob, data.lesion) if data.lesion is not None else None
+    bone, bone_note = _bone_meta(blob, data)
+    body = _body_meta(blob, data.body, frames) if data.body is not None else None
     m = data.metrics
     meta = {
         "title": f"rcmsnake viewer: {data.directory.resolve().name}",
@@ -449,6 +547,9 @@ def _scene(data: ViewerData) -> tuple[bytes, dict[str, Any]]:
             "rcm_radius_mm", "infeasible_ticks", "control_rate_hz") if k in m}),
         "coverage": _summary_numbers(data.coverage) if data.coverage is not None else None,
         "lesion": lesion,
+        "bone": bone,
+        "bone_note": bone_note,
+        "body": body,
     }
     return blob.pack(meta), meta
 

@@ -353,6 +353,61 @@ async function main() {
     }
   }
 
+  // ---------------------------------------------------------------- bone and body clearance (collisions on)
+  if (meta.bone) {
+    const geo = new THREE.BufferGeometry();
+    geo.setAttribute("position", new THREE.BufferAttribute(A[meta.bone.positions], 3));
+    geo.setIndex(new THREE.BufferAttribute(A[meta.bone.indices], 1));
+    geo.computeVertexNormals();
+    const boneMesh = new THREE.Mesh(geo, new THREE.MeshStandardMaterial({ color: 0xb89f74, transparent: true,
+      opacity: 0.22, depthWrite: false, side: THREE.DoubleSide, roughness: 0.8, metalness: 0.0 }));
+    boneMesh.renderOrder = 2; // after the opaque tool: the tool shows through the bone
+    layer("bone", "bone and cup around bore, channel and lesion (boundary of the free space, " +
+      fmtSig(meta.bone.cell_mm) + " mm cells, translucent)", "#b89f74", [boneMesh]);
+  }
+  // Clearance colours: 0 mm (touching bone) red, through yellow, to green at scale_mm and beyond.
+  const RAMP = [[0.0, new THREE.Color(0xd7301f)], [0.5, new THREE.Color(0xfee08b)], [1.0, new THREE.Color(0x1a9850)]];
+  function clearanceColour(mm, scale, out) {
+    const u = Math.max(0, Math.min(1, mm / scale));
+    const k = u <= RAMP[1][0] ? 0 : 1;
+    const w = (u - RAMP[k][0]) / (RAMP[k + 1][0] - RAMP[k][0]);
+    return out.copy(RAMP[k][1]).lerp(RAMP[k + 1][1], w);
+  }
+  let bodyFrame = null;
+  if (meta.body) {
+    const B = meta.body, pts = A[B.points], clr = A[B.clearance_mm], parts = A[B.parts], offs = A[B.offsets];
+    const n = B.max_samples;
+    const pos = new Float32Array(3 * n), col = new Float32Array(3 * n);
+    const geo = new THREE.BufferGeometry();
+    geo.setAttribute("position", new THREE.BufferAttribute(pos, 3));
+    geo.setAttribute("color", new THREE.BufferAttribute(col, 3));
+    const dots = new THREE.Points(geo, new THREE.PointsMaterial({ size: 0.0016, vertexColors: true,
+      sizeAttenuation: true, depthTest: false }));
+    const lineGeo = new THREE.BufferGeometry();
+    lineGeo.setAttribute("position", geo.getAttribute("position"));
+    lineGeo.setAttribute("color", geo.getAttribute("color"));
+    const line = new THREE.Line(lineGeo, new THREE.LineBasicMaterial({ vertexColors: true, depthTest: false }));
+    dots.renderOrder = line.renderOrder = 3; // drawn over the tool: the samples sit on its axis
+    dots.frustumCulled = line.frustumCulled = false;
+    layer("body", "shaft and SDM body samples (body.csv), coloured by clearance to bone", "#fee08b", [line, dots]);
+    const c = new THREE.Color();
+    bodyFrame = (f) => {
+      const a = offs[f], b = offs[f + 1];
+      let least = Infinity, backbone = 0;
+      for (let i = a; i < b; i++) {
+        const j = i - a;
+        pos[3 * j] = pts[3 * i]; pos[3 * j + 1] = pts[3 * i + 1]; pos[3 * j + 2] = pts[3 * i + 2];
+        clearanceColour(clr[i], B.scale_mm, c);
+        col[3 * j] = c.r; col[3 * j + 1] = c.g; col[3 * j + 2] = c.b;
+        least = Math.min(least, clr[i]);
+        if (parts[i] < 2) backbone = j + 1; // the rim (part 2) is not on the backbone line
+      }
+      geo.attributes.position.needsUpdate = true; geo.attributes.color.needsUpdate = true;
+      geo.setDrawRange(0, b - a); lineGeo.setDrawRange(0, backbone);
+      return least;
+    };
+  }
+
   // ---------------------------------------------------------------- floor
   const grid = new THREE.GridHelper(2, 20, 0xb5bcc5, 0xd3d8de);
   grid.rotation.x = Math.PI / 2;
@@ -371,6 +426,20 @@ async function main() {
     row.append(box, sw, text);
     legend.append(row);
   }
+  if (meta.body) { // the clearance colour bar, under the layers
+    const bar = document.createElement("div");
+    bar.id = "clearance-bar";
+    const stops = RAMP.map(([u, c]) => "#" + c.getHexString() + " " + (100 * u) + "%").join(", ");
+    bar.innerHTML = '<div class="cb-title">clearance to bone [mm]</div><div class="cb-ramp"></div>' +
+      '<div class="cb-ticks"><span>0</span><span>' + fmtSig(meta.body.scale_mm / 2) + '</span><span>≥ ' +
+      fmtSig(meta.body.scale_mm) + '</span></div>';
+    bar.querySelector(".cb-ramp").style.background = "linear-gradient(to right, " + stops + ")";
+    legend.append(bar);
+    const readoutEl = document.getElementById("readout");
+    const label = document.createElement("span"); label.textContent = "clearance";
+    const value = document.createElement("b"); value.id = "r-clearance"; value.textContent = "–";
+    readoutEl.append(label, value);
+  }
   const details = document.getElementById("details");
   const addDetail = (text) => { const d = document.createElement("div"); d.textContent = text; details.append(d); };
   addDetail(meta.sdm_label + ".");
@@ -378,6 +447,9 @@ async function main() {
     fmtSig(meta.model_tip_gap_mm) + " mm.");
   addDetail(nFrames + " frames of " + meta.ticks + " ticks, " + fmtSig(meta.duration_s) + " s.");
   if (meta.summary.length) addDetail("run: " + meta.summary.map(([k, v]) => k + " " + (typeof v === "number" ? fmtSig(v) : v)).join(", "));
+  if (meta.body) addDetail("body.csv: least logged clearance " + fmtSig(meta.body.min_clearance_mm) + " mm (all ticks).");
+  if (meta.bone && meta.bone.note) addDetail(meta.bone.note);
+  if (meta.bone_note) addDetail(meta.bone_note);
   if (meta.coverage) addDetail("coverage: " + meta.coverage.map(([k, v]) => k + " " + (typeof v === "number" ? fmtSig(v) : v)).join(", "));
 
   // ---------------------------------------------------------------- frames
@@ -412,6 +484,8 @@ async function main() {
     traceGeo.setDrawRange(0, Math.max(0, upto - 1) * RADIAL * 6);
     traceLine.geometry.setDrawRange(0, upto);
     if (removedMesh) removedMesh.count = upperBound(removedTimes, t);
+    if (bodyFrame) document.getElementById("r-clearance").textContent = "min " + fmtSig(bodyFrame(frame)) + " mm";
+
     document.getElementById("r-t").textContent = fmt(t, 3) + " s";
     document.getElementById("r-cable").textContent = fmt(readout[4 * frame + 1], 3) + " mm";
     document.getElementById("r-err").textContent = fmtSig(readout[4 * frame + 2]) + " mm";
