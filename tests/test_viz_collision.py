@@ -17,8 +17,7 @@ from matplotlib.colors import to_rgba
 from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError
 from rcmsnake.planning.collision_reach import collision_reach
-from rcmsnake.planning.freespace import CollisionSettings
-from rcmsnake.planning.freespace import FreeSpace
+from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import Lesion, load_lesion
 from rcmsnake.planning.reach import ReachLimits, reach
 from rcmsnake.scenario.schema import load_scenario
@@ -272,3 +271,29 @@ def test_the_page_draws_the_clearance_of_the_frame(collision_run, tmp_path):
     o = arrays[meta["body"]["offsets"]]
     least = float(arrays[meta["body"]["clearance_mm"]][o[frame]:o[frame + 1]].min())
     assert float(shown.group(1)) == pytest.approx(least, rel=1e-3, abs=1e-4)
+
+
+@needs_three
+def test_a_sweep_gets_its_bone_from_its_lesion_npz(collision_run, tmp_path):
+    """A sweep names no collision.lesion: F is rebuilt from the results' lesion.npz (the
+    removed volume's timeline is the viewer's own), the same surface as from the file."""
+    def sweep(sc):
+        sc["collision"].pop("lesion", None)
+
+    d = _copy(collision_run, tmp_path / "sweep", scenario_edit=sweep)
+    ball = np.load(collision_run.parent / "ball.npz")
+    scenario = load_scenario()
+    hole = scenario.hole()
+    mask = ball["mask"].astype(bool)
+    affine = hole.matrix @ ball["affine"]  # the ball is in the hole frame [mm]; lesion.npz is world
+    affine[:3, 3] = hole.to_world(ball["affine"][:3, 3] * 1e-3) * 1e3
+    removed = np.full(mask.shape, np.inf)
+    removed[mask] = 0.5
+    np.savez(d / "lesion.npz", mask=mask, affine=affine, removed_at_s=removed, reachable=mask)
+    (meta, arrays), _ = read_viewer_data(write_viewer(d))
+    (ref, ref_arrays), _ = read_viewer_data(write_viewer(collision_run, collision_run.parent / "ref.html"))
+    assert meta["bone"] is not None, meta["bone_note"]
+    assert meta["bone"]["triangles"] == ref["bone"]["triangles"]
+    np.testing.assert_allclose(np.sort(arrays["bone_p"], axis=0), np.sort(ref_arrays["bone_p"], axis=0),
+                               atol=1e-6)
+    assert meta["lesion"]["removed"]["count"] == int(mask.sum())

@@ -419,7 +419,8 @@ def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, st
     """With collisions on: the boundary of hole 0's free space F (the faces between F's
     cells and bone or the cup; none on the field's box, beyond which lies bone), world
     vertices [m] and triangles, rebuilt from the recorded scenario's lesion and mask as the
-    run's fixture was. Returns (meta or None, why not shown or None)."""
+    run's fixture was (a sweep's lesion: its ``lesion.npz``). Returns (meta or None, why
+    not shown or None)."""
     scenario = data.scenario
     if not scenario.settings.collision.enabled:
         return None, None
@@ -427,7 +428,18 @@ def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, st
     from ..simulation.freespace_run import free_space_of
 
     try:
-        lesion, mask = free_space_of(scenario)
+        if scenario.settings.collision.lesion is None and data.lesion is not None:
+            # A sweep: its lesion is the results' lesion.npz (affine voxel index -> mm).
+            from ..planning.lesion import Lesion, load_lesion
+
+            affine = np.array(data.lesion["affine"])
+            affine[:3] *= 1e-3
+            lesion = Lesion(data.lesion["mask"], affine, str(data.directory / "lesion.npz"))
+            c, opts = scenario.settings.collision, scenario.settings.lesion
+            mask = (load_lesion(c.free_space, frame=opts.frame, hole=scenario.hole(), voxel=opts.voxel,
+                                to_world=opts.to_world_mm) if c.free_space is not None else None)
+        else:
+            lesion, mask = free_space_of(scenario)
         space = FreeSpace(CollisionSettings.from_scenario(scenario), 0, scenario.hole(), lesion,
                           free_space=mask)
     except RcmSnakeError as err:  # e.g. the lesion moved since the run: the rest still shows
