@@ -24,9 +24,10 @@ which a sphere of radius ``a / sqrt(3)`` covers without gaps. The default
 ``a = 0.95 sqrt(3) r`` leaves 5 % for the voxel grid and tracking.
 
 **Components.** The admissible set can split (at a neck thinner than the cutter, or
-across separate parts of a lesion); every connected component is planned, largest first
-(:mod:`.sweep_lattice`), with its own layers (a full layer where it is thinner than the
-spacing).
+across separate parts of a lesion); every connected component is planned, the one that
+can cut most of the lesion first (:mod:`.sweep_components`), with its own layers (a full
+layer where it is thinner than the spacing; :mod:`.sweep_lattice`), and lanes at the
+set's own depths wherever the layers leave cuttable voxels uncut (:mod:`.sweep_cover`).
 
 **Order, links and transits** (:mod:`.sweep_order`, :mod:`.sweep_links`). In a component,
 layers from shallow to deep; in a layer the nearest lane next (closed lanes start where
@@ -58,6 +59,7 @@ from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
 from .sweep_components import Components, components
+from .sweep_cover import complete
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -266,8 +268,11 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     model = ThroughHoleModel.from_scenario(sc, setup.robot, hole, margins or Margins())
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
-    g = Admissible(field_, model, hole, inner, clearance)
-    parts = components(field_, g.reach, hole, inner)
+    g = Admissible(field_, model, hole, inner, clearance, bound=r - tol)
+    # Components and what each can cut are the cuttable set's (the over-cut bound without
+    # the plan's margin): a grid whose signed distances fall on the bound (1 mm voxels:
+    # 1.5 mm exactly) is cuttable, and sweep_cover's lanes may go there.
+    parts = components(field_, g.reach, hole, r - tol, r)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
@@ -283,14 +288,17 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     layered: list[tuple[int, list[list[_Piece]]]] = []
     info: dict[int, dict] = {}
     for label in range(1, parts.count + 1):
-        info[label] = {"label": label, "admissible_voxels": int(parts.sizes[label]), "lanes": 0,
-                       "skipped": 0, "reason": None}
+        info[label] = {"label": label, "admissible_voxels": int(parts.sizes[label]),
+                       "cuttable_voxels": int(parts.removable[label]), "lanes": 0, "skipped": 0,
+                       "reason": None}
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue
         layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin)
         if wanted is not None:
             layers = [kept for kept in (wanted.filter(p) for p in layers) if kept]
+        # What the lattice leaves uncut gets lanes at the set's own depths (sweep_cover).
+        layers = complete(layers, g, parts, label, hole, radius=r, a=a, todo=todo)
         if not layers:
             info[label]["reason"] = "no lane fits in it"
             continue
