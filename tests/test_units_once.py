@@ -46,6 +46,7 @@ ALLOWED = [
     ("planning/lesion_classes.py", "lo * 1e-3", "generated lesions: mm grid"),
     ("viz/viewer.py", '[f"target_{a}_mm"] for a in "xyz"]) * 1e-3', "trajectory.csv reader"),
     ("viz/viewer.py", 'cols["cable_mm"] * 1e-3', "trajectory.csv reader"),
+    ("viz/viewer.py", '"points": rows[:, 3:6] * 1e-3, "clearance": rows[:, 7] * 1e-3', "body.csv reader"),
     ("viz/viewer.py", '[f"tip_{a}_mm"] for a in "xyz"]) * 1e-3', "trajectory.csv reader"),
     ("control/compiled.py", "rng.normal(size=7) * 1e-3", "self-test: random QP data, not a unit"),
 ]

@@ -429,12 +429,10 @@ def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, st
 
     try:
         if scenario.settings.collision.lesion is None and data.lesion is not None:
-            # A sweep: its lesion is the results' lesion.npz (affine voxel index -> mm).
-            from ..planning.lesion import Lesion, load_lesion
+            # A sweep: its lesion is the results' lesion.npz (mask, world mm affine).
+            from ..planning.lesion import load_lesion
 
-            affine = np.array(data.lesion["affine"])
-            affine[:3] *= 1e-3
-            lesion = Lesion(data.lesion["mask"], affine, str(data.directory / "lesion.npz"))
+            lesion = load_lesion(data.directory / "lesion.npz", frame="world", hole=scenario.hole())
             c, opts = scenario.settings.collision, scenario.settings.lesion
             mask = (load_lesion(c.free_space, frame=opts.frame, hole=scenario.hole(), voxel=opts.voxel,
                                 to_world=opts.to_world_mm) if c.free_space is not None else None)
