@@ -197,7 +197,7 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     tolerance = scenario.settings.lesion.overcut_tolerance
     from .sweep_field import LesionField, cuttable_voxels
 
-    lesion_field = LesionField(lesion.mask, lesion.affine)
+    lesion_field = LesionField.of(lesion)
     inside = tuple(lesion.indices.T)
     robot = scenario.robot()
     st = scenario.settings

@@ -116,7 +116,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     labels, n_comp = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     parts, n_parts = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
     owner = np.zeros(mask.shape, dtype=np.int32)
-    if n_comp:
+    if n_comp == 1:
+        owner[:] = 1  # every lesion voxel is nearest to the one component
+    elif n_comp:
         nearest = ndimage.distance_transform_edt(
             labels == 0, sampling=field.spacing, return_indices=True, return_distances=False
         )
@@ -125,9 +127,14 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     owner[~np.isin(parts, with_adm)] = 0
     owner[~mask] = 0
 
+    firsts: dict[int, dict[int, int]] = {}  # per plan: its label -> the union's label
+
     def union_label(plan: SweepPlan, label: int) -> int:
-        where = np.argwhere(admissible_labels(plan) == label)
-        return int(labels[tuple(where[0])]) if where.size else 0
+        if id(plan) not in firsts:
+            flat = admissible_labels(plan).reshape(-1)
+            own, at = np.unique(flat, return_index=True)
+            firsts[id(plan)] = {int(k): int(labels.reshape(-1)[i]) for k, i in zip(own, at) if k}
+        return firsts[id(plan)].get(int(label), 0)
 
     reasons: dict[int, list[str]] = {}
     for s in segments:
@@ -182,8 +189,8 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
             transits.append(
                 {
                     "hole_index": p.hole_index,
-                    "from": union_label_of(p, t["from"], labels),
-                    "to": union_label_of(p, t["to"], labels),
+                    "from": union_label(p, t["from"]) or None if t["from"] else None,
+                    "to": union_label(p, t["to"]) or None if t["to"] else None,
                     "length_mm": t["length"] * 1e3,
                     "ticks": ticks,
                 }
@@ -281,13 +288,6 @@ def admissible_labels(plan: SweepPlan) -> np.ndarray:
         raise InputError(f"the plan of hole {plan.hole_index} has no admissible grid (a sweep "
                          "result's plans drop it): give the plan that plan_sweep returned")
     return plan.admissible.labels
-
-
-def union_label_of(plan: SweepPlan, label: int, labels: np.ndarray) -> int | None:
-    if not label:
-        return None
-    where = np.argwhere(admissible_labels(plan) == label)
-    return int(labels[tuple(where[0])]) if where.size else None
 
 
 def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
