@@ -712,9 +712,14 @@ class FixtureKernel:
     """
 
     capacity: cython.int
+    args: tuple
 
     def __init__(self, capacity: int = 0) -> None:
         self.capacity = capacity
+        self.args = (capacity,)
+
+    def __reduce__(self):  # pickled (and copied) as its constructor's arguments
+        return (type(self), self.args)
 
     @property
     def rows(self) -> int:
@@ -739,6 +744,7 @@ class PythonFixture(FixtureKernel):
     ctx: object
 
     def __init__(self, fixture: object, ctx: object) -> None:
+        self.args = (fixture, ctx)
         self.capacity = 0
         self.fixture = fixture
         self.ctx = ctx
@@ -814,6 +820,7 @@ class RcmKernel(FixtureKernel):
     cs: cython.double[:, ::1]
 
     def __init__(self, point, radius: float, apothem: float, cos_sin: np.ndarray) -> None:
+        self.args = (point, radius, apothem, cos_sin)
         self.capacity = cos_sin.shape[0]
         self.p = [float(point[0]), float(point[1]), float(point[2])]
         self.radius = radius
@@ -882,6 +889,7 @@ class InsertionKernel(FixtureKernel):
     m: cython.double
 
     def __init__(self, point, min_depth: float, max_depth: float, safety_margin: float) -> None:
+        self.args = (point, min_depth, max_depth, safety_margin)
         self.capacity = 2
         self.p = [float(point[0]), float(point[1]), float(point[2])]
         self.lo = min_depth
@@ -922,6 +930,7 @@ class JointBoxKernel(FixtureKernel):
     hi: cython.double[7]
 
     def __init__(self, lo, hi) -> None:
+        self.args = (lo, hi)
         self.capacity = 0
         self.lo = [float(v) for v in lo]
         self.hi = [float(v) for v in hi]
@@ -959,6 +968,7 @@ class SpeedBoxKernel(FixtureKernel):
     speeds: cython.double[7]
 
     def __init__(self, speeds) -> None:
+        self.args = (speeds,)
         self.capacity = 0
         self.speeds = [float(v) for v in speeds]
 
@@ -987,6 +997,7 @@ class ConeKernel(FixtureKernel):
     max_angle: cython.double
 
     def __init__(self, hole_axis, cos_limit: float, max_angle: float) -> None:
+        self.args = (hole_axis, cos_limit, max_angle)
         self.capacity = 1
         self.u = [float(hole_axis[0]), float(hole_axis[1]), float(hole_axis[2])]
         self.cos_limit = cos_limit
@@ -1022,6 +1033,7 @@ class PlaneKernel(FixtureKernel):
     body: cython.int
 
     def __init__(self, normal, point, safety_margin: float, body: int) -> None:
+        self.args = (normal, point, safety_margin, body)
         self.capacity = 1
         self.n = [float(normal[0]), float(normal[1]), float(normal[2])]
         self.p = [float(point[0]), float(point[1]), float(point[2])]
@@ -1077,6 +1089,11 @@ def block(kernel: FixtureKernel, st: RobotState, dt: float):
 class TaskKernel:
     """A secondary task's residual rows ``R dq ~= s`` (at most 7 rows)."""
 
+    args: tuple
+
+    def __reduce__(self):  # pickled (and copied) as its constructor's arguments
+        return (type(self), self.args)
+
     @cython.ccall
     def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
                  ) -> cython.int:
@@ -1090,6 +1107,7 @@ class PythonTask(TaskKernel):
     task: object
 
     def __init__(self, task: object) -> None:
+        self.args = (task,)
         self.task = task
 
     @cython.ccall
@@ -1118,6 +1136,7 @@ class CenteringKernel(TaskKernel):
     gain: cython.double
 
     def __init__(self, point, gain: float) -> None:
+        self.args = (point, gain)
         self.p = [float(point[0]), float(point[1]), float(point[2])]
         self.gain = gain
 
@@ -1142,6 +1161,7 @@ class PostureKernel(TaskKernel):
     w: cython.double[7]
 
     def __init__(self, task: object, weights) -> None:
+        self.args = (task, weights)
         self.task = task
         self.w = [float(v) for v in weights]
 
@@ -1311,6 +1331,21 @@ class Step:
         self.snapshot = snapshot
         self.steps = 0
         self.busy = 0
+
+    @property
+    def fixture_kernels(self) -> tuple:
+        """The kernel of each fixture, in order (PythonFixture: its Python methods)."""
+        return tuple(self.kernels)
+
+    @property
+    def task_kernels(self) -> tuple:
+        """The kernel of each task, in order (PythonTask: its Python residual)."""
+        return tuple(self.tasks)
+
+    @property
+    def rows(self) -> int:
+        """How many rows the step's buffers hold."""
+        return self.G.shape[0]
 
     @property
     def compiled_steps(self) -> int:
