@@ -79,7 +79,7 @@ class CompiledStepResult(StepResult):
     controller as it was at the step)."""
 
     @property
-    def problem(self):  # type: ignore[override]
+    def problem(self):
         d = self.__dict__
         lazy = d.get("_lazy")
         if lazy is not None:

@@ -1,3 +1,6 @@
+# mypy: ignore-errors
+# (Cython pure-Python mode: the annotations here are C types -- cython.double, typed
+# memoryviews -- that Cython checks when it compiles this file; mypy does not read them.)
 """The control step's arithmetic, written once: kinematics, fixture rows and margins, the
 objective, and the common case of a step.
 

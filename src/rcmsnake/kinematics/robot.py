@@ -152,6 +152,7 @@ class CoupledRobot(Frozen):
 def _robot_params(robot: CoupledRobot) -> _kernel.RobotParams:
     """The robot's parameters as the kernel's kinematics read them."""
     arm, sdm = robot.arm, robot.sdm
+    params: tuple[object, ...]
     if type(sdm) is SDMModel and len(sdm._hot.horner) <= 64:
         hot = sdm._hot
         kind, params = 0, (hot.inv_length, float(hot.n_minus_1), [w for w, _ in hot.horner],
