@@ -449,29 +449,89 @@ class RobotState:
     def q(self) -> np.ndarray:
         return self._array("q")
 
+    @q.setter
+    def q(self, value) -> None:
+        self._assign("q", value)
+
     @property
     def tip(self) -> np.ndarray:
         return self._array("tip")
+
+    @tip.setter
+    def tip(self, value) -> None:
+        self._assign("tip", value)
 
     @property
     def axis(self) -> np.ndarray:
         return self._array("axis")
 
+    @axis.setter
+    def axis(self, value) -> None:
+        self._assign("axis", value)
+
     @property
     def axis_point(self) -> np.ndarray:
         return self._array("axis_point")
+
+    @axis_point.setter
+    def axis_point(self, value) -> None:
+        self._assign("axis_point", value)
 
     @property
     def snake_base(self) -> np.ndarray:
         return self._array("snake_base")
 
+    @snake_base.setter
+    def snake_base(self, value) -> None:
+        self._assign("snake_base", value)
+
     @property
     def tip_jacobian(self) -> np.ndarray:
         return self._array("tip_jacobian")
 
+    @tip_jacobian.setter
+    def tip_jacobian(self, value) -> None:
+        self._assign("tip_jacobian", value)
+
     @property
     def arm_jacobian(self) -> np.ndarray:
         return self._array("arm_jacobian")
+
+    @arm_jacobian.setter
+    def arm_jacobian(self, value) -> None:
+        self._assign("arm_jacobian", value)
+
+    @cython.cfunc
+    def _assign(self, name: str, value) -> cython.int:
+        """A quantity set by hand (e.g. a plant's true tip): the kernels read it too; the
+        cached derived quantities and margins are dropped."""
+        v = np.array(value, dtype=float).ravel()
+        sizes = {"q": 7, "tip": 3, "axis": 3, "axis_point": 3, "snake_base": 3,
+                 "tip_jacobian": 21, "arm_jacobian": 36}
+        if v.shape[0] != sizes[name]:
+            raise ValueError(f"RobotState.{name} needs {sizes[name]} values, got {v.shape[0]}")
+        i: cython.int
+        for i in range(v.shape[0]):
+            x: cython.double = v[i]
+            if name == "q":
+                self.qv[i] = x
+            elif name == "tip":
+                self.tipv[i] = x
+            elif name == "axis":
+                self.rot[3 * i + 2] = x
+            elif name == "axis_point":
+                self.fp[i] = x
+            elif name == "snake_base":
+                self.sb[i] = x
+            elif name == "tip_jacobian":
+                self.tj[i] = x
+            else:  # arm_jacobian, row-major (6, 6): row r, joint j
+                self.cols[6 * (i % 6) + i // 6] = x
+        self.arrays = None
+        self.closest_ok = 0
+        self.mfix = None
+        self.margins = None
+        return 0
 
     @property
     def flange(self) -> np.ndarray:
