@@ -19,6 +19,7 @@ from .control.fixtures import (
     VirtualRCM,
     rcm_distance,
 )
+from .control.fixtures.freespace import FreeSpaceDistance, FreeSpaceFixture
 from .control.tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 from .errors import (
     CableRangeError,
@@ -71,6 +72,7 @@ from .simulation import (
     run_loop,
     run_simulation,
 )
+from .simulation.freespace_run import free_space_fixture
 from .simulation.sweep import SweepResult, run_sweep
 
 __version__ = "0.1.0"
@@ -96,4 +98,6 @@ __all__ = [
     "sweep", "write_reach", "write_simulation", "write_sweep",
     # collision-aware reach (the body in free space)
     "BodyModel", "CollisionReach", "CollisionSettings", "FreeSpace", "collision_reach",
+    # the free-space fixture (the body kept in F by the controller)
+    "FreeSpaceDistance", "FreeSpaceFixture", "free_space_fixture",
 ]

@@ -252,7 +252,8 @@ class CollisionGeometry:
     """``[collision]`` as given, SI: diameters, lengths and clearances [m] (the bores are the
     holes'); :class:`~rcmsnake.planning.freespace.CollisionSettings` derives the radii and
     checks that the body passes the bores. ``channel_depth`` None: derived from the lesion;
-    ``shaft_diameter`` None: the SDM's."""
+    ``shaft_diameter`` None: the SDM's. ``lesion``, ``free_space``: the files of a
+    ``simulate`` run's free space (None: not given)."""
 
     enabled: bool
     sdm_diameter: float
@@ -262,6 +263,8 @@ class CollisionGeometry:
     channel_clearance: float
     channel_depth: float | None
     cup_thickness: float
+    lesion: str | None = None
+    free_space: str | None = None
 
 
 @dataclass(frozen=True)
@@ -365,5 +368,6 @@ def settings_from_data(data: dict[str, Any]) -> ScenarioSettings:
             shaft_diameter=col["shaft_diameter_mm"] * MM if col["shaft_diameter_mm"] > 0 else None,
             body_in=col["body_in"], channel_clearance=col["channel_clearance_mm"] * MM,
             channel_depth=col["channel_depth_mm"] * MM if col["channel_depth_mm"] > 0 else None,
-            cup_thickness=col["cup_thickness_mm"] * MM),
+            cup_thickness=col["cup_thickness_mm"] * MM,
+            lesion=col["lesion"] or None, free_space=col["free_space"] or None),
     )
