@@ -73,6 +73,9 @@ from .sweep_lattice import (
     _runs,
     component_layers,
 )
+from .lesion import Lesion
+from .sweep_collision import register as register_bone
+from .sweep_collision import sweep_bone
 from .sweep_links import FreeSpace, Linker, TransitPlanner
 from .sweep_order import order_and_link
 from .sweep_path import JOINT_LIMIT_MARGIN, SPEED_HEADROOM, PathBuilder, time_scale
@@ -265,13 +268,20 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     model = ThroughHoleModel.from_scenario(sc, setup.robot, hole, margins or Margins())
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
+    bone = sweep_bone(scenario, lesion if isinstance(lesion, Lesion) else None, field_, hole_index, model,
+                      cutter_radius=r, inner=inner)  # [collision] on: cuts the cone to the bore
     g = Admissible(field_, model, hole, inner, clearance)
+    reach = g.reach
+    if bone is not None:  # shaft and body in F: cutter centres, cables and transits
+        g.reach = bone.restrict(reach)
+        free = bone.free if free is None else (lambda p, f=free: np.asarray(f(p), dtype=bool) & bone.free(p))
     parts = components(field_, g.reach, hole, inner)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
             f"{(r - tol) * 1e3:.2f} mm inside the lesion (cutter radius {r * 1e3:g} mm less the "
-            f"over-cut tolerance {tol * 1e3:g} mm) is reachable with the shaft through the hole")
+            f"over-cut tolerance {tol * 1e3:g} mm) is reachable with the shaft through the hole"
+            + (" and the shaft and the SDM's body in free space (blocked by bone)" if bone is not None else ""))
     centres_hole = hole.to_hole(field_.centres(parts.labels > 0))
     grid_step = min(2.5e-4, 0.5 * float(field_.spacing.min()))
     pad = 4 * grid_step + 0.5 * a
@@ -298,7 +308,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         raise UnreachableError(f"no part of the lesion can be swept through hole {hole_index}")
     builder = PathBuilder(model, setup.q0)
     linker = Linker(g, a)
-    transit = TransitPlanner(model, clearance, free, reach=g.reach)
+    transit = TransitPlanner(model, clearance, free, reach=reach)
     order = order_and_link(layered, g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1
@@ -316,9 +326,12 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
                     for sk in order.skipped)
     transits = tuple({"from": t.source, "to": t.target, "length": t.length, "first": t.first, "last": t.last}
                      for t in order.transits)
-    return SweepPlan(hole.to_world(path), q, times, kinds, hole_index, r, a, tol, v,
+    plan = SweepPlan(hole.to_world(path), q, times, kinds, hole_index, r, a, tol, v,
                      sum(len(layers) for _, layers in layered), order.lanes, len(order.skipped),
                      tuple(info[k] for k in sorted(info)), skipped, transits, linker.budget_hits, parts)
+    if bone is not None:
+        register_bone(plan, bone, reach)
+    return plan
 
 
 class _Wanted:

@@ -81,6 +81,9 @@ class ThroughHoleModel:
             arr.setflags(write=False)
         # reach_margin's table: every other cable (its max over cables moves by < 1 um)
         self._coarse = slice(None, None, 2) if samples > 300 else slice(None)
+        # (points (n, 3), score (n, K)) -> score: a further rule on the cable choice, e.g. the
+        # collision-free cables of a collision-aware sweep (planning/sweep_collision.py)
+        self.cable_score = None
 
     @classmethod
     def from_scenario(cls, scenario, robot: CoupledRobot, hole: HoleFrame,
@@ -153,6 +156,8 @@ class ThroughHoleModel:
                 score = (np.log(np.maximum(ms, 1e-12) / scale_s) + np.log(np.maximum(mp, 1e-12) / self.cone)
                          + 0.25 * np.log(mc / (self.cables[-1] - self.cables[0]))[None, :])
             score = np.where(margin >= 0.0, score, -np.inf)
+            if self.cable_score is not None:
+                score = self.cable_score(np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512], score)
             for j in range(score.shape[0]):
                 row = score[j]
                 if not np.isfinite(row.max()):

@@ -1,0 +1,300 @@
+"""Collision-aware sweeps: the cutter centres, configurations and transits that keep the
+shaft and the SDM's body in the free space F.
+
+This module's one job is the bone model of a sweep through one hole (:class:`SweepBone`),
+used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
+
+* **The branch.** The sweep's configurations are the outward branch of
+  :class:`~rcmsnake.planning.throughhole.ThroughHoleModel` (the bending plane holds the
+  hole axis and the tip; the roll follows the tip's azimuth): one configuration per cable,
+  the ``gamma = 0`` member of collision-aware reach's 2-D family
+  (:mod:`.collision_reach`), the one of least shaft tilt. Its cone is cut to the bore's
+  tilt limit (:meth:`~rcmsnake.planning.freespace.CollisionSettings.cup_tilt_limit`).
+* **The clearance of a configuration** (:meth:`SweepBone.clearance`): the least, over the
+  body's samples (kinematics/body.py: balls of the tube's radius on the constant-curvature
+  backbone, the rim of its end) and the shaft's balls (every 1 mm from the cup's outer
+  face to the snake base), of the distance to bone (F's distance field) less the sample's
+  required clearance. ``>= 0``: shaft and body in F.
+* **The admissible cutter centres** (:meth:`SweepBone.margin`): the reach margin of the
+  plan is cut by ``max over cables min(reach margin of the cable, clearance) - margin``
+  (the planner's margin against the interpolation, ``BONE_MARGIN``), tabulated on the
+  lesion's voxel grid near the cutter-centre region and interpolated trilinearly; and,
+  unless ``[collision] allow_bone_cut``, by the cutter sphere's distance to bone: its
+  centre keeps ``r + PLAN_MARGIN`` from bone, so the cutter never touches it.
+* **Each waypoint's cable** (:meth:`SweepBone.cable_score`, the hook of
+  :meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`): only cables
+  whose configuration is collision-free (clearance >= ``WAYPOINT_MARGIN``, every 4th of
+  the model's table) may be chosen, with a log-barrier on the clearance added to the
+  margins' score; a waypoint with none gets no cable, and its piece is refused (the plan
+  lists it with its reason).
+* **Transits** stay where a collision-free configuration exists (:meth:`SweepBone.free`,
+  the planner's ``free``); a component that no such transit reaches is left, blocked by
+  bone.
+
+``body_in = "cleared"`` (the growing cavity) is not built for sweeps: the planner refuses
+it with a one-line error.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..kinematics.body import BodyModel
+from .freespace import CollisionSettings, FreeSpace, _trilinear
+from .lesion import Lesion
+from .throughhole import ThroughHoleModel
+
+__all__ = ["BONE_MARGIN", "SweepBone", "bone_of", "sweep_bone"]
+
+BONE_MARGIN = 1.5e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
+WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (tracking)
+_SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
+_FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
+_CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
+_TABLE_STRIDE = 16  # every 16th for the table of the admissible set
+_TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
+_BONES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def bone_of(plan: object) -> SweepBone | None:
+    """The bone model a plan was made with (None: collisions off)."""
+    return _BONES.get(plan)
+
+
+def register(plan: object, bone: SweepBone, reach: Any) -> None:
+    """Keep ``bone`` for ``plan``, with the plan's reach margin without bone (the causes)."""
+    bone.reach_without_bone = reach
+    _BONES[plan] = bone
+
+
+class SweepBone:
+    """The bone model of a sweep through one hole (see the module doc).
+
+    Args:
+        settings: The collision geometry.
+        index: The hole's index.
+        model: The plan's through-hole model; its cone is cut to the bore's tilt limit and
+            its cable choice gets this model's hook.
+        lesion: The lesion (world frame, its grid is F's).
+        field: The plan's lesion field (the signed distance of the admissible set).
+        cutter_radius, inner: [m]; inner: the lesion margin of the admissible set.
+        allow_bone_cut: The cutter may touch bone (within the over-cut tolerance).
+    """
+
+    def __init__(self, settings: CollisionSettings, index: int, model: ThroughHoleModel, lesion: Lesion,
+                 field: Any, *, cutter_radius: float, inner: float, allow_bone_cut: bool = False,
+                 cell: float = 0.5e-3) -> None:
+        if settings.body_in != "lesion":
+            raise InputError(
+                f"collision-aware sweeps support [collision] body_in = \"lesion\" only, got "
+                f"{settings.body_in!r} (the growing-cavity sweep is not built)")
+        self.settings, self.index, self.model = settings, index, model
+        self.hole = model.hole
+        self.cutter_radius, self.inner, self.allow_bone_cut = cutter_radius, inner, bool(allow_bone_cut)
+        sdm = model.robot.sdm
+        self.body = BodyModel(sdm, settings.sdm_radius, nominal_length=settings.sdm_length)
+        lo, hi = sdm.cable_range
+        far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
+        self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far)
+        self.cup_limit = settings.cup_tilt_limit(index)
+        self.tip_cone = model.cone
+        model.cone = min(model.cone, self.cup_limit)  # the bore's tilt limit
+        self.face = self.space.half_thickness
+        self.shaft_radius = settings.shaft_radius
+        self.n_shaft = int(math.ceil((model.max_depth - self.face) / _SHAFT_SPACING)) + 1
+        pts, clear = self.body.samples_from_tips(model.xb, model.zb)
+        self._body_pts, self._body_clear = pts, clear  # (K, S, 3) snake-base frame, (S,)
+        self._sub = np.zeros(len(model.cables), dtype=bool)
+        self._sub[::_CABLE_STRIDE] = True
+        self._sub[-1] = True
+        # The table of the admissible margin, on the lesion field's grid.
+        self.field = field
+        self._table = self._tabulate()
+        model.cable_score = self.cable_score
+
+    # -- configurations ----------------------------------------------------------------
+    def clearance(self, points_hole: np.ndarray, cable_rows: np.ndarray, floor: object = -np.inf) -> np.ndarray:
+        """Clearance [m] (>= 0: in F) of the outward-branch configurations putting the tip
+        at ``points_hole`` (N, 3) with the model's cables ``cable_rows`` (N,) (indices into
+        ``model.cables``); NaN where the cable cannot reach the point. A configuration
+        whose first samples (snake base, last ball, rim, three shaft balls) already fall
+        below ``floor`` (scalar or (N,)) gets their value, an upper bound below ``floor``."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        j = np.asarray(cable_rows, dtype=np.intp).reshape(-1)
+        floor = np.broadcast_to(np.asarray(floor, dtype=float), (p.shape[0],))
+        out = np.full(p.shape[0], np.nan)
+        if p.shape[0] == 0:
+            return out
+        rho = np.linalg.norm(p, axis=1)
+        theta = np.arccos(np.clip(p[:, 2] / np.maximum(rho, 1e-12), -1.0, 1.0))
+        phi = np.arctan2(p[:, 1], p[:, 0])
+        xb, zb = self.model.xb[j], self.model.zb[j]
+        q2 = rho * rho - xb * xb
+        ok = q2 > 0
+        length = np.sqrt(np.maximum(q2, 0.0))
+        s = length - zb
+        psi = theta - np.arctan2(xb, length)
+        az = np.column_stack((np.cos(phi), np.sin(phi), np.zeros_like(phi)))
+        zhat = np.array([0.0, 0.0, 1.0])
+        d = np.sin(psi)[:, None] * az + np.cos(psi)[:, None] * zhat
+        e = np.cos(psi)[:, None] * az - np.sin(psi)[:, None] * zhat
+        y = np.cross(d, e)
+        worst = np.full(p.shape[0], np.inf)
+        bp = self._body_pts
+        balls, n_body = self.body.balls, bp.shape[1]
+        # Stage 1: the samples that fail most often; stage 2: the rest, for the survivors.
+        first_body = np.array(sorted({0, balls // 2, balls - 1, *range(balls, n_body, 2)}))
+        rest_body = np.setdiff1d(np.arange(n_body), first_body)
+        first_shaft = np.array([0.3, 0.6, 0.9])
+        rest_shaft = np.linspace(0.0, 1.0, self.n_shaft)
+        live = np.flatnonzero(ok)
+        for gb, gs in ((first_body, first_shaft), (rest_body, rest_shaft)):
+            if live.size == 0:
+                break
+            b = bp[j[live]][:, gb]  # (n, G, 3)
+            pts = ((s[live, None] + b[..., 2])[..., None] * d[live, None] + b[..., 0:1] * e[live, None]
+                   + b[..., 1:2] * y[live, None])
+            c = np.min(self.space.clearance(pts) - self._body_clear[gb][None, :], axis=1)
+            t = self.face + (s[live, None] - self.face) * gs[None, :]
+            c = np.minimum(c, np.min(self.space.clearance(t[..., None] * d[live, None]) - self.shaft_radius,
+                                     axis=1))
+            worst[live] = np.minimum(worst[live], c)
+            live = live[worst[live] >= floor[live]]
+        out[ok] = worst[ok]
+        return out
+
+    def cable_score(self, points_hole: np.ndarray, score: np.ndarray, per_round: int = 4,
+                    wanted: int = 3) -> np.ndarray:
+        """The hook of ``choose_cables``: ``score`` (n, K) of the margins per point and cable
+        of the model's table -> the score with collision. The checked cables (every
+        ``_CABLE_STRIDE``-th) are tried in the order of their score, ``per_round`` per
+        point at a time, until ``wanted`` are clear of bone (clearance >= WAYPOINT_MARGIN):
+        those keep their score plus a log-barrier on the clearance, every other cable gets
+        -inf (a point with none: no cable)."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        out = np.full(score.shape, -np.inf)
+        masked = np.where(self._sub[None, :], score, -np.inf)
+        order = np.argsort(-masked, axis=1, kind="stable")
+        n_cand = np.count_nonzero(np.isfinite(masked), axis=1)
+        found = np.zeros(p.shape[0], dtype=np.intp)
+        scale = self.settings.channel_clearance or 1e-3
+        for r0 in range(0, int(n_cand.max(initial=0)), per_round):
+            act = np.flatnonzero((found < wanted) & (n_cand > r0))
+            if act.size == 0:
+                break
+            ranks = np.arange(r0, r0 + per_round)
+            i = np.repeat(act, per_round)
+            rk = np.tile(ranks, act.size)
+            keep = rk < n_cand[i]
+            i, rk = i[keep], rk[keep]
+            k = order[i, rk]
+            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
+            good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
+            out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
+                np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
+            np.add.at(found, i[good], 1)
+        return out
+
+    def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
+                       chunk: int = 4096) -> np.ndarray:
+        """A lower bound of max over cables (every ``stride``-th) of
+        min(the cable's reach margin, its clearance) [m] per point (N,), exact below
+        ``_TABLE_CAP`` (the search stops at a cable that reaches it); -inf where no cable
+        reaches. Cables are tried in the order of their reach margin; one whose margin
+        cannot beat the best so far is skipped."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        rows = np.arange(len(self.model.cables))[::stride]
+        out = np.full(p.shape[0], -np.inf)
+        rho = np.linalg.norm(p, axis=1)
+        theta = np.arccos(np.clip(p[:, 2] / np.maximum(rho, 1e-12), -1.0, 1.0))
+        for a in range(0, p.shape[0], chunk):
+            sl = slice(a, a + chunk)
+            reach = self.model._table(rho[sl], theta[sl], slice(None, None, stride))[2]  # (n, K) per cable
+            order = np.argsort(-reach, axis=1, kind="stable")
+            best = np.full(reach.shape[0], -np.inf)
+            ar = np.arange(reach.shape[0])
+            for r in range(len(rows)):
+                k = order[:, r]
+                rv = reach[ar, k]
+                act = np.flatnonzero((rv > np.maximum(best, _FLOOR)) & (best < _TABLE_CAP))
+                if act.size == 0:
+                    break
+                c = self.clearance(p[sl][act], rows[k[act]], floor=np.maximum(best[act], _FLOOR))
+                v = np.minimum(rv[act], np.where(np.isfinite(c), c, -np.inf))
+                best[act] = np.maximum(best[act], v)
+            out[sl] = best
+        return out
+
+    def _tabulate(self) -> np.ndarray:
+        """The best clearance on the lesion field's voxel centres near the cutter-centre
+        region (lesion margin >= inner - 2 voxels), ``_FLOOR`` elsewhere."""
+        f = self.field
+        near = f.sdf >= self.inner - 2.0 * float(f.spacing.max())
+        table = np.full(f.sdf.shape, _FLOOR)
+        if near.any():
+            centres = self.hole.to_hole(f.centres(near))
+            v = self.best_clearance(centres)
+            table[near] = np.maximum(v, _FLOOR)
+        return table
+
+    # -- the planner's sets ----------------------------------------------------------------
+    def tabulated(self, points_hole: np.ndarray) -> np.ndarray:
+        """The tabulated best clearance [m] at hole-frame points (trilinear)."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        idx = self.field.index(self.hole.to_world(p))
+        return _trilinear(self._table, idx, outside=_FLOOR)
+
+    def margin(self, points_hole: np.ndarray) -> np.ndarray:
+        """The admissible set's bone term [m] (>= 0: a cutter centre the plan may use)."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        out = self.tabulated(p) - BONE_MARGIN
+        if not self.allow_bone_cut:
+            from .sweep import PLAN_MARGIN
+
+            out = np.minimum(out, self.space.clearance(p) - self.cutter_radius - PLAN_MARGIN)
+        return out
+
+    def restrict(self, reach):
+        """The plan's reach margin cut by :meth:`margin` (hole-frame points -> [m])."""
+        def restricted(points_hole: np.ndarray) -> np.ndarray:
+            p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+            out = np.asarray(reach(p), dtype=float).copy()
+            ok = out >= 0.0
+            if ok.any():
+                out[ok] = np.minimum(out[ok], self.margin(p[ok]))
+            return out
+        return restricted
+
+    def free(self, points_hole: np.ndarray) -> np.ndarray:
+        """Where a transit's tip may go (hole frame (N, 3) -> bool): a collision-free
+        configuration exists there (the table, with its margin)."""
+        return self.tabulated(points_hole) >= BONE_MARGIN
+
+    def admissible_without_bone(self, reach) -> np.ndarray:
+        """Lesion-grid mask of the cutter centres admissible with the bore's tilt but no bone."""
+        f = self.field
+        adm = f.sdf >= self.inner
+        if adm.any():
+            idx = np.argwhere(adm)
+            ok = np.asarray(reach(self.hole.to_hole(f.centres(adm)))) >= 0.0
+            adm[tuple(idx[~ok].T)] = False
+        return adm
+
+
+def sweep_bone(scenario: Any, lesion: Lesion | None, field: Any, hole_index: int, model: ThroughHoleModel, *,
+               cutter_radius: float, inner: float) -> SweepBone | None:
+    """The bone model of a plan through ``hole_index`` when the scenario's ``[collision]``
+    is enabled, else None. F's grid is the lesion's (None: the field's mask and affine)."""
+    c = scenario.data["collision"]
+    if not c["enabled"]:
+        return None
+    settings = CollisionSettings.from_scenario(scenario)
+    if lesion is None:
+        lesion = Lesion(np.asarray(field.mask), field.affine, "lesion")
+    return SweepBone(settings, hole_index, model, lesion, field, cutter_radius=cutter_radius, inner=inner,
+                     allow_bone_cut=bool(c.get("allow_bone_cut", False)))
