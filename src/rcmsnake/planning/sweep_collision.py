@@ -70,6 +70,14 @@ def register(plan: object, bone: SweepBone, reach: Any) -> None:
     """Keep ``bone`` for ``plan``, with the plan's reach margin without bone (the causes)."""
     bone.reach_without_bone = reach
     _BONES[plan] = bone
+    # The planner's reasons, said with the bone model's cause.
+    words = {"no transit reaches it inside the reach":
+             "blocked by bone: no transit reaches it with the shaft and the SDM's body in free space",
+             "a waypoint is out of reach":
+             "blocked by bone: a waypoint has no cable that keeps the shaft and the SDM's body in free space"}
+    for entry in (*getattr(plan, "components", ()), *getattr(plan, "skipped", ())):
+        if entry.get("reason") in words:
+            entry["reason"] = words[entry["reason"]]
 
 
 class SweepBone:

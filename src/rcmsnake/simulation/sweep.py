@@ -51,6 +51,7 @@ from .loop import build_run, run_loop, run_metrics, standard_recorders, with_par
 from .plants import Plant
 from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord
 from .sensing import Sensor
+from .sweep_collision import BodyTicks, collision_coverage
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
 __all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes",
@@ -346,6 +347,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     runs = [_segment_run(scenario, plan, plant, sensors) for plan in plans]
     segments, offset = [], 0.0
     log = SweepLog(loop._SAMPLE_LIMIT)
+    body = BodyTicks() if scenario.data["collision"]["enabled"] else None  # the bone check's ticks
+    recorders = (*recorders, body) if body is not None else tuple(recorders)
     for plan, (sc, run) in zip(plans, runs):
         tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
         for rec in (log, *recorders):
@@ -361,6 +364,10 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
         offset += run.ticks * run.controller.dt
     reporter.phase("coverage", "swept volume of the true tip")
     rep = coverage_report(scenario, lesion, field, report, segments)
+    if body is not None:
+        bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body)
+        if bone is not None:
+            rep.coverage["collision"] = bone
     metrics = dict(segments[0].metrics)
     metrics["path_kind"] = "sweep"
     for key in ("ticks", "duration_s", "infeasible_ticks", "rcm_exceeded_ticks"):

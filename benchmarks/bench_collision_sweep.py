@@ -1,0 +1,100 @@
+"""Collision-aware sweeps on the example lesion and the lesion-class cohort: the published
+baselines table of the README.
+
+    .venv/bin/python benchmarks/bench_collision_sweep.py                  # example + every class
+    .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,blob --no-example
+
+Every lesion goes through hole 0 of the default scenario with ``[collision] enabled``
+(``body_in = "lesion"``, the bone not to be cut): the channel is drilled along hole 0's
+axis, so a lesion the axis misses is reached by nothing (a row says so). The classes are
+those of ``benchmarks/bench_sweep.py`` at its sizes (seed 7, 0.5 mm voxels); the example
+is ``examples/lesion_lobed.stl`` (10 mL). Per lesion: the tip-only reach (cutter), the
+collision-aware reach of the SDM and of the rigid tool (the 2-D family of
+configurations, planning/collision_reach.py), what the sweep's branch can cut with shaft
+and body in F (collision-free cuttable), what the true tip removed, their ratio, the bone
+cut and the body's largest penetration into bone over every executed tick. Targets (issue
+17): achieved / collision-free cuttable >= 0.95 median; bone_cut_mm3 = 0; no body sample
+beyond 0.05 mm into bone. Times are wall times of ``run_sweep`` on this shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_sweep import SCALES  # noqa: E402
+
+from rcmsnake.errors import UnreachableError  # noqa: E402
+from rcmsnake.planning.lesion import load_lesion  # noqa: E402
+from rcmsnake.planning.lesion_classes import LESION_CLASSES, class_lesion  # noqa: E402
+from rcmsnake.scenario.schema import load_scenario  # noqa: E402
+from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "lesion_lobed.stl"
+
+
+def pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--classes", help=f"comma-separated, of {', '.join(LESION_CLASSES)}")
+    parser.add_argument("--no-example", action="store_true", help="skip the example lesion")
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args()
+    names = args.classes.split(",") if args.classes else list(LESION_CLASSES)
+    sc = load_scenario().with_overrides(collision={"enabled": True})
+    opts = sc.data["lesion"]
+    margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"]) * 1e-3 + 2 * opts["voxel_mm"] * 1e-3
+    lesions = []
+    if not args.no_example:
+        lesions.append(("example", lambda: load_lesion(EXAMPLE, hole=sc.hole(), voxel=0.5e-3, margin=margin)))
+    for name in names:
+        lesions.append((name, lambda n=name: class_lesion(n, sc.hole(), seed=args.seed, scale=SCALES[n],
+                                                          voxel_mm=0.5)))
+    head = ("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
+            "collision-free cuttable | achieved | achieved / collision-free cuttable | bone cut [mm³] | "
+            "body penetration max [mm] | ticks | time [s] |")
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1), flush=True)
+    ratios, bone, pen = [], [], []
+    for name, make in lesions:
+        lesion = make()
+        t0 = time.perf_counter()
+        try:
+            res = run_sweep(sc, lesion, hole=0)
+        except UnreachableError as err:
+            print(f"| {name} | {lesion.volume * 1e6:.2f} | — | 0 | 0 | 0 | 0 | — | 0 | — | 0 | "
+                  f"{time.perf_counter() - t0:.1f} |  ({str(err)[:120]})", flush=True)
+            continue
+        dt = time.perf_counter() - t0
+        c = res.coverage
+        b = c["collision"]
+        r = b["achieved_over_collision_free_cuttable"]
+        if r is not None:
+            ratios.append(r)
+        bone.append(b["bone_cut_mm3"])
+        pen.append(b["body_penetration_max_mm"] or 0.0)
+        print(f"| {name} | {c['lesion_volume_ml']:.2f} | {pct(c['reachable_fraction'])} | "
+              f"{pct(b['collision_free_reachable_fraction'])} | {pct(b['collision_free_rigid_reachable_fraction'])} | "
+              f"{pct(b['collision_free_cuttable_fraction'])} | {pct(c['achieved_fraction'])} | "
+              f"{'—' if r is None else f'{r:.3f}'} | {b['bone_cut_mm3']:.1f} | "
+              f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |", flush=True)
+    if ratios:
+        print(f"\nachieved / collision-free cuttable: median {statistics.median(ratios):.3f}, "
+              f"worst {min(ratios):.3f} over {len(ratios)} runs (target: median >= 0.95); "
+              f"bone cut max {max(bone):.1f} mm³ (target 0); body penetration max {max(pen):.3f} mm "
+              f"(target <= 0.05)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""What a collision-aware sweep did to bone, checked from the executed ticks.
+
+This module's one job is the bone part of a sweep's ``coverage.json`` (the ``collision``
+block, :func:`collision_coverage`), from the plans' bone models
+(:mod:`rcmsnake.planning.sweep_collision`) and the plant's **true** configuration of every
+executed tick (:class:`BodyTicks`, a recorder):
+
+* **the body check**: every tick's shaft and SDM body, from the true configuration by the
+  one body model (kinematics/body.py: balls of the tube's radius on the constant-curvature
+  backbone, the rim of its end; the shaft's balls every 1 mm from the cup's outer face to
+  the snake base), against F's distance field; and the shaft in the bore (its axis at the
+  cup's two faces plus its elliptic half-width within the bore's radius). The largest
+  penetration over all ticks and samples is ``body_penetration_max_mm`` (0: none);
+* **the cutter and bone**: ``bone_cut_mm3``, the voxels (the sweep's padded grid) swept by
+  the cutter sphere on the true tip with the cutter on whose centres lie outside F, and
+  ``bone_contact_max_mm``, the deepest the cutter sphere reached into bone on any cutting
+  tick (the distance field; <= 0: it kept that far away);
+* **the volume left, by cause**, for the lesion voxels not removed, as successive rules:
+  ``out_of_workspace`` (not cuttable tip-only), ``blocked_by_cup`` (not cuttable within the
+  bore's tilt limit), ``blocked_by_bone`` (not cuttable with the shaft and body in F, and
+  the cutter off bone unless ``allow_bone_cut``), ``not_cut`` (collision-free cuttable but
+  not removed); with ``collision_free_cuttable_fraction`` and
+  ``achieved_over_collision_free_cuttable``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..planning.sweep_collision import bone_of
+
+__all__ = ["BodyTicks", "body_penetration", "collision_coverage"]
+
+_ML = 1e6
+_SHAFT_SPACING = 1e-3  # [m]
+
+
+class BodyTicks:
+    """A recorder keeping the true configuration (7,) of every tick, per segment."""
+
+    def __init__(self) -> None:
+        self.segments: list[tuple[int, list[np.ndarray]]] = []
+
+    def segment(self, offset: float, hole: int, tips: object) -> BodyTicks:
+        self.segments.append((int(hole), []))
+        return self
+
+    def record(self, rec: Any) -> None:
+        if not self.segments:
+            self.segments.append((-1, []))
+        self.segments[-1][1].append(np.array(rec.true_state.q, dtype=float))
+
+    def close(self) -> None:
+        pass
+
+    def arrays(self) -> list[np.ndarray]:
+        return [np.array(qs).reshape(-1, 7) for _, qs in self.segments]
+
+
+def body_penetration(bone: Any, robot: Any, qs: np.ndarray, chunk: int = 2048) -> dict[str, Any]:
+    """The largest penetration [m] into bone of the body, the shaft (from the cup's outer
+    face) and the shaft in the bore, over configurations ``qs`` (M, 7), and the ticks with
+    any beyond 0.05 mm."""
+    qs = np.asarray(qs, dtype=float).reshape(-1, 7)
+    hole, space, body = bone.hole, bone.space, bone.body
+    out = {"body": -math.inf, "shaft": -math.inf, "bore": -math.inf}
+    bad = 0
+    if qs.shape[0] == 0:
+        return {**out, "ticks_beyond_0.05mm": 0, "ticks": 0}
+    rot_h = hole.rotation.T  # world -> hole
+    face, rs, rb = space.half_thickness, bone.shaft_radius, space.bore_radius
+    tips = np.array([robot.sdm.tip(float(c)) for c in qs[:, 6]])
+    pts_b, need = body.samples_from_tips(tips[:, 0], tips[:, 2])  # (M, S, 3) snake-base frame
+    poses = np.array([robot.snake_base_pose(q) for q in qs])
+    rot = np.einsum("ij,mjk->mik", rot_h, poses[:, :3, :3])  # snake base in the hole frame
+    org = (poses[:, :3, 3] - hole.origin) @ rot_h.T
+    n_shaft = int(math.ceil(0.3 / _SHAFT_SPACING))
+    for a in range(0, qs.shape[0], chunk):
+        sl = slice(a, a + chunk)
+        r, o = rot[sl], org[sl]
+        pts = np.einsum("mij,msj->msi", r, pts_b[sl]) + o[:, None, :]
+        pen_body = np.max(need[None, :] - space.clearance(pts), axis=1)
+        d = r[:, :, 2]  # shaft direction (hole frame)
+        # Shaft balls from the snake base back to the cup's outer face, every 1 mm.
+        length = np.maximum((o[:, 2] - face) / np.maximum(d[:, 2], 1e-9), 0.0)
+        t = np.minimum(np.arange(n_shaft)[None, :] * _SHAFT_SPACING, length[:, None])
+        sp = o[:, None, :] - t[..., None] * d[:, None, :]
+        pen_shaft = np.max(rs - space.clearance(sp), axis=1)
+        # In the bore: the axis at z = +-t/2, plus the shaft's elliptic half-width.
+        pen_bore = np.full(r.shape[0], -math.inf)
+        for z in (-face, face):
+            s = (o[:, 2] - z) / np.maximum(d[:, 2], 1e-9)
+            at = o - s[:, None] * d
+            half = rs / np.maximum(d[:, 2], 1e-9)
+            pen_bore = np.maximum(pen_bore, np.hypot(at[:, 0], at[:, 1]) + half - rb)
+        out["body"] = max(out["body"], float(pen_body.max()))
+        out["shaft"] = max(out["shaft"], float(pen_shaft.max()))
+        out["bore"] = max(out["bore"], float(pen_bore.max()))
+        worst = np.maximum(np.maximum(pen_body, pen_shaft), pen_bore)
+        bad += int(np.count_nonzero(worst > 5e-5))
+    return {**out, "ticks_beyond_0.05mm": bad, "ticks": int(qs.shape[0])}
+
+
+def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list, removed: np.ndarray,
+                       ticks: BodyTicks | None) -> dict[str, Any] | None:
+    """The ``collision`` block of ``coverage.json`` (see the module doc); None when the
+    plans were made without collisions."""
+    from scipy.spatial import cKDTree
+
+    bones = [bone_of(s.plan) for s in segments]
+    if not bones or any(b is None for b in bones):
+        return None
+    mask = lesion.mask
+    count = max(1, int(np.count_nonzero(mask)))
+    vox = lesion.voxel_volume
+    r = segments[0].plan.cutter_radius
+    inside = tuple(lesion.indices.T)
+    centres = field.centres(mask)
+    tip_cut = np.zeros(mask.shape, dtype=bool)
+    cup_cut = np.zeros(mask.shape, dtype=bool)
+    free_cut = np.zeros(mask.shape, dtype=bool)
+
+    def within(adm: np.ndarray) -> np.ndarray:
+        out = np.zeros(mask.shape, dtype=bool)
+        if adm.any():
+            d, _ = cKDTree(field.centres(adm)).query(centres, distance_upper_bound=r * (1 + 1e-9))
+            out[mask] = np.isfinite(d)
+        return out
+
+    for s, b in zip(segments, bones):
+        tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
+        cup_cut |= within(b.admissible_without_bone(b.reach_without_bone))
+        free_cut |= within(s.plan.admissible.labels > 0)
+    cup_cut &= tip_cut
+    free_cut &= cup_cut
+    achieved = np.isfinite(removed) & mask
+    left = mask & ~achieved
+    causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
+              "blocked_by_bone": left & cup_cut & ~free_cut, "not_cut": left & free_cut}
+    # The cutter and bone: swept voxels outside every used hole's F; the deepest contact.
+    swept = np.isfinite(removed)
+    world = field.centres(swept)
+    in_f = np.zeros(world.shape[0], dtype=bool)
+    for b in bones:
+        in_f |= b.space.contains(b.hole.to_hole(world))
+    bone_cut = int(np.count_nonzero(~in_f)) * vox * 1e9
+    contact = -math.inf
+    for s, b in zip(segments, bones):
+        tips = s.tips[1:][s.cut] if s.tips.shape[0] > 1 else np.zeros((0, 3))
+        if tips.shape[0]:
+            contact = max(contact, float(np.max(r - b.space.clearance(b.hole.to_hole(tips)))))
+    # Every executed tick's body and shaft against F.
+    check = {"body": -math.inf, "shaft": -math.inf, "bore": -math.inf, "ticks_beyond_0.05mm": 0, "ticks": 0}
+    if ticks is not None:
+        for s, b, qs in zip(segments, bones, ticks.arrays()):
+            robot = scenario.through_hole(s.plan.hole_index).build().robot
+            one = body_penetration(b, robot, qs)
+            for k in ("body", "shaft", "bore"):
+                check[k] = max(check[k], one[k])
+            check["ticks_beyond_0.05mm"] += one["ticks_beyond_0.05mm"]
+            check["ticks"] += one["ticks"]
+    reach_free = rigid_free = None
+    if getattr(report, "collision", None) is not None:  # the 2-D family of collision-aware reach
+        used = {s.plan.hole_index for s in segments}
+        any_, rig = np.zeros(count, dtype=bool), np.zeros(count, dtype=bool)
+        for h in report.collision.holes:
+            if h.index in used:
+                any_ |= h.reachable
+                rig |= h.rigid_reachable
+        reach_free, rigid_free = float(any_.mean()), float(rig.mean())
+    n_free = int(np.count_nonzero(free_cut))
+    n_ach = int(np.count_nonzero(achieved))
+    settings = bones[0].settings
+
+    def mm(v: float) -> float | None:
+        return None if not math.isfinite(v) else v * 1e3
+
+    worst = max(check["body"], check["shaft"], check["bore"])
+    return {
+        "body_in": settings.body_in,
+        "allow_bone_cut": bones[0].allow_bone_cut,
+        "bone_cut_mm3": bone_cut,
+        "bone_contact_max_mm": mm(contact),
+        "collision_free_reachable_fraction": reach_free,
+        "collision_free_rigid_reachable_fraction": rigid_free,
+        "collision_free_cuttable_fraction": n_free / count,
+        "achieved_over_collision_free_cuttable": n_ach / n_free if n_free else None,
+        "left": {k: {"ml": int(np.count_nonzero(m)) * vox * _ML, "fraction": int(np.count_nonzero(m)) / count}
+                 for k, m in causes.items()},
+        "body_penetration_max_mm": max(0.0, worst) * 1e3 if math.isfinite(worst) else None,
+        "body_clearance_min_mm": {k: mm(-check[k]) for k in ("body", "shaft", "bore")},
+        "ticks_checked": check["ticks"],
+        "ticks_beyond_0.05mm": check["ticks_beyond_0.05mm"],
+        "tilt_limit_deg": math.degrees(bones[0].cup_limit),
+        "epsilon_mm": settings.epsilon(segments[0].plan.hole_index) * 1e3,
+    }
