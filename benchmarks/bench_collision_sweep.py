@@ -34,6 +34,7 @@ from bench_sweep import SCALES  # noqa: E402
 from rcmsnake.errors import UnreachableError  # noqa: E402
 from rcmsnake.planning.lesion import load_lesion  # noqa: E402
 from rcmsnake.planning.lesion_classes import LESION_CLASSES, class_lesion  # noqa: E402
+from rcmsnake.planning.reach import reach  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
 
@@ -72,8 +73,13 @@ def main() -> int:
         try:
             res = run_sweep(sc, lesion, hole=0)
         except UnreachableError as err:
-            print(f"| {name} | {lesion.volume * 1e6:.2f} | — | 0 | 0 | 0 | 0 | — | 0 | — | 0 | "
-                  f"{time.perf_counter() - t0:.1f} |  ({str(err)[:120]})", flush=True)
+            # Nothing to sweep with the body in F: the reach alone (tip-only and collision-aware).
+            rep = reach(sc, lesion)
+            h, ch = rep.holes[0], rep.collision.hole(0)
+            why = ch.message or str(err).split(": ", 1)[-1]
+            print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
+                  f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | 0 % | 0 % | — | 0 | "
+                  f"— | 0 | {time.perf_counter() - t0:.1f} |  ({why[:150]})", flush=True)
             continue
         dt = time.perf_counter() - t0
         c = res.coverage

@@ -246,6 +246,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["lesion"] = keys
     if args.speed is not None:
         overrides["path"] = {"speed_mm_s": args.speed}
+    if args.collision:
+        overrides["collision"] = {"enabled": True}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
     require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
@@ -358,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--spacing-mm", type=float, metavar="S",
                      help="lane spacing [mm] (0: derived from the cutter radius)")
     swp.add_argument("--speed", type=float, metavar="MM_S", help="sweep speed [mm/s] (path.speed_mm_s)")
+    swp.add_argument("--collision", action="store_true",
+                     help="keep the shaft and the SDM body in free space, the cutter off bone "
+                          "(collision.enabled)")
     swp.add_argument("--out", default="results-sweep", help="output directory (default: results-sweep)")
     swp.add_argument("--no-plots", action="store_true", help="skip the figures")
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")

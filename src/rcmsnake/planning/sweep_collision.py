@@ -49,7 +49,7 @@ from .freespace import CollisionSettings, FreeSpace, _trilinear
 from .lesion import Lesion
 from .throughhole import ThroughHoleModel
 
-__all__ = ["BONE_MARGIN", "SweepBone", "bone_of", "sweep_bone"]
+__all__ = ["BONE_MARGIN", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
 
 BONE_MARGIN = 1.5e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
 WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (tracking)
@@ -58,18 +58,22 @@ _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
 _TABLE_STRIDE = 16  # every 16th for the table of the admissible set
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
-_BONES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_BONES: dict[int, SweepBone] = {}
 
 
-def bone_of(plan: object) -> SweepBone | None:
-    """The bone model a plan was made with (None: collisions off)."""
-    return _BONES.get(plan)
+def bone_of(plan: Any) -> SweepBone | None:
+    """The bone model a plan was made with (None: collisions off); kept by its waypoint
+    array, so a copy of the plan (``dataclasses.replace``) finds it too."""
+    return _BONES.get(id(plan.points))
 
 
-def register(plan: object, bone: SweepBone, reach: Any) -> None:
-    """Keep ``bone`` for ``plan``, with the plan's reach margin without bone (the causes)."""
+def register(plan: Any, bone: SweepBone, reach: Any) -> None:
+    """Keep ``bone`` for ``plan`` (while its waypoints live), with the plan's reach margin
+    without bone (for the causes)."""
     bone.reach_without_bone = reach
-    _BONES[plan] = bone
+    key = id(plan.points)
+    _BONES[key] = bone
+    weakref.finalize(plan.points, _BONES.pop, key, None)
     # The planner's reasons, said with the bone model's cause.
     words = {"no transit reaches it inside the reach":
              "blocked by bone: no transit reaches it with the shaft and the SDM's body in free space",
@@ -283,15 +287,37 @@ class SweepBone:
         configuration exists there (the table, with its margin)."""
         return self.tabulated(points_hole) >= BONE_MARGIN
 
-    def admissible_without_bone(self, reach) -> np.ndarray:
-        """Lesion-grid mask of the cutter centres admissible with the bore's tilt but no bone."""
+    def admissible_points(self, with_bone: bool = True, step: float | None = None) -> np.ndarray:
+        """World points (M, 3) of the plan's admissible set (lesion margin, the reach within
+        the bore's tilt, and with ``with_bone`` the bone term) on a grid of half the voxel
+        edge over the cutter-centre region: what the lanes may use, finer than the voxels."""
         f = self.field
-        adm = f.sdf >= self.inner
-        if adm.any():
-            idx = np.argwhere(adm)
-            ok = np.asarray(reach(self.hole.to_hole(f.centres(adm)))) >= 0.0
-            adm[tuple(idx[~ok].T)] = False
-        return adm
+        h = float(f.spacing.min()) if step is None else step
+        near = f.sdf >= self.inner - float(f.spacing.max())
+        if not near.any():
+            return np.zeros((0, 3))
+        idx = np.argwhere(near).astype(float)
+        k = max(1, int(round(float(f.spacing.min()) / h)))
+        offs = (np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / k - 0.5
+        fine = (idx[:, None, :] + offs[None]).reshape(-1, 3)
+        world = fine @ f.affine[:3, :3].T + f.affine[:3, 3]
+        ok = f.distance(world) >= self.inner
+        hole_pts = self.hole.to_hole(world[ok])
+        reach = self.reach_without_bone
+        g = np.asarray(reach(hole_pts), dtype=float)
+        keep = g >= 0.0
+        if with_bone and keep.any():
+            keep[keep] = self.margin(hole_pts[keep]) >= 0.0
+        return world[ok][keep]
+
+
+def check_sweep_settings(scenario: Any) -> None:
+    """Refuse, before any work, the collision settings a sweep cannot plan with (one line)."""
+    c = scenario.data["collision"]
+    if c["enabled"] and c["body_in"] != "lesion":
+        raise InputError(
+            f"{scenario.origin}: collision-aware sweeps support [collision] body_in = \"lesion\" only, "
+            f"got {c['body_in']!r} (the growing-cavity sweep is not built)")
 
 
 def sweep_bone(scenario: Any, lesion: Lesion | None, field: Any, hole_index: int, model: ThroughHoleModel, *,

@@ -43,6 +43,7 @@ from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
+from ..planning.sweep_collision import check_sweep_settings
 from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
 from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
@@ -338,6 +339,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     Raises:
         ScenarioError, UnreachableError, InputError.
     """
+    check_sweep_settings(scenario)  # [collision] a sweep cannot plan with: refused first
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
     which, report = select_hole(scenario, lesion, hole)
     field = LesionField(lesion.mask, lesion.affine)

@@ -19,8 +19,9 @@ executed tick (:class:`BodyTicks`, a recorder):
   ``out_of_workspace`` (not cuttable tip-only), ``blocked_by_cup`` (not cuttable within the
   bore's tilt limit), ``blocked_by_bone`` (not cuttable with the shaft and body in F, and
   the cutter off bone unless ``allow_bone_cut``), ``not_cut`` (collision-free cuttable but
-  not removed); with ``collision_free_cuttable_fraction`` and
-  ``achieved_over_collision_free_cuttable``.
+  not removed); with ``collision_free_cuttable_fraction`` (within the cutter radius of the
+  plan's admissible set with bone, sampled at half the voxel edge) and
+  ``achieved_over_collision_free_cuttable``, the share of that volume removed.
 """
 
 from __future__ import annotations
@@ -123,17 +124,17 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     cup_cut = np.zeros(mask.shape, dtype=bool)
     free_cut = np.zeros(mask.shape, dtype=bool)
 
-    def within(adm: np.ndarray) -> np.ndarray:
+    def within(points: np.ndarray) -> np.ndarray:
         out = np.zeros(mask.shape, dtype=bool)
-        if adm.any():
-            d, _ = cKDTree(field.centres(adm)).query(centres, distance_upper_bound=r * (1 + 1e-9))
+        if points.shape[0]:
+            d, _ = cKDTree(points).query(centres, distance_upper_bound=r * (1 + 1e-9))
             out[mask] = np.isfinite(d)
         return out
 
     for s, b in zip(segments, bones):
         tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
-        cup_cut |= within(b.admissible_without_bone(b.reach_without_bone))
-        free_cut |= within(s.plan.admissible.labels > 0)
+        cup_cut |= within(b.admissible_points(with_bone=False))
+        free_cut |= within(b.admissible_points(with_bone=True))
     cup_cut &= tip_cut
     free_cut &= cup_cut
     achieved = np.isfinite(removed) & mask
@@ -172,7 +173,7 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
                 rig |= h.rigid_reachable
         reach_free, rigid_free = float(any_.mean()), float(rig.mean())
     n_free = int(np.count_nonzero(free_cut))
-    n_ach = int(np.count_nonzero(achieved))
+    n_ach = int(np.count_nonzero(achieved & free_cut))
     settings = bones[0].settings
 
     def mm(v: float) -> float | None:

@@ -1,0 +1,158 @@
+"""Collision-aware sweeps (issue 17): shaft and SDM body stay in the free space F on every
+executed tick, the cutter never touches bone, the volume left is split by cause, bad
+settings get one line.
+
+One sweep (a 10 mm ball on hole 0's axis, 1 mm voxels, 20 mm/s) is run once per module; its
+logged configurations are checked from outside with an independent test: points on the
+tube's surface around the body model's backbone, and on the shaft's, tested for membership
+in F by the voxels and the primitives (no distance field).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from cli_helpers import assert_clean_error, run_cli  # noqa: E402
+from test_collision_reach import _spheres  # noqa: E402
+
+from rcmsnake.errors import InputError  # noqa: E402
+from rcmsnake.kinematics.body import BodyModel  # noqa: E402
+from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
+from rcmsnake.scenario.schema import load_scenario  # noqa: E402
+from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
+
+TOL = 5e-5  # [m] the issue's bound on a body sample outside F
+
+
+def _scenario(**collision):
+    return load_scenario().with_overrides(collision={"enabled": True, **collision},
+                                          path={"speed_mm_s": 20.0}, lesion={"voxel_mm": 1.0})
+
+
+@pytest.fixture(scope="module")
+def swept():
+    sc = _scenario()
+    lesion = _spheres(sc.hole(), [((0, 0, 62), 10)], 1e-3, pad=5)
+    return sc, lesion, run_sweep(sc, lesion, hole=0)
+
+
+def _tube_points(axis_pts: np.ndarray, tangents: np.ndarray, radius: float, around: int = 16) -> np.ndarray:
+    """Points on circles of ``radius`` about each axis point, normal to its tangent."""
+    t = tangents / np.linalg.norm(tangents, axis=-1, keepdims=True)
+    helper = np.where(np.abs(t[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    n1 = np.cross(t, helper)
+    n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
+    n2 = np.cross(t, n1)
+    a = 2 * math.pi * np.arange(around) / around
+    ring = np.cos(a)[:, None] * n1[..., None, :] + np.sin(a)[:, None] * n2[..., None, :]
+    return axis_pts[..., None, :] + radius * ring
+
+
+def test_executed_body_and_shaft_stay_in_free_space(swept):
+    sc, _, res = swept
+    c = res.coverage["collision"]
+    assert res.coverage["achieved_fraction"] > 0.1
+    assert c["ticks_checked"] == res.coverage["ticks"]
+    assert c["ticks_beyond_0.05mm"] == 0
+    assert c["body_penetration_max_mm"] <= TOL * 1e3
+    bone = bone_of(res.plans[0])
+    # Independent check from the logged configurations: the tube's surface (shrunk by the
+    # tolerance) around the body's arc and along the shaft, by membership in F.
+    from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
+
+    settings = CollisionSettings.from_scenario(sc)
+    robot = sc.build().robot
+    hole = sc.hole()
+    space = bone.space if bone is not None else FreeSpace(settings, 0, hole, swept[1])
+    body = BodyModel(sc.sdm(), settings.sdm_radius)
+    qs = res.samples["q"]
+    assert qs.shape[0] == res.coverage["ticks"]  # every tick logged
+    qs = qs[:: max(1, qs.shape[0] // 1500)]
+    outside_body = outside_shaft = 0
+    r = settings.sdm_radius - TOL
+    for q in qs:
+        pose = robot.snake_base_pose(q)
+        back = body.backbone([q[6]], samples=37)[0]  # snake-base frame
+        tang = np.gradient(back, axis=0)
+        length = float(body.lengths([q[6]])[0])
+        keep = np.linalg.norm(np.cumsum(np.r_[[0.0], np.linalg.norm(np.diff(back, axis=0), axis=1)])[:, None],
+                              axis=1) <= length - settings.sdm_radius
+        surf = _tube_points(back[keep], tang[keep], r).reshape(-1, 3)
+        world = surf @ pose[:3, :3].T + pose[:3, 3]
+        outside_body += int(np.count_nonzero(~space.contains(hole.to_hole(world))))
+        # The shaft from the cup's outer face to the snake base.
+        base_h = hole.to_hole(pose[:3, 3]).reshape(3)
+        d = hole.rotation.T @ pose[:3, 2]
+        span = (base_h[2] - space.half_thickness) / d[2]
+        axis = base_h - np.linspace(0.0, span, 40)[:, None] * d
+        shaft = _tube_points(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL).reshape(-1, 3)
+        outside_shaft += int(np.count_nonzero(~space.contains(shaft)))
+    assert outside_body == 0 and outside_shaft == 0
+
+
+def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
+    _, _, res = swept
+    cov = res.coverage
+    c = cov["collision"]
+    assert c["allow_bone_cut"] is False and c["body_in"] == "lesion"
+    assert c["bone_cut_mm3"] == 0.0
+    assert c["bone_contact_max_mm"] < 0.0  # the cutter sphere kept clear of bone on every cutting tick
+    left = c["left"]
+    assert set(left) == {"out_of_workspace", "blocked_by_cup", "blocked_by_bone", "not_cut"}
+    total = cov["achieved_fraction"] + sum(v["fraction"] for v in left.values())
+    assert total == pytest.approx(1.0, abs=1e-9)
+    # Bone is the main cause here: the tip alone reaches all of the ball.
+    assert cov["cuttable_fraction"] > 0.95
+    assert left["blocked_by_bone"]["fraction"] > 0.5
+    assert c["collision_free_cuttable_fraction"] < cov["cuttable_fraction"]
+    assert c["collision_free_cuttable_fraction"] <= c["collision_free_reachable_fraction"] + 0.02
+    assert c["achieved_over_collision_free_cuttable"] > 0.9
+    assert c["epsilon_mm"] == pytest.approx(1.0)
+
+
+def test_planned_configurations_are_the_collision_free_ones(swept):
+    """Every waypoint's configuration (its cable) keeps the shaft and body clear by the
+    planner's check, and the check is not vacuous: other cables at the same tips are not."""
+    _, _, res = swept
+    plan = res.plans[0]
+    bone = bone_of(plan)
+    assert bone is not None
+    pts = bone.hole.to_hole(plan.points)
+    rows = np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12)
+    rows = np.clip(rows, 0, len(bone.model.cables) - 1)
+    chosen = bone.clearance(pts, rows)
+    assert np.all(chosen >= WAYPOINT_MARGIN - 1e-9)
+    others = bone.clearance(pts, np.zeros(len(pts), dtype=np.intp))  # the straight-most cable
+    assert np.nanmin(others) < 0.0
+    # The shaft tilt stays inside the bore's limit.
+    assert bone.model.cone <= bone.cup_limit + 1e-12
+
+
+def test_cleared_body_in_is_refused_before_any_work():
+    sc = load_scenario().with_overrides(collision={"enabled": True, "body_in": "cleared"})
+    lesion = _spheres(sc.hole(), [((0, 0, 62), 4)], 1e-3)
+    with pytest.raises(InputError, match="body_in"):
+        run_sweep(sc, lesion, hole=0)
+
+
+def test_bad_collision_keys_get_one_line(tmp_path, capsys):
+    mesh = Path(__file__).resolve().parents[1] / "examples" / "lesion_lobed.stl"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[collision]\nallow_bone_cut = 1\n")
+    out = tmp_path / "out"
+    rc, _, err = run_cli(["sweep", str(mesh), str(bad), "--collision", "--out", str(out), "--quiet"], capsys)
+    assert_clean_error(rc, err, "allow_bone_cut")
+    assert not out.exists()
+    cleared = tmp_path / "cleared.toml"
+    cleared.write_text('[collision]\nbody_in = "cleared"\n')
+    rc, _, err = run_cli(["sweep", str(mesh), str(cleared), "--collision", "--out", str(out), "--quiet",
+                          "--no-plots", "--no-viewer"], capsys)
+    assert_clean_error(rc, err, "body_in")
+    assert not out.exists()
