@@ -288,6 +288,8 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     sampler = _LayerSampler(g, centres_hole[:, :2].min(axis=0) - pad,
                             centres_hole[:, :2].max(axis=0) + pad, grid_step)
     skin = 2.2 * math.sqrt(r * r - (r - tol) ** 2)
+    if bone is not None:  # the cuttable set ends at bone inside the lesion: a finer skin
+        skin = min(skin, bone.skin(r, voxel))
     wanted = _Wanted(field_, hole, todo, r) if todo is not None else None
     layered: list[tuple[int, list[list[_Piece]]]] = []
     info: dict[int, dict] = {}
@@ -298,6 +300,8 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
             info[label]["reason"] = "nothing of it is left to remove"
             continue
         layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin)
+        if not layers and bone is not None:  # a free island too small for a lane: one dab
+            layers = bone.dab(g, parts, label)
         if wanted is not None:
             layers = [kept for kept in (wanted.filter(p) for p in layers) if kept]
         if not layers:

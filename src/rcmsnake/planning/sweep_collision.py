@@ -287,6 +287,30 @@ class SweepBone:
         configuration exists there (the table, with its margin)."""
         return self.tabulated(points_hole) >= BONE_MARGIN
 
+    @staticmethod
+    def skin(radius: float, voxel: float) -> float:
+        """The skin spacing of the lattice's extra contour levels with bone: where the bone
+        term bounds the admissible set inside the lesion, the scallop the cutter leaves
+        between contours is lesion left uncut, so it is kept to half a voxel (the
+        tolerance-based spacing lets it reach the over-cut tolerance)."""
+        depth = min(0.5 * voxel, 0.5 * radius)
+        return 2.2 * math.sqrt(radius * radius - (radius - depth) ** 2)
+
+    def dab(self, g: Any, parts: Any, label: int) -> list:
+        """The layers of a component too small for a lane (a free island of the bone
+        term): one dab at its voxel centre deepest in the admissible set; [] if none."""
+        from .sweep_lattice import KIND_LANE, _Piece
+
+        pts = parts.voxels_hole(label, self.hole)
+        if pts.shape[0] == 0:
+            return []
+        v = g(pts)
+        k = int(np.argmax(v))
+        if not v[k] >= 0.0:
+            return []
+        axial = bool(math.hypot(pts[k, 0], pts[k, 1]) < g.axis_clearance)
+        return [[_Piece(pts[k:k + 1].copy(), False, KIND_LANE, axial)]]
+
     def admissible_points(self, with_bone: bool = True, step: float | None = None) -> np.ndarray:
         """World points (M, 3) of the plan's admissible set (lesion margin, the reach within
         the bore's tilt, and with ``with_bone`` the bone term) on a grid of half the voxel

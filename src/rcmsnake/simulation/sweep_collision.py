@@ -134,7 +134,13 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     for s, b in zip(segments, bones):
         tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
         cup_cut |= within(b.admissible_points(with_bone=False))
-        free_cut |= within(b.admissible_points(with_bone=True))
+        free = b.admissible_points(with_bone=True)
+        # A component that no collision-free transit reaches is blocked by bone, not cuttable.
+        blocked = [c["label"] for c in s.plan.components
+                   if (c.get("reason") or "").startswith("blocked by bone")]
+        if blocked and free.shape[0] and s.plan.admissible is not None:
+            free = free[~np.isin(s.plan.admissible.label_at(free), blocked)]
+        free_cut |= within(free)
     cup_cut &= tip_cut
     free_cut &= cup_cut
     achieved = np.isfinite(removed) & mask
