@@ -78,8 +78,8 @@ def main() -> int:
             h, ch = rep.holes[0], rep.collision.hole(0)
             why = ch.message or str(err).split(": ", 1)[-1]
             print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
-                  f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | 0 % | 0 % | — | 0 | "
-                  f"— | 0 | {time.perf_counter() - t0:.1f} |  ({why[:150]})", flush=True)
+                  f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
+                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |  ({why[:150]})", flush=True)
             continue
         dt = time.perf_counter() - t0
         c = res.coverage
@@ -90,7 +90,8 @@ def main() -> int:
         bone.append(b["bone_cut_mm3"])
         pen.append(b["body_penetration_max_mm"] or 0.0)
         print(f"| {name} | {c['lesion_volume_ml']:.2f} | {pct(c['reachable_fraction'])} | "
-              f"{pct(b['collision_free_reachable_fraction'])} | {pct(b['collision_free_rigid_reachable_fraction'])} | "
+              f"{pct(b['collision_free_reachable_fraction'])} | "
+              f"{pct(b['collision_free_rigid_reachable_fraction'])} | "
               f"{pct(b['collision_free_cuttable_fraction'])} | {pct(c['achieved_fraction'])} | "
               f"{'—' if r is None else f'{r:.3f}'} | {b['bone_cut_mm3']:.1f} | "
               f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |", flush=True)

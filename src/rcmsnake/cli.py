@@ -236,6 +236,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from .outputs import KNOWN_FILES, OutputDirectory, require_outputs, sweep
     from .provenance import scenario_inputs
     from .simulation.sweep import sweep_summary
+    from .simulation.sweep_collision import collision_summary
 
     hole = _hole_argument(args.hole)
     reporter = _reporter(args)
@@ -266,6 +267,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                    viewer=not args.no_viewer, reporter=reporter)
     if not args.quiet:
         print(sweep_summary(result))
+        bone = collision_summary(result.coverage)
+        if bone:
+            print(bone)
         print(f"outputs written to {result.out_dir}/")
     return 0
 

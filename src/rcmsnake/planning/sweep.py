@@ -57,6 +57,9 @@ import numpy as np
 from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
+from .lesion import Lesion
+from .sweep_collision import register as register_bone
+from .sweep_collision import sweep_bone
 from .sweep_components import components
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
@@ -73,9 +76,6 @@ from .sweep_lattice import (
     _runs,
     component_layers,
 )
-from .lesion import Lesion
-from .sweep_collision import register as register_bone
-from .sweep_collision import sweep_bone
 from .sweep_links import FreeSpace, Linker, TransitPlanner
 from .sweep_order import order_and_link
 from .sweep_path import JOINT_LIMIT_MARGIN, SPEED_HEADROOM, PathBuilder, time_scale
@@ -281,7 +281,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
             f"{(r - tol) * 1e3:.2f} mm inside the lesion (cutter radius {r * 1e3:g} mm less the "
             f"over-cut tolerance {tol * 1e3:g} mm) is reachable with the shaft through the hole"
-            + (", with the shaft and the SDM's body in free space (blocked by bone)" if bone is not None else ""))
+            + (", with the shaft and the SDM's body in free space (blocked by bone)" if bone else ""))
     centres_hole = hole.to_hole(field_.centres(parts.labels > 0))
     grid_step = min(2.5e-4, 0.5 * float(field_.spacing.min()))
     pad = 4 * grid_step + 0.5 * a

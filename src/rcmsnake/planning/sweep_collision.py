@@ -126,11 +126,13 @@ class SweepBone:
         self._sub[-1] = True
         # The table of the admissible margin, on the lesion field's grid.
         self.field = field
+        self.reach_without_bone: Any = None  # the plan's reach margin before the bone term (register)
         self._table = self._tabulate()
         model.cable_score = self.cable_score
 
     # -- configurations ----------------------------------------------------------------
-    def clearance(self, points_hole: np.ndarray, cable_rows: np.ndarray, floor: object = -np.inf) -> np.ndarray:
+    def clearance(self, points_hole: np.ndarray, cable_rows: np.ndarray,
+                  floor: object = -np.inf) -> np.ndarray:
         """Clearance [m] (>= 0: in F) of the outward-branch configurations putting the tip
         at ``points_hole`` (N, 3) with the model's cables ``cable_rows`` (N,) (indices into
         ``model.cables``); NaN where the cable cannot reach the point. A configuration

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -83,7 +84,7 @@ class ThroughHoleModel:
         self._coarse = slice(None, None, 2) if samples > 300 else slice(None)
         # (points (n, 3), score (n, K)) -> score: a further rule on the cable choice, e.g. the
         # collision-free cables of a collision-aware sweep (planning/sweep_collision.py)
-        self.cable_score = None
+        self.cable_score: Any = None
 
     @classmethod
     def from_scenario(cls, scenario, robot: CoupledRobot, hole: HoleFrame,
@@ -157,7 +158,8 @@ class ThroughHoleModel:
                          + 0.25 * np.log(mc / (self.cables[-1] - self.cables[0]))[None, :])
             score = np.where(margin >= 0.0, score, -np.inf)
             if self.cable_score is not None:
-                score = self.cable_score(np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512], score)
+                chunk = np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512]
+                score = self.cable_score(chunk, score)
             for j in range(score.shape[0]):
                 row = score[j]
                 if not np.isfinite(row.max()):

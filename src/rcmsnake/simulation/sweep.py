@@ -43,8 +43,8 @@ from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
 from ..planning.lesion import Lesion
-from ..planning.sweep_collision import check_sweep_settings
 from ..planning.sweep import KIND_TRANSIT, LesionField, SweepPlan, plan_sweep, swept_volume
+from ..planning.sweep_collision import check_sweep_settings
 from ..reporting import SILENT, Reporter
 from ..scenario.schema import Scenario
 from . import loop

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..planning.sweep_collision import bone_of
 
-__all__ = ["BodyTicks", "body_penetration", "collision_coverage"]
+__all__ = ["BodyTicks", "body_penetration", "collision_coverage", "collision_summary"]
 
 _ML = 1e6
 _SHAFT_SPACING = 1e-3  # [m]
@@ -105,14 +105,15 @@ def body_penetration(bone: Any, robot: Any, qs: np.ndarray, chunk: int = 2048) -
     return {**out, "ticks_beyond_0.05mm": bad, "ticks": int(qs.shape[0])}
 
 
-def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list, removed: np.ndarray,
-                       ticks: BodyTicks | None) -> dict[str, Any] | None:
+def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list,
+                       removed: np.ndarray, ticks: BodyTicks | None) -> dict[str, Any] | None:
     """The ``collision`` block of ``coverage.json`` (see the module doc); None when the
     plans were made without collisions."""
     from scipy.spatial import cKDTree
 
-    bones = [bone_of(s.plan) for s in segments]
-    if not bones or any(b is None for b in bones):
+    found = [bone_of(s.plan) for s in segments]
+    bones = [b for b in found if b is not None]
+    if not bones or len(bones) != len(found):
         return None
     mask = lesion.mask
     count = max(1, int(np.count_nonzero(mask)))
@@ -204,3 +205,22 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
         "tilt_limit_deg": math.degrees(bones[0].cup_limit),
         "epsilon_mm": settings.epsilon(segments[0].plan.hole_index) * 1e3,
     }
+
+
+def collision_summary(coverage: dict[str, Any]) -> str | None:
+    """The printed lines of a collision-aware sweep (None without collisions)."""
+    c = coverage.get("collision")
+    if c is None:
+        return None
+    left = c["left"]
+    ratio = c["achieved_over_collision_free_cuttable"]
+    pen = c["body_penetration_max_mm"]
+    return (f"bone: collision-free cuttable {100 * c['collision_free_cuttable_fraction']:.1f} % "
+            f"(collision-aware reach {100 * (c['collision_free_reachable_fraction'] or 0.0):.1f} %), "
+            f"removed {'—' if ratio is None else f'{100 * ratio:.1f} %'} of it; bone cut "
+            f"{c['bone_cut_mm3']:.1f} mm^3; body and shaft {'—' if pen is None else f'{pen:.3f}'} mm into "
+            f"bone at most over {c['ticks_checked']} ticks\n"
+            f"left: {100 * left['out_of_workspace']['fraction']:.1f} % out of the workspace, "
+            f"{100 * left['blocked_by_cup']['fraction']:.1f} % blocked by the cup, "
+            f"{100 * left['blocked_by_bone']['fraction']:.1f} % by bone, "
+            f"{100 * left['not_cut']['fraction']:.1f} % not cut")
