@@ -288,8 +288,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     sampler = _LayerSampler(g, centres_hole[:, :2].min(axis=0) - pad,
                             centres_hole[:, :2].max(axis=0) + pad, grid_step)
     skin = 2.2 * math.sqrt(r * r - (r - tol) ** 2)
-    if bone is not None:  # the cuttable set ends at bone inside the lesion: a finer skin
-        skin = min(skin, bone.skin(r, voxel))
+    far = bone.far(voxel) if bone is not None else None  # bone bounds the set inside the lesion
     wanted = _Wanted(field_, hole, todo, r) if todo is not None else None
     layered: list[tuple[int, list[list[_Piece]]]] = []
     info: dict[int, dict] = {}
@@ -299,7 +298,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue
-        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin)
+        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin, far=far)
         if not layers and bone is not None:  # a free island too small for a lane: one dab
             layers = bone.dab(g, parts, label)
         if wanted is not None:

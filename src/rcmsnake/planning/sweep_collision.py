@@ -290,13 +290,12 @@ class SweepBone:
         return self.tabulated(points_hole) >= BONE_MARGIN
 
     @staticmethod
-    def skin(radius: float, voxel: float) -> float:
-        """The skin spacing of the lattice's extra contour levels with bone: where the bone
-        term bounds the admissible set inside the lesion, the scallop the cutter leaves
-        between contours is lesion left uncut, so it is kept to half a voxel (the
-        tolerance-based spacing lets it reach the over-cut tolerance)."""
-        depth = min(0.5 * voxel, 0.5 * radius)
-        return 2.2 * math.sqrt(radius * radius - (radius - depth) ** 2)
+    def far(voxel: float) -> float:
+        """How far [m] a level between two of the lattice's levels may bulge out beyond both
+        their contours before its far parts are swept, with bone: where the bone term bounds
+        the admissible set inside the lesion, what the layers miss is lesion left uncut (not
+        the over-cut band), so a bulge of a voxel is swept."""
+        return float(voxel)
 
     def dab(self, g: Any, parts: Any, label: int) -> list:
         """The layers of a component too small for a lane (a free island of the bone

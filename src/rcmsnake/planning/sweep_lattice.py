@@ -214,12 +214,14 @@ class _ComponentSampler:
 
 
 def component_layers(base: _LayerSampler, parts: Components, label: int, hole: HoleFrame, *, a: float,
-                     clearance: float, skin: float) -> list[list[_Piece]]:
+                     clearance: float, skin: float, far: float | None = None) -> list[list[_Piece]]:
     """The layers of one component, shallow to deep, each a list of pieces (rings about
     the hole axis and contours). Layers ``a sqrt(3) / 2`` apart from the component's
     shallowest to its deepest depth; between two levels with no contour at all (a
     component thinner than the spacing, or a gap) a full layer is added; where
-    neighbouring contours lie farther apart than ``skin`` allows, contour levels."""
+    neighbouring contours lie farther apart than ``skin`` allows, contour levels; where the
+    level between bulges out beyond ``far`` (default half the largest gap) of both, its far
+    parts."""
     sampler = _ComponentSampler(base, parts, label)
     vox = parts.voxels_hole(label, hole)
     h = float(parts.field.spacing.max())
@@ -251,7 +253,8 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
         if empty:  # a component thinner than the spacing here: a full layer
             pieces[zm] = _rings(sampler, zm, a, 0.5, lateral) + contours[zm]
         elif contours[z0] and contours[z1]:
-            pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]), 0.5 * gap_max)
+            pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]),
+                                    0.5 * gap_max if far is None else far)
         else:  # towards a cap: nothing beyond covers its skin
             pieces[zm] = contours[zm]
         if not wide and not pieces[zm]:
