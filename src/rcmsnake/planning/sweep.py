@@ -60,7 +60,7 @@ from ..validation import finite_scalar
 from .lesion import Lesion
 from .sweep_collision import register as register_bone
 from .sweep_collision import sweep_bone
-from .sweep_components import components
+from .sweep_components import Components, components
 from .sweep_field import LesionField, swept_volume
 from .sweep_lattice import (
     _SAMPLE,
@@ -121,7 +121,8 @@ class SweepPlan:
         transits: One entry per transit: ``{"from", "to"}`` (component labels), ``length``
             [m], ``first``/``last`` (its waypoints).
         link_budget_hits: Link searches that gave up (a transit took their place).
-        admissible: The admissible components on the lesion's grid (labels per voxel).
+        admissible: The admissible components on the lesion's grid (labels per voxel); None
+            in a sweep result's plans (dropped once the coverage is computed).
     """
 
     points: np.ndarray
@@ -140,7 +141,7 @@ class SweepPlan:
     skipped: tuple = ()
     transits: tuple = ()
     link_budget_hits: int = 0
-    admissible: object = field(default=None, repr=False)
+    admissible: Components | None = field(default=None, repr=False)
     _cum: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -238,15 +239,15 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
         InputError: a bad value.
         UnreachableError: no part of the lesion can be swept through this hole.
     """
-    d = scenario.data["lesion"]
-    r = finite_scalar(d["cutter_radius_mm"] * 1e-3 if cutter_radius is None else cutter_radius,
+    d = scenario.settings.lesion
+    r = finite_scalar(d.cutter_radius if cutter_radius is None else cutter_radius,
                       "cutter radius", lo=0.0, lo_open=True, unit="m")
-    tol = finite_scalar(d["overcut_tolerance_mm"] * 1e-3 if overcut_tolerance is None
+    tol = finite_scalar(d.overcut_tolerance if overcut_tolerance is None
                         else overcut_tolerance, "over-cut tolerance", lo=0.0, unit="m")
     if spacing is None:
-        spacing = d["spacing_mm"] * 1e-3 or derived_spacing(r)
+        spacing = d.spacing or derived_spacing(r)
     a = finite_scalar(spacing, "spacing", lo=0.0, lo_open=True, unit="m")
-    v = finite_scalar(scenario.data["path"]["speed_mm_s"] * 1e-3 if speed is None else speed,
+    v = finite_scalar(scenario.settings.path.speed if speed is None else speed,
                       "sweep speed", lo=0.0, lo_open=True, unit="m/s")
     if tol >= r:
         raise InputError(f"the over-cut tolerance ({tol * 1e3:g} mm) must be below the cutter radius "

@@ -338,22 +338,22 @@ class SweepBone:
 
 def check_sweep_settings(scenario: Any) -> None:
     """Refuse, before any work, the collision settings a sweep cannot plan with (one line)."""
-    c = scenario.data["collision"]
-    if c["enabled"] and c["body_in"] != "lesion":
+    c = scenario.settings.collision
+    if c.enabled and c.body_in != "lesion":
         raise InputError(
             f"{scenario.origin}: collision-aware sweeps support [collision] body_in = \"lesion\" only, "
-            f"got {c['body_in']!r} (the growing-cavity sweep is not built)")
+            f"got {c.body_in!r} (the growing-cavity sweep is not built)")
 
 
 def sweep_bone(scenario: Any, lesion: Lesion | None, field: Any, hole_index: int, model: ThroughHoleModel, *,
                cutter_radius: float, inner: float) -> SweepBone | None:
     """The bone model of a plan through ``hole_index`` when the scenario's ``[collision]``
     is enabled, else None. F's grid is the lesion's (None: the field's mask and affine)."""
-    c = scenario.data["collision"]
-    if not c["enabled"]:
+    c = scenario.settings.collision
+    if not c.enabled:
         return None
     settings = CollisionSettings.from_scenario(scenario)
     if lesion is None:
         lesion = Lesion(np.asarray(field.mask), field.affine, "lesion")
     return SweepBone(settings, hole_index, model, lesion, field, cutter_radius=cutter_radius, inner=inner,
-                     allow_bone_cut=bool(c.get("allow_bone_cut", False)))
+                     allow_bone_cut=c.allow_bone_cut)

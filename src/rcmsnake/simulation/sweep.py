@@ -146,7 +146,8 @@ class SweepLog(FigureSamples):
         self.k = 0  # ticks of the sweep so far (a segment's ``rec.k`` restarts at 0)
         self.holes: list[int] = []
         self.cuts: list[bool] = []
-        self.offset, self.hole, self.tips = 0.0, 0, None
+        self.offset, self.hole = 0.0, 0
+        self.tips: TipPath | None = None  # set by segment(), before the segment's first tick
 
     def segment(self, offset: float, hole: int, tips: TipPath) -> SweepLog:
         self.offset, self.hole, self.tips = offset, hole, tips
@@ -156,11 +157,12 @@ class SweepLog(FigureSamples):
         k, self.k = self.k, self.k + 1
         if k % self.stride:
             return
+        cut = _segment_tips(self).cut[-1]
         row = rec.row
         self.rows.append((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row)
         self.qs.append(rec.true_state.q)
         self.holes.append(self.hole)
-        self.cuts.append(self.tips.cut[-1])
+        self.cuts.append(cut)
         if len(self.rows) >= self.limit:
             self.rows, self.qs = self.rows[::2], self.qs[::2]
             self.holes, self.cuts = self.holes[::2], self.cuts[::2]
@@ -171,6 +173,12 @@ class SweepLog(FigureSamples):
         out["hole"] = np.array(self.holes, dtype=np.int16)
         out["cut"] = np.array(self.cuts, dtype=bool)
         return out
+
+
+def _segment_tips(recorder: SweepLog | SweepCsv) -> TipPath:
+    if recorder.tips is None:
+        raise RuntimeError(f"{type(recorder).__name__}.segment() must be called before a segment's ticks")
+    return recorder.tips
 
 
 class SweepCsv:
@@ -186,7 +194,8 @@ class SweepCsv:
         self._block = block
         self._rows: list[tuple] = []
         self._tail: list[str] = []
-        self.offset, self.hole, self.tips = 0.0, 0, None
+        self.offset, self.hole = 0.0, 0
+        self.tips: TipPath | None = None  # set by segment(), before the segment's first tick
 
     def segment(self, offset: float, hole: int, tips: TipPath) -> SweepCsv:
         self.offset, self.hole, self.tips = offset, hole, tips
@@ -194,7 +203,8 @@ class SweepCsv:
 
     def record(self, rec: TickRecord) -> None:
         row = rec.row
-        self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row, self.tips.cut[-1])
+        self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row,
+                     _segment_tips(self).cut[-1])
 
     def add_row(self, row: tuple, cut: bool) -> None:
         """One row of :data:`~rcmsnake.simulation.recorders.COLUMNS` and its phase."""
@@ -256,7 +266,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     """The plans of the holes to use, in order (see the module docstring)."""
     if hole != "auto":
         return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
-    gain_min = float(scenario.data["lesion"]["min_hole_gain"])
+    gain_min = float(scenario.settings.lesion.min_hole_gain)
     mask = lesion.mask
     total = max(1, int(np.count_nonzero(mask)))
     plans: dict[int, SweepPlan] = {}
@@ -349,7 +359,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     runs = [_segment_run(scenario, plan, plant, sensors) for plan in plans]
     segments, offset = [], 0.0
     log = SweepLog(loop._SAMPLE_LIMIT)
-    body = BodyTicks() if scenario.data["collision"]["enabled"] else None  # the bone check's ticks
+    body = BodyTicks() if scenario.settings.collision.enabled else None  # the bone check's ticks
     recorders = (*recorders, body) if body is not None else tuple(recorders)
     for plan, (sc, run) in zip(plans, runs):
         tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
