@@ -21,11 +21,21 @@ tube's radius on the backbone from the snake base to one radius before the tip (
 lie inside the flat-ended tube), plus points on the rim of the tube's flat end at the tip,
 which need clearance >= 0. Balls ``spacing`` apart cover the tube's wall to within
 ``r - sqrt(r^2 - (spacing/2)^2)`` (0.04 mm for a 3 mm tube at 1 mm).
+
+The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
+fixture): each sample is rigid to the snake base for the six arm joints
+(``v = v_f + w x (p - f)``, exact) and moves with the cable through the tip. Its cable
+column is ``R_base (dp/dx_b dx_b/dc + dp/dz_b dz_b/dc)``: the tip's derivative is the SDM
+model's own (analytic), the sample's derivative in the tip a central difference of
+:meth:`BodyModel.samples_from_tips` with a ``TIP_STEP`` = 1e-7 m step, whose error is about
+``h^2 |d3p| / 6 + eps |p| / h``: below 1e-8 relative (tested against a finite difference
+of the world samples in q, ``tests/test_freespace_fixture.py``).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,7 +43,13 @@ from ..errors import InputError
 from ..validation import finite_scalar
 from .sdm import SDM, SNAKE_LENGTH
 
-__all__ = ["BodyModel", "arc_points"]
+if TYPE_CHECKING:  # pragma: no cover
+    from .robot import CoupledRobot, RobotState
+
+__all__ = ["TIP_STEP", "BodyModel", "arc_points", "rigid_point_jacobians"]
+
+TIP_STEP = 1e-7
+"""[m] Step of the central difference of the body samples in the tip (see the module doc)."""
 
 
 def _sinc(x: np.ndarray) -> np.ndarray:
@@ -90,6 +106,13 @@ class BodyModel:
                 f"({2e3 * self.radius:g} mm)")
         # A fixed number of balls for every cable: the longest arc at `spacing` at most.
         self.balls = int(math.ceil((float(lengths.max()) - self.radius) / self.spacing)) + 1
+        # The fixed parts of one body's samples (local_samples, the control step's hot path).
+        self._fractions = np.linspace(0.0, 1.0, self.balls)
+        a = 2.0 * math.pi * np.arange(self.rim_points) / self.rim_points
+        self._rim_cos, self._rim_sin = np.cos(a), np.sin(a)
+        self._clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
+        for arr in (self._fractions, self._rim_cos, self._rim_sin, self._clearance):
+            arr.setflags(write=False)
 
     def _tips(self, cables: object) -> tuple[np.ndarray, np.ndarray]:
         c = np.atleast_1d(np.asarray(cables, dtype=float))
@@ -149,3 +172,85 @@ class BodyModel:
         points = np.concatenate([balls, rim], axis=1)
         clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
         return points, clearance
+
+    def local_samples(self, tip_x: float, tip_z: float) -> tuple[np.ndarray, np.ndarray]:
+        """The samples of one body with tip ``(tip_x, tip_z)`` [m] (snake-base frame): as
+        :meth:`samples_from_tips` for one tip (to rounding), in closed form with scalar
+        arithmetic for the control step's exact check. ``x = (2 L / theta) sin^2(theta f / 2)``
+        and ``z = (L / theta) sin(theta f)`` at the fraction ``f`` of the arc (``s / phi`` is
+        ``L / theta``), ``z = L f`` when straight."""
+        x, z = float(tip_x), float(tip_z)
+        alpha = math.atan2(abs(x), z)
+        chord = math.hypot(x, z)
+        length = chord * alpha / math.sin(alpha) if alpha > 0.0 else chord
+        f = self._fractions * ((length - self.radius) / length)
+        theta = 2.0 * alpha
+        if theta > 0.0:
+            half = np.sin(0.5 * theta * f)
+            bx = math.copysign(2.0 * length / theta, x) * half * half
+            bz = (length / theta) * np.sin(theta * f)
+        else:
+            bx = np.zeros_like(f)
+            bz = length * f
+        t = math.copysign(theta, x)
+        ct, st = math.cos(t), math.sin(t)
+        r = self.radius
+        points = np.empty((self.balls + self.rim_points, 3))
+        points[: self.balls, 0] = bx
+        points[: self.balls, 1] = 0.0
+        points[: self.balls, 2] = bz
+        points[self.balls:, 0] = x + (r * ct) * self._rim_cos
+        points[self.balls:, 1] = r * self._rim_sin
+        points[self.balls:, 2] = z - (r * st) * self._rim_cos
+        return points, self._clearance
+
+    def sample_tip_derivatives(self, tip_x: float, tip_z: float, step: float = TIP_STEP
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The samples of the body with tip ``(tip_x, tip_z)`` [m] (snake-base frame) and their
+        derivatives in the tip: ``(points (K, 3), clearances (K,), dp/dx_b (K, 3),
+        dp/dz_b (K, 3))``, the derivatives by a central difference of ``step`` [m]
+        (:meth:`local_samples`)."""
+        x, z = float(tip_x), float(tip_z)
+        pts, clearance = self.local_samples(x, z)
+        inv = 0.5 / step
+        d_dx = (self.local_samples(x + step, z)[0] - self.local_samples(x - step, z)[0]) * inv
+        d_dz = (self.local_samples(x, z + step)[0] - self.local_samples(x, z - step)[0]) * inv
+        return pts, clearance, d_dx, d_dz
+
+    def world_samples(self, robot: CoupledRobot, state: RobotState, *, jacobians: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The body's clearance samples at ``state`` in the world and their Jacobians:
+        ``(points (K, 3) [m], clearances (K,) [m], jacobians (K, 3, 7))`` with
+        ``jacobians[k] = d points[k] / d q`` (see the module doc for its error; None
+        without ``jacobians``).
+
+        ``robot`` is the state's robot (its roll); the cable is clamped to the calibrated
+        range as the state's tip is.
+        """
+        lo, hi = robot.sdm.cable_range
+        cable = min(max(float(state.q[6]), lo), hi)
+        tip, dtip = robot.sdm.tip_and_derivative(cable)
+        cr, sr = math.cos(robot.roll), math.sin(robot.roll)
+        base = state.flange[:3, :3] @ np.array(((cr, -sr, 0.0), (sr, cr, 0.0), (0.0, 0.0, 1.0)))
+        if not jacobians:
+            pts, clearance = self.local_samples(float(tip[0]), float(tip[2]))
+            return state.snake_base + pts @ base.T, clearance, None
+        local, clearance, d_dx, d_dz = self.sample_tip_derivatives(float(tip[0]), float(tip[2]))
+        points = state.snake_base + local @ base.T
+        jac = rigid_point_jacobians(state, points)
+        jac[:, :, 6] = (d_dx * float(dtip[0]) + d_dz * float(dtip[2])) @ base.T
+        return points, clearance, jac
+
+
+def rigid_point_jacobians(state: RobotState, points: np.ndarray) -> np.ndarray:
+    """Linear Jacobians (K, 3, 7) of world points (K, 3) rigidly attached to the flange at
+    ``state``: ``J[:, :, j] = v_j + w_j x (p - f)`` for the arm joints, a zero cable column."""
+    jac_arm = state.arm_jacobian
+    offsets = np.asarray(points, dtype=float).reshape(-1, 3) - state.axis_point
+    out = np.zeros((offsets.shape[0], 3, 7))
+    w = jac_arm[3:]  # (3, 6): joint j's angular velocity; w_j x r row by row
+    rx, ry, rz = offsets[:, 0:1], offsets[:, 1:2], offsets[:, 2:3]
+    out[:, 0, :6] = jac_arm[0] + w[1] * rz - w[2] * ry
+    out[:, 1, :6] = jac_arm[1] + w[2] * rx - w[0] * rz
+    out[:, 2, :6] = jac_arm[2] + w[0] * ry - w[1] * rx
+    return out
