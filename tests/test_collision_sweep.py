@@ -156,3 +156,25 @@ def test_bad_collision_keys_get_one_line(tmp_path, capsys):
                           "--no-plots", "--no-viewer"], capsys)
     assert_clean_error(rc, err, "body_in")
     assert not out.exists()
+
+
+def test_allow_bone_cut_lifts_only_the_cutter_term(swept):
+    """Without allow_bone_cut the admissible bone term keeps the cutter sphere r + 0.05 mm
+    from bone; with it, only the configuration's clearance bounds it."""
+    from rcmsnake.planning.sweep import PLAN_MARGIN
+
+    _, lesion, res = swept
+    bone = bone_of(res.plans[0])
+    rng = np.random.default_rng(3)
+    pts = bone.hole.to_hole(lesion.points())
+    pts = pts[rng.choice(len(pts), 2000, replace=False)]
+    strict = bone.margin(pts)
+    try:
+        bone.allow_bone_cut = True
+        lax = bone.margin(pts)
+    finally:
+        bone.allow_bone_cut = False
+    assert np.all(strict <= lax + 1e-15)
+    assert np.all(strict <= bone.space.clearance(pts) - bone.cutter_radius - PLAN_MARGIN + 1e-15)
+    near_wall = bone.space.clearance(pts) < bone.cutter_radius
+    assert near_wall.any() and np.all(strict[near_wall] < 0.0)
