@@ -8,14 +8,18 @@ share and, after a run, the plant's true tip's share with the same code.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable
 
 import numpy as np
 
 from ..errors import InputError
 from ..validation import finite_scalar
+from . import sweep_kernel
 
 __all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
+
+_FIELDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # lesion -> its field (LesionField.of)
 
 
 class LesionField:
@@ -53,7 +57,17 @@ class LesionField:
         inside = distance_transform_edt(self.mask, sampling=self.spacing)
         outside = distance_transform_edt(~self.mask, sampling=self.spacing)
         self.sdf = np.where(self.mask, inside - half, half - outside)
+        self.sdf.setflags(write=False)  # a field may be shared (LesionField.of)
         self.voxel_volume = float(abs(np.linalg.det(lin)))
+
+    @classmethod
+    def of(cls, lesion) -> LesionField:
+        """The field of a :class:`~rcmsnake.planning.lesion.Lesion` (immutable), computed
+        once per lesion object while it lives (reach and the sweep both need it)."""
+        field = _FIELDS.get(lesion)
+        if field is None:
+            field = _FIELDS[lesion] = cls(lesion.mask, lesion.affine)
+        return field
 
     def index(self, points_world: np.ndarray) -> np.ndarray:
         """Fractional voxel indices (N, 3) of world points."""
@@ -108,10 +122,22 @@ def swept_volume(field: LesionField, points_world: object, times: object, radius
         runs = [(int(a), int(b) + 1) for a, b in zip(edges[0::2], edges[1::2])]
         if not runs:
             return out
+    pieces = [_thin(pts[i0:i1], ts[i0:i1]) for i0, i1 in runs]
+    kernel = sweep_kernel.kernel
+    if kernel is not None:
+        # The compiled loop: every piece of the polyline against its capsule's voxels (no
+        # resampling needed: each piece is tested exactly).
+        a, b, ta, tb = (np.ascontiguousarray(np.concatenate(
+            [(p, p, t, t)[k] if p.shape[0] == 1 else (p[:-1], p[1:], t[:-1], t[1:])[k] for p, t in pieces]))
+            for k in range(4))
+        sp = field.spacing
+        kernel.first_contact(out, np.ascontiguousarray(field.index(a) * sp), np.ascontiguousarray(field.index(b) * sp),
+                             ta, tb, tuple(float(x) for x in sp), radius)
+        return out
     step = 0.25 * float(field.spacing.min())
     parts = []
-    for i0, i1 in runs:
-        p, t = _resample_timed(*_thin(pts[i0:i1], ts[i0:i1]), step)
+    for p, t in pieces:
+        p, t = _resample_timed(p, t, step)
         parts.append((p, p, t, t) if p.shape[0] == 1 else (p[:-1], p[1:], t[:-1], t[1:]))
     a, b, ta, tb = (np.concatenate([part[k] for part in parts]) for k in range(4))
     # Voxel centres near the path only: the box around it, padded by the radius.

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..errors import UnreachableError
 from ..kinematics.robot import CoupledRobot
+from . import sweep_kernel
 from .paths import HoleFrame
 
 __all__ = ["Margins", "ThroughHoleModel"]
@@ -157,6 +158,12 @@ class ThroughHoleModel:
             if self.cable_score is not None:
                 chunk = np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512]
                 score = self.cable_score(chunk, score)
+            kernel = sweep_kernel.kernel
+            if kernel is not None:  # the same row loop in C (the same operations, in order)
+                last = kernel.cable_path(np.ascontiguousarray(score), self.cables, out[i0:i0 + score.shape[0]],
+                                         math.nan if prev is None else float(prev), float(smooth))
+                prev = None if math.isnan(last) else last
+                continue
             for j in range(score.shape[0]):
                 row = score[j]
                 if not np.isfinite(row.max()):

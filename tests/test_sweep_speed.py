@@ -1,0 +1,299 @@
+"""The sweep's fast paths give the results of the plain ones (issue 16, speed): the compiled
+swept volume against the numpy path and a brute-force capsule distance, the batched IK
+against the sequential one, the hole ranking. Speed itself is measured by
+benchmarks/bench_sweep_time.py, never asserted here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmsnake.planning import sweep_kernel
+from rcmsnake.planning.sweep_field import LesionField, swept_volume
+
+KERNEL = sweep_kernel.kernel
+needs_compiled = pytest.mark.skipif(KERNEL is None, reason="the compiled sweep kernel is not built (no C "
+                                    "compiler) or is switched off (RCMSNAKE_FAST=0)")
+
+
+def _rotated_field(seed: int) -> LesionField:
+    """A lesion on a grid with rotated, anisotropic voxels (0.4-0.6 mm), off the origin."""
+    rng = np.random.default_rng(seed)
+    mask = np.zeros((34, 30, 26), dtype=bool)
+    mask[8:24, 6:20, 5:20] = True
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    affine = np.eye(4)
+    affine[:3, :3] = rot @ np.diag([5e-4, 4e-4, 6e-4])
+    affine[:3, 3] = [0.01, -0.02, 0.03]
+    return LesionField(mask, affine)
+
+
+def _brute_force(field: LesionField, pts: np.ndarray, ts: np.ndarray, radius: float,
+                 cutting: np.ndarray | None) -> np.ndarray:
+    """First contact time of every voxel centre with the cutting segments, one segment at a time."""
+    centres = field.centres()
+    best = np.full(centres.shape[0], np.inf)
+    for i, (a, b) in enumerate(zip(pts[:-1], pts[1:])):
+        if cutting is not None and not cutting[i]:
+            continue
+        ab = b - a
+        den = float(ab @ ab)
+        raw = (centres - a) @ ab / den if den > 0 else np.zeros(centres.shape[0])
+        u = np.clip(raw, 0.0, 1.0)
+        hit = np.linalg.norm(a + u[:, None] * ab - centres, axis=1) <= radius
+        line = np.linalg.norm(a + raw[:, None] * ab - centres, axis=1)
+        back = np.sqrt(np.maximum(radius ** 2 - line ** 2, 0.0) / den) if den > 0 else 0.0
+        first = np.clip(raw - back, 0.0, 1.0)
+        best = np.where(hit, np.minimum(best, ts[i] + first * (ts[i + 1] - ts[i])), best)
+    return best.reshape(field.mask.shape)
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_compiled_swept_volume_equals_the_numpy_path_and_the_brute_force(seed, monkeypatch):
+    field = _rotated_field(seed)
+    rng = np.random.default_rng(10 + seed)
+    centre = field.centres(field.mask).mean(axis=0)
+    n = 40
+    # A wandering path: short steps (a tick log) on even seeds, long ones (a plan) on odd.
+    steps = rng.normal(scale=3e-4 if seed % 2 == 0 else 1.5e-3, size=(n, 3))
+    pts = centre + np.cumsum(steps, axis=0)
+    ts = np.cumsum(rng.uniform(0.0, 1.0, n))
+    cutting = rng.uniform(size=n - 1) > 0.25
+    radius = float(rng.uniform(0.8e-3, 2.2e-3))
+    fast = swept_volume(field, pts, ts, radius, cutting)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    slow = swept_volume(field, pts, ts, radius, cutting)
+    np.testing.assert_array_equal(np.isfinite(fast), np.isfinite(slow))
+    hit = np.isfinite(fast)
+    assert hit.sum() > 100
+    np.testing.assert_allclose(fast[hit], slow[hit], rtol=0, atol=1e-9)
+    # The thinning of a tick log may move the swept set by 2 um: compare away from the rim.
+    brute = _brute_force(field, pts, ts, radius, cutting)
+    inner = _brute_force(field, pts, ts, radius - 3e-6, cutting)
+    outer = _brute_force(field, pts, ts, radius + 3e-6, cutting)
+    assert np.all(np.isfinite(fast) >= np.isfinite(inner)) and np.all(np.isfinite(fast) <= np.isfinite(outer))
+    sure = np.isfinite(inner) & hit
+    np.testing.assert_allclose(fast[sure], brute[sure], rtol=0, atol=2e-3 * (ts[-1] - ts[0]))
+
+
+@needs_compiled
+def test_the_compiled_swept_volume_keeps_single_points_and_the_grid_edges(monkeypatch):
+    field = _rotated_field(5)
+    # A path that leaves the grid: the voxels at the edges are cut, nothing wraps around.
+    corner = field.centres()[0]
+    far = field.centres()[-1]
+    pts = np.vstack((corner - 2e-3, corner, far, far + 2e-3))
+    ts = np.array([0.0, 1.0, 2.0, 3.0])
+    fast = swept_volume(field, pts, ts, 1e-3, np.array([True, False, True]))
+    # A single cutting point (one tick): the sphere around it, at its time (a radius that no
+    # voxel centre lies at exactly, where rounding would decide).
+    one = swept_volume(field, pts[1:2], ts[1:2], 1.37e-3)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    np.testing.assert_allclose(fast, swept_volume(field, pts, ts, 1e-3, np.array([True, False, True])),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(one, swept_volume(field, pts[1:2], ts[1:2], 1.37e-3))
+    assert np.isfinite(fast[0, 0, 0]) and np.isfinite(fast[-1, -1, -1])
+    assert np.isfinite(one).sum() > 10 and np.all(one[np.isfinite(one)] == 1.0)
+
+
+@needs_compiled
+def test_the_compiled_kernel_refuses_bad_buffers():
+    out = np.full((3, 3, 3), np.inf)
+    a = np.zeros((2, 3))
+    t = np.zeros(2)
+    with pytest.raises(ValueError, match="must agree"):
+        KERNEL.first_contact(out, a, a, t, np.zeros(3), (1e-3, 1e-3, 1e-3), 1e-3)
+    with pytest.raises(TypeError, match="float64"):
+        KERNEL.first_contact(out.astype(np.float32), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+    with pytest.raises(ValueError, match="positive"):
+        KERNEL.first_contact(out, a, a, t, t, (1e-3, 0.0, 1e-3), 1e-3)
+    with pytest.raises(ValueError, match="3-D"):
+        KERNEL.first_contact(np.full(27, np.inf), a, a, t, t, (1e-3, 1e-3, 1e-3), 1e-3)
+
+
+def test_running_stats_in_blocks_equal_one_at_a_time():
+    """The run statistics fold buffered ticks a block at a time (RunStatistics): the same
+    mean, std, min, max and time of the (first) max as tick by tick, NaN included."""
+    from rcmsnake.simulation.metrics import RunningStats, TimeHistogram
+
+    rng = np.random.default_rng(4)
+    xs = np.round(rng.gamma(2.0, 1e-4, size=9000), 7)  # rounded: equal maxima occur
+    xs[4000] = xs.max()  # a second, later maximum: the first one's time is kept
+    ts = np.arange(xs.shape[0]) * 0.008
+    for values in (xs, np.concatenate((xs[:10], [np.nan], xs[10:]))):
+        times = np.arange(values.shape[0]) * 0.008
+        one, block = RunningStats(), RunningStats()
+        for x, t in zip(values.tolist(), times.tolist()):
+            one.add(x, t)
+        cuts = [0, 1, 700, 4096, 4097, values.shape[0]]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            block.add_many(values[a:b], times[a:b])
+        assert block.n == one.n
+        assert block.max == one.max and block.min == one.min and block.max_at == one.max_at
+        if np.isnan(one.mean):
+            assert np.isnan(block.mean)
+        else:
+            assert block.mean == pytest.approx(one.mean, rel=1e-12)
+            assert block.std == pytest.approx(one.std, rel=1e-9)
+    assert one.max_at != ts[4000] or xs[:4000].max() < xs[4000]
+    h1, h2 = TimeHistogram(), TimeHistogram()
+    durations = rng.uniform(1e-6, 1e-4, size=500)
+    for d in durations.tolist():
+        h1.add(d)
+    h2.add_many(durations)
+    assert h2.n == h1.n and abs(h2.quantile(0.5) / h1.quantile(0.5) - 1) < 0.006
+
+
+def _model_and_path():
+    """The default scenario's through-hole model and a ring of waypoints in its reach."""
+    import math
+
+    from rcmsnake.planning.throughhole import Margins, ThroughHoleModel
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    setup = sc.build()
+    model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
+    phi = np.linspace(0.0, 1.5 * math.pi, 240)
+    ring = np.column_stack((8e-3 * np.cos(phi), 8e-3 * np.sin(phi), np.full(phi.shape, 0.06)))
+    return model, setup, ring
+
+
+@needs_compiled
+def test_the_compiled_arm_path_and_cables_equal_the_model_s_own(monkeypatch):
+    from rcmsnake.planning.sweep_ik import configurations
+
+    model, setup, ring = _model_and_path()
+    cables = model.choose_cables(ring)
+    first = model.configurations(ring[:1], cables[:1], setup.q0)[0]
+    fast = configurations(model, ring[1:], cables[1:], first, continuing=True)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    np.testing.assert_array_equal(cables, model.choose_cables(ring))
+    reference = model.configurations(ring[1:], cables[1:], first, continuing=True)
+    np.testing.assert_allclose(fast, reference, rtol=0, atol=1e-8)
+
+
+@needs_compiled
+def test_the_compiled_arm_path_raises_the_model_s_errors(monkeypatch):
+    """A jump (a path that leaves the ring for the far side at once) and a point out of the
+    arm's reach give the model's own errors, compiled or not."""
+    from rcmsnake.errors import UnreachableError
+    from rcmsnake.planning.sweep_ik import configurations
+
+    model, setup, ring = _model_and_path()
+    cables = model.choose_cables(ring)
+    first = model.configurations(ring[:1], cables[:1], setup.q0)[0]
+    jump = np.vstack((ring[1:20], -ring[20:40]))
+    cj = np.concatenate((cables[1:20], cables[20:40]))
+    messages = []
+    for kernel in (KERNEL, None):
+        monkeypatch.setattr(sweep_kernel, "kernel", kernel)
+        with pytest.raises(UnreachableError) as err:
+            configurations(model, jump, cj, first, continuing=True)
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "jump" in messages[0]
+
+
+def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
+    """estimate_sweep is plan_sweep's first stage: executing it gives plan_sweep's plan (twice
+    the same), and what its lanes sweep is what the executed plan sweeps, to the links and
+    fillets."""
+    from pathlib import Path
+
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import estimate_sweep, plan_sweep
+    from rcmsnake.scenario.schema import load_scenario
+
+    cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+    lesion = class_lesion("ellipsoid", cup.hole(), seed=2, voxel_mm=1.0, scale=0.8)
+    field = LesionField.of(lesion)
+    assert LesionField.of(lesion) is field
+    mask = lesion.mask
+    est = estimate_sweep(cup, field, hole_index=1, speed=0.05)
+    plan, again, direct = est.plan(), est.plan(), plan_sweep(cup, field, hole_index=1, speed=0.05)
+    for other in (again, direct):
+        np.testing.assert_array_equal(plan.points, other.points)
+        assert plan.components == other.components
+    planned = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)) & mask
+    lanes = est.cut & mask
+    assert est.lanes == plan.lanes + plan.skipped_lanes and est.wrist_turn > 0
+    assert lanes.sum() > 0.9 * mask.sum()
+    # 1 mm voxels, 0.5 mL: a few rim voxels (on 0.5 mm voxels and 10 mL, within 0.04 %).
+    assert np.count_nonzero(lanes ^ planned) <= 0.01 * mask.sum()
+
+
+def test_the_sweep_reference_s_blocks_equal_its_scalar_formulas():
+    """With the run's tick, the reference serves tick-grid times from blocks interpolated at
+    once: the same targets and posture targets as one at a time, bit for bit, off-grid
+    times and the ends included; the targets it hands out are read-only."""
+    from rcmsnake.control.tasks import PostureTask
+    from rcmsnake.planning.sweep import SweepPlan
+
+    rng = np.random.default_rng(8)
+    n = 300
+    times = np.concatenate(([0.0], np.cumsum(rng.uniform(0.0, 0.05, n - 1))))
+    times[50] = times[49]  # a zero-length segment
+    plan = SweepPlan(np.cumsum(rng.normal(scale=1e-4, size=(n, 3)), axis=0), rng.normal(size=(n, 7)), times,
+                     np.zeros(n, dtype=np.int8), 0, 2e-3, 3e-3, 5e-4, 5e-3, 1, 1)
+    dt = 0.008
+    ticks = (np.arange(int(times[-1] / dt) + 20) + 1) * dt  # past the end too
+    queries = np.concatenate((ticks, [0.0, -1.0, 0.5 * dt, times[-1], 1e9])).tolist()
+    pa, pb = PostureTask(), PostureTask()
+    scalar, block = plan.reference(pa), plan.reference(pb, dt)
+    for t in queries:
+        a, b = scalar.at(t), block.at(t)
+        assert np.array_equal(a, b) and np.array_equal(pa.target, pb.target), t
+    served = block.at(ticks[3])
+    assert not served.flags.writeable
+
+
+def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_executed_plans(monkeypatch):
+    """plan_holes ranks by the lanes (ties within RANK_TIE: less wrist turn first), executes
+    the best, and executes another hole only if its lanes would sweep more than every plan
+    executed so far: here the tied best (A, least wrist turn) drops lanes when executed,
+    so B is executed too and goes first; C (lanes well below) is never executed."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from rcmsnake.scenario.schema import load_scenario
+    from rcmsnake.simulation import sweep as sweep_job
+
+    cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
+    mask = np.ones((20, 20, 20), dtype=bool)  # 8000 voxels: RANK_TIE is 4 of them
+    lesion = SimpleNamespace(mask=mask, source="test")
+
+    def share(f: float) -> np.ndarray:
+        out = np.zeros(mask.size, dtype=bool)
+        out[: int(round(f * mask.size))] = True
+        return out.reshape(mask.shape)
+
+    executed = []
+
+    class Fake:
+        def __init__(self, index, lanes, turn, swept):
+            self.hole_index, self.cut, self.wrist_turn, self._swept = index, share(lanes), turn, swept
+
+        def plan(self):
+            executed.append(self.hole_index)
+            return SimpleNamespace(hole_index=self.hole_index, swept=share(self._swept),
+                                   q=np.zeros((2, 7)))
+
+    def run(fakes):
+        executed.clear()
+        monkeypatch.setattr(sweep_job, "estimate_sweep", lambda sc, field, hole_index, speed: fakes[hole_index])
+        monkeypatch.setattr(sweep_job, "_planned", lambda field, plan: plan.swept)
+        holes = [SimpleNamespace(arm_reachable=True, reachable=np.ones(1, dtype=bool)) for _ in fakes]
+        report = SimpleNamespace(ranking=(0, 1, 2), holes=holes)
+        return [p.hole_index for p in sweep_job.plan_holes(cup, lesion, None, "auto", report)]
+
+    # A and B tie (within RANK_TIE), A turns the wrist less but its plan drops lanes.
+    assert run([Fake(0, 1.0, 10.0, 0.80), Fake(1, 0.9997, 20.0, 0.9997), Fake(2, 0.90, 5.0, 0.90)]) == [1]
+    assert executed == [0, 1]
+    # The same, A executing all its lanes: only A is executed.
+    assert run([Fake(0, 1.0, 10.0, 1.0), Fake(1, 0.9997, 20.0, 0.9997), Fake(2, 0.90, 5.0, 0.90)]) == [0]
+    assert executed == [0]
+    # Outside the tie, the lanes' volume decides before the wrist turn.
+    assert run([Fake(0, 0.95, 1.0, 0.95), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]
+    assert executed == [1]
