@@ -238,6 +238,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from .outputs import KNOWN_FILES, OutputDirectory, require_outputs, sweep
     from .provenance import scenario_inputs
     from .simulation.sweep import sweep_summary
+    from .simulation.sweep_collision import collision_summary
 
     hole = _hole_argument(args.hole)
     reporter = _reporter(args)
@@ -248,6 +249,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["lesion"] = keys
     if args.speed is not None:
         overrides["path"] = {"speed_mm_s": args.speed}
+    if args.collision:
+        overrides["collision"] = {"enabled": True}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
     require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
@@ -264,6 +267,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                    viewer=not args.no_viewer, reporter=reporter)
     if not args.quiet:
         print(sweep_summary(result))
+        bone = collision_summary(result.coverage)
+        if bone:
+            print(bone)
         print(f"outputs written to {result.out_dir}/")
     return 0
 
@@ -365,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--spacing-mm", type=float, metavar="S",
                      help="lane spacing [mm] (0: derived from the cutter radius)")
     swp.add_argument("--speed", type=float, metavar="MM_S", help="sweep speed [mm/s] (path.speed_mm_s)")
+    swp.add_argument("--collision", action="store_true",
+                     help="keep the shaft and the SDM body in free space, the cutter off bone "
+                          "(collision.enabled)")
     swp.add_argument("--out", default="results-sweep", help="output directory (default: results-sweep)")
     swp.add_argument("--no-plots", action="store_true", help="skip the figures")
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")

@@ -59,6 +59,9 @@ import numpy as np
 from ..control.tasks import PostureTask
 from ..errors import InputError, UnreachableError
 from ..validation import finite_scalar
+from .lesion import Lesion
+from .sweep_collision import register as register_bone
+from .sweep_collision import sweep_bone
 from .sweep_components import Components, components
 from .sweep_cover import complete
 from .sweep_field import LesionField, swept_volume
@@ -362,7 +365,12 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
     model = ThroughHoleModel.from_scenario(sc, setup.robot, hole, margins or Margins())
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
+    bone = sweep_bone(scenario, lesion if isinstance(lesion, Lesion) else None, field_, hole_index, model,
+                      cutter_radius=r, inner=inner)  # [collision] on: cuts the cone to the bore
     g = Admissible(field_, model, hole, inner, clearance, bound=r - tol)
+    reach = g.reach
+    if bone is not None:  # shaft and body in F: cutter centres, cables and transits
+        g.reach = bone.restrict(reach)
     # Components and what each can cut are the cuttable set's (the over-cut bound without
     # the plan's margin): a grid whose signed distances fall on the bound (1 mm voxels:
     # 1.5 mm exactly) is cuttable, and sweep_cover's lanes may go there.
@@ -371,13 +379,15 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "
             f"{(r - tol) * 1e3:.2f} mm inside the lesion (cutter radius {r * 1e3:g} mm less the "
-            f"over-cut tolerance {tol * 1e3:g} mm) is reachable with the shaft through the hole")
+            f"over-cut tolerance {tol * 1e3:g} mm) is reachable with the shaft through the hole"
+            + (", with the shaft and the SDM's body in free space (blocked by bone)" if bone else ""))
     centres_hole = hole.to_hole(field_.centres(parts.labels > 0))
     grid_step = min(2.5e-4, 0.5 * float(field_.spacing.min()))
     pad = 4 * grid_step + 0.5 * a
     sampler = _LayerSampler(g, centres_hole[:, :2].min(axis=0) - pad,
                             centres_hole[:, :2].max(axis=0) + pad, grid_step)
     skin = 2.2 * math.sqrt(r * r - (r - tol) ** 2)
+    far = bone.far(voxel) if bone is not None else None  # bone bounds the set inside the lesion
     wanted = _Wanted(field_, hole, todo, r) if todo is not None else None
     layered: list[tuple[int, list[list[_Piece]]]] = []
     info: dict[int, dict] = {}
@@ -388,7 +398,9 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue
-        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin)
+        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin, far=far)
+        if not layers and bone is not None:  # a free island too small for a lane: one dab
+            layers = bone.dab(g, parts, label)
         if wanted is not None:
             layers = [kept for kept in (wanted.filter(p) for p in layers) if kept]
         # What the lattice leaves uncut gets lanes at the set's own depths (sweep_cover).
@@ -400,7 +412,8 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
     if not layered:
         raise UnreachableError(f"no part of the lesion can be swept through hole {hole_index}")
     stage = dict(hole_index=hole_index, r=r, tol=tol, a=a, v=v, setup=setup, model=model, g=g,
-                 parts=parts, clearance=clearance, layered=layered, info=info)
+                 parts=parts, clearance=clearance, layered=layered, info=info, bone=bone,
+                 reach=reach)
     return SweepEstimate(hole_index, sum(len(pcs) for _, layers in layered for pcs in layers), stage)
 
 
@@ -421,13 +434,16 @@ def _lanes_swept(field_: LesionField, hole, pieces: list[_Piece], radius: float)
 
 
 def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, layered, info,
-             free: FreeSpace | None) -> SweepPlan:
-    """The plan of an estimate's lanes: order, links, transits, configurations, timing."""
+             free: FreeSpace | None, bone=None, reach=None) -> SweepPlan:
+    """The plan of an estimate's lanes: order, links, transits, configurations, timing
+    (``bone``: the collision-aware sweep's bone model, ``reach`` the margin without it)."""
+    if bone is not None:  # transits stay where a collision-free configuration exists
+        free = bone.free if free is None else (lambda p, f=free: np.asarray(f(p), dtype=bool) & bone.free(p))
     info = {k: dict(c) for k, c in info.items()}  # an estimate may be executed more than once
     hole = setup.hole
     builder = PathBuilder(model, setup.q0)
     linker = Linker(g, a)
-    transit = TransitPlanner(model, clearance, free, reach=g.reach)
+    transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach)
     order = order_and_link(layered, g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1
@@ -445,9 +461,12 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
                     for sk in order.skipped)
     transits = tuple({"from": t.source, "to": t.target, "length": t.length, "first": t.first, "last": t.last}
                      for t in order.transits)
-    return SweepPlan(hole.to_world(path), q, times, kinds, hole_index, r, a, tol, v,
+    plan = SweepPlan(hole.to_world(path), q, times, kinds, hole_index, r, a, tol, v,
                      sum(len(layers) for _, layers in layered), order.lanes, len(order.skipped),
                      tuple(info[k] for k in sorted(info)), skipped, transits, linker.budget_hits, parts)
+    if bone is not None:
+        register_bone(plan, bone, reach)
+    return plan
 
 
 class _Wanted:

@@ -265,6 +265,7 @@ class CollisionGeometry:
     cup_thickness: float
     lesion: str | None = None
     free_space: str | None = None
+    allow_bone_cut: bool = False  # sweeps: the cutter may touch bone (planning/sweep_collision.py)
 
 
 @dataclass(frozen=True)
@@ -369,5 +370,6 @@ def settings_from_data(data: dict[str, Any]) -> ScenarioSettings:
             body_in=col["body_in"], channel_clearance=col["channel_clearance_mm"] * MM,
             channel_depth=col["channel_depth_mm"] * MM if col["channel_depth_mm"] > 0 else None,
             cup_thickness=col["cup_thickness_mm"] * MM,
-            lesion=col["lesion"] or None, free_space=col["free_space"] or None),
+            lesion=col["lesion"] or None, free_space=col["free_space"] or None,
+            allow_bone_cut=bool(col["allow_bone_cut"])),
     )
