@@ -18,6 +18,7 @@ prints a one-line summary (``pytest -s``): scenarios and steps tried, the worst 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -27,6 +28,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
+from hypothesis.internal.conjecture import providers as _hypothesis_providers
 
 from rcmsnake.control.controller import StepStatus
 from rcmsnake.control.fixtures import (
@@ -64,6 +66,31 @@ PROPERTY_SETTINGS = {
 }
 
 BASE = load_scenario()
+
+
+@contextlib.contextmanager
+def _draws_independent_of_loaded_modules():
+    """Draw only from Hypothesis's own constants, not the literals of the loaded modules.
+
+    Hypothesis (>= 6.131) mixes into its draws the constants of every *local* module in
+    ``sys.modules`` at draw time -- here the rcmsnake modules that earlier test files happened
+    to import -- so with ``derandomize=True`` the examples still changed with the test
+    order (the recovery run: 525 recovery steps alone, 398 in the full suite, 270 with every
+    rcmsnake module loaded). Hypothesis has no public setting for this; its private hook is
+    replaced for the run and the cache of permitted constants is cleared on both sides.
+    """
+    hook = getattr(_hypothesis_providers, "_get_local_constants", None)
+    if hook is None:  # a Hypothesis without local constants: the draws are already fixed
+        yield
+        return
+    cache = _hypothesis_providers.CONSTANTS_CACHE.cache
+    cache.clear()
+    _hypothesis_providers._get_local_constants = _hypothesis_providers.Constants
+    try:
+        yield
+    finally:
+        _hypothesis_providers._get_local_constants = hook
+        cache.clear()
 _DEFAULT_RCM_MM = np.array(BASE.data["hole"]["rcm_mm"])
 _DEFAULT_AXIS = np.array(BASE.data["hole"]["axis"]) / np.linalg.norm(BASE.data["hole"]["axis"])
 
@@ -289,7 +316,8 @@ def run_hard_guarantees() -> Tally:
                     assert_step_safe(result, state.q, lim, tally, controller.fixtures)
                     state = result.state
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     return tally
 
 
@@ -335,7 +363,8 @@ def run_faulty_solver() -> Tally:
                 assert result.status is StepStatus.SOLVER_FAILED, result.message
             state = result.state
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     return tally
 
 
@@ -354,8 +383,10 @@ def run_recovery() -> Tally:
     The disturbances last: the drives may be slowed (``limits.speed_scale`` 0.05-1), a joint
     is kicked by 0.2-1.7 deg (the shaft leaves the RCM, the insertion or the cone), and/or the
     cable is left 0.05-1 mm beyond a tightened ``fixtures.cable_max_mm``; so many steps are
-    recovery steps (measured: 471 of 1000 since the recovery objective caps W at the
-    default's scale -- 724 before, when heavy drawn weights slowed recoveries down; the run
+    recovery steps (measured with ``pytest -s``: 460 of 1000, in any test order, once the draws
+    stopped depending on the loaded modules -- 525 alone and 398 in the full suite before;
+    724 before the recovery objective capped W at the default's scale, when heavy drawn
+    weights slowed recoveries down; the run
     asserts at least 400, and 50 back to tracking).
     """
     tally = Tally("recovery")
@@ -408,7 +439,8 @@ def run_recovery() -> Tally:
             tally.statuses[result.status.value] = tally.statuses.get(result.status.value, 0) + 1
             state = result.state
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     return tally
 
 
@@ -474,7 +506,8 @@ def test_bad_inputs_raise_the_packages_own_error_never_a_command():
             controller.step(args["q"], args["target"], tip=args["tip"])
         assert isinstance(info.value, InputError), repr(info.value)
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     print("\n" + tally.line() + f"; well-formed: {tally.stepped} stepped, {tally.refused} refused")
     assert tally.steps >= 60
 
@@ -512,7 +545,8 @@ def test_well_formed_inputs_give_a_step_or_refuse_an_out_of_range_cable():
             assert np.array_equal(result.dq, np.zeros(7))
         tally.statuses[result.status.value] = tally.statuses.get(result.status.value, 0) + 1
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     print("\n" + tally.line() + f"; {tally.stepped} stepped, {tally.refused} refused")
     assert tally.stepped >= 50 and tally.refused >= 20, (tally.stepped, tally.refused)
 
@@ -549,7 +583,8 @@ def run_liveness() -> Tally:
             f"held; last: {result.status.value}: {result.message}; margins "
             + ", ".join(f"{f.name} {f.margin(state):.3g}" for f in controller.fixtures))
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     return tally
 
 
@@ -651,7 +686,8 @@ def run_closed_loop_mujoco() -> Tally:
                 f"(lag {lag}, noise {noise}, {plan_from}, tick {k})")
             state = ctl.robot.state(plant.predicted_q(), measured=True)
 
-    check()
+    with _draws_independent_of_loaded_modules():
+        check()
     return tally
 
 
