@@ -10,6 +10,7 @@ import os
 import numpy as np
 import pytest
 from dense_collision import DenseCollisionCheck
+from shared_helpers import ball_lesion
 
 from rcmsnake.cli import main
 from rcmsnake.errors import InputError, ScenarioError
@@ -27,24 +28,6 @@ HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips in the dens
 @pytest.fixture(scope="module")
 def scenario():
     return load_scenario().with_overrides(collision={"enabled": True})
-
-
-def _spheres(hole, spheres, h, pad=2):
-    """A lesion of balls [(centre_mm (hole frame), radius_mm)] on a grid aligned with the hole."""
-    c = np.array([s[0] for s in spheres], dtype=float) * 1e-3
-    r = np.array([s[1] for s in spheres], dtype=float) * 1e-3
-    lo = np.floor((c - r[:, None]).min(axis=0) / h) - pad
-    hi = np.ceil((c + r[:, None]).max(axis=0) / h) + pad
-    shape = (hi - lo + 1).astype(int)
-    idx = np.indices(shape).reshape(3, -1).T
-    p = (idx + lo) * h
-    inside = np.zeros(len(p), dtype=bool)
-    for ci, ri in zip(c, r):
-        inside |= np.linalg.norm(p - ci, axis=1) <= ri
-    affine = np.eye(4)
-    affine[:3, :3] = hole.rotation * h
-    affine[:3, 3] = hole.to_world(lo * h)
-    return Lesion(inside.reshape(shape), affine, "spheres")
 
 
 def _box_mask(hole, lo_mm, hi_mm, h, like):
@@ -90,7 +73,7 @@ def test_a_body_wider_than_the_hole_is_a_scenario_error(scenario, keys, hole, ma
 def test_free_space_field_and_the_channel(scenario):
     hole = scenario.hole()
     h = 1e-3
-    lesion = _spheres(hole, [((0, 0, 60), 12)], h)
+    lesion = ball_lesion(hole, [((0, 0, 60), 12)], h)
     s = CollisionSettings.from_scenario(scenario)
     fs = FreeSpace(s, 0, hole, lesion)
     pts = hole.to_hole(lesion.points())
@@ -115,11 +98,11 @@ def test_free_space_field_and_the_channel(scenario):
 
 def test_a_given_channel_that_misses_the_lesion_is_an_error(scenario):
     hole = scenario.hole()
-    lesion = _spheres(hole, [((0, 0, 60), 8)], 1e-3)
+    lesion = ball_lesion(hole, [((0, 0, 60), 8)], 1e-3)
     s = CollisionSettings.from_scenario(scenario.with_overrides(collision={"channel_depth_mm": 30.0}))
     with pytest.raises(InputError, match="channel of hole 0 .* misses the lesion: the lesion starts 52"):
         FreeSpace(s, 0, hole, lesion)
-    off_axis = _spheres(hole, [((20, 0, 60), 6)], 1e-3)
+    off_axis = ball_lesion(hole, [((20, 0, 60), 6)], 1e-3)
     with pytest.raises(InputError, match="its axis misses the lesion"):
         FreeSpace(s, 0, hole, off_axis)
     derived = FreeSpace(CollisionSettings.from_scenario(scenario), 0, hole, off_axis)
@@ -128,9 +111,9 @@ def test_a_given_channel_that_misses_the_lesion_is_an_error(scenario):
 
 def test_a_mask_on_another_grid_is_an_error(scenario):
     hole = scenario.hole()
-    lesion = _spheres(hole, [((0, 0, 60), 8)], 1e-3)
+    lesion = ball_lesion(hole, [((0, 0, 60), 8)], 1e-3)
     s = CollisionSettings.from_scenario(scenario)
-    coarse = _spheres(hole, [((0, 0, 60), 10)], 2e-3)
+    coarse = ball_lesion(hole, [((0, 0, 60), 10)], 2e-3)
     with pytest.raises(InputError, match="another grid than the lesion .*voxel edges"):
         FreeSpace(s, 0, hole, lesion, free_space=coarse)
     shifted = Lesion(lesion.mask, lesion.affine @ np.diag([1, 1, 1, 1.0]) + np.pad(
@@ -153,7 +136,7 @@ def test_a_lesion_behind_a_bone_wall_is_blocked_by_bone(scenario):
     reaches B, but no configuration gets the body there without crossing bone."""
     hole = scenario.hole()
     a, b = ((0, 0, 62), 15), ((0, 24, 64), 5)  # centres 24 mm apart: 4 mm of bone between
-    lesion = _spheres(hole, [a, b], 1e-3)
+    lesion = ball_lesion(hole, [a, b], 1e-3)
     rep, cr = _report(scenario, lesion)
     pts = hole.to_hole(lesion.points())
     in_b = np.linalg.norm(pts - np.array(b[0]) * 1e-3, axis=1) <= b[1] * 1e-3
@@ -175,7 +158,7 @@ def test_a_tilt_the_bore_forbids_is_blocked_by_the_cup(scenario):
     blocked by the cup."""
     sc = scenario.with_overrides(collision={"cup_thickness_mm": 12.0})
     hole = sc.hole()
-    lesion = _spheres(hole, [((0, 0, 60), 6), ((0, 48, 40), 6)], 1e-3)  # B at 50 deg off the axis
+    lesion = ball_lesion(hole, [((0, 0, 60), 6), ((0, 48, 40), 6)], 1e-3)  # B at 50 deg off the axis
     box = _box_mask(hole, (-60, -60, 6), (60, 60, 100), 1e-3, lesion)
     rep, cr = _report(sc, lesion, free_space=box)
     h = cr.holes[0]
@@ -195,7 +178,7 @@ def test_collision_free_search_against_a_dense_sampler(scenario):
     """Tip by tip, the library's search over the (cable, gamma) family against an
     independent dense search (surface points of the tube, no distance field, full circle)."""
     hole = scenario.hole()
-    lesion = _spheres(hole, [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
+    lesion = ball_lesion(hole, [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
     settings = CollisionSettings.from_scenario(scenario)
     limits = ReachLimits.from_scenario(scenario)
     fs = FreeSpace(settings, 0, hole, lesion)
@@ -224,7 +207,7 @@ def test_collision_free_search_against_a_dense_sampler(scenario):
 def test_reach_command_reports_collisions_and_refuses_bad_masks(tmp_path, capsys):
     sc = load_scenario()
     hole = sc.hole()
-    lesion = _spheres(hole, [((0, 0, 60), 10)], 1e-3)
+    lesion = ball_lesion(hole, [((0, 0, 60), 10)], 1e-3)
     path = tmp_path / "lesion.npz"
     write_lesion_npz(path, lesion)
     out = tmp_path / "out"
@@ -243,7 +226,7 @@ def test_reach_command_reports_collisions_and_refuses_bad_masks(tmp_path, capsys
     assert "collision" not in json.loads((plain / "reach.json").read_text())
     # A free-space mask on another grid: one line, nothing written.
     other = tmp_path / "other.npz"
-    write_lesion_npz(other, _spheres(hole, [((0, 0, 60), 12)], 2e-3))
+    write_lesion_npz(other, ball_lesion(hole, [((0, 0, 60), 12)], 2e-3))
     bad = tmp_path / "bad"
     capsys.readouterr()
     assert main(["reach", str(path), "--frame", "world", "--free-space", str(other), "--no-plots",

@@ -22,33 +22,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_helpers import needs_three
 
 import rcmsnake
 from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError, RcmSnakeError
 from rcmsnake.kinematics.arm import UR3, UR5, UR10
 from rcmsnake.viz import browser, meshes
-from rcmsnake.viz.jsassets import AssetError, three_sources
+from rcmsnake.viz.jsassets import three_sources
 from rcmsnake.viz.viewer import MAX_FRAMES, _voxel_surface, read_viewer_data, write_viewer
 
 needs_chromium = pytest.mark.skipif(
     browser.find_chromium() is None, reason="no Chromium on this machine (CI installs Debian's chromium): "
                              "the in-browser viewer checks did not run")
 SCREEN = (1000, 700)
-
-
-def _three_missing() -> str | None:
-    try:
-        three_sources(fetch=False)
-    except AssetError as err:
-        return str(err)
-    return None
-
-
-_THREE_MISSING = _three_missing()
-needs_three = pytest.mark.skipif(
-    _THREE_MISSING is not None,
-    reason=f"three.js is not cached, run 'python -m rcmsnake.viz.jsassets' once: {_THREE_MISSING}")
 
 
 @pytest.fixture(autouse=True)

@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.colors import to_rgba
+from shared_helpers import ball_lesion, needs_three
 
 from rcmsnake.cli import main
 from rcmsnake.errors import DataFileError
 from rcmsnake.planning.collision_reach import collision_reach
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
-from rcmsnake.planning.lesion import Lesion, load_lesion
+from rcmsnake.planning.lesion import load_lesion
 from rcmsnake.planning.reach import ReachLimits, reach
 from rcmsnake.scenario.schema import load_scenario
 from rcmsnake.viz import browser
-from rcmsnake.viz.jsassets import AssetError, three_sources
 from rcmsnake.viz.reach import CAUSE_COLOURS, plot_reach_slices, reach_slices_figure
 from rcmsnake.viz.viewer import load_results, read_viewer_data, write_viewer
 
@@ -32,28 +32,11 @@ def scenario():
     return load_scenario().with_overrides(collision={"enabled": True})
 
 
-def _balls(hole, spheres, h=1e-3, pad=2):
-    """A lesion of balls [(centre_mm (hole frame), radius_mm)] on a grid aligned with the hole."""
-    c = np.array([s[0] for s in spheres], dtype=float) * 1e-3
-    r = np.array([s[1] for s in spheres], dtype=float) * 1e-3
-    lo = np.floor((c - r[:, None]).min(axis=0) / h) - pad
-    hi = np.ceil((c + r[:, None]).max(axis=0) / h) + pad
-    shape = (hi - lo + 1).astype(int)
-    p = (np.indices(shape).reshape(3, -1).T + lo) * h
-    inside = np.zeros(len(p), dtype=bool)
-    for ci, ri in zip(c, r):
-        inside |= np.linalg.norm(p - ci, axis=1) <= ri
-    affine = np.eye(4)
-    affine[:3, :3] = hole.rotation * h
-    affine[:3, 3] = hole.to_world(lo * h)
-    return Lesion(inside.reshape(shape), affine, "balls")
-
-
 @pytest.fixture(scope="module")
 def bone_wall_report(scenario):
     """Ball A opened by the channel, ball B behind 4 mm of bone (the tip reaches both)."""
     hole = scenario.hole()
-    lesion = _balls(hole, [((0, 0, 62), 15), ((0, 24, 64), 5)])
+    lesion = ball_lesion(hole, [((0, 0, 62), 15), ((0, 24, 64), 5)])
     rep = reach(scenario, lesion, collision=False)
     cr = collision_reach(CollisionSettings.from_scenario(scenario), scenario.sdm(),
                          ReachLimits.from_scenario(scenario), lesion, list(rep.holes), rep.cutter_radius,
@@ -128,18 +111,6 @@ def _no_fetch(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("RCMSNAKE_NO_FETCH", "1")
 
 
-def _three_missing() -> str | None:
-    try:
-        three_sources(fetch=False)
-    except AssetError as err:
-        return str(err)
-    return None
-
-
-_THREE_MISSING = _three_missing()
-needs_three = pytest.mark.skipif(
-    _THREE_MISSING is not None,
-    reason=f"three.js is not cached, run 'python -m rcmsnake.viz.jsassets' once: {_THREE_MISSING}")
 needs_chromium = pytest.mark.skipif(browser.find_chromium() is None,
                                     reason="no Chromium on this machine: the in-browser check did not run")
 BALL_CENTRE_MM, BALL_RADIUS_MM = (0.0, 0.0, 65.0), 12.0
