@@ -20,7 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
-from test_collision_reach import _spheres  # noqa: E402
+from shared_helpers import ball_lesion  # noqa: E402
 
 from rcmsnake.errors import InputError  # noqa: E402
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
@@ -39,7 +39,7 @@ def _scenario(**collision):
 @pytest.fixture(scope="module")
 def swept():
     sc = _scenario()
-    lesion = _spheres(sc.hole(), [((0, 0, 62), 10)], 1e-3, pad=5)
+    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 10)], 1e-3, pad=5)
     return sc, lesion, run_sweep(sc, lesion, hole=0)
 
 
@@ -137,7 +137,7 @@ def test_planned_configurations_are_the_collision_free_ones(swept):
 
 def test_cleared_body_in_is_refused_before_any_work():
     sc = load_scenario().with_overrides(collision={"enabled": True, "body_in": "cleared"})
-    lesion = _spheres(sc.hole(), [((0, 0, 62), 4)], 1e-3)
+    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 4)], 1e-3)
     with pytest.raises(InputError, match="body_in"):
         run_sweep(sc, lesion, hole=0)
 
