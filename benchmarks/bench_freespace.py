@@ -24,6 +24,7 @@ lesion's. Prints:
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,19 +39,10 @@ from rcmsnake.planning.lesion import load_lesion
 from rcmsnake.scenario.schema import load_scenario
 from rcmsnake.simulation.loop import build_run, run_loop
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from shared_helpers import write_ball, write_path  # noqa: E402  (tests/ holds the shared helpers)
+
 PATH_MM = [(0, 0, 68), (0, -30, 66), (15, -30, 66)]
-
-
-def write_ball(path: Path, radius: float = 20.0, centre=(0.0, 0.0, 65.0), h: float = 0.5) -> Path:
-    n = int(np.ceil(2 * radius / h)) + 3
-    o = np.array(centre) - h * (n - 1) / 2
-    idx = np.indices((n, n, n)).reshape(3, -1).T
-    mask = (np.linalg.norm(o + idx * h - np.array(centre), axis=1) <= radius).reshape(n, n, n)
-    aff = np.eye(4)
-    aff[:3, :3] *= h
-    aff[:3, 3] = o
-    np.savez(path, mask=mask, affine=aff, frame="hole")
-    return path
 
 
 class _Times:
@@ -95,7 +87,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_freespace_"))
     ball = write_ball(tmp / "ball.npz")
     csv = tmp / "path.csv"
-    csv.write_text("# frame = hole\nx_mm,y_mm,z_mm\n" + "".join(f"{x},{y},{z}\n" for x, y, z in PATH_MM))
+    write_path(csv, PATH_MM)
     path = {"kind": "csv", "file": str(csv), "frame": "hole", "speed_mm_s": 20.0}
     with_fs = load_scenario(None).with_overrides(collision={"enabled": True, "lesion": str(ball)}, path=path)
     without = load_scenario(None).with_overrides(path=path)

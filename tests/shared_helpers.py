@@ -1,7 +1,9 @@
-"""Helpers that several test files share: a lesion of balls on a hole's grid, and the
-three.js skip mark of the viewer tests."""
+"""Helpers that several test files (and benchmarks) share: a lesion of balls on a hole's grid,
+a ball lesion and a path written as files, and the three.js skip mark of the viewer tests."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,29 @@ def ball_lesion(hole, spheres, h=1e-3, pad=2, name="balls") -> Lesion:
     affine[:3, :3] = hole.rotation * h
     affine[:3, 3] = hole.to_world(lo * h)
     return Lesion(inside.reshape(shape), affine, name)
+
+
+def write_ball(path: Path, radius: float = 20.0, centre=(0.0, 0.0, 65.0), h: float = 0.5,
+               origin_shift: float = 0.0) -> Path:
+    """A ball lesion (0/1 mask, hole frame, ``h`` mm voxels) as an .npz."""
+    n = int(np.ceil(2 * radius / h)) + 3
+    o = np.array(centre) - h * (n - 1) / 2 + origin_shift
+    idx = np.indices((n, n, n)).reshape(3, -1).T
+    mask = (np.linalg.norm(o + idx * h - np.array(centre), axis=1) <= radius).reshape(n, n, n)
+    aff = np.eye(4)
+    aff[:3, :3] *= h
+    aff[:3, 3] = o
+    np.savez(path, mask=mask, affine=aff, frame="hole")
+    return path
+
+
+def write_path(path: Path, points_mm) -> Path:
+    """A path CSV of points [mm] in the hole frame."""
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("# frame = hole\nx_mm,y_mm,z_mm\n")
+        for p in points_mm:
+            fh.write(",".join(f"{v:g}" for v in p) + "\n")
+    return path
 
 
 def _three_missing() -> str | None:

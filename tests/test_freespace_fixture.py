@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cli_helpers import assert_clean_error, run_cli
+from shared_helpers import write_ball, write_path
 
 from rcmsnake.control.controller import EXACT_TOLERANCE, StepStatus
 from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
@@ -28,31 +29,9 @@ CENTRE_MM = (0.0, 0.0, 65.0)  # the ball lesion, hole frame: the default path's 
 RADIUS_MM = 20.0
 
 
-def write_ball(path: Path, radius: float = RADIUS_MM, centre=CENTRE_MM, h: float = 0.5,
-               origin_shift: float = 0.0) -> Path:
-    """A ball lesion (0/1 mask, hole frame, ``h`` mm voxels) as an .npz."""
-    n = int(np.ceil(2 * radius / h)) + 3
-    o = np.array(centre) - h * (n - 1) / 2 + origin_shift
-    idx = np.indices((n, n, n)).reshape(3, -1).T
-    mask = (np.linalg.norm(o + idx * h - np.array(centre), axis=1) <= radius).reshape(n, n, n)
-    aff = np.eye(4)
-    aff[:3, :3] *= h
-    aff[:3, 3] = o
-    np.savez(path, mask=mask, affine=aff, frame="hole")
-    return path
-
-
 @pytest.fixture(scope="module")
 def ball(tmp_path_factory) -> Path:
-    return write_ball(tmp_path_factory.mktemp("freespace") / "ball.npz")
-
-
-def write_path(path: Path, points_mm) -> Path:
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write("# frame = hole\nx_mm,y_mm,z_mm\n")
-        for p in points_mm:
-            fh.write(",".join(f"{v:g}" for v in p) + "\n")
-    return path
+    return write_ball(tmp_path_factory.mktemp("freespace") / "ball.npz", RADIUS_MM, CENTRE_MM)
 
 
 def scenario_with(ball: Path, **path):
