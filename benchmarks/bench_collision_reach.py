@@ -26,14 +26,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
-from dense_collision import DenseCollisionCheck  # noqa: E402
-from test_collision_reach import _box_mask, _spheres  # noqa: E402
+from dense_collision import DenseCollisionCheck, dense_check_tips  # noqa: E402
+from shared_helpers import ball_lesion  # noqa: E402
+from test_collision_reach import _box_mask  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach  # noqa: E402
-from rcmsnake.planning.freespace import CollisionSettings, FreeSpace  # noqa: E402
+from rcmsnake.planning.freespace import CollisionSettings  # noqa: E402
 from rcmsnake.planning.lesion import load_lesion  # noqa: E402
-from rcmsnake.planning.reach import ReachLimits, TipWorkspace, reach  # noqa: E402
+from rcmsnake.planning.reach import ReachLimits, reach  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "lesion_lobed.stl"
@@ -76,18 +77,8 @@ def timing() -> None:
 
 def accuracy(n: int) -> None:
     sc = load_scenario().with_overrides(collision={"enabled": True})
-    hole = sc.hole()
-    lesion = _spheres(hole, [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
-    settings = CollisionSettings.from_scenario(sc)
-    limits = ReachLimits.from_scenario(sc)
-    fs = FreeSpace(settings, 0, hole, lesion)
-    sdm = sc.sdm()
-    cup = TipWorkspace(sdm, ReachLimits(limits.min_depth, limits.max_depth, settings.cup_tilt_limit(0),
-                                        limits.cable_lo, limits.cable_hi))
-    rng = np.random.default_rng(11)
-    pts = hole.to_hole(lesion.points())
-    q = pts[rng.choice(len(pts), 4 * n)] + rng.normal(scale=1e-3, size=(4 * n, 3))
-    q = q[cup.contains(q) & (fs.clearance(q) > 0)][:n]
+    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
+    fs, sdm, limits, settings, q = dense_check_tips(sc, lesion, n, seed=11)
     for rigid in (False, True):
         t0 = time.perf_counter()
         mine = CollisionSearch(fs, BodyModel(sdm, settings.sdm_radius), limits, rigid=rigid).free_tips(q)

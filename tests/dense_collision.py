@@ -116,3 +116,24 @@ class DenseCollisionCheck:
         v *= (cutter_radius * rng.random(tips) ** (1 / 3) / np.linalg.norm(v, axis=1))[:, None]
         order = np.argsort(np.linalg.norm(v, axis=1))
         return any(self.tip_free(p + v[i]) for i in order)
+
+
+def dense_check_tips(scenario, lesion, n: int, seed: int):
+    """The set-up the dense check compares on: hole 0's free space around ``lesion`` and
+    ``n`` tips drawn near its voxels (1 mm normal jitter) that the cup's tip set reaches
+    and that lie in free space. Returns ``(space, sdm, limits, settings, tips)``."""
+    from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
+    from rcmsnake.planning.reach import ReachLimits, TipWorkspace
+
+    hole = scenario.hole()
+    settings = CollisionSettings.from_scenario(scenario)
+    limits = ReachLimits.from_scenario(scenario)
+    space = FreeSpace(settings, 0, hole, lesion)
+    sdm = scenario.sdm()
+    cup = TipWorkspace(sdm, ReachLimits(limits.min_depth, limits.max_depth, settings.cup_tilt_limit(0),
+                                        limits.cable_lo, limits.cable_hi))
+    rng = np.random.default_rng(seed)
+    pts = hole.to_hole(lesion.points())
+    q = pts[rng.choice(len(pts), 4 * n)] + rng.normal(scale=1e-3, size=(4 * n, 3))
+    q = q[cup.contains(q) & (space.clearance(q) > 0)][:n]
+    return space, sdm, limits, settings, q

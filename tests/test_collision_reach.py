@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 import pytest
-from dense_collision import DenseCollisionCheck
+from dense_collision import DenseCollisionCheck, dense_check_tips
 from shared_helpers import ball_lesion
 
 from rcmsnake.cli import main
@@ -19,7 +19,7 @@ from rcmsnake.outputs.feedback import without_feedback
 from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import Lesion, write_lesion_npz
-from rcmsnake.planning.reach import ReachLimits, TipWorkspace, reach
+from rcmsnake.planning.reach import ReachLimits, reach
 from rcmsnake.scenario.schema import load_scenario
 
 HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips in the dense check
@@ -177,19 +177,9 @@ def test_a_tilt_the_bore_forbids_is_blocked_by_the_cup(scenario):
 def test_collision_free_search_against_a_dense_sampler(scenario):
     """Tip by tip, the library's search over the (cable, gamma) family against an
     independent dense search (surface points of the tube, no distance field, full circle)."""
-    hole = scenario.hole()
-    lesion = ball_lesion(hole, [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
-    settings = CollisionSettings.from_scenario(scenario)
-    limits = ReachLimits.from_scenario(scenario)
-    fs = FreeSpace(settings, 0, hole, lesion)
-    sdm = scenario.sdm()
-    rng = np.random.default_rng(7)
+    lesion = ball_lesion(scenario.hole(), [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
     n = 60 if not HEAVY else 400
-    cup = TipWorkspace(sdm, ReachLimits(limits.min_depth, limits.max_depth, settings.cup_tilt_limit(0),
-                                        limits.cable_lo, limits.cable_hi))
-    pts = hole.to_hole(lesion.points())
-    q = pts[rng.choice(len(pts), 4 * n)] + rng.normal(scale=1e-3, size=(4 * n, 3))
-    q = q[cup.contains(q) & (fs.clearance(q) > 0)][:n]
+    fs, sdm, limits, settings, q = dense_check_tips(scenario, lesion, n, seed=7)
     assert len(q) == n
     for rigid in (False, True):
         mine = CollisionSearch(fs, BodyModel(sdm, settings.sdm_radius), limits, rigid=rigid).free_tips(q)
