@@ -13,6 +13,7 @@ once at the end of a run, also when it fails.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,14 +117,25 @@ class Recorder(Protocol):
     def close(self) -> None: ...
 
 
+def csv_rows(rows: list[tuple]) -> str:
+    """Log rows as CSV lines, each ending in ``\\r\\n``, numbers in ``%.9g``: a block at a
+    time by the compiled kernel where it can, else by the csv module (the same text; the
+    kernel declines rows whose status the csv module must quote)."""
+    text = csv_block(rows)
+    if text is None:  # e.g. a status the csv module must quote
+        out = io.StringIO(newline="")
+        csv.writer(out).writerows([[f"{v:.9g}" if isinstance(v, float) else v for v in row] for row in rows])
+        text = out.getvalue()
+    return text
+
+
 class TrajectoryCsv:
     """``trajectory.csv``: one row per tick (:data:`COLUMNS`), written every ``block`` rows
     (numbers in ``%.9g``, formatted a block at a time by the compiled kernel where it can)."""
 
     def __init__(self, path: Path, block: int = 1024) -> None:
         self._fh = open(path, "w", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._fh)
-        self._writer.writerow(COLUMNS)
+        csv.writer(self._fh).writerow(COLUMNS)
         self._block = block
         self._rows: list[tuple] = []
 
@@ -139,12 +151,7 @@ class TrajectoryCsv:
     def _flush(self) -> None:
         if not self._rows:
             return
-        text = csv_block(self._rows)
-        if text is not None:
-            self._fh.write(text)
-        else:
-            self._writer.writerows([[f"{v:.9g}" if isinstance(v, float) else v for v in row]
-                                    for row in self._rows])
+        self._fh.write(csv_rows(self._rows))
         self._rows.clear()
 
     def close(self) -> None:

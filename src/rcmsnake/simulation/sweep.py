@@ -40,7 +40,6 @@ from typing import Any
 
 import numpy as np
 
-from ..control.compiled import csv_block
 from ..control.controller import Controller
 from ..control.tasks import PostureTask
 from ..errors import ScenarioError, UnreachableError
@@ -60,7 +59,7 @@ from ..scenario.schema import Scenario
 from . import loop
 from .loop import build_run, run_loop, run_metrics, standard_recorders, with_parts
 from .plants import Plant
-from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord
+from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord, csv_rows
 from .sensing import Sensor
 from .sweep_collision import BodyTicks, collision_coverage
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
@@ -236,10 +235,7 @@ class SweepCsv:
     def _flush(self) -> None:
         if not self._rows:
             return
-        text = csv_block(self._rows)
-        lines = (text.splitlines() if text is not None else
-                 [",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in row)
-                  for row in self._rows])
+        lines = csv_rows(self._rows).splitlines()
         self._fh.write("".join(f"{line}{tail}\r\n" for line, tail in zip(lines, self._tail)))
         self._rows.clear()
         self._tail.clear()
