@@ -2,7 +2,9 @@
  *
  * - first_contact: the swept volume (rcmsnake/planning/sweep_field.py, swept_volume);
  * - cable_path: the cable of every waypoint (ThroughHoleModel.choose_cables' row loop);
- * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations).
+ * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations);
+ * - reach_margin: the largest margin over the cables (ThroughHoleModel.reach_margin);
+ * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar).
  *
  * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
  * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
@@ -18,6 +20,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 static int get(PyObject *obj, Py_buffer *view, int writable, const char *name) {
@@ -332,6 +335,241 @@ static PyObject *arm_path(PyObject *self, PyObject *args) {
     return result;
 }
 
+
+/* ------------------------------------------------------------------ reach_margin
+ * reach_margin(rho, theta, xb, zb, out, min_depth, max_depth, cone_left, m_insertion):
+ * out[i] = max over k of ThroughHoleModel._table's margin at (rho[i], theta[i]) and cable
+ * (xb[k], zb[k]), the same operations in the same order (cone_left = cone - cone margin):
+ *   q2 = rho^2 - xb^2, L = sqrt(max(q2, 0)), s = L - zb, psi = theta - atan2(xb, L),
+ *   margin = min(min(s - min_depth, max_depth - s) - m_insertion, rho (cone_left - |psi|)),
+ *   -inf where q2 <= 0.
+ * A cable whose insertion term alone is no better than the best so far cannot raise the
+ * maximum: its atan2 is skipped (the result is the same maximum). The scan starts at the
+ * previous point's best cable (neighbouring points share it) and stops at rho cone_left,
+ * which no cable exceeds (rho >= 0). Non-finite inputs take the
+ * full scan with numpy's NaN propagation (np.minimum, max). */
+static double nmin(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b); }
+
+static double margin_at(double r, double th, double x, double z, double dmin, double dmax,
+                        double cone_left, double mins) {
+    double q2 = r * r - x * x;
+    double length = sqrt(q2 > 0.0 ? q2 : 0.0);
+    double s = length - z;
+    double psi = th - atan2(x, length);
+    double m = nmin(nmin(s - dmin, dmax - s) - mins, r * (cone_left - fabs(psi)));
+    return q2 > 0.0 ? m : -INFINITY;
+}
+
+static PyObject *reach_margin(PyObject *self, PyObject *args) {
+    PyObject *orho, *oth, *oxb, *ozb, *oout;
+    double dmin, dmax, cone_left, mins;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOdddd", &orho, &oth, &oxb, &ozb, &oout, &dmin, &dmax, &cone_left, &mins))
+        return NULL;
+    PyObject *objs[5] = {orho, oth, oxb, ozb, oout};
+    const char *names[5] = {"rho", "theta", "xb", "zb", "out"};
+    Py_buffer v[5];
+    int got = 0;
+    for (; got < 5; got++)
+        if (get(objs[got], &v[got], got == 4, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 5) {
+        Py_ssize_t n = v[0].len / 8, k = v[2].len / 8;
+        if (v[1].len != 8 * n || v[4].len != 8 * n || v[3].len != 8 * k || k == 0) {
+            PyErr_SetString(PyExc_ValueError, "reach_margin: rho, theta, out (N,) and xb, zb (K,) must agree");
+        } else {
+            const double *rho = (const double *)v[0].buf, *th = (const double *)v[1].buf;
+            const double *xb = (const double *)v[2].buf, *zb = (const double *)v[3].buf;
+            double *out = (double *)v[4].buf;
+            Py_BEGIN_ALLOW_THREADS
+            Py_ssize_t hint = 0;
+            for (Py_ssize_t i = 0; i < n; i++) {
+                const double r = rho[i], t = th[i];
+                double best = -INFINITY;
+                if (!(isfinite(r) && isfinite(t))) {
+                    int nan = 0;
+                    for (Py_ssize_t c = 0; c < k; c++) {
+                        double m = margin_at(r, t, xb[c], zb[c], dmin, dmax, cone_left, mins);
+                        if (isnan(m)) nan = 1;
+                        else if (m > best) best = m;
+                    }
+                    out[i] = nan ? NAN : best;
+                    continue;
+                }
+                Py_ssize_t arg = hint;
+                const double cap = r * cone_left;
+                for (Py_ssize_t j = 0; j < k; j++) {
+                    Py_ssize_t c = hint + j < k ? hint + j : hint + j - k;
+                    double x = xb[c];
+                    double q2 = r * r - x * x;
+                    if (!(q2 > 0.0)) continue;  /* -inf: never above best */
+                    double length = sqrt(q2);
+                    double s = length - zb[c];
+                    double ins = nmin(s - dmin, dmax - s) - mins;
+                    if (!(ins > best)) continue;  /* the margin is at most ins */
+                    double psi = t - atan2(x, length);
+                    double m = nmin(ins, r * (cone_left - fabs(psi)));
+                    if (m > best) {
+                        best = m;
+                        arg = c;
+                        if (best >= cap) break;  /* no cable does better than rho cone_left */
+                    }
+                }
+                out[i] = best;
+                hint = arg;
+            }
+            Py_END_ALLOW_THREADS
+            result = Py_None;
+            Py_INCREF(result);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
+/* ------------------------------------------------------------------ grid_astar
+ * grid_astar(ok, start, goal, budget) -> (status, cells): Linker._astar's search on the
+ * grid ok (I, J, K, one byte per cell, nonzero = admissible), 26-connected, step costs
+ * sqrt(di^2 + dj^2 + dk^2), the Euclidean heuristic in cells. The open set is ordered by
+ * (f, g, cell index), which is heapq's order of the Python search's (f, g, (i, j, k))
+ * entries (the C-order index orders cells as their tuples do, and no two entries are
+ * equal), so the same cells are expanded in the same order and the same path is found.
+ * status 0: found, cells the path's C-order indices from start to goal; 1: no path; 2: more
+ * than budget expansions (cells empty). */
+typedef struct { double f, g; Py_ssize_t cell; } Entry;
+
+static int entry_less(const Entry *a, const Entry *b) {
+    if (a->f != b->f) return a->f < b->f;
+    if (a->g != b->g) return a->g < b->g;
+    return a->cell < b->cell;
+}
+
+static int heap_push(Entry **heap, Py_ssize_t *size, Py_ssize_t *cap, Entry e) {
+    if (*size == *cap) {
+        Py_ssize_t nc = *cap ? 2 * *cap : 1024;
+        Entry *nh = (Entry *)realloc(*heap, (size_t)nc * sizeof(Entry));
+        if (nh == NULL) return -1;
+        *heap = nh;
+        *cap = nc;
+    }
+    Entry *h = *heap;
+    Py_ssize_t i = (*size)++;
+    while (i > 0) {
+        Py_ssize_t p = (i - 1) / 2;
+        if (!entry_less(&e, &h[p])) break;
+        h[i] = h[p];
+        i = p;
+    }
+    h[i] = e;
+    return 0;
+}
+
+static Entry heap_pop(Entry *h, Py_ssize_t *size) {
+    Entry top = h[0], last = h[--(*size)];
+    Py_ssize_t i = 0, n = *size;
+    for (;;) {
+        Py_ssize_t c = 2 * i + 1;
+        if (c >= n) break;
+        if (c + 1 < n && entry_less(&h[c + 1], &h[c])) c++;
+        if (!entry_less(&h[c], &last)) break;
+        h[i] = h[c];
+        i = c;
+    }
+    if (n > 0) h[i] = last;
+    return top;
+}
+
+static PyObject *grid_astar(PyObject *self, PyObject *args) {
+    PyObject *ook;
+    Py_ssize_t s0, s1, s2, g0, g1, g2;
+    long long budget;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "O(nnn)(nnn)L", &ook, &s0, &s1, &s2, &g0, &g1, &g2, &budget)) return NULL;
+    Py_buffer v;
+    if (PyObject_GetBuffer(ook, &v, PyBUF_C_CONTIGUOUS | PyBUF_ND) < 0) return NULL;
+    if (v.ndim != 3 || v.itemsize != 1) {
+        PyBuffer_Release(&v);
+        PyErr_SetString(PyExc_TypeError, "grid_astar: ok must be a C-contiguous 3-D array of one-byte cells");
+        return NULL;
+    }
+    const Py_ssize_t ni = v.shape[0], nj = v.shape[1], nk = v.shape[2], n = ni * nj * nk;
+    const unsigned char *ok = (const unsigned char *)v.buf;
+    if (s0 < 0 || s0 >= ni || s1 < 0 || s1 >= nj || s2 < 0 || s2 >= nk ||
+        g0 < 0 || g0 >= ni || g1 < 0 || g1 >= nj || g2 < 0 || g2 >= nk) {
+        PyBuffer_Release(&v);
+        PyErr_SetString(PyExc_ValueError, "grid_astar: start and goal must be cells of the grid");
+        return NULL;
+    }
+    double *best = (double *)malloc((size_t)n * sizeof(double));
+    Py_ssize_t *parent = (Py_ssize_t *)malloc((size_t)n * sizeof(Py_ssize_t));
+    Entry *heap = NULL;
+    Py_ssize_t size = 0, cap = 0;
+    int status = 1, oom = best == NULL || parent == NULL;
+    Py_ssize_t found = -1;
+    if (!oom) {
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) { best[i] = INFINITY; parent[i] = -1; }
+        int di[26], dj[26], dk[26];
+        double w[26];
+        int m = 0;
+        for (int a = 0; a < 3; a++)  /* np.ndindex(3, 3, 3)'s order, the centre left out */
+            for (int b = 0; b < 3; b++)
+                for (int c = 0; c < 3; c++) {
+                    if (a == 1 && b == 1 && c == 1) continue;
+                    di[m] = a - 1; dj[m] = b - 1; dk[m] = c - 1;
+                    w[m] = sqrt((double)(di[m] * di[m] + dj[m] * dj[m] + dk[m] * dk[m]));
+                    m++;
+                }
+        const Py_ssize_t start = (s0 * nj + s1) * nk + s2, goal = (g0 * nj + g1) * nk + g2;
+        best[start] = 0.0;
+        double h0 = sqrt((double)((s0 - g0) * (s0 - g0) + (s1 - g1) * (s1 - g1) + (s2 - g2) * (s2 - g2)));
+        Entry e0 = {h0, 0.0, start};
+        long long expanded = 0;
+        if (heap_push(&heap, &size, &cap, e0) < 0) oom = 1;
+        while (!oom && size > 0) {
+            Entry e = heap_pop(heap, &size);
+            if (e.cell == goal) { status = 0; found = goal; break; }
+            if (e.g > best[e.cell]) continue;
+            if (++expanded > budget) { status = 2; break; }
+            Py_ssize_t ci = e.cell / (nj * nk), cj = (e.cell / nk) % nj, ck = e.cell % nk;
+            for (int t = 0; t < 26; t++) {
+                Py_ssize_t a = ci + di[t], b = cj + dj[t], c = ck + dk[t];
+                if (a < 0 || a >= ni || b < 0 || b >= nj || c < 0 || c >= nk) continue;
+                Py_ssize_t nb = (a * nj + b) * nk + c;
+                if (!ok[nb]) continue;
+                double g = e.g + w[t];
+                if (g < best[nb]) {
+                    best[nb] = g;
+                    parent[nb] = e.cell;
+                    double h = sqrt((double)((a - g0) * (a - g0) + (b - g1) * (b - g1) + (c - g2) * (c - g2)));
+                    Entry en = {g + h, g, nb};
+                    if (heap_push(&heap, &size, &cap, en) < 0) { oom = 1; break; }
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyObject *result = NULL;
+    if (oom) {
+        PyErr_NoMemory();
+    } else {
+        PyObject *cells = PyList_New(0);
+        if (cells != NULL && status == 0) {
+            /* goal back to start through the parents (the start has none) */
+            for (Py_ssize_t c = found; c >= 0; c = parent[c]) {
+                PyObject *x = PyLong_FromSsize_t(c);
+                if (x == NULL || PyList_Append(cells, x) < 0) { Py_XDECREF(x); Py_CLEAR(cells); break; }
+                Py_DECREF(x);
+            }
+            if (cells != NULL && PyList_Reverse(cells) < 0) Py_CLEAR(cells);
+        }
+        if (cells != NULL) result = Py_BuildValue("(iN)", status, cells);
+    }
+    free(best); free(parent); free(heap);
+    PyBuffer_Release(&v);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -340,6 +578,12 @@ static PyMethodDef methods[] = {
      "cable_path(score, cables, out, start, smooth) -> last cable: choose_cables' row loop."},
     {"arm_path", arm_path, METH_VARARGS,
      "arm_path(poses, seed, out, d, a, ca, sa, q_min, q_max, max_step) -> (status, index, joint)."},
+    {"reach_margin", reach_margin, METH_VARARGS,
+     "reach_margin(rho, theta, xb, zb, out, min_depth, max_depth, cone_left, m_insertion): the largest "
+     "margin over the cables of every point."},
+    {"grid_astar", grid_astar, METH_VARARGS,
+     "grid_astar(ok, start, goal, budget) -> (status, cells): Linker._astar's search (0 found, 1 none, "
+     "2 budget)."},
     {NULL, NULL, 0, NULL},
 };
 

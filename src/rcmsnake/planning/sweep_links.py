@@ -22,6 +22,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import sweep_kernel
 from .sweep_lattice import _SAMPLE, Admissible
 from .throughhole import ThroughHoleModel
 
@@ -93,6 +94,15 @@ class Linker:
         start, goal = cell(p), cell(q)
         if start is None or goal is None:
             return None
+        kernel = sweep_kernel.kernel
+        if kernel is not None:  # the same search in C (the same expansions, the same path)
+            status, found = kernel.grid_astar(ok.view(np.uint8), start, goal, self.budget)
+            if status == 2:
+                self.budget_hits += 1
+            if status != 0:
+                return None
+            inner = lo + np.column_stack(np.unravel_index(np.asarray(found, dtype=np.intp), ok.shape)) * h
+            return np.vstack((p, inner, q))
         offsets = [o for o in np.ndindex(3, 3, 3) if o != (1, 1, 1)]
         steps = [(o[0] - 1, o[1] - 1, o[2] - 1,
                   math.sqrt((o[0] - 1) ** 2 + (o[1] - 1) ** 2 + (o[2] - 1) ** 2)) for o in offsets]

@@ -125,6 +125,13 @@ class ThroughHoleModel:
         planner may put the tip there), shape (N,)."""
         rho, theta, _ = self._polar(np.asarray(points_hole, dtype=float))
         out = np.empty(rho.shape[0])
+        kernel = sweep_kernel.kernel
+        if kernel is not None:  # the same margins in C, skipping cables that cannot be the max
+            m = self.margins
+            kernel.reach_margin(rho, theta, np.ascontiguousarray(self.xb[self._coarse]),
+                                np.ascontiguousarray(self.zb[self._coarse]), out, self.min_depth,
+                                self.max_depth, self.cone - m.cone, m.insertion)
+            return out
         for i in range(0, rho.shape[0], chunk):
             out[i:i + chunk] = self._table(rho[i:i + chunk], theta[i:i + chunk],
                                            self._coarse)[2].max(axis=1)
