@@ -272,7 +272,8 @@ static int newton(const Dh *dh, const double *pose, const double *seed, double *
 /* arm_path(poses (N,4,4), seed (6,), out (N,6), d, a, ca, sa, q_min, q_max (6,), max_step)
  * -> (status, index, joint): status 0 all solved; 1 no convergence at index; 2 joint
  * outside its limits at index; 3 a jump larger than max_step at index; 4 a singular
- * Jacobian at index (the caller's Python path decides). out holds the rows solved. */
+ * Jacobian at index (the caller's Python path decides). out holds the rows solved, and for
+ * status 2 and 3 the refused solution at index too. */
 static PyObject *arm_path(PyObject *self, PyObject *args) {
     PyObject *op, *os, *oo, *od, *oa, *oca, *osa, *olo, *ohi;
     double max_step;
@@ -321,10 +322,13 @@ static PyObject *arm_path(PyObject *self, PyObject *args) {
                 for (int k = 0; k < 6; k++) {
                     if (qn[k] < lo[k] || qn[k] > hi[k]) { status = 2; index = (long)i; joint = k; break; }
                 }
-                if (status) break;
                 double jump = 0.0;
                 for (int k = 0; k < 6; k++) { double d = fabs(qn[k] - q[k]); if (!(d <= jump)) jump = d; }
-                if (jump > max_step) { status = 3; index = (long)i; break; }
+                if (!status && jump > max_step) { status = 3; index = (long)i; }
+                if (status) {  /* the refused solution, for the caller's message */
+                    for (int k = 0; k < 6; k++) out[6 * i + k] = qn[k];
+                    break;
+                }
                 for (int k = 0; k < 6; k++) { out[6 * i + k] = qn[k]; qprev[k] = q[k]; q[k] = qn[k]; }
             }
             Py_END_ALLOW_THREADS

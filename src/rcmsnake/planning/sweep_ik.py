@@ -128,18 +128,27 @@ def _compiled_path(kernel, model: ThroughHoleModel, points_hole: np.ndarray, cab
                    seed: np.ndarray, max_joint_step: float) -> np.ndarray:
     """:meth:`ThroughHoleModel.configurations` (``continuing=True``) in C: the same
     continuation, predictor and Newton steps (the arm's D-H chain and Jacobian with the
-    same operations, a 6x6 solve by partial pivoting); where it stops, the model's own
-    method runs the path and raises its error."""
+    same operations, a 6x6 solve by partial pivoting). Where a joint leaves its limits or
+    jumps, the model's error is raised from the C solution (the sequential method would
+    stop at the same waypoint: re-running it only to say so cost a third of the plan);
+    where Newton does not converge or meets a singular Jacobian, the model's own method
+    runs the path and raises its error, or gets past it."""
     arm = model.robot.arm
     poses = np.ascontiguousarray(model.flange_poses(points_hole, cables)[0])
     n = poses.shape[0]
     q = np.zeros((n, 6))
     dh = [np.ascontiguousarray(x, dtype=float) for x in (arm._d, arm._a, arm._ca, arm._sa)]
     start = np.ascontiguousarray(np.asarray(seed, dtype=float)[:6])
-    status, index, _ = kernel.arm_path(poses, start, q, *dh, np.ascontiguousarray(arm.q_min, dtype=float),
-                                       np.ascontiguousarray(arm.q_max, dtype=float), float(max_joint_step))
+    status, index, joint = kernel.arm_path(poses, start, q, *dh, np.ascontiguousarray(arm.q_min, dtype=float),
+                                           np.ascontiguousarray(arm.q_max, dtype=float), float(max_joint_step))
+    if status == 2:  # a joint outside its limits: the model's error, from the C solution
+        raise model.limit_error(points_hole, index, joint, float(q[index, joint]))
+    if status == 3:  # a jump: likewise
+        before = q[index - 1] if index else start
+        raise model.jump_error(points_hole, index, float(np.max(np.abs(q[index] - before))))
     if status:
-        # No convergence, a limit, a jump or a singular Jacobian: the model's own method
-        # says which (its error), or gets past it (least squares).
+        # No convergence or a singular Jacobian: the model's own method says so (its
+        # error), or gets past it (its least squares on a singular step).
         return model.configurations(points_hole, cables, seed, continuing=True, max_joint_step=max_joint_step)
     return np.column_stack((q, cables))
+

@@ -289,17 +289,24 @@ class ThroughHoleModel:
                     "(world) within its joint limits")
             outside = np.flatnonzero((q_new < self.robot.arm.q_min) | (q_new > self.robot.arm.q_max))
             if outside.size:
-                j = int(outside[0])
-                where = np.round(self.hole.to_world(np.asarray(points_hole)[i]) * 1e3, 2).tolist()
-                raise UnreachableError(
-                    f"the sweep point {where} mm (world) needs joint {j + 1} at "
-                    f"{math.degrees(q_new[j]):.1f} deg, outside its limits")
+                raise self.limit_error(points_hole, i, int(outside[0]), float(q_new[outside[0]]))
             if (i or continuing) and float(np.max(np.abs(q_new - q))) > max_joint_step:
-                where = np.round(self.hole.to_world(np.asarray(points_hole)[i]) * 1e3, 2).tolist()
-                raise UnreachableError(
-                    f"the sweep's configurations jump by {float(np.max(np.abs(q_new - q))):.3f} rad at "
-                    f"{where} mm (world): no continuous branch there")
+                raise self.jump_error(points_hole, i, float(np.max(np.abs(q_new - q))))
             out[i, :6] = q_new
             out[i, 6] = cables[i]
             q_prev, q = q, q_new
         return out
+
+    def limit_error(self, points_hole: np.ndarray, i: int, joint: int, value: float) -> UnreachableError:
+        """The error of :meth:`configurations` when waypoint ``i`` needs ``joint`` (0-based)
+        at ``value`` [rad], outside its limits."""
+        where = np.round(self.hole.to_world(np.asarray(points_hole).reshape(-1, 3)[i]) * 1e3, 2).tolist()
+        return UnreachableError(f"the sweep point {where} mm (world) needs joint {joint + 1} at "
+                                f"{math.degrees(value):.1f} deg, outside its limits")
+
+    def jump_error(self, points_hole: np.ndarray, i: int, jump: float) -> UnreachableError:
+        """The error of :meth:`configurations` when the joints jump by ``jump`` [rad] at
+        waypoint ``i`` (a branch switch)."""
+        where = np.round(self.hole.to_world(np.asarray(points_hole).reshape(-1, 3)[i]) * 1e3, 2).tolist()
+        return UnreachableError(f"the sweep's configurations jump by {jump:.3f} rad at {where} mm (world): "
+                                "no continuous branch there")
