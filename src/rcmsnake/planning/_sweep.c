@@ -1,7 +1,8 @@
 /* The sweep planner's inner loops in C (each has a Python path that stays the reference):
  *
  * - first_contact: the swept volume (rcmsnake/planning/sweep_field.py, swept_volume);
- * - cable_path: the cable of every waypoint (ThroughHoleModel.choose_cables' row loop);
+ * - cable_path, cable_scores: the cable of every waypoint (ThroughHoleModel.choose_cables' row
+ *   loop and its scores);
  * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations);
  * - reach_margin: the largest margin over the cables (ThroughHoleModel.reach_margin);
  * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar).
@@ -574,6 +575,63 @@ static PyObject *grid_astar(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ------------------------------------------------------------------ cable_scores
+ * cable_scores(rho, theta, xb, zb, bias, score, min_depth, max_depth, cone_left, m_insertion,
+ * cone, scale_s): score[i, k] (N, K) as ThroughHoleModel.choose_cables computes it, the same
+ * operations in the same order: with s, psi and the margin of reach_margin above,
+ *   log(max(ms, 1e-12) / scale_s) + log(max(cone_left - |psi|, 1e-12) / cone) + bias[k]
+ * (ms the insertion term, bias the cable-range term), and -inf where the margin is not
+ * >= 0 (which also covers every NaN). */
+static PyObject *cable_scores(PyObject *self, PyObject *args) {
+    PyObject *orho, *oth, *oxb, *ozb, *obias, *oscore;
+    double dmin, dmax, cone_left, mins, cone, scale_s;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOdddddd", &orho, &oth, &oxb, &ozb, &obias, &oscore, &dmin, &dmax,
+                          &cone_left, &mins, &cone, &scale_s))
+        return NULL;
+    PyObject *objs[6] = {orho, oth, oxb, ozb, obias, oscore};
+    const char *names[6] = {"rho", "theta", "xb", "zb", "bias", "score"};
+    Py_buffer v[6];
+    int got = 0;
+    for (; got < 6; got++)
+        if (get(objs[got], &v[got], got == 5, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 6) {
+        Py_ssize_t n = v[0].len / 8, k = v[2].len / 8;
+        if (v[1].len != 8 * n || v[3].len != 8 * k || v[4].len != 8 * k || v[5].len != 8 * n * k) {
+            PyErr_SetString(PyExc_ValueError, "cable_scores: rho, theta (N,), xb, zb, bias (K,), score (N, K)");
+        } else {
+            const double *rho = (const double *)v[0].buf, *th = (const double *)v[1].buf;
+            const double *xb = (const double *)v[2].buf, *zb = (const double *)v[3].buf;
+            const double *bias = (const double *)v[4].buf;
+            double *score = (double *)v[5].buf;
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t i = 0; i < n; i++) {
+                const double r = rho[i], t = th[i];
+                double *row = score + i * k;
+                for (Py_ssize_t c = 0; c < k; c++) {
+                    const double x = xb[c];
+                    const double q2 = r * r - x * x;
+                    const double length = sqrt(q2 > 0.0 ? q2 : 0.0);
+                    const double sd = length - zb[c];
+                    const double psi = t - atan2(x, length);
+                    const double ms = nmin(sd - dmin, dmax - sd) - mins;
+                    const double mp = cone_left - fabs(psi);
+                    const double margin = q2 > 0.0 ? nmin(ms, r * mp) : -INFINITY;
+                    if (!(margin >= 0.0)) { row[c] = -INFINITY; continue; }
+                    /* margin >= 0: ms, mp >= 0 and finite */
+                    row[c] = log((ms > 1e-12 ? ms : 1e-12) / scale_s) + log((mp > 1e-12 ? mp : 1e-12) / cone) + bias[c];
+                }
+            }
+            Py_END_ALLOW_THREADS
+            result = Py_None;
+            Py_INCREF(result);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -585,6 +643,9 @@ static PyMethodDef methods[] = {
     {"reach_margin", reach_margin, METH_VARARGS,
      "reach_margin(rho, theta, xb, zb, out, min_depth, max_depth, cone_left, m_insertion): the largest "
      "margin over the cables of every point."},
+    {"cable_scores", cable_scores, METH_VARARGS,
+     "cable_scores(rho, theta, xb, zb, bias, score, min_depth, max_depth, cone_left, m_insertion, cone, "
+     "scale_s): choose_cables' score of every point and cable."},
     {"grid_astar", grid_astar, METH_VARARGS,
      "grid_astar(ok, start, goal, budget) -> (status, cells): Linker._astar's search (0 found, 1 none, "
      "2 budget)."},

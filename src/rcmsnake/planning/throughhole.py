@@ -152,20 +152,27 @@ class ThroughHoleModel:
         out = np.full(n, np.nan)
         prev = start
         scale_s = 0.5 * (self.max_depth - self.min_depth)
+        m = self.margins
+        mc = np.minimum(self.cables - self.cables[0], self.cables[-1] - self.cables) + 1e-4
+        bias = 0.25 * np.log(mc / (self.cables[-1] - self.cables[0]))  # the cable-range term
         for i0 in range(0, n, 512):
-            s, psi, margin = self._table(rho[i0:i0 + 512], theta[i0:i0 + 512])
-            m = self.margins
-            ms = np.minimum(s - self.min_depth, self.max_depth - s) - m.insertion
-            mp = self.cone - m.cone - np.abs(psi)
-            mc = np.minimum(self.cables - self.cables[0], self.cables[-1] - self.cables) + 1e-4
-            with np.errstate(divide="ignore", invalid="ignore"):
-                score = (np.log(np.maximum(ms, 1e-12) / scale_s) + np.log(np.maximum(mp, 1e-12) / self.cone)
-                         + 0.25 * np.log(mc / (self.cables[-1] - self.cables[0]))[None, :])
-            score = np.where(margin >= 0.0, score, -np.inf)
+            kernel = sweep_kernel.kernel
+            if kernel is not None:  # the same scores in C (the same operations, in order)
+                score = np.empty((min(512, n - i0), self.cables.shape[0]))
+                kernel.cable_scores(rho[i0:i0 + 512], theta[i0:i0 + 512], self.xb, self.zb, bias, score,
+                                    self.min_depth, self.max_depth, self.cone - m.cone, m.insertion, self.cone,
+                                    scale_s)
+            else:
+                s, psi, margin = self._table(rho[i0:i0 + 512], theta[i0:i0 + 512])
+                ms = np.minimum(s - self.min_depth, self.max_depth - s) - m.insertion
+                mp = self.cone - m.cone - np.abs(psi)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    score = (np.log(np.maximum(ms, 1e-12) / scale_s) + np.log(np.maximum(mp, 1e-12) / self.cone)
+                             + bias[None, :])
+                score = np.where(margin >= 0.0, score, -np.inf)
             if self.cable_score is not None:
                 chunk = np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512]
                 score = self.cable_score(chunk, score)
-            kernel = sweep_kernel.kernel
             if kernel is not None:  # the same row loop in C (the same operations, in order)
                 last = kernel.cable_path(np.ascontiguousarray(score), self.cables, out[i0:i0 + score.shape[0]],
                                          math.nan if prev is None else float(prev), float(smooth))
@@ -190,8 +197,7 @@ class ThroughHoleModel:
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         c = np.asarray(cables, dtype=float)
         rho, theta, phi = self._polar(p)
-        tips = np.array([self.robot.sdm.tip(float(x)) for x in c]).reshape(-1, 3)
-        xb, zb = tips[:, 0], tips[:, 2]
+        xb, zb = self._tips(c)
         length = np.sqrt(np.maximum(rho**2 - xb**2, 0.0))
         s = length - zb
         psi = theta - np.arctan2(xb, length)
@@ -210,6 +216,18 @@ class ThroughHoleModel:
         poses[:, :3, 3] = origin
         poses[:, 3, 3] = 1.0
         return poses, s, psi
+
+    def _tips(self, cables: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The SDM tip (x, z) in its base frame for every cable; cables of the table (those
+        :meth:`choose_cables` gives) are looked up, the same values ``sdm.tip`` gives."""
+        c = np.asarray(cables, dtype=float).reshape(-1)
+        k = np.clip(np.searchsorted(self.cables, c), 0, self.cables.shape[0] - 1)
+        hit = self.cables[k] == c
+        xb, zb = self.xb[k], self.zb[k]
+        for i in np.flatnonzero(~hit):
+            tip = self.robot.sdm.tip(float(c[i]))
+            xb[i], zb[i] = tip[0], tip[2]
+        return xb, zb
 
     def arm_ik(self, pose: np.ndarray, seed: np.ndarray, *, iterations: int = 30,
                tol: float = 1e-10) -> np.ndarray | None:
