@@ -297,3 +297,99 @@ def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_exe
     # Outside the tie, the lanes' volume decides before the wrist turn.
     assert run([Fake(0, 0.95, 1.0, 0.95), Fake(1, 0.999, 20.0, 0.999), Fake(2, 0.90, 5.0, 0.90)]) == [1]
     assert executed == [1]
+
+
+@needs_compiled
+def test_the_compiled_arm_path_raises_the_model_s_limit_error(monkeypatch):
+    """A ring of 2.5 turns about the axis winds the wrist past its 2 pi: the compiled path
+    raises the model's own error (the same joint, waypoint and angle) without re-running it."""
+    import math
+
+    from rcmsnake.errors import UnreachableError
+    from rcmsnake.planning.sweep_ik import configurations
+
+    model, setup, _ = _model_and_path()
+    phi = np.linspace(0.0, 5.0 * math.pi, 900)
+    ring = np.column_stack((8e-3 * np.cos(phi), 8e-3 * np.sin(phi), np.full(phi.shape, 0.06)))
+    cables = model.choose_cables(ring)
+    first = model.configurations(ring[:1], cables[:1], setup.q0)[0]
+    messages = []
+    for kernel in (KERNEL, None):
+        monkeypatch.setattr(sweep_kernel, "kernel", kernel)
+        with pytest.raises(UnreachableError) as err:
+            configurations(model, ring[1:], cables[1:], first, continuing=True)
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "needs joint 6" in messages[0]
+
+
+@needs_compiled
+def test_the_compiled_reach_margin_and_cable_scores_equal_the_numpy_path(monkeypatch):
+    """The reach margin's maximum over the cables (which skips cables that cannot be the
+    maximum) and choose_cables' scores: bit for bit the numpy path's, at random points,
+    along a path, on the axis and at NaN / infinite points."""
+    import math
+
+    model, _, ring = _model_and_path()
+    rng = np.random.default_rng(3)
+    pts = np.vstack((rng.uniform([-0.03, -0.03, 0.0], [0.03, 0.03, 0.11], (4000, 3)), ring,
+                     [[0.0, 0.0, 0.0], [0.0, 0.0, 0.06], [math.nan, 0.0, 0.06], [0.01, 0.0, math.nan],
+                      [math.inf, 0.0, 0.06]]))
+    scores: list[np.ndarray] = []
+    model.cable_score = lambda p, s: (scores.append(s.copy()), s)[1]
+    fast, fast_cables = model.reach_margin(pts), model.choose_cables(pts)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    with np.errstate(invalid="ignore"):
+        slow, slow_cables = model.reach_margin(pts), model.choose_cables(pts)
+    np.testing.assert_array_equal(fast, slow)
+    np.testing.assert_array_equal(fast_cables, slow_cables)
+    half = len(scores) // 2
+    assert half > 1 and all(np.array_equal(a, b) for a, b in zip(scores[:half], scores[half:]))
+    assert 0.2 < np.mean(fast >= 0) < 0.8 and np.all(fast[-3:] == -math.inf)  # no reach at NaN, inf
+
+
+def _grid_linker(ok: np.ndarray, budget: int):
+    from rcmsnake.planning.sweep_links import Linker
+
+    linker = Linker.__new__(Linker)
+    linker.step, linker.budget, linker.budget_hits = 1e-3, budget, 0
+    linker._grid = (np.array([0.01, -0.02, 0.03]), np.array(ok.shape), ok)
+    return linker
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_compiled_link_search_finds_the_python_a_star_s_path(seed, monkeypatch):
+    """The link search in C expands the cells in heapq's order: the same path as the Python
+    A* on random grids (found, none, or the budget hit, counted the same)."""
+    rng = np.random.default_rng(seed)
+    found = {KERNEL: 0, None: 0}
+    for trial in range(12):
+        shape = tuple(int(x) for x in rng.integers(6, 30, 3))
+        ok = rng.uniform(size=shape) > rng.uniform(0.2, 0.65)
+        budget = 40 if trial % 4 == 0 else 2_000_000
+        lo = np.array([0.01, -0.02, 0.03])
+        ends = lo + rng.uniform(0.0, 1.0, (2, 2, 3)) * (np.array(shape) - 1) * 1e-3
+        paths, hits = {}, {}
+        for kernel in (KERNEL, None):
+            monkeypatch.setattr(sweep_kernel, "kernel", kernel)
+            linker = _grid_linker(ok, budget)
+            paths[kernel] = [linker._astar(p, q) for p, q in ends]
+            hits[kernel] = linker.budget_hits
+            found[kernel] += sum(p is not None for p in paths[kernel])
+        assert hits[KERNEL] == hits[None]
+        for a, b in zip(paths[KERNEL], paths[None]):
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
+    assert found[KERNEL] == found[None] > 5
+
+
+@needs_compiled
+def test_the_compiled_link_search_refuses_bad_input():
+    ok = np.ones((4, 4, 4), dtype=np.uint8)
+    with pytest.raises(ValueError, match="cells of the grid"):
+        KERNEL.grid_astar(ok, (0, 0, 0), (4, 0, 0), 10)
+    with pytest.raises(TypeError, match="3-D"):
+        KERNEL.grid_astar(np.ones((4, 16), dtype=np.uint8), (0, 0, 0), (1, 1, 1), 10)
+    with pytest.raises(ValueError, match="must agree"):
+        KERNEL.reach_margin(np.zeros(3), np.zeros(2), np.zeros(4), np.zeros(4), np.zeros(3), 0.0, 1.0, 0.1, 0.0)
