@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_sweep_time.py                    # every case
     .venv/bin/python benchmarks/bench_sweep_time.py --cases 10ml,cup   # some
     .venv/bin/python benchmarks/bench_sweep_time.py --profile 10ml     # cProfile's top functions too
+    .venv/bin/python benchmarks/bench_sweep_time.py --repeat 3         # each case 3 times (a row each)
 
 Cases (2 mm cutter, 0.5 mm voxels, 0.5 mm tolerance, the scenario's 5 mm/s, as ``rcmsnake sweep``):
 
@@ -90,6 +91,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {', '.join(CASES)}")
     parser.add_argument("--profile", help="comma-separated cases to profile with cProfile (top 25 by own time)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each case, one row each (a shared machine's noise; compare the minima)")
     args = parser.parse_args()
     names = args.cases.split(",")
     profiled = set(args.profile.split(",")) if args.profile else set()
@@ -102,7 +105,7 @@ def main() -> int:
         " | total wall [s] | total CPU [s] | achieved / cuttable | load (1 min) |"
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
-    for name in names:
+    for name in [n for n in names for _ in range(max(1, args.repeat))]:
         scenario = load_scenario(CUP) if CASES[name][2] == "auto" else load_scenario()
         lesion = lesion_of(name, scenario)
         clock = PhaseClock()

@@ -4,9 +4,11 @@
 None: built without a C compiler, or switched off by ``RCMSNAKE_FAST=0`` in the
 environment (as the compiled control step is). Its callers read ``sweep_kernel.kernel``
 at each call and keep their Python path, which stays the reference: the swept volume
-(:func:`~rcmsnake.planning.sweep_field.swept_volume`), the cable choice
-(:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`) and the arm's
-joints along a path (:func:`~rcmsnake.planning.sweep_ik.configurations`).
+(:func:`~rcmsnake.planning.sweep_field.swept_volume`), the cable choice and its scores
+(:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`), the reach margin
+(:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.reach_margin`), the link search
+(:class:`~rcmsnake.planning.sweep_links.Linker`) and the arm's joints along a path
+(:func:`~rcmsnake.planning.sweep_ik.configurations`).
 """
 
 from __future__ import annotations
