@@ -614,10 +614,12 @@ static PyObject *cable_scores(PyObject *self, PyObject *args) {
                     const double q2 = r * r - x * x;
                     const double length = sqrt(q2 > 0.0 ? q2 : 0.0);
                     const double sd = length - zb[c];
-                    const double psi = t - atan2(x, length);
                     const double ms = nmin(sd - dmin, dmax - sd) - mins;
+                    /* the margin is at most ms: below 0 (or NaN) it is -inf without the atan2 */
+                    if (!(q2 > 0.0) || !(ms >= 0.0)) { row[c] = -INFINITY; continue; }
+                    const double psi = t - atan2(x, length);
                     const double mp = cone_left - fabs(psi);
-                    const double margin = q2 > 0.0 ? nmin(ms, r * mp) : -INFINITY;
+                    const double margin = nmin(ms, r * mp);
                     if (!(margin >= 0.0)) { row[c] = -INFINITY; continue; }
                     /* margin >= 0: ms, mp >= 0 and finite */
                     row[c] = log((ms > 1e-12 ? ms : 1e-12) / scale_s) + log((mp > 1e-12 ? mp : 1e-12) / cone) + bias[c];
