@@ -392,4 +392,5 @@ def test_the_compiled_link_search_refuses_bad_input():
     with pytest.raises(TypeError, match="3-D"):
         KERNEL.grid_astar(np.ones((4, 16), dtype=np.uint8), (0, 0, 0), (1, 1, 1), 10)
     with pytest.raises(ValueError, match="must agree"):
-        KERNEL.reach_margin(np.zeros(3), np.zeros(2), np.zeros(4), np.zeros(4), np.zeros(3), 0.0, 1.0, 0.1, 0.0)
+        KERNEL.reach_margin(np.zeros(3), np.zeros(2), np.zeros(4), np.zeros(4), np.zeros(3),
+                            0.0, 1.0, 0.1, 0.0)

@@ -139,8 +139,8 @@ def _compiled_path(kernel, model: ThroughHoleModel, points_hole: np.ndarray, cab
     q = np.zeros((n, 6))
     dh = [np.ascontiguousarray(x, dtype=float) for x in (arm._d, arm._a, arm._ca, arm._sa)]
     start = np.ascontiguousarray(np.asarray(seed, dtype=float)[:6])
-    status, index, joint = kernel.arm_path(poses, start, q, *dh, np.ascontiguousarray(arm.q_min, dtype=float),
-                                           np.ascontiguousarray(arm.q_max, dtype=float), float(max_joint_step))
+    limits = [np.ascontiguousarray(x, dtype=float) for x in (arm.q_min, arm.q_max)]
+    status, index, joint = kernel.arm_path(poses, start, q, *dh, *limits, float(max_joint_step))
     if status == 2:  # a joint outside its limits: the model's error, from the C solution
         raise model.limit_error(points_hole, index, joint, float(q[index, joint]))
     if status == 3:  # a jump: likewise

@@ -160,21 +160,22 @@ class ThroughHoleModel:
             if kernel is not None:  # the same scores in C (the same operations, in order)
                 score = np.empty((min(512, n - i0), self.cables.shape[0]))
                 kernel.cable_scores(rho[i0:i0 + 512], theta[i0:i0 + 512], self.xb, self.zb, bias, score,
-                                    self.min_depth, self.max_depth, self.cone - m.cone, m.insertion, self.cone,
-                                    scale_s)
+                                    self.min_depth, self.max_depth, self.cone - m.cone, m.insertion,
+                                    self.cone, scale_s)
             else:
                 s, psi, margin = self._table(rho[i0:i0 + 512], theta[i0:i0 + 512])
                 ms = np.minimum(s - self.min_depth, self.max_depth - s) - m.insertion
                 mp = self.cone - m.cone - np.abs(psi)
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    score = (np.log(np.maximum(ms, 1e-12) / scale_s) + np.log(np.maximum(mp, 1e-12) / self.cone)
-                             + bias[None, :])
+                    score = (np.log(np.maximum(ms, 1e-12) / scale_s)
+                             + np.log(np.maximum(mp, 1e-12) / self.cone) + bias[None, :])
                 score = np.where(margin >= 0.0, score, -np.inf)
             if self.cable_score is not None:
                 chunk = np.asarray(points_hole, dtype=float).reshape(-1, 3)[i0:i0 + 512]
                 score = self.cable_score(chunk, score)
             if kernel is not None:  # the same row loop in C (the same operations, in order)
-                last = kernel.cable_path(np.ascontiguousarray(score), self.cables, out[i0:i0 + score.shape[0]],
+                last = kernel.cable_path(np.ascontiguousarray(score), self.cables,
+                                         out[i0:i0 + score.shape[0]],
                                          math.nan if prev is None else float(prev), float(smooth))
                 prev = None if math.isnan(last) else last
                 continue
