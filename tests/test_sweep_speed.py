@@ -209,7 +209,7 @@ def test_the_hole_ranking_s_estimate_is_the_plan_s_lanes():
     cup = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml")
     lesion = class_lesion("ellipsoid", cup.hole(), seed=2, voxel_mm=1.0, scale=0.8)
     field = LesionField.of(lesion)
-    assert LesionField.of(lesion) is field
+    assert field.fits(lesion) and not field.fits(class_lesion("ellipsoid", cup.hole(), seed=3, voxel_mm=1.0))
     mask = lesion.mask
     est = estimate_sweep(cup, field, hole_index=1, speed=0.05)
     plan, again, direct = est.plan(), est.plan(), plan_sweep(cup, field, hole_index=1, speed=0.05)
@@ -394,3 +394,21 @@ def test_the_compiled_link_search_refuses_bad_input():
     with pytest.raises(ValueError, match="must agree"):
         KERNEL.reach_margin(np.zeros(3), np.zeros(2), np.zeros(4), np.zeros(4), np.zeros(3),
                             0.0, 1.0, 0.1, 0.0)
+
+
+def test_reach_takes_the_lesion_s_field_as_a_value_and_refuses_another():
+    """run_sweep computes the lesion's signed distance field once and hands it to reach (an
+    explicit value, no cache keyed by the lesion object): the same report as reach computing
+    it itself; another lesion's field is refused with the project's error."""
+    from rcmsnake.errors import InputError
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.reach import reach
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    lesion = class_lesion("ellipsoid", sc.hole(), seed=1, voxel_mm=1.0, scale=0.6)
+    other = class_lesion("ellipsoid", sc.hole(), seed=2, voxel_mm=1.0, scale=0.6)
+    given, own = reach(sc, lesion, lesion_field=LesionField.of(lesion)), reach(sc, lesion)
+    assert given.to_json() == own.to_json()
+    with pytest.raises(InputError, match="not the lesion's"):
+        reach(sc, lesion, lesion_field=LesionField.of(other))

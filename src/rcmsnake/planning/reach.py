@@ -27,6 +27,7 @@ from .workspace import out_of_reach_hint
 if TYPE_CHECKING:  # pragma: no cover
     from ..scenario.schema import Scenario
     from .collision_reach import CollisionReach
+    from .sweep_field import LesionField
 
 __all__ = ["HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "reach_summary",
            "straight_cable"]
@@ -165,7 +166,7 @@ class ReachReport:
 def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = None,
           workspace: TipWorkspace | None = None, rigid_workspace: TipWorkspace | None = None,
           reporter: Reporter = SILENT, collision: bool | None = None,
-          free_space: Lesion | None = None) -> ReachReport:
+          free_space: Lesion | None = None, lesion_field: LesionField | None = None) -> ReachReport:
     """Which voxels of ``lesion`` the SDM reaches through each hole of ``scenario``'s cup.
 
     Args:
@@ -178,6 +179,8 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
         collision: Also compute collision-aware reach (default: the scenario's
             ``collision.enabled``); see :mod:`rcmsnake.planning.collision_reach`.
         free_space: A CT free-space mask on the lesion's grid (needs collision on).
+        lesion_field: The lesion's signed distance field (``LesionField.of(lesion)``), if the
+            caller has it (a sweep computes it once for reach and its plans).
 
     Raises:
         UnreachableError: no hole the arm can use reaches any voxel of the lesion.
@@ -197,7 +200,10 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     tolerance = scenario.settings.lesion.overcut_tolerance
     from .sweep_field import LesionField, cuttable_voxels
 
-    lesion_field = LesionField.of(lesion)
+    if lesion_field is None:
+        lesion_field = LesionField.of(lesion)
+    elif not lesion_field.fits(lesion):
+        raise InputError("the signed distance field given to reach is not the lesion's (another grid or mask)")
     inside = tuple(lesion.indices.T)
     robot = scenario.robot()
     st = scenario.settings

@@ -8,7 +8,6 @@ share and, after a run, the plant's true tip's share with the same code.
 from __future__ import annotations
 
 import math
-import weakref
 from collections.abc import Callable
 
 import numpy as np
@@ -18,8 +17,6 @@ from ..validation import finite_scalar
 from . import sweep_kernel
 
 __all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
-
-_FIELDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # lesion -> its field (LesionField.of)
 
 
 class LesionField:
@@ -57,17 +54,20 @@ class LesionField:
         inside = distance_transform_edt(self.mask, sampling=self.spacing)
         outside = distance_transform_edt(~self.mask, sampling=self.spacing)
         self.sdf = np.where(self.mask, inside - half, half - outside)
-        self.sdf.setflags(write=False)  # a field may be shared (LesionField.of)
+        self.sdf.setflags(write=False)  # a field is a value, shared (reach and the sweep's plans)
         self.voxel_volume = float(abs(np.linalg.det(lin)))
 
     @classmethod
     def of(cls, lesion) -> LesionField:
-        """The field of a :class:`~rcmsnake.planning.lesion.Lesion` (immutable), computed
-        once per lesion object while it lives (reach and the sweep both need it)."""
-        field = _FIELDS.get(lesion)
-        if field is None:
-            field = _FIELDS[lesion] = cls(lesion.mask, lesion.affine)
-        return field
+        """The field of a lesion (anything with ``mask`` and ``affine``). Each call computes
+        it: a job that needs it twice computes it once and passes the value on (``run_sweep``
+        hands its field to ``reach`` and the plans), no cache keyed by the lesion object."""
+        return cls(lesion.mask, lesion.affine)
+
+    def fits(self, lesion) -> bool:
+        """Whether this is the field of ``lesion``'s grid (its mask and affine)."""
+        return (self.mask.shape == lesion.mask.shape and np.array_equal(self.affine, lesion.affine)
+                and np.array_equal(self.mask, lesion.mask))
 
     def index(self, points_world: np.ndarray) -> np.ndarray:
         """Fractional voxel indices (N, 3) of world points."""

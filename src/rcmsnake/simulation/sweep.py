@@ -252,8 +252,9 @@ class SweepCsv:
                 self._fh.close()
 
 
-def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
-    """(hole index or "auto", the reach report): the hole exists and is usable.
+def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str, field: LesionField | None = None):
+    """(hole index or "auto", the reach report): the hole exists and is usable (``field``:
+    the lesion's signed distance field, if the caller has it).
 
     Raises:
         ScenarioError: no such hole, or the arm cannot use it.
@@ -263,7 +264,7 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
     if hole != "auto":
         scenario.hole_table(hole)  # raises for a hole that does not exist
-    report = reach(scenario, lesion)
+    report = reach(scenario, lesion, lesion_field=field)
     if hole == "auto":
         return "auto", report
     index = int(hole)
@@ -394,8 +395,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     """
     check_sweep_settings(scenario)  # [collision] a sweep cannot plan with: refused first
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
-    which, report = select_hole(scenario, lesion, hole)
-    field = LesionField.of(lesion)  # reach computed it
+    field = LesionField.of(lesion)  # one value for reach and every plan
+    which, report = select_hole(scenario, lesion, hole, field)
     reporter.phase("planning", "through " + ("the usable holes" if which == "auto" else f"hole {which}"))
     plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
     reporter.phase("settling", "onto each plan's start")
