@@ -65,7 +65,14 @@ def test_sweep_writes_every_output(sweep_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["path_kind"] == "sweep" and metrics["infeasible_ticks"] == 0
     with np.load(out / "lesion.npz") as npz:
-        assert set(npz.files) == {"mask", "affine", "frame", "removed_at_s", "reachable"}
+        assert set(npz.files) == {"mask", "affine", "frame", "removed_at_s", "reachable", "cuttable", "component"}
+        # every lesion voxel has its part, numbered as coverage.json's components; none outside
+        part = npz["component"]
+        assert part.shape == npz["mask"].shape and not part[~npz["mask"]].any()
+        assert 1 <= part[npz["mask"]].min() and part.max() == len(coverage["components"])
+        for k, comp in enumerate(coverage["components"], start=1):
+            vox = float(np.prod(np.linalg.norm(npz["affine"][:3, :3], axis=0))) * 1e-3  # mL
+            assert np.count_nonzero(part == k) * vox == pytest.approx(comp["volume_ml"], rel=1e-9)
         assert str(npz["frame"]) == "world"
         mask, removed = npz["mask"], npz["removed_at_s"]
         assert removed.shape == mask.shape and npz["reachable"].dtype == bool

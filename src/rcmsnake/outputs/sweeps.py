@@ -134,10 +134,16 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
 
 
 def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
-    """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``
-    and ``reachable``."""
+    """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``,
+    ``reachable``, ``cuttable`` and ``component`` (each lesion voxel's part, 1.. as
+    ``coverage.json``'s ``components``, 0 outside the lesion)."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
     affine_mm[:3, :] *= 1e3
+    extra = {}
+    if getattr(result, "component", None) is not None:
+        extra["component"] = result.component
+    if getattr(result, "cuttable", None) is not None:
+        extra["cuttable"] = result.cuttable
     with open(path, "wb") as fh:
         np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
-                            removed_at_s=result.removed_at, reachable=result.reachable)
+                            removed_at_s=result.removed_at, reachable=result.reachable, **extra)

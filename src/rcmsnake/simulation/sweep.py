@@ -100,6 +100,9 @@ class SweepResult:
             array: the segment's hole) and ``cut`` (bool array: the cutter was on).
         tip_errors: Every tick's tip error [m]; times: every tick's time [s] (all segments).
         out_dir: Where the outputs went (None if not written).
+        component: Every lesion voxel's part (grid shape, int16): ``k`` is
+            ``coverage["components"][k - 1]``, 0 outside the lesion (None: a result from
+            before parts were labelled).
     """
 
     coverage: dict[str, Any]
@@ -116,6 +119,7 @@ class SweepResult:
     tip_errors: np.ndarray
     times: np.ndarray
     out_dir: Path | None = None
+    component: np.ndarray | None = None
 
 
 class _PhaseOf:
@@ -445,7 +449,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                 for s, p in zip(segments, plans)]
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
-                       log.arrays(), errors, times)
+                       log.arrays(), errors, times, component=rep.component)
 
 
 def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):

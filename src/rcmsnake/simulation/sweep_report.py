@@ -77,6 +77,7 @@ class Report:
     planned_removed_at: np.ndarray
     reachable: np.ndarray
     cuttable: np.ndarray
+    component: np.ndarray  # per voxel: its part, 1.. as ``coverage["components"]`` (0: outside the lesion)
 
 
 def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segments: list[Segment]) -> Report:
@@ -221,6 +222,15 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     rank = sorted(range(n_comp), key=lambda k: (-sizes[k][0], -sizes[k][1]))
     components[:n_comp] = [components[k] for k in rank]
     new_label = {old + 1: new + 1 for new, old in enumerate(rank)}
+    # Every lesion voxel's part, numbered as ``components`` (for the figures and the viewer).
+    component = np.zeros(mask.shape, dtype=np.int16)
+    for old, new in new_label.items():
+        component[owner == old] = new
+    extra = n_comp
+    for part in range(1, n_parts + 1):
+        if part not in with_adm:
+            extra += 1
+            component[parts == part] = extra
     for entry in transits:
         entry["from"], entry["to"] = (new_label.get(entry[k], entry[k]) for k in ("from", "to"))
     for entry in skipped:
@@ -279,7 +289,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         "skipped_lanes": skipped,
     }
     c["warnings"] = _warnings(c, segments)
-    return Report(c, removed, planned, reachable, cuttable)
+    return Report(c, removed, planned, reachable, cuttable, component)
 
 
 def admissible_labels(plan: SweepPlan) -> np.ndarray:

@@ -1,14 +1,17 @@
-"""The figures of ``rcmsnake sweep``: removed against missed volume, and the tip error.
+"""The figures of ``rcmsnake sweep``: what each segment and each part removed, what was left
+and why, and the tip error.
 
-This module's one job is drawing a :class:`~rcmsnake.simulation.sweep.SweepResult`; the
-plumbing (lazy matplotlib, Agg canvas, atomic PNG writes) is that of :mod:`.figures`.
+This module's one job is drawing a :class:`~rcmsnake.simulation.sweep.SweepResult` (its
+arrays and its ``coverage``: it computes nothing the job did not); the plumbing (lazy
+matplotlib, Agg canvas, atomic PNG writes) is that of :mod:`.figures`.
 """
 
 from __future__ import annotations
 
 import os
+import textwrap
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -17,33 +20,127 @@ from .figures import _new_figure, _out_path, _save
 if TYPE_CHECKING:  # pragma: no cover
     from ..simulation.sweep import SweepResult
 
-__all__ = ["plot_sweep_coverage", "plot_sweep_tip_error"]
+__all__ = ["LEFT_COLOURS", "PART_COLOURS", "SEGMENT_COLOURS", "coverage_classes", "plot_sweep_coverage",
+           "plot_sweep_tip_error", "sweep_coverage_figure"]
 
-# outside, removed, missed (reachable), missed (out of reach), over-cut
-_COLOURS = ("white", "#1a9641", "#d7301f", "#bdbdbd", "#7b3294")
+SEGMENT_COLOURS = ("#1a9641", "#2b83ba", "#e08214", "#35978f", "#8c510a", "#c51b7d")
+"""Removed voxels, by the segment (hole) whose true tip removed them; cycled."""
+PART_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
+"""The parts (components), cycled: removed in the colour, left in its pale tint."""
+LEFT_COLOURS = {"out_of_reach": "#bdbdbd", "not_cuttable": "#fcbba1", "not_cut": "#d7301f",
+                "overcut": "#7b3294"}
+"""What was not removed (upper row), by the job's own voxel sets: out of reach of every hole
+used, reachable but not cuttable within the over-cut tolerance, cuttable but not removed;
+and the cutter's over-cut outside the lesion."""
+_CAUSE_COLOURS = {"out_of_workspace": "#bdbdbd", "blocked_by_cup": "#fdb863", "blocked_by_bone": "#8c6d31",
+                  "not_cut": "#d7301f"}
+_CAUSE_LABELS = {"out_of_workspace": "out of the workspace", "blocked_by_cup": "blocked by the cup",
+                 "blocked_by_bone": "blocked by bone", "not_cut": "collision-free cuttable, not cut"}
+_TINT = 0.62  # a left voxel of a part: its colour this far towards white
+_MAX_PARTS_LISTED = 10
 
 
-def plot_sweep_coverage(result: SweepResult, out_png: str | os.PathLike[str], *, slices: int = 4) -> Path:
-    """Lesion slices along the grid's third axis (hole 0's depth for a mesh lesion), each
-    voxel coloured by what the sweep did: removed by the true tip (green), missed although
-    reachable (red), out of reach (grey), cut beyond the over-cut tolerance outside the
-    lesion (purple); the planned tip path near each slice drawn in black."""
+def _tint(colour: str) -> tuple[float, float, float]:
+    from matplotlib.colors import to_rgb
+
+    c = np.array(to_rgb(colour))
+    return tuple(c + (1.0 - c) * _TINT)
+
+
+def _segment_ends(result: SweepResult) -> np.ndarray:
+    """Each segment's last tick time [s] (times run on across segments)."""
+    segs = getattr(result, "segments", ())
+    if not segs:
+        return np.array([np.inf])
+    return np.array([float(s.times[-1]) for s in segs])
+
+
+def coverage_classes(result: SweepResult) -> dict[str, np.ndarray]:
+    """The voxel classes the coverage figure draws, grid shape (int16), from the job's arrays:
+
+    * ``segment``: 0 outside the lesion and not over-cut; 1 out of reach; 2 reachable, not
+      cuttable, not removed; 3 cuttable, not removed; 4 over-cut (outside the lesion,
+      beyond the tolerance); ``5 + s`` removed by segment ``s`` (its true tip, the first
+      segment to reach the voxel);
+    * ``part``: 0 outside; ``2p - 1`` removed, ``2p`` left, of part ``p`` (1.., as
+      ``coverage["components"]``; all 0 when the result has no part labels).
+    """
+    from ..planning.sweep import LesionField
+
+    lesion = result.lesion
+    mask = lesion.mask
+    removed = result.removed_at
+    cut = np.isfinite(removed)
+    seg = np.zeros(mask.shape, dtype=np.int16)
+    reachable = result.reachable
+    cuttable = getattr(result, "cuttable", None)
+    cuttable = reachable if cuttable is None else cuttable
+    seg[mask & ~cut & ~reachable] = 1
+    seg[mask & ~cut & reachable & ~cuttable] = 2
+    seg[mask & ~cut & cuttable] = 3
+    field = LesionField(mask, lesion.affine)
+    seg[cut & ~mask & (field.sdf < -result.plan.overcut_tolerance)] = 4
+    ends = _segment_ends(result)
+    which = np.minimum(np.searchsorted(ends, removed[mask & cut], side="left"), len(ends) - 1)
+    seg[mask & cut] = 5 + which
+    part = np.zeros(mask.shape, dtype=np.int16)
+    labels = getattr(result, "component", None)
+    if labels is not None:
+        on = mask & (labels > 0)
+        part[on] = 2 * labels[on] - np.where(cut[on], 1, 0)
+    return {"segment": seg, "part": part}
+
+
+def _segment_label(k: int, h: dict[str, Any]) -> str:
+    return (f"segment {k + 1}: hole {h['hole_index']}, {h['achieved_ml']:.3f} mL removed, "
+            f"{h['ticks']} ticks ({h.get('transit_ticks', 0)} transit)")
+
+
+def _part_label(k: int, p: dict[str, Any]) -> str:
+    head = (f"part {k + 1}: {p['achieved_ml']:.3f} of {p['cuttable_ml']:.3f} mL cuttable removed "
+            f"({p['volume_ml']:.3f} mL)")
+    if p.get("reason"):
+        return head + "\n" + textwrap.fill("LEFT: " + str(p["reason"]), 58)
+    return head + f", hole {p['hole_index']}"
+
+
+def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
+    """Lesion slices along the grid's third axis, two rows, and a legend column:
+
+    * upper row, **by segment**: each removed voxel in its segment's colour
+      (:data:`SEGMENT_COLOURS`), what was left by the job's sets (:data:`LEFT_COLOURS`),
+      the planned tip path near the slice (cutting: solid, in the segment's colour;
+      transit, cutter off: dashed black);
+    * lower row, **by part** (component): removed in the part's colour, left in its tint
+      (:data:`PART_COLOURS`), the transits between parts dashed;
+    * the legend lists every segment (hole, mL removed, ticks) and every part (removed of
+      cuttable, or the reason it was left), and, for a collision-aware run, a bar of the
+      volume left by cause (``coverage["collision"]["left"]``).
+
+    Each slice's axes is labelled ``"segment k K"`` / ``"part k K"`` (K its grid index).
+    """
     from matplotlib.colors import ListedColormap
+    from matplotlib.legend_handler import HandlerTuple
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    out = _out_path(out_png)
     lesion = result.lesion
     c = result.coverage
     mask = lesion.mask
-    cut = np.isfinite(result.removed_at)
-    cls = np.zeros(mask.shape, dtype=np.int8)
-    cls[mask & cut] = 1
-    cls[mask & ~cut & result.reachable] = 2
-    cls[mask & ~cut & ~result.reachable] = 3
-    from ..planning.sweep import LesionField
+    classes = coverage_classes(result)
+    holes = c.get("holes_used") or [{"hole_index": c["hole_index"], "achieved_ml": c["achieved_fraction"]
+                                     * c["lesion_volume_ml"], "ticks": c["ticks"]}]
+    parts = c.get("components") or []
+    n_seg, n_part = len(holes), len(parts)
+    seg_colours = [SEGMENT_COLOURS[k % len(SEGMENT_COLOURS)] for k in range(n_seg)]
+    part_colours = [PART_COLOURS[k % len(PART_COLOURS)] for k in range(n_part)]
+    seg_cmap = ListedColormap(["white", LEFT_COLOURS["out_of_reach"], LEFT_COLOURS["not_cuttable"],
+                               LEFT_COLOURS["not_cut"], LEFT_COLOURS["overcut"], *seg_colours])
+    part_list = ["white"]
+    for col in part_colours:
+        part_list += [col, _tint(col)]
+    part_cmap = ListedColormap(part_list)
 
-    field = LesionField(mask, lesion.affine)
-    cls[cut & ~mask & (field.sdf < -result.plan.overcut_tolerance)] = 4
     idx = lesion.indices
     ks = np.unique(np.quantile(idx[:, 2], np.linspace(0.12, 0.88, slices)).round().astype(int))
     pad = int(np.ceil(c["cutter_radius_mm"] / (1e3 * float(np.linalg.norm(lesion.affine[:3, 0]))))) + 1
@@ -52,42 +149,98 @@ def plot_sweep_coverage(result: SweepResult, out_png: str | os.PathLike[str], *,
     edges = np.linalg.norm(lesion.affine[:3, :3], axis=0) * 1e3
     extent = (-0.5 * edges[0], (i_hi - i_lo + 0.5) * edges[0],
               -0.5 * edges[1], (j_hi - j_lo + 0.5) * edges[1])
+    from ..planning.sweep import LesionField
+
+    field = LesionField(mask, lesion.affine)
     plans = getattr(result, "plans", (result.plan,))
-    points = np.vstack([p.points for p in plans])
-    # per point: the segment leaving it has the cutter on
-    cutting = np.concatenate([np.append(p.cutting, False) for p in plans])
-    path_idx = field.index(points)
-    fig = _new_figure((2.7 * len(ks) + 0.6, 3.5))
-    ratio = c["achieved_fraction"] / c["reachable_fraction"] if c["reachable_fraction"] else float("nan")
-    holes = "+".join(str(h["hole_index"]) for h in c.get("holes_used", [{"hole_index": c["hole_index"]}]))
-    fig.suptitle(f"Sweep through hole {holes} ({len(c.get('components', []))} part(s), "
-                 f"{len(c.get('transits', []))} transit(s)): removed {100 * c['achieved_fraction']:.1f} % of "
-                 f"{c['lesion_volume_ml']:.2f} mL (reachable {100 * c['reachable_fraction']:.1f} %, "
-                 f"achieved/reachable {ratio:.3f}), over-cut {c['overcut_ml'] * 1e3:.1f} mm³",
-                 fontsize=10, fontweight="bold")
-    axes = np.atleast_1d(fig.subplots(1, len(ks), squeeze=False)[0])
-    cmap = ListedColormap(_COLOURS)
-    for ax, k in zip(axes, ks):
-        ax.imshow(cls[i_lo:i_hi + 1, j_lo:j_hi + 1, k].T, origin="lower", cmap=cmap, vmin=0, vmax=4,
-                  extent=extent, interpolation="nearest")
-        near = np.abs(path_idx[:, 2] - k) < 0.5
-        if near.any():
-            px = (path_idx[:, 0] - i_lo) * edges[0]
-            py = (path_idx[:, 1] - j_lo) * edges[1]
-            on = near & cutting
-            ax.plot(np.where(on, px, np.nan), np.where(on, py, np.nan), color="black", lw=0.4)
-            off = near & ~cutting
-            ax.plot(np.where(off, px, np.nan), np.where(off, py, np.nan), color="#2c7bb6", lw=0.6, ls="--")
-        ax.set_title(f"slice k = {k}", fontsize=8)
-        ax.set_xlabel("grid axis i [mm]", fontsize=8)
-        ax.tick_params(labelsize=7)
-    axes[0].set_ylabel("grid axis j [mm]", fontsize=8)
-    handles = [Patch(color=_COLOURS[1], label="removed"), Patch(color=_COLOURS[2], label="missed, reachable"),
-               Patch(color=_COLOURS[3], label="out of reach"), Patch(color=_COLOURS[4], label="over-cut"),
-               Patch(color="black", label="planned tip path, cutting (near the slice)"),
-               Patch(color="#2c7bb6", label="transit, cutter off")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=6, fontsize=8, frameon=False)
-    return _save(fig, out)
+    path_idx = [field.index(p.points) for p in plans]
+    cutting = [np.append(p.cutting, False) for p in plans]  # per point: the piece leaving it cuts
+
+    fig = _new_figure((2.35 * len(ks) + 4.3, 5.4))
+    ratio = c.get("achieved_over_cuttable")
+    fig.suptitle(f"Sweep through hole {'+'.join(str(h['hole_index']) for h in holes)}: removed "
+                 f"{100 * c['achieved_fraction']:.1f} % of {c['lesion_volume_ml']:.2f} mL (cuttable "
+                 f"{100 * c.get('cuttable_fraction', c['reachable_fraction']):.1f} %, achieved/cuttable "
+                 f"{'—' if ratio is None else f'{ratio:.3f}'}), {n_part} part(s), "
+                 f"{len(c.get('transits', []))} transit(s), over-cut {c['overcut_ml'] * 1e3:.1f} mm³",
+                 fontsize=9.5, fontweight="bold")
+    grid = fig.add_gridspec(2, len(ks) + 1, width_ratios=[1.0] * len(ks) + [1.9])
+    for row, (name, cmap, vmax) in enumerate((("segment", seg_cmap, 4 + n_seg), ("part", part_cmap, 2 * n_part))):
+        img = classes[name]
+        for col, k in enumerate(ks):
+            ax = fig.add_subplot(grid[row, col])
+            ax.set_label(f"{name} k {int(k)}")
+            ax.imshow(img[i_lo:i_hi + 1, j_lo:j_hi + 1, k].T, origin="lower", cmap=cmap, vmin=0,
+                      vmax=max(vmax, 1), extent=extent, interpolation="nearest")
+            for s, (pi, on_cut) in enumerate(zip(path_idx, cutting)):
+                near = np.abs(pi[:, 2] - k) < 0.5
+                if not near.any():
+                    continue
+                px = (pi[:, 0] - i_lo) * edges[0]
+                py = (pi[:, 1] - j_lo) * edges[1]
+                if row == 0:
+                    on = near & on_cut
+                    ax.plot(np.where(on, px, np.nan), np.where(on, py, np.nan), color="black", lw=0.35)
+                off = near & ~on_cut
+                ax.plot(np.where(off, px, np.nan), np.where(off, py, np.nan), color="black", lw=0.7,
+                        ls=(0, (2.5, 1.5)))
+            if row == 0:
+                ax.set_title(f"slice k = {k}", fontsize=8)
+            if row == 1:
+                ax.set_xlabel("grid axis i [mm]", fontsize=7.5)
+            if col == 0:
+                ax.set_ylabel(f"by {name}\ngrid axis j [mm]", fontsize=7.5)
+            ax.tick_params(labelsize=6.5)
+
+    side = fig.add_subplot(grid[:, -1])
+    side.axis("off")
+    seg_handles = [Patch(color=col, label=_segment_label(k, h)) for k, (col, h) in enumerate(zip(seg_colours, holes))]
+    bone = c.get("collision")
+    tip = " (tip only: bone below)" if bone else ""
+    seg_handles += [Patch(color=LEFT_COLOURS["out_of_reach"], label="left: out of reach" + tip),
+                    Patch(color=LEFT_COLOURS["not_cuttable"], label="left: reachable, not cuttable" + tip),
+                    Patch(color=LEFT_COLOURS["not_cut"], label="left: cuttable, not removed" + tip),
+                    Patch(color=LEFT_COLOURS["overcut"], label="over-cut"),
+                    Line2D([], [], color="black", lw=0.6, label="planned path, cutting"),
+                    Line2D([], [], color="black", lw=0.9, ls=(0, (2.5, 1.5)), label="transit, cutter off")]
+    first = side.legend(handles=seg_handles, loc="upper left", fontsize=6.8, title="segments (holes)",
+                        title_fontsize=7.5, frameon=False, borderaxespad=0.0)
+    first._legend_box.align = "left"
+    side.add_artist(first)
+    shown = parts[:_MAX_PARTS_LISTED]
+    part_handles: list[Any] = [(Patch(color=col), Patch(color=_tint(col))) for col in part_colours[:len(shown)]]
+    part_labels = [_part_label(k, p) for k, p in enumerate(shown)]
+    if n_part > len(shown):
+        rest = parts[len(shown):]
+        part_handles.append(Patch(color="white"))
+        part_labels.append(f"… {len(rest)} more part(s), {sum(p['volume_ml'] for p in rest):.3f} mL "
+                           "(coverage.json)")
+    second = side.legend(part_handles, part_labels, handler_map={tuple: HandlerTuple(ndivide=None, pad=0.0)},
+                         loc="center left", bbox_to_anchor=(0.0, 0.38 if bone else 0.3),
+                         fontsize=6.8, title="parts (components): removed / left (pale)", title_fontsize=7.5,
+                         frameon=False, borderaxespad=0.0)
+    second._legend_box.align = "left"
+    if bone and isinstance(bone.get("left"), dict):
+        bar = side.inset_axes([0.02, 0.02, 0.96, 0.07])
+        left = bone["left"]
+        x = 0.0
+        for key, colour in _CAUSE_COLOURS.items():
+            v = float(left.get(key, {}).get("ml", 0.0))
+            bar.barh(0, v, left=x, color=colour, label=f"{_CAUSE_LABELS[key]} {v:.3f} mL")
+            x += v
+        bar.set_yticks([])
+        bar.set_xlim(0, max(x, 1e-9))
+        bar.tick_params(labelsize=6.5)
+        bar.set_xlabel("left, by cause (bone-aware) [mL]", fontsize=7)
+        bar.legend(loc="lower left", bbox_to_anchor=(0.0, 1.15), fontsize=6.5, frameon=False, ncol=1,
+                   borderaxespad=0.0)
+    return fig
+
+
+def plot_sweep_coverage(result: SweepResult, out_png: str | os.PathLike[str], *, slices: int = 4) -> Path:
+    """:func:`sweep_coverage_figure` saved to ``out_png``; returns the path written."""
+    out = _out_path(out_png)
+    return _save(sweep_coverage_figure(result, slices=slices), out)
 
 
 def plot_sweep_tip_error(result: SweepResult, out_png: str | os.PathLike[str]) -> Path:
