@@ -165,14 +165,15 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
                  f"{len(c.get('transits', []))} transit(s), over-cut {c['overcut_ml'] * 1e3:.1f} mm³",
                  fontsize=9.5, fontweight="bold")
     grid = fig.add_gridspec(2, len(ks) + 1, width_ratios=[1.0] * len(ks) + [1.9])
-    for row, (name, cmap, vmax) in enumerate((("segment", seg_cmap, 4 + n_seg), ("part", part_cmap, 2 * n_part))):
+    rows = (("segment", seg_cmap, 4 + n_seg), ("part", part_cmap, 2 * n_part))
+    for row, (name, cmap, vmax) in enumerate(rows):
         img = classes[name]
         for col, k in enumerate(ks):
             ax = fig.add_subplot(grid[row, col])
             ax.set_label(f"{name} k {int(k)}")
             ax.imshow(img[i_lo:i_hi + 1, j_lo:j_hi + 1, k].T, origin="lower", cmap=cmap, vmin=0,
                       vmax=max(vmax, 1), extent=extent, interpolation="nearest")
-            for s, (pi, on_cut) in enumerate(zip(path_idx, cutting)):
+            for pi, on_cut in zip(path_idx, cutting):
                 near = np.abs(pi[:, 2] - k) < 0.5
                 if not near.any():
                     continue
@@ -194,7 +195,8 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
 
     side = fig.add_subplot(grid[:, -1])
     side.axis("off")
-    seg_handles = [Patch(color=col, label=_segment_label(k, h)) for k, (col, h) in enumerate(zip(seg_colours, holes))]
+    seg_handles = [Patch(color=col, label=_segment_label(k, h))
+                   for k, (col, h) in enumerate(zip(seg_colours, holes))]
     bone = c.get("collision")
     tip = " (tip only: bone below)" if bone else ""
     seg_handles += [Patch(color=LEFT_COLOURS["out_of_reach"], label="left: out of reach" + tip),
@@ -208,7 +210,8 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     first._legend_box.align = "left"
     side.add_artist(first)
     shown = parts[:_MAX_PARTS_LISTED]
-    part_handles: list[Any] = [(Patch(color=col), Patch(color=_tint(col))) for col in part_colours[:len(shown)]]
+    part_handles: list[Any] = [(Patch(color=col), Patch(color=_tint(col)))
+                               for col in part_colours[:len(shown)]]
     part_labels = [_part_label(k, p) for k, p in enumerate(shown)]
     if n_part > len(shown):
         rest = parts[len(shown):]
