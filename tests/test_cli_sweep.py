@@ -65,7 +65,8 @@ def test_sweep_writes_every_output(sweep_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["path_kind"] == "sweep" and metrics["infeasible_ticks"] == 0
     with np.load(out / "lesion.npz") as npz:
-        assert set(npz.files) == {"mask", "affine", "frame", "removed_at_s", "reachable", "cuttable", "component"}
+        assert set(npz.files) == {"mask", "affine", "frame", "removed_at_s", "reachable", "cuttable", "component",
+                                  "segment"}
         # every lesion voxel has its part, numbered as coverage.json's components; none outside
         part = npz["component"]
         assert part.shape == npz["mask"].shape and not part[~npz["mask"]].any()

@@ -72,7 +72,8 @@ PIN = {
             "ticks", "transit_ticks", "tip_error_p50_mm", "tip_error_p95_mm", "tip_error_max_mm",
             "infeasible_ticks", "rcm_dist_max_mm", "holes_used", "components", "transits", "skipped_lanes",
             "warnings", PROVENANCE],
-        "lesion.npz": ["affine", "component", "cuttable", "frame", "mask", "reachable", "removed_at_s"],
+        "lesion.npz": ["affine", "component", "cuttable", "frame", "mask", "reachable", "removed_at_s",
+                       "segment"],
         "path.csv": ["# frame = world", "x_mm,y_mm,z_mm,hole"],  # frame record: issue 18 item 4
         "trajectory.csv": TRAJECTORY_HEADER + ",phase,hole",  # issue 16: cutter on or off, the segment
     },

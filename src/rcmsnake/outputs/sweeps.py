@@ -135,13 +135,16 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
 
 def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
     """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``,
-    ``reachable``, ``cuttable`` and ``component`` (each lesion voxel's part, 1.. as
-    ``coverage.json``'s ``components``, 0 outside the lesion)."""
+    ``reachable``, ``cuttable``, ``component`` (each lesion voxel's part, 1.. as
+    ``coverage.json``'s ``components``, 0 outside the lesion) and ``segment`` (the segment
+    that cut each voxel first, 1.. as ``holes_used``, 0 never cut)."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
     affine_mm[:3, :] *= 1e3
     extra = {}
     if getattr(result, "component", None) is not None:
         extra["component"] = result.component
+    if getattr(result, "segment", None) is not None:
+        extra["segment"] = result.segment
     if getattr(result, "cuttable", None) is not None:
         extra["cuttable"] = result.cuttable
     with open(path, "wb") as fh:

@@ -103,6 +103,8 @@ class SweepResult:
         component: Every lesion voxel's part (grid shape, int16): ``k`` is
             ``coverage["components"][k - 1]``, 0 outside the lesion (None: a result from
             before parts were labelled).
+        segment: The segment whose true tip cut each voxel first (grid shape, int8): ``k``
+            is ``coverage["holes_used"][k - 1]``, 0 never cut (None: as ``component``).
     """
 
     coverage: dict[str, Any]
@@ -120,6 +122,7 @@ class SweepResult:
     times: np.ndarray
     out_dir: Path | None = None
     component: np.ndarray | None = None
+    segment: np.ndarray | None = None
 
 
 class _PhaseOf:
@@ -449,7 +452,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                 for s, p in zip(segments, plans)]
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
-                       log.arrays(), errors, times, component=rep.component)
+                       log.arrays(), errors, times, component=rep.component,
+                       segment=rep.segment)
 
 
 def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):

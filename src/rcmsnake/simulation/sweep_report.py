@@ -78,6 +78,7 @@ class Report:
     reachable: np.ndarray
     cuttable: np.ndarray
     component: np.ndarray  # per voxel: its part, 1.. as ``coverage["components"]`` (0: outside the lesion)
+    segment: np.ndarray  # per voxel: the segment that removed it first, 1.. as ``holes_used`` (0: never)
 
 
 def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segments: list[Segment]) -> Report:
@@ -94,6 +95,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     for s in segments:
         removed_by.append(swept_volume(field, s.tips, s.times, r, s.cut))
     removed = np.minimum.reduce(removed_by)
+    # The segment that cut each voxel first (a tie, e.g. a segment's start pose on the last
+    # one's end time: the earlier segment, which was there first).
+    segment = np.where(np.isfinite(removed), np.argmin(np.stack(removed_by), axis=0) + 1, 0).astype(np.int8)
     offsets = [float(s.times[0]) for s in segments]
     from .sweep import planned_removed_at
 
@@ -239,8 +243,8 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     e = np.concatenate([s.errors for s in segments]) * 1e3
     e = e if e.size else np.zeros(1)
     holes_used = []
-    for s, o in zip(segments, offsets):
-        mine = achieved & (removed >= o) & (removed <= float(s.times[-1]))
+    for k, s in enumerate(segments, start=1):
+        mine = achieved & (segment == k)
         se = s.errors * 1e3 if s.errors.size else np.zeros(1)
         holes_used.append(
             {
@@ -289,7 +293,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         "skipped_lanes": skipped,
     }
     c["warnings"] = _warnings(c, segments)
-    return Report(c, removed, planned, reachable, cuttable, component)
+    return Report(c, removed, planned, reachable, cuttable, component, segment)
 
 
 def admissible_labels(plan: SweepPlan) -> np.ndarray:

@@ -80,9 +80,13 @@ def coverage_classes(result: SweepResult) -> dict[str, np.ndarray]:
     seg[mask & ~cut & cuttable] = 3
     field = LesionField(mask, lesion.affine)
     seg[cut & ~mask & (field.sdf < -result.plan.overcut_tolerance)] = 4
-    ends = _segment_ends(result)
-    which = np.minimum(np.searchsorted(ends, removed[mask & cut], side="left"), len(ends) - 1)
-    seg[mask & cut] = 5 + which
+    by = getattr(result, "segment", None)
+    if by is not None:  # the job's record of the segment that cut each voxel first
+        seg[mask & cut] = 4 + by[mask & cut]
+    else:
+        ends = _segment_ends(result)
+        which = np.minimum(np.searchsorted(ends, removed[mask & cut], side="left"), len(ends) - 1)
+        seg[mask & cut] = 5 + which
     part = np.zeros(mask.shape, dtype=np.int16)
     labels = getattr(result, "component", None)
     if labels is not None:

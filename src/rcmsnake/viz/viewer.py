@@ -104,6 +104,7 @@ class ViewerData:
     lesion: dict[str, np.ndarray] | None = None
     holes: list[dict[str, Any]] = field(default_factory=list)
     body: dict[str, np.ndarray] | None = None
+    path_lines: list[int] | None = None
 
 
 def _read_trajectory(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
@@ -124,8 +125,13 @@ def _read_trajectory(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
             raise DataFileError(f"{path}: line 1: missing column(s) {', '.join(missing)}")
         pick = [header.index(c) for c in _NUMERIC]
         st = header.index("status")
+        # A sweep's: each tick's phase (cut / transit) and the hole of its segment.
+        ph = header.index("phase") if "phase" in header else None
+        ho = header.index("hole") if "hole" in header else None
         rows: list[list[float]] = []
         status: list[str] = []
+        phases: list[bool] = []
+        holes: list[int] = []
         try:
             for row in reader:
                 if not row:
@@ -139,6 +145,18 @@ def _read_trajectory(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
                                         f"numbers in {', '.join(_NUMERIC)}") from None
                 if not all(map(math.isfinite, values[:8])):
                     raise DataFileError(f"{path}: line {line}: non-finite time, joint angle or cable")
+                if ph is not None:
+                    phase = row[ph].strip() if ph < len(row) else ""
+                    if phase not in ("cut", "transit"):
+                        raise DataFileError(f"{path}: line {line}: column phase must be cut or transit, "
+                                            f"got {phase[:20]!r}")
+                    phases.append(phase == "cut")
+                if ho is not None:
+                    cell = row[ho].strip() if ho < len(row) else ""
+                    if not cell.isdigit() or len(cell) > 4:
+                        raise DataFileError(f"{path}: line {line}: column hole must be a hole index "
+                                            f"(0, 1, ...), got {cell[:20]!r}")
+                    holes.append(int(cell))
                 rows.append(values)
         except (UnicodeDecodeError, csv.Error) as err:
             raise DataFileError(f"{path}: line {reader.line_num}: unreadable ({err})") from None
@@ -148,7 +166,12 @@ def _read_trajectory(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
     if np.any(np.diff(arr[:, 0]) < 0):
         bad = int(np.argmax(np.diff(arr[:, 0]) < 0)) + 3
         raise DataFileError(f"{path}: line {bad}: t_s goes backwards")
-    return {c: arr[:, k] for k, c in enumerate(_NUMERIC)}, status
+    columns = {c: arr[:, k] for k, c in enumerate(_NUMERIC)}
+    if ph is not None:
+        columns["cut"] = np.array(phases, dtype=bool)
+    if ho is not None:
+        columns["hole"] = np.array(holes, dtype=np.int64)
+    return columns, status
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any]:
@@ -218,8 +241,28 @@ def _read_lesion(path: Path) -> dict[str, np.ndarray]:
                             "(inf where never removed, no NaN)")
     if reachable.shape != mask.shape or reachable.dtype != bool:
         raise DataFileError(f"{path}: 'reachable' must be a bool array of the mask's shape {mask.shape}")
-    return {"mask": mask, "affine": affine.astype(float), "removed_at_s": removed.astype(float),
-            "reachable": reachable}
+    out = {"mask": mask, "affine": affine.astype(float), "removed_at_s": removed.astype(float),
+           "reachable": reachable}
+    if "cuttable" in arrays:
+        cuttable = arrays["cuttable"]
+        if cuttable.shape != mask.shape or cuttable.dtype != bool:
+            raise DataFileError(f"{path}: 'cuttable' must be a bool array of the mask's shape {mask.shape}")
+        out["cuttable"] = cuttable
+    if "component" in arrays:  # each lesion voxel's part, 1.. as coverage.json's components
+        part = arrays["component"]
+        if (part.shape != mask.shape or part.dtype.kind not in "iu" or part.size and part.min() < 0
+                or np.any(part[~mask]) or part.size and part.max() > 65535):
+            raise DataFileError(f"{path}: 'component' must be integers of the mask's shape {mask.shape}, "
+                                "each lesion voxel's part (1, 2, ...), 0 outside the lesion")
+        out["component"] = part.astype(np.int64)
+    if "segment" in arrays:  # the segment that cut each voxel first, 1.. as holes_used
+        seg = arrays["segment"]
+        if (seg.shape != mask.shape or seg.dtype.kind not in "iu" or seg.size and seg.min() < 0
+                or np.any((seg > 0) != np.isfinite(removed))):
+            raise DataFileError(f"{path}: 'segment' must be integers of the mask's shape {mask.shape}, "
+                                "the segment that cut each voxel (1, 2, ...), 0 where never cut")
+        out["segment"] = seg.astype(np.int64)
+    return out
 
 
 def _read_body(path: Path, ticks: int) -> dict[str, np.ndarray]:
@@ -269,16 +312,19 @@ def load_results(directory: str | Path) -> ViewerData:
     if (d / "path.csv").is_file():
         from ..planning.paths import read_path_csv_file
 
-        path = read_path_csv_file(d / "path.csv", one_hole=False).points  # a sweep: every hole's
-        source = "path.csv"
+        parsed = read_path_csv_file(d / "path.csv", one_hole=False)  # a sweep: every hole's
+        path, lines, source = parsed.points, list(parsed.lines), "path.csv"
+        if len(lines) != path.shape[0]:  # a one-point file comes back doubled
+            lines = (lines * path.shape[0])[:path.shape[0]]
     else:
         path = np.column_stack([columns[f"target_{a}_mm"] for a in "xyz"]) * 1e-3
         path = path[np.all(np.isfinite(path), axis=1)]
-        source = "logged targets"
+        source, lines = "logged targets", None
     coverage = _read_json(d / "coverage.json", "coverage") if (d / "coverage.json").is_file() else None
     lesion = _read_lesion(d / "lesion.npz") if (d / "lesion.npz").is_file() else None
     body = _read_body(d / "body.csv", len(status)) if (d / "body.csv").is_file() else None
-    return ViewerData(d, columns, status, scenario, metrics, path, source, coverage, lesion, holes, body)
+    return ViewerData(d, columns, status, scenario, metrics, path, source, coverage, lesion, holes, body,
+                      lines)
 
 
 def _robot(data: ViewerData) -> CoupledRobot:
@@ -396,10 +442,18 @@ def _voxel_surface(mask: np.ndarray, *, outside: bool = False) -> tuple[np.ndarr
     return quads.reshape(-1, 3).astype(np.uint16), tris
 
 
-def _lesion_meta(blob: _Blob, lesion: dict[str, np.ndarray]) -> dict[str, Any]:
+MAX_PART_SURFACES = 24
+"""At most this many parts (components) get a surface of what was left of them."""
+
+
+def _lesion_meta(blob: _Blob, lesion: dict[str, np.ndarray], segment_ends: np.ndarray) -> dict[str, Any]:
+    """The lesion's surfaces, its removed voxels in time order with the segment (by the end
+    times ``segment_ends`` [s]: the first segment whose end is not before the voxel's removal)
+    and the part of each, and per part the surface of what was left of it."""
     mask, removed, reachable = lesion["mask"], lesion["removed_at_s"], lesion["reachable"]
     out: dict[str, Any] = {"affine_mm": lesion["affine"][:3].ravel().tolist(),
-                           "voxels": int(mask.sum()), "shape": list(mask.shape)}
+                           "voxels": int(mask.sum()), "shape": list(mask.shape),
+                           "voxel_ml": float(abs(np.linalg.det(lesion["affine"][:3, :3])) * 1e-3)}
     for name, sel in (("lesion", mask), ("unreachable", mask & ~reachable)):
         corners, tris = _voxel_surface(sel)
         out[name] = {"corners": blob.add(f"{name}_c", corners), "indices": blob.add(f"{name}_i", tris),
@@ -411,22 +465,104 @@ def _lesion_meta(blob: _Blob, lesion: dict[str, np.ndarray]) -> dict[str, Any]:
     out["removed"] = {"voxels": blob.add("removed_ijk", ijk[order].astype(np.uint16)),
                       "times": blob.add("removed_t", times[order].astype(np.float32)),
                       "count": int(ijk.shape[0])}
+    if "segment" in lesion:  # the job's own record of who cut it
+        seg = np.clip(lesion["segment"][cut][order] - 1, 0, len(segment_ends) - 1)
+    else:  # an older lesion.npz: by the segments' end times
+        seg = np.minimum(np.searchsorted(segment_ends, times[order], side="left"), len(segment_ends) - 1)
+    out["removed"]["segment"] = blob.add("removed_seg", seg.astype(np.uint8))
+    out["removed"]["per_segment"] = np.bincount(seg, minlength=len(segment_ends)).tolist()
     out["unreachable_voxels"] = int((mask & ~reachable).sum())
+    part = lesion.get("component")
+    out["parts_left"] = []
+    if part is not None:
+        out["removed"]["part"] = blob.add("removed_part", part[cut][order].astype(np.uint16))
+        left = mask & ~np.isfinite(removed)
+        for k in range(1, min(int(part.max(initial=0)), MAX_PART_SURFACES) + 1):
+            sel = left & (part == k)
+            if not sel.any():
+                continue
+            corners, tris = _voxel_surface(sel)
+            out["parts_left"].append({"part": k, "voxels": int(sel.sum()),
+                                      "corners": blob.add(f"left{k}_c", corners),
+                                      "indices": blob.add(f"left{k}_i", tris)})
     return out
 
 
-def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, str | None]:
-    """With collisions on: the boundary of hole 0's free space F (the faces between F's
-    cells and bone or the cup; none on the field's box, beyond which lies bone), world
-    vertices [m] and triangles, rebuilt from the recorded scenario's lesion and mask as the
-    run's fixture was (a sweep's lesion: its ``lesion.npz``). Returns (meta or None, why
-    not shown or None)."""
+def _segments(data: ViewerData) -> list[dict[str, Any]]:
+    """The run's segments: the runs of ticks through one hole (trajectory.csv's ``hole``
+    column; a run without it is one segment through hole 0), each with coverage.json's
+    ``holes_used`` entry of its place when the two agree."""
+    t = data.columns["t_s"]
+    n = t.shape[0]
+    hole = data.columns.get("hole", np.zeros(n, dtype=np.int64))
+    cut = data.columns.get("cut", np.ones(n, dtype=bool))
+    starts = np.flatnonzero(np.r_[True, hole[1:] != hole[:-1]])
+    ends = np.r_[starts[1:], n] - 1
+    used = (data.coverage or {}).get("holes_used")
+    agree = (isinstance(used, list) and len(used) == len(starts)
+             and all(isinstance(u, dict) and u.get("hole_index") == int(hole[a])
+                     for u, a in zip(used, starts)))
+    out = []
+    for k, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+        seg: dict[str, Any] = {"hole_index": int(hole[a]), "first_tick": a, "last_tick": b,
+                               "t_start_s": float(t[a]), "t_end_s": float(t[b]), "ticks": b - a + 1,
+                               "transit_ticks": int(np.count_nonzero(~cut[a:b + 1]))}
+        if agree:
+            u = used[k]
+            for key in ("achieved_ml", "tip_error_p95_mm", "rcm_dist_max_mm", "path_length_mm"):
+                v = u.get(key)
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    seg[key] = float(v)
+        out.append(seg)
+    return out
+
+
+def _path_segments(data: ViewerData, segments: list[dict[str, Any]]) -> np.ndarray:
+    """The segment of each desired-path point: path.csv's ``hole`` column (a sweep's), its
+    runs in order matched to the segments; all 0 when there is none or they disagree."""
+    n = data.path.shape[0]
+    zero = np.zeros(n, dtype=np.uint8)
+    if data.path_source != "path.csv" or data.path_lines is None or len(segments) < 2:
+        return zero
+    try:
+        with open(data.directory / "path.csv", encoding="utf-8") as fh:
+            lines = fh.read().splitlines()
+    except (OSError, UnicodeDecodeError):
+        return zero
+    header = next((i for i, x in enumerate(lines) if x.strip() and not x.lstrip().startswith("#")), None)
+    if header is None:
+        return zero
+    names = [c.strip().lower() for c in next(csv.reader([lines[header]]))]
+    if names.count("hole") != 1:
+        return zero
+    col = names.index("hole")
+    holes = []
+    for ln in data.path_lines:
+        cells = next(csv.reader([lines[ln - 1]]))
+        holes.append(cells[col].strip() if col < len(cells) else "")
+    run = np.cumsum([0] + [int(holes[i] != holes[i - 1]) for i in range(1, n)])
+    firsts = [holes[i] for i in range(n) if i == 0 or holes[i] != holes[i - 1]]
+    if len(firsts) != len(segments) or any(h != str(sg["hole_index"]) for h, sg in zip(firsts, segments)):
+        return zero
+    return run.astype(np.uint8)
+
+
+def _bone_meta(blob: _Blob, data: ViewerData,
+               holes_used: list[int]) -> tuple[dict[str, Any] | None, str | None]:
+    """With collisions on: the boundary of the free space F of every hole used (hole 0 for
+    a run that names none), world vertices [m] and triangles, rebuilt from the recorded
+    scenario's lesion and mask as the run's fixture was (a sweep's lesion: its
+    ``lesion.npz``). Each hole's F is its bore, channel, lesion and mask; their union is
+    drawn: a face of hole i's F is kept unless the bone side of it lies in another hole's F
+    (a channel opening into the lesion), or its F side lies in an earlier hole's F (drawn
+    already: the lesion's wall once). Returns (meta or None, why not shown or None)."""
     scenario = data.scenario
     if not scenario.settings.collision.enabled:
         return None, None
     from ..planning.freespace import CollisionSettings, FreeSpace
     from ..simulation.freespace_run import free_space_of
 
+    frames = [frame for frame, _ in scenario.holes()]
     try:
         if scenario.settings.collision.lesion is None and data.lesion is not None:
             # A sweep: its lesion is the results' lesion.npz (mask, world mm affine).
@@ -438,24 +574,52 @@ def _bone_meta(blob: _Blob, data: ViewerData) -> tuple[dict[str, Any] | None, st
                                 to_world=opts.to_world_mm) if c.free_space is not None else None)
         else:
             lesion, mask = free_space_of(scenario)
-        space = FreeSpace(CollisionSettings.from_scenario(scenario), 0, scenario.hole(), lesion,
-                          free_space=mask)
+        settings = CollisionSettings.from_scenario(scenario)
+        spaces = [FreeSpace(settings, i, frames[i], lesion, free_space=mask) for i in holes_used]
     except RcmSnakeError as err:  # e.g. the lesion moved since the run: the rest still shows
         return None, f"bone surface not shown: {err}"
-    # Beyond the field's box lies bone too, but faces on the box's walls would hide the rest.
-    corners, tris = _voxel_surface(space.free, outside=True)
-    faces = len(tris)
-    if faces > MAX_BONE_FACES:
-        return None, f"bone surface not shown: {faces} triangles, more than {MAX_BONE_FACES}"
-    used, inverse = np.unique(tris.ravel(), return_inverse=True)
-    grid = corners[used].astype(np.float64) - 0.5  # a corner sits half a cell before its cell's centre
-    a = space.affine_hole
-    world = space.hole.to_world(grid @ a[:3, :3].T + a[:3, 3])
+    positions, indices, faces, notes, offset = [], [], 0, [], 0
+    for n, space in enumerate(spaces):
+        # Beyond the field's box lies bone too, but faces on the box's walls would hide the rest.
+        corners, tris = _voxel_surface(space.free, outside=True)
+        a = space.affine_hole
+        # A corner sits half a cell before its cell's centre.
+        grid = corners.astype(np.float64) - 0.5
+        quads = space.hole.to_world(grid @ a[:3, :3].T + a[:3, 3]).reshape(-1, 4, 3)
+        if len(spaces) > 1 and quads.shape[0]:
+            normal = np.cross(quads[:, 1] - quads[:, 0], quads[:, 2] - quads[:, 0])
+            normal /= np.linalg.norm(normal, axis=1)[:, None]
+            centre = quads.mean(axis=1)
+            step = 0.5 * float(space.cell.min())
+            keep = np.ones(quads.shape[0], dtype=bool)
+            for m, other in enumerate(spaces):
+                if m == n:
+                    continue
+                keep &= ~other.contains(other.hole.to_hole(centre + step * normal))
+                if m < n:
+                    keep &= ~other.contains(other.hole.to_hole(centre - step * normal))
+            quads = quads[keep]
+        k = quads.shape[0]
+        faces += 2 * k
+        if faces > MAX_BONE_FACES:
+            return None, f"bone surface not shown: more than {MAX_BONE_FACES} triangles"
+        positions.append(quads.reshape(-1, 3))
+        start = offset + np.arange(k, dtype=np.uint32)[:, None] * 4
+        indices.append(np.concatenate([start + np.array([0, 1, 2], np.uint32),
+                                       start + np.array([0, 2, 3], np.uint32)]))
+        offset += 4 * k
+        notes.append({"hole_index": int(space.index), "triangles": 2 * k,
+                      "channel_depth_mm": None if space.channel_depth is None else space.channel_depth * 1e3,
+                      "note": space.channel_message})
+    world = np.concatenate(positions) if positions else np.zeros((0, 3))
+    tri = np.concatenate(indices) if indices else np.zeros((0, 3), np.uint32)
+    first = notes[0] if notes else {"channel_depth_mm": None, "note": None}
     meta = {"positions": blob.add("bone_p", world.astype(np.float32)),
-            "indices": blob.add("bone_i", inverse.reshape(-1, 3).astype(np.uint32)),
-            "triangles": faces, "cell_mm": float(space.cell.max() * 1e3),
-            "channel_depth_mm": None if space.channel_depth is None else space.channel_depth * 1e3,
-            "note": space.channel_message}
+            "indices": blob.add("bone_i", tri.astype(np.uint32)),
+            "triangles": int(tri.shape[0]), "cell_mm": float(max(sp.cell.max() for sp in spaces) * 1e3),
+            "channel_depth_mm": first["channel_depth_mm"],
+            "note": "; ".join(h["note"] for h in notes if h["note"]) or None,
+            "holes": notes, "body_in": scenario.settings.collision.body_in}
     return meta, None
 
 
@@ -493,6 +657,23 @@ def _summary_numbers(doc: dict[str, Any], limit: int = 12) -> list[list[Any]]:
     return out
 
 
+def _parts(coverage: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """coverage.json's ``components`` (the parts), as the page lists them."""
+    out = []
+    for p in (coverage or {}).get("components") or []:
+        if not isinstance(p, dict):
+            continue
+        entry: dict[str, Any] = {}
+        for key in ("volume_ml", "cuttable_ml", "achieved_ml"):
+            v = p.get(key)
+            entry[key] = float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+        h = p.get("hole_index")
+        entry["hole_index"] = h if isinstance(h, int) and not isinstance(h, bool) else None
+        entry["reason"] = str(p["reason"])[:400] if p.get("reason") else None
+        out.append(entry)
+    return out
+
+
 def _scene(data: ViewerData) -> tuple[bytes, dict[str, Any]]:
     cols = data.columns
     robot = _robot(data)
@@ -525,11 +706,23 @@ def _scene(data: ViewerData) -> tuple[bytes, dict[str, Any]]:
     ok = np.all(np.isfinite(tip_logged[trace]), axis=1)
     blob.add("trace_t", cols["t_s"][trace][ok].astype(np.float32))
     blob.add("trace_tip", tip_logged[trace][ok].astype(np.float32))
-    path = data.path[_stride(data.path.shape[0], MAX_TRACE_POINTS)]
+    segments = _segments(data)
+    first_ticks = np.array([sg["first_tick"] for sg in segments])
+    cut = cols.get("cut", np.ones(n, dtype=bool))
+    # Each trace point's and frame's segment and phase (1: cutting, 0: transit, cutter off).
+    blob.add("trace_seg", (np.searchsorted(first_ticks, trace[ok], side="right") - 1).astype(np.uint8))
+    blob.add("trace_cut", cut[trace][ok].astype(np.uint8))
+    blob.add("frame_seg", (np.searchsorted(first_ticks, frames, side="right") - 1).astype(np.uint8))
+    blob.add("frame_cut", cut[frames].astype(np.uint8))
+    keep = _stride(data.path.shape[0], MAX_TRACE_POINTS)
+    path = data.path[keep]
     blob.add("path", path.astype(np.float32))
+    blob.add("path_seg", _path_segments(data, segments)[keep])
     links, offsets, mesh_source = _mesh_parts(blob, robot.arm)
-    lesion = _lesion_meta(blob, data.lesion) if data.lesion is not None else None
-    bone, bone_note = _bone_meta(blob, data)
+    ends = np.array([sg["t_end_s"] for sg in segments])
+    lesion = _lesion_meta(blob, data.lesion, ends) if data.lesion is not None else None
+    used_holes = list(dict.fromkeys(sg["hole_index"] for sg in segments))
+    bone, bone_note = _bone_meta(blob, data, used_holes)
     body = _body_meta(blob, data.body, frames) if data.body is not None else None
     m = data.metrics
     meta = {
@@ -556,6 +749,9 @@ def _scene(data: ViewerData) -> tuple[bytes, dict[str, Any]]:
             "path_kind", "plant", "tip_error_mean_mm", "tip_error_max_mm", "rcm_dist_max_mm",
             "rcm_radius_mm", "infeasible_ticks", "control_rate_hz") if k in m}),
         "coverage": _summary_numbers(data.coverage) if data.coverage is not None else None,
+        "segments": segments,
+        "phases": "cut" in cols,
+        "parts": _parts(data.coverage),
         "lesion": lesion,
         "bone": bone,
         "bone_note": bone_note,
