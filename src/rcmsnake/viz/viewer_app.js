@@ -265,13 +265,18 @@ async function main() {
 
   // ---------------------------------------------------------------- holes
   const holeObjects = [];
+  const segOfHole = new Map(); // hole index -> its first segment (a sweep through several holes)
+  meta.segments.forEach((g, k) => { if (!segOfHole.has(g.hole_index)) segOfHole.set(g.hole_index, k); });
+  const holeColour = (k) => meta.segments.length > 1 && segOfHole.has(k)
+    ? new THREE.Color(["#1a9641", "#2b83ba", "#e08214", "#35978f", "#8c510a", "#c51b7d"][segOfHole.get(k) % 6])
+    : new THREE.Color(k === 0 ? 0x17becf : 0x8c8c8c);
   const yAxis = V(0, 1, 0), zAxis = V(0, 0, 1);
   meta.holes.forEach((h, k) => {
     const axis = V(...h.axis).normalize(), rcm = V(...h.rcm);
     const g = new THREE.Group();
     g.position.copy(rcm);
     const cyl = new THREE.Mesh(new THREE.CylinderGeometry(h.radius, h.radius, 0.05, 48, 1, true),
-      new THREE.MeshStandardMaterial({ color: k === 0 ? 0x17becf : 0x8c8c8c, transparent: true,
+      new THREE.MeshStandardMaterial({ color: holeColour(k), transparent: true,
         opacity: 0.22, side: THREE.DoubleSide, depthWrite: false }));
     cyl.quaternion.setFromUnitVectors(yAxis, axis);
     const ring = new THREE.Mesh(new THREE.RingGeometry(h.radius, h.radius + 0.006, 64),
@@ -288,28 +293,69 @@ async function main() {
   const eps = meta.holes.length ? meta.holes[0].radius * 1000 : NaN;
   const radii = [...new Set(meta.holes.map((h) => fmtSig(h.radius * 1000)))].join(", ");
   layer("holes", (meta.holes.length > 1 ? meta.holes.length + " screw holes and their ε cylinders (ε = " + radii +
-    " mm; the scenario's hole in cyan, the others grey)" : "screw hole and ε cylinder (ε = " + radii + " mm)") + ", RCM point",
+    (meta.segments.length > 1 ? " mm; the holes used in their segment's colour, the others grey)"
+      : " mm; the scenario's hole in cyan, the others grey)") : "screw hole and ε cylinder (ε = " + radii + " mm)") +
+    ", RCM point",
     "#17becf", holeObjects);
 
   // ---------------------------------------------------------------- paths
+  // Segments (a sweep's holes, in order) and parts (components) share the figure's colours.
+  const SEG_COLOURS = ["#1a9641", "#2b83ba", "#e08214", "#35978f", "#8c510a", "#c51b7d"];
+  const PART_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf"];
+  const TRANSIT_COLOUR = "#8a8f96";
+  const segs = meta.segments, nSeg = segs.length, multi = nSeg > 1;
+  const segColour = (k) => SEG_COLOURS[k % SEG_COLOURS.length];
+  const partColour = (k) => PART_COLOURS[k % PART_COLOURS.length]; // k: 0-based part
+  // Runs of equal values in a per-point segment array: [segment, first, end) each.
+  function runs(seg, n) {
+    const out = [];
+    for (let i = 0; i < n;) { let j = i; while (j < n && seg[j] === seg[i]) j++; out.push([seg[i], i, j]); i = j; }
+    return out;
+  }
   const path = A.path, nPath = path.length / 3;
-  const pathGeo = tubeGeometry(nPath);
-  fillTube(pathGeo, path, nPath, 0.0005);
-  const pathTube = new THREE.Mesh(pathGeo, new THREE.MeshStandardMaterial({ color: 0x1f77b4,
-    transparent: true, opacity: 0.5, depthWrite: false }));
-  const pathLine = new THREE.Line(new THREE.BufferGeometry().setAttribute("position",
-    new THREE.BufferAttribute(path, 3)), new THREE.LineBasicMaterial({ color: 0x1f77b4 }));
-  layer("path", "desired path (" + meta.path_source + ")", "#1f77b4", [pathTube, pathLine]);
+  const pathObjects = [];
+  for (const [k, a, b] of runs(A.path_seg, nPath)) { // one polyline a hole: withdrawn between them
+    const pts = path.subarray(3 * a, 3 * b), count = b - a;
+    const colour = multi ? segColour(k) : "#1f77b4";
+    const geo = tubeGeometry(count);
+    fillTube(geo, pts, count, 0.0005);
+    pathObjects.push(new THREE.Mesh(geo, new THREE.MeshStandardMaterial({ color: colour,
+      transparent: true, opacity: 0.5, depthWrite: false })));
+    pathObjects.push(new THREE.Line(new THREE.BufferGeometry().setAttribute("position",
+      new THREE.BufferAttribute(pts, 3)), new THREE.LineBasicMaterial({ color: colour })));
+  }
+  layer("path", "desired path (" + meta.path_source + (multi ? "; one per segment, in its colour" : "") + ")",
+    multi ? segColour(0) : "#1f77b4", pathObjects);
+  // The achieved tip: one trace a segment, each point in its segment's colour (red for a
+  // run of one segment), transit points (cutter off) grey.
   const traceT = A.trace_t, trace = A.trace_tip, nTrace = traceT.length;
-  const traceGeo = tubeGeometry(nTrace);
-  fillTube(traceGeo, trace, nTrace, 0.00022);
-  const traceTube = new THREE.Mesh(traceGeo, std(0xd62728));
-  const traceLine = new THREE.Line(new THREE.BufferGeometry().setAttribute("position",
-    new THREE.BufferAttribute(trace, 3)), new THREE.LineBasicMaterial({ color: 0xd62728 }));
-  layer("trace", "achieved tip trace (up to now)", "#d62728", [traceTube, traceLine]);
+  const traceParts = []; // {a, b, tube, line}: trace points a..b-1
+  const traceObjects = [];
+  const tmpC = new THREE.Color();
+  for (const [k, a, b] of runs(A.trace_seg, nTrace)) {
+    const pts = trace.subarray(3 * a, 3 * b), count = b - a;
+    const geo = tubeGeometry(count);
+    fillTube(geo, pts, count, 0.00022);
+    const cols = new Float32Array(count * RADIAL * 3), lineCols = new Float32Array(count * 3);
+    const base = new THREE.Color(multi ? segColour(k) : "#d62728"), grey = new THREE.Color(TRANSIT_COLOUR);
+    for (let i = 0; i < count; i++) {
+      tmpC.copy(A.trace_cut[a + i] ? base : grey);
+      for (let r = 0; r < RADIAL; r++) tmpC.toArray(cols, 3 * (i * RADIAL + r));
+      tmpC.toArray(lineCols, 3 * i);
+    }
+    geo.setAttribute("color", new THREE.BufferAttribute(cols, 3));
+    const tube = new THREE.Mesh(geo, std(0xffffff, { vertexColors: true }));
+    const lineGeo = new THREE.BufferGeometry().setAttribute("position", new THREE.BufferAttribute(pts, 3));
+    lineGeo.setAttribute("color", new THREE.BufferAttribute(lineCols, 3));
+    const line = new THREE.Line(lineGeo, new THREE.LineBasicMaterial({ vertexColors: true }));
+    traceParts.push({ a, b, tube, line });
+    traceObjects.push(tube, line);
+  }
+  layer("trace", "achieved tip trace (up to now" + (meta.phases ? "; transits, cutter off, grey" : "") + ")",
+    multi ? segColour(0) : "#d62728", traceObjects);
 
   // ---------------------------------------------------------------- lesion (sweeps)
-  let removedMesh = null, removedTimes = null, lesionBox = null;
+  let removedMesh = null, removedTimes = null, removedSeg = null, lesionBox = null;
   if (meta.lesion) {
     const les = meta.lesion, a = les.affine_mm;
     const toWorld = new THREE.Matrix4().set(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7],
@@ -337,19 +383,30 @@ async function main() {
     if (les.removed.count > 0) {
       const ijk = A[les.removed.voxels];
       removedTimes = A[les.removed.times];
-      removedMesh = new THREE.InstancedMesh(new THREE.BoxGeometry(1, 1, 1), std(0x2ca02c), les.removed.count);
-      const m = new THREE.Matrix4();
+      removedSeg = A[les.removed.segment];
+      removedMesh = new THREE.InstancedMesh(new THREE.BoxGeometry(1, 1, 1), std(0xffffff), les.removed.count);
+      const m = new THREE.Matrix4(), colours = SEG_COLOURS.map((c) => new THREE.Color(c));
       for (let i = 0; i < les.removed.count; i++) {
         m.makeTranslation(ijk[3 * i], ijk[3 * i + 1], ijk[3 * i + 2]);
         removedMesh.setMatrixAt(i, m);
+        removedMesh.setColorAt(i, colours[removedSeg[i] % colours.length]);
       }
       removedMesh.instanceMatrix.needsUpdate = true;
+      removedMesh.instanceColor.needsUpdate = true;
       removedMesh.computeBoundingSphere();
       const holder = new THREE.Group();
       holder.matrixAutoUpdate = false;
       holder.matrix.copy(toWorld);
       holder.add(removedMesh);
-      layer("removed", "removed volume (grows with time)", "#2ca02c", [holder]);
+      const cleared = meta.bone && meta.bone.body_in === "cleared";
+      layer("removed", (cleared ? "cleared cavity (where the body may go)" : "removed volume") +
+        " (grows with time" + (multi ? "; each voxel in the colour of the segment that cut it" : "") + ")",
+        segColour(0), [holder]);
+    }
+    if (les.parts_left.length) {
+      const objects = les.parts_left.map((p) => surface(p, new THREE.Color(partColour(p.part - 1)), 0.6));
+      layer("left", "what was left, by part (" + les.parts_left.map((p) => "part " + p.part + ": " +
+        p.voxels + " voxels").join(", ") + ")", partColour(les.parts_left[0].part - 1), objects, false);
     }
   }
 
@@ -362,8 +419,11 @@ async function main() {
     const boneMesh = new THREE.Mesh(geo, new THREE.MeshStandardMaterial({ color: 0xb89f74, transparent: true,
       opacity: 0.22, depthWrite: false, side: THREE.DoubleSide, roughness: 0.8, metalness: 0.0 }));
     boneMesh.renderOrder = 2; // after the opaque tool: the tool shows through the bone
-    layer("bone", "bone and cup around bore, channel and lesion (boundary of the free space, " +
-      fmtSig(meta.bone.cell_mm) + " mm cells, translucent)", "#b89f74", [boneMesh]);
+    const hs = meta.bone.holes.map((h) => h.hole_index);
+    layer("bone", "bone and cup around bore, channel and lesion (boundary of the free space of hole" +
+      (hs.length > 1 ? "s " : " ") + hs.join(", ") + ", " + fmtSig(meta.bone.cell_mm) + " mm cells, translucent" +
+      (meta.bone.body_in === "cleared" ? "; the body may pass only where the cutter has cleared" : "") + ")",
+      "#b89f74", [boneMesh]);
   }
   // Clearance colours: 0 mm (touching bone) red, through yellow, to green at scale_mm and beyond.
   const RAMP = [[0.0, new THREE.Color(0xd7301f)], [0.5, new THREE.Color(0xfee08b)], [1.0, new THREE.Color(0x1a9850)]];
@@ -435,10 +495,45 @@ async function main() {
       fmtSig(meta.body.scale_mm) + '</span></div>';
     bar.querySelector(".cb-ramp").style.background = "linear-gradient(to right, " + stops + ")";
     legend.append(bar);
-    const readoutEl = document.getElementById("readout");
+    const readoutBox = document.getElementById("readout");
     const label = document.createElement("span"); label.textContent = "clearance";
     const value = document.createElement("b"); value.id = "r-clearance"; value.textContent = "–";
+    readoutBox.append(label, value);
+  }
+  // The sweep's segments and parts, in the info card; the readout gains the frame's segment
+  // and the volume removed up to now (per segment).
+  const readoutEl = document.getElementById("readout");
+  const addReadout = (name, id) => {
+    const label = document.createElement("span"); label.textContent = name;
+    const value = document.createElement("b"); value.id = id; value.textContent = "–";
     readoutEl.append(label, value);
+    return value;
+  };
+  const segRow = meta.phases || multi ? addReadout("segment", "r-segment") : null;
+  const shownBySegment = new Array(nSeg).fill(0);
+  const removedRow = removedMesh ? addReadout("removed", "r-removed") : null;
+  if (meta.phases || multi || meta.parts.length) {
+    const box = document.getElementById("sweep");
+    const row = (colour, text, cls) => {
+      const d = document.createElement("div"); d.className = "sw-row" + (cls ? " " + cls : "");
+      const sw = document.createElement("span"); sw.className = "sw"; sw.style.background = colour;
+      const tx = document.createElement("span"); tx.textContent = text;
+      d.append(sw, tx); box.append(d);
+    };
+    const head = (text) => { const h = document.createElement("div"); h.className = "sw-head"; h.textContent = text; box.append(h); };
+    head("segments (holes, in order)");
+    segs.forEach((g, k) => row(segColour(k), "segment " + (k + 1) + ": hole " + g.hole_index + ", " +
+      (g.achieved_ml !== undefined ? fmtSig(g.achieved_ml) + " mL removed, " : "") + g.ticks + " ticks" +
+      (g.transit_ticks ? " (" + g.transit_ticks + " transit)" : "") + ", t " + g.t_start_s.toFixed(2) + "–" +
+      g.t_end_s.toFixed(2) + " s", "seg"));
+    if (meta.parts.length) {
+      head("parts (components)");
+      meta.parts.forEach((p, k) => row(partColour(k), "part " + (k + 1) + ": " + fmtSig(p.achieved_ml) + " of " +
+        fmtSig(p.cuttable_ml) + " mL cuttable removed (" + fmtSig(p.volume_ml) + " mL)" +
+        (p.reason ? " — left: " + p.reason : p.hole_index !== null ? ", hole " + p.hole_index : ""),
+        p.reason ? "left" : "part"));
+    }
+    box.style.display = "block";
   }
   const details = document.getElementById("details");
   const addDetail = (text) => { const d = document.createElement("div"); d.textContent = text; details.append(d); };
@@ -481,9 +576,27 @@ async function main() {
     tipBall.position.set(pts[3 * S - 3], pts[3 * S - 2], pts[3 * S - 1]);
     const t = readT(frame);
     const upto = Math.max(1, upperBound(traceT, t));
-    traceGeo.setDrawRange(0, Math.max(0, upto - 1) * RADIAL * 6);
-    traceLine.geometry.setDrawRange(0, upto);
-    if (removedMesh) removedMesh.count = upperBound(removedTimes, t);
+    for (const p of traceParts) {
+      const n = Math.max(0, Math.min(upto, p.b) - p.a);
+      p.tube.geometry.setDrawRange(0, Math.max(0, n - 1) * RADIAL * 6);
+      p.line.geometry.setDrawRange(0, n);
+    }
+    if (removedMesh) {
+      removedMesh.count = upperBound(removedTimes, t);
+      shownBySegment.fill(0);
+      for (let i = 0; i < removedMesh.count; i++) shownBySegment[removedSeg[i]]++;
+    }
+    if (segRow) {
+      const k = A.frame_seg[frame];
+      segRow.textContent = (k + 1) + " of " + nSeg + " · hole " + segs[k].hole_index + " · " +
+        (A.frame_cut[frame] ? "cutting" : "transit, cutter off");
+      segRow.style.color = segColour(k);
+    }
+    if (removedRow) {
+      const ml = meta.lesion.voxel_ml;
+      removedRow.textContent = fmtSig(removedMesh.count * ml) + " mL" + (multi ? " (" +
+        shownBySegment.map((c, k) => "seg " + (k + 1) + " " + fmtSig(c * ml)).join(", ") + ")" : "");
+    }
     if (bodyFrame) document.getElementById("r-clearance").textContent = "min " + fmtSig(bodyFrame(frame)) + " mm";
 
     document.getElementById("r-t").textContent = fmt(t, 3) + " s";
@@ -519,7 +632,7 @@ async function main() {
     return e1.add(e2).normalize();
   }
   function placeView(cam, name, aspect = cam.aspect) {
-    const h = meta.holes[0];
+    const h = meta.holes[segs[A.frame_seg[frame]].hole_index] || meta.holes[0]; // the frame's segment's hole
     const rcm = h ? V(...h.rcm) : V(0, 0, 0), axis = h ? V(...h.axis).normalize() : V(0, 0, -1);
     if (name === "arm") {
       const pts = [V(0, 0, 0), rcm];
@@ -723,6 +836,8 @@ async function main() {
     sdmPxArmView: armView.sdm, view, frame, frames: nFrames, webgl: renderer.capabilities.isWebGL2 ? "2" : "1",
     triangles: renderer.info.render.triangles, modelTipGapMm: meta.model_tip_gap_mm,
     holes: holeObjects.length, removedShown: removedMesh ? removedMesh.count : -1,
+    segments: nSeg, removedBySegment: shownBySegment.join(","), parts: meta.parts.length,
+    traceParts: traceParts.length, pathParts: pathObjects.length / 2,
     readoutT: document.getElementById("r-t").textContent,
     violations: window.rcmsnakeViolations.length });
   const problems = [];
