@@ -46,7 +46,8 @@ def _two_part_lesion(cup) -> Lesion:
     """The two-hole shell and a ball of 4 mm radius 16 mm beside its centroid (hole 0 frame)."""
     shell = class_lesion("deadzone-shell", cup.hole(), seed=4, scale=0.75, voxel_mm=1.0, depth_mm=42.0)
     hole = cup.hole()
-    centre = hole.to_world((hole.to_hole(shell.points().mean(axis=0)[None])[0] + [0.0, -16e-3, 8e-3])[None])[0]
+    beside = hole.to_hole(shell.points().mean(axis=0)[None])[0] + [0.0, -16e-3, 8e-3]
+    centre = hole.to_world(beside[None])[0]
     a, r = shell.affine, 4e-3
     inv = np.linalg.inv(a)
     box = np.array([centre + d for d in np.array(np.meshgrid(*[[-r, r]] * 3)).reshape(3, -1).T])
@@ -178,7 +179,8 @@ def test_viewer_embeds_the_segments_phases_and_parts(swept):
     # the desired path: path.csv's hole of each point
     path = np.genfromtxt(out / "path.csv", delimiter=",", names=True, dtype=None, encoding="utf-8",
                          skip_header=1)  # "# frame = world"
-    keep = np.r_[True, np.any(np.diff(np.column_stack([path[f"{a}_mm"] for a in "xyz"]), axis=0) != 0, axis=1)]
+    xyz = np.column_stack([path[f"{a}_mm"] for a in "xyz"])
+    keep = np.r_[True, np.any(np.diff(xyz, axis=0) != 0, axis=1)]  # the reader drops repeated points
     assert np.array_equal(hole_of_seg[arrays["path_seg"]], path["hole"][keep])
     # removed voxels: each segment's count is its mL; each part's removed count its achieved mL
     les = meta["lesion"]
@@ -187,8 +189,8 @@ def test_viewer_embeds_the_segments_phases_and_parts(swept):
     assert np.bincount(arrays["removed_seg"], minlength=2).tolist() == les["removed"]["per_segment"]
     per_part = np.bincount(arrays["removed_part"], minlength=len(c["components"]) + 1)[1:]
     assert per_part * les["voxel_ml"] == pytest.approx([p["achieved_ml"] for p in c["components"]])
-    assert meta["parts"] == [{k: p[k] for k in ("volume_ml", "cuttable_ml", "achieved_ml", "hole_index", "reason")}
-                             for p in c["components"]]
+    keys = ("volume_ml", "cuttable_ml", "achieved_ml", "hole_index", "reason")
+    assert meta["parts"] == [{k: p[k] for k in keys} for p in c["components"]]
     with np.load(out / "lesion.npz") as z:
         left = z["mask"] & ~np.isfinite(z["removed_at_s"])
         for entry in les["parts_left"]:
@@ -281,10 +283,8 @@ def test_the_page_shows_the_frame_segment_and_the_removed_volume_per_segment(swe
     assert re.search(rf'id="r-segment"[^>]*>2 of 2 · hole {hole} · (cutting|transit, cutter off)<', dom)
     for k, h in enumerate(result.coverage["holes_used"]):
         assert f"segment {k + 1}: hole {h['hole_index']}" in dom
-    assert "part 2:" in dom and SEGMENT_COLOURS[1] in meta_colour_of(dom)
-
-
-def meta_colour_of(dom: str) -> str:
-    """The page's inline colours (the segment rows' swatches), as one lower-case string."""
-    return " ".join(re.findall(r"background: (rgb\([^)]*\)|#[0-9a-f]{6})", dom.lower())) + " " + " ".join(
-        "#%02x%02x%02x" % tuple(int(v) for v in m) for m in re.findall(r"rgb\((\d+), (\d+), (\d+)\)", dom))
+    assert "part 2:" in dom
+    # the segment rows' swatches carry the figure's segment colours
+    rgb = re.findall(r"background: rgb\((\d+), (\d+), (\d+)\)", dom)
+    swatches = {"#{:02x}{:02x}{:02x}".format(*map(int, m)) for m in rgb}
+    assert {SEGMENT_COLOURS[0], SEGMENT_COLOURS[1]} <= swatches, swatches
