@@ -3,9 +3,11 @@ issue 17 item 4): the coverage figure coloured by segment and by part with a leg
 the viewer's data (path and trace per segment, each tick's phase, the removed voxels' segment
 and part, the parts listed, the bone of every hole used) and, in Chromium, the readout.
 
-One sweep, run once per module: a ``deadzone-shell`` (as ``conftest.two_hole_lesion_npz``)
-plus a 4 mm ball beside it, through ``examples/cup_3holes.toml`` with ``--hole auto`` at
-50 mm/s: two segments (holes 2 then 1), two parts, one transit, in seconds. The figure and
+One sweep, run once per module, that of the README's figures
+(``examples/make_sweep_figures.py``): a ``deadzone-shell`` (as
+``conftest.two_hole_lesion_npz``) plus a 4 mm ball beside it, through
+``examples/cup_3holes.toml`` with ``--hole auto`` at 50 mm/s: two segments (holes 2 then 1),
+two parts, one transit, in seconds. The figure and
 the page are checked on their data (the images' class arrays, the legends' texts, the
 page's embedded arrays), against the job's own files, not on pixels.
 """
@@ -16,23 +18,23 @@ import dataclasses
 import json
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from shared_helpers import needs_three
 
-import rcmsnake
 from rcmsnake.errors import DataFileError
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
-from rcmsnake.planning.lesion import Lesion, load_lesion, write_lesion_npz
-from rcmsnake.planning.lesion_classes import class_lesion
-from rcmsnake.scenario.schema import load_scenario
+from rcmsnake.planning.lesion import load_lesion
 from rcmsnake.viz import browser
 from rcmsnake.viz.sweep import SEGMENT_COLOURS, coverage_classes, sweep_coverage_figure
 from rcmsnake.viz.viewer import load_results, read_viewer_data, write_viewer
 
-CUP_TOML = Path(__file__).resolve().parents[1] / "examples" / "cup_3holes.toml"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import make_sweep_figures  # noqa: E402
+
 needs_chromium = pytest.mark.skipif(browser.find_chromium() is None,
                                     reason="no Chromium on this machine: the in-browser check did not run")
 
@@ -42,39 +44,11 @@ def _no_fetch(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("RCMSNAKE_NO_FETCH", "1")
 
 
-def _two_part_lesion(cup) -> Lesion:
-    """The two-hole shell and a ball of 4 mm radius 16 mm beside its centroid (hole 0 frame)."""
-    shell = class_lesion("deadzone-shell", cup.hole(), seed=4, scale=0.75, voxel_mm=1.0, depth_mm=42.0)
-    hole = cup.hole()
-    beside = hole.to_hole(shell.points().mean(axis=0)[None])[0] + [0.0, -16e-3, 8e-3]
-    centre = hole.to_world(beside[None])[0]
-    a, r = shell.affine, 4e-3
-    inv = np.linalg.inv(a)
-    box = np.array([centre + d for d in np.array(np.meshgrid(*[[-r, r]] * 3)).reshape(3, -1).T])
-    bidx = box @ inv[:3, :3].T + inv[:3, 3]
-    lo = np.minimum(np.floor(bidx.min(0)) - 3, 0).astype(int)
-    hi = np.maximum(np.ceil(bidx.max(0)) + 3, np.array(shell.mask.shape) - 1).astype(int)
-    shape = hi - lo + 1
-    mask = np.zeros(shape, dtype=bool)
-    mask[tuple((shell.indices - lo).T)] = True
-    idx = np.indices(shape).reshape(3, -1).T + lo
-    mask |= (np.linalg.norm(idx @ a[:3, :3].T + a[:3, 3] - centre, axis=1) <= r).reshape(shape)
-    aff = a.copy()
-    aff[:3, 3] = a[:3, :3] @ lo + a[:3, 3]
-    return Lesion(mask, aff, "two-part")
-
-
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
     """(the sweep's result, its output directory), written as ``rcmsnake sweep`` writes it."""
     base = tmp_path_factory.mktemp("vizsweep")
-    cup = load_scenario(CUP_TOML).with_overrides(path={"speed_mm_s": 50.0})
-    npz = base / "lesion_in.npz"
-    write_lesion_npz(npz, _two_part_lesion(cup))
-    opts = cup.data["lesion"]
-    margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"] + 2 * opts["voxel_mm"]) * 1e-3
-    lesion = load_lesion(npz, frame="world", hole=cup.hole(), voxel=opts["voxel_mm"] * 1e-3, margin=margin)
-    result = rcmsnake.sweep(cup, lesion, hole="auto", out_dir=base / "run", plots=True, viewer=False)
+    result = make_sweep_figures.run(base / "run")  # the README figures' sweep
     c = result.coverage
     assert len(c["holes_used"]) == 2 and len(c["components"]) == 2 and len(c["transits"]) >= 1, c
     return result, base / "run"
