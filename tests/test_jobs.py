@@ -172,9 +172,10 @@ def test_reach_and_sweep_results_pickle(small_lesion, swept):
     blob, back = _round_trip(result)
     assert back.coverage == result.coverage and back.metrics == result.metrics
     np.testing.assert_array_equal(back.removed_at, result.removed_at)
-    # per voxel of the grid: removed_at (8 bytes), planned_removed_at (8) and two masks
+    # per voxel of the grid: removed_at (8 bytes), planned_removed_at (8), the mask, reachable
+    # and cuttable (1 each), the part (component, 2) and the segment that cut it (1): 22
     voxels = small_lesion.mask.size
-    assert len(blob) < 20 * voxels + 250 * result.coverage["ticks"] + 200_000, len(blob)
+    assert len(blob) < 23 * voxels + 250 * result.coverage["ticks"] + 200_000, len(blob)
 
 
 # --------------------------------------------------------------- no matplotlib needed
