@@ -12,6 +12,7 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -140,13 +141,11 @@ def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
     that cut each voxel first, 1.. as ``holes_used``, 0 never cut)."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
     affine_mm[:3, :] *= 1e3
-    extra = {}
-    if getattr(result, "component", None) is not None:
-        extra["component"] = result.component
-    if getattr(result, "segment", None) is not None:
-        extra["segment"] = result.segment
-    if getattr(result, "cuttable", None) is not None:
-        extra["cuttable"] = result.cuttable
+    extra: dict[str, Any] = {}
+    for key in ("component", "segment", "cuttable"):  # None on a result from an older rcmsnake
+        value = getattr(result, key, None)
+        if value is not None:
+            extra[key] = value
     with open(path, "wb") as fh:
         np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
                             removed_at_s=result.removed_at, reachable=result.reachable, **extra)

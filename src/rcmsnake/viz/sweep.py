@@ -140,7 +140,7 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     part_colours = [PART_COLOURS[k % len(PART_COLOURS)] for k in range(n_part)]
     seg_cmap = ListedColormap(["white", LEFT_COLOURS["out_of_reach"], LEFT_COLOURS["not_cuttable"],
                                LEFT_COLOURS["not_cut"], LEFT_COLOURS["overcut"], *seg_colours])
-    part_list = ["white"]
+    part_list: list[Any] = ["white"]
     for col in part_colours:
         part_list += [col, _tint(col)]
     part_cmap = ListedColormap(part_list)
@@ -172,8 +172,8 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     rows = (("segment", seg_cmap, 4 + n_seg), ("part", part_cmap, 2 * n_part))
     for row, (name, cmap, vmax) in enumerate(rows):
         img = classes[name]
-        for col, k in enumerate(ks):
-            ax = fig.add_subplot(grid[row, col])
+        for column, k in enumerate(ks):
+            ax = fig.add_subplot(grid[row, column])
             ax.set_label(f"{name} k {int(k)}")
             ax.imshow(img[i_lo:i_hi + 1, j_lo:j_hi + 1, k].T, origin="lower", cmap=cmap, vmin=0,
                       vmax=max(vmax, 1), extent=extent, interpolation="nearest")
@@ -193,13 +193,13 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
                 ax.set_title(f"slice k = {k}", fontsize=8)
             if row == 1:
                 ax.set_xlabel("grid axis i [mm]", fontsize=7.5)
-            if col == 0:
+            if column == 0:
                 ax.set_ylabel(f"by {name}\ngrid axis j [mm]", fontsize=7.5)
             ax.tick_params(labelsize=6.5)
 
     side = fig.add_subplot(grid[:, -1])
     side.axis("off")
-    seg_handles = [Patch(color=col, label=_segment_label(k, h))
+    seg_handles: list[Any] = [Patch(color=col, label=_segment_label(k, h))
                    for k, (col, h) in enumerate(zip(seg_colours, holes))]
     bone = c.get("collision")
     tip = " (tip only: bone below)" if bone else ""

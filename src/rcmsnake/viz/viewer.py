@@ -507,7 +507,7 @@ def _segments(data: ViewerData) -> list[dict[str, Any]]:
         seg: dict[str, Any] = {"hole_index": int(hole[a]), "first_tick": a, "last_tick": b,
                                "t_start_s": float(t[a]), "t_end_s": float(t[b]), "ticks": b - a + 1,
                                "transit_ticks": int(np.count_nonzero(~cut[a:b + 1]))}
-        if agree:
+        if agree and isinstance(used, list):
             u = used[k]
             for key in ("achieved_ml", "tip_error_p95_mm", "rcm_dist_max_mm", "path_length_mm"):
                 v = u.get(key)
@@ -578,7 +578,10 @@ def _bone_meta(blob: _Blob, data: ViewerData,
         spaces = [FreeSpace(settings, i, frames[i], lesion, free_space=mask) for i in holes_used]
     except RcmSnakeError as err:  # e.g. the lesion moved since the run: the rest still shows
         return None, f"bone surface not shown: {err}"
-    positions, indices, faces, notes, offset = [], [], 0, [], 0
+    positions: list[np.ndarray] = []
+    indices: list[np.ndarray] = []
+    notes: list[dict[str, Any]] = []
+    faces = offset = 0
     for n, space in enumerate(spaces):
         # Beyond the field's box lies bone too, but faces on the box's walls would hide the rest.
         corners, tris = _voxel_surface(space.free, outside=True)
