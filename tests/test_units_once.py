@@ -48,6 +48,7 @@ ALLOWED = [
     ("viz/viewer.py", 'cols["cable_mm"] * 1e-3', "trajectory.csv reader"),
     ("viz/viewer.py", '"points": rows[:, 3:6] * 1e-3, "clearance": rows[:, 7] * 1e-3', "body.csv reader"),
     ("viz/viewer.py", '[f"tip_{a}_mm"] for a in "xyz"]) * 1e-3', "trajectory.csv reader"),
+    ("viz/viewer.py", 'np.linalg.det(lesion["affine"][:3, :3])) * 1e-3', "lesion.npz reader: mm³ voxel, mL"),
     ("control/compiled.py", "rng.normal(size=7) * 1e-3", "self-test: random QP data, not a unit"),
 ]
 
