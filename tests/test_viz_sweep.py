@@ -258,6 +258,10 @@ def test_the_page_shows_the_frame_segment_and_the_removed_volume_per_segment(swe
     for k, h in enumerate(result.coverage["holes_used"]):
         assert f"segment {k + 1}: hole {h['hole_index']}" in dom
     assert "part 2:" in dom
+    # the time line under the slider: one band per run of frames of one segment and phase
+    key = arrays["frame_seg"].astype(int) * 2 + arrays["frame_cut"].astype(int)
+    bands = 1 + int(np.count_nonzero(np.diff(key)))
+    assert re.search(rf'id="segbar"[^>]*data-runs="{bands}"', dom) and bands >= 3  # cut, transit, cut, hole 1
     # the segment rows' swatches carry the figure's segment colours
     rgb = re.findall(r"background: rgb\((\d+), (\d+), (\d+)\)", dom)
     swatches = {"#{:02x}{:02x}{:02x}".format(*map(int, m)) for m in rgb}

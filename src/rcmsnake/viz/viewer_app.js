@@ -750,6 +750,21 @@ async function main() {
   // ---------------------------------------------------------------- controls
   const slider = document.getElementById("slider");
   slider.max = String(nFrames - 1);
+  if (multi || meta.phases) { // the time line under the slider: each frame's segment colour, transits grey
+    const stops = [];
+    let from = 0;
+    const colourAt = (f) => A.frame_cut[f] ? segColour(A.frame_seg[f]) : TRANSIT_COLOUR;
+    for (let f = 1; f <= nFrames; f++) {
+      if (f < nFrames && colourAt(f) === colourAt(from)) continue;
+      const a = (100 * from / nFrames).toFixed(3), b = (100 * f / nFrames).toFixed(3);
+      stops.push(colourAt(from) + " " + a + "%", colourAt(from) + " " + b + "%");
+      from = f;
+    }
+    const bar = document.getElementById("segbar");
+    bar.style.background = "linear-gradient(to right, " + stops.join(", ") + ")";
+    bar.style.display = "block";
+    bar.dataset.runs = String(stops.length / 2);
+  }
   const playBtn = document.getElementById("play");
   const speedSel = document.getElementById("speed");
   let playing = false, simTime = 0, lastNow = null, started = false;
