@@ -116,7 +116,7 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
       the planned tip path near the slice (cutting: solid, in the segment's colour;
       transit, cutter off: dashed black);
     * lower row, **by part** (component): removed in the part's colour, left in its tint
-      (:data:`PART_COLOURS`), the transits between parts dashed;
+      (:data:`PART_COLOURS`), every transit between parts whole, projected on the slice, dashed;
     * the legend lists every segment (hole, mL removed, ticks) and every part (removed of
       cuttable, or the reason it was left), and, for a collision-aware run, a bar of the
       volume left by cause (``coverage["collision"]["left"]``).
@@ -178,17 +178,18 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
             ax.imshow(img[i_lo:i_hi + 1, j_lo:j_hi + 1, k].T, origin="lower", cmap=cmap, vmin=0,
                       vmax=max(vmax, 1), extent=extent, interpolation="nearest")
             for pi, on_cut in zip(path_idx, cutting):
-                near = np.abs(pi[:, 2] - k) < 0.5
-                if not near.any():
-                    continue
+                # upper row: the path near the slice; lower row: every transit whole, projected
+                near = np.abs(pi[:, 2] - k) < 0.5 if row == 0 else np.ones(len(pi), dtype=bool)
                 px = (pi[:, 0] - i_lo) * edges[0]
                 py = (pi[:, 1] - j_lo) * edges[1]
                 if row == 0:
                     on = near & on_cut
                     ax.plot(np.where(on, px, np.nan), np.where(on, py, np.nan), color="black", lw=0.35)
-                off = near & ~on_cut
-                ax.plot(np.where(off, px, np.nan), np.where(off, py, np.nan), color="black", lw=0.7,
-                        ls=(0, (2.5, 1.5)))
+                off = ~on_cut
+                off = near & (off | np.r_[False, off[:-1]])  # a transit's pieces with their last point
+                if off.any():
+                    ax.plot(np.where(off, px, np.nan), np.where(off, py, np.nan), color="black", lw=0.7,
+                            ls=(0, (2.5, 1.5)))
             if row == 0:
                 ax.set_title(f"slice k = {k}", fontsize=8)
             if row == 1:
@@ -208,7 +209,8 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
                     Patch(color=LEFT_COLOURS["not_cut"], label="left: cuttable, not removed" + tip),
                     Patch(color=LEFT_COLOURS["overcut"], label="over-cut"),
                     Line2D([], [], color="black", lw=0.6, label="planned path, cutting"),
-                    Line2D([], [], color="black", lw=0.9, ls=(0, (2.5, 1.5)), label="transit, cutter off")]
+                    Line2D([], [], color="black", lw=0.9, ls=(0, (2.5, 1.5)),
+                           label="transit, cutter off (lower row: whole, projected)")]
     first = side.legend(handles=seg_handles, loc="upper left", fontsize=6.8, title="segments (holes)",
                         title_fontsize=7.5, frameon=False, borderaxespad=0.0)
     first._legend_box.align = "left"
