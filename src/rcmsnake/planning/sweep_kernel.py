@@ -17,10 +17,16 @@ import importlib
 import os
 from types import ModuleType
 
+# Every loop the callers use: an extension built from an older _sweep.c (an in-place build
+# not redone after an update) lacks some, and counts as not built.
+_LOOPS = ("first_contact", "cable_path", "cable_scores", "arm_path", "reach_margin", "grid_astar")
+
 _built: ModuleType | None
 try:
     _built = importlib.import_module("rcmsnake.planning._sweep")
 except ImportError:  # built without a C compiler
+    _built = None
+if _built is not None and not all(hasattr(_built, name) for name in _LOOPS):
     _built = None
 
 kernel: ModuleType | None = _built if os.environ.get("RCMSNAKE_FAST", "1").strip() != "0" else None
