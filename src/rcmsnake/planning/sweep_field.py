@@ -50,12 +50,42 @@ class LesionField:
         if not np.allclose(gram, np.eye(3), atol=1e-6):
             raise InputError("a lesion grid's axes must be orthogonal")
         self.inverse = np.linalg.inv(self.affine)
-        half = 0.5 * float(self.spacing.min())
-        inside = distance_transform_edt(self.mask, sampling=self.spacing)
-        outside = distance_transform_edt(~self.mask, sampling=self.spacing)
-        self.sdf = np.where(self.mask, inside - half, half - outside)
+        if np.ptp(self.spacing) <= 1e-9 * float(self.spacing.max()):  # isotropic: half the edge everywhere
+            inside = distance_transform_edt(self.mask, sampling=self.spacing)
+            outside = distance_transform_edt(~self.mask, sampling=self.spacing)
+            half = 0.5 * float(self.spacing.min())
+            self.sdf = np.where(self.mask, inside - half, half - outside)
+        else:
+            self.sdf = self._anisotropic_sdf()
         self.sdf.setflags(write=False)  # a field is a value, shared (reach and the sweep's plans)
         self.voxel_volume = float(abs(np.linalg.det(lin)))
+
+    def _anisotropic_sdf(self) -> np.ndarray:
+        """The signed distance on anisotropic voxels. The skin lies half a voxel from the
+        nearest centre across it, measured along the direction to that centre: half the
+        smallest edge (the isotropic rule) would put it up to half the slice gap too far out
+        along the slice axis (CT: slices 1.25 mm apart, 0.6 mm in-plane), and the cutter
+        would cut that much beyond the over-cut tolerance."""
+        from scipy.ndimage import distance_transform_edt
+
+        inside, near = distance_transform_edt(self.mask, sampling=self.spacing, return_indices=True)
+        sdf = inside - self._half(near)
+        outside, near = distance_transform_edt(~self.mask, sampling=self.spacing, return_indices=True)
+        return np.where(self.mask, sdf, self._half(near) - outside)
+
+    def _half(self, nearest: np.ndarray) -> np.ndarray:
+        """Half a voxel's extent along the direction from each voxel centre to the centre
+        ``nearest`` (indices, (3, I, J, K)) across the skin: ``|u * spacing| / 2`` for the
+        unit direction ``u`` (metres) to it."""
+        grid = np.indices(self.mask.shape)
+        step = (nearest - grid).astype(float)  # index offsets (3, I, J, K)
+        metric = step * self.spacing[:, None, None, None]
+        length = np.sqrt(np.sum(metric * metric, axis=0))
+        along = np.sqrt(np.sum((metric * self.spacing[:, None, None, None]) ** 2, axis=0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            half = 0.5 * along / length
+        # No centre across (an all-inside grid) or the voxel itself: half the smallest edge.
+        return np.where(length > 0, half, 0.5 * float(self.spacing.min()))
 
     @classmethod
     def of(cls, lesion) -> LesionField:
