@@ -37,7 +37,7 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     from scipy.spatial import cKDTree
 
     field = parts.field
-    want = parts.owner == label
+    want = (parts.owner == label) | _band(parts, label, hole, radius)
     if todo is not None:
         want &= todo
     if not want.any():
@@ -63,6 +63,28 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     return _place(layers, lanes)
 
 
+def _band(parts: Components, label: int, hole: HoleFrame, radius: float) -> np.ndarray:
+    """Lesion voxels no component owns within a voxel of the cutter's reach from this
+    component's admissible voxel centres (grid shape, bool). The owners are measured from
+    those centres; but the admissible set reaches past its last voxel centre by up to a
+    voxel wherever the tip set (not the lesion's skin) bounds it, so a lesion lying along
+    the reach boundary has a band there that only a centre between the grid's can cut
+    (whether one can is for the cover to find)."""
+    from scipy.spatial import cKDTree
+
+    field = parts.field
+    free = field.mask & (parts.owner == 0)
+    out = np.zeros(field.mask.shape, dtype=bool)
+    if not free.any():
+        return out
+    own = field.centres(parts.labels == label)
+    if own.shape[0] == 0:
+        return out
+    d = cKDTree(own).query(field.centres(free), distance_upper_bound=radius + float(field.spacing.max()))[0]
+    out[free] = np.isfinite(d)
+    return out
+
+
 def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, target: np.ndarray,
                 rc: float) -> np.ndarray:
     """Cutter centres that may cover the ``target`` voxels: the component's admissible voxel
@@ -80,8 +102,24 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
         return own
     base, d = own[idx[far]], dist[far][:, None]
     moved = base + (target[far] - base) / d * np.minimum(d - rc + 1e-5, float(parts.field.spacing.min()))
+    # Also points on spheres about each far target, inside the cutter's reach of it: where
+    # the tip set bounds the admissible set, the straight move towards the target leaves
+    # it, and a centre to one side (along the reach boundary) still covers the target.
+    around = (target[far][:, None, :] + _DIRECTIONS[None, :, :] * (0.97 * rc)).reshape(-1, 3)
+    moved = np.vstack((moved, around))
     ok = _admissible(g, moved, axis=False) & (parts.label_at(hole.to_world(moved)) == label)
     return np.vstack((own, moved[ok]))
+
+
+def _directions() -> np.ndarray:
+    """26 unit vectors (the cube's faces, edges and corners) and their halves."""
+    v = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+                 dtype=float)
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    return np.vstack((v, 0.5 * v))
+
+
+_DIRECTIONS = _directions()
 
 
 def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int) -> np.ndarray:

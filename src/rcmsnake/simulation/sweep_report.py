@@ -37,6 +37,7 @@ COVERAGE_KEYS = (
     "overcut_ml",
     "missed_reachable_ml",
     "missed_cuttable_ml",
+    "margin_band_ml",
     "path_length_mm",
     "transit_length_mm",
     "duration_s",
@@ -55,6 +56,8 @@ COVERAGE_KEYS = (
 )
 _ML = 1e6  # m^3 -> mL
 _WARN_EFFICIENCY = 0.9  # below this share of the cuttable volume removed, the summary warns
+_WARN_BAND = 0.01  # a margin band above this share of the cuttable volume is warned about
+_TARGET_EFFICIENCY = 0.97  # achieved / cuttable below it: the summary says what of the rest no plan can reach
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,6 +116,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     achieved = cut & mask
     n_ach, n_reach, n_cut = (int(np.count_nonzero(x)) for x in (achieved, reachable, cuttable))
     overcut = cut & ~mask & (field.sdf < -tol)
+    band = cuttable & ~cut & ~_plannable(scenario, field, used, r, tol)  # left where no plan may go
 
     # Components: of the union of the holes' admissible sets; lesion voxels go to the nearest.
     adm = np.zeros(mask.shape, dtype=bool)
@@ -277,6 +281,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         "overcut_ml": int(np.count_nonzero(overcut)) * vox * _ML,
         "missed_reachable_ml": int(np.count_nonzero(reachable & ~cut)) * vox * _ML,
         "missed_cuttable_ml": int(np.count_nonzero(cuttable & ~cut)) * vox * _ML,
+        "margin_band_ml": int(np.count_nonzero(band)) * vox * _ML,
         "path_length_mm": sum(s.plan.length for s in segments) * 1e3,
         "transit_length_mm": transit_length * 1e3,
         "duration_s": float(sum(s.metrics["duration_s"] for s in segments)),
@@ -294,6 +299,24 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     }
     c["warnings"] = _warnings(c, segments)
     return Report(c, removed, planned, reachable, cuttable, component, segment)
+
+
+def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: float) -> np.ndarray:
+    """What the holes used can cut with the cutter centre kept inside the plan's margins to
+    the limits (``Margins``: cone, insertion, cable; the controller needs them to track):
+    the cuttable set's definition with the plan's reach instead of the tip set's. The
+    cuttable voxels outside it (a band along the reach boundary) no plan can remove."""
+    from ..planning.sweep_field import cuttable_voxels
+    from ..planning.throughhole import Margins, ThroughHoleModel
+
+    out = np.zeros(field.mask.shape, dtype=bool)
+    for i in used:
+        sc = scenario.through_hole(i)
+        setup = sc.build()
+        model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
+        out |= cuttable_voxels(field, lambda p, m=model, h=setup.hole: m.reach_margin(h.to_hole(p)) >= 0.0,
+                               r, min(tol, 0.999 * r))
+    return out
 
 
 def admissible_labels(plan: SweepPlan) -> np.ndarray:
@@ -326,6 +349,15 @@ def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
                 f"hole {s.plan.hole_index}: {s.plan.link_budget_hits} link search(es) hit the A* budget "
                 "(transits took their place)"
             )
+    n_cut = c["cuttable_fraction"] * c["lesion_volume_ml"]
+    eff = c["achieved_over_cuttable"]
+    low = eff is not None and eff < _TARGET_EFFICIENCY
+    if n_cut > 0 and c["margin_band_ml"] > 0 and (low or c["margin_band_ml"] > _WARN_BAND * n_cut):
+        out.append(
+            f"{c['margin_band_ml'] * 1e3:.0f} mm^3 ({100 * c['margin_band_ml'] / n_cut:.1f} % of the cuttable "
+            "volume) left uncut lies only within the plan's margins to the limits (shaft cone, insertion, cable) "
+            "along the reach boundary: no plan removes it"
+        )
     eff = c["achieved_over_cuttable"]
     if eff is not None and eff < _WARN_EFFICIENCY:
         out.append(
