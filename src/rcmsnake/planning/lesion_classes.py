@@ -23,7 +23,13 @@ failure causes of issue 16, not particular lesions:
   splits into strips at different depths;
 * ``parallel-slab``: a flat slab 4.5-5.5 mm thick whose faces are normal to the hole axis
   (parallel to the layers), a random outline;
-* ``strips``: 2-4 thin bars (3.4-4.2 mm thick) at random depths and directions, apart.
+* ``strips``: 2-4 thin bars (3.4-4.2 mm thick) at random depths and directions, apart;
+* ``partly-out``: a sphere (7-10 mm radius) 50-60 deg off the hole axis at a random
+  azimuth, straddling the tip set's lateral boundary (only part of it reachable: the
+  band along the reach boundary).
+
+``voxel_mm`` may be three edges (x, y, z of the world-aligned grid), e.g. CT-like
+``(0.6, 0.6, 1.25)``: anisotropic voxels.
 
 Absolute features (the neck, the slab's thickness, the finger's radius) are in mm and do
 not scale with ``scale``, which scales the rest of the body. The last three classes draw
@@ -46,12 +52,13 @@ __all__ = ["LESION_CLASSES", "class_lesion"]
 
 LESION_CLASSES = ("ellipsoid", "dumbbell", "two-parts", "thin-layer", "torus", "crescent", "blob",
                   "deadzone-shell", "pocket", "finger", "tilted-pancake", "small-offaxis", "tilted-disc",
-                  "parallel-slab", "strips")
+                  "parallel-slab", "strips", "partly-out")
 
 _Sdf = Callable[[np.ndarray], np.ndarray]  # points (N, 3) [mm], local frame -> < 0 inside
 
 
-def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.0, voxel_mm: float = 0.5,
+def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.0,
+                 voxel_mm: float | tuple[float, float, float] = 0.5,
                  depth_mm: float | None = None, pad_mm: float = 3.5) -> Lesion:
     """A lesion of class ``kind`` (see the module docstring) behind ``hole``.
 
@@ -61,7 +68,7 @@ def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.
             plus the class's own offset and a seeded jitter of up to 1.5 mm).
         seed: Seeds the azimuth, the jitter and the lobes.
         scale: Scales the body's size (not its absolute features).
-        voxel_mm: Voxel edge [mm] of the world-aligned grid.
+        voxel_mm: Voxel edge [mm] of the world-aligned grid, or its three edges (x, y, z).
         depth_mm: Depth of the body's centre [mm] (default: the class's).
         pad_mm: Empty margin around the body [mm] (the sweep's over-cut is measured there).
     """
@@ -70,7 +77,11 @@ def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
     s = finite_scalar(scale, "scale", lo=0.1, hi=5.0)
-    h = finite_scalar(voxel_mm, "voxel_mm", lo=0.05, hi=5.0, unit="mm")
+    edges = np.atleast_1d(np.asarray(voxel_mm, dtype=float)) if not isinstance(voxel_mm, bool) else None
+    if edges is None or edges.shape not in ((1,), (3,)):
+        raise InputError(f"voxel_mm must be one edge or three, got {voxel_mm!r}")
+    h = np.array([finite_scalar(float(e), "voxel_mm", lo=0.05, hi=5.0, unit="mm") for e in edges])
+    h = np.broadcast_to(h, (3,)).copy()
     rng = np.random.default_rng(seed)
     sdf, extent, default_depth, offset = _CLASSES[kind](s, rng)
     azimuth = rng.uniform(0.0, 2.0 * math.pi)
@@ -78,20 +89,20 @@ def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.
     depth = default_depth if depth_mm is None else finite_scalar(depth_mm, "depth_mm", unit="mm")
     centre_local = np.array([offset[0], offset[1], depth]) + jitter
     rot = _rot_z(azimuth)
-    centre_hole = rot @ centre_local if kind in ("torus", "crescent") else centre_local
+    centre_hole = rot @ centre_local if kind in ("torus", "crescent", "partly-out") else centre_local
     # The body's bounding box in the hole frame -> a world-aligned grid around it.
     r = extent + pad_mm
     corners = np.array([[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)])
     world = hole.to_world((centre_hole + corners) * 1e-3) * 1e3
     lo, hi = world.min(axis=0), world.max(axis=0)
     n = np.ceil((hi - lo) / h).astype(int) + 1
-    axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
+    axes = [lo[k] + h[k] * np.arange(n[k]) for k in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     local = (hole.to_hole(grid * 1e-3) * 1e3 - centre_hole) @ rot  # body frame (azimuth undone)
     mask = (sdf(local) <= 0.0).reshape(tuple(n))
     if not mask.any():
-        raise InputError(f"lesion class {kind!r} at scale {s:g} has no voxel at {h:g} mm")
-    affine = np.diag([h * 1e-3] * 3 + [1.0])
+        raise InputError(f"lesion class {kind!r} at scale {s:g} has no voxel at {voxel_mm} mm")
+    affine = np.diag([*(h * 1e-3), 1.0])
     affine[:3, 3] = lo * 1e-3
     return Lesion(mask, affine, f"class:{kind}:seed{seed}")
 
@@ -237,6 +248,14 @@ def _c_small_offaxis(s, rng):
     return _ellipsoid((0, 0, 0), np.array([4.0, 4.0, 4.0]) * s), 4.0 * s, 60.0, (16.0, 0.0)
 
 
+def _c_partly_out(s, rng):
+    radius = rng.uniform(7.0, 10.0) * s
+    theta = math.radians(rng.uniform(50.0, 60.0))  # the body's centre off the hole axis
+    dist = rng.uniform(60.0, 68.0)
+    return (_ellipsoid((0, 0, 0), np.array([radius] * 3)), radius, dist * math.cos(theta),
+            (dist * math.sin(theta), 0.0))
+
+
 def _slab(half: float, semi: np.ndarray, rot: np.ndarray | None = None) -> _Sdf:
     """A flat elliptic slab of half thickness ``half`` [mm] (normal: local z, turned by ``rot``)."""
     m = np.eye(3) if rot is None else rot
@@ -285,5 +304,5 @@ _CLASSES = {
     "thin-layer": _c_thin_layer, "torus": _c_torus, "crescent": _c_crescent, "blob": _c_blob,
     "deadzone-shell": _c_deadzone, "pocket": _c_pocket, "finger": _c_finger,
     "tilted-pancake": _c_tilted_pancake, "small-offaxis": _c_small_offaxis, "tilted-disc": _c_tilted_disc,
-    "parallel-slab": _c_parallel_slab, "strips": _c_strips,
+    "parallel-slab": _c_parallel_slab, "strips": _c_strips, "partly-out": _c_partly_out,
 }
