@@ -106,9 +106,45 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
     # the tip set bounds the admissible set, the straight move towards the target leaves
     # it, and a centre to one side (along the reach boundary) still covers the target.
     around = (target[far][:, None, :] + _DIRECTIONS[None, :, :] * (0.97 * rc)).reshape(-1, 3)
-    moved = np.vstack((moved, around))
+    moved = np.vstack((moved, around, _onto_reach(g, target[far], rc)))
     ok = _admissible(g, moved, axis=False) & (parts.label_at(hole.to_world(moved)) == label)
     return np.vstack((own, moved[ok]))
+
+
+def _onto_reach(g: Admissible, target: np.ndarray, rc: float, steps: int = 6) -> np.ndarray:
+    """Each target moved into the admissible set by alternating Newton steps on its two
+    margins (the reach with the plan's margins, and the lesion's signed distance less the
+    over-cut bound) along their gradients, 20 and 100 um inside both: points of the
+    set near the targets where the reach boundary meets the lesion's bound (those within
+    ``rc`` of their target; the caller tests them)."""
+    h = 2e-5
+    eye = np.eye(3)
+
+    def reach(p):
+        return g.reach(p)
+
+    def lesion(p):
+        return g.lesion_margin(p) - (g.bound - g.inner)
+
+    def grad(fn, p):
+        return np.column_stack([(fn(p + h * e) - fn(p - h * e)) / (2 * h) for e in eye])
+
+    def newton(fn, p, extra=0.0):
+        m = fn(p) - extra
+        d = grad(fn, p)
+        n2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+        return p + np.where(m < 0.0, -m / n2, 0.0)[:, None] * d
+
+    q = target.copy()
+    out = []
+    for _ in range(steps):
+        q = newton(reach, q)
+        q = newton(lesion, q)
+    for k in (2e-5, 1e-4):
+        out.append(newton(lesion, newton(reach, q, k), k))
+    pts = np.vstack(out)
+    near = np.linalg.norm(pts - np.tile(target, (len(out), 1)), axis=1) <= rc
+    return pts[near & np.isfinite(pts).all(axis=1)]
 
 
 def _directions() -> np.ndarray:
