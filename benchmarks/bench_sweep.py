@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/bench_sweep.py --classes dumbbell,torus --scenarios cup
     .venv/bin/python benchmarks/bench_sweep.py --scale 0.7 --voxel-mm 1 --speed 20   # a quick look
     .venv/bin/python benchmarks/bench_sweep.py --draw 6 --seed 2027 --scenarios default  # unseen lesions
+    .venv/bin/python benchmarks/bench_sweep.py --voxel-mm 0.6,0.6,1.25 --scenarios default  # CT-like voxels
 
 Every class of :mod:`rcmsnake.planning.lesion_classes` (the failure causes of issue 16:
 split admissible sets, a small shallow part, a layer thinner than the spacing, rings
@@ -43,7 +44,8 @@ SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1
           "strips": 1.5}
 
 # The classes' default depths [mm] (lesion_classes), around which --draw varies them.
-DEPTHS = {"torus": 64.0, "blob": 64.0, "deadzone-shell": 47.0, "pocket": 63.0, "small-offaxis": 60.0}
+DEPTHS = {"torus": 64.0, "blob": 64.0, "deadzone-shell": 47.0, "pocket": 63.0, "small-offaxis": 60.0,
+          "partly-out": 35.0}
 
 
 def main() -> int:
@@ -51,7 +53,8 @@ def main() -> int:
     parser.add_argument("--classes", help=f"comma-separated, of {', '.join(LESION_CLASSES)}")
     parser.add_argument("--scenarios", default="default,cup", help="default (hole 0) and/or cup (hole auto)")
     parser.add_argument("--scale", type=float, default=1.0, help="scales every lesion (1: full size)")
-    parser.add_argument("--voxel-mm", type=float, default=0.5)
+    parser.add_argument("--voxel-mm", type=lambda t: tuple(float(x) for x in t.split(",")), default=(0.5,),
+                        help="voxel edge [mm], or three edges x,y,z (CT-like: 0.6,0.6,1.25)")
     parser.add_argument("--speed", type=float, help="sweep speed [mm/s] (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument(
@@ -83,11 +86,12 @@ def main() -> int:
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
     eff, ratio, bad = [], [], []
+    voxel = args.voxel_mm if len(args.voxel_mm) == 3 else args.voxel_mm[0]
     for label, name, seed, scale, depth in cases:
         for which in args.scenarios.split(","):
             scenario, hole = scenarios[which]
             lesion = class_lesion(
-                name, scenario.hole(), seed=seed, voxel_mm=args.voxel_mm, scale=scale, depth_mm=depth
+                name, scenario.hole(), seed=seed, voxel_mm=voxel, scale=scale, depth_mm=depth
             )
             t0 = time.perf_counter()
             result = run_sweep(

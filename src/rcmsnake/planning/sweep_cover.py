@@ -149,7 +149,8 @@ def _onto_reach(g: Admissible, target: np.ndarray, rc: float, steps: int = 6) ->
 
 def _directions() -> np.ndarray:
     """26 unit vectors (the cube's faces, edges and corners) and their halves."""
-    v = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+    steps = (-1, 0, 1)
+    v = np.array([[i, j, k] for i in steps for j in steps for k in steps if (i, j, k) != (0, 0, 0)],
                  dtype=float)
     v /= np.linalg.norm(v, axis=1)[:, None]
     return np.vstack((v, 0.5 * v))

@@ -354,9 +354,9 @@ def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
     low = eff is not None and eff < _TARGET_EFFICIENCY
     if n_cut > 0 and c["margin_band_ml"] > 0 and (low or c["margin_band_ml"] > _WARN_BAND * n_cut):
         out.append(
-            f"{c['margin_band_ml'] * 1e3:.0f} mm^3 ({100 * c['margin_band_ml'] / n_cut:.1f} % of the cuttable "
-            "volume) left uncut lies only within the plan's margins to the limits (shaft cone, insertion, cable) "
-            "along the reach boundary: no plan removes it"
+            f"{c['margin_band_ml'] * 1e3:.0f} mm^3 ({100 * c['margin_band_ml'] / n_cut:.1f} % of the "
+            "cuttable volume) left uncut lies only within the plan's margins to the limits (shaft cone, "
+            "insertion, cable) along the reach boundary: no plan removes it"
         )
     eff = c["achieved_over_cuttable"]
     if eff is not None and eff < _WARN_EFFICIENCY:
