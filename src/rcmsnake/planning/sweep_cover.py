@@ -111,40 +111,50 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
     return np.vstack((own, moved[ok]))
 
 
-def _onto_reach(g: Admissible, target: np.ndarray, rc: float, steps: int = 6) -> np.ndarray:
-    """Each target moved into the admissible set by alternating Newton steps on its two
+def _onto_reach(g: Admissible, target: np.ndarray, rc: float, steps: int = 5) -> np.ndarray:
+    """Each target moved into the admissible set 20 and 100 um deep: Newton steps on its two
     margins (the reach with the plan's margins, and the lesion's signed distance less the
-    over-cut bound) along their gradients, 20 and 100 um inside both: points of the
-    set near the targets where the reach boundary meets the lesion's bound (those within
-    ``rc`` of their target; the caller tests them)."""
+    over-cut bound), each the shortest move that satisfies both linearised margins. Near
+    the edge where the reach boundary meets the lesion's bound these are the set's points
+    nearest the targets, which its voxel centres and straight moves miss (those within
+    ``rc`` of their target are returned; the caller tests them)."""
     h = 2e-5
     eye = np.eye(3)
-
-    def reach(p):
-        return g.reach(p)
-
-    def lesion(p):
-        return g.lesion_margin(p) - (g.bound - g.inner)
-
-    def grad(fn, p):
-        return np.column_stack([(fn(p + h * e) - fn(p - h * e)) / (2 * h) for e in eye])
-
-    def newton(fn, p, extra=0.0):
-        m = fn(p) - extra
-        d = grad(fn, p)
-        n2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
-        return p + np.where(m < 0.0, -m / n2, 0.0)[:, None] * d
-
-    q = target.copy()
+    fns = (g.reach, lambda p: g.lesion_margin(p) - (g.bound - g.inner))
     out = []
-    for _ in range(steps):
-        q = newton(reach, q)
-        q = newton(lesion, q)
-    for k in (2e-5, 1e-4):
-        out.append(newton(lesion, newton(reach, q, k), k))
+    for depth in (2e-5, 1e-4):
+        q = target.copy()
+        for _ in range(steps):
+            m = [fn(q) - depth for fn in fns]
+            a = [np.column_stack([(fn(q + h * e) - fn(q - h * e)) / (2 * h) for e in eye]) for fn in fns]
+            q = q + _least_step(m, a)
+        out.append(q)
     pts = np.vstack(out)
     near = np.linalg.norm(pts - np.tile(target, (len(out), 1)), axis=1) <= rc
     return pts[near & np.isfinite(pts).all(axis=1)]
+
+
+def _least_step(m: list[np.ndarray], a: list[np.ndarray]) -> np.ndarray:
+    """Per point, the shortest step d with ``m_i + a_i . d >= 0`` for both i (rows (N, 3))."""
+    (m1, m2), (a1, a2) = m, a
+    n11, n22, n12 = (np.einsum("ij,ij->i", x, y) for x, y in ((a1, a1), (a2, a2), (a1, a2)))
+    n11, n22 = np.maximum(n11, 1e-12), np.maximum(n22, 1e-12)
+    one = np.maximum(-m1, 0.0)[:, None] / n11[:, None] * a1  # the first alone
+    two = np.maximum(-m2, 0.0)[:, None] / n22[:, None] * a2
+    ok_one = m2 + np.einsum("ij,ij->i", a2, one) >= -1e-12
+    ok_two = m1 + np.einsum("ij,ij->i", a1, two) >= -1e-12
+    # Both active: d = l1 a1 + l2 a2 with a_i . d = -m_i.
+    det = n11 * n22 - n12 * n12
+    det = np.where(np.abs(det) > 1e-18, det, np.nan)
+    l1 = (-m1 * n22 + m2 * n12) / det
+    l2 = (-m2 * n11 + m1 * n12) / det
+    both = l1[:, None] * a1 + l2[:, None] * a2
+    step = np.where(np.isfinite(both), both, one + two)
+    nrm = lambda d: np.einsum("ij,ij->i", d, d)  # noqa: E731
+    # The shorter feasible single step where one is feasible.
+    single = np.where((ok_one & (~ok_two | (nrm(one) <= nrm(two))))[:, None], one, two)
+    use_single = ok_one | ok_two
+    return np.where(use_single[:, None], single, step)
 
 
 def _directions() -> np.ndarray:
