@@ -56,10 +56,11 @@ def test_a_lesion_straddling_the_reach_boundary_is_cut_up_to_the_plans_margins(s
     res = run_sweep(SCENARIO, lesion, hole=0, speed=0.04)
     c = res.coverage
     cuttable = c["cuttable_fraction"] * c["lesion_volume_ml"]
-    # Issue 16's target is 0.97; measured 0.947 (seed 1) and 3.0 % of the cuttable volume
-    # left outside the margin band (seed 4): the boundary band's cover is not complete yet.
-    # These bounds catch a regression; the warning below is the rule that must hold.
-    assert c["missed_cuttable_ml"] - c["margin_band_ml"] <= 0.04 * cuttable
-    assert c["achieved_over_cuttable"] >= 0.93
+    # Issue 16's target is 0.97; measured 0.961 (seed 1) and 0.958 (seed 4), with 2.5 % and
+    # 2.8 % of the cuttable volume left outside the margin band: the cover of the boundary
+    # band is not complete yet. These bounds catch a regression; the warning below is the
+    # rule that must hold.
+    assert c["missed_cuttable_ml"] - c["margin_band_ml"] <= 0.035 * cuttable
+    assert c["achieved_over_cuttable"] >= 0.95
     if c["achieved_over_cuttable"] < 0.97:  # no silent drop: the band is named
         assert any("margins to the limits" in w for w in c["warnings"])
