@@ -24,8 +24,10 @@ the hole axis into the bone):
   A hole whose axis meets no lesion voxel gets no channel: the shaft cannot enter the bone
   there (:attr:`FreeSpace.channel_message`);
 * the lesion is free (``body_in = "lesion"``: the body may pass through uncut granulation
-  tissue, the static bound of reach); ``body_in = "cleared"``, the sweep's growing-cavity
-  rule (the body follows only where the cutter has been), is not used by reach;
+  tissue, the static bound of reach), or, given a :class:`Cavity` (``body_in = "cleared"``,
+  the sweep's growing-cavity rule: the body follows only where the cutter has been), only
+  what the cutter has removed is: the cells whose whole cube lies inside a cutter ball
+  about a cut tip position (the voxelised F then lies inside the true cavity);
 * an optional CT free-space mask (other voids), on the lesion's voxel grid.
 
 The distance field: on a grid aligned with the lesion's (its voxels split to at most
@@ -33,7 +35,9 @@ The distance field: on a grid aligned with the lesion's (its voxels split to at 
 to bone (positive in F) is the Euclidean distance transform between cell centres less half
 a cell, interpolated trilinearly. Where the exact value matters most -- the narrow channel,
 where the shaft has 1 mm of slack -- the channel's analytic clearance
-``min(R_ch - rho, z_ch - z)`` is used when larger (a ball inside the channel is in F). The
+``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
+inside the channel and off the wall is in F; the ring term matters where the bore is
+narrower than the channel: the wall then lies under the channel's rim). The
 field's box covers the lesion, the channel and the part of the mask near them, padded;
 beyond it is bone.
 
@@ -59,7 +63,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..scenario.schema import Scenario
     from ..scenario.settings import ScenarioSettings
 
-__all__ = ["BODY_IN", "CollisionSettings", "FreeSpace", "check_same_grid"]
+__all__ = ["BODY_IN", "Cavity", "CollisionSettings", "FreeSpace", "check_same_grid"]
 
 BODY_IN = ("lesion", "cleared")
 DEFAULT_BORE_MM = 8.0
@@ -153,6 +157,39 @@ class CollisionSettings:
         return lo
 
 
+@dataclass(frozen=True, eq=False)
+class Cavity:
+    """What the cutter has removed (``body_in = "cleared"``): the balls of ``radius`` [m]
+    about the cut tip positions ``tips`` (N, 3) [m], world frame (N may be 0: nothing cut
+    yet). Immutable: a grown cavity is a new value (:meth:`grown`)."""
+
+    tips: np.ndarray
+    radius: float
+
+    def __post_init__(self) -> None:
+        tips = np.array(self.tips, dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(tips)):
+            raise InputError("the cavity's tip positions must be finite")
+        if not (math.isfinite(self.radius) and self.radius > 0.0):
+            raise InputError(f"the cavity's cutter radius must be positive, got {self.radius!r}")
+        tips.setflags(write=False)
+        object.__setattr__(self, "tips", tips)
+
+    def grown(self, tips: np.ndarray) -> Cavity:
+        """This cavity and the balls about ``tips`` (M, 3) [m] more."""
+        return Cavity(np.vstack((self.tips, np.asarray(tips, dtype=float).reshape(-1, 3))), self.radius)
+
+    def contains(self, points: np.ndarray, shrink: float = 0.0) -> np.ndarray:
+        """Bool per world point (N, 3): within ``radius - shrink`` of a cut tip."""
+        from scipy.spatial import cKDTree
+
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        if self.tips.shape[0] == 0 or self.radius - shrink <= 0.0:
+            return np.zeros(p.shape[0], dtype=bool)
+        d, _ = cKDTree(self.tips).query(p, distance_upper_bound=self.radius - shrink)
+        return np.isfinite(d)
+
+
 def check_same_grid(lesion: Lesion, mask: Lesion, *, tol: float = 1e-3) -> np.ndarray:
     """The integer offset (3,) of ``mask``'s voxel (0, 0, 0) in ``lesion``'s voxel indices;
     an InputError (one line) when the mask lies on another grid (other axes or voxel
@@ -183,19 +220,23 @@ class FreeSpace:
         hole: The hole's frame.
         lesion: The lesion (world frame); its grid's axes must be orthogonal.
         free_space: An optional CT free-space mask on the lesion's grid.
+        cavity: ``body_in = "cleared"``: the lesion is not free, only what the cutter has
+            removed (the cells whose cube lies inside the cavity). None: the lesion is free.
         cell: Largest cell edge of the distance field [m].
         reach: Farthest distance from the RCM any part of the tool gets [m]: the part of the
             mask beyond it is not needed.
     """
 
     def __init__(self, settings: CollisionSettings, index: int, hole: HoleFrame, lesion: Lesion, *,
-                 free_space: Lesion | None = None, cell: float = 0.5e-3, reach: float = 0.2) -> None:
+                 free_space: Lesion | None = None, cell: float = 0.5e-3, reach: float = 0.2,
+                 cavity: Cavity | None = None) -> None:
         from scipy import ndimage
 
         self.settings = settings
         self.index = index
         self.hole = hole
         self.lesion = lesion
+        self.cavity = cavity
         self.half_thickness = 0.5 * settings.cup_thickness
         self.bore_radius = settings.bore_radii[index]
         self.channel_radius = settings.channel_radius
@@ -251,11 +292,26 @@ class FreeSpace:
         self._to_index = np.linalg.inv(fine)
         self.shape = tuple(int(s) for s in shape)
         free = np.zeros(self.shape, dtype=bool)
-        self._paint(free, lesion.indices - lo, k)
+        if cavity is None:
+            self._paint(free, lesion.indices - lo, k)
         if mask_idx is not None and len(mask_idx):
             self._paint(free, mask_idx - lo, k)
         centres = self._cell_centres()
         free |= self._primitive_free(centres).reshape(self.shape)
+        if cavity is not None and cavity.tips.shape[0]:
+            # A cell is cleared when its whole cube lies inside a cutter ball (its centre
+            # within r - half its diagonal of a cut tip): the voxelised F stays inside the cavity.
+            half_diag = 0.5 * float(np.linalg.norm(self.cell))
+            tips = hole.to_hole(cavity.tips)
+            lo_t, hi_t = tips.min(axis=0) - cavity.radius, tips.max(axis=0) + cavity.radius
+            near = np.all((centres >= lo_t) & (centres <= hi_t), axis=1)
+            if near.any():
+                from scipy.spatial import cKDTree
+
+                d, _ = cKDTree(tips).query(centres[near], distance_upper_bound=cavity.radius - half_diag)
+                cut = np.zeros(len(centres), dtype=bool)
+                cut[np.flatnonzero(near)[np.isfinite(d)]] = True
+                free |= cut.reshape(self.shape)
         self.free = free
         h = float(self.cell.min())
         if free.all():
@@ -340,7 +396,12 @@ class FreeSpace:
         if self.channel_depth is not None:
             rho = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
             ch = np.minimum(self.channel_radius - rho, self.channel_depth - p[:, 2])
-            out = np.maximum(out, ch)
+            # The cup's wall ring |z| <= t/2, rho >= R_b (negative inside): under the channel's
+            # rim where the bore is narrower than the channel.
+            t = self.half_thickness
+            ring = np.hypot(np.maximum(self.bore_radius - rho, 0.0), np.maximum(np.abs(p[:, 2]) - t, 0.0))
+            ring = np.where((np.abs(p[:, 2]) <= t) & (rho >= self.bore_radius), self.bore_radius - rho, ring)
+            out = np.maximum(out, np.minimum(ch, ring))
         return out.reshape(shape)
 
 

@@ -265,7 +265,8 @@ class SweepReference:
 def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | None = None,
                spacing: float | None = None, overcut_tolerance: float | None = None,
                speed: float | None = None, margins: Margins | None = None,
-               todo: np.ndarray | None = None, free: FreeSpace | None = None) -> SweepPlan:
+               todo: np.ndarray | None = None, free: FreeSpace | None = None,
+               free_space: Lesion | None = None, cavity=None) -> SweepPlan:
     """Plan a sweep of ``lesion`` through hole ``hole_index`` (see the module docstring).
 
     Args:
@@ -280,6 +281,9 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
             and components that would cut none of them are not planned (a later hole of a
             sequence). The over-cut bound is always the whole lesion's.
         free: Where transits may go (hole frame points -> bool); default: everywhere.
+        free_space, cavity: ``[collision]`` on: a CT free-space mask (lesion grid), and for
+            ``body_in = "cleared"`` what the cutter has removed so far
+            (:class:`~rcmsnake.planning.freespace.Cavity`; None: nothing yet).
 
     Raises:
         InputError: a bad value.
@@ -287,7 +291,7 @@ def plan_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | 
     """
     return estimate_sweep(scenario, lesion, hole_index=hole_index, cutter_radius=cutter_radius,
                           spacing=spacing, overcut_tolerance=overcut_tolerance, speed=speed,
-                          margins=margins, todo=todo).plan(free)
+                          margins=margins, todo=todo, free_space=free_space, cavity=cavity).plan(free)
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,7 +336,8 @@ class SweepEstimate:
 def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: float | None = None,
                    spacing: float | None = None, overcut_tolerance: float | None = None,
                    speed: float | None = None, margins: Margins | None = None,
-                   todo: np.ndarray | None = None) -> SweepEstimate:
+                   todo: np.ndarray | None = None, free_space: Lesion | None = None,
+                   cavity=None) -> SweepEstimate:
     """The lanes of the sweep through hole ``hole_index`` and what they sweep
     (:class:`SweepEstimate`); the arguments and errors of :func:`plan_sweep`."""
     d = scenario.settings.lesion
@@ -366,7 +371,8 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
     clearance = 0.25 * a
     inner = r - tol + PLAN_MARGIN
     bone = sweep_bone(scenario, lesion if isinstance(lesion, Lesion) else None, field_, hole_index, model,
-                      cutter_radius=r, inner=inner)  # [collision] on: cuts the cone to the bore
+                      cutter_radius=r, inner=inner, free_space=free_space,
+                      cavity=cavity)  # [collision] on: cuts the cone to the bore
     g = Admissible(field_, model, hole, inner, clearance, bound=r - tol)
     reach = g.reach
     if bone is not None:  # shaft and body in F: cutter centres, cables and transits

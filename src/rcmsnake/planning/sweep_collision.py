@@ -31,8 +31,14 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   the planner's ``free``); a component that no such transit reaches is left, blocked by
   bone.
 
-``body_in = "cleared"`` (the growing cavity) is not built for sweeps: the planner refuses
-it with a one-line error.
+* **The distance** is the controller's (:class:`~rcmsnake.control.fixtures.freespace.FreeSpaceDistance`:
+  exact in the cup's wall and the channel, the field less its allowance elsewhere), so a
+  configuration the plan calls clear is one the sweep's free-space fixture admits.
+
+``body_in = "cleared"`` (the growing cavity, :mod:`rcmsnake.simulation.sweep_cavity`): the
+bone model is made with a :class:`~rcmsnake.planning.freespace.Cavity`, what the cutter has
+removed so far; the lesion is then not free for the shaft and the body, only
+``cavity (inside the cup) ∪ bore ∪ channel ∪ mask ∪ removed``.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..kinematics.body import BodyModel
-from .freespace import CollisionSettings, FreeSpace, _trilinear
+from .freespace import Cavity, CollisionSettings, FreeSpace, _trilinear
 from .lesion import Lesion
 from .throughhole import ThroughHoleModel
 
@@ -96,15 +102,16 @@ class SweepBone:
         field: The plan's lesion field (the signed distance of the admissible set).
         cutter_radius, inner: [m]; inner: the lesion margin of the admissible set.
         allow_bone_cut: The cutter may touch bone (within the over-cut tolerance).
+        free_space: A CT free-space mask on the lesion's grid (other voids).
+        cavity: The growing cavity (``body_in = "cleared"``): only what it holds of the
+            lesion is free. None: the whole lesion is.
     """
 
     def __init__(self, settings: CollisionSettings, index: int, model: ThroughHoleModel, lesion: Lesion,
                  field: Any, *, cutter_radius: float, inner: float, allow_bone_cut: bool = False,
-                 cell: float = 0.5e-3) -> None:
-        if settings.body_in != "lesion":
-            raise InputError(
-                f"collision-aware sweeps support [collision] body_in = \"lesion\" only, got "
-                f"{settings.body_in!r} (the growing-cavity sweep is not built)")
+                 cell: float = 0.5e-3, free_space: Lesion | None = None, cavity: Cavity | None = None) -> None:
+        from ..control.fixtures.freespace import FreeSpaceDistance
+
         self.settings, self.index, self.model = settings, index, model
         self.hole = model.hole
         self.cutter_radius, self.inner, self.allow_bone_cut = cutter_radius, inner, bool(allow_bone_cut)
@@ -112,7 +119,14 @@ class SweepBone:
         self.body = BodyModel(sdm, settings.sdm_radius, nominal_length=settings.sdm_length)
         lo, hi = sdm.cable_range
         far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
-        self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far)
+        self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far, free_space=free_space,
+                               cavity=cavity)
+        self.free_space, self.cavity = free_space, cavity
+        # Bone (for the cutter) is what is not free with the lesion free: the cavity's F.
+        self.bone_space = self.space if cavity is None else FreeSpace(
+            settings, index, self.hole, lesion, cell=cell, reach=far, free_space=free_space)
+        # The controller's distance (exact cup and channel, the field less its allowance).
+        self.distance = FreeSpaceDistance(self.space, settings.shaft_radius)
         self.cup_limit = settings.cup_tilt_limit(index)
         self.tip_cone = model.cone
         model.cone = min(model.cone, self.cup_limit)  # the bore's tilt limit
@@ -173,14 +187,18 @@ class SweepBone:
             b = bp[j[live]][:, gb]  # (n, G, 3)
             pts = ((s[live, None] + b[..., 2])[..., None] * d[live, None] + b[..., 0:1] * e[live, None]
                    + b[..., 1:2] * y[live, None])
-            c = np.min(self.space.clearance(pts) - self._body_clear[gb][None, :], axis=1)
+            c = np.min(self._distance(pts) - self._body_clear[gb][None, :], axis=1)
             t = self.face + (s[live, None] - self.face) * gs[None, :]
-            c = np.minimum(c, np.min(self.space.clearance(t[..., None] * d[live, None]) - self.shaft_radius,
+            c = np.minimum(c, np.min(self._distance(t[..., None] * d[live, None]) - self.shaft_radius,
                                      axis=1))
             worst[live] = np.minimum(worst[live], c)
             live = live[worst[live] >= floor[live]]
         out[ok] = worst[ok]
         return out
+
+    def _distance(self, points_hole: np.ndarray) -> np.ndarray:
+        p = np.asarray(points_hole, dtype=float)
+        return self.distance.distance_hole(p.reshape(-1, 3)).reshape(p.shape[:-1])
 
     def cable_score(self, points_hole: np.ndarray, score: np.ndarray, per_round: int = 4,
                     wanted: int = 3) -> np.ndarray:
@@ -270,7 +288,7 @@ class SweepBone:
         if not self.allow_bone_cut:
             from .sweep import PLAN_MARGIN
 
-            out = np.minimum(out, self.space.clearance(p) - self.cutter_radius - PLAN_MARGIN)
+            out = np.minimum(out, self.bone_space.clearance(p) - self.cutter_radius - PLAN_MARGIN)
         return out
 
     def restrict(self, reach):
@@ -336,24 +354,34 @@ class SweepBone:
         return world[ok][keep]
 
 
-def check_sweep_settings(scenario: Any) -> None:
-    """Refuse, before any work, the collision settings a sweep cannot plan with (one line)."""
+def check_sweep_settings(scenario: Any, free_space: Lesion | None = None) -> None:
+    """Refuse, before any work, the collision settings a sweep cannot plan with (one line):
+    a free-space mask without collisions, or not a voxel grid."""
     c = scenario.settings.collision
-    if c.enabled and c.body_in != "lesion":
-        raise InputError(
-            f"{scenario.origin}: collision-aware sweeps support [collision] body_in = \"lesion\" only, "
-            f"got {c.body_in!r} (the growing-cavity sweep is not built)")
+    if free_space is not None and not c.enabled:
+        raise InputError(f"{scenario.origin}: a free-space mask needs [collision] enabled (--collision)")
+    if free_space is not None and not isinstance(free_space, Lesion):
+        raise InputError(f"free_space must be a Lesion (a voxel grid), got {type(free_space).__name__}")
+    if c.enabled:
+        CollisionSettings.from_scenario(scenario)  # cross-key checks (a body wider than the bore)
 
 
 def sweep_bone(scenario: Any, lesion: Lesion | None, field: Any, hole_index: int, model: ThroughHoleModel, *,
-               cutter_radius: float, inner: float) -> SweepBone | None:
+               cutter_radius: float, inner: float, free_space: Lesion | None = None,
+               cavity: Cavity | None = None) -> SweepBone | None:
     """The bone model of a plan through ``hole_index`` when the scenario's ``[collision]``
-    is enabled, else None. F's grid is the lesion's (None: the field's mask and affine)."""
+    is enabled, else None. F's grid is the lesion's (None: the field's mask and affine).
+    With ``body_in = "cleared"`` only the ``cavity`` (None: nothing cut yet) of the lesion is
+    free."""
     c = scenario.settings.collision
     if not c.enabled:
         return None
     settings = CollisionSettings.from_scenario(scenario)
     if lesion is None:
         lesion = Lesion(np.asarray(field.mask), field.affine, "lesion")
+    if settings.body_in == "cleared" and cavity is None:
+        cavity = Cavity(np.zeros((0, 3)), cutter_radius)
+    if settings.body_in != "cleared":
+        cavity = None
     return SweepBone(settings, hole_index, model, lesion, field, cutter_radius=cutter_radius, inner=inner,
-                     allow_bone_cut=c.allow_bone_cut)
+                     allow_bone_cut=c.allow_bone_cut, free_space=free_space, cavity=cavity)

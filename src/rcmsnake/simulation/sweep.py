@@ -61,7 +61,7 @@ from .loop import build_run, run_loop, run_metrics, standard_recorders, with_par
 from .plants import Plant
 from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord, csv_rows
 from .sensing import Sensor
-from .sweep_collision import BodyTicks, collision_coverage
+from .sweep_collision import BodyTicks, collision_coverage, collision_masks
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
 __all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes",
@@ -252,7 +252,7 @@ class SweepCsv:
                 self._fh.close()
 
 
-def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
+def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str, *, free_space: Lesion | None = None):
     """(hole index or "auto", the reach report): the hole exists and is usable.
 
     Raises:
@@ -263,7 +263,7 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
     if hole != "auto":
         scenario.hole_table(hole)  # raises for a hole that does not exist
-    report = reach(scenario, lesion)
+    report = reach(scenario, lesion, free_space=free_space)
     if hole == "auto":
         return "auto", report
     index = int(hole)
@@ -278,7 +278,7 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
 
 def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int | str, report, *,
-               speed: float | None = None) -> list[SweepPlan]:
+               speed: float | None = None, free_space: Lesion | None = None) -> list[SweepPlan]:
     """The plans of the holes to use, in order (see the module docstring).
 
     ``"auto"`` ranks the usable holes by their plans' lanes before executing them
@@ -291,7 +291,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
     adds at least ``min_hole_gain`` of the lesion is added, until none does.
     """
     if hole != "auto":
-        return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed)]
+        return [plan_sweep(scenario, field, hole_index=int(hole), speed=speed, free_space=free_space)]
     gain_min = float(scenario.settings.lesion.min_hole_gain)
     mask = lesion.mask
     total = max(1, int(np.count_nonzero(mask)))
@@ -303,7 +303,7 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
         if not h.arm_reachable or not h.reachable.any():
             continue
         try:
-            estimates[i] = estimate_sweep(scenario, field, hole_index=i, speed=speed)
+            estimates[i] = estimate_sweep(scenario, field, hole_index=i, speed=speed, free_space=free_space)
         except UnreachableError as err:
             errors.append(str(err))
     if not estimates:
@@ -344,7 +344,8 @@ def plan_holes(scenario: Scenario, lesion: Lesion, field: LesionField, hole: int
                 break
             left.remove(i)
             try:
-                plan = plan_sweep(scenario, field, hole_index=i, speed=speed, todo=mask & ~covered)
+                plan = plan_sweep(scenario, field, hole_index=i, speed=speed, todo=mask & ~covered,
+                                  free_space=free_space)
             except UnreachableError:
                 continue
             new = _planned(field, plan) & mask & ~covered
@@ -376,7 +377,7 @@ def _planned(field: LesionField, plan: SweepPlan) -> np.ndarray:
 def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
               speed: float | None = None, plant: Plant | Callable[..., Plant] | None = None,
               sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
-              reporter: Reporter = SILENT) -> SweepResult:
+              reporter: Reporter = SILENT, free_space: Lesion | None = None) -> SweepResult:
     """The sweep job: plan, execute and measure a sweep of ``lesion`` (see the module
     docstring); it writes nothing.
 
@@ -388,41 +389,67 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     ``run_simulation``, for every segment (a recorder's ``close`` ends a segment; one with
     a ``segment(offset, hole, tips)`` method is told each segment first); ``reporter``
     receives the phases (reach, planning, settling, simulating, coverage).
+    ``free_space``: a CT free-space mask on the lesion's grid (needs ``[collision] enabled``).
+
+    With ``[collision] enabled`` every segment's controller runs the free-space fixture of
+    its plan's F; with ``body_in = "cleared"`` the sweep is the growing cavity of
+    :mod:`.sweep_cavity` (waves through one hole, each planned and held in what the true
+    tip has removed so far).
 
     Raises:
         ScenarioError, UnreachableError, InputError.
     """
-    check_sweep_settings(scenario)  # [collision] a sweep cannot plan with: refused first
+    check_sweep_settings(scenario, free_space)  # [collision] a sweep cannot plan with: refused first
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
-    which, report = select_hole(scenario, lesion, hole)
+    which, report = select_hole(scenario, lesion, hole, free_space=free_space)
     field = LesionField.of(lesion)  # reach computed it
     reporter.phase("planning", "through " + ("the usable holes" if which == "auto" else f"hole {which}"))
-    plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
-    reporter.phase("settling", "onto each plan's start")
-    runs = [_segment_run(scenario, plan, plant, sensors) for plan in plans]
-    segments, offset = [], 0.0
+    segments: list[Segment] = []
     log = SweepLog(loop._SAMPLE_LIMIT)
     body = BodyTicks() if scenario.settings.collision.enabled else None  # the bone check's ticks
     recorders = (*recorders, body) if body is not None else tuple(recorders)
-    for plan, (sc, run) in zip(plans, runs):
+    clock = [0.0]
+
+    def execute(plan: SweepPlan) -> Segment:
+        sc, run = _segment_run(scenario, plan, plant, sensors)
         tips = TipPath(run.plant.true_state().tip, _PhaseOf(plan))
         for rec in (log, *recorders):
             if hasattr(rec, "segment"):
-                rec.segment(offset, plan.hole_index, tips)
+                rec.segment(clock[0], plan.hole_index, tips)
         reporter.phase("simulating", f"hole {plan.hole_index}: {run.ticks} ticks at "
                        f"{1.0 / run.controller.dt:g} Hz")
         stats, samples, standard = standard_recorders(run, reporter, tips, log, *recorders)
         # The sweep keeps its own log (SweepLog, all segments): the run's is not needed.
         run_loop(run, [r for r in standard if r is not samples])
         metrics = run_metrics(sc, run, stats)
-        segments.append(Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + offset,
-                                np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks))
-        offset += run.ticks * run.controller.dt
+        seg = Segment(plan, metrics, np.array(tips.tips), np.array(tips.times) + clock[0],
+                      np.array(tips.errors), np.array(tips.cut, dtype=bool), run.ticks)
+        segments.append(seg)
+        clock[0] += run.ticks * run.controller.dt
+        return seg
+
+    c = scenario.settings.collision
+    stop = None
+    if c.enabled and c.body_in == "cleared":
+        from .sweep_cavity import cavity_waves
+
+        index = which if which != "auto" else _first_usable(report)
+        plans, stop = cavity_waves(scenario, field, index, execute, speed=speed, free_space=free_space,
+                                   reporter=reporter)
+    else:
+        plans = plan_holes(scenario, lesion, field, which, report, speed=speed, free_space=free_space)
+        reporter.phase("settling", "onto each plan's start")
+        for plan in plans:
+            execute(plan)
     reporter.phase("coverage", "swept volume of the true tip")
-    rep = coverage_report(scenario, lesion, field, report, segments)
-    if body is not None:
-        bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body)
+    bone_masks = collision_masks(lesion, field, report, segments) if body is not None else None
+    rep = coverage_report(scenario, lesion, field, report, segments,
+                          free_cuttable=None if bone_masks is None else bone_masks["free"])
+    if body is not None and bone_masks is not None:
+        bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body, bone_masks)
         if bone is not None:
+            if stop is not None:
+                bone["waves"] = {"count": len(plans), "stopped": stop}
             rep.coverage["collision"] = bone
     metrics = dict(segments[0].metrics)
     metrics["path_kind"] = "sweep"
@@ -448,13 +475,32 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                        log.arrays(), errors, times)
 
 
+def _first_usable(report) -> int:
+    """The best-ranked hole the arm can use and that reaches some of the lesion."""
+    for i in report.ranking:
+        h = report.holes[i]
+        if h.arm_reachable and h.reachable.any():
+            return int(i)
+    raise UnreachableError("no hole reaches any part of the lesion")
+
+
 def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
-    """The scenario's run through the plan's hole, starting at the plan's first configuration."""
+    """The scenario's run through the plan's hole, starting at the plan's first
+    configuration; with the plan's bone model, its controller keeps the shaft and the body
+    in the plan's F (the free-space fixture on the bone model's distance)."""
+    from ..control.fixtures.freespace import FreeSpaceFixture
+    from ..planning.sweep_collision import bone_of
+
     sc = scenario.through_hole(plan.hole_index)
     setup = sc.build()
     base = setup.controller
     posture = PostureTask()
-    controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
+    fixtures = tuple(base.fixtures)
+    bone = bone_of(plan)
+    if bone is not None:
+        fixtures = (*fixtures, FreeSpaceFixture(bone.distance, setup.robot, bone.body,
+                                                shaft_radius=bone.shaft_radius))
+    controller = Controller(setup.robot, fixtures, dt=base.dt, weights=base.weights,
                             max_tip_step=base.task.max_step, solver=base.solver_name,
                             max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
     run = build_run(sc, reference=plan.reference(posture, base.dt),

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..planning.sweep_collision import bone_of
 
-__all__ = ["BodyTicks", "body_penetration", "collision_coverage", "collision_summary"]
+__all__ = ["BodyTicks", "body_penetration", "collision_coverage", "collision_masks", "collision_summary"]
 
 _ML = 1e6
 _SHAFT_SPACING = 1e-3  # [m]
@@ -105,19 +105,17 @@ def body_penetration(bone: Any, robot: Any, qs: np.ndarray, chunk: int = 2048) -
     return {**out, "ticks_beyond_0.05mm": bad, "ticks": int(qs.shape[0])}
 
 
-def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list,
-                       removed: np.ndarray, ticks: BodyTicks | None) -> dict[str, Any] | None:
-    """The ``collision`` block of ``coverage.json`` (see the module doc); None when the
-    plans were made without collisions."""
-    from scipy.spatial import cKDTree
-
+def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dict[str, Any] | None:
+    """The cuttable sets of the segments' bone models (grid shape): ``tip`` (tip-only
+    cuttable), ``cup`` (within the bore's tilt limit), ``free`` (collision-free cuttable:
+    within the cutter radius of a plan's admissible set with bone, less the components no
+    transit reaches) and, for ``body_in = "cleared"``, ``lesion_free`` (the same with the
+    body through uncut lesion); None when the plans were made without collisions."""
     found = [bone_of(s.plan) for s in segments]
     bones = [b for b in found if b is not None]
     if not bones or len(bones) != len(found):
         return None
     mask = lesion.mask
-    count = max(1, int(np.count_nonzero(mask)))
-    vox = lesion.voxel_volume
     r = segments[0].plan.cutter_radius
     inside = tuple(lesion.indices.T)
     centres = field.centres(mask)
@@ -126,40 +124,92 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     free_cut = np.zeros(mask.shape, dtype=bool)
 
     def within(points: np.ndarray) -> np.ndarray:
+        from scipy.spatial import cKDTree
+
         out = np.zeros(mask.shape, dtype=bool)
         if points.shape[0]:
             d, _ = cKDTree(points).query(centres, distance_upper_bound=r * (1 + 1e-9))
             out[mask] = np.isfinite(d)
         return out
 
+    def free_of(b: Any, plan: Any) -> np.ndarray:
+        free = b.admissible_points(with_bone=True)
+        # A component that no collision-free transit reaches is blocked by bone, not cuttable.
+        blocked = [c["label"] for c in plan.components
+                   if (c.get("reason") or "").startswith("blocked by bone")]
+        if blocked and free.shape[0] and plan.admissible is not None:
+            free = free[~np.isin(plan.admissible.label_at(free), blocked)]
+        return within(free)
+
     for s, b in zip(segments, bones):
         tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
         cup_cut |= within(b.admissible_points(with_bone=False))
-        free = b.admissible_points(with_bone=True)
-        # A component that no collision-free transit reaches is blocked by bone, not cuttable.
-        blocked = [c["label"] for c in s.plan.components
-                   if (c.get("reason") or "").startswith("blocked by bone")]
-        if blocked and free.shape[0] and s.plan.admissible is not None:
-            free = free[~np.isin(s.plan.admissible.label_at(free), blocked)]
-        free_cut |= within(free)
+        free_cut |= free_of(b, s.plan)
     cup_cut &= tip_cut
     free_cut &= cup_cut
+    # Bone is measured against the static F (lesion free) of each segment's hole.
+    out: dict[str, Any] = {"tip": tip_cut, "cup": cup_cut, "free": free_cut, "bones": bones,
+                           "bone_spaces": [b.space for b in bones]}
+    if bones[0].cavity is not None:  # the growing cavity: what the body through the lesion allows
+        from ..planning.sweep_collision import SweepBone
+
+        lesion_free = np.zeros(mask.shape, dtype=bool)
+        static_of: dict[int, Any] = {}
+        for s, b in zip(segments, bones):
+            if b.index in static_of:
+                continue
+            hook = b.model.cable_score
+            try:
+                static = SweepBone(b.settings, b.index, b.model, b.space.lesion, b.field,
+                                   cutter_radius=b.cutter_radius, inner=b.inner, allow_bone_cut=b.allow_bone_cut,
+                                   free_space=b.free_space, cavity=None)
+                static.reach_without_bone = b.reach_without_bone
+                static_of[b.index] = static
+                lesion_free |= within(static.admissible_points(with_bone=True))
+            finally:
+                b.model.cable_score = hook
+        out["lesion_free"] = (lesion_free & cup_cut) | free_cut
+        out["bone_spaces"] = [b.bone_space for b in bones]
+    return out
+
+
+def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list,
+                       removed: np.ndarray, ticks: BodyTicks | None,
+                       masks: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """The ``collision`` block of ``coverage.json`` (see the module doc); None when the
+    plans were made without collisions. ``masks``: :func:`collision_masks` (computed if
+    not given)."""
+    masks = collision_masks(lesion, field, report, segments) if masks is None else masks
+    if masks is None:
+        return None
+    bones = masks["bones"]
+    mask = lesion.mask
+    count = max(1, int(np.count_nonzero(mask)))
+    vox = lesion.voxel_volume
+    r = segments[0].plan.cutter_radius
+    tip_cut, cup_cut, free_cut = masks["tip"], masks["cup"], masks["free"]
     achieved = np.isfinite(removed) & mask
     left = mask & ~achieved
-    causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
-              "blocked_by_bone": left & cup_cut & ~free_cut, "not_cut": left & free_cut}
+    if "lesion_free" in masks:  # cleared: bone, then the body's need for uncut lesion
+        lesion_free = masks["lesion_free"]
+        causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
+                  "blocked_by_bone": left & cup_cut & ~lesion_free,
+                  "blocked_by_uncut_lesion": left & lesion_free & ~free_cut, "not_cut": left & free_cut}
+    else:
+        causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
+                  "blocked_by_bone": left & cup_cut & ~free_cut, "not_cut": left & free_cut}
     # The cutter and bone: swept voxels outside every used hole's F; the deepest contact.
     swept = np.isfinite(removed)
     world = field.centres(swept)
     in_f = np.zeros(world.shape[0], dtype=bool)
-    for b in bones:
-        in_f |= b.space.contains(b.hole.to_hole(world))
+    for b, space in zip(bones, masks["bone_spaces"]):
+        in_f |= space.contains(b.hole.to_hole(world))
     bone_cut = int(np.count_nonzero(~in_f)) * vox * 1e9
     contact = -math.inf
-    for s, b in zip(segments, bones):
+    for s, b, space in zip(segments, bones, masks["bone_spaces"]):
         tips = s.tips[1:][s.cut] if s.tips.shape[0] > 1 else np.zeros((0, 3))
         if tips.shape[0]:
-            contact = max(contact, float(np.max(r - b.space.clearance(b.hole.to_hole(tips)))))
+            contact = max(contact, float(np.max(r - space.clearance(b.hole.to_hole(tips)))))
     # Every executed tick's body and shaft against F.
     check = {"body": -math.inf, "shaft": -math.inf, "bore": -math.inf, "ticks_beyond_0.05mm": 0, "ticks": 0}
     if ticks is not None:
@@ -223,4 +273,6 @@ def collision_summary(coverage: dict[str, Any]) -> str | None:
             f"left: {100 * left['out_of_workspace']['fraction']:.1f} % out of the workspace, "
             f"{100 * left['blocked_by_cup']['fraction']:.1f} % blocked by the cup, "
             f"{100 * left['blocked_by_bone']['fraction']:.1f} % by bone, "
-            f"{100 * left['not_cut']['fraction']:.1f} % not cut")
+            + (f"{100 * left['blocked_by_uncut_lesion']['fraction']:.1f} % by uncut lesion (the body cannot "
+               "follow the cutter), " if "blocked_by_uncut_lesion" in left else "")
+            + f"{100 * left['not_cut']['fraction']:.1f} % not cut")

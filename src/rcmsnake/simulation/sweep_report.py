@@ -79,8 +79,12 @@ class Report:
     cuttable: np.ndarray
 
 
-def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segments: list[Segment]) -> Report:
-    """``coverage.json`` of the segments (see :data:`COVERAGE_KEYS` and the README)."""
+def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segments: list[Segment], *,
+                    free_cuttable: np.ndarray | None = None) -> Report:
+    """``coverage.json`` of the segments (see :data:`COVERAGE_KEYS` and the README).
+    ``free_cuttable``: with collisions, the collision-free cuttable voxels (grid shape): a
+    component's ``reason`` is then given when it removed less than its share of those
+    (or when the planner gave one), not of the tip-only cuttable."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
@@ -153,7 +157,9 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         per_hole = [int(np.count_nonzero(own & mask & np.isfinite(rb))) for rb in removed_by]
         best = int(np.argmax(per_hole)) if any(per_hole) else None  # counts: >= 0
         reason = None
-        if ach_k < _WARN_EFFICIENCY * cut_k:
+        ref_k = cut_k if free_cuttable is None else int(np.count_nonzero(own & free_cuttable))
+        if ach_k < _WARN_EFFICIENCY * ref_k or (free_cuttable is not None and reasons.get(k)
+                                                 and ach_k < _WARN_EFFICIENCY * cut_k):
             reason = "; ".join(reasons.get(k, [])) or "not swept"
         components.append(
             {
