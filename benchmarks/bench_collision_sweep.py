@@ -3,6 +3,7 @@ baselines table of the README.
 
     .venv/bin/python benchmarks/bench_collision_sweep.py                  # example + every class
     .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,blob --no-example
+    .venv/bin/python benchmarks/bench_collision_sweep.py --body-in cleared   # the growing cavity
 
 Every lesion goes through hole 0 of the default scenario with ``[collision] enabled``
 (``body_in = "lesion"``, the bone not to be cut): the channel is drilled along hole 0's
@@ -15,6 +16,12 @@ and body in F (collision-free cuttable), what the true tip removed, their ratio,
 cut and the body's largest penetration into bone over every executed tick. Targets (issue
 17): achieved / collision-free cuttable >= 0.95 median; bone_cut_mm3 = 0; no body sample
 beyond 0.05 mm into bone. Times are wall times of ``run_sweep`` on this shared machine.
+
+``--body-in cleared``: the growing-cavity sweep (simulation/sweep_cavity.py) and cleared
+reach (planning/cleared_reach.py, the fixpoint of the growing cavity on the 2-D family),
+with the waves executed and the volume left because the body would have to pass through
+uncut lesion. Every executed tick's body is checked against the F of its wave, which lies
+inside what the true tip cut before it.
 """
 
 from __future__ import annotations
@@ -50,9 +57,11 @@ def main() -> int:
     parser.add_argument("--classes", help=f"comma-separated, of {', '.join(LESION_CLASSES)}")
     parser.add_argument("--no-example", action="store_true", help="skip the example lesion")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--body-in", choices=["lesion", "cleared"], default="lesion")
     args = parser.parse_args()
     names = args.classes.split(",") if args.classes else list(LESION_CLASSES)
-    sc = load_scenario().with_overrides(collision={"enabled": True})
+    sc = load_scenario().with_overrides(collision={"enabled": True, "body_in": args.body_in})
+    cleared = args.body_in == "cleared"
     opts = sc.data["lesion"]
     margin = (opts["cutter_radius_mm"] + opts["overcut_tolerance_mm"]) * 1e-3 + 2 * opts["voxel_mm"] * 1e-3
     lesions = []
@@ -63,13 +72,26 @@ def main() -> int:
                                                           voxel_mm=0.5)))
     head = ("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
             "collision-free cuttable | achieved | achieved / collision-free cuttable | bone cut [mm³] | "
-            "body penetration max [mm] | ticks | time [s] |")
+            "body penetration max [mm] | ticks | time [s] |" + (" cleared reach | waves | left: uncut lesion |"
+                                                                if cleared else ""))
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
     ratios, bone, pen = [], [], []
     for name, make in lesions:
         lesion = make()
         t0 = time.perf_counter()
+        extra = ""
+        if cleared:
+            from rcmsnake.planning.cleared_reach import cleared_reach
+            from rcmsnake.planning.freespace import CollisionSettings
+            from rcmsnake.planning.tip_workspace import ReachLimits
+
+            t1 = time.perf_counter()
+            cr = cleared_reach(CollisionSettings.from_scenario(sc), sc.sdm(), ReachLimits.from_scenario(sc),
+                               lesion, sc.hole(), 0, sc.settings.lesion.cutter_radius)
+            extra = (f" {pct(cr.fraction)} (rounds {list(cr.rounds)}, {'converged' if cr.converged else 'NOT converged'}, "
+                     f"{time.perf_counter() - t1:.0f} s) |")
+            t0 = time.perf_counter()
         try:
             res = run_sweep(sc, lesion, hole=0)
         except UnreachableError as err:
@@ -79,7 +101,7 @@ def main() -> int:
             why = ch.message or str(err).split(": ", 1)[-1]
             print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
                   f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
-                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |  ({why[:150]})", flush=True)
+                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})", flush=True)
             continue
         dt = time.perf_counter() - t0
         c = res.coverage
@@ -94,7 +116,9 @@ def main() -> int:
               f"{pct(b['collision_free_rigid_reachable_fraction'])} | "
               f"{pct(b['collision_free_cuttable_fraction'])} | {pct(c['achieved_fraction'])} | "
               f"{'—' if r is None else f'{r:.3f}'} | {b['bone_cut_mm3']:.1f} | "
-              f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |", flush=True)
+              f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |" + (
+                  f"{extra} {b['waves']['count']} ({b['waves']['stopped'][:60]}) | "
+                  f"{pct(b['left']['blocked_by_uncut_lesion']['fraction'])} |" if cleared else ""), flush=True)
     if ratios:
         print(f"\nachieved / collision-free cuttable: median {statistics.median(ratios):.3f}, "
               f"worst {min(ratios):.3f} over {len(ratios)} runs (target: median >= 0.95); "

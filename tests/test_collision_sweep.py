@@ -22,7 +22,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
 from shared_helpers import ball_lesion  # noqa: E402
 
-from rcmsnake.errors import InputError  # noqa: E402
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
@@ -135,13 +134,6 @@ def test_planned_configurations_are_the_collision_free_ones(swept):
     assert bone.model.cone <= bone.cup_limit + 1e-12
 
 
-def test_cleared_body_in_is_refused_before_any_work():
-    sc = load_scenario().with_overrides(collision={"enabled": True, "body_in": "cleared"})
-    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 4)], 1e-3)
-    with pytest.raises(InputError, match="body_in"):
-        run_sweep(sc, lesion, hole=0)
-
-
 def test_bad_collision_keys_get_one_line(tmp_path, capsys):
     mesh = Path(__file__).resolve().parents[1] / "examples" / "lesion_lobed.stl"
     bad = tmp_path / "bad.toml"
@@ -151,7 +143,7 @@ def test_bad_collision_keys_get_one_line(tmp_path, capsys):
     assert_clean_error(rc, err, "allow_bone_cut")
     assert not out.exists()
     cleared = tmp_path / "cleared.toml"
-    cleared.write_text('[collision]\nbody_in = "cleared"\n')
+    cleared.write_text('[collision]\nbody_in = "through"\n')
     rc, _, err = run_cli(["sweep", str(mesh), str(cleared), "--collision", "--out", str(out), "--quiet",
                           "--no-plots", "--no-viewer"], capsys)
     assert_clean_error(rc, err, "body_in")

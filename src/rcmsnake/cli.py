@@ -249,22 +249,27 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         overrides["lesion"] = keys
     if args.speed is not None:
         overrides["path"] = {"speed_mm_s": args.speed}
-    if args.collision:
+    if args.collision or args.free_space:  # --free-space implies --collision
         overrides["collision"] = {"enabled": True}
     if overrides:
         scenario = scenario.with_overrides(**overrides)
     require_outputs(plots=not args.no_plots, viewer=not args.no_viewer,
                     parts=("sweep", *_lesion_parts(args.lesion)), reporter=reporter)
     # checks before any work: a bad --out (or one holding an input) writes nothing
-    transform = [args.transform] if getattr(args, "transform", None) else []
+    others = [p for p in (getattr(args, "transform", None), args.free_space) if p]
     OutputDirectory(args.out, known=KNOWN_FILES, announce=False,
-                    inputs=[args.lesion, *transform, *(p for _, p in scenario_inputs(scenario))])
+                    inputs=[args.lesion, *others, *(p for _, p in scenario_inputs(scenario))])
     if hole != "auto":
         scenario.hole_table(hole)
     reporter.phase("reading", f"lesion {args.lesion}")
     lesion = _read_lesion(args, scenario, scenario.settings.lesion.sweep_margin)
+    free_space = _read_free_space(args, scenario) if args.free_space else None
+    if free_space is not None:
+        from .planning.freespace import check_same_grid
+
+        check_same_grid(lesion, free_space)  # another grid: one line, before any work
     result = sweep(scenario, lesion, hole=hole, out_dir=args.out, plots=not args.no_plots,
-                   viewer=not args.no_viewer, reporter=reporter)
+                   viewer=not args.no_viewer, reporter=reporter, free_space=free_space)
     if not args.quiet:
         print(sweep_summary(result))
         bone = collision_summary(result.coverage)
@@ -374,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--collision", action="store_true",
                      help="keep the shaft and the SDM body in free space, the cutter off bone "
                           "(collision.enabled)")
+    swp.add_argument("--free-space", metavar="MASK",
+                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
+                          "lesion's grid); implies --collision")
     swp.add_argument("--out", default="results-sweep", help="output directory (default: results-sweep)")
     swp.add_argument("--no-plots", action="store_true", help="skip the figures")
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")

@@ -40,7 +40,7 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
           out_dir: str | os.PathLike[str] | None = None, plots: bool = True, viewer: bool = True,
           progress: bool = False, plant: Plant | Callable[..., Plant] | None = None,
           sensors: Sequence[Sensor] | None = None, recorders: Sequence[Recorder] = (),
-          reporter: Reporter | None = None) -> SweepResult:
+          reporter: Reporter | None = None, free_space: Lesion | None = None) -> SweepResult:
     """Run the sweep job (:func:`~rcmsnake.simulation.sweep.run_sweep`; same arguments) and
     write its outputs (:data:`SWEEP_FILES` and ``viewer.html``) to ``out_dir``, whole or not
     at all (nothing is written without it).
@@ -51,15 +51,17 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
     reporter = _reporter(progress, reporter)
     if out_dir is None:
         return run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
-                         recorders=recorders, reporter=reporter)
+                         recorders=recorders, reporter=reporter, free_space=free_space)
     inputs: list[tuple[str, str | os.PathLike[str]]] = [*scenario_inputs(scenario), ("lesion", lesion.source)]
+    if free_space is not None:
+        inputs.append(("free space", free_space.source))
     outputs = OutputDirectory(out_dir, known=KNOWN_FILES, inputs=[p for _, p in inputs])
     require_outputs(plots=plots, viewer=viewer)  # before any work (silent: the CLI has said so)
     with outputs as tmp:
         log = SweepCsv(tmp / "trajectory.csv")  # every segment, with its phase and hole
         try:
             result = run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
-                               recorders=(log, *recorders), reporter=reporter)
+                               recorders=(log, *recorders), reporter=reporter, free_space=free_space)
         finally:
             log.finish()  # also when planning failed before the loop
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,

@@ -161,10 +161,12 @@ class CollisionSettings:
 class Cavity:
     """What the cutter has removed (``body_in = "cleared"``): the balls of ``radius`` [m]
     about the cut tip positions ``tips`` (N, 3) [m], world frame (N may be 0: nothing cut
-    yet). Immutable: a grown cavity is a new value (:meth:`grown`)."""
+    yet); with ``within_lesion``, only their part in the lesion (the cutter removes no bone:
+    the bound of cleared reach). Immutable: a grown cavity is a new value (:meth:`grown`)."""
 
     tips: np.ndarray
     radius: float
+    within_lesion: bool = False
 
     def __post_init__(self) -> None:
         tips = np.array(self.tips, dtype=float).reshape(-1, 3)
@@ -177,7 +179,8 @@ class Cavity:
 
     def grown(self, tips: np.ndarray) -> Cavity:
         """This cavity and the balls about ``tips`` (M, 3) [m] more."""
-        return Cavity(np.vstack((self.tips, np.asarray(tips, dtype=float).reshape(-1, 3))), self.radius)
+        return Cavity(np.vstack((self.tips, np.asarray(tips, dtype=float).reshape(-1, 3))), self.radius,
+                      self.within_lesion)
 
     def contains(self, points: np.ndarray, shrink: float = 0.0) -> np.ndarray:
         """Bool per world point (N, 3): within ``radius - shrink`` of a cut tip."""
@@ -292,8 +295,10 @@ class FreeSpace:
         self._to_index = np.linalg.inv(fine)
         self.shape = tuple(int(s) for s in shape)
         free = np.zeros(self.shape, dtype=bool)
-        if cavity is None:
-            self._paint(free, lesion.indices - lo, k)
+        self._paint(free, lesion.indices - lo, k)
+        in_lesion = free.copy() if cavity is not None and cavity.within_lesion else None
+        if cavity is not None:
+            free[:] = False
         if mask_idx is not None and len(mask_idx):
             self._paint(free, mask_idx - lo, k)
         centres = self._cell_centres()
@@ -311,7 +316,8 @@ class FreeSpace:
                 d, _ = cKDTree(tips).query(centres[near], distance_upper_bound=cavity.radius - half_diag)
                 cut = np.zeros(len(centres), dtype=bool)
                 cut[np.flatnonzero(near)[np.isfinite(d)]] = True
-                free |= cut.reshape(self.shape)
+                cut = cut.reshape(self.shape)
+                free |= cut if in_lesion is None else cut & in_lesion
         self.free = free
         h = float(self.cell.min())
         if free.all():

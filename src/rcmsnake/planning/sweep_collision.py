@@ -64,6 +64,10 @@ _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
 _TABLE_STRIDE = 16  # every 16th for the table of the admissible set
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
+CAVITY_CELL = 2.5e-4
+"""[m] The cell edge of F with a growing cavity: what the cavity's cells (whole cubes inside a
+cutter ball: half a diagonal, 0.22 mm) and the fixture's allowance (0.6 cell, 0.15 mm) take
+off the cutter's radius."""
 _BONES: dict[int, SweepBone] = {}
 
 
@@ -119,12 +123,14 @@ class SweepBone:
         self.body = BodyModel(sdm, settings.sdm_radius, nominal_length=settings.sdm_length)
         lo, hi = sdm.cable_range
         far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
+        if cavity is not None:
+            cell = min(cell, CAVITY_CELL)
         self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far, free_space=free_space,
                                cavity=cavity)
         self.free_space, self.cavity = free_space, cavity
         # Bone (for the cutter) is what is not free with the lesion free: the cavity's F.
         self.bone_space = self.space if cavity is None else FreeSpace(
-            settings, index, self.hole, lesion, cell=cell, reach=far, free_space=free_space)
+            settings, index, self.hole, lesion, reach=far, free_space=free_space)
         # The controller's distance (exact cup and channel, the field less its allowance).
         self.distance = FreeSpaceDistance(self.space, settings.shaft_radius)
         self.cup_limit = settings.cup_tilt_limit(index)
