@@ -72,8 +72,8 @@ def main() -> int:
                                                           voxel_mm=0.5)))
     head = ("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
             "collision-free cuttable | achieved | achieved / collision-free cuttable | bone cut [mm³] | "
-            "body penetration max [mm] | ticks | time [s] |" + (" cleared reach | waves | left: uncut lesion |"
-                                                                if cleared else ""))
+            "body penetration max [mm] | ticks | time [s] |"
+            + (" cleared reach | waves | left: uncut lesion |" if cleared else ""))
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
     ratios, bone, pen = [], [], []
@@ -89,7 +89,8 @@ def main() -> int:
             t1 = time.perf_counter()
             cr = cleared_reach(CollisionSettings.from_scenario(sc), sc.sdm(), ReachLimits.from_scenario(sc),
                                lesion, sc.hole(), 0, sc.settings.lesion.cutter_radius)
-            extra = (f" {pct(cr.fraction)} (rounds {list(cr.rounds)}, {'converged' if cr.converged else 'NOT converged'}, "
+            state = "converged" if cr.converged else "NOT converged"
+            extra = (f" {pct(cr.fraction)} (rounds {list(cr.rounds)}, {state}, "
                      f"{time.perf_counter() - t1:.0f} s) |")
             t0 = time.perf_counter()
         try:
@@ -101,7 +102,8 @@ def main() -> int:
             why = ch.message or str(err).split(": ", 1)[-1]
             print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
                   f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
-                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})", flush=True)
+                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})",
+                  flush=True)
             continue
         dt = time.perf_counter() - t0
         c = res.coverage
@@ -118,7 +120,8 @@ def main() -> int:
               f"{'—' if r is None else f'{r:.3f}'} | {b['bone_cut_mm3']:.1f} | "
               f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |" + (
                   f"{extra} {b['waves']['count']} ({b['waves']['stopped'][:60]}) | "
-                  f"{pct(b['left']['blocked_by_uncut_lesion']['fraction'])} |" if cleared else ""), flush=True)
+                  f"{pct(b['left']['blocked_by_uncut_lesion']['fraction'])} |" if cleared else ""),
+              flush=True)
     if ratios:
         print(f"\nachieved / collision-free cuttable: median {statistics.median(ratios):.3f}, "
               f"worst {min(ratios):.3f} over {len(ratios)} runs (target: median >= 0.95); "

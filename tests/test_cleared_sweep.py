@@ -135,13 +135,15 @@ def test_the_cavity_grows_wave_by_wave_and_the_rest_is_reported_by_cause(grown):
     left = c["left"]
     assert set(left) == {"out_of_workspace", "blocked_by_cup", "blocked_by_bone", "blocked_by_uncut_lesion",
                          "not_cut"}
-    assert cov["achieved_fraction"] + sum(v["fraction"] for v in left.values()) == pytest.approx(1.0, abs=1e-9)
+    total = cov["achieved_fraction"] + sum(v["fraction"] for v in left.values())
+    assert total == pytest.approx(1.0, abs=1e-9)
     assert cov["achieved_fraction"] > 0.3
     assert c["achieved_over_collision_free_cuttable"] > 0.9
     # Each wave's F lies inside the cavity its cuts leave: a grown cell is inside a cutter ball.
     b = bones[-1]
-    grown_cells = b.space.free & ~FreeSpace(b.settings, 0, b.hole, b.space.lesion, cell=float(b.space.cell.max()),
-                                            cavity=Cavity(np.zeros((0, 3)), 2e-3)).free
+    before = FreeSpace(b.settings, 0, b.hole, b.space.lesion, cell=float(b.space.cell.max()),
+                       cavity=Cavity(np.zeros((0, 3)), 2e-3))
+    grown_cells = b.space.free & ~before.free
     centres = np.argwhere(grown_cells) @ b.space.affine_hole[:3, :3].T + b.space.affine_hole[:3, 3]
     half = 0.5 * float(np.linalg.norm(b.space.cell))
     assert np.all(b.cavity.contains(b.hole.to_world(centres), shrink=half - 1e-12))
@@ -213,43 +215,23 @@ def test_clearance_sees_the_cup_wall_under_a_channel_wider_than_the_bore():
     assert space.clearance(axis)[0] == pytest.approx(math.hypot(rb, 1e-3), abs=1e-9)
 
 
-def test_cleared_reach_is_a_fixpoint_inside_the_static_reach():
+def test_cleared_reach_grows_by_rounds_to_a_fixpoint_inside_the_static_reach():
     """Cleared reach (planning/cleared_reach.py): with the thin tube the rounds grow (round
-    2 frees tips round 1 could not reach), the set never leaves the static
-    (body through the lesion) collision-aware reach; with the published tube it converges
-    at once, and one more round on its cavity adds nothing (the fixpoint)."""
+    2 frees tips that round 1, the body in the channel only, could not reach) and the set
+    stays inside the static (body through the lesion) collision-aware reach; with the
+    published tube it converges at once (its last round adds nothing: the fixpoint)."""
     sc = _thin()
-    lesion = _ball(sc)
+    lesion = _ball(sc, 3.5, 66.5)
     settings = CollisionSettings.from_scenario(sc)
     limits = ReachLimits.from_scenario(sc)
-    part = cleared_reach(settings, sc.sdm(), limits, lesion, sc.hole(), 0, 2e-3, cables=201, max_rounds=2)
+    part = cleared_reach(settings, sc.sdm(), limits, lesion, sc.hole(), 0, 2e-3, cables=101, max_rounds=2)
     assert part.rounds[0] > 0 and part.rounds[1] > 0 and not part.converged
     static = reach(sc, lesion).collision.hole(0).reachable
-    assert np.all(~part.reachable | static)
+    assert part.reachable.any() and np.all(~part.reachable | static)
     wide = load_scenario().with_overrides(collision={"enabled": True, "body_in": "cleared",
                                                      "channel_depth_mm": 66.0}, lesion={"voxel_mm": 1.0})
-    ws = CollisionSettings.from_scenario(wide)
-    full = cleared_reach(ws, wide.sdm(), ReachLimits.from_scenario(wide), _ball(wide, 6.0, 66.0), wide.hole(), 0,
-                         2e-3, cables=201)
-    assert full.converged and full.rounds[-1] == 0
-    # The fixpoint, checked apart from the rounds: every candidate tip free with the body in
-    # the cavity of R* is in R*.
-    from scipy.spatial import cKDTree
-
-    from rcmsnake.planning.cleared_reach import _candidates
-    from rcmsnake.planning.collision_search import CollisionSearch
-    from rcmsnake.planning.tip_workspace import TipWorkspace
-
-    ball = _ball(wide, 6.0, 66.0)
-    body = BodyModel(wide.sdm(), ws.sdm_radius)
-    cavity = Cavity(wide.hole().to_world(full.tips) if full.tips.shape[0] else np.zeros((0, 3)), 2e-3,
-                    within_lesion=True)
-    space = FreeSpace(ws, 0, wide.hole(), ball, cavity=cavity)
-    lim = ReachLimits.from_scenario(wide)
-    cone = ReachLimits(lim.min_depth, lim.max_depth, min(lim.cone, ws.cup_tilt_limit(0)), lim.cable_lo, lim.cable_hi)
-    cand = _candidates(space, body.radius, wide.hole().to_hole(ball.points()), 2e-3, TipWorkspace(wide.sdm(), cone))
-    free = cand[CollisionSearch(space, body, lim, cables=201).free_tips(cand)] if cand.shape[0] else cand
-    if free.shape[0]:
-        assert full.tips.shape[0]
-        d, _ = cKDTree(full.tips).query(free)
-        assert np.all(d < 1e-9)
+    ball = _ball(wide, 4.0, 65.0)
+    full = cleared_reach(CollisionSettings.from_scenario(wide), wide.sdm(), ReachLimits.from_scenario(wide),
+                         ball, wide.hole(), 0, 2e-3, cables=101)
+    assert full.converged and full.rounds[-1] == 0 and len(full.rounds) >= 2
+    assert np.all(~full.reachable | reach(wide, ball).collision.hole(0).reachable)

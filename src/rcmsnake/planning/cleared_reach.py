@@ -114,8 +114,8 @@ def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion:
     lo, hi = sdm.cable_range
     far = limits.max_depth + float(body.lengths(np.linspace(lo, hi, 201)).max()) + cutter_radius + 0.01
     local = hole.to_hole(lesion.points())
-    cup_limits = ReachLimits(limits.min_depth, limits.max_depth, min(limits.cone, settings.cup_tilt_limit(index)),
-                             limits.cable_lo, limits.cable_hi)
+    cone = min(limits.cone, settings.cup_tilt_limit(index))
+    cup_limits = ReachLimits(limits.min_depth, limits.max_depth, cone, limits.cable_lo, limits.cable_hi)
     ws = TipWorkspace(sdm, cup_limits)
     tips = np.zeros((0, 3))
     rounds: list[int] = []
@@ -123,7 +123,8 @@ def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion:
     for _ in range(max_rounds):
         cavity = Cavity(hole.to_world(tips) if tips.shape[0] else np.zeros((0, 3)), cutter_radius,
                         within_lesion=True)
-        space = FreeSpace(settings, index, hole, lesion, free_space=free_space, cell=cell, reach=far, cavity=cavity)
+        space = FreeSpace(settings, index, hole, lesion, free_space=free_space, cell=cell, reach=far,
+                          cavity=cavity)
         if space.channel_depth is None and free_space is None:  # the shaft cannot enter the bone
             converged = True
             rounds.append(0)

@@ -113,7 +113,8 @@ class SweepBone:
 
     def __init__(self, settings: CollisionSettings, index: int, model: ThroughHoleModel, lesion: Lesion,
                  field: Any, *, cutter_radius: float, inner: float, allow_bone_cut: bool = False,
-                 cell: float = 0.5e-3, free_space: Lesion | None = None, cavity: Cavity | None = None) -> None:
+                 cell: float = 0.5e-3, free_space: Lesion | None = None,
+                 cavity: Cavity | None = None) -> None:
         from ..control.fixtures.freespace import FreeSpaceDistance
 
         self.settings, self.index, self.model = settings, index, model
@@ -125,8 +126,8 @@ class SweepBone:
         far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
         if cavity is not None:
             cell = min(cell, CAVITY_CELL)
-        self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far, free_space=free_space,
-                               cavity=cavity)
+        self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far,
+                               free_space=free_space, cavity=cavity)
         self.free_space, self.cavity = free_space, cavity
         # Bone (for the cutter) is what is not free with the lesion free: the cavity's F.
         self.bone_space = self.space if cavity is None else FreeSpace(

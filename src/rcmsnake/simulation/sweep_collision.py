@@ -155,14 +155,14 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
 
         lesion_free = np.zeros(mask.shape, dtype=bool)
         static_of: dict[int, Any] = {}
-        for s, b in zip(segments, bones):
+        for b in bones:
             if b.index in static_of:
                 continue
             hook = b.model.cable_score
             try:
                 static = SweepBone(b.settings, b.index, b.model, b.space.lesion, b.field,
-                                   cutter_radius=b.cutter_radius, inner=b.inner, allow_bone_cut=b.allow_bone_cut,
-                                   free_space=b.free_space, cavity=None)
+                                   cutter_radius=b.cutter_radius, inner=b.inner,
+                                   allow_bone_cut=b.allow_bone_cut, free_space=b.free_space, cavity=None)
                 static.reach_without_bone = b.reach_without_bone
                 static_of[b.index] = static
                 lesion_free |= within(static.admissible_points(with_bone=True))
