@@ -235,3 +235,19 @@ def test_cleared_reach_grows_by_rounds_to_a_fixpoint_inside_the_static_reach():
                          ball, wide.hole(), 0, 2e-3, cables=101)
     assert full.converged and full.rounds[-1] == 0 and len(full.rounds) >= 2
     assert np.all(~full.reachable | reach(wide, ball).collision.hole(0).reachable)
+
+
+def test_component_reasons_are_measured_against_the_collision_free_cuttable(grown):
+    """A component's reason is given when it removed less than 90 % of its collision-free
+    cuttable volume (or the planner gave one): not against the tip-only cuttable, which
+    bone makes unreachable."""
+    _, _, res = grown
+    comps = [c for c in res.coverage["components"] if "collision_free_cuttable_ml" in c]
+    assert comps
+    for c in comps:
+        if c["reason"] is None:
+            assert c["achieved_ml"] >= 0.9 * c["collision_free_cuttable_ml"] - 1e-12
+        else:  # the planner's reasons ("hole N: ..."), or "not swept" only below 90 % of the free
+            assert c["reason"].startswith("hole ") or (
+                c["achieved_ml"] < 0.9 * c["collision_free_cuttable_ml"])
+        assert c["collision_free_cuttable_ml"] <= c["cuttable_ml"] + 1e-12

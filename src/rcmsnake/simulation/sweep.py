@@ -495,14 +495,15 @@ def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
     setup = sc.build()
     base = setup.controller
     posture = PostureTask()
-    fixtures = tuple(base.fixtures)
-    bone = bone_of(plan)
-    if bone is not None:
-        fixtures = (*fixtures, FreeSpaceFixture(bone.distance, setup.robot, bone.body,
-                                                shaft_radius=bone.shaft_radius))
-    controller = Controller(setup.robot, fixtures, dt=base.dt, weights=base.weights,
+    controller = Controller(setup.robot, base.fixtures, dt=base.dt, weights=base.weights,
                             max_tip_step=base.task.max_step, solver=base.solver_name,
                             max_backtracks=base.max_backtracks, tasks=(*base.tasks, posture))
+    bone = bone_of(plan)
+    if bone is not None:  # the plan's F (a wave's: the cavity so far), handed by the documented call
+        from ..control.controller import CABLE_GUARD
+
+        fixture = FreeSpaceFixture(bone.distance, setup.robot, bone.body, shaft_radius=bone.shaft_radius)
+        controller.update(fixtures=[*(f for f in controller.fixtures if f.name != CABLE_GUARD), fixture])
     run = build_run(sc, reference=plan.reference(posture, base.dt),
                     setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
     return sc, with_parts(run, plant=plant, sensors=sensors)

@@ -22,6 +22,14 @@ executed tick (:class:`BodyTicks`, a recorder):
   not removed); with ``collision_free_cuttable_fraction`` (within the cutter radius of the
   plan's admissible set with bone, sampled at half the voxel edge) and
   ``achieved_over_collision_free_cuttable``, the share of that volume removed.
+
+With ``body_in = "cleared"`` (the growing cavity, :mod:`.sweep_cavity`) each segment is a
+wave whose bone model's F is the cavity cut before it: the body check is against that F
+(inside the true cavity of every tick of the wave); bone (the cutter's contact, the bone
+cut) is measured against the static F of the hole (the lesion free); and between
+``blocked_by_bone`` and ``not_cut`` comes ``blocked_by_uncut_lesion``: collision-free
+cuttable with the body through uncut lesion (a static bone model of the hole, built for
+this), not by the growing cavity.
 """
 
 from __future__ import annotations
@@ -275,4 +283,6 @@ def collision_summary(coverage: dict[str, Any]) -> str | None:
             f"{100 * left['blocked_by_bone']['fraction']:.1f} % by bone, "
             + (f"{100 * left['blocked_by_uncut_lesion']['fraction']:.1f} % by uncut lesion (the body cannot "
                "follow the cutter), " if "blocked_by_uncut_lesion" in left else "")
-            + f"{100 * left['not_cut']['fraction']:.1f} % not cut")
+            + f"{100 * left['not_cut']['fraction']:.1f} % not cut"
+            + (f"\ngrowing cavity: {c['waves']['count']} wave(s), stopped: {c['waves']['stopped']}"
+               if "waves" in c else ""))

@@ -161,15 +161,16 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         if ach_k < _WARN_EFFICIENCY * ref_k or (free_cuttable is not None and reasons.get(k)
                                                  and ach_k < _WARN_EFFICIENCY * cut_k):
             reason = "; ".join(reasons.get(k, [])) or "not swept"
-        components.append(
-            {
-                "volume_ml": vol * vox * _ML,
-                "cuttable_ml": cut_k * vox * _ML,
-                "achieved_ml": ach_k * vox * _ML,
-                "hole_index": None if best is None else segments[best].plan.hole_index,
-                "reason": reason,
-            }
-        )
+        entry = {
+            "volume_ml": vol * vox * _ML,
+            "cuttable_ml": cut_k * vox * _ML,
+            "achieved_ml": ach_k * vox * _ML,
+            "hole_index": None if best is None else segments[best].plan.hole_index,
+            "reason": reason,
+        }
+        if free_cuttable is not None:  # what the reason is measured against
+            entry["collision_free_cuttable_ml"] = ref_k * vox * _ML
+        components.append(entry)
     for part in range(1, n_parts + 1):
         if part in with_adm:
             continue
