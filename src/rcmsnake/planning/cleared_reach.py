@@ -96,8 +96,9 @@ def _candidates(space: FreeSpace, r_tube: float, local: np.ndarray, radius: floa
 
 def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion: Lesion, hole, index: int,
                   cutter_radius: float, *, free_space: Lesion | None = None, cell: float = 0.5e-3,
-                  cables: int = 401, max_rounds: int = 40) -> ClearedReach:
-    """Cleared reach of ``lesion`` through hole ``index`` (frame ``hole``), see the module doc.
+                  cables: int = 401, max_rounds: int = 40, rigid: bool = False) -> ClearedReach:
+    """Cleared reach of ``lesion`` through hole ``index`` (frame ``hole``), see the module doc
+    (``rigid``: of the rigid tool, the SDM held straight, under the same rules).
 
     Raises:
         InputError: a bad value, a free-space mask on another grid.
@@ -116,7 +117,7 @@ def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion:
     local = hole.to_hole(lesion.points())
     cone = min(limits.cone, settings.cup_tilt_limit(index))
     cup_limits = ReachLimits(limits.min_depth, limits.max_depth, cone, limits.cable_lo, limits.cable_hi)
-    ws = TipWorkspace(sdm, cup_limits)
+    ws = TipWorkspace(sdm, cup_limits, rigid=bool(rigid))
     tips = np.zeros((0, 3))
     rounds: list[int] = []
     converged = False
@@ -133,7 +134,7 @@ def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion:
         if tips.shape[0] and cand.shape[0]:
             d, _ = cKDTree(tips).query(cand, distance_upper_bound=1e-9)
             cand = cand[~np.isfinite(d)]
-        search = CollisionSearch(space, body, limits, cables=cables)
+        search = CollisionSearch(space, body, limits, rigid=bool(rigid), cables=cables)
         new = cand[search.free_tips(cand)] if cand.shape[0] else cand
         rounds.append(int(new.shape[0]))
         if new.shape[0] == 0:

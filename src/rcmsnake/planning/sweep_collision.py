@@ -13,8 +13,8 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
 * **The clearance of a configuration** (:meth:`SweepBone.clearance`): the least, over the
   body's samples (kinematics/body.py: balls of the tube's radius on the constant-curvature
   backbone, the rim of its end) and the shaft's balls (every 1 mm from the cup's outer
-  face to the snake base), of the distance to bone (F's distance field) less the sample's
-  required clearance. ``>= 0``: shaft and body in F.
+  face to the snake base), of the distance to bone (the controller's, below) less the
+  sample's required clearance. ``>= 0``: shaft and body in F.
 * **The admissible cutter centres** (:meth:`SweepBone.margin`): the reach margin of the
   plan is cut by ``max over cables min(reach margin of the cable, clearance) - margin``
   (the planner's margin against the interpolation, ``BONE_MARGIN``), tabulated on the
@@ -30,6 +30,8 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
 * **Transits** stay where a collision-free configuration exists (:meth:`SweepBone.free`,
   the planner's ``free``); a component that no such transit reaches is left, blocked by
   bone.
+* **The cutter and bone** are measured against ``bone_space``: F with the lesion free
+  (with a cavity, the cutter still cuts uncut lesion; only the body may not pass it).
 
 * **The distance** is the controller's (:class:`~rcmsnake.control.fixtures.freespace.FreeSpaceDistance`:
   exact in the cup's wall and the channel, the field less its allowance elsewhere), so a
