@@ -234,7 +234,14 @@ def test_cleared_reach_grows_by_rounds_to_a_fixpoint_inside_the_static_reach():
     full = cleared_reach(CollisionSettings.from_scenario(wide), wide.sdm(), ReachLimits.from_scenario(wide),
                          ball, wide.hole(), 0, 2e-3, cables=101)
     assert full.converged and full.rounds[-1] == 0 and len(full.rounds) >= 2
-    assert np.all(~full.reachable | reach(wide, ball).collision.hole(0).reachable)
+    static_wide = reach(wide, ball).collision.hole(0)
+    assert np.all(~full.reachable | static_wide.reachable)
+    # The rigid tool (the SDM held straight) under the same rules: a fixpoint too, and inside
+    # its static reach.
+    rigid = cleared_reach(CollisionSettings.from_scenario(wide), wide.sdm(), ReachLimits.from_scenario(wide),
+                          ball, wide.hole(), 0, 2e-3, cables=101, rigid=True)
+    assert rigid.converged and rigid.rounds[-1] == 0
+    assert np.all(~rigid.reachable | static_wide.rigid_reachable)
 
 
 def test_component_reasons_are_measured_against_the_collision_free_cuttable(grown):

@@ -161,7 +161,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
         if ach_k < _WARN_EFFICIENCY * ref_k or (free_cuttable is not None and reasons.get(k)
                                                  and ach_k < _WARN_EFFICIENCY * cut_k):
             reason = "; ".join(reasons.get(k, [])) or "not swept"
-        entry = {
+        comp: dict[str, Any] = {
             "volume_ml": vol * vox * _ML,
             "cuttable_ml": cut_k * vox * _ML,
             "achieved_ml": ach_k * vox * _ML,
@@ -169,8 +169,8 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
             "reason": reason,
         }
         if free_cuttable is not None:  # what the reason is measured against
-            entry["collision_free_cuttable_ml"] = ref_k * vox * _ML
-        components.append(entry)
+            comp["collision_free_cuttable_ml"] = ref_k * vox * _ML
+        components.append(comp)
     for part in range(1, n_parts + 1):
         if part in with_adm:
             continue
