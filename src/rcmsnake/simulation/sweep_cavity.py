@@ -9,8 +9,8 @@ through one hole, cut outward from the channel's end:
    with the :class:`~rcmsnake.planning.freespace.Cavity` cut so far) for the lesion not yet
    removed: every waypoint's configuration keeps the shaft and the body in ``F_k``;
 2. it is executed closed loop, its controller holding the free-space fixture of ``F_k``
-   (a fixture is an immutable value: each wave's controller is built with the wave's
-   fixture, the grown F a new value), so the guarantee is the controller's: on every
+   (a fixture is an immutable value: each wave's controller is handed the wave's fixture
+   by ``Controller.update``, the grown F a new value), so the guarantee is the controller's: on every
    ok / scaled tick the body's samples keep clearance >= 0 in ``F_k``;
 3. the cavity grows by the cutter balls about the **true** tip of every cutting tick of
    the wave (thinned to one every ``THIN`` of path: dropping a ball only shrinks the
