@@ -282,7 +282,7 @@ def test_the_hole_ranking_executes_a_hole_only_when_its_lanes_could_beat_the_exe
 
     def run(fakes):
         executed.clear()
-        monkeypatch.setattr(sweep_job, "estimate_sweep", lambda sc, field, hole_index, speed: fakes[hole_index])
+        monkeypatch.setattr(sweep_job, "estimate_sweep", lambda sc, field, hole_index, speed, **_: fakes[hole_index])
         monkeypatch.setattr(sweep_job, "_planned", lambda field, plan: plan.swept)
         holes = [SimpleNamespace(arm_reachable=True, reachable=np.ones(1, dtype=bool)) for _ in fakes]
         report = SimpleNamespace(ranking=(0, 1, 2), holes=holes)
