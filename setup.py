@@ -1,5 +1,6 @@
 """Builds the optional compiled parts: the control step (rcmsnake.control._compiled) and the
-sweep planner's inner loops (rcmsnake.planning._sweep).
+sweep planner's inner loops (rcmsnake.planning._sweep) and collision-aware reach's search
+(rcmsnake.planning._collision).
 
 Everything else is configured in pyproject.toml. The extension is ``optional``: where it
 cannot be built (no C compiler), the package installs without it and the controller runs
@@ -35,6 +36,8 @@ setup(
         ),
         # The sweep planner's inner loops (each has its Python path too).
         Extension("rcmsnake.planning._sweep", ["src/rcmsnake/planning/_sweep.c"], optional=True),
+        # Collision-aware reach's search (collision_search.py keeps its Python path too).
+        Extension("rcmsnake.planning._collision", ["src/rcmsnake/planning/_collision.c"], optional=True),
     ],
     cmdclass={"build_ext": _BuildExt},
 )

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..kinematics.body import BodyModel
-from .collision_search import CollisionSearch
+from .collision_search import CollisionSearch, ShaftDirections
 from .freespace import CollisionSettings, FreeSpace
 from .lesion import Lesion
 from .reach import ReachLimits, TipWorkspace
@@ -209,8 +209,9 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
             continue
         masks = []
         tilt = 0.0
+        shafts = ShaftDirections.of(space, limits)  # one table for the SDM and the rigid tool
         for rigid in (False, True):
-            search = CollisionSearch(space, body, limits, rigid=rigid, cables=quick_cables)
+            search = CollisionSearch(space, body, limits, rigid=rigid, cables=quick_cables, shafts=shafts)
             tilt = search.psi_max if not rigid else tilt
             ws = cup_ws if not rigid else TipWorkspace(sdm, cup_limits, rigid=True)
             masks.append(_reach_mask(search, space, ws, local, cutter_radius) & cup_reach)

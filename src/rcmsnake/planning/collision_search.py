@@ -38,21 +38,91 @@ radius of a voxel no free tip reaches yet.
 
 from __future__ import annotations
 
+import importlib
 import math
-from typing import TYPE_CHECKING
+import os
+from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
+from ..errors import InputError
 from ..kinematics.body import BodyModel
 from .freespace import FreeSpace
 from .reach import ReachLimits, straight_cable
 
-if TYPE_CHECKING:  # pragma: no cover
-    pass
-
-__all__ = ["CollisionSearch"]
+__all__ = ["CollisionSearch", "ShaftDirections"]
 
 _SHAFT_SPACING = 1e-3  # [m] shaft balls: a 3 mm shaft's wall covered to 0.04 mm
+
+_built: ModuleType | None
+try:
+    _built = importlib.import_module("rcmsnake.planning._collision")
+except ImportError:  # built without a C compiler
+    _built = None
+
+kernel: ModuleType | None = _built if os.environ.get("RCMSNAKE_FAST", "1").strip() != "0" else None
+"""The compiled search (``_collision.c``, optional; ``RCMSNAKE_FAST=0`` switches it off, as
+for the sweep's kernels), read at each :meth:`CollisionSearch.free_tips` call; None: the
+Python path, which stays the reference."""
+
+
+@dataclass(frozen=True, eq=False)
+class ShaftDirections:
+    """The free shaft directions of one hole at the minimum depth: an explicit value that the
+    SDM's and the rigid tool's searches of a hole share (:meth:`of`).
+
+    Attributes:
+        table: (tilts, azimuths) bool, a direction near one whose shaft from the cup's
+            outer face to the minimum depth is free (grown by a grid step).
+        psi_step, az_step: The grid's steps [rad].
+        tilt_limit: Largest tilt [rad] at which such a shaft is free, plus a step (capped by
+            the cone and the bore's limit); 0 when none is.
+        key: What it was built from (the hole, face, minimum depth, cone, bore limit, shaft
+            radius and the field's shape), checked by the search that is given it.
+    """
+
+    table: np.ndarray
+    psi_step: float
+    az_step: float
+    tilt_limit: float
+    key: tuple[float, ...]
+
+    @staticmethod
+    def _key(space: FreeSpace, limits: ReachLimits) -> tuple[float, ...]:
+        s = space.settings
+        return (float(space.index), space.half_thickness, limits.min_depth, limits.cone,
+                s.cup_tilt_limit(space.index), s.shaft_radius, *map(float, space.shape))
+
+    @classmethod
+    def of(cls, space: FreeSpace, limits: ReachLimits, step: float = math.radians(0.1),
+           azimuths: int = 360) -> ShaftDirections:
+        """Largest tilt (on a ``step`` grid, plus a step) at which a shaft at the minimum
+        depth is free for some azimuth; deeper shafts have more balls, so no larger tilt."""
+        from scipy import ndimage
+
+        s = space.settings
+        face = space.half_thickness
+        top = min(limits.cone, s.cup_tilt_limit(space.index))
+        psis = np.arange(0.0, top + step, step)
+        az = np.linspace(0.0, 2 * math.pi, azimuths, endpoint=False)
+        depth = np.linspace(face, limits.min_depth, max(2, int(math.ceil(
+            (limits.min_depth - face) / _SHAFT_SPACING)) + 1))
+        ca, sa = np.cos(az), np.sin(az)
+        table = np.zeros((len(psis), azimuths), dtype=bool)
+        for i, psi in enumerate(psis):  # a tilt at a time: (azimuths, balls, 3), cache-sized
+            u = np.stack([math.sin(psi) * ca, math.sin(psi) * sa, np.full_like(az, math.cos(psi))], 1)
+            table[i] = np.all(space.clearance(depth[None, :, None] * u[:, None, :]) >= s.shaft_radius, axis=1)
+        free_rows = np.flatnonzero(table.any(axis=1))
+        best = float(psis[free_rows[-1]]) if len(free_rows) else -1.0
+        # The free shaft directions, grown by a grid step (azimuth wraps): a direction far from
+        # every free one on the grid is not free.
+        grown = ndimage.binary_dilation(np.concatenate([table[:, -1:], table, table[:, :1]], axis=1),
+                                        structure=np.ones((3, 3), dtype=bool))[:, 1:-1]
+        grown[0] = grown[: min(2, len(grown))].any(axis=0).any()  # psi = 0: one direction
+        grown.setflags(write=False)
+        return cls(grown, step, 2 * math.pi / azimuths, min(top, best + step) if best >= 0 else 0.0,
+                   cls._key(space, limits))
 
 
 class CollisionSearch:
@@ -66,11 +136,13 @@ class CollisionSearch:
         cables: Cable table size; cables_per_tip: most cables tried per tip.
         gamma_step: Largest move of a body point between gamma samples [m].
         max_gammas: Most gamma samples per cable.
+        shafts: The hole's free shaft directions (:meth:`ShaftDirections.of` of the same
+            space and limits; the SDM's and the rigid tool's searches share it); None: built.
     """
 
     def __init__(self, space: FreeSpace, body: BodyModel, limits: ReachLimits, *, rigid: bool = False,
                  cables: int = 201, cables_per_tip: int = 24, gamma_step: float = 0.25e-3,
-                 max_gammas: int = 32) -> None:
+                 max_gammas: int = 32, shafts: ShaftDirections | None = None) -> None:
         self.space, self.body, self.limits, self.rigid = space, body, limits, rigid
         s = space.settings
         self.shaft_radius = s.shaft_radius
@@ -95,42 +167,29 @@ class CollisionSearch:
         self.gamma_step = gamma_step
         self.max_gammas = max_gammas
         self.n_shaft = int(math.ceil((limits.max_depth - self.face) / _SHAFT_SPACING)) + 1
-        self.psi_max = min(limits.cone, self.cup_limit, self._shaft_tilt_limit())
-
-    # -- the shaft's tilt limit -------------------------------------------------------------
-    def _shaft_tilt_limit(self, step: float = math.radians(0.1), azimuths: int = 360) -> float:
-        """Largest tilt [rad] (on a ``step`` grid, plus a step) at which a shaft at the minimum
-        depth is free for some azimuth; deeper shafts have more balls, so no larger tilt."""
-        top = min(self.limits.cone, self.cup_limit)
-        psis = np.arange(0.0, top + step, step)
-        az = np.linspace(0.0, 2 * math.pi, azimuths, endpoint=False)
-        s = np.linspace(self.face, self.limits.min_depth, max(2, int(math.ceil(
-            (self.limits.min_depth - self.face) / _SHAFT_SPACING)) + 1))
-        from scipy import ndimage
-
-        best = -1.0
-        table = np.zeros((len(psis), azimuths), dtype=bool)
-        for i, psi in enumerate(psis):
-            sp, cp = math.sin(psi), math.cos(psi)
-            u = np.stack([sp * np.cos(az), sp * np.sin(az), np.full_like(az, cp)], 1)
-            c = self.space.clearance(s[None, :, None] * u[:, None, :])
-            table[i] = np.all(c >= self.shaft_radius, axis=1)
-            if table[i].any():
-                best = psi
-        # The free shaft directions, grown by a grid step (azimuth wraps): a direction far from
-        # every free one on the grid is not free.
-        grown = ndimage.binary_dilation(np.concatenate([table[:, -1:], table, table[:, :1]], axis=1),
-                                        structure=np.ones((3, 3), dtype=bool))[:, 1:-1]
-        grown[0] = grown[: min(2, len(grown))].any(axis=0).any()  # psi = 0: one direction
-        self._shaft_table, self._psi_step, self._az_step = grown, step, 2 * math.pi / azimuths
-        return min(top, best + step) if best >= 0 else 0.0
+        if shafts is None:
+            shafts = ShaftDirections.of(space, limits)
+        elif shafts.key != ShaftDirections._key(space, limits):
+            raise InputError("the shaft directions were built for another hole, free space or limits")
+        self.shafts = shafts
+        self.psi_max = min(limits.cone, self.cup_limit, shafts.tilt_limit)
+        # The kernel's inputs, built once (C-contiguous, typed).
+        balls = body.balls
+        first = [0, balls - 1, balls]
+        spread = list(range(2, balls - 1, 4))
+        rest = [i for i in range(self.body_points.shape[1]) if i not in first and i not in spread]
+        self._stages = (first, spread, rest)
+        self._order = np.array(first + spread + rest, dtype=np.int64)
+        self._shaft_frac = np.linspace(1.0, 0.0, self.n_shaft)
+        self._to_index = np.ascontiguousarray(np.linalg.inv(space.affine_hole)[:3], dtype=float)
 
     def _shaft_free_direction(self, u: np.ndarray) -> np.ndarray:
         """Bool per shaft direction (N, 3): near a direction whose shaft at the minimum depth is free."""
+        sh = self.shafts
         psi = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
-        i = np.minimum(np.rint(psi / self._psi_step).astype(np.intp), len(self._shaft_table) - 1)
-        j = np.rint(np.arctan2(u[:, 1], u[:, 0]) / self._az_step).astype(np.intp) % self._shaft_table.shape[1]
-        return self._shaft_table[i, j]
+        i = np.minimum(np.rint(psi / sh.psi_step).astype(np.intp), len(sh.table) - 1)
+        j = np.rint(np.arctan2(u[:, 1], u[:, 0]) / sh.az_step).astype(np.intp) % sh.table.shape[1]
+        return sh.table[i, j]
 
     # -- configurations ------------------------------------------------------------------
     def _families(self, q: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -206,15 +265,10 @@ class CollisionSearch:
         if len(d) == 0:
             return ok
         v = np.cross(u, e)
-        k = self.body_points.shape[1]
-        balls = self.body.balls
         # Stages: the snake base, the last ball and a rim point first (they fail most
         # often), then a spread of balls, then the rest; the shaft last.
-        first = [0, balls - 1, balls]
-        spread = list(range(2, balls - 1, 4))
-        rest = [i for i in range(k) if i not in first and i not in spread]
         live = np.arange(len(d))
-        for g in (first, spread, rest):
+        for g in self._stages:
             if len(live) == 0 or not g:
                 continue
             bp = self.body_points[cj[live]][:, g]
@@ -223,7 +277,7 @@ class CollisionSearch:
             good = np.all(self.space.clearance(pts) >= self.body_clearance[g][None, :], axis=1)
             ok[live[~good]] = False
             live = live[good]
-        frac = np.linspace(1.0, 0.0, self.n_shaft)
+        frac = self._shaft_frac
         for sl in (slice(0, None, 6), slice(None)):
             if len(live) == 0:
                 break
@@ -237,7 +291,32 @@ class CollisionSearch:
 
     def free_tips(self, q: np.ndarray, chunk: int = 2048, per_round: int = 8) -> np.ndarray:
         """Bool per hole-frame tip (N, 3): some configuration of the family puts the tip
-        there with the shaft and the body in F."""
+        there with the shaft and the body in F.
+
+        The compiled kernel (:data:`kernel`) tests the same configurations with the same
+        formulas, stopping at a tip's first free one; without it, :meth:`free_tips_python`.
+        """
+        q = np.ascontiguousarray(np.asarray(q, dtype=float).reshape(-1, 3))
+        k = kernel
+        if k is None:
+            return self.free_tips_python(q, chunk, per_round)
+        out = np.zeros(len(q), dtype=np.uint8)
+        sp = self.space
+        ch = math.nan if sp.channel_depth is None else float(sp.channel_depth)
+        lim = self.limits
+        k.free_tips(out, q, np.ascontiguousarray(self.tx, dtype=float), np.ascontiguousarray(self.tz, dtype=float),
+                    np.ascontiguousarray(self.body_points, dtype=float),
+                    np.ascontiguousarray(self.body_clearance, dtype=float), self._order, self._shaft_frac,
+                    np.ascontiguousarray(self.shafts.table, dtype=np.uint8),
+                    np.ascontiguousarray(sp.field, dtype=float), self._to_index,
+                    (lim.min_depth, lim.max_depth, self.psi_max, self.gamma_step, self.face, self.shaft_radius,
+                     ch, float(sp.channel_radius), self.shafts.psi_step, self.shafts.az_step),
+                    (int(self.cables_per_tip), int(self.max_gammas)))
+        return out.astype(bool)
+
+    def free_tips_python(self, q: np.ndarray, chunk: int = 2048, per_round: int = 8) -> np.ndarray:
+        """:meth:`free_tips` in numpy (the reference): each chunk's configurations in a
+        round-robin order per tip, tested ``per_round`` per tip at a time in stages."""
         q = np.asarray(q, dtype=float).reshape(-1, 3)
         out = np.zeros(len(q), dtype=bool)
         for start in range(0, len(q), chunk):
