@@ -16,13 +16,18 @@ from rcmsnake.cli import main
 from rcmsnake.errors import InputError, ScenarioError
 from rcmsnake.kinematics.body import BodyModel
 from rcmsnake.outputs.feedback import without_feedback
+from rcmsnake.planning import collision_search
 from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach
+from rcmsnake.planning.collision_search import ShaftDirections, field_clearance
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import Lesion, write_lesion_npz
 from rcmsnake.planning.reach import ReachLimits, reach
 from rcmsnake.scenario.schema import load_scenario
 
 HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips in the dense check
+KERNEL = collision_search.kernel
+needs_compiled = pytest.mark.skipif(KERNEL is None, reason="the compiled search is not built (no C compiler) "
+                                    "or is switched off (RCMSNAKE_FAST=0)")
 
 
 @pytest.fixture(scope="module")
@@ -190,6 +195,39 @@ def test_collision_free_search_against_a_dense_sampler(scenario):
         # set's boundary may differ (the dense sampler's surface points against the balls).
         assert abs(mine.mean() - theirs.mean()) <= 0.02, (rigid, mine.mean(), theirs.mean())
         assert np.count_nonzero(mine != theirs) <= 0.1 * n, (rigid, mine.mean(), theirs.mean())
+
+
+@needs_compiled
+def test_the_compiled_search_equals_the_python_path(scenario, monkeypatch):
+    """The kernel tests the Python path's configurations with its formulas: the same verdict
+    per tip (tips near the free set's boundary included: the dense check's tips, jittered by
+    2 mm, and tips out of the window or the cone), and the same clearance to rounding."""
+    lesion = ball_lesion(scenario.hole(), [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
+    fs, sdm, limits, settings, q = dense_check_tips(scenario, lesion, 80, seed=5)
+    rng = np.random.default_rng(8)
+    q = np.concatenate([q, q + rng.normal(scale=2e-3, size=q.shape),
+                        rng.uniform([-0.03, -0.03, -0.01], [0.03, 0.03, 0.1], (80, 3))])
+    body = BodyModel(sdm, settings.sdm_radius)
+    shafts = ShaftDirections.of(fs, limits)
+    for rigid in (False, True):
+        search = CollisionSearch(fs, body, limits, rigid=rigid, shafts=shafts)
+        fast = search.free_tips(q)
+        slow = search.free_tips_python(q)
+        assert 0.1 < slow.mean() < 0.9 or rigid
+        # Equal here; a tip whose clearance lies within rounding of its limit may flip elsewhere.
+        assert np.count_nonzero(fast != slow) <= 1, (rigid, np.flatnonzero(fast != slow))
+    # The clearance, inside and beyond the field's box, in the channel and the cup.
+    p = rng.uniform([-0.04, -0.04, -0.01], [0.04, 0.04, 0.11], (5000, 3))
+    np.testing.assert_allclose(field_clearance(fs, p.reshape(50, 100, 3)).reshape(-1), fs.clearance(p),
+                               rtol=0.0, atol=1e-12)
+    # Built once per hole and shared; another space's table is refused.
+    monkeypatch.setattr(collision_search, "kernel", None)
+    plain = ShaftDirections.of(fs, limits)
+    assert plain.tilt_limit == shafts.tilt_limit
+    assert np.count_nonzero(plain.table != shafts.table) <= 2  # rounding at a threshold, at most
+    other = FreeSpace(settings, 0, scenario.hole(), ball_lesion(scenario.hole(), [((0, 0, 60), 10)], 1e-3))
+    with pytest.raises(InputError, match="shaft directions were built for another"):
+        CollisionSearch(other, body, limits, shafts=shafts)
 
 
 # ------------------------------------------------------------------ the command

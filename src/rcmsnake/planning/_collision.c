@@ -22,6 +22,9 @@
  *   field (nx, ny, nz) the signed distance field; to_index (3, 4) hole frame -> field index;
  *   params (min_depth, max_depth, psi_max, gamma_step, face, shaft_radius, channel_depth
  *   (NaN: no channel), channel_radius, psi_step, az_step); counts (cables_per_tip, max_gammas).
+ *
+ * clearance(out, points, field, to_index, (channel_depth, channel_radius)) is the same
+ * FreeSpace.clearance on its own, for many points (the search's shaft directions).
  */
 
 #define PY_SSIZE_T_CLEAN
@@ -264,7 +267,48 @@ done:
     return result;
 }
 
+/* clearance(out, points, field, to_index, (channel_depth, channel_radius)): FreeSpace.clearance
+ * of hole-frame points (N, 3) into out (N,) (channel_depth NaN: no channel). */
+static PyObject *field_clearance(PyObject *self, PyObject *args) {
+    PyObject *obj[4];
+    double z_ch, r_ch;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOO(dd)", &obj[0], &obj[1], &obj[2], &obj[3], &z_ch, &r_ch)) return NULL;
+    static const char *names[4] = {"out", "points", "field", "to_index"};
+    Py_buffer v[4];
+    int got = 0;
+    PyObject *result = NULL;
+    for (; got < 4; got++)
+        if (get(obj[got], &v[got], "d", 8, got == 0, names[got]) < 0) goto done;
+    const Py_ssize_t n = v[0].len / 8;
+    if (v[1].len != 24 * n || v[2].ndim != 3 || v[3].len != 12 * 8 || v[2].shape[0] < 2 || v[2].shape[1] < 2
+        || v[2].shape[2] < 2) {
+        PyErr_SetString(PyExc_ValueError, "clearance: out (N,), points (N, 3), a 3-D field (>= 2 per axis), "
+                                          "to_index (3, 4)");
+        goto done;
+    }
+    Field f;
+    f.field = (const double *)v[2].buf;
+    for (int a = 0; a < 3; a++) f.n[a] = v[2].shape[a];
+    memcpy(f.m, v[3].buf, sizeof(f.m));
+    f.channel = !isnan(z_ch);
+    f.z_ch = z_ch;
+    f.r_ch = r_ch;
+    double *out = (double *)v[0].buf;
+    const double *p = (const double *)v[1].buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) out[i] = clearance(&f, p + 3 * i);
+    Py_END_ALLOW_THREADS
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"clearance", field_clearance, METH_VARARGS,
+     "clearance(out, points, field, to_index, (channel_depth, channel_radius)): FreeSpace.clearance"},
     {"free_tips", free_tips, METH_VARARGS,
      "free_tips(out, q, tx, tz, body, clearance, order, shaft_frac, table, field, to_index, params, counts)"},
     {NULL, NULL, 0, NULL},

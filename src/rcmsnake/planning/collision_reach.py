@@ -193,14 +193,21 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
     points = lesion.points()
     far = limits.max_depth + float(body.lengths(np.linspace(lo, hi, 201)).max()) + cutter_radius + 0.01
     results = []
+    workspaces: dict[tuple[float, bool], TipWorkspace] = {}  # per bore tilt limit (holes share it)
     for h in holes:
         local = h.hole.to_hole(points)
         space = FreeSpace(settings, h.index, h.hole, lesion, free_space=free_space, cell=cell, reach=far)
         cup_lim = settings.cup_tilt_limit(h.index)
         cup_limits = ReachLimits(limits.min_depth, limits.max_depth, min(limits.cone, cup_lim),
                                  limits.cable_lo, limits.cable_hi)
-        cup_ws = TipWorkspace(sdm, cup_limits)
-        cup_reach = cup_ws.within(local, cutter_radius) & h.reachable
+
+        def workspace(rigid: bool, cup_limits: ReachLimits = cup_limits) -> TipWorkspace:
+            key = (cup_limits.cone, rigid)
+            if key not in workspaces:
+                workspaces[key] = TipWorkspace(sdm, cup_limits, rigid=rigid)
+            return workspaces[key]
+
+        cup_reach = workspace(False).within(local, cutter_radius) & h.reachable
         empty = np.zeros(len(points), dtype=bool)
         if space.channel_depth is None and free_space is None:  # the shaft cannot enter the bone
             results.append(CollisionHoleReach(h.index, empty, empty, cup_reach, h.reachable,
@@ -210,11 +217,11 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
         masks = []
         tilt = 0.0
         shafts = ShaftDirections.of(space, limits)  # one table for the SDM and the rigid tool
+        cells = _TipCells.of(space, body.radius, local, cutter_radius)  # and one set of tip cells
         for rigid in (False, True):
             search = CollisionSearch(space, body, limits, rigid=rigid, cables=quick_cables, shafts=shafts)
             tilt = search.psi_max if not rigid else tilt
-            ws = cup_ws if not rigid else TipWorkspace(sdm, cup_limits, rigid=True)
-            masks.append(_reach_mask(search, space, ws, local, cutter_radius) & cup_reach)
+            masks.append(_reach_mask(search, cells, workspace(rigid), local, cutter_radius) & cup_reach)
         results.append(CollisionHoleReach(h.index, masks[0], masks[1], cup_reach, h.reachable,
                                           settings.epsilon(h.index), cup_lim, tilt, space.channel_depth,
                                           None, lesion.voxel_volume))
@@ -224,35 +231,54 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
     return CollisionReach(settings, tuple(results), usable, union, (float(err.min()), float(err.max())))
 
 
-def _reach_mask(search: CollisionSearch, space: FreeSpace, ws: TipWorkspace, local: np.ndarray,
+@dataclass(frozen=True, eq=False)
+class _TipCells:
+    """The candidate tip cells of one hole, for the SDM and the rigid tool alike: the field's
+    cells in F (within half a cell diagonal), within a tube radius of a point where a tube
+    ball fits (the last body ball lies one radius behind the tip) and within the cutter
+    radius of a lesion voxel. ``idx`` (N, 3) field indices, ``centres`` (N, 3) hole frame,
+    ``depth`` (N,) the field there (deepest in F first)."""
+
+    idx: np.ndarray
+    centres: np.ndarray
+    depth: np.ndarray
+    h: float
+
+    @classmethod
+    def of(cls, space: FreeSpace, tube_radius: float, local: np.ndarray, cutter_radius: float) -> _TipCells:
+        from scipy import ndimage
+        from scipy.spatial import cKDTree
+
+        h = float(np.max(space.cell))
+        slack = 0.5 * math.sqrt(3.0) * h
+        fits = space.field >= tube_radius - slack
+        near_fit = ndimage.distance_transform_edt(~fits, sampling=space.cell) <= tube_radius + slack
+        idx = np.argwhere(near_fit & (space.field >= -slack))
+        centres = idx @ space.affine_hole[:3, :3].T + space.affine_hole[:3, 3]
+        dist, _ = cKDTree(local).query(centres, distance_upper_bound=cutter_radius * (1 + 1e-9))
+        near = np.isfinite(dist)
+        idx, centres = idx[near], centres[near]
+        return cls(idx, centres, space.field[tuple(idx.T)], h)
+
+
+def _reach_mask(search: CollisionSearch, cells: _TipCells, ws: TipWorkspace, local: np.ndarray,
                 cutter_radius: float) -> np.ndarray:
     """Lesion voxels within the cutter radius of a collision-free tip cell centre.
 
-    Tip cells: in F, within the cutter radius of a lesion voxel, inside the tip set and
-    within a tube radius of a point where a tube ball fits (the last body ball lies one
-    radius behind the tip). Tested on every second cell per axis first, then the cells
-    near a free one that could still reach an unreached voxel.
+    Tip cells: ``cells`` inside the tip set ``ws``. Tested on every second cell per axis
+    first, then the cells near a free one that could still reach an unreached voxel.
     """
-    from scipy import ndimage
     from scipy.spatial import cKDTree
 
-    h = float(np.max(space.cell))
-    slack = 0.5 * math.sqrt(3.0) * h
-    r_t = search.body.radius
-    fits = space.field >= r_t - slack
-    near_fit = ndimage.distance_transform_edt(~fits, sampling=space.cell) <= r_t + slack
-    idx = np.argwhere(near_fit & (space.field >= -slack))
-    centres = idx @ space.affine_hole[:3, :3].T + space.affine_hole[:3, 3]
-    dist, _ = cKDTree(local).query(centres, distance_upper_bound=cutter_radius * (1 + 1e-9))
-    cand = np.isfinite(dist)
-    cand[cand] = ws.contains(centres[cand])
-    cand_idx = np.flatnonzero(cand)
+    h = cells.h
+    cand_idx = np.flatnonzero(ws.contains(cells.centres))
+    idx, centres = cells.idx, cells.centres
     found = np.zeros(len(centres), dtype=bool)
     coarse = np.all(idx[cand_idx] % 2 == 0, axis=1)
     # Coarse cells deepest in F first, in chunks; after each chunk the cells that can no
     # longer reach an unreached voxel are dropped.
     first = cand_idx[coarse]
-    first = first[np.argsort(-space.field[tuple(idx[first].T)], kind="stable")]
+    first = first[np.argsort(-cells.depth[first], kind="stable")]
     reached = np.zeros(len(local), dtype=bool)
     chunk = 2048
     while len(first):

@@ -51,7 +51,7 @@ from ..kinematics.body import BodyModel
 from .freespace import FreeSpace
 from .reach import ReachLimits, straight_cable
 
-__all__ = ["CollisionSearch", "ShaftDirections"]
+__all__ = ["CollisionSearch", "ShaftDirections", "field_clearance"]
 
 _SHAFT_SPACING = 1e-3  # [m] shaft balls: a 3 mm shaft's wall covered to 0.04 mm
 
@@ -65,6 +65,21 @@ kernel: ModuleType | None = _built if os.environ.get("RCMSNAKE_FAST", "1").strip
 """The compiled search (``_collision.c``, optional; ``RCMSNAKE_FAST=0`` switches it off, as
 for the sweep's kernels), read at each :meth:`CollisionSearch.free_tips` call; None: the
 Python path, which stays the reference."""
+
+
+def field_clearance(space: FreeSpace, points_hole: np.ndarray) -> np.ndarray:
+    """``space.clearance(points_hole)`` (..., 3) -> (...), by the compiled kernel when built
+    (the same interpolation, to rounding)."""
+    k = kernel
+    if k is None:
+        return space.clearance(points_hole)
+    p = np.ascontiguousarray(np.asarray(points_hole, dtype=float))
+    out = np.empty(p.shape[:-1])
+    ch = math.nan if space.channel_depth is None else float(space.channel_depth)
+    k.clearance(out.reshape(-1), p.reshape(-1, 3), np.ascontiguousarray(space.field, dtype=float),
+                np.ascontiguousarray(np.linalg.inv(space.affine_hole)[:3], dtype=float),
+                (ch, float(space.channel_radius)))
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,7 +127,8 @@ class ShaftDirections:
         table = np.zeros((len(psis), azimuths), dtype=bool)
         for i, psi in enumerate(psis):  # a tilt at a time: (azimuths, balls, 3), cache-sized
             u = np.stack([math.sin(psi) * ca, math.sin(psi) * sa, np.full_like(az, math.cos(psi))], 1)
-            table[i] = np.all(space.clearance(depth[None, :, None] * u[:, None, :]) >= s.shaft_radius, axis=1)
+            table[i] = np.all(field_clearance(space, depth[None, :, None] * u[:, None, :]) >= s.shaft_radius,
+                              axis=1)
         free_rows = np.flatnonzero(table.any(axis=1))
         best = float(psis[free_rows[-1]]) if len(free_rows) else -1.0
         # The free shaft directions, grown by a grid step (azimuth wraps): a direction far from
