@@ -16,16 +16,16 @@ from rcmsnake.cli import main
 from rcmsnake.errors import InputError, ScenarioError
 from rcmsnake.kinematics.body import BodyModel
 from rcmsnake.outputs.feedback import without_feedback
-from rcmsnake.planning import collision_search
+from rcmsnake.planning import collision_kernel
 from rcmsnake.planning.collision_reach import CollisionSearch, collision_reach
-from rcmsnake.planning.collision_search import ShaftDirections, field_clearance
+from rcmsnake.planning.collision_search import ShaftDirections
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import Lesion, write_lesion_npz
 from rcmsnake.planning.reach import ReachLimits, reach
 from rcmsnake.scenario.schema import load_scenario
 
 HEAVY = int(os.environ.get("RCMSNAKE_HEAVY", "0"))  # > 0: more tips in the dense check
-KERNEL = collision_search.kernel
+KERNEL = collision_kernel.kernel
 needs_compiled = pytest.mark.skipif(KERNEL is None, reason="the compiled search is not built (no C compiler) "
                                     "or is switched off (RCMSNAKE_FAST=0)")
 
@@ -218,10 +218,12 @@ def test_the_compiled_search_equals_the_python_path(scenario, monkeypatch):
         assert np.count_nonzero(fast != slow) <= 1, (rigid, np.flatnonzero(fast != slow))
     # The clearance, inside and beyond the field's box, in the channel and the cup.
     p = rng.uniform([-0.04, -0.04, -0.01], [0.04, 0.04, 0.11], (5000, 3))
-    np.testing.assert_allclose(field_clearance(fs, p.reshape(50, 100, 3)).reshape(-1), fs.clearance(p),
-                               rtol=0.0, atol=1e-12)
+    fast = fs.clearance(p.reshape(50, 100, 3))
+    monkeypatch.setattr(collision_kernel, "kernel", None)
+    assert fast.shape == (50, 100)
+    np.testing.assert_allclose(fast.reshape(-1), fs.clearance(p), rtol=0.0, atol=1e-12)
+    assert (fast < 0).any() and (fast > 0).any()  # bone and F
     # Built once per hole and shared; another space's table is refused.
-    monkeypatch.setattr(collision_search, "kernel", None)
     plain = ShaftDirections.of(fs, limits)
     assert plain.tilt_limit == shafts.tilt_limit
     assert np.count_nonzero(plain.table != shafts.table) <= 2  # rounding at a threshold, at most

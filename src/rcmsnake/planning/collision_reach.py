@@ -251,9 +251,19 @@ class _TipCells:
 
         h = float(np.max(space.cell))
         slack = 0.5 * math.sqrt(3.0) * h
-        fits = space.field >= tube_radius - slack
+        # Only the field's box around the lesion (padded by the cutter, a tube radius and a
+        # cell: every cell near the lesion sees every cell of the box its test needs) --
+        # a free-space mask can make the field far larger than the lesion.
+        inv = np.linalg.inv(space.affine_hole)
+        at = local @ inv[:3, :3].T + inv[:3, 3]
+        pad = np.ceil((cutter_radius + tube_radius + slack) / np.asarray(space.cell)).astype(np.intp) + 2
+        lo = np.maximum(np.floor(at.min(axis=0)).astype(np.intp) - pad, 0)
+        hi = np.minimum(np.ceil(at.max(axis=0)).astype(np.intp) + pad + 1, np.array(space.shape))
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        field = space.field[box]
+        fits = field >= tube_radius - slack
         near_fit = ndimage.distance_transform_edt(~fits, sampling=space.cell) <= tube_radius + slack
-        idx = np.argwhere(near_fit & (space.field >= -slack))
+        idx = np.argwhere(near_fit & (field >= -slack)) + lo
         centres = idx @ space.affine_hole[:3, :3].T + space.affine_hole[:3, 3]
         dist, _ = cKDTree(local).query(centres, distance_upper_bound=cutter_radius * (1 + 1e-9))
         near = np.isfinite(dist)

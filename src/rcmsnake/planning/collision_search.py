@@ -38,49 +38,20 @@ radius of a voxel no free tip reaches yet.
 
 from __future__ import annotations
 
-import importlib
 import math
-import os
 from dataclasses import dataclass
-from types import ModuleType
 
 import numpy as np
 
 from ..errors import InputError
 from ..kinematics.body import BodyModel
+from . import collision_kernel
 from .freespace import FreeSpace
 from .reach import ReachLimits, straight_cable
 
-__all__ = ["CollisionSearch", "ShaftDirections", "field_clearance"]
+__all__ = ["CollisionSearch", "ShaftDirections"]
 
 _SHAFT_SPACING = 1e-3  # [m] shaft balls: a 3 mm shaft's wall covered to 0.04 mm
-
-_built: ModuleType | None
-try:
-    _built = importlib.import_module("rcmsnake.planning._collision")
-except ImportError:  # built without a C compiler
-    _built = None
-
-kernel: ModuleType | None = _built if os.environ.get("RCMSNAKE_FAST", "1").strip() != "0" else None
-"""The compiled search (``_collision.c``, optional; ``RCMSNAKE_FAST=0`` switches it off, as
-for the sweep's kernels), read at each :meth:`CollisionSearch.free_tips` call; None: the
-Python path, which stays the reference."""
-
-
-def field_clearance(space: FreeSpace, points_hole: np.ndarray) -> np.ndarray:
-    """``space.clearance(points_hole)`` (..., 3) -> (...), by the compiled kernel when built
-    (the same interpolation, to rounding)."""
-    k = kernel
-    if k is None:
-        return space.clearance(points_hole)
-    p = np.ascontiguousarray(np.asarray(points_hole, dtype=float))
-    out = np.empty(p.shape[:-1])
-    ch = math.nan if space.channel_depth is None else float(space.channel_depth)
-    k.clearance(out.reshape(-1), p.reshape(-1, 3), np.ascontiguousarray(space.field, dtype=float),
-                np.ascontiguousarray(np.linalg.inv(space.affine_hole)[:3], dtype=float),
-                (ch, float(space.channel_radius)))
-    return out
-
 
 @dataclass(frozen=True, eq=False)
 class ShaftDirections:
@@ -127,8 +98,7 @@ class ShaftDirections:
         table = np.zeros((len(psis), azimuths), dtype=bool)
         for i, psi in enumerate(psis):  # a tilt at a time: (azimuths, balls, 3), cache-sized
             u = np.stack([math.sin(psi) * ca, math.sin(psi) * sa, np.full_like(az, math.cos(psi))], 1)
-            table[i] = np.all(field_clearance(space, depth[None, :, None] * u[:, None, :]) >= s.shaft_radius,
-                              axis=1)
+            table[i] = np.all(space.clearance(depth[None, :, None] * u[:, None, :]) >= s.shaft_radius, axis=1)
         free_rows = np.flatnonzero(table.any(axis=1))
         best = float(psis[free_rows[-1]]) if len(free_rows) else -1.0
         # The free shaft directions, grown by a grid step (azimuth wraps): a direction far from
@@ -309,11 +279,12 @@ class CollisionSearch:
         """Bool per hole-frame tip (N, 3): some configuration of the family puts the tip
         there with the shaft and the body in F.
 
-        The compiled kernel (:data:`kernel`) tests the same configurations with the same
-        formulas, stopping at a tip's first free one; without it, :meth:`free_tips_python`.
+        The compiled kernel (:data:`~rcmsnake.planning.collision_kernel.kernel`) tests the
+        same configurations with the same formulas, stopping at a tip's first free one;
+        without it, :meth:`free_tips_python`.
         """
         q = np.ascontiguousarray(np.asarray(q, dtype=float).reshape(-1, 3))
-        k = kernel
+        k = collision_kernel.kernel
         if k is None:
             return self.free_tips_python(q, chunk, per_round)
         out = np.zeros(len(q), dtype=np.uint8)

@@ -332,6 +332,12 @@ class FreeSpace:
     def clearance(self, points_hole: np.ndarray) -> np.ndarray:
         """Signed distance [m] of hole-frame points (..., 3) to bone: > 0 in F. Beyond the
         field's box only the channel is free."""
+        from . import collision_kernel  # the compiled path (the same formulas, to rounding)
+
+        fast = collision_kernel.clearance(self.field, self._to_index, self.channel_depth, self.channel_radius,
+                                          points_hole)
+        if fast is not None:
+            return fast
         p = np.asarray(points_hole, dtype=float)
         shape = p.shape[:-1]
         p = p.reshape(-1, 3)
