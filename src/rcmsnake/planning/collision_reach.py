@@ -178,7 +178,7 @@ def _cause_json(causes: dict[str, np.ndarray], voxel_volume: float) -> dict[str,
 # ------------------------------------------------------------------------------ the job
 def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, lesion: Lesion,
                     holes: list[HoleReach], cutter_radius: float, *, free_space: Lesion | None = None,
-                    cell: float = 0.5e-3, quick_cables: int = 401) -> CollisionReach:
+                    cell: float = 0.5e-3) -> CollisionReach:
     """Collision-aware reach of ``lesion`` through each of ``holes`` (their tip-only
     results, from :func:`~rcmsnake.planning.reach.reach`).
 
@@ -219,7 +219,7 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
         shafts = ShaftDirections.of(space, limits)  # one table for the SDM and the rigid tool
         cells = _TipCells.of(space, body.radius, local, cutter_radius)  # and one set of tip cells
         for rigid in (False, True):
-            search = CollisionSearch(space, body, limits, rigid=rigid, cables=quick_cables, shafts=shafts)
+            search = CollisionSearch(space, body, limits, rigid=rigid, shafts=shafts)  # its defaults
             tilt = search.psi_max if not rigid else tilt
             masks.append(_reach_mask(search, cells, workspace(rigid), local, cutter_radius) & cup_reach)
         results.append(CollisionHoleReach(h.index, masks[0], masks[1], cup_reach, h.reachable,

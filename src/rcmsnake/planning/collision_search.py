@@ -25,7 +25,7 @@ cell centre within the cutter radius of a lesion voxel, in F, and inside the tip
 cup allows (:class:`~rcmsnake.planning.reach.TipWorkspace` with the cone cut to the bore's
 tilt limit). For each, the cables of a fine table (401, the straight one among them) whose
 depth lies in the window and whose ``beta`` lets some ``gamma`` meet the tilt limit are
-taken (at most ``cables_per_tip`` of them, evenly spread), each with the gamma interval
+taken (at most ``cables_per_tip`` = 64 of them, evenly spread), each with the gamma interval
 sampled so that no body point moves more than ``gamma_step`` [m] between samples. A
 configuration is collision-free when every shaft ball (from the cup's outer face to the
 snake base) and every body sample (kinematics/body.py) keeps its clearance in F's distance
@@ -34,6 +34,13 @@ which any shaft at the minimum depth is free (found on a 0.1 deg grid, plus one 
 beyond it no configuration is free, so the search does not sample there. Cells are tested
 coarse first (every second cell per axis), then only those still needed: within the cutter
 radius of a voxel no free tip reaches yet.
+
+**Compiled.** :meth:`CollisionSearch.free_tips` runs the kernel of
+:mod:`~rcmsnake.planning.collision_kernel` (``_collision.c``) when it is built: the same
+configurations by the same formulas, tip by tip, stopping at a tip's first free
+configuration and at a configuration's first sample short of its clearance. The numpy path
+(:meth:`CollisionSearch.free_tips_python`, vectorised in stages over many configurations)
+stays the reference.
 """
 
 from __future__ import annotations
@@ -119,7 +126,9 @@ class CollisionSearch:
         body: The SDM's body model.
         limits: Insertion window, cone, cable range.
         rigid: The rigid tool (the SDM held straight).
-        cables: Cable table size; cables_per_tip: most cables tried per tip.
+        cables: Cable table size; cables_per_tip: most cables tried per tip (the defaults
+            are reach's: against a search 10x denser in cables and gamma, they miss 0.3 % of
+            the free tips near a lesion, 24 of 401 missed 0.65 %, 24 of 201 0.9 %).
         gamma_step: Largest move of a body point between gamma samples [m].
         max_gammas: Most gamma samples per cable.
         shafts: The hole's free shaft directions (:meth:`ShaftDirections.of` of the same
@@ -127,7 +136,7 @@ class CollisionSearch:
     """
 
     def __init__(self, space: FreeSpace, body: BodyModel, limits: ReachLimits, *, rigid: bool = False,
-                 cables: int = 201, cables_per_tip: int = 24, gamma_step: float = 0.25e-3,
+                 cables: int = 401, cables_per_tip: int = 64, gamma_step: float = 0.25e-3,
                  max_gammas: int = 32, shafts: ShaftDirections | None = None) -> None:
         self.space, self.body, self.limits, self.rigid = space, body, limits, rigid
         s = space.settings
