@@ -3,6 +3,7 @@ baselines table of the README.
 
     .venv/bin/python benchmarks/bench_collision_sweep.py                  # example + every class
     .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,blob --no-example
+    .venv/bin/python benchmarks/bench_collision_sweep.py --reach-only    # the reach columns alone
 
 Every lesion goes through hole 0 of the default scenario with ``[collision] enabled``
 (``body_in = "lesion"``, the bone not to be cut): the channel is drilled along hole 0's
@@ -50,6 +51,8 @@ def main() -> int:
     parser.add_argument("--classes", help=f"comma-separated, of {', '.join(LESION_CLASSES)}")
     parser.add_argument("--no-example", action="store_true", help="skip the example lesion")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--reach-only", action="store_true",
+                        help="only the reach columns (tip-only, collision-aware SDM and rigid), no sweep")
     args = parser.parse_args()
     names = args.classes.split(",") if args.classes else list(LESION_CLASSES)
     sc = load_scenario().with_overrides(collision={"enabled": True})
@@ -61,6 +64,19 @@ def main() -> int:
     for name in names:
         lesions.append((name, lambda n=name: class_lesion(n, sc.hole(), seed=args.seed, scale=SCALES[n],
                                                           voxel_mm=0.5)))
+    if args.reach_only:
+        print("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
+              "time [s] |")
+        print("|---|---|---|---|---|---|", flush=True)
+        for name, make in lesions:
+            lesion = make()
+            t0 = time.perf_counter()
+            rep = reach(sc, lesion)
+            h, ch = rep.holes[0], rep.collision.hole(0)
+            print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
+                  f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
+                  f"{time.perf_counter() - t0:.1f} |", flush=True)
+        return 0
     head = ("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
             "collision-free cuttable | achieved | achieved / collision-free cuttable | bone cut [mm³] | "
             "body penetration max [mm] | ticks | time [s] |")

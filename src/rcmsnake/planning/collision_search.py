@@ -300,13 +300,13 @@ class CollisionSearch:
         sp = self.space
         ch = math.nan if sp.channel_depth is None else float(sp.channel_depth)
         lim = self.limits
-        k.free_tips(out, q, np.ascontiguousarray(self.tx, dtype=float), np.ascontiguousarray(self.tz, dtype=float),
-                    np.ascontiguousarray(self.body_points, dtype=float),
-                    np.ascontiguousarray(self.body_clearance, dtype=float), self._order, self._shaft_frac,
-                    np.ascontiguousarray(self.shafts.table, dtype=np.uint8),
-                    np.ascontiguousarray(sp.field, dtype=float), self._to_index,
-                    (lim.min_depth, lim.max_depth, self.psi_max, self.gamma_step, self.face, self.shaft_radius,
-                     ch, float(sp.channel_radius), self.shafts.psi_step, self.shafts.az_step),
+        c = np.ascontiguousarray
+        k.free_tips(out, q, c(self.tx, dtype=float), c(self.tz, dtype=float),
+                    c(self.body_points, dtype=float), c(self.body_clearance, dtype=float), self._order, self._shaft_frac,
+                    c(self.shafts.table, dtype=np.uint8), c(sp.field, dtype=float), self._to_index,
+                    (lim.min_depth, lim.max_depth, self.psi_max, self.gamma_step, self.face,
+                     self.shaft_radius, ch, float(sp.channel_radius), self.shafts.psi_step,
+                     self.shafts.az_step),
                     (int(self.cables_per_tip), int(self.max_gammas)))
         return out.astype(bool)
 
