@@ -302,7 +302,8 @@ class CollisionSearch:
         lim = self.limits
         c = np.ascontiguousarray
         k.free_tips(out, q, c(self.tx, dtype=float), c(self.tz, dtype=float),
-                    c(self.body_points, dtype=float), c(self.body_clearance, dtype=float), self._order, self._shaft_frac,
+                    c(self.body_points, dtype=float), c(self.body_clearance, dtype=float),
+                    self._order, self._shaft_frac,
                     c(self.shafts.table, dtype=np.uint8), c(sp.field, dtype=float), self._to_index,
                     (lim.min_depth, lim.max_depth, self.psi_max, self.gamma_step, self.face,
                      self.shaft_radius, ch, float(sp.channel_radius), self.shafts.psi_step,
