@@ -180,6 +180,7 @@ static int tip_free(const Field *f, const Params *pr, const double *qv, const do
             }
             /* Shaft directions not free at the minimum depth are dropped. */
             const double psi = acos(clip(u[2], -1.0, 1.0));
+            if (!isfinite(psi)) continue;
             Py_ssize_t ti = (Py_ssize_t)rint(psi / pr->psi_step);
             if (ti > np_ - 1) ti = np_ - 1;
             Py_ssize_t tj = (Py_ssize_t)rint(atan2(u[1], u[0]) / pr->az_step) % na;
@@ -195,8 +196,8 @@ static int get(PyObject *obj, Py_buffer *view, const char *fmt, Py_ssize_t items
                const char *name) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
-    if (view->itemsize != itemsize || view->format == NULL || strchr(fmt, view->format[0]) == NULL
-        || view->format[1] != '\0') {
+    if (view->itemsize != itemsize || view->format == NULL || view->format[0] == '\0'
+        || strchr(fmt, view->format[0]) == NULL || view->format[1] != '\0') {
         PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous array of format %s", name, fmt);
         PyBuffer_Release(view);
         return -1;
