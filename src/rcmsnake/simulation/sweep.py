@@ -100,6 +100,11 @@ class SweepResult:
             array: the segment's hole) and ``cut`` (bool array: the cutter was on).
         tip_errors: Every tick's tip error [m]; times: every tick's time [s] (all segments).
         out_dir: Where the outputs went (None if not written).
+        component: Every lesion voxel's part (grid shape, int16): ``k`` is
+            ``coverage["components"][k - 1]``, 0 outside the lesion (None: a result from
+            before parts were labelled).
+        segment: The segment whose true tip cut each voxel first (grid shape, int8): ``k``
+            is ``coverage["holes_used"][k - 1]``, 0 never cut (None: as ``component``).
     """
 
     coverage: dict[str, Any]
@@ -116,6 +121,8 @@ class SweepResult:
     tip_errors: np.ndarray
     times: np.ndarray
     out_dir: Path | None = None
+    component: np.ndarray | None = None
+    segment: np.ndarray | None = None
 
 
 class _PhaseOf:
@@ -252,8 +259,9 @@ class SweepCsv:
                 self._fh.close()
 
 
-def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
-    """(hole index or "auto", the reach report): the hole exists and is usable.
+def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str, field: LesionField | None = None):
+    """(hole index or "auto", the reach report): the hole exists and is usable (``field``:
+    the lesion's signed distance field, if the caller has it).
 
     Raises:
         ScenarioError: no such hole, or the arm cannot use it.
@@ -263,7 +271,7 @@ def select_hole(scenario: Scenario, lesion: Lesion, hole: int | str):
 
     if hole != "auto":
         scenario.hole_table(hole)  # raises for a hole that does not exist
-    report = reach(scenario, lesion)
+    report = reach(scenario, lesion, lesion_field=field)
     if hole == "auto":
         return "auto", report
     index = int(hole)
@@ -394,8 +402,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     """
     check_sweep_settings(scenario)  # [collision] a sweep cannot plan with: refused first
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {scenario.hole_count} hole(s)")
-    which, report = select_hole(scenario, lesion, hole)
-    field = LesionField.of(lesion)  # reach computed it
+    field = LesionField.of(lesion)  # one value for reach and every plan
+    which, report = select_hole(scenario, lesion, hole, field)
     reporter.phase("planning", "through " + ("the usable holes" if which == "auto" else f"hole {which}"))
     plans = plan_holes(scenario, lesion, field, which, report, speed=speed)
     reporter.phase("settling", "onto each plan's start")
@@ -445,7 +453,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                 for s, p in zip(segments, plans)]
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
-                       log.arrays(), errors, times)
+                       log.arrays(), errors, times, component=rep.component,
+                       segment=rep.segment)
 
 
 def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
