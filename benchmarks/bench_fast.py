@@ -12,7 +12,11 @@ Run: ``python benchmarks/bench_fast.py`` (``--quick`` for a short run; the peer 
 3. the marginal simulated tick of ``rcmsnake simulate --no-viewer`` measured from outside:
    the wall time of two CLI runs of different length (``--speed``), ``(T2 - T1) / (N2 - N1)``, for
    both paths, and the start-up: the wall time of a run of a dozen ticks (``--speed 1000``);
-4. the wall time of a 10^5-tick ``rcmsnake simulate`` (compiled, with and without figures).
+4. the wall time of a 10^5-tick ``rcmsnake simulate`` (compiled, with and without figures);
+5. with ``--baseline SRC`` (the ``src`` folder of another checkout, its extension built in
+   place, e.g. a worktree of an older commit): that code's compiled step, measured in child
+   processes interleaved with this code's rounds, and the start-up of both -- the wall time
+   of ``python -c "import rcmsnake..."`` up to the first compiled step, in fresh processes.
 
 The machine is shared: steps and ticks are measured in interleaved rounds, each figure
 is the least-disturbed round's (lowest median, lowest wall time), and the ratios are
@@ -52,6 +56,45 @@ def _step_times(setup, targets, state0) -> np.ndarray:
         out[k] = time.perf_counter() - t0
         state = result.state
     return out
+
+
+# ------------------------------------------------------------------ another checkout
+_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from rcmsnake.control import compiled
+from rcmsnake.planning.paths import Reference
+from rcmsnake.scenario.schema import load_scenario
+setup = load_scenario().build()
+ctl = setup.controller
+state = setup.robot.state(setup.q0)
+state = ctl.step(state, setup.path_world[0]).state
+startup = time.perf_counter() - t0
+n = int(sys.argv[1])
+ref = Reference(setup.path_world, setup.speed)
+targets = [ref.at((k + 1) * ctl.dt) for k in range(n)]
+for _ in range(200):
+    state = ctl.step(state, setup.path_world[0]).state
+out = []
+for target in targets:
+    t = time.perf_counter()
+    result = ctl.step(state, target)
+    out.append(time.perf_counter() - t)
+    state = result.state
+print(json.dumps({"startup": startup, "fast_path": ctl.fast_path, "times": out if n else []}))
+"""
+
+
+def _child(src: str | None, n: int) -> dict:
+    """Start-up [s] and n step times [s] of the code under ``src`` (None: this code), in a
+    fresh process."""
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
+    run = subprocess.run([sys.executable, "-c", _CHILD, str(n)], check=True, env=env,
+                         capture_output=True, text=True)
+    return json.loads(run.stdout)
 
 
 # ---------------------------------------------------------------------- the peer
@@ -176,6 +219,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3)")
+    parser.add_argument("--baseline", metavar="SRC", default=None,
+                        help="the src folder of another checkout (extension built in place) to "
+                             "measure in the same run")
+    parser.add_argument("--steps-only", action="store_true",
+                        help="only the step timings (and --baseline's), not the CLI runs")
     args = parser.parse_args()
     n = 400 if args.quick else 2000
     rounds = args.rounds or (2 if args.quick else 3)
@@ -196,12 +244,20 @@ def main() -> None:
               f"chain to {peer.fk_error:.1e} m")
 
     best: dict[str, np.ndarray] = {}
+    startups: dict[str, float] = {}
+    names = ("compiled", "python", "pink") + (("baseline",) if args.baseline else ())
     for _ in range(rounds):
-        for name in ("compiled", "python", "pink"):
+        for name in names:
             if name == "pink":
                 if peer is None:
                     continue
                 times = peer.tick_times(n)
+            elif name == "baseline":
+                child = _child(args.baseline, n)
+                times = np.array(child["times"])
+                for key, src in (("baseline", args.baseline), ("this code", None)):
+                    t = child["startup"] if key == "baseline" else _child(src, 0)["startup"]
+                    startups[key] = min(startups.get(key, math.inf), t)
             else:
                 compiled.set_enabled(name == "compiled")
                 times = _step_times(setup, targets, state0)
@@ -216,12 +272,20 @@ def main() -> None:
     print(f"\n{'per step / tick':<40} {'median [us]':>12} {'p95 [us]':>10}")
     rows = [("Controller.step, compiled", "compiled"), ("Controller.step, Python path", "python"),
             ("pink peer tick (6-DoF RCM, DAQP)", "pink")]
+    if args.baseline:
+        rows.append(("Controller.step, compiled, --baseline", "baseline"))
     for label, key in rows:
         if key in best:
             med, p95 = stats(key)
             print(f"{label:<40} {med:>12.1f} {p95:>10.1f}")
         else:
             print(f"{label:<40}   not installed: pip install -e '.[bench]'")
+    if args.baseline:
+        print(f"\nstart-up (import, default scenario, first step; fresh process, best of {rounds}): "
+              f"this code {startups['this code']:.2f} s, --baseline {startups['baseline']:.2f} s "
+              f"({startups['this code'] - startups['baseline']:+.2f} s)")
+    if args.steps_only:
+        return
 
     # marginal simulated tick, from outside
     length_mm = ref.length * 1e3

@@ -1,36 +1,33 @@
-"""The compiled step against the review of issue 18 (findings 10-14) and the bit-identity
-of issue 19 (item 6): each finding's regression test.
+"""The compiled step at its edges: inputs it cannot read natively, threads, copies of its
+states, large polygons, whole episodes on both SDM models.
 
-- 10: arrays the kernel cannot read as native C doubles go to the Python path;
-- 11: two threads on one controller in DAQP's Python-API mode get the serial results;
-- 12: every daqp release not listed is probed once per install in a child interpreter,
-  found robustly, the verdict cached; no interpreter, no probe and the Python API;
-- 14: hand-made kernels and crafted states raise or fall back instead of crashing; a
-  2000-sided polygon packs with the same formula codes as a small one would get.
-
-Tests of the Python path's side of these (immutable values, lazy problems, pickling) are
-in ``tests/test_guarantees.py``.
+Agreement with the Python path is exact here too: both paths run the same kernels
+(:mod:`rcmsnake.control.kernel`); an input the compiled step does not read natively is
+handed to the Python path, which gives the same result.
 """
 
 from __future__ import annotations
 
+import copy
+import pickle
 import sys
 import threading
 
 import numpy as np
 import pytest
 
-from rcmsnake.control import compiled
-from rcmsnake.control.compiled import CompiledStepResult, KernelState
+from rcmsnake.control import compiled, kernel
+from rcmsnake.control.compiled import CompiledStepResult
 from rcmsnake.control.controller import Controller
 from rcmsnake.control.fixtures import JointPositionLimits, JointVelocityLimits, VirtualRCM
-from rcmsnake.kinematics.arm import UR5
-from rcmsnake.kinematics.robot import CoupledRobot
+from rcmsnake.kinematics.robot import CoupledRobot, RobotState
 from rcmsnake.kinematics.sdm import ConstantCurvatureSDM, SDMModel
 from rcmsnake.planning.paths import Reference
 
 pytestmark = pytest.mark.skipif(not (compiled.available() and compiled.enabled()),
                                 reason="the compiled step is not built or switched off")
+
+STATE_FIELDS = ("q", "tip", "axis", "axis_point", "snake_base", "tip_jacobian", "arm_jacobian")
 
 
 def _settled(setup, ctl, steps=120):
@@ -76,27 +73,37 @@ def test_arrays_the_kernel_cannot_read_natively_give_the_right_step(setup, make_
         np.testing.assert_allclose(res.state.tip, ref.state.tip, rtol=0, atol=1e-15)
 
 
-def test_clip_geometry_and_state_function_read_byte_order(setup):
-    x = np.array([0.1, -0.2, 0.3])
-    lo, hi = np.full(3, -0.15), np.full(3, 0.25)
-    for name, arr in _layouts(x).items():
-        np.testing.assert_array_equal(compiled.clip(arr, lo, hi), np.clip(x, lo, hi), err_msg=name)
-    f = compiled.state_function(setup.robot)
-    q = setup.q0.copy()
-    q[6] = 2e-3
-    ref = setup.robot.state(q)
-    for name, arr in _layouts(q).items():
-        np.testing.assert_array_equal(f(arr).tip, ref.tip, err_msg=name)
-    state = f(q)
-    assert type(state) is KernelState
-    target = state.tip + 1e-3
-    expected = compiled.geometry(state, target, setup.path_world[0], None)
-    got = compiled.geometry(state, target.astype(">f8"), setup.path_world[0], None)
-    np.testing.assert_allclose(got[:3], expected[:3], rtol=0, atol=1e-15)
+@pytest.mark.parametrize("layout", ["big-endian", "misaligned", "strided", "fortran"])
+def test_arrays_the_kernel_cannot_read_natively_give_the_same_step(setup, make_controller, layout):
+    ctl = make_controller()
+    state = _settled(setup, ctl)
+    target = state.tip + np.array([1.5e-3, -5e-4, 3e-4])
+    tip = state.tip + np.array([2e-5, 0.0, -1e-5])
+    ref = ctl._step_python(state, target, tip=tip)
+    for kwargs in (dict(q=state, target=_layouts(target)[layout], tip=tip),
+                   dict(q=state, target=target, tip=_layouts(tip)[layout]),
+                   dict(q=_layouts(state.q.copy())[layout], target=target, tip=tip)):
+        res = ctl.step(kwargs["q"], kwargs["target"], tip=kwargs["tip"])
+        assert res.status is ref.status
+        assert res.dq.tolist() == ref.dq.tolist()
+        assert res.state.tip.tolist() == ref.state.tip.tolist()
 
 
-# ------------------------------------------------------------- finding 11: threads
-def test_two_threads_on_one_controller_get_the_serial_results(setup, make_controller, monkeypatch):
+def test_clip_is_numpys(setup):
+    rng = np.random.default_rng(4)
+    lo, hi = -np.ones(7), np.ones(7)
+    for _ in range(50):
+        x, add = rng.normal(size=7) * 2, rng.normal(size=7)
+        x[rng.integers(7)] = np.nan if rng.uniform() < 0.3 else x[0]
+        for a in (None, add):
+            got = compiled.clip(x, lo, hi, a)
+            want = np.minimum(np.maximum(x if a is None else x + a, lo), hi)
+            np.testing.assert_array_equal(got, want)
+    big = compiled.clip(np.zeros(7).astype(">f8"), lo, hi)  # any layout: numpy's answer
+    np.testing.assert_array_equal(big, np.zeros(7))
+
+
+def test_two_threads_on_one_controller_get_the_serial_results(setup, make_controller):
     ctl = make_controller()
     state = _settled(setup, ctl)
     ref = Reference(setup.path_world, setup.speed * 4)
@@ -105,198 +112,46 @@ def test_two_threads_on_one_controller_get_the_serial_results(setup, make_contro
         target = ref.at((k + 1) * ctl.dt)
         inputs.append((s, target))
         s = ctl.step(s, target).state
+    serial = [ctl.step(q, t).dq.tolist() for q, t in inputs]
+    results: dict[int, list] = {0: [], 1: []}
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+
+    def work(n):
+        for _ in range(4):
+            results[n].append([ctl.step(q, t).dq.tolist() for q, t in inputs])
+
     try:
-        monkeypatch.setattr(compiled, "_settings_match", lambda *args: False)
-        assert not compiled._probe_daqp()  # unbound: the kernel calls daqp.solve
-        compiled.set_enabled(True)  # every controller re-packs
-        assert ctl.fast_path == "compiled" and not ctl._kernel.direct
-        serial = [ctl.step(q, t).dq for q, t in inputs]
-        results: dict[int, list] = {0: [], 1: []}
-        old = sys.getswitchinterval()
-        sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
-
-        def work(n):
-            for _ in range(4):
-                results[n].append([ctl.step(q, t).dq for q, t in inputs])
-
-        try:
-            threads = [threading.Thread(target=work, args=(n,)) for n in (0, 1)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-        finally:
-            sys.setswitchinterval(old)
-        for n in (0, 1):
-            for run in results[n]:
-                for a, b in zip(run, serial):
-                    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        threads = [threading.Thread(target=work, args=(n,)) for n in (0, 1)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
     finally:
-        monkeypatch.undo()
-        assert compiled._probe_daqp()  # bound again for the other tests
-        compiled.set_enabled(True)
+        sys.setswitchinterval(old)
+    for n in (0, 1):
+        for run in results[n]:
+            assert run == serial
 
 
-# --------------------------------------------------------------- finding 12: probe
-@pytest.fixture()
-def unchecked(monkeypatch, tmp_path):
-    """This daqp treated as a release not in the checked list, with an empty cache; the
-    child runs are counted."""
-    monkeypatch.setenv("RCMSNAKE_CACHE", str(tmp_path))
-    monkeypatch.setattr(compiled, "_CHECKED_RELEASES", frozenset())
-    calls = []
-    real_run = compiled.subprocess.run
-
-    def run(*args, **kwargs):
-        calls.append(args[0])
-        return real_run(*args, **kwargs)
-
-    monkeypatch.setattr(compiled.subprocess, "run", run)
-    return calls, tmp_path
-
-
-def test_an_unlisted_release_is_probed_once_per_install(unchecked):
-    calls, cache = unchecked
-    assert compiled._bind_daqp() == "c-api"
-    assert len(calls) == 1 and (cache / "daqp-probe.json").is_file()
-    assert compiled._bind_daqp() == "c-api"  # the cached verdict: no second child
-    assert len(calls) == 1
-
-
-def test_a_cached_failed_probe_uses_the_python_api_without_a_child(unchecked, monkeypatch):
-    calls, cache = unchecked
-    monkeypatch.setattr(compiled, "_probe_in_child", lambda: False)
-    assert compiled._bind_daqp() == "python"
-    monkeypatch.undo()  # (undoes the cache too: set it again)
-    monkeypatch.setenv("RCMSNAKE_CACHE", str(cache))
-    monkeypatch.setattr(compiled, "_CHECKED_RELEASES", frozenset())
-    monkeypatch.setattr(compiled.subprocess, "run", lambda *a, **k: pytest.fail("probed again"))
-    assert compiled._bind_daqp() == "python"
-
-
-def test_a_crashing_child_means_the_python_api(unchecked, monkeypatch):
-    calls, _ = unchecked
-    monkeypatch.setattr(compiled, "_child_python", lambda: sys.executable)
-    real = compiled.subprocess.run
-
-    def crash(cmd, **kwargs):
-        calls.append(cmd)
-        return real([cmd[0], "-c", "import os; os.abort()"], **kwargs)
-
-    monkeypatch.setattr(compiled.subprocess, "run", crash)
-    assert compiled._bind_daqp() == "python"
-
-
-@pytest.mark.parametrize("host", ["frozen", "embedded", "empty"])
-def test_no_trusted_interpreter_skips_the_probe(unchecked, monkeypatch, tmp_path, host):
-    calls, _ = unchecked
-    if host == "frozen":
-        monkeypatch.setattr(sys, "frozen", True, raising=False)
-    else:  # sys.executable is the host program (or nothing), with no python beside it
-        monkeypatch.setattr(sys, "executable", "" if host == "empty" else "/usr/bin/blender")
-        monkeypatch.setattr(sys, "exec_prefix", str(tmp_path / "nowhere"))
-    assert compiled._child_python() is None
-    assert compiled._bind_daqp() == "python"
-    assert calls == []
-
-
-# ------------------------------------------------------ finding 14: crash-proofing
-def test_uninitialised_kernel_objects_raise(setup):
-    from rcmsnake.control import _compiled
-
-    hollow = _compiled.Kernel.__new__(_compiled.Kernel)
-    with pytest.raises(RuntimeError, match="not initialised"):
-        hollow.last_problem()
-    with pytest.raises(RuntimeError, match="not initialised"):
-        hollow.state(setup.q0)
-    with pytest.raises(RuntimeError, match="not initialised"):
-        hollow.rows  # noqa: B018
-    assert hollow.direct is False
-    with pytest.raises(RuntimeError, match="not initialised"):
-        _compiled.Kinematics.__new__(_compiled.Kinematics).state(setup.q0, 0.0)
-
-
-class _Evil:
-    """A number whose conversion empties the list it sits in."""
-
-    def __init__(self, box):
-        self.box = box
-
-    def __float__(self):
-        self.box.clear()
-        return 0.0
-
-
-def _same_outcome(ctl, state, target):
-    def outcome(step):
-        try:
-            res = step(state, target)
-        except Exception as err:  # noqa: BLE001 - compared, not hidden
-            return type(err)
-        return res.status, res.dq.tolist()
-
-    assert outcome(ctl.step) == outcome(ctl._step_python)
-
-
-def test_crafted_state_lists_fall_back_instead_of_crashing(setup, make_controller):
+def test_states_copy_and_pickle_bit_for_bit(setup, make_controller):
     ctl = make_controller()
-    target = setup.robot.tip_position(setup.q0) + 1e-3
-    for field in ("_rot", "_cols"):
-        state = setup.robot.state(setup.q0)
-        crafted: list = []
-        crafted.extend([_Evil(crafted)] * 9 if field == "_rot" else [(_Evil(crafted),) * 6] * 6)
-        setattr(state, field, crafted)
-        _same_outcome(ctl, state, target)
-    state = setup.robot.state(setup.q0)
-    state._cols = [[0.0] * 6] * 6  # lists, not tuples
-    _same_outcome(ctl, state, target)
-
-
-def test_a_step_with_a_robot_state_input_keeps_a_copy(setup, make_controller):
-    """A plain RobotState's arrays changed after the step do not reach the lazy problem."""
-    ctl = make_controller()
-    state = setup.robot.state(_settled(setup, ctl).q.copy())
-    target = state.tip + 1e-3
-    res = ctl.step(state, target)
+    state = _settled(setup, ctl)
+    assert type(state) is RobotState and isinstance(state, kernel.RobotState)
+    for name in STATE_FIELDS:
+        assert not getattr(state, name).flags.writeable
+    point = setup.hole.origin
+    for clone in (pickle.loads(pickle.dumps(state)), copy.deepcopy(state), copy.copy(state)):
+        assert type(clone) is RobotState
+        for name in STATE_FIELDS:
+            assert getattr(clone, name).tolist() == getattr(state, name).tolist()
+        assert clone.closest_point(point)[2].tolist() == state.closest_point(point)[2].tolist()
+    robot = pickle.loads(pickle.dumps(setup.robot))
+    assert robot.state(setup.q0).tip.tolist() == setup.robot.state(setup.q0).tip.tolist()
+    res = ctl.step(state, state.tip + 1e-3)
     assert isinstance(res, CompiledStepResult)
-    expected = ctl._step_python(setup.robot.state(state.q.copy()), target).problem
-    state.q[:] = 0.0  # RobotState arrays are the caller's
-    np.testing.assert_allclose(res.problem.state.q, expected.state.q, rtol=0, atol=0)
-    np.testing.assert_allclose(res.problem.P, expected.P, rtol=0, atol=1e-15)
-
-
-def _pairwise_rcm_codes(m: int) -> tuple[int, ...]:
-    """The formula codes as the loop over entries laid the operands out (the reference)."""
-    import math
-
-    from rcmsnake.control import _compiled
-
-    rng = np.random.default_rng(1000 + m)
-    parts = {"csb": ([], [], []), "nj": ([], [], []), "nu": ([], [], [])}
-    for _ in range(compiled._TRIALS):
-        angles = rng.uniform(0.0, 2.0 * math.pi, m)
-        cs = np.column_stack((np.cos(angles), np.sin(angles)))
-        basis = compiled._operands(rng, 2, 3)
-        normals = cs @ basis
-        jac, u = compiled._operands(rng, 3, 7), compiled._operands(rng, 3)
-        for key, pairs, out in (
-                ("csb", [(cs[i], basis[:, j]) for i in range(m) for j in range(3)], normals.ravel()),
-                ("nj", [(normals[i], jac[:, j]) for i in range(m) for j in range(7)],
-                 (normals @ jac).ravel()),
-                ("nu", [(normals[i], u) for i in range(m)], normals @ u)):
-            parts[key][0].append([a for a, _ in pairs])
-            parts[key][1].append([b for _, b in pairs])
-            parts[key][2].append(out)
-    codes: tuple[int, ...] = ()
-    for a, b, out in parts.values():
-        codes += tuple(max(c, 0) for c in _compiled.formula_codes(np.array(a), np.array(b), np.array(out)))
-    return codes
-
-
-@pytest.mark.parametrize("m", [3, 16, 37])
-def test_polygon_formula_codes_match_the_entrywise_layout(m):
-    compiled._formulas.pop(("rcm", m), None)
-    assert compiled._rcm_formulas(m) == _pairwise_rcm_codes(m)
+    again = pickle.loads(pickle.dumps(res))
+    assert again.dq.tolist() == res.dq.tolist() and again.problem is not None
 
 
 def test_a_2000_sided_polygon_steps_compiled_and_agrees(setup, make_controller):
@@ -307,32 +162,13 @@ def test_a_2000_sided_polygon_steps_compiled_and_agrees(setup, make_controller):
     target = state.tip + np.array([1e-3, 0.0, 0.0])
     res, ref = ctl.step(state, target), ctl._step_python(state, target)
     assert isinstance(res, CompiledStepResult) and res.status is ref.status
-    np.testing.assert_allclose(res.dq, ref.dq, rtol=0, atol=1e-12)
-
-
-# ----------------------------------------------- issue 19 item 6: what agrees, how well
-@pytest.mark.parametrize("model", ["bernstein", "constant-curvature"])
-def test_compiled_kinematics_are_robot_states_bit_for_bit(model):
-    """The kernel's kinematics use the scalar formulas and libm calls of RobotState (no
-    numpy products), so they agree bit for bit on any machine, for both SDM models."""
-    sdm = SDMModel.default() if model == "bernstein" else ConstantCurvatureSDM()
-    robot = CoupledRobot(UR5(), sdm)
-    f = compiled.state_function(robot)
-    lo, hi = sdm.cable_range
-    rng = np.random.default_rng(19)
-    for _ in range(3000):
-        q = np.r_[rng.uniform(-np.pi, np.pi, 6), rng.uniform(lo, hi)]
-        a, b = f(q), robot.state(q)
-        assert type(a) is KernelState
-        for name in ("tip", "axis", "axis_point", "snake_base", "tip_jacobian", "arm_jacobian"):
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=(name, q))
+    assert res.dq.tolist() == ref.dq.tolist()
 
 
 @pytest.mark.parametrize("model", ["bernstein", "constant-curvature"])
-def test_whole_episodes_agree_on_both_models(setup, model):
-    """Episodes stepped on each path from the same start: dq to 1e-12 at every step (the
-    documented agreement), and bit for bit while numpy's product rounding is reproduced
-    (``formulas_exact``), which this machine's test of the compiled step asserts."""
+def test_whole_episodes_agree_bit_for_bit_on_both_models(setup, model):
+    """Episodes stepped on each path from the same start, each path from its own states:
+    the same dq at every step, bit for bit (same kernels)."""
     sdm = SDMModel.default() if model == "bernstein" else ConstantCurvatureSDM()
     robot = CoupledRobot(setup.robot.arm, sdm)
     base = setup.controller
@@ -344,13 +180,14 @@ def test_whole_episodes_agree_on_both_models(setup, model):
     ctl = Controller(robot, fixtures, dt=base.dt)
     assert ctl.fast_path == "compiled"
     rng = np.random.default_rng(6)
+    compiled_steps = 0
     for _ in range(6):
         fast = slow = st0
         target = st0.tip + rng.normal(size=3) * 4e-3
         for _ in range(40):
             a, b = ctl.step(fast, target), ctl._step_python(slow, target)
+            compiled_steps += isinstance(a, CompiledStepResult)
             assert a.status is b.status
-            np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-12)
-            if compiled.formulas_exact():
-                assert a.dq.tolist() == b.dq.tolist()
+            assert a.dq.tolist() == b.dq.tolist()
             fast, slow = a.state, b.state
+    assert compiled_steps >= 200

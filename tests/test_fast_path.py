@@ -1,27 +1,33 @@
-"""The compiled step agrees with the Python path; whatever it does not cover falls back.
+"""The compiled step and the Python path run the same kernels, so they agree bit for bit.
 
-Every comparison runs both paths on the same input, in the same process: ``controller.step``
-(compiled where covered) against ``controller._step_python`` (the reference). They must agree
-exactly on ``dq`` (to 1e-12; bit for bit while ``compiled.formulas_exact()``), the status, the
-halvings, the message and the new state (its kinematics bit for bit, for both SDM models;
-``tests/test_compiled_hardening.py``); the compiled path must really have run (a
-:class:`CompiledStepResult`), and a fallback really have fallen back. Bit identity holds
-within one process only: the C step reproduces the rounding of the numpy kernels that the
-same process selected for its CPU; nothing here compares with numbers made on another machine.
+Both paths call :mod:`rcmsnake.control.kernel` (one source, compiled by Cython where it was
+built): the kinematics of every :class:`RobotState`, every built-in fixture's rows and
+margin, the objective. What differs is only the driver of a step's common case
+(:class:`~rcmsnake.control.kernel.Step` against :meth:`Controller._step_python`). So every
+comparison here runs both on the same input and asserts *exact* equality: ``dq``, the new
+configuration and state, the status, halvings and message. The compiled path must really
+have run (a :class:`CompiledStepResult`), and a fallback really have fallen back.
 
-The module skips (with the reason) when the compiled step is not built or is switched off
-with ``RCMSNAKE_FAST=0``.
+A fixture or task written in Python (here, in this file) runs inside the compiled step
+through its Python methods; ``test_a_fixture_defined_in_a_test_runs_on_the_fast_path``
+proves it. ``test_the_kernel_file_as_python_gives_the_compiled_bits`` runs the kernel's
+source file uncompiled (as an install without Cython does) against the extension.
+
+The module skips (with the reason) when the kernel is not compiled or the compiled step is
+switched off with ``RCMSNAKE_FAST=0``.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
 
 import numpy as np
 import pytest
 
-from rcmsnake.control import compiled
-from rcmsnake.control.compiled import CompiledStepResult, KernelState
+from rcmsnake.control import compiled, kernel
+from rcmsnake.control.compiled import CompiledStepResult
 from rcmsnake.control.controller import StepResult, StepStatus
 from rcmsnake.control.fixtures import (
     Constraint,
@@ -30,20 +36,16 @@ from rcmsnake.control.fixtures import (
     PlaneFixture,
     ShaftConeFixture,
     VirtualRCM,
-    insertion_depth,
-    rcm_distance,
 )
 from rcmsnake.control.tasks import ShaftCenteringTask
 from rcmsnake.errors import ImmutableError, InputError
 from rcmsnake.kinematics.robot import CoupledRobot
-from rcmsnake.kinematics.sdm import ConstantCurvatureSDM
+from rcmsnake.kinematics.sdm import ConstantCurvatureSDM, SDMModel
 from rcmsnake.planning.paths import Reference
 
-# Every test here compares the compiled step with the Python path, so none has a meaning
-# without it: skip (CI separately fails when the extension was not built; see .ci/run).
 pytestmark = [
-    pytest.mark.skipif(not compiled.available(), reason="compiled extension not built (no C compiler at "
-                       "install): every step runs on the Python path"),
+    pytest.mark.skipif(not compiled.available(), reason="kernel not compiled (no Cython or C "
+                       "compiler at install): every step runs on the Python path"),
     pytest.mark.skipif(compiled.available() and not compiled.enabled(),
                        reason="compiled step switched off (RCMSNAKE_FAST=0): every step runs on the "
                        "Python path"),
@@ -66,23 +68,21 @@ class Tally:
 
 def agree(ctl, state, target, tip=None, tally: Tally | None = None, *,
           expect_compiled: bool | None = True):
-    """Step both paths from ``state``; assert they agree; return the controller's result.
-    ``expect_compiled``: whether the step must have run compiled (None: either)."""
+    """Step both paths from ``state``; assert they agree exactly; return the controller's
+    result. ``expect_compiled``: whether the step must have run compiled (None: either)."""
     fast = ctl.step(state, target, tip=tip)
     ref = ctl._step_python(state, target, tip=tip)
     if expect_compiled is not None:
         assert isinstance(fast, CompiledStepResult) is expect_compiled, (fast.status, fast.message)
-    np.testing.assert_allclose(fast.dq, ref.dq, rtol=0, atol=1e-12)
-    if compiled.formulas_exact():  # bit for bit while numpy's product rounding is reproduced
-        assert fast.dq.tolist() == ref.dq.tolist()
-    np.testing.assert_array_equal(fast.q, ref.q)
+    assert fast.dq.tolist() == ref.dq.tolist()
+    assert fast.q.tolist() == ref.q.tolist()
     assert fast.status is ref.status
     assert fast.backtracks == ref.backtracks
     assert fast.message == ref.message
     assert fast.violated == ref.violated and fast.conflicting == ref.conflicting
-    assert fast.tip_error == pytest.approx(ref.tip_error, rel=1e-15, abs=1e-18)
+    assert fast.tip_error == ref.tip_error
     for name in STATE_FIELDS:
-        np.testing.assert_array_equal(getattr(fast.state, name), getattr(ref.state, name), err_msg=name)
+        assert getattr(fast.state, name).tolist() == getattr(ref.state, name).tolist(), name
     if not fast.held:
         assert fast.state.cached_margins(ctl.fixtures) == ref.state.cached_margins(ctl.fixtures)
     if tally is not None:
@@ -94,18 +94,17 @@ def agree(ctl, state, target, tip=None, tally: Tally | None = None, *,
     return fast
 
 
+def test_the_compiled_step_is_built_and_used(setup):
+    assert compiled.available() and compiled.enabled() and kernel.COMPILED
+    assert kernel.__file__.endswith((".so", ".pyd")), kernel.__file__
+    assert setup.controller.fast_path == "compiled"
+
+
 def _settled(setup, ctl, steps=150):
     state = setup.robot.state(setup.q0)
     for _ in range(steps):
         state = ctl.step(state, setup.path_world[0]).state
     return state
-
-
-def test_the_compiled_step_is_built_and_used(setup):
-    assert compiled.available() and compiled.enabled()
-    assert setup.controller.fast_path == "compiled"
-    assert compiled.daqp_mode() == "c-api"  # the installed daqp's C API passed the checks
-    assert compiled.formulas_exact()  # numpy's rounding is reproduced on this machine
 
 
 def test_path_steps_agree(setup, make_controller):
@@ -250,25 +249,6 @@ def test_posture_task_steps_agree(setup, make_controller):
 
 
 # ------------------------------------------------------------------- fallbacks
-class _Tether(Fixture):
-    def __init__(self, centre, radius):
-        self.centre, self.radius, self.name = np.asarray(centre, float), radius, "tether"
-
-    def constraint(self, state, ctx):
-        return Constraint(self.name, np.zeros((1, 7)), np.array([1.0]))
-
-    def margin(self, state):
-        return self.radius - float(np.linalg.norm(state.tip - self.centre))
-
-
-class _MyRCM(VirtualRCM):
-    """A subclass may change a margin: it is not the built-in fixture."""
-
-
-class _Task(ShaftCenteringTask):
-    pass
-
-
 def _python_everywhere(ctl, setup, reason_part):
     assert reason_part in ctl.fast_path, ctl.fast_path
     state = setup.robot.state(setup.q0)
@@ -277,13 +257,7 @@ def _python_everywhere(ctl, setup, reason_part):
     assert type(res) is StepResult
 
 
-def test_unsupported_set_ups_run_on_the_python_path(setup, make_controller):
-    tip = setup.robot.tip_position(setup.q0)
-    rcm = next(f for f in setup.controller.fixtures if isinstance(f, VirtualRCM))
-    _python_everywhere(make_controller(add=[_Tether(tip, 1.0)]), setup, "fixture 'tether'")
-    _python_everywhere(make_controller(replace=[_MyRCM(rcm.point, rcm.radius, name=rcm.name)]),
-                       setup, "_MyRCM")
-    _python_everywhere(make_controller(tasks=[_Task(rcm.point)]), setup, "task of type _Task")
+def test_other_backends_run_on_the_python_path(setup, make_controller):
     _python_everywhere(make_controller(solver="quadprog"), setup, "solver 'quadprog'")
     replaced = make_controller()
     inner = replaced.backend
@@ -376,36 +350,6 @@ def test_problem_and_active_are_built_on_request(setup, make_controller):
     assert dataclasses.replace(fast, message="x").problem is p
 
 
-def test_kernel_states_are_robot_states(setup, make_controller):
-    ctl = make_controller()
-    state = _settled(setup, ctl)
-    assert type(state) is KernelState
-    ref = setup.robot.state(state.q.copy())
-    for name in STATE_FIELDS:
-        np.testing.assert_array_equal(getattr(state, name), getattr(ref, name))
-        assert not getattr(state, name).flags.writeable
-    np.testing.assert_array_equal(state.flange, ref.flange)
-    np.testing.assert_array_equal(state.axis_jacobian(), ref.axis_jacobian())
-    point = setup.hole.origin
-    for a, b in zip(state.closest_point(point), ref.closest_point(point)):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(state.depth_jacobian(point), ref.depth_jacobian(point))
-    assert rcm_distance(state, point) == rcm_distance(ref, point)
-    assert insertion_depth(state, point) == insertion_depth(ref, point)
-    assert state.cached_margins(ctl.fixtures) == tuple(f.margin(ref) for f in ctl.fixtures)
-    assert state.cached_margins(tuple(ctl.fixtures)[:2]) is None
-    with pytest.raises(TypeError):
-        KernelState(setup.robot, state.q)
-    import copy
-    import pickle
-
-    for clone in (pickle.loads(pickle.dumps(state)), copy.deepcopy(state), copy.copy(state)):
-        assert type(clone) is type(ref)
-        for name in STATE_FIELDS:
-            np.testing.assert_array_equal(getattr(clone, name), getattr(ref, name))
-        np.testing.assert_array_equal(clone.closest_point(point)[2], ref.closest_point(point)[2])
-
-
 def test_changed_parameters_are_repacked(setup, make_controller):
     # A fixture of its own: the one of the shared set-up must not leave this test tightened.
     shared = next(f for f in setup.controller.fixtures if isinstance(f, VirtualRCM))
@@ -421,142 +365,139 @@ def test_changed_parameters_are_repacked(setup, make_controller):
     res = agree(ctl, state, target)
     assert np.linalg.norm(res.state.tip - state.tip) < 6e-4
     with pytest.raises(ValueError):
-        rcm.point[0] = 1.0  # packed arrays are read-only
+        rcm.point[0] = 1.0  # parameters' arrays are read-only
     with pytest.raises(ImmutableError, match=r"replace"):
         rcm.radius = 1.0  # parameters are immutable values
 
 
-def test_daqp_through_its_python_api_gives_the_same_steps(setup, make_controller):
-    ctl = make_controller()
-    state = _settled(setup, ctl)
-    kernel, _ = compiled.pack(ctl)
-    spec = compiled._pack_robot(ctl.robot)
-    assert kernel.direct
-    from rcmsnake.control import _compiled
+# ------------------------------------------------- Python fixtures on the fast path
+class _Ball(Fixture):
+    """A fixture written in Python only: the tip stays within ``radius`` of ``centre``,
+    linearised as one row; it counts its calls."""
 
-    specs = [(compiled._KINDS[k], rows, params, compiled._rcm_formulas(rows) if k == "rcm" else ())
-             for k, rows, params in (f._pack(ctl._ctx) for f in ctl.fixtures)]
-    objective = (ctl._w2.ravel().tolist(), ctl.task.max_step,
-                 [(0, t.point.tolist(), None, t.gain) for t in ctl.tasks],
-                 ctl.pull_back, ctl.max_backtracks, 1e-12, 1e-9, 1e-4)
-    via_python = _compiled.Kernel(spec, specs, objective, compiled._objective_formulas(), ctl.fixtures, False)
-    assert not via_python.direct
+    def __init__(self, centre, radius, name="ball"):
+        self.centre = np.asarray(centre, dtype=float)
+        self.radius = float(radius)
+        self.name = name
+        self._calls = [0, 0]
+
+    def constraint(self, state, ctx):
+        self._calls[0] += 1
+        d = state.tip - self.centre
+        n = d / max(float(np.linalg.norm(d)), 1e-12)
+        return Constraint(self.name, (n @ state.tip_jacobian)[None, :],
+                          np.array([self.radius - 1e-4 - float(np.linalg.norm(d))]))
+
+    def margin(self, state):
+        self._calls[1] += 1
+        return self.radius - float(np.linalg.norm(state.tip - self.centre))
+
+
+class _SlimRCM(VirtualRCM):
+    """A built-in fixture with a changed margin: its rows stay the kernel's."""
+
+    def margin(self, state):
+        return super().margin(state) - 1e-4
+
+
+class _Centre(ShaftCenteringTask):
+    """A task subclass: its residual runs through Python."""
+
+    def residual(self, state):
+        R, s = super().residual(state)
+        return 0.5 * R, 0.5 * s
+
+
+def test_a_fixture_defined_in_a_test_runs_on_the_fast_path(setup, make_controller):
+    ctl0 = make_controller()
+    state = _settled(setup, ctl0)
+    ball = _Ball(state.tip, 4e-3)
+    ctl = make_controller(add=[ball])
+    assert ctl.fast_path == "compiled"
     ref = Reference(setup.path_world, setup.speed * 4)
-    for k in range(200):
-        target = ref.at((k + 1) * ctl.dt)
-        a = kernel.step(ctl, state, target, None)
-        b = via_python.step(ctl, state, target, None)
-        assert a.dq.tolist() == b.dq.tolist() and a.status is b.status
-        state = a.state
+    before = ctl._kernel.compiled_steps
+    tally = Tally()
+    for k in range(120):
+        state = agree(ctl, state, ref.at((k + 1) * ctl.dt), tally=tally, expect_compiled=None).state
+    print(f"\nPython fixture: {tally}")
+    assert ctl._kernel.compiled_steps - before == tally.compiled >= 100
+    assert ball._calls[0] >= 2 * tally.compiled  # its rows, on both paths
+    assert ball._calls[1] >= 2 * tally.compiled  # its margins, in both exact checks
+    assert any(isinstance(k, kernel.PythonFixture) for k in ctl._kernel.fixture_kernels)
 
 
-def test_a_failed_daqp_check_falls_back_to_its_python_api(setup, make_controller, monkeypatch):
-    ctl = make_controller()
-    state = _settled(setup, ctl)
-    target = state.tip + np.array([1e-3, 0.0, 0.0])
+def test_overridden_built_ins_and_python_tasks_run_on_the_fast_path(setup, make_controller):
+    rcm = next(f for f in setup.controller.fixtures if isinstance(f, VirtualRCM))
+    slim = _SlimRCM(rcm.point, rcm.radius, name=rcm.name)
+    ctl = make_controller(replace=[slim], tasks=[_Centre(rcm.point)])
+    assert ctl.fast_path == "compiled"
+    kinds = [type(k).__name__ for k in ctl._kernel.fixture_kernels]
+    assert kinds[[f.name for f in ctl.fixtures].index(rcm.name)] == "PythonFixture"
+    assert [type(t).__name__ for t in ctl._kernel.task_kernels] == ["PythonTask"]
+    state, tally = _settled(setup, ctl, steps=40), Tally()
+    for _ in range(40):
+        target = state.tip + np.array([2e-4, -1e-4, 5e-5])
+        state = agree(ctl, state, target, tally=tally, expect_compiled=None).state
+    assert tally.compiled >= 35
+
+
+# ---------------------------------------------- the kernel file, run as Python
+def _kernel_as_python():
+    """kernel.py executed as plain Python with the no-Cython shim (as an install without
+    Cython runs it), under another module name."""
+    path = kernel.__file__.rsplit("/", 1)[0] + "/kernel.py"
+    spec = importlib.util.spec_from_file_location("rcmsnake.control._kernel_as_python", path)
+    module = importlib.util.module_from_spec(spec)
+    saved = sys.modules.get("cython")
+    sys.modules["cython"] = None  # `import cython` fails: the shim is used
     try:
-        monkeypatch.setattr(compiled, "_settings_match", lambda *args: False)
-        assert not compiled._probe_daqp()  # unbound: kernels now call daqp.solve
-        kernel, _ = compiled.pack(ctl)
-        assert not kernel.direct
-        a = kernel.step(ctl, state, target, None)
-        assert a.dq.tolist() == ctl._step_python(state, target).dq.tolist()
+        spec.loader.exec_module(module)
     finally:
-        monkeypatch.undo()
-        assert compiled._probe_daqp()  # bound again for the other tests
-    assert compiled.pack(ctl)[0].direct
+        if saved is None:
+            sys.modules.pop("cython", None)
+        else:
+            sys.modules["cython"] = saved
+    assert not module.COMPILED
+    return module
 
 
-def test_an_unchecked_daqp_release_is_probed_in_a_child_process(monkeypatch, tmp_path):
-    monkeypatch.setenv("RCMSNAKE_CACHE", str(tmp_path))  # no verdict cached yet
-    monkeypatch.setattr(compiled, "_CHECKED_RELEASES", frozenset())
-    calls = []
-    real_run = compiled.subprocess.run
-
-    def run(*args, **kwargs):
-        calls.append(args)
-        return real_run(*args, **kwargs)
-
-    monkeypatch.setattr(compiled.subprocess, "run", run)
-    assert compiled._bind_daqp() == "c-api"
-    assert len(calls) == 1
-
-
-def test_compiled_state_function_and_geometry(setup, sdm):
-    from rcmsnake.calibration.fit import read_calibration_csv
-    from rcmsnake.simulation.plants import DataSDM
-
-    robot = setup.robot
-    rng = np.random.default_rng(4)
-    f = compiled.state_function(robot, measured=True)
-    from importlib import resources
-
-    with resources.as_file(resources.files("rcmsnake") / "data/sdm_calibration.csv") as p:
-        data_robot = CoupledRobot(robot.arm, DataSDM(read_calibration_csv(p)), robot.tool_length)
-    g = compiled.state_function(data_robot)
-    cone = next(x for x in setup.controller.fixtures if isinstance(x, ShaftConeFixture))
-    for _ in range(20):
-        q = setup.q0 + rng.normal(size=7) * 0.02
-        q[6] = rng.uniform(0.0, 0.007)
-        for fn, rob, measured in ((f, robot, True), (g, data_robot, False)):
-            a, b = fn(q), rob.state(q, measured=measured)
-            assert type(a) is KernelState
-            for name in STATE_FIELDS:
-                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-            target = q[:3] * 0.0 + setup.path_world[0]
-            point = setup.hole.origin
-            assert compiled.geometry(a, target, point, cone.hole_axis) == (
-                float(np.linalg.norm(b.tip - target)), rcm_distance(b, point), insertion_depth(b, point),
-                cone.angle(b))
-    bad = setup.q0.copy()
-    bad[6] = 0.02
-    with pytest.raises(Exception, match="calibrated range"):
-        f(bad)
-
-
-def test_csv_blocks_are_written_as_the_csv_module_writes_them(tmp_path):
-    import csv
-
-    from rcmsnake.simulation.recorders import COLUMNS, TrajectoryCsv
-
-    rng = np.random.default_rng(11)
-    specials = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e-300, 5e-324, 1.7976931348623157e308,
-                123456789.0, 0.1, 1e-5, np.float64(2.0) / 3.0]
-    rows = [tuple(rng.normal(size=16) * 10.0 ** rng.uniform(-12, 12, 16)) + ("ok",) for _ in range(200)]
-    rows += [tuple(specials + [1.0] * 4) + ("scaled+sensor_rejected",),
-             tuple([1.0] * 16) + ('odd,"status"',)]  # one csv must quote: the Python fallback
-
-    class Rec:
-        def __init__(self, row):
-            self.row = row
-
-    path = tmp_path / "t.csv"
-    log = TrajectoryCsv(path, block=64)
-    for row in rows:
-        log.record(Rec(row))
-    log.close()
-    expected = tmp_path / "e.csv"
-    with open(expected, "w", newline="", encoding="utf-8") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(COLUMNS)
-        for row in rows:
-            writer.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
-    assert path.read_bytes() == expected.read_bytes()
-    assert compiled.csv_block(rows[:-1]) is not None and compiled.csv_block(rows[-1:]) is None
-
-
-def test_hand_made_kernel_objects_raise_instead_of_crashing(setup, make_controller):
-    from rcmsnake.control import _compiled
-
-    ctl = make_controller()
-    tip = setup.robot.tip_position(setup.q0)
-    hollow = KernelState.__new__(KernelState)  # no kernel quantities behind it
-    with pytest.raises(AttributeError):
-        ctl.step(hollow, tip)
-    with pytest.raises(TypeError):
-        compiled.geometry(hollow, tip, tip, None)
-    with pytest.raises(RuntimeError):
-        _compiled.Kernel.__new__(_compiled.Kernel).step(ctl, setup.q0, tip, None)
-    kernel, _ = compiled.pack(ctl)
-    with pytest.raises(RuntimeError):
-        kernel.__init__(*[None] * 6)
+@pytest.mark.parametrize("model", ["bernstein", "constant-curvature"])
+def test_the_kernel_file_as_python_gives_the_compiled_bits(setup, model):
+    """Kinematics, every built-in fixture's rows and margin and the objective, from the
+    extension and from its source file run as Python: equal bit for bit."""
+    py = _kernel_as_python()
+    sdm = SDMModel.default() if model == "bernstein" else ConstantCurvatureSDM()
+    robot = CoupledRobot(setup.robot.arm, sdm, roll=0.2)
+    params = py.RobotParams(*robot._params.__reduce__()[1])
+    st0 = robot.state(setup.q0)
+    point = st0.axis_point + 0.25 * st0.axis
+    n = np.cross(st0.axis, [0.0, 0.0, 1.0])
+    fixtures = [VirtualRCM(point, 5e-3, sides=12), InsertionLimits(point, 0.02, 0.06),
+                ShaftConeFixture(st0.axis + [0.05, 0.0, 0.0], math.radians(25)),
+                PlaneFixture(st0.snake_base - 0.01 * n, n, body="snake_base"),
+                PlaneFixture(st0.tip + 0.004 * n, -n, name="tip_wall"),
+                *setup.controller.fixtures[2:]]
+    # each kernel and its twin of the Python module, from the same constructor arguments
+    twins = [(f._kernel, getattr(py, type(f._kernel).__name__)(*f._kernel.__reduce__()[1]))
+             for f in fixtures]
+    centre_c = kernel.CenteringKernel(point, 0.3)
+    centre_p = py.CenteringKernel(point, 0.3)
+    w2 = np.diag(np.linspace(1e-5, 4e-4, 7))
+    lo, hi = sdm.cable_range
+    rng = np.random.default_rng(20)
+    for _ in range(60):
+        q = setup.q0 + np.r_[rng.normal(size=6) * 0.05, 0.0]
+        q[6] = rng.uniform(lo, hi)
+        a = robot.state(q)
+        b = params.state(q, py.RobotState)
+        for name in STATE_FIELDS:
+            assert getattr(a, name).tolist() == getattr(b, name).tolist(), name
+        assert a.axis_jacobian().tolist() == b.axis_jacobian().tolist()
+        for k_c, k_p in twins:
+            x, y = kernel.block(k_c, a, 0.008), py.block(k_p, b, 0.008)
+            assert x[0] == y[0] and x[1].tolist() == y[1].tolist() and x[2].tolist() == y[2].tolist()
+            assert k_c.margin(a) == k_p.margin(b)
+        dx = rng.normal(size=3) * 1e-3
+        P1, c1 = kernel.objective(a, dx, w2, [centre_c])
+        P2, c2 = py.objective(b, dx, w2, [centre_p])
+        assert P1.tolist() == P2.tolist() and c1.tolist() == c2.tolist()

@@ -260,9 +260,19 @@ def test_a_path_into_the_bone_wall_holds_or_slides_and_never_enters(ball, tmp_pa
     assert tip[-1, 0] - tip[last, 0] > 1e-3  # along it in x
 
 
-def test_the_fixture_runs_on_the_python_path(run):
-    assert "free_space" in run.controller.fast_path
-    assert run.controller.fast_path != "compiled"
+def test_the_fixture_runs_in_the_compiled_step_through_python(run):
+    """A fixture written in Python: the compiled step calls its methods (where the kernel is
+    compiled and switched on); elsewhere every step runs on the Python path."""
+    from rcmsnake.control import compiled, kernel
+
+    ctl = run.controller
+    if not (compiled.available() and compiled.enabled()):
+        assert ctl.fast_path.startswith("python:")
+        return
+    assert ctl.fast_path == "compiled"
+    names = [f.name for f in ctl.fixtures]
+    kinds = ctl._kernel.fixture_kernels
+    assert isinstance(kinds[names.index("free_space")], kernel.PythonFixture)
 
 
 def test_bad_free_space_inputs_get_one_line_and_write_nothing(ball, tmp_path, capsys):

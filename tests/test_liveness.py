@@ -239,11 +239,7 @@ def test_a_failing_daqp_falls_back_to_quadprog(monkeypatch):
     (the exact check included), instead of reporting ``solver_failed`` on every tick."""
     import daqp
 
-    from rcmsnake.control import compiled
-
-    compiled.daqp_mode()  # bind (and check) DAQP's C API before daqp.solve is broken
     # The compiled step calls daqp.solve too (then fails and hands the step to the Python path).
-    monkeypatch.setattr(compiled, "_daqp_mode", "python")
     monkeypatch.setattr(daqp, "solve", lambda *a, **k: (np.zeros(7), 0.0, -2, {}))
     weights = np.array([4e-6] * 6 + [2e-2])
     setup, ctl = _controller(weights=weights)

@@ -65,6 +65,7 @@ from .._frozen import Frozen
 from ..errors import InputError, RcmSnakeError
 from ..kinematics.robot import CoupledRobot, RobotState
 from ..validation import as_vector, finite_scalar
+from . import kernel as _kernel
 from .fixtures.base import Bounds, Constraint, Fixture, StepContext
 from .fixtures.cable import CableLimits
 from .solvers import QPSolution, get_solver
@@ -289,6 +290,9 @@ class Controller(Frozen):
                 raise InputError(f"tasks need a residual(state) method, got {t!r}")
         self.pull_back = finite_scalar(pull_back, "pull_back", lo=0.0, lo_open=True, hi=1.0)
         self._ctx = StepContext(self.dt)
+        from .compiled import _task_kernel  # (the kernels of the tasks, as the step packs them)
+
+        self._task_kernels = [_task_kernel(t) for t in self.tasks]
         # what update() starts from: the arguments as given (the cable guard is added again)
         self._settings = dict(fixtures=given, dt=dt, weights=weights, max_tip_step=max_tip_step,
                               solver=solver, max_backtracks=max_backtracks, tasks=self.tasks,
@@ -403,12 +407,8 @@ class Controller(Frozen):
         else:
             mode = "track"
             rec_G, rec_h = np.zeros((0, 7)), np.zeros(0)
-            P = R.T @ R + self._w2
-            c = -(R.T @ dx)
-            for task in self.tasks:
-                Rt, st = task.residual(state)
-                P += Rt.T @ Rt
-                c -= Rt.T @ st
+            # the kernel's objective, the compiled step's own (tasks through their kernels)
+            P, c = _kernel.objective(state, dx, self._w2, self._task_kernels)
         return QPProblem(mode, state, target, dx, R, self.weights, rows, boxes, violated,
                          margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
 
@@ -461,7 +461,7 @@ class Controller(Frozen):
         if kernel is not None:
             # The snapshot: a compiled result's lazy problem is built from the controller as
             # it was at this step, whatever update() does later.
-            result = kernel.step(self._snapshot, q, target, tip)
+            result = kernel.step(q, target, tip)
             if result is not None:
                 return result
         return self._step_python(q, target, tip=tip)
@@ -480,11 +480,11 @@ class Controller(Frozen):
         from . import compiled
 
         at = _SWITCH[0]
-        self._kernel, self._kernel_reason = compiled.pack(self)
         snapshot = copy.copy(self)
         object.__setattr__(snapshot, "_kernel", None)
         object.__setattr__(snapshot, "_snapshot", None)
         self._snapshot = snapshot
+        self._kernel, self._kernel_reason = compiled.pack(self, snapshot)
         self._packed_at = at
 
     def _step_python(self, q: object, target: object, *, tip: object = None) -> StepResult:
@@ -494,7 +494,7 @@ class Controller(Frozen):
         t1 = time.perf_counter()
         state = problem.state
         tip_v = state.tip if tip is None else np.asarray(tip, dtype=float)
-        err = math.dist(problem.target.tolist(), tip_v.tolist())
+        err = _kernel.distance3(*problem.target.tolist(), *tip_v.tolist())
 
         broken = self._non_finite(problem)
         if broken:

@@ -11,13 +11,12 @@ copy, ``controller.update(tasks=...)`` hands it to a controller. The one excepti
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .._frozen import Frozen
 from ..errors import InputError
 from ..validation import as_vector, finite_scalar
+from . import kernel as _kernel
 
 __all__ = ["DEFAULT_POSTURE_WEIGHTS", "DEFAULT_WEIGHTS", "PostureTask", "ShaftCenteringTask",
            "TipPositionTask", "check_weights"]
@@ -58,12 +57,7 @@ class TipPositionTask(Frozen):
 
     def error(self, tip: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The desired tip motion ``dx`` [m] of this step."""
-        dx = target - tip
-        if self.max_step is not None:
-            norm = math.sqrt(float(dx @ dx))
-            if norm > self.max_step:
-                dx = dx * (self.max_step / norm)
-        return dx
+        return _kernel.tip_motion(tip, target, self.max_step)
 
 
 class ShaftCenteringTask(Frozen):

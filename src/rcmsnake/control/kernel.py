@@ -1,0 +1,1666 @@
+# mypy: ignore-errors
+# (Cython pure-Python mode: the annotations here are C types -- cython.double, typed
+# memoryviews -- that Cython checks when it compiles this file; mypy does not read them.)
+"""The control step's arithmetic, written once: kinematics, fixture rows and margins, the
+objective, and the common case of a step.
+
+This file is Python and Cython source at once (Cython's pure-Python mode): the types in its
+annotations are C types when it is compiled (``setup.py`` compiles it where Cython and a C
+compiler are there) and plain Python when it is not (an install without either imports this
+file as it is, slower). Every caller -- :class:`RobotState` on the Python path, the built-in
+fixtures' :meth:`~rcmsnake.control.fixtures.Fixture.constraint` and ``margin``, the
+controller's objective, and the compiled step :class:`Step` -- runs these same functions,
+so both paths agree bit for bit by construction (IEEE double arithmetic in the order
+written; ``setup.py`` turns off fused multiply-adds so the C compiler keeps that order).
+
+A fixture's kernel is a :class:`FixtureKernel`: ``constrain`` writes its rows (or its box)
+into the step's buffers, ``margin`` measures its exact margin. A fixture written in Python
+only (``constraint``/``margin`` methods) is wrapped by :class:`PythonFixture` and runs in
+the same step through Python calls. See the README, "How to add a fixture".
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+try:
+    import cython
+except ImportError:  # no Cython: this file runs as plain Python
+    from . import _cython_shim as cython  # type: ignore[no-redef]
+
+import numpy as np
+
+if cython.compiled:  # libm's functions, called from C (Python's math module calls the same)
+    from cython.cimports import numpy as cnp
+    from cython.cimports.libc.math import acos, cos, isfinite, sin, sqrt
+    from cython.cimports.libc.string import memcpy
+
+    cnp.import_array()
+else:
+    from math import acos, cos, sin, sqrt
+    from math import isfinite as isfinite
+
+COMPILED = cython.compiled  # True in the extension built from this file
+INF = math.inf
+ROWS_OVERFLOW = -3  # constrain(): more rows than the buffer holds
+BOX = -1  # constrain(): a position (recoverable) box was written
+SPEED_BOX = -2  # constrain(): a speed box was written
+
+
+# ------------------------------------------------------------------------------ robot
+@cython.cclass
+class RobotParams:
+    """A coupled robot's parameters as the kinematics reads them (made by CoupledRobot)."""
+
+    d: cython.double[6]
+    a: cython.double[6]
+    ca: cython.double[6]
+    sa: cython.double[6]
+    w: cython.double[64]
+    dw: cython.double[64]
+    sines: cython.double[12]
+    tool: cython.double
+    cr: cython.double
+    sr: cython.double
+    lo: cython.double
+    hi: cython.double
+    inv_length: cython.double
+    n_minus_1: cython.double
+    arc_length: cython.double
+    tendon_offset: cython.double
+    two: cython.double
+    kind: cython.int
+    nh: cython.int
+    sdm: object
+    args: tuple
+
+    def __init__(self, d, a, ca, sa, tool: float, cr: float, sr: float, lo: float, hi: float,
+                 kind: int, params: tuple, sdm: object) -> None:
+        """``kind`` 0: Bernstein SDM model (params: inv_length, n - 1, w, dw, sines);
+        1: constant curvature (params: arc length, tendon offset); 2: any other SDM,
+        evaluated through its ``tip_and_derivative``."""
+        self.args = (tuple(d), tuple(a), tuple(ca), tuple(sa), tool, cr, sr, lo, hi, kind, params, sdm)
+        self.d = list(d)
+        self.a = list(a)
+        self.ca = list(ca)
+        self.sa = list(sa)
+        self.tool = tool
+        self.cr = cr
+        self.sr = sr
+        self.lo = lo
+        self.hi = hi
+        self.kind = kind
+        self.sdm = sdm
+        self.two = 2.0
+        self.w = [0.0] * 64
+        self.dw = [0.0] * 64
+        self.sines = [0.0] * 12
+        self.nh = 0
+        self.inv_length = self.n_minus_1 = self.arc_length = self.tendon_offset = 0.0
+        if kind == 0:
+            inv_length, n_minus_1, w, dw, sines = params
+            if len(w) > 64:
+                raise ValueError("an SDM model of Bernstein degree above 63")
+            self.inv_length = inv_length
+            self.n_minus_1 = n_minus_1
+            self.nh = len(w)
+            self.w = list(w) + [0.0] * (64 - len(w))
+            self.dw = list(dw) + [0.0] * (64 - len(dw))
+            self.sines = list(sines)
+        elif kind == 1:
+            self.arc_length, self.tendon_offset = params
+
+    def __reduce__(self):
+        return (RobotParams, self.args)
+
+    def sdm_eval(self, c: cython.double) -> tuple:
+        """(x, z, dx/dc, dz/dc) of the SDM at an already-checked cable ``c`` [m]."""
+        out: cython.double[4] = [0.0, 0.0, 0.0, 0.0]
+        self._sdm(c, out)
+        return out[0], out[1], out[2], out[3]
+
+    @cython.cfunc
+    def _sdm(self, c: cython.double, out: cython.double[4]) -> cython.int:
+        k: cython.int
+        if self.kind == 0:
+            t: cython.double = c * self.inv_length
+            l: cython.double = 1.0 - t
+            s: cython.double = t / l
+            acc: cython.double = 0.0
+            dacc: cython.double = 0.0
+            for k in range(self.nh):
+                acc = acc * s + self.w[k]
+                dacc = dacc * s + self.dw[k]
+            ln1: cython.double = l ** self.n_minus_1
+            x: cython.double = acc * ln1 * l
+            dx: cython.double = dacc * ln1
+            p1: cython.double = self.sines[1] * x + self.sines[2]
+            p2: cython.double = self.sines[5] * x + self.sines[6]
+            p3: cython.double = self.sines[9] * x + self.sines[10]
+            out[0] = x
+            out[1] = (self.sines[0] * sin(p1) + self.sines[4] * sin(p2)
+                      + self.sines[8] * sin(p3))
+            out[2] = dx
+            out[3] = (self.sines[3] * cos(p1) + self.sines[7] * cos(p2)
+                      + self.sines[11] * cos(p3)) * dx
+        elif self.kind == 1:
+            big_l: cython.double = self.arc_length
+            kk: cython.double = 1.0 / self.tendon_offset
+            th: cython.double = c * kk
+            xv: cython.double
+            zv: cython.double
+            dx_dth: cython.double
+            dz_dth: cython.double
+            if abs(th) < 1e-2:
+                t2: cython.double = th * th
+                xv = big_l * th * (0.5 - t2 * (1.0 / 24.0 - t2 / 720.0))
+                zv = big_l * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - t2 / 5040.0)))
+                dx_dth = big_l * (0.5 - t2 * (1.0 / 8.0 - t2 / 144.0))
+                dz_dth = big_l * th * (-1.0 / 3.0 + t2 * (1.0 / 30.0 - t2 / 840.0))
+            else:
+                sn: cython.double = sin(th)
+                co: cython.double = cos(th)
+                versine: cython.double = 2.0 * sin(0.5 * th) ** self.two  # libm's pow
+                xv = big_l * versine / th
+                zv = big_l * sn / th
+                dx_dth = big_l * (th * sn - versine) / (th * th)
+                dz_dth = big_l * (th * co - sn) / (th * th)
+            out[0] = xv
+            out[1] = zv
+            out[2] = dx_dth * kk
+            out[3] = dz_dth * kk
+        else:
+            tip, dtip = self.sdm.tip_and_derivative(c)
+            out[0] = float(tip[0])
+            out[1] = float(tip[2])
+            out[2] = float(dtip[0])
+            out[3] = float(dtip[2])
+        return 0
+
+    @cython.cfunc
+    def _fill(self, st: RobotState) -> cython.int:
+        """The kinematics of ``st.qv`` (already set and checked) into ``st``."""
+        cable: cython.double = st.qv[6]
+        c: cython.double = cable
+        if c < self.lo:
+            c = self.lo
+        if c > self.hi:
+            c = self.hi
+        loc: cython.double[4] = [0.0, 0.0, 0.0, 0.0]
+        self._sdm(c, loc)
+        tx: cython.double = loc[0]
+        tz: cython.double = loc[1]
+        dx: cython.double = loc[2]
+        dz: cython.double = loc[3]
+        # the D-H chain (DHArm.chain): frame i's z axis and origin are joint i+1's
+        zs: cython.double[18] = [0.0] * 18
+        ps: cython.double[18] = [0.0] * 18
+        r: cython.double[9] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        px: cython.double = 0.0
+        py: cython.double = 0.0
+        pz: cython.double = 0.0
+        i: cython.int
+        for i in range(6):
+            zs[3 * i] = r[2]
+            zs[3 * i + 1] = r[5]
+            zs[3 * i + 2] = r[8]
+            ps[3 * i] = px
+            ps[3 * i + 1] = py
+            ps[3 * i + 2] = pz
+            th: cython.double = st.qv[i]
+            ct: cython.double = cos(th)
+            sn: cython.double = sin(th)
+            di: cython.double = self.d[i]
+            ai: cython.double = self.a[i]
+            ca: cython.double = self.ca[i]
+            sa: cython.double = self.sa[i]
+            x0: cython.double = r[0] * ct + r[1] * sn
+            x1: cython.double = r[3] * ct + r[4] * sn
+            x2: cython.double = r[6] * ct + r[7] * sn
+            y0: cython.double = r[1] * ct - r[0] * sn
+            y1: cython.double = r[4] * ct - r[3] * sn
+            y2: cython.double = r[7] * ct - r[6] * sn
+            ny0: cython.double = y0 * ca + r[2] * sa
+            ny1: cython.double = y1 * ca + r[5] * sa
+            ny2: cython.double = y2 * ca + r[8] * sa
+            nz0: cython.double = r[2] * ca - y0 * sa
+            nz1: cython.double = r[5] * ca - y1 * sa
+            nz2: cython.double = r[8] * ca - y2 * sa
+            px += r[2] * di + x0 * ai
+            py += r[5] * di + x1 * ai
+            pz += r[8] * di + x2 * ai
+            r[0] = x0
+            r[1] = ny0
+            r[2] = nz0
+            r[3] = x1
+            r[4] = ny1
+            r[5] = nz1
+            r[6] = x2
+            r[7] = ny2
+            r[8] = nz2
+        cr: cython.double = self.cr
+        sr: cython.double = self.sr
+        length: cython.double = self.tool
+        fx: cython.double = cr * tx
+        fy: cython.double = sr * tx
+        fz: cython.double = length + tz
+        ex: cython.double = px + (r[0] * fx + r[1] * fy + r[2] * fz)
+        ey: cython.double = py + (r[3] * fx + r[4] * fy + r[5] * fz)
+        ez: cython.double = pz + (r[6] * fx + r[7] * fy + r[8] * fz)
+        gx: cython.double = cr * dx
+        gy: cython.double = sr * dx
+        gz: cython.double = dz
+        for i in range(6):
+            zx: cython.double = zs[3 * i]
+            zy: cython.double = zs[3 * i + 1]
+            zz: cython.double = zs[3 * i + 2]
+            ax: cython.double = px - ps[3 * i]
+            ay: cython.double = py - ps[3 * i + 1]
+            az: cython.double = pz - ps[3 * i + 2]
+            bx: cython.double = ex - ps[3 * i]
+            by: cython.double = ey - ps[3 * i + 1]
+            bz: cython.double = ez - ps[3 * i + 2]
+            st.cols[6 * i] = zy * az - zz * ay
+            st.cols[6 * i + 1] = zz * ax - zx * az
+            st.cols[6 * i + 2] = zx * ay - zy * ax
+            st.cols[6 * i + 3] = zx
+            st.cols[6 * i + 4] = zy
+            st.cols[6 * i + 5] = zz
+            st.tj[i] = zy * bz - zz * by
+            st.tj[7 + i] = zz * bx - zx * bz
+            st.tj[14 + i] = zx * by - zy * bx
+        st.tj[6] = r[0] * gx + r[1] * gy + r[2] * gz
+        st.tj[13] = r[3] * gx + r[4] * gy + r[5] * gz
+        st.tj[20] = r[6] * gx + r[7] * gy + r[8] * gz
+        for i in range(9):
+            st.rot[i] = r[i]
+        st.fp[0] = px
+        st.fp[1] = py
+        st.fp[2] = pz
+        st.tipv[0] = ex
+        st.tipv[1] = ey
+        st.tipv[2] = ez
+        st.sb[0] = px + length * r[2]
+        st.sb[1] = py + length * r[5]
+        st.sb[2] = pz + length * r[8]
+        ax2: cython.double = r[2]
+        ay2: cython.double = r[5]
+        az2: cython.double = r[8]
+        for i in range(6):
+            zx = st.cols[6 * i + 3]
+            zy = st.cols[6 * i + 4]
+            zz = st.cols[6 * i + 5]
+            st.rates[3 * i] = zy * az2 - zz * ay2
+            st.rates[3 * i + 1] = zz * ax2 - zx * az2
+            st.rates[3 * i + 2] = zx * ay2 - zy * ax2
+        st.closest_ok = 0
+        st.arrays = None
+        st.mfix = None
+        st.margins = None
+        return 0
+
+    def state(self, q, state_type=None) -> RobotState:
+        """The state at ``q`` (a checked 7-vector of floats), of ``state_type``."""
+        st: RobotState = _new_state(RobotState if state_type is None else state_type)
+        i: cython.int
+        for i in range(7):
+            st.qv[i] = float(q[i])
+        self._fill(st)
+        return st
+
+
+@cython.cfunc
+def _new_state(kind: object) -> RobotState:
+    st = kind.__new__(kind)
+    if not cython.compiled:
+        _lists(st)
+    return st
+
+
+def _lists(st) -> None:
+    """Plain Python: a state's C arrays as lists of its own."""
+    for name, n in (("qv", 7), ("rot", 9), ("fp", 3), ("tipv", 3), ("sb", 3), ("tj", 21),
+                    ("cols", 36), ("rates", 18), ("cpt", 3), ("ckey", 3), ("cjac", 21)):
+        setattr(st, name, [0.0] * n)
+    st.closest_ok = 0
+    st.cs = 0.0
+    st.arrays = None
+    st.mfix = None
+    st.margins = None
+
+
+@cython.cfunc
+def _vec(src: cython.p_double, n: cython.int) -> object:
+    """A new float64 array of the n doubles at src."""
+    if cython.compiled:
+        dims: cnp.npy_intp[1] = [n]
+        arr = cnp.PyArray_SimpleNew(1, dims, cnp.NPY_DOUBLE)
+        memcpy(cnp.PyArray_DATA(arr), src, n * cython.sizeof(cython.double))
+        return arr
+    else:
+        return np.array([float(src[i]) for i in range(n)])
+
+
+@cython.cfunc
+def _read(obj: object, n: cython.int, out: cython.p_double) -> cython.int:
+    """Copy a native, aligned float64 array of shape (n,) into out: 0, else -1."""
+    if cython.compiled:
+        if not cnp.PyArray_CheckExact(obj):
+            return -1
+        a: cnp.ndarray = obj
+        if (cnp.PyArray_NDIM(a) != 1 or cnp.PyArray_DIM(a, 0) != n
+                or cnp.PyArray_TYPE(a) != cnp.NPY_DOUBLE or not cnp.PyArray_ISNOTSWAPPED(a)
+                or not cnp.PyArray_ISALIGNED(a)):
+            return -1
+        data: cython.p_char = cython.cast(cython.p_char, cnp.PyArray_DATA(a))
+        stride: cnp.npy_intp = cnp.PyArray_STRIDE(a, 0)
+        i: cython.int
+        for i in range(n):
+            out[i] = cython.cast(cython.p_double, data + i * stride)[0]
+        return 0
+    else:
+        if (type(obj) is not np.ndarray or obj.shape != (n,) or obj.dtype != np.float64
+                or not obj.dtype.isnative):
+            return -1
+        for i in range(n):
+            out[i] = float(obj[i])
+        return 0
+
+
+def _frozen(values, shape) -> np.ndarray:
+    out = np.array(values, dtype=float).reshape(shape)
+    out.setflags(write=False)
+    return out
+
+
+@cython.cclass
+class RobotState:
+    """Kinematic quantities of one configuration, computed once and shared by all users.
+
+    Attributes (world frame, SI units; read-only arrays, built on first access):
+        q: The 7-vector configuration.
+        flange: Flange pose (4, 4).
+        arm_jacobian: Arm geometric Jacobian at the flange (6, 6), rows [linear; angular].
+        axis_point: Flange origin, a point of the shaft axis [m].
+        axis: Unit direction of the shaft axis (flange z), pointing towards the snake.
+        snake_base: Snake base position [m].
+        tip: SDM tip position [m].
+        tip_jacobian: Linear tip Jacobian (3, 7).
+
+    Made by :meth:`CoupledRobot.state` (or ``RobotState(robot, q)`` with a checked q).
+    """
+
+    qv: cython.double[7]
+    rot: cython.double[9]
+    fp: cython.double[3]
+    tipv: cython.double[3]
+    sb: cython.double[3]
+    tj: cython.double[21]
+    cols: cython.double[36]
+    rates: cython.double[18]
+    cpt: cython.double[3]
+    ckey: cython.double[3]
+    cjac: cython.double[21]
+    cs: cython.double
+    closest_ok: cython.int
+    arrays: dict
+    mfix: object
+    margins: object
+
+    def __init__(self, robot, q) -> None:
+        if not cython.compiled:
+            _lists(self)
+        i: cython.int
+        for i in range(7):
+            self.qv[i] = float(q[i])
+        params: RobotParams = robot._params
+        params._fill(self)
+
+    # -- arrays, built on first access ---------------------------------------------------
+    @cython.cfunc
+    def _array(self, name: str) -> object:
+        if self.arrays is None:
+            self.arrays = {}
+        out = self.arrays.get(name)
+        if out is not None:
+            return out
+        if name == "q":
+            out = _frozen([self.qv[i] for i in range(7)], (7,))
+        elif name == "tip":
+            out = _frozen([self.tipv[i] for i in range(3)], (3,))
+        elif name == "axis":
+            out = _frozen([self.rot[2], self.rot[5], self.rot[8]], (3,))
+        elif name == "axis_point":
+            out = _frozen([self.fp[i] for i in range(3)], (3,))
+        elif name == "snake_base":
+            out = _frozen([self.sb[i] for i in range(3)], (3,))
+        elif name == "tip_jacobian":
+            out = _frozen([self.tj[i] for i in range(21)], (3, 7))
+        elif name == "arm_jacobian":
+            out = _frozen([self.cols[6 * j + r] for r in range(6) for j in range(6)], (6, 6))
+        elif name == "axis_jacobian":
+            out = _frozen([self.rates[3 * j + r] if j < 6 else 0.0 for r in range(3)
+                           for j in range(7)], (3, 7))
+        self.arrays[name] = out
+        return out
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._array("q")
+
+    @q.setter
+    def q(self, value) -> None:
+        self._assign("q", value)
+
+    @property
+    def tip(self) -> np.ndarray:
+        return self._array("tip")
+
+    @tip.setter
+    def tip(self, value) -> None:
+        self._assign("tip", value)
+
+    @property
+    def axis(self) -> np.ndarray:
+        return self._array("axis")
+
+    @axis.setter
+    def axis(self, value) -> None:
+        self._assign("axis", value)
+
+    @property
+    def axis_point(self) -> np.ndarray:
+        return self._array("axis_point")
+
+    @axis_point.setter
+    def axis_point(self, value) -> None:
+        self._assign("axis_point", value)
+
+    @property
+    def snake_base(self) -> np.ndarray:
+        return self._array("snake_base")
+
+    @snake_base.setter
+    def snake_base(self, value) -> None:
+        self._assign("snake_base", value)
+
+    @property
+    def tip_jacobian(self) -> np.ndarray:
+        return self._array("tip_jacobian")
+
+    @tip_jacobian.setter
+    def tip_jacobian(self, value) -> None:
+        self._assign("tip_jacobian", value)
+
+    @property
+    def arm_jacobian(self) -> np.ndarray:
+        return self._array("arm_jacobian")
+
+    @arm_jacobian.setter
+    def arm_jacobian(self, value) -> None:
+        self._assign("arm_jacobian", value)
+
+    @cython.cfunc
+    def _assign(self, name: str, value) -> cython.int:
+        """A quantity set by hand (e.g. a plant's true tip): the kernels read it too; the
+        cached derived quantities and margins are dropped."""
+        v = np.array(value, dtype=float).ravel()
+        sizes = {"q": 7, "tip": 3, "axis": 3, "axis_point": 3, "snake_base": 3,
+                 "tip_jacobian": 21, "arm_jacobian": 36}
+        if v.shape[0] != sizes[name]:
+            raise ValueError(f"RobotState.{name} needs {sizes[name]} values, got {v.shape[0]}")
+        i: cython.int
+        for i in range(v.shape[0]):
+            x: cython.double = v[i]
+            if name == "q":
+                self.qv[i] = x
+            elif name == "tip":
+                self.tipv[i] = x
+            elif name == "axis":
+                self.rot[3 * i + 2] = x
+            elif name == "axis_point":
+                self.fp[i] = x
+            elif name == "snake_base":
+                self.sb[i] = x
+            elif name == "tip_jacobian":
+                self.tj[i] = x
+            else:  # arm_jacobian, row-major (6, 6): row r, joint j
+                self.cols[6 * (i % 6) + i // 6] = x
+        self.arrays = None
+        self.closest_ok = 0
+        self.mfix = None
+        self.margins = None
+        return 0
+
+    @property
+    def flange(self) -> np.ndarray:
+        """Flange pose (4, 4) in the world."""
+        out = np.eye(4)
+        out[:3, :3] = np.reshape([self.rot[i] for i in range(9)], (3, 3))
+        out[:3, 3] = [self.fp[0], self.fp[1], self.fp[2]]
+        return out
+
+    def axis_jacobian(self) -> np.ndarray:
+        """Jacobian (3, 7) of the shaft direction: d(axis) = omega x axis."""
+        return self._array("axis_jacobian")
+
+    # -- margins of a step, kept for the next step's build --------------------------------
+    def cache_margins(self, fixtures: tuple, margins: tuple) -> None:
+        """Remember the exact margins of ``fixtures`` (a tuple) at this state."""
+        self.mfix = fixtures
+        self.margins = margins
+
+    def cached_margins(self, fixtures: tuple):
+        """The margins remembered for this very tuple of fixtures, else None."""
+        if self.mfix is not None and self.mfix is fixtures:
+            return self.margins
+        return None
+
+    # -- derived quantities (shared by the fixtures and tasks) ----------------------------
+    def depth_jacobian(self, point) -> np.ndarray:
+        """Gradient (7,) of ``axis . (flange origin - point)``: how the depth of the shaft
+        past ``point`` (fixed in the world) changes with q."""
+        out = np.zeros(7)
+        p: cython.double[3] = [float(point[0]), float(point[1]), float(point[2])]
+        g: cython.double[7] = [0.0] * 7
+        self._depth_grad(p, g)
+        for i in range(6):
+            out[i] = g[i]
+        return out
+
+    @cython.cfunc
+    def _depth_grad(self, p: cython.double[3], g: cython.double[7]) -> cython.int:
+        ax: cython.double = self.rot[2]
+        ay: cython.double = self.rot[5]
+        az: cython.double = self.rot[8]
+        wx: cython.double = self.fp[0] - p[0]
+        wy: cython.double = self.fp[1] - p[1]
+        wz: cython.double = self.fp[2] - p[2]
+        i: cython.int
+        for i in range(6):
+            g[i] = (ax * self.cols[6 * i] + ay * self.cols[6 * i + 1] + az * self.cols[6 * i + 2]
+                    + wx * self.rates[3 * i] + wy * self.rates[3 * i + 1]
+                    + wz * self.rates[3 * i + 2])
+        g[6] = 0.0
+        return 0
+
+    @cython.cfunc
+    def _closest(self, p: cython.double[3]) -> cython.int:
+        """Closest point of the shaft axis to ``p`` (cpt), its arc length (cs), its (3, 7)
+        Jacobian (cjac); cached for the last ``p``."""
+        if (self.closest_ok and self.ckey[0] == p[0] and self.ckey[1] == p[1]
+                and self.ckey[2] == p[2]):
+            return 0
+        ax: cython.double = self.rot[2]
+        ay: cython.double = self.rot[5]
+        az: cython.double = self.rot[8]
+        fx: cython.double = self.fp[0]
+        fy: cython.double = self.fp[1]
+        fz: cython.double = self.fp[2]
+        wx: cython.double = fx - p[0]
+        wy: cython.double = fy - p[1]
+        wz: cython.double = fz - p[2]
+        s: cython.double = -(ax * wx + ay * wy + az * wz)
+        self.cpt[0] = fx + s * ax
+        self.cpt[1] = fy + s * ay
+        self.cpt[2] = fz + s * az
+        self.cs = s
+        i: cython.int
+        for i in range(6):
+            vx: cython.double = self.cols[6 * i]
+            vy: cython.double = self.cols[6 * i + 1]
+            vz: cython.double = self.cols[6 * i + 2]
+            dx: cython.double = self.rates[3 * i]
+            dy: cython.double = self.rates[3 * i + 1]
+            dz: cython.double = self.rates[3 * i + 2]
+            t: cython.double = ax * vx + ay * vy + az * vz + wx * dx + wy * dy + wz * dz
+            self.cjac[i] = vx + s * dx - ax * t
+            self.cjac[7 + i] = vy + s * dy - ay * t
+            self.cjac[14 + i] = vz + s * dz - az * t
+        self.cjac[6] = 0.0
+        self.cjac[13] = 0.0
+        self.cjac[20] = 0.0
+        self.ckey[0] = p[0]
+        self.ckey[1] = p[1]
+        self.ckey[2] = p[2]
+        self.closest_ok = 1
+        return 0
+
+    def closest_point(self, point) -> tuple:
+        """Closest point of the shaft axis to ``point``, its arc length from the flange, and
+        the (3, 7) Jacobian of that closest point (``point`` fixed in the world)."""
+        p: cython.double[3] = [float(point[0]), float(point[1]), float(point[2])]
+        self._closest(p)
+        return (np.array([self.cpt[i] for i in range(3)]), self.cs,
+                np.array([self.cjac[i] for i in range(21)]).reshape(3, 7))
+
+    @cython.cfunc
+    def _point_jac(self, o: cython.double[3], out: cython.double[21]) -> cython.int:
+        """Linear Jacobian (3, 7) of a point at offset ``o`` from the flange origin:
+        v_i - o x z_i per arm joint; the cable column is zero."""
+        i: cython.int
+        for i in range(6):
+            zx: cython.double = self.cols[6 * i + 3]
+            zy: cython.double = self.cols[6 * i + 4]
+            zz: cython.double = self.cols[6 * i + 5]
+            out[i] = self.cols[6 * i] - (o[1] * zz - o[2] * zy)
+            out[7 + i] = self.cols[6 * i + 1] - (o[2] * zx - o[0] * zz)
+            out[14 + i] = self.cols[6 * i + 2] - (o[0] * zy - o[1] * zx)
+        out[6] = 0.0
+        out[13] = 0.0
+        out[20] = 0.0
+        return 0
+
+    def point_jacobian(self, offset) -> np.ndarray:
+        """Linear Jacobian (3, 7) of a point rigidly attached to the flange; ``offset`` is
+        the point minus the flange origin, in world coordinates [m]. The cable column is 0."""
+        o: cython.double[3] = [float(offset[0]), float(offset[1]), float(offset[2])]
+        out: cython.double[21] = [0.0] * 21
+        self._point_jac(o, out)
+        return np.array([out[i] for i in range(21)]).reshape(3, 7)
+
+    def __reduce__(self):
+        # Pickled (and copied) as its quantities, bit for bit.
+        return (_restore_state, (type(self), [self.qv[i] for i in range(7)],
+                                 [self.rot[i] for i in range(9)], [self.fp[i] for i in range(3)],
+                                 [self.tipv[i] for i in range(3)], [self.sb[i] for i in range(3)],
+                                 [self.tj[i] for i in range(21)], [self.cols[i] for i in range(36)],
+                                 [self.rates[i] for i in range(18)]))
+
+
+def _restore_state(kind, qv, rot, fp, tipv, sb, tj, cols, rates) -> RobotState:
+    st: RobotState = _new_state(kind)
+    i: cython.int
+    for i in range(7):
+        st.qv[i] = qv[i]
+    for i in range(9):
+        st.rot[i] = rot[i]
+    for i in range(3):
+        st.fp[i] = fp[i]
+        st.tipv[i] = tipv[i]
+        st.sb[i] = sb[i]
+    for i in range(21):
+        st.tj[i] = tj[i]
+    for i in range(36):
+        st.cols[i] = cols[i]
+    for i in range(18):
+        st.rates[i] = rates[i]
+    st.closest_ok = 0
+    return st
+
+
+# ----------------------------------------------------------------------- geometry
+@cython.ccall
+def rcm_distance(st: RobotState, px: cython.double, py: cython.double, pz: cython.double
+                 ) -> cython.double:
+    """Exact distance [m] from (px, py, pz) to the shaft axis of ``st``."""
+    ax: cython.double = st.rot[2]
+    ay: cython.double = st.rot[5]
+    az: cython.double = st.rot[8]
+    wx: cython.double = st.fp[0] - px
+    wy: cython.double = st.fp[1] - py
+    wz: cython.double = st.fp[2] - pz
+    t: cython.double = ax * wx + ay * wy + az * wz
+    ux: cython.double = wx - t * ax
+    uy: cython.double = wy - t * ay
+    uz: cython.double = wz - t * az
+    return sqrt(ux * ux + uy * uy + uz * uz)
+
+
+@cython.ccall
+def insertion_depth(st: RobotState, px: cython.double, py: cython.double, pz: cython.double
+                    ) -> cython.double:
+    """Depth [m] of the snake base past (px, py, pz) along the shaft (exact)."""
+    return (st.rot[2] * (st.sb[0] - px) + st.rot[5] * (st.sb[1] - py)
+            + st.rot[8] * (st.sb[2] - pz))
+
+
+@cython.ccall
+def axis_angle(st: RobotState, ux: cython.double, uy: cython.double, uz: cython.double
+               ) -> cython.double:
+    """Angle [rad] between the shaft axis and the unit vector (ux, uy, uz)."""
+    d: cython.double = ux * st.rot[2] + uy * st.rot[5] + uz * st.rot[8]
+    if d > 1.0:
+        d = 1.0
+    if d < -1.0:
+        d = -1.0
+    return acos(d)
+
+
+@cython.ccall
+def distance3(ax: cython.double, ay: cython.double, az: cython.double, bx: cython.double,
+              by: cython.double, bz: cython.double) -> cython.double:
+    """|a - b| [m]: the tip error of a step."""
+    dx: cython.double = ax - bx
+    dy: cython.double = ay - by
+    dz: cython.double = az - bz
+    return sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@cython.cfunc
+def _tip_motion(tip: cython.double[3], target: cython.double[3], max_step: cython.double,
+                dx: cython.double[3]) -> cython.int:
+    """dx = target - tip, shortened to ``max_step`` (<= 0: unbounded)."""
+    i: cython.int
+    for i in range(3):
+        dx[i] = target[i] - tip[i]
+    if max_step > 0.0:
+        norm: cython.double = sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
+        if norm > max_step:
+            f: cython.double = max_step / norm
+            for i in range(3):
+                dx[i] = dx[i] * f
+    return 0
+
+
+def tip_motion(tip, target, max_step) -> np.ndarray:
+    """The desired tip motion ``dx`` [m] of a step (:meth:`TipPositionTask.error`)."""
+    a: cython.double[3] = [float(tip[0]), float(tip[1]), float(tip[2])]
+    b: cython.double[3] = [float(target[0]), float(target[1]), float(target[2])]
+    out: cython.double[3] = [0.0, 0.0, 0.0]
+    _tip_motion(a, b, -1.0 if max_step is None else max_step, out)
+    return np.array([out[0], out[1], out[2]])
+
+
+# ----------------------------------------------------------------------- fixtures
+@cython.cclass
+class FixtureKernel:
+    """A fixture's kernel: its linearised block and its exact margin at a state.
+
+    ``capacity`` is the most rows ``constrain`` writes (0 for a box). ``constrain(st, dt,
+    G, h, r0, lb, ub)`` writes its rows into ``G[r0:]``, ``h[r0:]`` and returns how many,
+    or writes a box into ``lb``, ``ub`` and returns ``BOX`` (a position box) or
+    ``SPEED_BOX``; ``ROWS_OVERFLOW`` when its rows do not fit. ``margin(st)``: >= 0 inside.
+    """
+
+    capacity: cython.int
+    args: tuple
+
+    def __init__(self, capacity: int = 0) -> None:
+        self.capacity = capacity
+        self.args = (capacity,)
+
+    def __reduce__(self):  # pickled (and copied) as its constructor's arguments
+        return (type(self), self.args)
+
+    @property
+    def rows(self) -> int:
+        return self.capacity
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        raise NotImplementedError
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        raise NotImplementedError
+
+
+@cython.cclass
+class PythonFixture(FixtureKernel):
+    """The kernel of a fixture written in Python: its ``constraint`` and ``margin``."""
+
+    fixture: object
+    ctx: object
+
+    def __init__(self, fixture: object, ctx: object) -> None:
+        self.args = (fixture, ctx)
+        self.capacity = 0
+        self.fixture = fixture
+        self.ctx = ctx
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        block = self.fixture.constraint(st, self.ctx)
+        i: cython.int
+        j: cython.int
+        if hasattr(block, "G"):
+            g = np.asarray(block.G, dtype=float)
+            hv = np.asarray(block.h, dtype=float)
+            n: cython.int = g.shape[0]
+            if g.ndim != 2 or g.shape[1] != 7 or hv.shape != (n,):
+                return ROWS_OVERFLOW
+            if r0 + n > G.shape[0]:
+                return ROWS_OVERFLOW
+            for i in range(n):
+                for j in range(7):
+                    G[r0 + i, j] = g[i, j]
+                h[r0 + i] = hv[i]
+            return n
+        lo = np.asarray(block.lb, dtype=float)
+        hi = np.asarray(block.ub, dtype=float)
+        for j in range(7):
+            lb[j] = lo[j]
+            ub[j] = hi[j]
+        return BOX if block.recoverable else SPEED_BOX
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        return float(self.fixture.margin(st))
+
+
+@cython.cfunc
+def _face_basis(ax: cython.double, ay: cython.double, az: cython.double,
+                e: cython.double[6]) -> cython.int:
+    """e1 (e[0:3]): world x (or y, when the shaft is near x) made normal to the axis and
+    unit; e2 (e[3:6]) = axis x e1."""
+    rx: cython.double
+    ry: cython.double
+    rz: cython.double
+    if abs(ax) < 0.9:
+        rx = 1.0 - ax * ax
+        ry = -ax * ay
+        rz = -ax * az
+    else:
+        rx = -ay * ax
+        ry = 1.0 - ay * ay
+        rz = -ay * az
+    nrm: cython.double = 1.0 / sqrt(rx * rx + ry * ry + rz * rz)
+    rx = rx * nrm
+    ry = ry * nrm
+    rz = rz * nrm
+    e[0] = rx
+    e[1] = ry
+    e[2] = rz
+    e[3] = ay * rz - az * ry
+    e[4] = az * rx - ax * rz
+    e[5] = ax * ry - ay * rx
+    return 0
+
+
+@cython.cclass
+class RcmKernel(FixtureKernel):
+    """VirtualRCM: the shaft axis inside a polygon of ``m`` sides around the point."""
+
+    p: cython.double[3]
+    radius: cython.double
+    apothem: cython.double
+    cs: cython.double[:, ::1]
+
+    def __init__(self, point, radius: float, apothem: float, cos_sin: np.ndarray) -> None:
+        self.args = (point, radius, apothem, cos_sin)
+        self.capacity = cos_sin.shape[0]
+        self.p = [float(point[0]), float(point[1]), float(point[2])]
+        self.radius = radius
+        self.apothem = apothem
+        self.cs = np.ascontiguousarray(cos_sin, dtype=float).copy()
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        st._closest(self.p)
+        ux: cython.double = st.cpt[0] - self.p[0]
+        uy: cython.double = st.cpt[1] - self.p[1]
+        uz: cython.double = st.cpt[2] - self.p[2]
+        e: cython.double[6] = [0.0] * 6
+        _face_basis(st.rot[2], st.rot[5], st.rot[8], e)
+        rx: cython.double = e[0]
+        ry: cython.double = e[1]
+        rz: cython.double = e[2]
+        sx: cython.double = e[3]
+        sy: cython.double = e[4]
+        sz: cython.double = e[5]
+        k: cython.int
+        j: cython.int
+        m: cython.int = self.cs.shape[0]
+        if r0 + m > G.shape[0]:
+            return ROWS_OVERFLOW
+        for k in range(m):
+            c: cython.double = self.cs[k, 0]
+            s: cython.double = self.cs[k, 1]
+            nx: cython.double = c * rx + s * sx
+            ny: cython.double = c * ry + s * sy
+            nz: cython.double = c * rz + s * sz
+            for j in range(7):
+                G[r0 + k, j] = nx * st.cjac[j] + ny * st.cjac[7 + j] + nz * st.cjac[14 + j]
+            h[r0 + k] = self.apothem - (nx * ux + ny * uy + nz * uz)
+        return m
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        return self.radius - rcm_distance(st, self.p[0], self.p[1], self.p[2])
+
+    def face_normals(self, axis) -> np.ndarray:
+        """(m, 3) unit normals of the polygon faces in the plane normal to ``axis``."""
+        e: cython.double[6] = [0.0] * 6
+        _face_basis(float(axis[0]), float(axis[1]), float(axis[2]), e)
+        m: cython.int = self.cs.shape[0]
+        out = np.zeros((m, 3))
+        k: cython.int
+        for k in range(m):
+            c: cython.double = self.cs[k, 0]
+            s: cython.double = self.cs[k, 1]
+            out[k, 0] = c * e[0] + s * e[3]
+            out[k, 1] = c * e[1] + s * e[4]
+            out[k, 2] = c * e[2] + s * e[5]
+        return out
+
+
+@cython.cclass
+class InsertionKernel(FixtureKernel):
+    """InsertionLimits: min_depth <= depth of the snake base past the point <= max_depth."""
+
+    p: cython.double[3]
+    lo: cython.double
+    hi: cython.double
+    m: cython.double
+
+    def __init__(self, point, min_depth: float, max_depth: float, safety_margin: float) -> None:
+        self.args = (point, min_depth, max_depth, safety_margin)
+        self.capacity = 2
+        self.p = [float(point[0]), float(point[1]), float(point[2])]
+        self.lo = min_depth
+        self.hi = max_depth
+        self.m = safety_margin
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        if r0 + 2 > G.shape[0]:
+            return ROWS_OVERFLOW
+        g: cython.double[7] = [0.0] * 7
+        st._depth_grad(self.p, g)
+        j: cython.int
+        for j in range(7):
+            G[r0, j] = g[j]
+            G[r0 + 1, j] = -g[j]
+        depth: cython.double = insertion_depth(st, self.p[0], self.p[1], self.p[2])
+        h[r0] = self.hi - self.m - depth
+        h[r0 + 1] = depth - self.lo - self.m
+        return 2
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        depth: cython.double = insertion_depth(st, self.p[0], self.p[1], self.p[2])
+        a: cython.double = depth - self.lo
+        b: cython.double = self.hi - depth
+        return b if b < a else a
+
+
+@cython.cclass
+class JointBoxKernel(FixtureKernel):
+    """A position box lo - q <= dq <= hi - q (+-inf where free): CableLimits,
+    JointPositionLimits; margin: the least distance to a finite limit."""
+
+    lo: cython.double[7]
+    hi: cython.double[7]
+
+    def __init__(self, lo, hi) -> None:
+        self.args = (lo, hi)
+        self.capacity = 0
+        self.lo = [float(v) for v in lo]
+        self.hi = [float(v) for v in hi]
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        j: cython.int
+        for j in range(7):
+            lb[j] = self.lo[j] - st.qv[j]
+            ub[j] = self.hi[j] - st.qv[j]
+        return BOX
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        m: cython.double = INF
+        j: cython.int
+        for j in range(7):
+            if self.lo[j] != -INF:
+                a: cython.double = st.qv[j] - self.lo[j]
+                if a < m:
+                    m = a
+            if self.hi[j] != INF:
+                b: cython.double = self.hi[j] - st.qv[j]
+                if b < m:
+                    m = b
+        return m
+
+
+@cython.cclass
+class SpeedBoxKernel(FixtureKernel):
+    """JointVelocityLimits: |dq_i| <= speed_i * dt; no position margin."""
+
+    speeds: cython.double[7]
+
+    def __init__(self, speeds) -> None:
+        self.args = (speeds,)
+        self.capacity = 0
+        self.speeds = [float(v) for v in speeds]
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        j: cython.int
+        for j in range(7):
+            s: cython.double = self.speeds[j] * dt
+            lb[j] = -s
+            ub[j] = s
+        return SPEED_BOX
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        return INF
+
+
+@cython.cclass
+class ConeKernel(FixtureKernel):
+    """ShaftConeFixture: hole_axis . (axis + J_axis dq) >= cos(max - margin)."""
+
+    u: cython.double[3]
+    cos_limit: cython.double
+    max_angle: cython.double
+
+    def __init__(self, hole_axis, cos_limit: float, max_angle: float) -> None:
+        self.args = (hole_axis, cos_limit, max_angle)
+        self.capacity = 1
+        self.u = [float(hole_axis[0]), float(hole_axis[1]), float(hole_axis[2])]
+        self.cos_limit = cos_limit
+        self.max_angle = max_angle
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        if r0 + 1 > G.shape[0]:
+            return ROWS_OVERFLOW
+        j: cython.int
+        for j in range(6):
+            G[r0, j] = -(self.u[0] * st.rates[3 * j] + self.u[1] * st.rates[3 * j + 1]
+                         + self.u[2] * st.rates[3 * j + 2])
+        G[r0, 6] = -0.0
+        h[r0] = (self.u[0] * st.rot[2] + self.u[1] * st.rot[5] + self.u[2] * st.rot[8]
+                 - self.cos_limit)
+        return 1
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        return self.max_angle - axis_angle(st, self.u[0], self.u[1], self.u[2])
+
+
+@cython.cclass
+class PlaneKernel(FixtureKernel):
+    """PlaneFixture: normal . (p_body - point) >= 0, body the tip (0) or the snake base (1)."""
+
+    n: cython.double[3]
+    p: cython.double[3]
+    m: cython.double
+    body: cython.int
+
+    def __init__(self, normal, point, safety_margin: float, body: int) -> None:
+        self.args = (normal, point, safety_margin, body)
+        self.capacity = 1
+        self.n = [float(normal[0]), float(normal[1]), float(normal[2])]
+        self.p = [float(point[0]), float(point[1]), float(point[2])]
+        self.m = safety_margin
+        self.body = body
+
+    @cython.ccall
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        if r0 + 1 > G.shape[0]:
+            return ROWS_OVERFLOW
+        jac: cython.double[21] = [0.0] * 21
+        o: cython.double[3] = [0.0, 0.0, 0.0]
+        j: cython.int
+        if self.body == 0:
+            for j in range(21):
+                jac[j] = st.tj[j]
+        else:
+            for j in range(3):
+                o[j] = st.sb[j] - st.fp[j]
+            st._point_jac(o, jac)
+        for j in range(7):
+            G[r0, j] = -(self.n[0] * jac[j] + self.n[1] * jac[7 + j] + self.n[2] * jac[14 + j])
+        h[r0] = self.margin(st) - self.m
+        return 1
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        if self.body == 0:
+            return (self.n[0] * (st.tipv[0] - self.p[0]) + self.n[1] * (st.tipv[1] - self.p[1])
+                    + self.n[2] * (st.tipv[2] - self.p[2]))
+        return (self.n[0] * (st.sb[0] - self.p[0]) + self.n[1] * (st.sb[1] - self.p[1])
+                + self.n[2] * (st.sb[2] - self.p[2]))
+
+
+def block(kernel: FixtureKernel, st: RobotState, dt: float):
+    """(kind, G, h) or (kind, lb, ub) of one fixture's kernel at ``st``, in new arrays:
+    the Python path's :meth:`Fixture.constraint`. kind: the row count, BOX or SPEED_BOX."""
+    n: cython.int = kernel.capacity
+    G = np.zeros((n, 7))
+    h = np.zeros(n)
+    lb = np.full(7, -INF)
+    ub = np.full(7, INF)
+    kind: cython.int = kernel.constrain(st, dt, G, h, 0, lb, ub)
+    if kind >= 0:
+        return kind, G[:kind], h[:kind]
+    return kind, lb, ub
+
+
+# ----------------------------------------------------------------------- objective
+@cython.cclass
+class TaskKernel:
+    """A secondary task's residual rows ``R dq ~= s`` (at most 7 rows)."""
+
+    args: tuple
+
+    def __reduce__(self):  # pickled (and copied) as its constructor's arguments
+        return (type(self), self.args)
+
+    @cython.ccall
+    def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
+                 ) -> cython.int:
+        raise NotImplementedError
+
+
+@cython.cclass
+class PythonTask(TaskKernel):
+    """The kernel of a task written in Python: its ``residual(state)``."""
+
+    task: object
+
+    def __init__(self, task: object) -> None:
+        self.args = (task,)
+        self.task = task
+
+    @cython.ccall
+    def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
+                 ) -> cython.int:
+        Rt, st_ = self.task.residual(st)
+        Rt = np.asarray(Rt, dtype=float)
+        sv = np.asarray(st_, dtype=float)
+        n: cython.int = Rt.shape[0]
+        if Rt.ndim != 2 or Rt.shape[1] != 7 or n > R.shape[0] or sv.shape != (n,):
+            return -1
+        i: cython.int
+        j: cython.int
+        for i in range(n):
+            for j in range(7):
+                R[i, j] = Rt[i, j]
+            s[i] = sv[i]
+        return n
+
+
+@cython.cclass
+class CenteringKernel(TaskKernel):
+    """ShaftCenteringTask: gain * (u + J_u dq) ~= 0, u the shaft's offset from the point."""
+
+    p: cython.double[3]
+    gain: cython.double
+
+    def __init__(self, point, gain: float) -> None:
+        self.args = (point, gain)
+        self.p = [float(point[0]), float(point[1]), float(point[2])]
+        self.gain = gain
+
+    @cython.ccall
+    def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
+                 ) -> cython.int:
+        st._closest(self.p)
+        i: cython.int
+        j: cython.int
+        for i in range(3):
+            for j in range(7):
+                R[i, j] = self.gain * st.cjac[7 * i + j]
+            s[i] = -self.gain * (st.cpt[i] - self.p[i])
+        return 3
+
+
+@cython.cclass
+class PostureKernel(TaskKernel):
+    """PostureTask: P (q + dq - target) ~= 0, its target read at each step."""
+
+    task: object
+    w: cython.double[7]
+
+    def __init__(self, task: object, weights) -> None:
+        self.args = (task, weights)
+        self.task = task
+        self.w = [float(v) for v in weights]
+
+    @cython.ccall
+    def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
+                 ) -> cython.int:
+        target = self.task.target
+        if target is None:
+            return 0
+        i: cython.int
+        j: cython.int
+        for i in range(7):
+            for j in range(7):
+                R[i, j] = self.w[i] if i == j else 0.0
+            s[i] = self.w[i] * (float(target[i]) - st.qv[i])
+        return 7
+
+
+@cython.cfunc
+def _add_gram(P: cython.double[:, ::1], c: cython.double[::1], R: cython.double[:, ::1],
+              s: cython.double[::1], n: cython.int) -> cython.int:
+    """P += R' R, c -= R' s over the first n rows of R."""
+    i: cython.int
+    j: cython.int
+    r: cython.int
+    for i in range(7):
+        for j in range(7):
+            acc: cython.double = 0.0
+            for r in range(n):
+                acc = acc + R[r, i] * R[r, j]
+            P[i, j] = P[i, j] + acc
+        acc2: cython.double = 0.0
+        for r in range(n):
+            acc2 = acc2 + R[r, i] * s[r]
+        c[i] = c[i] - acc2
+    return 0
+
+
+@cython.cfunc
+def _objective(st: RobotState, dx: cython.double[3], w2: cython.double[:, ::1], tasks: list,
+               P: cython.double[:, ::1], c: cython.double[::1], R: cython.double[:, ::1],
+               s: cython.double[::1]) -> cython.int:
+    i: cython.int
+    j: cython.int
+    for i in range(7):
+        for j in range(7):
+            P[i, j] = (st.tj[i] * st.tj[j] + st.tj[7 + i] * st.tj[7 + j]
+                       + st.tj[14 + i] * st.tj[14 + j]) + w2[i, j]
+        c[i] = -(st.tj[i] * dx[0] + st.tj[7 + i] * dx[1] + st.tj[14 + i] * dx[2])
+    task: TaskKernel
+    for task in tasks:
+        n: cython.int = task.residual(st, R, s)
+        if n < 0:
+            return -1
+        _add_gram(P, c, R, s, n)
+    return 0
+
+
+def objective(st: RobotState, dx, w2, tasks: list) -> tuple:
+    """(P, c) of the track-mode objective ``|R dq - dx|^2 + |W dq|^2 + sum |R_t dq - s_t|^2``
+    (R the tip Jacobian, w2 = W^2, tasks their :class:`TaskKernel`)."""
+    P = np.zeros((7, 7))
+    c = np.zeros(7)
+    R = np.zeros((7, 7))
+    s = np.zeros(7)
+    d: cython.double[3] = [float(dx[0]), float(dx[1]), float(dx[2])]
+    if _objective(st, d, np.ascontiguousarray(w2, dtype=float), tasks, P, c, R, s) != 0:
+        raise ValueError("a task's residual is not (k <= 7, 7) rows and (k,) values")
+    return P, c
+
+
+# ------------------------------------------------------------------------- the step
+@cython.cclass
+class Step:
+    """The common case of :meth:`Controller.step` for one controller's set-up: a track-mode
+    step whose state violates no fixture, whose boxes intersect, whose rows are finite,
+    which DAQP solves, and whose exact check passes within the halvings. Anything else
+    returns None and the controller runs its Python path (the reference, same kernels).
+    """
+
+    robot: RobotParams
+    robot_obj: object
+    kernels: list
+    tasks: list
+    fixtures: tuple
+    nf: cython.int
+    dt: cython.double
+    max_step: cython.double
+    pull_back: cython.double
+    max_backtracks: cython.int
+    exact_tol: cython.double
+    slack: cython.double
+    tol: cython.double
+    w2: cython.double[:, ::1]
+    Gv: cython.double[:, ::1]
+    hv: cython.double[::1]
+    buv: cython.double[::1]
+    blv: cython.double[::1]
+    lv: cython.double[::1]
+    uv: cython.double[::1]
+    Pv: cython.double[:, ::1]
+    cv: cython.double[::1]
+    Rv: cython.double[:, ::1]
+    sv: cython.double[::1]
+    mcache: cython.int
+    views: tuple
+    G: object
+    h: object
+    bu: object
+    bl: object
+    sense: object
+    lbox: object
+    ubox: object
+    P: object
+    c: object
+    R: object
+    s: object
+    solve: object
+    solve_kwargs: dict
+    result_type: object
+    state_type: object
+    ok: object
+    scaled: object
+    messages: tuple
+    snapshot: object
+    steps: cython.long
+    busy: cython.int
+
+    def __init__(self, robot_obj, kernels: list, tasks: list, fixtures: tuple, dt: float,
+                 w2, max_step, pull_back: float, max_backtracks: int, exact_tol: float,
+                 slack: float, tol: float, solve, solve_kwargs: dict, result_type, state_type, ok, scaled,
+                 messages: tuple, snapshot) -> None:
+        self.robot = robot_obj._params
+        self.robot_obj = robot_obj
+        self.kernels = kernels
+        self.tasks = tasks
+        self.fixtures = fixtures
+        self.nf = len(fixtures)
+        self.dt = dt
+        self.max_step = -1.0 if max_step is None else max_step
+        self.pull_back = pull_back
+        self.max_backtracks = max_backtracks
+        self.exact_tol = exact_tol
+        self.slack = slack
+        self.tol = tol
+        self.w2 = np.ascontiguousarray(w2, dtype=float).copy()
+        self._grow(sum(k.rows for k in kernels) + 8)
+        self.lbox = np.zeros(7)
+        self.ubox = np.zeros(7)
+        self.P = np.zeros((7, 7))
+        self.c = np.zeros(7)
+        self.R = np.zeros((7, 7))
+        self.s = np.zeros(7)
+        self.lv = self.lbox
+        self.uv = self.ubox
+        self.Pv = self.P
+        self.cv = self.c
+        self.Rv = self.R
+        self.sv = self.s
+        self.solve = solve
+        self.solve_kwargs = solve_kwargs
+        self.result_type = result_type
+        self.state_type = state_type
+        self.ok = ok
+        self.scaled = scaled
+        self.messages = messages
+        self.snapshot = snapshot
+        self.steps = 0
+        self.busy = 0
+
+    @property
+    def fixture_kernels(self) -> tuple:
+        """The kernel of each fixture, in order (PythonFixture: its Python methods)."""
+        return tuple(self.kernels)
+
+    @property
+    def task_kernels(self) -> tuple:
+        """The kernel of each task, in order (PythonTask: its Python residual)."""
+        return tuple(self.tasks)
+
+    @property
+    def rows(self) -> int:
+        """How many rows the step's buffers hold."""
+        return self.G.shape[0]
+
+    @property
+    def compiled_steps(self) -> int:
+        """How many steps this kernel finished (not handed to the Python path)."""
+        return self.steps
+
+    def _grow(self, cap: int) -> None:
+        self.G = np.zeros((cap, 7))
+        self.h = np.zeros(cap)
+        self.bu = np.zeros(cap + 7)
+        self.bl = np.zeros(cap + 7)
+        self.sense = np.zeros(cap + 7, dtype=np.int32)
+        self.Gv = self.G
+        self.hv = self.h
+        self.buv = self.bu
+        self.blv = self.bl
+        self.mcache = -1
+        self.views = ()
+
+    def step(self, q, target, tip):
+        """The step's result, or None: run the Python path."""
+        if self.busy:  # another thread inside this kernel: its buffers are in use
+            return None
+        self.busy = 1
+        try:
+            return self._step(q, target, tip)
+        finally:
+            self.busy = 0
+
+    @cython.cfunc
+    def _step(self, q, target, tip) -> object:
+        t0: cython.double = time.perf_counter()
+        st: RobotState
+        if isinstance(q, RobotState):
+            st = q
+        else:
+            st = self.robot_obj.state(q, measured=True)
+        tg: cython.double[3] = [0.0, 0.0, 0.0]
+        tp: cython.double[3] = [0.0, 0.0, 0.0]
+        i: cython.int
+        j: cython.int
+        if _read(target, 3, tg) != 0:
+            return None  # the Python path validates (and copies) it
+        if tip is None:
+            for i in range(3):
+                tp[i] = st.tipv[i]
+        elif _read(tip, 3, tp) != 0:
+            return None
+        for i in range(3):
+            if not (isfinite(tg[i]) and isfinite(tp[i])):
+                return None
+        dx: cython.double[3] = [0.0, 0.0, 0.0]
+        _tip_motion(tp, tg, self.max_step, dx)
+
+        # rows, boxes and margins
+        G: cython.double[:, ::1] = self.Gv
+        h: cython.double[::1] = self.hv
+        lbox: cython.double[::1] = self.lv
+        ubox: cython.double[::1] = self.uv
+        lb: cython.double[7] = [-INF] * 7
+        ub: cython.double[7] = [INF] * 7
+        pos_lb: cython.double[7] = [-INF] * 7
+        pos_ub: cython.double[7] = [INF] * 7
+        m: cython.int = 0
+        k: cython.int
+        kern: FixtureKernel
+        for kern in self.kernels:
+            k = kern.constrain(st, self.dt, G, h, m, lbox, ubox)
+            if k >= 0:
+                m += k
+            elif k == BOX or k == SPEED_BOX:
+                for j in range(7):
+                    if lbox[j] != lbox[j] or ubox[j] != ubox[j]:
+                        return None  # a NaN bound: the Python path names the fixture
+                    if k == BOX:
+                        if lbox[j] > pos_lb[j]:
+                            pos_lb[j] = lbox[j]
+                        if ubox[j] < pos_ub[j]:
+                            pos_ub[j] = ubox[j]
+                    else:
+                        if lbox[j] > lb[j]:
+                            lb[j] = lbox[j]
+                        if ubox[j] < ub[j]:
+                            ub[j] = ubox[j]
+            else:  # more rows than the buffers hold: larger ones from the next step on
+                self._grow(2 * G.shape[0])
+                return None
+        margins = st.cached_margins(self.fixtures)
+        margin0: cython.double[64] = [0.0] * 64
+        if self.nf > 64:
+            return None
+        f: cython.int = 0
+        if margins is None:
+            mlist = []
+            for kern in self.kernels:
+                margin0[f] = kern.margin(st)
+                mlist.append(margin0[f])
+                f += 1
+            margins = tuple(mlist)
+        else:
+            for f in range(self.nf):
+                margin0[f] = margins[f]
+        for f in range(self.nf):
+            if not margin0[f] >= -self.exact_tol:
+                return None  # a violated fixture (or a NaN margin): recovery, in Python
+        for j in range(7):
+            # the speed box bounds the step; the position boxes only forbid moving out
+            a: cython.double = pos_lb[j] if pos_lb[j] < 0.0 else 0.0
+            b: cython.double = pos_ub[j] if pos_ub[j] > 0.0 else 0.0
+            if a > lb[j]:
+                lb[j] = a
+            if b < ub[j]:
+                ub[j] = b
+            if pos_lb[j] > pos_ub[j] or not lb[j] <= ub[j]:
+                return None  # boxes that do not intersect (or NaN): in Python
+        for i in range(m):
+            for j in range(7):
+                if not isfinite(G[i, j]):
+                    return None
+            if h[i] != h[i]:
+                return None
+            if h[i] < 0.0:
+                h[i] = self.pull_back * h[i]  # a row the state is slightly outside
+        if _objective(st, dx, self.w2, self.tasks, self.Pv, self.cv, self.Rv, self.sv) != 0:
+            return None
+        t1: cython.double = time.perf_counter()
+
+        # one DAQP solve, as solvers._daqp_direct calls it
+        bu: cython.double[::1] = self.buv
+        bl: cython.double[::1] = self.blv
+        for j in range(7):
+            bu[j] = ub[j] if isfinite(ub[j]) else 1e30
+            bl[j] = lb[j] if isfinite(lb[j]) else -1e30
+        for i in range(m):
+            bu[7 + i] = h[i]
+            bl[7 + i] = -1e30
+        if m != self.mcache:  # the views DAQP is handed, for this many rows
+            self.views = (self.G[:m], self.bu[:7 + m], self.bl[:7 + m], self.sense[:7 + m])
+            self.mcache = m
+        Gm, bum, blm, sensem = self.views
+        ts: cython.double = time.perf_counter()
+        try:
+            x, _, flag, _ = self.solve(self.P, self.c, Gm, bum, blm, sensem, **self.solve_kwargs)
+        except Exception:
+            return None
+        solve_time: cython.double = time.perf_counter() - ts
+        if flag != 1 and flag != 2:
+            return None  # the Python path retries, falls back to quadprog, or holds
+        dq: cython.double[7] = [0.0] * 7
+        xs: cython.double[7] = [0.0] * 7
+        if _read(x, 7, xs) != 0:
+            return None
+        for j in range(7):
+            v: cython.double = xs[j]
+            if not isfinite(v):
+                return None
+            if v < lb[j] or lb[j] != lb[j]:
+                v = lb[j]
+            if v > ub[j] or ub[j] != ub[j]:
+                v = ub[j]
+            dq[j] = v
+
+        # the exact check, halving the step
+        lo: cython.double = self.robot.lo
+        hi: cython.double = self.robot.hi
+        recovering: cython.bint = not (lo <= st.qv[6] <= hi)
+        slack: cython.double = self.slack if recovering else self.tol
+        backtracks: cython.int = 0
+        new: RobotState = _new_state(self.state_type)
+        new_margins: cython.double[64] = [0.0] * 64
+        while True:
+            for j in range(7):
+                new.qv[j] = st.qv[j] + dq[j]
+            cable: cython.double = new.qv[6]
+            if not (lo - slack <= cable <= hi + slack):
+                return None  # the model refuses it: the Python path says so
+            self.robot._fill(new)
+            good: cython.bint = True
+            f = 0
+            for kern in self.kernels:
+                mv: cython.double = kern.margin(new)
+                new_margins[f] = mv
+                need: cython.double = margin0[f] if margin0[f] < -self.exact_tol else -self.exact_tol
+                if not mv >= need:
+                    good = False
+                    break
+                f += 1
+            if good:
+                break
+            if backtracks == self.max_backtracks:
+                return None  # the interior step, in Python
+            for j in range(7):
+                dq[j] = 0.5 * dq[j]
+            backtracks += 1
+        new.mfix = self.fixtures
+        new.margins = tuple([new_margins[f] for f in range(self.nf)])
+        dq_arr = _vec(dq, 7)
+        q_arr = _vec(new.qv, 7)
+        err: cython.double = distance3(tg[0], tg[1], tg[2], tp[0], tp[1], tp[2])
+        result = self.result_type.__new__(self.result_type)
+        d = result.__dict__
+        d["dq"] = dq_arr
+        d["q"] = q_arr
+        if backtracks:
+            d["status"] = self.scaled
+            d["message"] = (self.messages[backtracks] if backtracks < len(self.messages) else
+                            f"step halved {backtracks} time(s) by the exact check")
+        else:
+            d["status"] = self.ok
+            d["message"] = ""
+        d["state"] = new
+        d["tip_error"] = err
+        d["violated"] = ()
+        d["conflicting"] = ()
+        d["backtracks"] = backtracks
+        d["build_time"] = t1 - t0
+        d["solve_time"] = solve_time
+        d["_lazy"] = (self.snapshot, st, _vec(tg, 3), None if tip is None else _vec(tp, 3))
+        d["step_time"] = time.perf_counter() - t0
+        self.steps += 1
+        return result
+
+
+# ---------------------------------------------------------------------- plant helpers
+def clip(x, lo, hi, add=None) -> np.ndarray:
+    """``np.minimum(np.maximum(x + add, lo), hi)`` for 7-vectors of float64, as a new array."""
+    xv: cython.double[::1] = x
+    lov: cython.double[::1] = lo
+    hiv: cython.double[::1] = hi
+    n: cython.Py_ssize_t = xv.shape[0]
+    if lov.shape[0] != n or hiv.shape[0] != n:
+        raise ValueError("clip: arrays of different lengths")
+    out = np.empty(n)
+    ov: cython.double[::1] = out
+    av: cython.double[::1]
+    i: cython.Py_ssize_t
+    if add is not None:
+        av = add
+        if av.shape[0] != n:
+            raise ValueError("clip: arrays of different lengths")
+    for i in range(n):
+        v: cython.double = xv[i] + av[i] if add is not None else xv[i]
+        a: cython.double = lov[i]
+        b: cython.double = hiv[i]
+        # numpy's maximum and minimum: a NaN in either operand is the result
+        if v != v or a != a:
+            v = v if v != v else a
+        elif a > v:
+            v = a
+        if v != v or b != b:
+            v = v if v != v else b
+        elif b < v:
+            v = b
+        ov[i] = v
+    return out
