@@ -29,7 +29,6 @@ Python path.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import fields
 
@@ -154,11 +153,18 @@ def pack(controller, snapshot=None) -> tuple[object | None, str]:
 
 
 def state_function(robot: CoupledRobot, *, measured: bool = False):
-    """``robot.state(q, measured=measured)`` as a function of ``q`` (its kinematics are the
-    kernel's, compiled or not: one source)."""
+    """``robot.state(q, measured=measured)`` as a function of ``q``: a float64 7-vector the
+    model accepts goes straight to the kernel's kinematics (compiled or not: one source);
+    anything else to ``robot.state``, which checks it and names the problem."""
+    slack = CABLE_READING_SLACK if measured else CABLE_TOLERANCE
+    params = getattr(robot, "_params", None)
+    if not isinstance(params, _kernel.RobotParams) or type(robot).state is not CoupledRobot.state:
+        return lambda q: robot.state(q, measured=measured)
+    state_of = params.state_of
 
     def state(q: object) -> RobotState:
-        return robot.state(q, measured=measured)
+        st = state_of(q, slack)
+        return robot.state(q, measured=measured) if st is None else st
 
     return state
 
@@ -168,14 +174,7 @@ def geometry(state: RobotState, target: np.ndarray, point: np.ndarray,
     """(|tip - target|, the shaft axis's distance from ``point``, the insertion depth past
     ``point``, the shaft's angle to ``hole_axis`` or NaN) [m, rad], by the kernels the
     fixtures use."""
-    tip = state.tip
-    t = target.tolist()
-    p = point.tolist()
-    angle = math.nan
-    if hole_axis is not None:
-        angle = _kernel.axis_angle(state, *hole_axis.tolist())
-    return (_kernel.distance3(float(tip[0]), float(tip[1]), float(tip[2]), *t),
-            _kernel.rcm_distance(state, *p), _kernel.insertion_depth(state, *p), angle)
+    return _kernel.geometry(state, target, point, hole_axis)
 
 
 def clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, add: np.ndarray | None = None) -> np.ndarray:
@@ -190,5 +189,8 @@ def clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, add: np.ndarray | None =
 
 
 def csv_block(rows: list[tuple]) -> str | None:
-    """None: the callers format their tick rows with the csv module (kept for their API)."""
-    return None
+    """Log rows of floats ending in a status string as ``csv.writer`` writes them with each
+    float formatted ``%.9g`` (the tick log's format), in one call where the kernel is
+    compiled; None elsewhere, or when a row holds anything else (the caller formats those
+    with the csv module: the same text)."""
+    return _kernel.csv_block(rows)

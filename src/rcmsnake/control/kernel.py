@@ -35,11 +35,16 @@ if cython.compiled:  # libm's functions, called from C (Python's math module cal
     from cython.cimports import numpy as cnp
     from cython.cimports.libc.math import acos, cos, isfinite, sin, sqrt
     from cython.cimports.libc.string import memcpy
+    from cython.cimports.cpython.conversion import PyOS_double_to_string
+    from cython.cimports.cpython.mem import PyMem_Free, PyMem_Malloc, PyMem_Realloc
+    from cython.cimports.cpython.time import perf_counter as _perf_counter  # time.perf_counter's clock
+    from cython.cimports.cpython.unicode import PyUnicode_AsUTF8AndSize, PyUnicode_DecodeUTF8
 
     cnp.import_array()
 else:
     from math import acos, cos, sin, sqrt
     from math import isfinite as isfinite
+    from time import perf_counter as _perf_counter
 
 COMPILED = cython.compiled  # True in the extension built from this file
 INF = math.inf
@@ -299,6 +304,25 @@ class RobotParams:
         st.mfix = None
         st.margins = None
         return 0
+
+    def state_of(self, q, slack: cython.double) -> object:
+        """The state at ``q`` when ``q`` is a float64 array of shape (7,), finite, its
+        cable within the SDM's range widened by ``slack`` [m] (``CoupledRobot.check_q``'s
+        test); else None: ``CoupledRobot.state`` checks it and names the problem."""
+        qs: cython.double[7] = [0.0] * 7
+        i: cython.int
+        if _read(q, 7, qs) != 0:
+            return None
+        for i in range(7):
+            if not isfinite(qs[i]):
+                return None
+        if not (self.lo - slack <= qs[6] <= self.hi + slack):
+            return None
+        st: RobotState = _new_state(RobotState)
+        for i in range(7):
+            st.qv[i] = qs[i]
+        self._fill(st)
+        return st
 
     def state(self, q, state_type=None) -> RobotState:
         """The state at ``q`` (a checked 7-vector of floats), of ``state_type``."""
@@ -736,6 +760,33 @@ def distance3(ax: cython.double, ay: cython.double, az: cython.double, bx: cytho
     dy: cython.double = ay - by
     dz: cython.double = az - bz
     return sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@cython.cfunc
+def _read3(obj: object, out: cython.double[3]) -> cython.int:
+    """Copy a 3-vector into out (a float64 array directly, anything else by float())."""
+    if _read(obj, 3, out) != 0:
+        out[0] = float(obj[0])
+        out[1] = float(obj[1])
+        out[2] = float(obj[2])
+    return 0
+
+
+def geometry(st: RobotState, target, point, hole_axis) -> tuple:
+    """(|tip - target|, the shaft axis's distance from ``point``, the insertion depth past
+    ``point``, the shaft's angle to ``hole_axis`` or NaN if it is None) [m, rad]: a tick's
+    log quantities, by the kernels the fixtures use."""
+    t: cython.double[3] = [0.0, 0.0, 0.0]
+    p: cython.double[3] = [0.0, 0.0, 0.0]
+    u: cython.double[3] = [0.0, 0.0, 0.0]
+    _read3(target, t)
+    _read3(point, p)
+    angle: cython.double = math.nan
+    if hole_axis is not None:
+        _read3(hole_axis, u)
+        angle = axis_angle(st, u[0], u[1], u[2])
+    return (distance3(st.tipv[0], st.tipv[1], st.tipv[2], t[0], t[1], t[2]),
+            rcm_distance(st, p[0], p[1], p[2]), insertion_depth(st, p[0], p[1], p[2]), angle)
 
 
 @cython.cfunc
@@ -1440,7 +1491,7 @@ class Step:
 
     @cython.cfunc
     def _step(self, q, target, tip) -> object:
-        t0: cython.double = time.perf_counter()
+        t0: cython.double = _perf_counter()
         st: RobotState
         if isinstance(q, RobotState):
             st = q
@@ -1468,10 +1519,14 @@ class Step:
         h: cython.double[::1] = self.hv
         lbox: cython.double[::1] = self.lv
         ubox: cython.double[::1] = self.uv
-        lb: cython.double[7] = [-INF] * 7
-        ub: cython.double[7] = [INF] * 7
-        pos_lb: cython.double[7] = [-INF] * 7
-        pos_ub: cython.double[7] = [INF] * 7
+        inf: cython.double = INF
+        lb: cython.double[7] = [0.0] * 7
+        ub: cython.double[7] = [0.0] * 7
+        pos_lb: cython.double[7] = [0.0] * 7
+        pos_ub: cython.double[7] = [0.0] * 7
+        for j in range(7):
+            lb[j] = pos_lb[j] = -inf
+            ub[j] = pos_ub[j] = inf
         m: cython.int = 0
         k: cython.int
         kern: FixtureKernel
@@ -1496,7 +1551,7 @@ class Step:
             else:  # more rows than the buffers hold: larger ones from the next step on
                 self._grow(2 * G.shape[0])
                 return None
-        margins = st.cached_margins(self.fixtures)
+        margins = st.margins if st.mfix is not None and st.mfix is self.fixtures else None
         margin0: cython.double[64] = [0.0] * 64
         if self.nf > 64:
             return None
@@ -1534,7 +1589,7 @@ class Step:
                 h[i] = self.pull_back * h[i]  # a row the state is slightly outside
         if _objective(st, dx, self.w2, self.tasks, self.Pv, self.cv, self.Rv, self.sv) != 0:
             return None
-        t1: cython.double = time.perf_counter()
+        t1: cython.double = _perf_counter()
 
         # one DAQP solve, as solvers._daqp_direct calls it
         bu: cython.double[::1] = self.buv
@@ -1545,16 +1600,16 @@ class Step:
         for i in range(m):
             bu[7 + i] = h[i]
             bl[7 + i] = -1e30
-        if m != self.mcache:  # the views DAQP is handed, for this many rows
-            self.views = (self.G[:m], self.bu[:7 + m], self.bl[:7 + m], self.sense[:7 + m])
+        if m != self.mcache:  # the arguments DAQP is handed (views), for this many rows
+            self.views = (self.P, self.c, self.G[:m], self.bu[:7 + m], self.bl[:7 + m],
+                          self.sense[:7 + m])
             self.mcache = m
-        Gm, bum, blm, sensem = self.views
-        ts: cython.double = time.perf_counter()
+        ts: cython.double = _perf_counter()
         try:
-            x, _, flag, _ = self.solve(self.P, self.c, Gm, bum, blm, sensem, **self.solve_kwargs)
+            x, _, flag, _ = self.solve(*self.views, **self.solve_kwargs)
         except Exception:
             return None
-        solve_time: cython.double = time.perf_counter() - ts
+        solve_time: cython.double = _perf_counter() - ts
         if flag != 1 and flag != 2:
             return None  # the Python path retries, falls back to quadprog, or holds
         dq: cython.double[7] = [0.0] * 7
@@ -1627,7 +1682,7 @@ class Step:
         d["build_time"] = t1 - t0
         d["solve_time"] = solve_time
         d["_lazy"] = (self.snapshot, st, _vec(tg, 3), None if tip is None else _vec(tp, 3))
-        d["step_time"] = time.perf_counter() - t0
+        d["step_time"] = _perf_counter() - t0
         self.steps += 1
         return result
 
@@ -1664,3 +1719,82 @@ def clip(x, lo, hi, add=None) -> np.ndarray:
             v = b
         ov[i] = v
     return out
+
+
+# ------------------------------------------------------------------------- log rows
+def csv_block(rows) -> object:
+    """A list of log rows (tuples of floats ending in a status string) as ``csv.writer``
+    writes them, each float formatted as ``format(x, ".9g")`` (both through
+    ``PyOS_double_to_string``), each line ended by ``"\\r\\n"``: one call per block of
+    ticks where this file is compiled. None where it runs as Python, and for rows holding
+    anything else or a status ``csv`` would quote: the caller then formats them with the
+    csv module (the same text)."""
+    if not cython.compiled or type(rows) is not list:
+        return None
+    return _csv_c(rows)
+
+
+@cython.cfunc
+def _csv_c(rows: list) -> object:
+    n: cython.Py_ssize_t = len(rows)
+    cap: cython.Py_ssize_t = 256 * (n + 1)
+    size: cython.Py_ssize_t = 0
+    buf: cython.p_char = cython.cast(cython.p_char, PyMem_Malloc(cap))
+    if buf == cython.NULL:
+        raise MemoryError()
+    r: cython.Py_ssize_t
+    j: cython.Py_ssize_t
+    i: cython.Py_ssize_t
+    m: cython.Py_ssize_t
+    tlen: cython.Py_ssize_t = 0
+    text: cython.p_const_char
+    owned: cython.p_char
+    grown: cython.p_char
+    try:
+        for r in range(n):
+            row = rows[r]
+            if type(row) is not tuple or len(row) < 1:
+                return None
+            m = len(row)
+            for j in range(m):
+                v = row[j]
+                owned = cython.NULL
+                if j < m - 1:
+                    if not isinstance(v, float):
+                        return None
+                    owned = PyOS_double_to_string(cython.cast(cython.double, v), 103, 9, 0,
+                                                  cython.NULL)  # 103: 'g'
+                    text = owned
+                    tlen = 0
+                    while text[tlen] != 0:
+                        tlen += 1
+                else:
+                    if type(v) is not str:
+                        return None
+                    text = PyUnicode_AsUTF8AndSize(v, cython.address(tlen))
+                    for i in range(tlen):
+                        if text[i] == 44 or text[i] == 34 or text[i] == 13 or text[i] == 10:
+                            return None  # , " CR LF: csv quotes the field
+                    if tlen == 0 and m == 1:
+                        return None  # csv writes "" for a lone empty field
+                if size + tlen + 4 > cap:
+                    cap = 2 * cap + tlen + 4
+                    grown = cython.cast(cython.p_char, PyMem_Realloc(buf, cap))
+                    if grown == cython.NULL:
+                        PyMem_Free(owned)
+                        raise MemoryError()
+                    buf = grown
+                for i in range(tlen):
+                    buf[size + i] = text[i]
+                size += tlen
+                PyMem_Free(owned)
+                if j < m - 1:
+                    buf[size] = 44  # ,
+                    size += 1
+                else:
+                    buf[size] = 13  # CR LF
+                    buf[size + 1] = 10
+                    size += 2
+        return PyUnicode_DecodeUTF8(buf, size, cython.NULL)
+    finally:
+        PyMem_Free(buf)
