@@ -51,6 +51,12 @@ INF = math.inf
 ROWS_OVERFLOW = -3  # constrain(): more rows than the buffer holds
 BOX = -1  # constrain(): a position (recoverable) box was written
 SPEED_BOX = -2  # constrain(): a speed box was written
+# The same as C constants for the kernels (module globals are Python objects, looked up
+# and converted at each use).
+_INF = cython.declare(cython.double, math.inf)
+_ROWS_OVERFLOW = cython.declare(cython.int, -3)
+_BOX = cython.declare(cython.int, -1)
+_SPEED_BOX = cython.declare(cython.int, -2)
 
 
 # ------------------------------------------------------------------------------ robot
@@ -875,9 +881,9 @@ class PythonFixture(FixtureKernel):
             hv = np.asarray(block.h, dtype=float)
             n: cython.int = g.shape[0]
             if g.ndim != 2 or g.shape[1] != 7 or hv.shape != (n,):
-                return ROWS_OVERFLOW
+                return _ROWS_OVERFLOW
             if r0 + n > G.shape[0]:
-                return ROWS_OVERFLOW
+                return _ROWS_OVERFLOW
             for i in range(n):
                 for j in range(7):
                     G[r0 + i, j] = g[i, j]
@@ -888,7 +894,7 @@ class PythonFixture(FixtureKernel):
         for j in range(7):
             lb[j] = lo[j]
             ub[j] = hi[j]
-        return BOX if block.recoverable else SPEED_BOX
+        return _BOX if block.recoverable else _SPEED_BOX
 
     @cython.ccall
     def margin(self, st: RobotState) -> cython.double:
@@ -961,7 +967,7 @@ class RcmKernel(FixtureKernel):
         j: cython.int
         m: cython.int = self.cs.shape[0]
         if r0 + m > G.shape[0]:
-            return ROWS_OVERFLOW
+            return _ROWS_OVERFLOW
         for k in range(m):
             c: cython.double = self.cs[k, 0]
             s: cython.double = self.cs[k, 1]
@@ -1015,7 +1021,7 @@ class InsertionKernel(FixtureKernel):
                   h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
                   ub: cython.double[::1]) -> cython.int:
         if r0 + 2 > G.shape[0]:
-            return ROWS_OVERFLOW
+            return _ROWS_OVERFLOW
         g: cython.double[7] = [0.0] * 7
         st._depth_grad(self.p, g)
         j: cython.int
@@ -1057,18 +1063,18 @@ class JointBoxKernel(FixtureKernel):
         for j in range(7):
             lb[j] = self.lo[j] - st.qv[j]
             ub[j] = self.hi[j] - st.qv[j]
-        return BOX
+        return _BOX
 
     @cython.ccall
     def margin(self, st: RobotState) -> cython.double:
-        m: cython.double = INF
+        m: cython.double = _INF
         j: cython.int
         for j in range(7):
-            if self.lo[j] != -INF:
+            if self.lo[j] != -_INF:
                 a: cython.double = st.qv[j] - self.lo[j]
                 if a < m:
                     m = a
-            if self.hi[j] != INF:
+            if self.hi[j] != _INF:
                 b: cython.double = self.hi[j] - st.qv[j]
                 if b < m:
                     m = b
@@ -1095,11 +1101,11 @@ class SpeedBoxKernel(FixtureKernel):
             s: cython.double = self.speeds[j] * dt
             lb[j] = -s
             ub[j] = s
-        return SPEED_BOX
+        return _SPEED_BOX
 
     @cython.ccall
     def margin(self, st: RobotState) -> cython.double:
-        return INF
+        return _INF
 
 
 @cython.cclass
@@ -1122,7 +1128,7 @@ class ConeKernel(FixtureKernel):
                   h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
                   ub: cython.double[::1]) -> cython.int:
         if r0 + 1 > G.shape[0]:
-            return ROWS_OVERFLOW
+            return _ROWS_OVERFLOW
         j: cython.int
         for j in range(6):
             G[r0, j] = -(self.u[0] * st.rates[3 * j] + self.u[1] * st.rates[3 * j + 1]
@@ -1159,7 +1165,7 @@ class PlaneKernel(FixtureKernel):
                   h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
                   ub: cython.double[::1]) -> cython.int:
         if r0 + 1 > G.shape[0]:
-            return ROWS_OVERFLOW
+            return _ROWS_OVERFLOW
         jac: cython.double[21] = [0.0] * 21
         o: cython.double[3] = [0.0, 0.0, 0.0]
         j: cython.int
@@ -1190,8 +1196,8 @@ def block(kernel: FixtureKernel, st: RobotState, dt: float):
     n: cython.int = kernel.capacity
     G = np.zeros((n, 7))
     h = np.zeros(n)
-    lb = np.full(7, -INF)
-    ub = np.full(7, INF)
+    lb = np.full(7, -_INF)
+    ub = np.full(7, _INF)
     kind: cython.int = kernel.constrain(st, dt, G, h, 0, lb, ub)
     if kind >= 0:
         return kind, G[:kind], h[:kind]
@@ -1519,7 +1525,7 @@ class Step:
         h: cython.double[::1] = self.hv
         lbox: cython.double[::1] = self.lv
         ubox: cython.double[::1] = self.uv
-        inf: cython.double = INF
+        inf: cython.double = _INF
         lb: cython.double[7] = [0.0] * 7
         ub: cython.double[7] = [0.0] * 7
         pos_lb: cython.double[7] = [0.0] * 7
@@ -1534,11 +1540,11 @@ class Step:
             k = kern.constrain(st, self.dt, G, h, m, lbox, ubox)
             if k >= 0:
                 m += k
-            elif k == BOX or k == SPEED_BOX:
+            elif k == _BOX or k == _SPEED_BOX:
                 for j in range(7):
                     if lbox[j] != lbox[j] or ubox[j] != ubox[j]:
                         return None  # a NaN bound: the Python path names the fixture
-                    if k == BOX:
+                    if k == _BOX:
                         if lbox[j] > pos_lb[j]:
                             pos_lb[j] = lbox[j]
                         if ubox[j] < pos_ub[j]:
