@@ -14,9 +14,13 @@ Run: ``python benchmarks/bench_fast.py`` (``--quick`` for a short run; the peer 
    both paths, and the start-up: the wall time of a run of a dozen ticks (``--speed 1000``);
 4. the wall time of a 10^5-tick ``rcmsnake simulate`` (compiled, with and without figures);
 5. with ``--baseline SRC`` (the ``src`` folder of another checkout, its extension built in
-   place, e.g. a worktree of an older commit): that code's compiled step, measured in child
-   processes interleaved with this code's rounds, and the start-up of both -- the wall time
-   of ``python -c "import rcmsnake..."`` up to the first compiled step, in fresh processes.
+   place, e.g. a worktree of an older commit) or ``--baseline-rev REV`` (a git revision of
+   this repository, e.g. ``main``: exported to a temporary folder and its extensions built
+   there with ``setup.py build_ext --inplace``): that code's compiled step, measured in
+   child processes interleaved with this code's rounds, the start-up of both -- the wall
+   time of ``python -c "import rcmsnake..."`` up to the first compiled step, in fresh
+   processes -- and, unless ``--steps-only``, its 10^5-tick ``rcmsnake simulate`` beside
+   this code's (wall and CPU time, runs interleaved).
 
 The machine is shared: steps and ticks are measured in interleaved rounds, each figure
 is the least-disturbed round's (lowest median, lowest wall time), and the ratios are
@@ -84,6 +88,22 @@ for target in targets:
     state = result.state
 print(json.dumps({"startup": startup, "fast_path": ctl.fast_path, "times": out if n else []}))
 """
+
+
+def _export(rev: str) -> tuple[str, str]:
+    """(temporary folder, its ``src``): revision ``rev`` of this repository exported there
+    (``git archive``) with its extensions built in place."""
+    import io
+    import tarfile
+
+    root = Path(__file__).resolve().parent.parent
+    tmp = tempfile.mkdtemp(prefix="rcmsnake-baseline-")
+    archive = subprocess.run(["git", "archive", rev], cwd=root, check=True, capture_output=True)
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(tmp, filter="data")
+    subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=tmp,
+                   check=True, capture_output=True)
+    return tmp, os.path.join(tmp, "src")
 
 
 def _child(src: str | None, n: int) -> dict:
@@ -195,8 +215,10 @@ def _peer(setup) -> PinkPeer | None:
 
 
 # ------------------------------------------------------------- simulate from outside
-def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False) -> tuple[float, int, float]:
-    """Wall time [s], tick count and CPU time [s] of one ``rcmsnake simulate`` process."""
+def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False,
+              src: str | None = None) -> tuple[float, int, float]:
+    """Wall time [s], tick count and CPU time [s] of one ``rcmsnake simulate`` process (of
+    the code under ``src``; None: this code)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "rcmsnake.cli", "simulate", "--quiet", "--no-viewer", "--out", str(out)]
@@ -205,6 +227,8 @@ def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False) -> t
         if not plots:
             cmd.append("--no-plots")
         env = {**os.environ, "RCMSNAKE_FAST": "1" if fast else "0"}
+        if src is not None:
+            env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, env=env, cwd=tmp, capture_output=True)
@@ -222,9 +246,26 @@ def main() -> None:
     parser.add_argument("--baseline", metavar="SRC", default=None,
                         help="the src folder of another checkout (extension built in place) to "
                              "measure in the same run")
+    parser.add_argument("--baseline-rev", metavar="REV", default=None,
+                        help="a git revision of this repository (e.g. main) to export, build "
+                             "and measure in the same run (instead of --baseline)")
     parser.add_argument("--steps-only", action="store_true",
                         help="only the step timings (and --baseline's), not the CLI runs")
     args = parser.parse_args()
+    exported = None
+    if args.baseline_rev:
+        exported, args.baseline = _export(args.baseline_rev)
+        print(f"--baseline-rev {args.baseline_rev}: exported and built in {exported}")
+    try:
+        _run(args)
+    finally:
+        if exported is not None:
+            import shutil
+
+            shutil.rmtree(exported, ignore_errors=True)
+
+
+def _run(args: argparse.Namespace) -> None:
     n = 400 if args.quick else 2000
     rounds = args.rounds or (2 if args.quick else 3)
 
@@ -317,11 +358,17 @@ def main() -> None:
 
     # 10^5 ticks
     speed_1e5 = length_mm / (1e5 * ctl.dt)
-    runs = {plots: min(_simulate(speed_1e5, fast=True, plots=plots) for _ in range(1 if args.quick else 2))
-            for plots in (False, True)}
+    runs: dict[tuple[str, bool], tuple[float, int, float]] = {}
+    codes = {"this code": None, **({"--baseline": args.baseline} if args.baseline else {})}
+    for _ in range(1 if args.quick else 2):
+        for plots in (False, True):
+            for code, src in codes.items():
+                run = _simulate(speed_1e5, fast=True, plots=plots, src=src)
+                if (code, plots) not in runs or run[0] < runs[(code, plots)][0]:
+                    runs[(code, plots)] = run
     print()
-    for plots, (wall, ticks, cpu) in runs.items():
-        print(f"{ticks} ticks (--speed {speed_1e5:.4f}), compiled, "
+    for (code, plots), (wall, ticks, cpu) in sorted(runs.items(), key=lambda kv: (kv[0][1], kv[0][0] != "this code")):
+        print(f"{ticks} ticks (--speed {speed_1e5:.4f}), compiled, {code}, "
               f"{'with figures' if plots else '--no-plots'}: {wall:.2f} s wall, {cpu:.2f} s CPU")
 
     print("\nratios (this run):")

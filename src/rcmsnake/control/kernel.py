@@ -398,6 +398,20 @@ def _read(obj: object, n: cython.int, out: cython.p_double) -> cython.int:
         return 0
 
 
+@cython.cfunc
+def _frozen_buf(buf: cython.p_double, rows: cython.int, cols: cython.int) -> object:
+    """A new read-only float64 array of the rows x cols doubles at buf (rows 1: a vector)."""
+    if cython.compiled:
+        dims: cnp.npy_intp[2] = [rows, cols]
+        arr = (cnp.PyArray_SimpleNew(1, cython.address(dims[1]), cnp.NPY_DOUBLE) if rows == 1
+               else cnp.PyArray_SimpleNew(2, dims, cnp.NPY_DOUBLE))
+        memcpy(cnp.PyArray_DATA(arr), buf, rows * cols * cython.sizeof(cython.double))
+        cnp.PyArray_CLEARFLAGS(arr, cnp.NPY_ARRAY_WRITEABLE)
+        return arr
+    else:
+        return _frozen([float(buf[i]) for i in range(rows * cols)], (cols,) if rows == 1 else (rows, cols))
+
+
 def _frozen(values, shape) -> np.ndarray:
     out = np.array(values, dtype=float).reshape(shape)
     out.setflags(write=False)
@@ -455,23 +469,46 @@ class RobotState:
         out = self.arrays.get(name)
         if out is not None:
             return out
+        buf: cython.double[36] = [0.0] * 36
+        rows: cython.int = 1
+        cols: cython.int = 3
+        i: cython.int
+        r: cython.int
+        j: cython.int
         if name == "q":
-            out = _frozen([self.qv[i] for i in range(7)], (7,))
+            cols = 7
+            for i in range(7):
+                buf[i] = self.qv[i]
         elif name == "tip":
-            out = _frozen([self.tipv[i] for i in range(3)], (3,))
+            for i in range(3):
+                buf[i] = self.tipv[i]
         elif name == "axis":
-            out = _frozen([self.rot[2], self.rot[5], self.rot[8]], (3,))
+            buf[0] = self.rot[2]
+            buf[1] = self.rot[5]
+            buf[2] = self.rot[8]
         elif name == "axis_point":
-            out = _frozen([self.fp[i] for i in range(3)], (3,))
+            for i in range(3):
+                buf[i] = self.fp[i]
         elif name == "snake_base":
-            out = _frozen([self.sb[i] for i in range(3)], (3,))
+            for i in range(3):
+                buf[i] = self.sb[i]
         elif name == "tip_jacobian":
-            out = _frozen([self.tj[i] for i in range(21)], (3, 7))
+            rows, cols = 3, 7
+            for i in range(21):
+                buf[i] = self.tj[i]
         elif name == "arm_jacobian":
-            out = _frozen([self.cols[6 * j + r] for r in range(6) for j in range(6)], (6, 6))
+            rows, cols = 6, 6
+            for r in range(6):
+                for j in range(6):
+                    buf[6 * r + j] = self.cols[6 * j + r]
         elif name == "axis_jacobian":
-            out = _frozen([self.rates[3 * j + r] if j < 6 else 0.0 for r in range(3)
-                           for j in range(7)], (3, 7))
+            rows, cols = 3, 7
+            for r in range(3):
+                for j in range(7):
+                    buf[7 * r + j] = self.rates[3 * j + r] if j < 6 else 0.0
+        else:
+            raise KeyError(name)
+        out = _frozen_buf(buf, rows, cols)
         self.arrays[name] = out
         return out
 
@@ -1696,6 +1733,16 @@ class Step:
 # ---------------------------------------------------------------------- plant helpers
 def clip(x, lo, hi, add=None) -> np.ndarray:
     """``np.minimum(np.maximum(x + add, lo), hi)`` for 7-vectors of float64, as a new array."""
+    xs: cython.double[7] = [0.0] * 7
+    ls: cython.double[7] = [0.0] * 7
+    hs: cython.double[7] = [0.0] * 7
+    adds: cython.double[7] = [0.0] * 7
+    k: cython.int
+    if (_read(x, 7, xs) == 0 and _read(lo, 7, ls) == 0 and _read(hi, 7, hs) == 0
+            and (add is None or _read(add, 7, adds) == 0)):
+        for k in range(7):
+            xs[k] = _clip1(xs[k] + adds[k] if add is not None else xs[k], ls[k], hs[k])
+        return _vec(xs, 7)
     xv: cython.double[::1] = x
     lov: cython.double[::1] = lo
     hiv: cython.double[::1] = hi
@@ -1711,20 +1758,23 @@ def clip(x, lo, hi, add=None) -> np.ndarray:
         if av.shape[0] != n:
             raise ValueError("clip: arrays of different lengths")
     for i in range(n):
-        v: cython.double = xv[i] + av[i] if add is not None else xv[i]
-        a: cython.double = lov[i]
-        b: cython.double = hiv[i]
-        # numpy's maximum and minimum: a NaN in either operand is the result
-        if v != v or a != a:
-            v = v if v != v else a
-        elif a > v:
-            v = a
-        if v != v or b != b:
-            v = v if v != v else b
-        elif b < v:
-            v = b
-        ov[i] = v
+        ov[i] = _clip1(xv[i] + av[i] if add is not None else xv[i], lov[i], hiv[i])
     return out
+
+
+@cython.cfunc
+@cython.inline
+def _clip1(v: cython.double, a: cython.double, b: cython.double) -> cython.double:
+    """``min(max(v, a), b)`` as numpy's maximum and minimum: a NaN operand is the result."""
+    if v != v or a != a:
+        v = v if v != v else a
+    elif a > v:
+        v = a
+    if v != v or b != b:
+        v = v if v != v else b
+    elif b < v:
+        v = b
+    return v
 
 
 # ------------------------------------------------------------------------- log rows
