@@ -9,6 +9,8 @@ handed to the Python path, which gives the same result.
 from __future__ import annotations
 
 import copy
+import csv
+import io
 import pickle
 import sys
 import threading
@@ -20,9 +22,11 @@ from rcmsnake.control import compiled, kernel
 from rcmsnake.control.compiled import CompiledStepResult
 from rcmsnake.control.controller import Controller
 from rcmsnake.control.fixtures import JointPositionLimits, JointVelocityLimits, VirtualRCM
+from rcmsnake.errors import InputError
 from rcmsnake.kinematics.robot import CoupledRobot, RobotState
 from rcmsnake.kinematics.sdm import ConstantCurvatureSDM, SDMModel
 from rcmsnake.planning.paths import Reference
+from rcmsnake.simulation import recorders
 
 pytestmark = pytest.mark.skipif(not (compiled.available() and compiled.enabled()),
                                 reason="the compiled step is not built or switched off")
@@ -101,6 +105,65 @@ def test_clip_is_numpys(setup):
             np.testing.assert_array_equal(got, want)
     big = compiled.clip(np.zeros(7).astype(">f8"), lo, hi)  # any layout: numpy's answer
     np.testing.assert_array_equal(big, np.zeros(7))
+
+
+def _csv_module(rows) -> str:
+    out = io.StringIO(newline="")
+    csv.writer(out).writerows([[f"{v:.9g}" if isinstance(v, float) else v for v in row] for row in rows])
+    return out.getvalue()
+
+
+def test_log_rows_are_the_csv_modules_text():
+    rng = np.random.default_rng(7)
+    special = [0.0, -0.0, np.nan, -np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308,
+               1e-5, 123456789.5, -2.5e-12, 0.1, np.float64(1 / 3)]
+    rows = [tuple([float(v) for v in rng.normal(size=16) * 10.0 ** rng.integers(-12, 12)]) + ("ok",)
+            for _ in range(300)]
+    rows.append(tuple(special[:16]) + (0.5,) * (16 - len(special[:16])) + ("scaled+sensor_rejected",))
+    rows.append((1.0, "é"))  # a non-ASCII status
+    text = compiled.csv_block(rows)
+    assert text == _csv_module(rows)
+    assert recorders.csv_rows(rows) == text
+    # statuses csv quotes, and rows of anything else: the kernel declines, csv_rows formats
+    for odd in ([(1.0, 'a "b"')], [(1.0, "a,b")], [(1.0, "a\nb")], [("",)], [(1, "ok")],
+                [(1.0, 2.0)], [[1.0, "ok"]]):
+        assert compiled.csv_block(odd) is None
+        assert recorders.csv_rows(odd) == _csv_module(odd)
+
+
+def test_the_planning_state_function_is_robot_state(setup):
+    robot = setup.robot
+    rng = np.random.default_rng(5)
+    lo, hi = robot.sdm.cable_range
+    for measured in (False, True):
+        state_of = compiled.state_function(robot, measured=measured)
+        for _ in range(20):
+            q = setup.q0 + rng.normal(size=7) * 0.05
+            q[6] = rng.uniform(lo, hi)
+            got, want = state_of(q), robot.state(q, measured=measured)
+            assert type(got) is RobotState
+            for name in STATE_FIELDS:
+                assert getattr(got, name).tolist() == getattr(want, name).tolist(), name
+                assert not getattr(got, name).flags.writeable
+        assert state_of(list(setup.q0)).q.tolist() == robot.state(setup.q0).q.tolist()
+        for bad in (np.r_[setup.q0[:6], hi + 1e-3], np.r_[np.nan, setup.q0[1:]], setup.q0[:6]):
+            with pytest.raises(InputError) as got_err:
+                state_of(bad)
+            with pytest.raises(InputError) as want_err:
+                robot.state(bad, measured=measured)
+            assert str(got_err.value) == str(want_err.value)
+
+
+def test_tick_geometry_is_the_fixtures_measure(setup):
+    state = setup.robot.state(setup.q0)
+    target, point = state.tip + np.array([1e-3, -2e-3, 5e-4]), setup.hole.origin
+    err, dist, depth, angle = compiled.geometry(state, target, point, np.array([0.0, 0.0, 1.0]))
+    assert err == pytest.approx(np.linalg.norm(state.tip - target), rel=1e-15)
+    w = state.axis_point - point
+    assert dist == pytest.approx(np.linalg.norm(w - (w @ state.axis) * state.axis), rel=1e-12)
+    assert depth == pytest.approx(state.axis @ (state.snake_base - point), rel=1e-12)
+    assert angle == pytest.approx(np.arccos(np.clip(state.axis[2], -1.0, 1.0)), rel=1e-12)
+    assert np.isnan(compiled.geometry(state, list(target), tuple(point), None)[3])
 
 
 def test_two_threads_on_one_controller_get_the_serial_results(setup, make_controller):
