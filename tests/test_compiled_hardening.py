@@ -61,22 +61,6 @@ def _layouts(v: np.ndarray) -> dict[str, np.ndarray]:
 
 
 # -------------------------------------------------------------- finding 10: layouts
-@pytest.mark.parametrize("layout", ["big-endian", "misaligned", "strided"])
-def test_arrays_the_kernel_cannot_read_natively_give_the_right_step(setup, make_controller, layout):
-    ctl = make_controller()
-    state = _settled(setup, ctl)
-    target = state.tip + np.array([1.5e-3, -5e-4, 3e-4])
-    tip = state.tip + np.array([2e-5, 0.0, -1e-5])
-    ref = ctl._step_python(state, target, tip=tip)
-    for kwargs in (dict(q=state, target=_layouts(target)[layout], tip=tip),
-                   dict(q=state, target=target, tip=_layouts(tip)[layout]),
-                   dict(q=_layouts(state.q.copy())[layout], target=target, tip=tip)):
-        res = ctl.step(kwargs["q"], kwargs["target"], tip=kwargs["tip"])
-        assert res.status is ref.status
-        np.testing.assert_allclose(res.dq, ref.dq, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(res.state.tip, ref.state.tip, rtol=0, atol=1e-15)
-
-
 @pytest.mark.parametrize("layout", ["big-endian", "misaligned", "strided", "fortran"])
 def test_arrays_the_kernel_cannot_read_natively_give_the_same_step(setup, make_controller, layout):
     ctl = make_controller()
@@ -87,7 +71,7 @@ def test_arrays_the_kernel_cannot_read_natively_give_the_same_step(setup, make_c
     for kwargs in (dict(q=state, target=_layouts(target)[layout], tip=tip),
                    dict(q=state, target=target, tip=_layouts(tip)[layout]),
                    dict(q=_layouts(state.q.copy())[layout], target=target, tip=tip)):
-        res = ctl.step(kwargs["q"], kwargs["target"], tip=kwargs["tip"])
+        res = ctl.step(kwargs["q"], kwargs["target"], tip=kwargs["tip"])  # the Python path's
         assert res.status is ref.status
         assert res.dq.tolist() == ref.dq.tolist()
         assert res.state.tip.tolist() == ref.state.tip.tolist()

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import fields
+from typing import cast
 
 import numpy as np
 
@@ -164,7 +165,7 @@ def state_function(robot: CoupledRobot, *, measured: bool = False):
 
     def state(q: object) -> RobotState:
         st = state_of(q, slack)
-        return robot.state(q, measured=measured) if st is None else st
+        return robot.state(q, measured=measured) if st is None else cast(RobotState, st)
 
     return state
 
@@ -193,4 +194,4 @@ def csv_block(rows: list[tuple]) -> str | None:
     float formatted ``%.9g`` (the tick log's format), in one call where the kernel is
     compiled; None elsewhere, or when a row holds anything else (the caller formats those
     with the csv module: the same text)."""
-    return _kernel.csv_block(rows)
+    return cast("str | None", _kernel.csv_block(rows))
