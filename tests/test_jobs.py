@@ -72,7 +72,8 @@ PIN = {
             "ticks", "transit_ticks", "tip_error_p50_mm", "tip_error_p95_mm", "tip_error_max_mm",
             "infeasible_ticks", "rcm_dist_max_mm", "holes_used", "components", "transits", "skipped_lanes",
             "warnings", PROVENANCE],
-        "lesion.npz": ["affine", "frame", "mask", "reachable", "removed_at_s"],
+        "lesion.npz": ["affine", "component", "cuttable", "frame", "mask", "reachable", "removed_at_s",
+                       "segment"],
         "path.csv": ["# frame = world", "x_mm,y_mm,z_mm,hole"],  # frame record: issue 18 item 4
         "trajectory.csv": TRAJECTORY_HEADER + ",phase,hole",  # issue 16: cutter on or off, the segment
     },
@@ -171,9 +172,10 @@ def test_reach_and_sweep_results_pickle(small_lesion, swept):
     blob, back = _round_trip(result)
     assert back.coverage == result.coverage and back.metrics == result.metrics
     np.testing.assert_array_equal(back.removed_at, result.removed_at)
-    # per voxel of the grid: removed_at (8 bytes), planned_removed_at (8) and two masks
+    # per voxel of the grid: removed_at (8 bytes), planned_removed_at (8), the mask, reachable
+    # and cuttable (1 each), the part (component, 2) and the segment that cut it (1): 22
     voxels = small_lesion.mask.size
-    assert len(blob) < 20 * voxels + 250 * result.coverage["ticks"] + 200_000, len(blob)
+    assert len(blob) < 23 * voxels + 250 * result.coverage["ticks"] + 200_000, len(blob)
 
 
 # --------------------------------------------------------------- no matplotlib needed

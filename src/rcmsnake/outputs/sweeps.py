@@ -12,6 +12,7 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -134,10 +135,17 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
 
 
 def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
-    """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``
-    and ``reachable``."""
+    """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``,
+    ``reachable``, ``cuttable``, ``component`` (each lesion voxel's part, 1.. as
+    ``coverage.json``'s ``components``, 0 outside the lesion) and ``segment`` (the segment
+    that cut each voxel first, 1.. as ``holes_used``, 0 never cut)."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
     affine_mm[:3, :] *= 1e3
+    extra: dict[str, Any] = {}
+    for key in ("component", "segment", "cuttable"):  # None on a result from an older rcmsnake
+        value = getattr(result, key, None)
+        if value is not None:
+            extra[key] = value
     with open(path, "wb") as fh:
         np.savez_compressed(fh, mask=result.lesion.mask, affine=affine_mm, frame=np.array("world"),
-                            removed_at_s=result.removed_at, reachable=result.reachable)
+                            removed_at_s=result.removed_at, reachable=result.reachable, **extra)
