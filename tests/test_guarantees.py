@@ -176,7 +176,7 @@ def test_a_replaced_backend_survives_update_and_is_dropped_with_a_new_solver(mak
     ctl = make_controller()
     own = get_solver("daqp")
     ctl.backend = own
-    assert "backend was replaced" in ctl.fast_path or "compiled" not in ctl.fast_path
+    assert ctl.fast_path != "compiled"  # a replaced backend runs on the Python path
     ctl.update(dt=1e-3)
     assert ctl.backend is own
     ctl.update(solver="daqp")
