@@ -35,9 +35,12 @@ class _BuildExt(build_ext):
 ext_modules = []
 if cythonize is not None:
     ext_modules = cythonize(
-        [Extension("rcmsnake.control.kernel", ["src/rcmsnake/control/kernel.py"],
-                   include_dirs=[numpy.get_include()], optional=True,
-                   define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")])],
+        [Extension(name, [path], include_dirs=[numpy.get_include()], optional=True,
+                   define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")])
+         for name, path in (("rcmsnake.control.kernel", "src/rcmsnake/control/kernel.py"),
+                            # the free-space fixture's arithmetic (its own Python fallback too)
+                            ("rcmsnake.control.fixtures.freespace",
+                             "src/rcmsnake/control/fixtures/freespace.py"))],
         compiler_directives={"language_level": 3, "cpow": True, "wraparound": False,
                              "cdivision": False, "embedsignature": True},
         quiet=True,

@@ -827,10 +827,12 @@ class PythonFixture(FixtureKernel):
                 return ROWS_OVERFLOW
             if r0 + n > G.shape[0]:
                 return ROWS_OVERFLOW
+            gv: cython.const[cython.double][:, :] = g  # typed views: a C copy, no Python indexing
+            hw: cython.const[cython.double][:] = hv
             for i in range(n):
                 for j in range(7):
-                    G[r0 + i, j] = g[i, j]
-                h[r0 + i] = hv[i]
+                    G[r0 + i, j] = gv[i, j]
+                h[r0 + i] = hw[i]
             return n
         lo = np.asarray(block.lb, dtype=float)
         hi = np.asarray(block.ub, dtype=float)
