@@ -10,11 +10,15 @@ ball's wall, 10 mm into bone (hole -y, the SDM's bending side), then along the w
 lesion's. Prints:
 
 1. the step time (``StepResult.step_time``, kinematics + fixtures + solve + exact check) per
-   tick of that run, median and p95, and the path it ran on (``Controller.fast_path``: the
-   fixture has no compiled form, so the Python path), beside the same scenario without
-   collisions on the Python path and compiled; best of three repetitions (lowest median),
-   so a burst of load from another process on the shared machine does not decide it;
-2. where the fixture's time goes (its samples, exact margin, rows);
+   tick of that run, median and p95, and the path it ran on (``Controller.fast_path``:
+   "compiled" where the step is compiled -- it calls the fixture's methods -- and whether
+   the fixture's own arithmetic is compiled, ``freespace.COMPILED``), beside the same
+   scenario without collisions on the Python path and compiled; best of three repetitions
+   (lowest median), so a burst of load from another process on the shared machine does not
+   decide it; the load average; the fixture's ``culled_misses`` (exact checks where a sample
+   without a row came within the safety margin: 0 means the culled rows were inactive);
+2. where the fixture's time goes (a new state; the exact margin of a new state; the rows of
+   a new state), CPU time (``time.process_time``) as well as wall time;
 3. the status counts, and ``body.csv`` of the same run (``simulate``) checked from outside
    the controller: every logged ball's sphere, shrunk by 0.05 mm, must lie in the voxelised
    F (lesion voxels, bore, channel; ``FreeSpace.contains``, no distance field) -- the
@@ -24,6 +28,7 @@ lesion's. Prints:
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -32,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from rcmsnake.control import compiled
+from rcmsnake.control.fixtures import freespace
 from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
 from rcmsnake.outputs import simulate
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
@@ -58,24 +64,26 @@ class _Times:
         pass
 
 
-def time_run(scenario, repeats: int) -> tuple[np.ndarray, dict[str, int], str]:
+def time_run(scenario, repeats: int) -> tuple[np.ndarray, dict[str, int], str, int]:
     best = None
     for _ in range(repeats):
         run = build_run(scenario)
         rec = _Times()
         run_loop(run, [rec])
         t = np.array(rec.times)
+        fx = next((f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture)), None)
+        misses = fx.culled_misses if fx is not None else 0
         if best is None or np.median(t) < np.median(best[0]):
-            best = (t, rec.status, run.controller.fast_path)
+            best = (t, rec.status, run.controller.fast_path, misses)
     return best  # type: ignore[return-value]
 
 
-def _median_us(fn, n: int = 200) -> float:
+def _median_us(fn, n: int = 300, clock=time.perf_counter) -> float:
     ts = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return float(np.median(ts)) * 1e6
 
 
@@ -92,24 +100,27 @@ def main() -> None:
     with_fs = load_scenario(None).with_overrides(collision={"enabled": True, "lesion": str(ball)}, path=path)
     without = load_scenario(None).with_overrides(path=path)
 
-    print(f"1. step time per tick of the into-bone run (best of {repeats} repetitions)")
+    print(f"1. step time per tick of the into-bone run (best of {repeats} repetitions; load average "
+          f"{os.getloadavg()[0]:.1f}; the fixture's arithmetic "
+          f"{'compiled' if freespace.COMPILED else 'Python (not compiled)'})")
     rows = []
-    t, status, fast = time_run(with_fs, repeats)
+    t, status, fast, misses = time_run(with_fs, repeats)
     rows.append(("free-space fixture", fast, t, status))
     compiled.set_enabled(False)
     try:
-        t0, s0, f0 = time_run(without, repeats)
+        t0, s0, f0, _ = time_run(without, repeats)
     finally:
         compiled.set_enabled(True)
     rows.append(("no collisions", f0, t0, s0))
-    t1, s1, f1 = time_run(without, repeats)
+    t1, s1, f1, _ = time_run(without, repeats)
     rows.append(("no collisions", f1, t1, s1))
     print(f"  {'set-up':20s} {'path':58s} {'median us':>10s} {'p95 us':>9s}  statuses")
     for name, where, times, st in rows:
         print(f"  {name:20s} {where[:58]:58s} {np.median(times) * 1e6:10.1f} "
               f"{np.percentile(times, 95) * 1e6:9.1f}  {st}")
+    print(f"  culled misses (free-space run): {misses}")
 
-    print("2. the fixture's parts at a state on the wall (median of 200)")
+    print("2. the fixture's parts at a state on the wall (median of 300; wall, CPU)")
     run = build_run(with_fs)
     c = run.controller
     fx = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
@@ -121,10 +132,11 @@ def main() -> None:
     rows_now = fx.constraint(state, c._ctx)
     print(f"  {len(smp.points)} samples ({int((smp.parts == 0).sum())} shaft), {rows_now.G.shape[0]} rows, "
           f"least clearance {smp.clearance.min() * 1e3:.4f} mm")
-    for name, fn in (("samples + distance", lambda: (fx._memo.clear(), fx.samples(state))),
-                     ("exact margin", lambda: (fx._memo.clear(), fx.margin(state))),
-                     ("rows (constraint)", lambda: (fx._memo.clear(), fx.constraint(state, c._ctx)))):
-        print(f"  {name:22s} {_median_us(fn):8.1f} us")
+    q = state.q.copy()
+    for name, fn in (("a new state", lambda: c.robot.state(q, measured=True)),
+                     ("+ exact margin", lambda: fx.margin(c.robot.state(q, measured=True))),
+                     ("+ rows (constraint)", lambda: fx.constraint(c.robot.state(q, measured=True), c._ctx))):
+        print(f"  {name:22s} {_median_us(fn):8.1f} us  {_median_us(fn, clock=time.process_time):8.1f} us")
 
     print("3. body.csv of `simulate` checked from outside (voxelised F, balls shrunk by 0.05 mm)")
     out = tmp / "run"
