@@ -326,3 +326,95 @@ def test_a_free_space_mask_alone_is_the_grid(ball):
     fixture = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
     assert fixture.field.space.channel_depth is not None
     assert fixture.margin(run.controller.robot.state(run.plant.read(), measured=True)) >= 0.0
+
+
+def _pure_python_module():
+    """control/fixtures/freespace.py imported from its source as plain Python (the fallback
+    of an install without a C compiler), beside the compiled module where there is one."""
+    import importlib.util
+
+    from rcmsnake.control.fixtures import freespace
+
+    source = Path(freespace.__file__).with_name("freespace.py")
+    spec = importlib.util.spec_from_file_location("rcmsnake.control.fixtures._freespace_source", source)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert not module.COMPILED
+    return module
+
+
+def test_the_python_fallback_gives_the_compiled_results(run):
+    """The same file as plain Python: the same samples, distances, Jacobians, rows and
+    margins as the module in use (compiled where it is), at random states near the run's."""
+    real = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    mod = _pure_python_module()
+    field = mod.FreeSpaceDistance(real.field.space, real.shaft_radius)
+    pure = mod.FreeSpaceFixture(field, real.robot, real.body, shaft_radius=real.shaft_radius)
+    robot, ctx = real.robot, run.controller._ctx
+    rng = np.random.default_rng(5)
+    q0 = run.plant.read()
+    for _ in range(4):
+        q = q0 + rng.normal(scale=[2e-3] * 6 + [0.0])
+        q[6] = rng.uniform(*robot.sdm.cable_range)
+        state = robot.state(q, measured=True)
+        a, b = real.samples(state, jacobians=True), pure.samples(state, jacobians=True)
+        assert np.array_equal(a.parts, b.parts) and np.array_equal(a.radii, b.radii)
+        assert np.allclose(a.points, b.points, rtol=0.0, atol=1e-15)
+        assert np.allclose(a.distance, b.distance, rtol=0.0, atol=1e-15)
+        assert np.allclose(a.jacobians, b.jacobians, rtol=0.0, atol=1e-12)
+        ra, rb = real.constraint(state, ctx), pure.constraint(state, ctx)
+        assert ra.G.shape == rb.G.shape and ra.G.shape[0] > 0
+        assert np.allclose(ra.G, rb.G, rtol=0.0, atol=1e-12) and np.allclose(ra.h, rb.h, rtol=0.0, atol=1e-15)
+        assert real.margin(state) == pytest.approx(pure.margin(state), abs=1e-15)
+        # and the field's public distance against the reference formula of the module doc
+        pts = a.points
+        assert np.allclose(real.field.distance(pts), reference_distance(real.field, pts), rtol=0.0, atol=1e-15)
+
+
+def reference_distance(field, points: np.ndarray) -> np.ndarray:
+    """The module doc's distance, vectorised in numpy (FreeSpace.clearance for the field):
+    an independent writing of FreeSpaceDistance's scalar arithmetic."""
+    p = field.to_hole(points)
+    rho = np.hypot(p[:, 0], p[:, 1])
+    z = p[:, 2]
+    t = field.half
+    ring = np.hypot(np.maximum(field.bore - rho, 0.0), np.maximum(np.abs(z) - t, 0.0))
+    ring = np.where((np.abs(z) <= t) & (rho >= field.bore), field.bore - rho, ring)
+    out = ring.copy()
+    below = z < t
+    if field.channel is None:
+        beyond = t - z
+    else:
+        beyond = np.hypot(np.maximum(field.channel - rho, 0.0), t - z)
+    out[below] = np.minimum(ring, beyond)[below]
+    above = ~below
+    if above.any():
+        f = field.space.clearance(p[above]) - field.allowance
+        if field.channel is not None:
+            f = np.maximum(f, np.minimum(field.channel - rho[above], field.channel_depth - z[above]))
+        out[above] = np.minimum(ring[above], f)
+    return out
+
+
+def test_halved_steps_stay_compiled_and_see_their_own_state(run):
+    """The compiled step refills one state object for each halving: the fixture's samples
+    must follow q, not the object. Along the wall every step, halved ones too, keeps the
+    exact clearance and (where the step is compiled) finishes compiled."""
+    from rcmsnake.control import compiled
+
+    c = run.controller
+    fixture = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
+    target = run.setup.hole.to_world(np.array([0.0, -0.03, 0.066]))  # 10 mm into bone
+    state = c.robot.state(run.plant.read(), measured=True)
+    on = compiled.available() and compiled.enabled()
+    before = c._kernel.compiled_steps if on else 0
+    scaled = 0
+    for n in range(1, 121):
+        result = c.step(state, target)
+        assert result.status in (StepStatus.OK, StepStatus.SCALED)
+        scaled += result.status is StepStatus.SCALED
+        assert independent_clearance(fixture, result.q) >= -EXACT_TOLERANCE
+        state = result.state
+    assert scaled > 0
+    if on:
+        assert c._kernel.compiled_steps - before == n
