@@ -418,3 +418,23 @@ def test_halved_steps_stay_compiled_and_see_their_own_state(run):
     assert scaled > 0
     if on:
         assert c._kernel.compiled_steps - before == n
+
+
+def test_the_body_balls_between_polygon_rows_stay_near_the_chord(run):
+    """The body's balls between two with polygon rows (``stride`` apart) leave the chord
+    between those by at most half the safety margin, at every cable (the bound kappa_max
+    D^2 / 8 the fixture derives its stride from)."""
+    fixture = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    body, s = fixture.body, fixture._tool.stride
+    assert s >= 2  # the shipped SDM: every second ball
+    tips = body.sdm.tips(np.linspace(*body.sdm.cable_range, 41))
+    pts, _ = body.samples_from_tips(tips[:, 0], tips[:, 2])
+    balls = pts[:, : body.balls]
+    worst = 0.0
+    for i in range(body.balls - s):
+        a, b = balls[:, i], balls[:, i + s]
+        u = (b - a) / np.linalg.norm(b - a, axis=1)[:, None]
+        for k in range(i + 1, i + s):
+            off = balls[:, k] - a
+            worst = max(worst, float(np.max(np.linalg.norm(off - (off * u).sum(1)[:, None] * u, axis=1))))
+    assert 0.0 < worst <= 0.5 * fixture.safety_margin
