@@ -438,3 +438,24 @@ def test_the_body_balls_between_polygon_rows_stay_near_the_chord(run):
             off = balls[:, k] - a
             worst = max(worst, float(np.max(np.linalg.norm(off - (off * u).sum(1)[:, None] * u, axis=1))))
     assert 0.0 < worst <= 0.5 * fixture.safety_margin
+
+
+def test_a_states_export_is_its_quantities(run):
+    """RobotState.export (the free-space fixture's one-call view of a state) writes the
+    state's q, flange, snake base and arm Jacobian bit for bit; the fixture's fallback for a
+    state without it (its pickled form) reads the same."""
+    from rcmsnake.control.fixtures.freespace import _ToolKernel
+
+    robot = run.controller.robot
+    q = run.plant.read() + np.random.default_rng(2).normal(scale=[1e-2] * 6 + [0.0])
+    st = robot.state(q, measured=True)
+    out = np.full(58, np.nan)
+    st.export(out)
+    flange = st.flange
+    assert np.array_equal(out[:7], st.q) and np.array_equal(out[7:16], flange[:3, :3].ravel())
+    assert np.array_equal(out[16:19], flange[:3, 3]) and np.array_equal(out[19:22], st.snake_base)
+    assert np.array_equal(out[22:].reshape(6, 6).T, st.arm_jacobian)
+    fixture = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    tool = _ToolKernel(*fixture._tool.__reduce__()[1])
+    tool._reduce(st)
+    assert np.array_equal(tool.S, out)

@@ -612,6 +612,21 @@ class RobotState:
         """Jacobian (3, 7) of the shaft direction: d(axis) = omega x axis."""
         return self._array("axis_jacobian")
 
+    def export(self, out: cython.double[::1]) -> None:
+        """q (7), the flange rotation (9, row-major), the flange position (3), the snake base
+        (3) and the arm Jacobian's columns (36) into ``out`` (58 doubles, bit for bit): the
+        state in one call for a fixture's own compiled arithmetic (fixtures/freespace.py)."""
+        i: cython.int
+        for i in range(7):
+            out[i] = self.qv[i]
+        for i in range(9):
+            out[7 + i] = self.rot[i]
+        for i in range(3):
+            out[16 + i] = self.fp[i]
+            out[19 + i] = self.sb[i]
+        for i in range(36):
+            out[22 + i] = self.cols[i]
+
     # -- margins of a step, kept for the next step's build --------------------------------
     def cache_margins(self, fixtures: tuple, margins: tuple) -> None:
         """Remember the exact margins of ``fixtures`` (a tuple) at this state."""
