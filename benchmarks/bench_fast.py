@@ -12,7 +12,15 @@ Run: ``python benchmarks/bench_fast.py`` (``--quick`` for a short run; the peer 
 3. the marginal simulated tick of ``rcmsnake simulate --no-viewer`` measured from outside:
    the wall time of two CLI runs of different length (``--speed``), ``(T2 - T1) / (N2 - N1)``, for
    both paths, and the start-up: the wall time of a run of a dozen ticks (``--speed 1000``);
-4. the wall time of a 10^5-tick ``rcmsnake simulate`` (compiled, with and without figures).
+4. the wall time of a 10^5-tick ``rcmsnake simulate`` (compiled, with and without figures);
+5. with ``--baseline SRC`` (the ``src`` folder of another checkout, its extension built in
+   place, e.g. a worktree of an older commit) or ``--baseline-rev REV`` (a git revision of
+   this repository, e.g. ``main``: exported to a temporary folder and its extensions built
+   there with ``setup.py build_ext --inplace``): that code's compiled step, measured in
+   child processes interleaved with this code's rounds, the start-up of both -- the wall
+   time of ``python -c "import rcmsnake..."`` up to the first compiled step, in fresh
+   processes -- and, unless ``--steps-only``, its 10^5-tick ``rcmsnake simulate`` beside
+   this code's (wall and CPU time, runs interleaved).
 
 The machine is shared: steps and ticks are measured in interleaved rounds, each figure
 is the least-disturbed round's (lowest median, lowest wall time), and the ratios are
@@ -52,6 +60,61 @@ def _step_times(setup, targets, state0) -> np.ndarray:
         out[k] = time.perf_counter() - t0
         state = result.state
     return out
+
+
+# ------------------------------------------------------------------ another checkout
+_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from rcmsnake.control import compiled
+from rcmsnake.planning.paths import Reference
+from rcmsnake.scenario.schema import load_scenario
+setup = load_scenario().build()
+ctl = setup.controller
+state = setup.robot.state(setup.q0)
+state = ctl.step(state, setup.path_world[0]).state
+startup = time.perf_counter() - t0
+n = int(sys.argv[1])
+ref = Reference(setup.path_world, setup.speed)
+targets = [ref.at((k + 1) * ctl.dt) for k in range(n)]
+for _ in range(200):
+    state = ctl.step(state, setup.path_world[0]).state
+out = []
+for target in targets:
+    t = time.perf_counter()
+    result = ctl.step(state, target)
+    out.append(time.perf_counter() - t)
+    state = result.state
+print(json.dumps({"startup": startup, "fast_path": ctl.fast_path, "times": out if n else []}))
+"""
+
+
+def _export(rev: str) -> tuple[str, str]:
+    """(temporary folder, its ``src``): revision ``rev`` of this repository exported there
+    (``git archive``) with its extensions built in place."""
+    import io
+    import tarfile
+
+    root = Path(__file__).resolve().parent.parent
+    tmp = tempfile.mkdtemp(prefix="rcmsnake-baseline-")
+    archive = subprocess.run(["git", "archive", rev], cwd=root, check=True, capture_output=True)
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(tmp, filter="data")
+    subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=tmp,
+                   check=True, capture_output=True)
+    return tmp, os.path.join(tmp, "src")
+
+
+def _child(src: str | None, n: int) -> dict:
+    """Start-up [s] and n step times [s] of the code under ``src`` (None: this code), in a
+    fresh process."""
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
+    run = subprocess.run([sys.executable, "-c", _CHILD, str(n)], check=True, env=env,
+                         capture_output=True, text=True)
+    return json.loads(run.stdout)
 
 
 # ---------------------------------------------------------------------- the peer
@@ -152,8 +215,10 @@ def _peer(setup) -> PinkPeer | None:
 
 
 # ------------------------------------------------------------- simulate from outside
-def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False) -> tuple[float, int, float]:
-    """Wall time [s], tick count and CPU time [s] of one ``rcmsnake simulate`` process."""
+def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False,
+              src: str | None = None) -> tuple[float, int, float]:
+    """Wall time [s], tick count and CPU time [s] of one ``rcmsnake simulate`` process (of
+    the code under ``src``; None: this code)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "rcmsnake.cli", "simulate", "--quiet", "--no-viewer", "--out", str(out)]
@@ -162,6 +227,8 @@ def _simulate(speed_mm_s: float | None, *, fast: bool, plots: bool = False) -> t
         if not plots:
             cmd.append("--no-plots")
         env = {**os.environ, "RCMSNAKE_FAST": "1" if fast else "0"}
+        if src is not None:
+            env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, env=env, cwd=tmp, capture_output=True)
@@ -176,7 +243,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 3)")
+    parser.add_argument("--baseline", metavar="SRC", default=None,
+                        help="the src folder of another checkout (extension built in place) to "
+                             "measure in the same run")
+    parser.add_argument("--baseline-rev", metavar="REV", default=None,
+                        help="a git revision of this repository (e.g. main) to export, build "
+                             "and measure in the same run (instead of --baseline)")
+    parser.add_argument("--steps-only", action="store_true",
+                        help="only the step timings (and --baseline's), not the CLI runs")
     args = parser.parse_args()
+    exported = None
+    if args.baseline_rev:
+        exported, args.baseline = _export(args.baseline_rev)
+        print(f"--baseline-rev {args.baseline_rev}: exported and built in {exported}")
+    try:
+        _run(args)
+    finally:
+        if exported is not None:
+            import shutil
+
+            shutil.rmtree(exported, ignore_errors=True)
+
+
+def _run(args: argparse.Namespace) -> None:
     n = 400 if args.quick else 2000
     rounds = args.rounds or (2 if args.quick else 3)
 
@@ -196,12 +285,20 @@ def main() -> None:
               f"chain to {peer.fk_error:.1e} m")
 
     best: dict[str, np.ndarray] = {}
+    startups: dict[str, float] = {}
+    names = ("compiled", "python", "pink") + (("baseline",) if args.baseline else ())
     for _ in range(rounds):
-        for name in ("compiled", "python", "pink"):
+        for name in names:
             if name == "pink":
                 if peer is None:
                     continue
                 times = peer.tick_times(n)
+            elif name == "baseline":
+                child = _child(args.baseline, n)
+                times = np.array(child["times"])
+                for key, src in (("baseline", args.baseline), ("this code", None)):
+                    t = child["startup"] if key == "baseline" else _child(src, 0)["startup"]
+                    startups[key] = min(startups.get(key, math.inf), t)
             else:
                 compiled.set_enabled(name == "compiled")
                 times = _step_times(setup, targets, state0)
@@ -216,12 +313,20 @@ def main() -> None:
     print(f"\n{'per step / tick':<40} {'median [us]':>12} {'p95 [us]':>10}")
     rows = [("Controller.step, compiled", "compiled"), ("Controller.step, Python path", "python"),
             ("pink peer tick (6-DoF RCM, DAQP)", "pink")]
+    if args.baseline:
+        rows.append(("Controller.step, compiled, --baseline", "baseline"))
     for label, key in rows:
         if key in best:
             med, p95 = stats(key)
             print(f"{label:<40} {med:>12.1f} {p95:>10.1f}")
         else:
             print(f"{label:<40}   not installed: pip install -e '.[bench]'")
+    if args.baseline:
+        print(f"\nstart-up (import, default scenario, first step; fresh process, best of {rounds}): "
+              f"this code {startups['this code']:.2f} s, --baseline {startups['baseline']:.2f} s "
+              f"({startups['this code'] - startups['baseline']:+.2f} s)")
+    if args.steps_only:
+        return
 
     # marginal simulated tick, from outside
     length_mm = ref.length * 1e3
@@ -253,11 +358,17 @@ def main() -> None:
 
     # 10^5 ticks
     speed_1e5 = length_mm / (1e5 * ctl.dt)
-    runs = {plots: min(_simulate(speed_1e5, fast=True, plots=plots) for _ in range(1 if args.quick else 2))
-            for plots in (False, True)}
+    runs: dict[tuple[str, bool], tuple[float, int, float]] = {}
+    codes = {"this code": None, **({"--baseline": args.baseline} if args.baseline else {})}
+    for _ in range(1 if args.quick else 2):
+        for plots in (False, True):
+            for code, src in codes.items():
+                run = _simulate(speed_1e5, fast=True, plots=plots, src=src)
+                if (code, plots) not in runs or run[0] < runs[(code, plots)][0]:
+                    runs[(code, plots)] = run
     print()
-    for plots, (wall, ticks, cpu) in runs.items():
-        print(f"{ticks} ticks (--speed {speed_1e5:.4f}), compiled, "
+    for (code, plots), (wall, ticks, cpu) in sorted(runs.items(), key=lambda kv: (kv[0][1], kv[0][0] != "this code")):
+        print(f"{ticks} ticks (--speed {speed_1e5:.4f}), compiled, {code}, "
               f"{'with figures' if plots else '--no-plots'}: {wall:.2f} s wall, {cpu:.2f} s CPU")
 
     print("\nratios (this run):")
