@@ -42,7 +42,7 @@ ALLOWED = [
     ("planning/lesion_classes.py", "(centre_hole + corners) * 1e-3",
      "generated lesions: built on the mm grid of the lesion files they stand in for"),
     ("planning/lesion_classes.py", "hole.to_hole(grid * 1e-3)", "generated lesions: mm grid"),
-    ("planning/lesion_classes.py", "[h * 1e-3] * 3", "generated lesions: mm grid"),
+    ("planning/lesion_classes.py", "[*(h * 1e-3), 1.0]", "generated lesions: mm grid"),
     ("planning/lesion_classes.py", "lo * 1e-3", "generated lesions: mm grid"),
     ("viz/viewer.py", '[f"target_{a}_mm"] for a in "xyz"]) * 1e-3', "trajectory.csv reader"),
     ("viz/viewer.py", 'cols["cable_mm"] * 1e-3', "trajectory.csv reader"),
