@@ -16,11 +16,47 @@ range (0-7 mm) the arc is 34.05-37.15 mm long: -0.95 to +2.15 mm off the SDM's 3
 is exact; the arc's shape between base and tip is the model's assumption (the SDM bends
 less uniformly than an arc when pulled hard, which is where the length grows).
 
-The body is a tube of ``radius``. For a clearance check it is sampled as balls of the
-tube's radius on the backbone from the snake base to one radius before the tip (the balls
-lie inside the flat-ended tube), plus points on the rim of the tube's flat end at the tip,
-which need clearance >= 0. Balls ``spacing`` apart cover the tube's wall to within
-``r - sqrt(r^2 - (spacing/2)^2)`` (0.04 mm for a 3 mm tube at 1 mm).
+The body is a tube of ``radius`` R with a flat end at the tip. For a clearance check it
+is sampled as points each with a required clearance ``c_k`` (distance to bone, 1-Lipschitz):
+a sample that keeps ``c_k`` keeps the ball of radius ``c_k`` about it free of bone. The
+balls must cover the tube's **surface**; that suffices under the assumption that bone does
+not enter the closed tube between two checked states without crossing its surface (true
+for a solid bone and the controller's steps, which move the tube by far less than its
+6 mm width a tick).
+
+* **Backbone balls**: ``balls`` balls of radius R on the backbone from the snake base to
+  one radius before the tip, at most ``spacing`` apart: they cover the wall to within the
+  sagitta ``R - sqrt(R^2 - (spacing/2)^2)`` (0.04 mm for a 3 mm tube at 1 mm). The last one
+  (arc length ``L - R``) requires ``R + b`` instead of R (below).
+* **End samples** (:attr:`BodyModel.end_offsets`, fixed in the tip's frame: offsets along
+  ``n1`` (in the bending plane), ``n2`` (normal to it) and the tip's tangent ``t``): a ring
+  of ``end_ring`` points at radius ``rho0`` about the axis, ``d`` behind the end face, each
+  requiring ``c_ring``. Together with the last ball they cover the tube's last R of wall
+  and its end face exactly (no sagitta), on every arc up to the calibration's largest
+  curvature ``kappa`` (:attr:`BodyModel.kappa_max`, the largest over 201 cables):
+
+  - the last ball (centre ``B`` at ``L - R``, clearance ``c_L = R + b``) covers the wall at
+    arc offsets ``|v| <= v_L = sqrt((c_L^2 - R^2) / (1 + kappa R))`` from it (the distance
+    from ``B`` to the wall at offset ``v`` is ``R^2 + 4 r r' sin^2(kappa v / 2) <= R^2 +
+    (1 + kappa R) v^2``, ``r = 1/kappa``, ``r' <= r + R``), and the end face's disc of radius
+    ``rho_a = sqrt(c_L^2 - R^2) - off`` (``B`` lies ``R sinc(kappa R) <= R`` behind the face,
+    ``off = (1 - cos kappa R) / kappa`` off its axis);
+  - the ring covers the rest: the wall from the tip back to arc length ``U = R - v_L``
+    and the face's annulus ``rho_a <= rho <= R``. In the tip's frame that wall lies in the
+    straight cylinder's band ``-U (1 + kappa R) <= w <= 0`` to within ``delta = (1 - cos kappa
+    U)(1/kappa + R)`` radially; the ring's straight cover is checked at the patches' corners
+    (the distance from a ring point to the wall ``(R, psi, w)`` grows with ``|psi - psi_k|``
+    and is convex in ``w``; to the face ``(rho, psi, 0)`` convex in ``rho``), so
+    ``c_ring = max over those corners + delta``.
+
+  ``b``, ``rho0`` and ``d`` are chosen (:func:`end_cover`, a bisection on ``b`` over a grid
+  of ``rho0, d``) so that every end ball reaches at most ``b`` beyond the straight tube's
+  surface (``c - depth``): **the cover's conservatism** -- near the tip, the checks keep
+  bone up to ``b`` away from the tube. For the published 3 mm tube and the shipped
+  calibration (``kappa`` = 62.7 /m) with 12 ring points: ``b`` = 0.53 mm (see
+  ``BodyModel.overshoot``). A ball covers at most ``2 sqrt(2) b`` of the end's sharp rim, so
+  ``b`` can only fall as ``1/end_ring``: 16 points give 0.44 mm, 24 give 0.38 mm.
+  Checked against a dense exact tube surface in ``tests/test_body.py``.
 
 The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
 fixture): each sample is rigid to the snake base for the six arm joints
@@ -34,6 +70,7 @@ of the world samples in q, ``tests/test_freespace_fixture.py``).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import TYPE_CHECKING
 
@@ -46,7 +83,7 @@ from .sdm import SDM, SNAKE_LENGTH
 if TYPE_CHECKING:  # pragma: no cover
     from .robot import CoupledRobot, RobotState
 
-__all__ = ["TIP_STEP", "BodyModel", "arc_points", "rigid_point_jacobians"]
+__all__ = ["TIP_STEP", "BodyModel", "arc_points", "end_cover", "rigid_point_jacobians"]
 
 TIP_STEP = 1e-7
 """[m] Step of the central difference of the body samples in the tip (see the module doc)."""
@@ -55,6 +92,45 @@ TIP_STEP = 1e-7
 def _sinc(x: np.ndarray) -> np.ndarray:
     """sin(x) / x (1 at 0)."""
     return np.sinc(np.asarray(x) / math.pi)
+
+
+@functools.lru_cache(maxsize=32)
+def end_cover(radius: float, kappa: float, ring: int) -> tuple[float, float, float, float]:
+    """The end samples' design (module doc): ``(b, rho0, d, c_ring)`` [m] for a tube of
+    ``radius`` on arcs of curvature up to ``kappa`` [1/m], ``ring`` points: the least
+    overshoot ``b`` (to 1e-3 of the radius) over a grid of ring radii ``rho0`` and depths
+    ``d`` behind the face, and the ring's clearance."""
+    big_r, k = float(radius), max(0.0, float(kappa))
+    cs = math.cos(math.pi / ring)
+    grid = np.linspace(0.0, big_r, 121)
+    rho0, d = np.meshgrid(grid, grid, indexing="ij")
+    depth = np.minimum(big_r - rho0, d)
+    off = 0.5 * k * big_r * big_r * float(_sinc(np.array(0.5 * k * big_r))) ** 2  # (1 - cos kR) / k
+
+    def ring_for(b: float) -> tuple[float, float, float, float]:
+        c_last = big_r + b
+        v_last = math.sqrt((c_last * c_last - big_r * big_r) / (1.0 + k * big_r))
+        u_end = max(0.0, big_r - v_last)
+        band = u_end * (1.0 + k * big_r)
+        delta = (1.0 - math.cos(k * u_end)) * (1.0 / k + big_r) if k > 0.0 else 0.0
+        rho_a = min(big_r, max(0.0, math.sqrt(c_last * c_last - big_r * big_r) - off))
+        base = big_r * big_r + rho0 * rho0 - 2.0 * big_r * rho0 * cs
+        need = np.maximum(np.maximum(base + d * d, base + (band - d) ** 2),
+                          rho_a * rho_a + rho0 * rho0 - 2.0 * rho_a * rho0 * cs + d * d)
+        c = np.sqrt(need) + delta
+        over = c - depth
+        i = int(np.argmin(over))
+        return float(over.flat[i]), float(rho0.flat[i]), float(d.flat[i]), float(c.flat[i])
+
+    lo, hi = 0.0, big_r
+    while hi - lo > 1e-3 * big_r:
+        mid = 0.5 * (lo + hi)
+        if ring_for(mid)[0] <= mid:
+            hi = mid
+        else:
+            lo = mid
+    _, r0, dd, c = ring_for(hi)
+    return hi, r0, dd, c
 
 
 def arc_points(tip_x: np.ndarray, tip_z: np.ndarray, fractions: np.ndarray) -> np.ndarray:
@@ -84,21 +160,33 @@ class BodyModel:
         radius: Radius of the SDM tube [m] (3 mm for the published device).
         nominal_length: The SDM's length [m], the reference of :meth:`length_error`.
         spacing: Largest spacing of the backbone balls [m].
-        rim_points: Points on the rim of the tube's end at the tip.
+        end_ring: Points of the end samples' ring (module doc; >= 8).
+
+    Attributes:
+        balls: Number of backbone balls.
+        end_points: Number of end samples (``end_ring``).
+        end_offsets: (end_points, 3) [m] the end samples' offsets along ``n1``, ``n2`` and the
+            tangent in the tip's frame.
+        kappa_max: The largest curvature of the arc over the cable range [1/m].
+        overshoot: ``b`` [m], how far the end's clearance balls reach beyond the tube.
+        clearances: (balls + end_points,) [m] each sample's required clearance.
     """
 
     def __init__(self, sdm: SDM, radius: float, *, nominal_length: float = SNAKE_LENGTH,
-                 spacing: float = 1e-3, rim_points: int = 8) -> None:
+                 spacing: float = 1e-3, end_ring: int = 12) -> None:
         self.sdm = sdm
         self.radius = finite_scalar(radius, "SDM radius", lo=0.0, lo_open=True, hi=0.05, unit="m")
         self.nominal_length = finite_scalar(nominal_length, "SDM length", lo=0.0, lo_open=True, hi=1.0,
                                             unit="m")
         self.spacing = finite_scalar(spacing, "body sample spacing", lo=0.0, lo_open=True, hi=0.01, unit="m")
-        if isinstance(rim_points, bool) or not isinstance(rim_points, int) or rim_points < 3:
-            raise InputError(f"rim_points must be an integer >= 3, got {rim_points!r}")
-        self.rim_points = rim_points
+        if isinstance(end_ring, bool) or not isinstance(end_ring, int) or not 8 <= end_ring <= 64:
+            raise InputError(f"end_ring must be an integer in [8, 64], got {end_ring!r}")
+        self.end_points = end_ring
         lo, hi = sdm.cable_range
-        lengths = self.lengths(np.linspace(lo, hi, 201))
+        cables = np.linspace(lo, hi, 201)
+        lengths = self.lengths(cables)
+        x, z = self._tips(cables)
+        self.kappa_max = float(np.max(2.0 * np.abs(x) / (x * x + z * z)))
         shortest = float(lengths.min())
         if shortest <= 2.0 * self.radius:
             raise InputError(
@@ -108,10 +196,14 @@ class BodyModel:
         self.balls = int(math.ceil((float(lengths.max()) - self.radius) / self.spacing)) + 1
         # The fixed parts of one body's samples (local_samples, the control step's hot path).
         self._fractions = np.linspace(0.0, 1.0, self.balls)
-        a = 2.0 * math.pi * np.arange(self.rim_points) / self.rim_points
-        self._rim_cos, self._rim_sin = np.cos(a), np.sin(a)
-        self._clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
-        for arr in (self._fractions, self._rim_cos, self._rim_sin, self._clearance):
+        b, rho0, depth, c_ring = end_cover(self.radius, self.kappa_max, end_ring)
+        self.overshoot = b
+        a = 2.0 * math.pi * np.arange(end_ring) / end_ring
+        self.end_offsets = np.column_stack([rho0 * np.cos(a), rho0 * np.sin(a), np.full(end_ring, -depth)])
+        self._clearance = np.concatenate([np.full(self.balls, self.radius), np.full(end_ring, c_ring)])
+        self._clearance[self.balls - 1] = self.radius + b  # the last ball (module doc)
+        self.clearances = self._clearance
+        for arr in (self._fractions, self.end_offsets, self._clearance):
             arr.setflags(write=False)
 
     def _tips(self, cables: object) -> tuple[np.ndarray, np.ndarray]:
@@ -143,10 +235,10 @@ class BodyModel:
         """Clearance samples of bodies with tips ``(tip_x, tip_z)`` (N,) [m], snake-base frame.
 
         Returns:
-            points (N, balls + rim_points, 3) [m]: ball centres on the backbone from the
-            snake base to one radius before the tip, then the end's rim at the tip;
-            clearances (balls + rim_points,) [m]: each point's required distance to bone
-            (the radius for balls, 0 for the rim).
+            points (N, balls + end_points, 3) [m]: ball centres on the backbone from the
+            snake base to one radius before the tip, then the end samples (tip's frame);
+            clearances (balls + end_points,) [m]: each point's required distance to bone
+            (:attr:`clearances`, module doc).
         """
         x = np.asarray(tip_x, dtype=float).reshape(-1)
         z = np.asarray(tip_z, dtype=float).reshape(-1)
@@ -161,17 +253,16 @@ class BodyModel:
         bx = np.sign(x)[:, None] * s * 0.5 * phi * _sinc(0.5 * phi) ** 2
         bz = s * _sinc(phi)
         balls = np.stack([bx, np.zeros_like(bx), bz], axis=-1)
-        # The rim: the tip plus radius * (cos a n1 + sin a n2), n1 = (cos t, 0, -sin t) and
-        # n2 = y, with t the signed bending angle (tangent (sin t, 0, cos t)).
-        t = np.sign(x) * 2.0 * alpha
-        a = 2.0 * math.pi * np.arange(self.rim_points) / self.rim_points
-        ca, sa = np.cos(a)[None, :], np.sin(a)[None, :]
-        rim = np.stack([x[:, None] + self.radius * ca * np.cos(t)[:, None],
-                        self.radius * np.broadcast_to(sa, (len(x), self.rim_points)),
-                        z[:, None] - self.radius * ca * np.sin(t)[:, None]], axis=-1)
-        points = np.concatenate([balls, rim], axis=1)
-        clearance = np.concatenate([np.full(self.balls, self.radius), np.zeros(self.rim_points)])
-        return points, clearance
+        # The end samples: the tip plus o1 n1 + o2 n2 + o3 t, n1 = (cos t, 0, -sin t), n2 = y
+        # and the tangent (sin t, 0, cos t), with t the signed bending angle.
+        t = (np.sign(x) * 2.0 * alpha)[:, None]
+        o1, o2, o3 = (self.end_offsets[None, :, i] for i in range(3))
+        ct, st = np.cos(t), np.sin(t)
+        end = np.stack([x[:, None] + o1 * ct + o3 * st,
+                        np.broadcast_to(o2, (len(x), self.end_points)),
+                        z[:, None] - o1 * st + o3 * ct], axis=-1)
+        points = np.concatenate([balls, end], axis=1)
+        return points, self._clearance.copy()
 
     def local_samples(self, tip_x: float, tip_z: float) -> tuple[np.ndarray, np.ndarray]:
         """The samples of one body with tip ``(tip_x, tip_z)`` [m] (snake-base frame): as
@@ -194,14 +285,14 @@ class BodyModel:
             bz = length * f
         t = math.copysign(theta, x)
         ct, st = math.cos(t), math.sin(t)
-        r = self.radius
-        points = np.empty((self.balls + self.rim_points, 3))
+        o = self.end_offsets
+        points = np.empty((self.balls + self.end_points, 3))
         points[: self.balls, 0] = bx
         points[: self.balls, 1] = 0.0
         points[: self.balls, 2] = bz
-        points[self.balls:, 0] = x + (r * ct) * self._rim_cos
-        points[self.balls:, 1] = r * self._rim_sin
-        points[self.balls:, 2] = z - (r * st) * self._rim_cos
+        points[self.balls:, 0] = x + (o[:, 0] * ct + o[:, 2] * st)
+        points[self.balls:, 1] = o[:, 1]
+        points[self.balls:, 2] = z + (o[:, 2] * ct - o[:, 0] * st)
         return points, self._clearance
 
     def sample_tip_derivatives(self, tip_x: float, tip_z: float, step: float = TIP_STEP
