@@ -7,8 +7,9 @@ the tip direction over the full circle, with the insertion window and the cone. 
 form tilt interval, distance field, ball model or search order of the library is used:
 the cup is checked on the shaft's surface within the wall (rho <= bore radius), and the
 shaft and the SDM tube (radius r around the constant-curvature backbone, flat end) are
-checked by points on their surfaces, each of which must lie in F by
-``FreeSpace.contains`` (the primitives and the voxels themselves).
+checked by points on their surfaces -- the tube's wall, and its flat end's disc (circles of
+``face`` radii) --, each of which must lie in F by ``FreeSpace.contains`` (the primitives
+and the voxels themselves).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from rcmsnake.kinematics.body import arc_points
 
 class DenseCollisionCheck:
     def __init__(self, sdm, limits, settings, space, *, rigid=False, cables=41, gammas=96,
-                 stations=48, around=16):
+                 stations=48, around=32, face=3):
         from rcmsnake.planning.reach import straight_cable
 
         self.lim, self.space = limits, space
@@ -43,6 +44,7 @@ class DenseCollisionCheck:
         self.tangent = t / np.linalg.norm(t, axis=2, keepdims=True)
         self.gammas = np.linspace(0.0, 2 * math.pi, gammas, endpoint=False)
         self.around = np.linspace(0.0, 2 * math.pi, around, endpoint=False)
+        self.face = self.r_t * np.arange(face) / face  # the end disc's circles inside the rim
 
     def _tube(self, centres, tangents, radius):
         """Surface points (..., A, 3) of circles of ``radius`` about centres normal to tangents."""
@@ -89,6 +91,21 @@ class DenseCollisionCheck:
             # The tube, stations from the tip back (its end fails most often), then the shaft
             # from the wall's outer face to the snake base; failed rolls are dropped early.
             bb, tg = self.backbone[j], self.tangent[j]
+            if len(self.face):  # the end's disc: circles of the face radii about the tip
+                rad = np.repeat(self.face, len(self.around))
+                ang = np.tile(self.around, len(self.face))
+                tip = (d + bb[-1, 2]) * u + bb[-1, 0] * e
+                tt = tg[-1, 2] * u + tg[-1, 0] * e
+                ref = np.where(np.abs(tt[:, 1:2]) < 0.9, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+                n1 = np.cross(tt, ref)
+                n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
+                n2 = np.cross(tt, n1)
+                disc = tip[:, None, :] + rad[None, :, None] * (np.cos(ang)[None, :, None] * n1[:, None, :]
+                                                               + np.sin(ang)[None, :, None] * n2[:, None, :])
+                ok = self.space.contains(disc.reshape(-1, 3)).reshape(len(u), -1).all(axis=1)
+                u, e = u[ok], e[ok]
+                if len(u) == 0:
+                    continue
             for st in np.array_split(np.arange(len(bb))[::-1], 4):
                 centres = (d + bb[None, st, 2:3]) * u[:, None, :] + bb[None, st, 0:1] * e[:, None, :]
                 tangents = tg[None, st, 2:3] * u[:, None, :] + tg[None, st, 0:1] * e[:, None, :]
