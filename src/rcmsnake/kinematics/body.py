@@ -33,7 +33,7 @@ for a solid bone and the controller's steps, which move the tube by far less tha
   of ``end_ring`` points at radius ``rho0`` about the axis, ``d`` behind the end face, each
   requiring ``c_ring``. Together with the last ball they cover the tube's last R of wall
   and its end face exactly (no sagitta), on every arc up to the calibration's largest
-  curvature ``kappa`` (:attr:`BodyModel.kappa_max`, the largest over 201 cables):
+  curvature ``kappa`` (:attr:`BodyModel.kappa_max`, 1 % over the largest of 201 cables):
 
   - the last ball (centre ``B`` at ``L - R``, clearance ``c_L = R + b``) covers the wall at
     arc offsets ``|v| <= v_L = sqrt((c_L^2 - R^2) / (1 + kappa R))`` from it (the distance
@@ -53,9 +53,10 @@ for a solid bone and the controller's steps, which move the tube by far less tha
   of ``rho0, d``) so that every end ball reaches at most ``b`` beyond the straight tube's
   surface (``c - depth``): **the cover's conservatism** -- near the tip, the checks keep
   bone up to ``b`` away from the tube. For the published 3 mm tube and the shipped
-  calibration (``kappa`` = 62.7 /m) with 12 ring points: ``b`` = 0.53 mm (see
+  calibration (``kappa`` = 63.3 /m) with 12 ring points: ``b`` = 0.57 mm (see
   ``BodyModel.overshoot``). A ball covers at most ``2 sqrt(2) b`` of the end's sharp rim, so
-  ``b`` can only fall as ``1/end_ring``: 16 points give 0.44 mm, 24 give 0.38 mm.
+  ``b`` falls at best as ``1/end_ring``: 16 points give 0.51 mm, 24 give 0.47 mm (0.50 mm
+  for 12 on a straight tube: the curvature allowance adds the rest).
   Checked against a dense exact tube surface in ``tests/test_body.py``.
 
 The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
@@ -186,7 +187,8 @@ class BodyModel:
         cables = np.linspace(lo, hi, 201)
         lengths = self.lengths(cables)
         x, z = self._tips(cables)
-        self.kappa_max = float(np.max(2.0 * np.abs(x) / (x * x + z * z)))
+        # 1 % over the largest sampled: the curvature is smooth in the cable (module doc)
+        self.kappa_max = 1.01 * float(np.max(2.0 * np.abs(x) / (x * x + z * z)))
         shortest = float(lengths.min())
         if shortest <= 2.0 * self.radius:
             raise InputError(

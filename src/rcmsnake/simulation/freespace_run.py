@@ -41,8 +41,9 @@ __all__ = ["BODY_COLUMNS", "BodyCsv", "body_recorders", "free_space_fixture", "f
 
 BODY_COLUMNS = ("tick", "sample", "part", "x_mm", "y_mm", "z_mm", "radius_mm", "clearance_mm")
 """``body.csv``: per tick (0-based, as trajectory.csv's rows) and sample (0 = the first shaft
-ball), ``part`` 0 shaft / 1 body ball / 2 rim of the tip's end, the sample's world position,
-its required clearance (the tube's radius, 0 on the rim) and its clearance to bone."""
+ball), ``part`` 0 shaft / 1 body ball / 2 end sample (the tube's last radius and end), the
+sample's world position, its required clearance (``BodyModel.clearances``) and its
+clearance to bone."""
 
 INSIDE_TOLERANCE = 1e-9  # [m] how far a set-up's start may lie outside F (rounding)
 
@@ -97,7 +98,7 @@ def with_free_space(scenario: Scenario, setup: Setup) -> Setup:
     smp = fixture.samples(state)
     worst = int(np.argmin(smp.clearance))
     if smp.clearance[worst] < -INSIDE_TOLERANCE:
-        part = ("shaft", "SDM body", "SDM tip's rim")[int(smp.parts[worst])]
+        part = ("shaft", "SDM body", "SDM tube's end")[int(smp.parts[worst])]
         where = np.round(setup.hole.to_hole(smp.points[worst]) * 1e3, 2).tolist()
         raise ScenarioError(
             f"{scenario.origin}: [collision]: the initial set-up (insertion.initial_depth_mm "
