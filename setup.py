@@ -1,5 +1,6 @@
 """Builds the optional compiled parts: the control step (rcmsnake/control/kernel.py compiled
-by Cython) and the sweep planner's inner loops (rcmsnake.planning._sweep, plain C).
+by Cython), the sweep planner's inner loops (rcmsnake.planning._sweep, plain C) and
+collision-aware reach's search (rcmsnake.planning._collision, plain C).
 
 Everything else is configured in pyproject.toml. ``kernel.py`` is Python and Cython source
 at once (Cython's pure-Python mode): where Cython or a C compiler is missing, the package
@@ -51,6 +52,10 @@ if cythonize is not None:
 # The sweep planner's inner loops (each has its Python path too; no Cython needed).
 ext_modules.append(
     Extension("rcmsnake.planning._sweep", ["src/rcmsnake/planning/_sweep.c"], optional=True)
+)
+# Collision-aware reach's search (collision_search.py keeps its Python path too).
+ext_modules.append(
+    Extension("rcmsnake.planning._collision", ["src/rcmsnake/planning/_collision.c"], optional=True)
 )
 
 setup(ext_modules=ext_modules, cmdclass={"build_ext": _BuildExt})
