@@ -89,6 +89,9 @@ __all__ = ["TIP_STEP", "BodyModel", "arc_points", "end_cover", "rigid_point_jaco
 TIP_STEP = 1e-7
 """[m] Step of the central difference of the body samples in the tip (see the module doc)."""
 
+_B_TOLERANCE = 0.001
+"""The end cover's overshoot ``b`` is found to this fraction of the tube's radius."""
+
 
 def _sinc(x: np.ndarray) -> np.ndarray:
     """sin(x) / x (1 at 0)."""
@@ -124,7 +127,7 @@ def end_cover(radius: float, kappa: float, ring: int) -> tuple[float, float, flo
         return float(over.flat[i]), float(rho0.flat[i]), float(d.flat[i]), float(c.flat[i])
 
     lo, hi = 0.0, big_r
-    while hi - lo > 1e-3 * big_r:
+    while hi - lo > big_r * _B_TOLERANCE:
         mid = 0.5 * (lo + hi)
         if ring_for(mid)[0] <= mid:
             hi = mid
