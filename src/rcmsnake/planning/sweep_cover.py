@@ -37,7 +37,7 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     from scipy.spatial import cKDTree
 
     field = parts.field
-    want = parts.owner == label
+    want = (parts.owner == label) | _band(parts, label, hole, radius)
     if todo is not None:
         want &= todo
     if not want.any():
@@ -63,6 +63,28 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     return _place(layers, lanes)
 
 
+def _band(parts: Components, label: int, hole: HoleFrame, radius: float) -> np.ndarray:
+    """Lesion voxels no component owns within a voxel of the cutter's reach from this
+    component's admissible voxel centres (grid shape, bool). The owners are measured from
+    those centres; but the admissible set reaches past its last voxel centre by up to a
+    voxel wherever the tip set (not the lesion's skin) bounds it, so a lesion lying along
+    the reach boundary has a band there that only a centre between the grid's can cut
+    (whether one can is for the cover to find)."""
+    from scipy.spatial import cKDTree
+
+    field = parts.field
+    free = field.mask & (parts.owner == 0)
+    out = np.zeros(field.mask.shape, dtype=bool)
+    if not free.any():
+        return out
+    own = field.centres(parts.labels == label)
+    if own.shape[0] == 0:
+        return out
+    d = cKDTree(own).query(field.centres(free), distance_upper_bound=radius + float(field.spacing.max()))[0]
+    out[free] = np.isfinite(d)
+    return out
+
+
 def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, target: np.ndarray,
                 rc: float) -> np.ndarray:
     """Cutter centres that may cover the ``target`` voxels: the component's admissible voxel
@@ -80,8 +102,71 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
         return own
     base, d = own[idx[far]], dist[far][:, None]
     moved = base + (target[far] - base) / d * np.minimum(d - rc + 1e-5, float(parts.field.spacing.min()))
+    # Also points on spheres about each far target, inside the cutter's reach of it: where
+    # the tip set bounds the admissible set, the straight move towards the target leaves
+    # it, and a centre to one side (along the reach boundary) still covers the target.
+    around = (target[far][:, None, :] + _DIRECTIONS[None, :, :] * (0.97 * rc)).reshape(-1, 3)
+    moved = np.vstack((moved, around, _onto_reach(g, target[far], rc)))
     ok = _admissible(g, moved, axis=False) & (parts.label_at(hole.to_world(moved)) == label)
     return np.vstack((own, moved[ok]))
+
+
+def _onto_reach(g: Admissible, target: np.ndarray, rc: float, steps: int = 5) -> np.ndarray:
+    """Each target moved into the admissible set 20 and 100 um deep: Newton steps on its two
+    margins (the reach with the plan's margins, and the lesion's signed distance less the
+    over-cut bound), each the shortest move that satisfies both linearised margins. Near
+    the edge where the reach boundary meets the lesion's bound these are the set's points
+    nearest the targets, which its voxel centres and straight moves miss (those within
+    ``rc`` of their target are returned; the caller tests them)."""
+    h = 2e-5
+    eye = np.eye(3)
+    fns = (g.reach, lambda p: g.lesion_margin(p) - (g.bound - g.inner))
+    out = []
+    for depth in (2e-5, 1e-4):
+        q = target.copy()
+        for _ in range(steps):
+            m = [fn(q) - depth for fn in fns]
+            a = [np.column_stack([(fn(q + h * e) - fn(q - h * e)) / (2 * h) for e in eye]) for fn in fns]
+            q = q + _least_step(m, a)
+        out.append(q)
+    pts = np.vstack(out)
+    near = np.linalg.norm(pts - np.tile(target, (len(out), 1)), axis=1) <= rc
+    return pts[near & np.isfinite(pts).all(axis=1)]
+
+
+def _least_step(m: list[np.ndarray], a: list[np.ndarray]) -> np.ndarray:
+    """Per point, the shortest step d with ``m_i + a_i . d >= 0`` for both i (rows (N, 3))."""
+    (m1, m2), (a1, a2) = m, a
+    n11, n22, n12 = (np.einsum("ij,ij->i", x, y) for x, y in ((a1, a1), (a2, a2), (a1, a2)))
+    n11, n22 = np.maximum(n11, 1e-12), np.maximum(n22, 1e-12)
+    one = np.maximum(-m1, 0.0)[:, None] / n11[:, None] * a1  # the first alone
+    two = np.maximum(-m2, 0.0)[:, None] / n22[:, None] * a2
+    ok_one = m2 + np.einsum("ij,ij->i", a2, one) >= -1e-12
+    ok_two = m1 + np.einsum("ij,ij->i", a1, two) >= -1e-12
+    # Both active: d = l1 a1 + l2 a2 with a_i . d = -m_i.
+    det = n11 * n22 - n12 * n12
+    det = np.where(np.abs(det) > 1e-18, det, np.nan)
+    l1 = (-m1 * n22 + m2 * n12) / det
+    l2 = (-m2 * n11 + m1 * n12) / det
+    both = l1[:, None] * a1 + l2[:, None] * a2
+    step = np.where(np.isfinite(both), both, one + two)
+    nrm = lambda d: np.einsum("ij,ij->i", d, d)  # noqa: E731
+    # The shorter feasible single step where one is feasible.
+    single = np.where((ok_one & (~ok_two | (nrm(one) <= nrm(two))))[:, None], one, two)
+    use_single = ok_one | ok_two
+    return np.where(use_single[:, None], single, step)
+
+
+def _directions() -> np.ndarray:
+    """26 unit vectors (the cube's faces, edges and corners) and their halves."""
+    steps = (-1, 0, 1)
+    v = np.array([[i, j, k] for i in steps for j in steps for k in steps if (i, j, k) != (0, 0, 0)],
+                 dtype=float)
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    return np.vstack((v, 0.5 * v))
+
+
+_DIRECTIONS = _directions()
 
 
 def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int) -> np.ndarray:
