@@ -3,6 +3,7 @@ a ball lesion and a path written as files, and the three.js skip mark of the vie
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -64,3 +65,16 @@ THREE_MISSING = _three_missing()
 needs_three = pytest.mark.skipif(
     THREE_MISSING is not None,
     reason=f"three.js is not cached, run 'python -m rcmsnake.viz.jsassets' once: {THREE_MISSING}")
+
+
+def tube_points(axis_pts: np.ndarray, tangents: np.ndarray, radius: float, around: int = 16) -> np.ndarray:
+    """Points on circles of ``radius`` about each axis point, normal to its tangent (an
+    independent tube surface for the tests' own collision checks: no project geometry)."""
+    t = tangents / np.linalg.norm(tangents, axis=-1, keepdims=True)
+    helper = np.where(np.abs(t[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    n1 = np.cross(t, helper)
+    n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
+    n2 = np.cross(t, n1)
+    a = 2 * math.pi * np.arange(around) / around
+    ring = np.cos(a)[:, None] * n1[..., None, :] + np.sin(a)[:, None] * n2[..., None, :]
+    return axis_pts[..., None, :] + radius * ring

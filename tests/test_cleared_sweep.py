@@ -21,7 +21,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
-from shared_helpers import ball_lesion  # noqa: E402
+from shared_helpers import ball_lesion, tube_points  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.cleared_reach import cleared_reach  # noqa: E402
@@ -54,15 +54,6 @@ def grown():
     return sc, lesion, run_sweep(sc, lesion, hole=0)
 
 
-def _ring(axis_pts, tangents, radius, around=12):
-    t = tangents / np.linalg.norm(tangents, axis=-1, keepdims=True)
-    helper = np.where(np.abs(t[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
-    n1 = np.cross(t, helper)
-    n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
-    n2 = np.cross(t, n1)
-    a = 2 * math.pi * np.arange(around) / around
-    ring = np.cos(a)[:, None] * n1[..., None, :] + np.sin(a)[:, None] * n2[..., None, :]
-    return axis_pts[..., None, :] + radius * ring
 
 
 def _tool_surface(sc, robot, body, settings, face, q):
@@ -74,17 +65,18 @@ def _tool_surface(sc, robot, body, settings, face, q):
     length = float(body.lengths([q[6]])[0])
     along = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(back, axis=0), axis=1))))
     keep = along <= length - settings.sdm_radius
-    pts = [_ring(back[keep], tang[keep], settings.sdm_radius - TOL).reshape(-1, 3)]
+    pts = [tube_points(back[keep], tang[keep], settings.sdm_radius - TOL, around=12).reshape(-1, 3)]
     tip_t = tang[-1][None]
     for rad in (0.5, 1.0):  # the flat end: rings on the disk about the tip
-        pts.append(_ring(back[-1:], tip_t, rad * (settings.sdm_radius - TOL)).reshape(-1, 3))
+        pts.append(tube_points(back[-1:], tip_t, rad * (settings.sdm_radius - TOL), around=12).reshape(-1, 3))
     world = np.vstack(pts) @ pose[:3, :3].T + pose[:3, 3]
     hole = sc.hole()
     base_h = hole.to_hole(pose[:3, 3]).reshape(3)
     d = hole.rotation.T @ pose[:3, 2]
     span = (base_h[2] - face) / d[2]
     axis = base_h - np.linspace(0.0, span, 30)[:, None] * d
-    shaft = _ring(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL).reshape(-1, 3)
+    shaft = tube_points(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL,
+                        around=12).reshape(-1, 3)
     return np.vstack((hole.to_hole(world), shaft))
 
 

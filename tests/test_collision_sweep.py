@@ -10,7 +10,6 @@ in F by the voxels and the primitives (no distance field).
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
-from shared_helpers import ball_lesion  # noqa: E402
+from shared_helpers import ball_lesion, tube_points  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
@@ -42,16 +41,6 @@ def swept():
     return sc, lesion, run_sweep(sc, lesion, hole=0)
 
 
-def _tube_points(axis_pts: np.ndarray, tangents: np.ndarray, radius: float, around: int = 16) -> np.ndarray:
-    """Points on circles of ``radius`` about each axis point, normal to its tangent."""
-    t = tangents / np.linalg.norm(tangents, axis=-1, keepdims=True)
-    helper = np.where(np.abs(t[..., 2:3]) < 0.9, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
-    n1 = np.cross(t, helper)
-    n1 /= np.linalg.norm(n1, axis=-1, keepdims=True)
-    n2 = np.cross(t, n1)
-    a = 2 * math.pi * np.arange(around) / around
-    ring = np.cos(a)[:, None] * n1[..., None, :] + np.sin(a)[:, None] * n2[..., None, :]
-    return axis_pts[..., None, :] + radius * ring
 
 
 def test_executed_body_and_shaft_stay_in_free_space(swept):
@@ -83,7 +72,7 @@ def test_executed_body_and_shaft_stay_in_free_space(swept):
         length = float(body.lengths([q[6]])[0])
         keep = np.linalg.norm(np.cumsum(np.r_[[0.0], np.linalg.norm(np.diff(back, axis=0), axis=1)])[:, None],
                               axis=1) <= length - settings.sdm_radius
-        surf = _tube_points(back[keep], tang[keep], r).reshape(-1, 3)
+        surf = tube_points(back[keep], tang[keep], r).reshape(-1, 3)
         world = surf @ pose[:3, :3].T + pose[:3, 3]
         outside_body += int(np.count_nonzero(~space.contains(hole.to_hole(world))))
         # The shaft from the cup's outer face to the snake base.
@@ -91,7 +80,7 @@ def test_executed_body_and_shaft_stay_in_free_space(swept):
         d = hole.rotation.T @ pose[:3, 2]
         span = (base_h[2] - space.half_thickness) / d[2]
         axis = base_h - np.linspace(0.0, span, 40)[:, None] * d
-        shaft = _tube_points(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL).reshape(-1, 3)
+        shaft = tube_points(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL).reshape(-1, 3)
         outside_shaft += int(np.count_nonzero(~space.contains(shaft)))
     assert outside_body == 0 and outside_shaft == 0
 

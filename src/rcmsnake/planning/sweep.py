@@ -410,7 +410,8 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
         if wanted is not None:
             layers = [kept for kept in (wanted.filter(p) for p in layers) if kept]
         # What the lattice leaves uncut gets lanes at the set's own depths (sweep_cover).
-        layers = complete(layers, g, parts, label, hole, radius=r, a=a, todo=todo)
+        layers = complete(layers, g, parts, label, hole, radius=r, a=a, todo=todo,
+                          to_boundary=bone is None)
         if not layers:
             info[label]["reason"] = "no lane fits in it"
             continue

@@ -30,10 +30,16 @@ MIN_GAIN_M3 = 0.3e-9  # [m^3] a lane is added for at least this much uncut volum
 
 
 def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label: int, hole: HoleFrame, *,
-             radius: float, a: float, todo: np.ndarray | None = None) -> list[list[_Piece]]:
+             radius: float, a: float, todo: np.ndarray | None = None,
+             to_boundary: bool = True) -> list[list[_Piece]]:
     """``layers`` (the component's lattice, shallow to deep) with lanes added where it leaves
     cuttable voxels (of ``todo`` if given) uncut; each added lane goes to the layer nearest
-    its depth (a new layer if there is none). See the module docstring."""
+    its depth (a new layer if there is none). See the module docstring.
+
+    ``to_boundary``: also try centres moved onto the admissible set's boundary (20-100 um
+    inside the plan's margins). Off for a collision-aware sweep: there the margin holds the
+    body's clearance too, whose controller fixture keeps a larger safety margin (0.1 mm), so
+    such a centre is one the controller cannot reach (found: a path start held 0.013 mm away)."""
     from scipy.spatial import cKDTree
 
     field = parts.field
@@ -52,7 +58,7 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
     if target.shape[0] < min_gain:
         return layers
-    centres = _candidates(g, parts, label, hole, target, rc)
+    centres = _candidates(g, parts, label, hole, target, rc, to_boundary)
     if centres.shape[0] == 0:
         return layers
     chosen = centres[_greedy_cover(centres, target, rc, min_gain)]
@@ -86,7 +92,7 @@ def _band(parts: Components, label: int, hole: HoleFrame, radius: float) -> np.n
 
 
 def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, target: np.ndarray,
-                rc: float) -> np.ndarray:
+                rc: float, to_boundary: bool = True) -> np.ndarray:
     """Cutter centres that may cover the ``target`` voxels: the component's admissible voxel
     centres clear of the axis, and for each target voxel beyond ``rc`` of them, its nearest
     centre moved towards it as far as needed where that stays admissible in the component."""
@@ -106,7 +112,8 @@ def _candidates(g: Admissible, parts: Components, label: int, hole: HoleFrame, t
     # the tip set bounds the admissible set, the straight move towards the target leaves
     # it, and a centre to one side (along the reach boundary) still covers the target.
     around = (target[far][:, None, :] + _DIRECTIONS[None, :, :] * (0.97 * rc)).reshape(-1, 3)
-    moved = np.vstack((moved, around, _onto_reach(g, target[far], rc)))
+    if to_boundary:
+        moved = np.vstack((moved, around, _onto_reach(g, target[far], rc)))
     ok = _admissible(g, moved, axis=False) & (parts.label_at(hole.to_world(moved)) == label)
     return np.vstack((own, moved[ok]))
 
