@@ -321,8 +321,11 @@ def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: flo
         sc = scenario.through_hole(i)
         setup = sc.build()
         model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
-        out |= cuttable_voxels(field, lambda p, m=model, h=setup.hole: m.reach_margin(h.to_hole(p)) >= 0.0,
-                               r, min(tol, 0.999 * r))
+
+        def reachable(p: np.ndarray, m: ThroughHoleModel = model, h: Any = setup.hole) -> np.ndarray:
+            return np.asarray(m.reach_margin(h.to_hole(p)) >= 0.0)
+
+        out |= cuttable_voxels(field, reachable, r, min(tol, 0.999 * r))
     return out
 
 
