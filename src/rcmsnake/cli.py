@@ -181,6 +181,14 @@ def _add_lesion_arguments(parser: argparse.ArgumentParser) -> None:
     _add_force_argument(parser)
 
 
+def _add_collision_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--collision`` (``what`` it does) and ``--free-space``, as ``reach`` and ``sweep`` share them."""
+    parser.add_argument("--collision", action="store_true", help=f"{what} (collision.enabled)")
+    parser.add_argument("--free-space", metavar="MASK",
+                        help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
+                             "lesion's grid); implies --collision")
+
+
 def _add_force_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="skip the plausibility checks that can be skipped ([checks] allow)")
@@ -356,12 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lesion_arguments(rch)
     rch.add_argument("--voxel-mm", type=float, metavar="H",
                      help="voxel edge of a mesh lesion's grid [mm] (default: lesion.voxel_mm)")
-    rch.add_argument("--collision", action="store_true",
-                     help="also report collision-aware reach: shaft and SDM body in free space "
-                          "(collision.enabled)")
-    rch.add_argument("--free-space", metavar="MASK",
-                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
-                          "lesion's grid); implies --collision")
+    _add_collision_arguments(rch, "also report collision-aware reach: shaft and SDM body in free space")
     rch.add_argument("--out", default="results-reach", help="output directory (default: results-reach)")
     rch.add_argument("--no-plots", action="store_true", help="skip the figures")
     rch.add_argument("--quiet", action="store_true",
@@ -376,12 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--spacing-mm", type=float, metavar="S",
                      help="lane spacing [mm] (0: derived from the cutter radius)")
     swp.add_argument("--speed", type=float, metavar="MM_S", help="sweep speed [mm/s] (path.speed_mm_s)")
-    swp.add_argument("--collision", action="store_true",
-                     help="keep the shaft and the SDM body in free space, the cutter off bone "
-                          "(collision.enabled)")
-    swp.add_argument("--free-space", metavar="MASK",
-                     help="CT free-space mask (other voids; same formats and frame as the lesion, on the "
-                          "lesion's grid); implies --collision")
+    _add_collision_arguments(swp, "keep the shaft and the SDM body in free space, the cutter off bone")
     swp.add_argument("--out", default="results-sweep", help="output directory (default: results-sweep)")
     swp.add_argument("--no-plots", action="store_true", help="skip the figures")
     swp.add_argument("--no-viewer", action="store_true", help="skip the interactive viewer.html")
