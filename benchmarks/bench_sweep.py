@@ -30,6 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+from rcmsnake.errors import RcmSnakeError  # noqa: E402
 from rcmsnake.planning.lesion_classes import LESION_CLASSES, class_lesion  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
@@ -85,7 +86,7 @@ def main() -> int:
     )
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
-    eff, ratio, bad = [], [], []
+    eff, ratio, bad, refused = [], [], [], []
     voxel = args.voxel_mm if len(args.voxel_mm) == 3 else args.voxel_mm[0]
     for label, name, seed, scale, depth in cases:
         for which in args.scenarios.split(","):
@@ -94,9 +95,14 @@ def main() -> int:
                 name, scenario.hole(), seed=seed, voxel_mm=voxel, scale=scale, depth_mm=depth
             )
             t0 = time.perf_counter()
-            result = run_sweep(
-                scenario, lesion, hole=hole, speed=None if args.speed is None else args.speed * 1e-3
-            )
+            try:
+                result = run_sweep(
+                    scenario, lesion, hole=hole, speed=None if args.speed is None else args.speed * 1e-3
+                )
+            except RcmSnakeError as err:  # the CLI's exit 2 (e.g. nothing cuttable): a row of its own
+                refused.append(f"{label}/{which}")
+                print(f"| {label} | {which} | refused: {err} |", flush=True)
+                continue
             wall = time.perf_counter() - t0
             c = result.coverage
             e, q = c["achieved_over_cuttable"], c["achieved_over_reachable"]
@@ -121,12 +127,17 @@ def main() -> int:
                 f"{len(c['warnings'])} | {wall:.1f} |",
                 flush=True,
             )
-    print(
-        f"achieved / cuttable: median {statistics.median(eff):.3f}, worst {min(eff):.3f}; "
-        f"achieved / reachable: median {statistics.median(ratio):.3f}, worst {min(ratio):.3f}; "
-        f"{len(eff)} runs"
-    )
+    if eff:
+        print(
+            f"achieved / cuttable: median {statistics.median(eff):.3f}, worst {min(eff):.3f}; "
+            f"achieved / reachable: median {statistics.median(ratio):.3f}, worst {min(ratio):.3f}; "
+            f"{len(eff)} runs"
+        )
+    else:
+        print("no run completed")
     print("all targets met" if not bad else f"targets missed: {', '.join(bad)}")
+    if refused:  # the sweep's one-line error, as the CLI gives it: no ratio to measure
+        print(f"refused (exit 2 in the CLI): {', '.join(refused)}")
     return 0
 
 
