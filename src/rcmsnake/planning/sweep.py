@@ -451,7 +451,7 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
     builder = PathBuilder(model, setup.q0)
     linker = Linker(g, a)
     transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach)
-    order = order_and_link(layered, g, a, builder, linker, transit)
+    order = order_and_link(_open_start(layered, g, linker, transit), g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1
     for label, n in order.lanes_by_component.items():
@@ -474,6 +474,52 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
     if bone is not None:
         register_bone(plan, bone, reach)
     return plan
+
+
+def _open_start(layered: list[tuple[int, list[list[_Piece]]]], g: Admissible, linker: Linker,
+                transit: TransitPlanner, probes: int = 40) -> list[tuple[int, list[list[_Piece]]]]:
+    """The pieces in their order (the entry outward: shallow layers first), but starting on
+    the first piece of the first component the path can go on from: one whose end some
+    link or transit joins to the nearest other piece. A path that starts where it cannot
+    go on (a piece ending where the set about the axis is too narrow for links, or where
+    no collision-free configuration lets a transit start) skips every later piece
+    (measured: one lane of 316 on a deep convex lesion the channel opens into). The
+    first ``probes`` pieces are tried; the order is unchanged when the first one can go
+    on or none can."""
+    from .sweep_order import _axial_dab
+
+    if not layered:
+        return layered
+    label, layers = layered[0]
+    flat = [(i, j, piece) for i, pieces in enumerate(layers) for j, piece in enumerate(pieces)]
+    if len(flat) < 2:
+        return layered
+    for n, (i, j, piece) in enumerate(flat[:probes]):
+        if piece.axial:
+            options = _axial_dab(piece, None, g)
+            ends = [options[0][-1]] if options else []
+        else:
+            ends = [piece.points[-1], piece.points[0]] if not piece.closed else [piece.points[0]]
+        rest = [p for k, (_, _, p) in enumerate(flat) if k != n]
+        if not any(_goes_on(end, rest, linker, transit) for end in ends):
+            continue
+        if n == 0:
+            return layered
+        first = [piece, *layers[i][:j], *layers[i][j + 1:]]
+        return [(label, [first, *layers[:i], *layers[i + 1:]]), *layered[1:]]
+    return layered
+
+
+def _goes_on(end: np.ndarray, rest: list[_Piece], linker: Linker, transit: TransitPlanner) -> bool:
+    """Some link or transit joins ``end`` to the nearest of ``rest`` (either end of it)."""
+    from .sweep_order import _nearest
+
+    piece = rest[_nearest(rest, end)]
+    targets = [piece.points[0]] if piece.closed or piece.axial else [piece.points[0], piece.points[-1]]
+    for q in targets:
+        if linker.link(end, q, axis=not piece.axial) is not None or transit.plan(end, q) is not None:
+            return True
+    return False
 
 
 class _Wanted:

@@ -26,10 +26,30 @@ from . import sweep_kernel
 from .sweep_lattice import _SAMPLE, Admissible
 from .throughhole import ThroughHoleModel
 
+_AXIS_MIN = 1e-4  # [m] a link about the axis keeps this far from it (the roll stays defined)
 ASTAR_BUDGET = 2_000_000  # expansions before a link search gives up (reported; a transit then)
 
 FreeSpace = Callable[[np.ndarray], np.ndarray]
 """Points (N, 3), hole frame [m] -> bool (N,): the tool may be there with the cutter off."""
+
+
+def about_axis(p: np.ndarray, q: np.ndarray, turn: int = 0) -> np.ndarray | None:
+    """Points from p to q (hole frame) with the distance from the axis, the azimuth (the
+    short way, plus ``turn`` whole turns) and the depth linear in one parameter, dense
+    (``_SAMPLE`` apart, <= 2 deg of azimuth); None if an end lies within ``_AXIS_MIN`` of
+    the axis (no azimuth there)."""
+    rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
+    if min(rp, rq) < _AXIS_MIN:
+        return None
+    phi0 = math.atan2(p[1], p[0])
+    dphi = math.remainder(math.atan2(q[1], q[0]) - phi0, 2 * math.pi) + 2 * math.pi * turn
+    arc = max(rp, rq) * abs(dphi) + abs(rq - rp) + abs(float(q[2] - p[2]))
+    n = max(3, int(math.ceil(max(arc / _SAMPLE, abs(dphi) / math.radians(2.0)))) + 1)
+    u = np.linspace(0.0, 1.0, n)
+    rho, phi, z = rp + u * (rq - rp), phi0 + u * dphi, p[2] + u * (q[2] - p[2])
+    pts = np.column_stack((rho * np.cos(phi), rho * np.sin(phi), z))
+    pts[0], pts[-1] = p, q
+    return pts
 
 
 class Linker:
@@ -50,16 +70,38 @@ class Linker:
         return bool(np.all((self.g.clear(pts) if axis else self.g(pts)) >= 0.0))
 
     def link(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> np.ndarray | None:
-        """A link from p to q; ``axis=False``: a straight one that may come near the axis
-        (to an axial dab, along one azimuth), else None."""
+        """A link from p to q: straight, else about the axis (:meth:`turn`), else the grid
+        search; ``axis=False`` (to or from an axial dab): straight, even near the axis, or
+        about it; None if there is none."""
         if self.clear(p, q, axis):
             return np.vstack((p, q))
-        if not axis:
-            return None
+        turn = self.turn(p, q)
+        if turn is not None or not axis:
+            return turn
         path = self._astar(p, q)
         if path is None:
             return None
         return self._shorten(path)
+
+    def turn(self, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """A link about the hole axis: distance from the axis, azimuth (the short way) and
+        depth linear from p to q, where that stays admissible; None if it does not.
+
+        It never crosses the axis and turns the azimuth (the roll) steadily, so it joins
+        pieces the straight link and the grid search cannot: those inside the axis
+        clearance (where the set is only near the axis, e.g. where the body must stay
+        nearly straight in the channel: the straight link and the grid keep out of the
+        clearance) and pieces on either side of a bend of the set about the axis."""
+        pts = about_axis(p, q)
+        if pts is None:
+            return None
+        # Admissible, the lesion term to the over-cut bound itself (the cuttable set's, which
+        # sweep_cover's pieces may reach): the reach and bone terms keep their margins.
+        g = self.g
+        lesion = g.lesion_margin(pts) + (g.inner - g.bound)
+        if not np.all(np.minimum(lesion, g.reach(pts)) >= 0.0):
+            return None
+        return pts
 
     def _build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._grid is None:
@@ -171,8 +213,10 @@ class TransitPlanner:
         self.model, self.clearance, self.free, self.step = model, clearance, free, step
         self.reach = model.reach_margin if reach is None else reach  # hole frame points -> margin
 
-    def _ok(self, pts: np.ndarray) -> bool:
-        ok = (self.reach(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
+    def _ok(self, pts: np.ndarray, axis: bool = True) -> bool:
+        ok = self.reach(pts) >= 0.0
+        if axis:
+            ok &= np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance
         if self.free is not None and ok.all():
             ok &= np.asarray(self.free(pts), dtype=bool)
         return bool(ok.all())
@@ -189,6 +233,11 @@ class TransitPlanner:
             line = p + np.linspace(0.0, 1.0, n)[:, None] * (q - p)
             if self._ok(line):
                 return np.vstack((p, 0.5 * (p + q), q))
+        # About the axis (never across it, the roll turning steadily): where the free
+        # configurations lie near the axis (the channel's end), or inside the clearance.
+        swept = about_axis(p, q, turn)
+        if swept is not None and self._ok(swept, axis=False):
+            return swept
         rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
         if min(rp, rq) < 0.5 * self.clearance:
             return None

@@ -206,7 +206,16 @@ def _axial_dab(piece: _Piece, near: np.ndarray | None, g: Admissible) -> list[np
     u = np.array([math.cos(phi), math.sin(phi), 0.0])
     radii = np.linspace(1e-4, 1.05 * g.axis_clearance, 12)
     pts = radii[:, None] * u + np.array([0.0, 0.0, z])
-    return [pts[[0, -1]]] if np.all(g(pts) >= 0.0) else []
+    ok = g(pts) >= 0.0
+    if ok.all():
+        return [pts[[0, -1]]]
+    # Where the set is narrower than the axis clearance about the axis (the channel's end,
+    # where the body must stay nearly straight): out along the azimuth as far as it stays
+    # admissible; the links to it and from it turn about the axis (Linker.turn).
+    if not ok[0]:
+        return []
+    k = int(np.argmin(ok)) - 1
+    return [pts[[0, k]] if k > 0 else np.vstack((pts[0], pts[0] + 3e-5 * u))]
 
 
 def _dab(p: np.ndarray, g: Admissible, step: float = 3e-5) -> np.ndarray:
