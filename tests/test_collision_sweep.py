@@ -159,3 +159,39 @@ def test_allow_bone_cut_lifts_only_the_cutter_term(swept):
     assert np.all(strict <= bone.space.clearance(pts) - bone.cutter_radius - PLAN_MARGIN + 1e-15)
     near_wall = bone.space.clearance(pts) < bone.cutter_radius
     assert near_wall.any() and np.all(strict[near_wall] < 0.0)
+
+
+def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry():
+    """A 7 mm ball 78 mm deep on hole 0's axis (0.5 mm voxels): the channel opens into its
+    shallow pole, where the admissible set is a column about the axis narrower than the
+    links' axis clearance. The entry-outward order's first piece (an out-and-back inside
+    the clearance) is one the path cannot go on from; the plan starts on the first piece
+    it can go on from, and links about the axis join the pieces inside the clearance.
+    Measured: 30 lanes, 0.787 of the collision-free cuttable volume planned (before: 2
+    lanes, 0.177). Every waypoint's configuration is clear of bone."""
+    from scipy.spatial import cKDTree
+
+    from rcmsnake.planning.sweep import estimate_sweep, swept_volume
+    from rcmsnake.planning.sweep_field import LesionField
+
+    sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0},
+                                        lesion={"voxel_mm": 0.5})
+    lesion = ball_lesion(sc.hole(), [((0, 0, 78), 7)], 0.5e-3, pad=5)
+    est = estimate_sweep(sc, lesion, hole_index=0)
+    g = est._stage["g"]
+    first = est._stage["layered"][0][1][0][0]  # the entry-outward order's first piece
+    assert first.axial or np.any(g.clear(first.points[[0, -1]]) < 0.0)  # inside the axis clearance
+    plan = est.plan()
+    bone = bone_of(plan)
+    assert plan.lanes >= 20
+    field = LesionField.of(lesion)
+    cut = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))[field.mask]
+    near = cKDTree(bone.admissible_points()).query(field.centres(field.mask),
+                                                    distance_upper_bound=plan.cutter_radius)[0]
+    cuttable = np.isfinite(near)
+    assert cuttable.sum() > 1000
+    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.7
+    pts = bone.hole.to_hole(plan.points)
+    rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
+    assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
+    assert np.min(np.hypot(pts[:, 0], pts[:, 1])) >= 1e-4 - 1e-9  # never through the axis
