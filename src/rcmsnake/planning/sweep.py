@@ -30,9 +30,12 @@ layer where it is thinner than the spacing; :mod:`.sweep_lattice`), and lanes at
 set's own depths wherever the layers leave cuttable voxels uncut (:mod:`.sweep_cover`).
 
 **Order, links and transits** (:mod:`.sweep_order`, :mod:`.sweep_links`). In a component,
-layers from shallow to deep; in a layer the nearest lane next (closed lanes start where
-the wrist is at +-pi and run in the direction that unwinds the roll). A link between
-lanes is straight when that stays admissible and clear of the axis, else the shortest
+layers from shallow to deep (from the entry outward), the path starting on the first
+piece it can go on from (a probe link or transit to the nearest other piece: a start
+where no link or transit can leave would skip every later piece); in a layer the nearest
+lane next (closed lanes start where the wrist is at +-pi and run in the direction that
+unwinds the roll). A link between lanes is straight when that stays admissible and clear
+of the axis, else about the axis where that stays admissible, else the shortest
 admissible grid path (A*), shortened; corners are rounded by a fillet (``0.25 a``) where
 it stays admissible. Between components, and wherever no link exists or the wrist would
 wind past its range, a **transit** with the cutter off (inside the reach and a free

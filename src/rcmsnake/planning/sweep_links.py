@@ -3,11 +3,14 @@
 This module's one job is connecting two tip positions (hole frame):
 
 * :class:`Linker`: a **link** that stays in the admissible set (the cutter may stay on):
-  straight where that holds and stays clear of the axis, else A* on a grid of admissible
-  points, shortened;
+  straight where that holds and stays clear of the axis, else **about the axis**
+  (:func:`about_axis`: distance from the axis, azimuth and depth linear, so it never
+  crosses the axis and the roll turns steadily; it joins pieces inside the axis
+  clearance, where the set about the axis is narrower than the clearance), else A* on a
+  grid of admissible points, shortened;
 * :class:`TransitPlanner`: a **transit** with the cutter off, inside the tip's reach with
   the plan's margins and inside a free space (a parameter; default: everywhere, as the
-  model has no bone). The reachable set is a solid of revolution about the hole axis, so a
+  model has no bone): straight, else about the axis, else as below. The reachable set is a solid of revolution about the hole axis, so a
   transit is planned in its meridian half-plane (distance from the axis, depth: straight
   where it stays reachable, else the shortest grid path) and turned about the axis by the
   azimuth between its ends, the short way or a whole turn more either way: that is how a
