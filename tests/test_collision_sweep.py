@@ -185,7 +185,8 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     bone = bone_of(plan)
     assert plan.lanes >= 20
     field = LesionField.of(lesion)
-    cut = np.isfinite(swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting))[field.mask]
+    swept = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
+    cut = np.isfinite(swept)[field.mask]
     near = cKDTree(bone.admissible_points()).query(field.centres(field.mask),
                                                     distance_upper_bound=plan.cutter_radius)[0]
     cuttable = np.isfinite(near)

@@ -10,11 +10,12 @@ This module's one job is connecting two tip positions (hole frame):
   grid of admissible points, shortened;
 * :class:`TransitPlanner`: a **transit** with the cutter off, inside the tip's reach with
   the plan's margins and inside a free space (a parameter; default: everywhere, as the
-  model has no bone): straight, else about the axis, else as below. The reachable set is a solid of revolution about the hole axis, so a
-  transit is planned in its meridian half-plane (distance from the axis, depth: straight
-  where it stays reachable, else the shortest grid path) and turned about the axis by the
-  azimuth between its ends, the short way or a whole turn more either way: that is how a
-  transit unwinds the wrist (the roll follows the azimuth).
+  model has no bone): straight, else about the axis, else as follows. The reachable set
+  is a solid of revolution about the hole axis, so a transit is planned in its meridian
+  half-plane (distance from the axis, depth: straight where it stays reachable, else the
+  shortest grid path) and turned about the axis by the azimuth between its ends, the
+  short way or a whole turn more either way: that is how a transit unwinds the wrist
+  (the roll follows the azimuth).
 """
 
 from __future__ import annotations
