@@ -167,8 +167,9 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     links' axis clearance. The entry-outward order's first piece (an out-and-back inside
     the clearance) is one the path cannot go on from; the plan starts on the first piece
     it can go on from, and links about the axis join the pieces inside the clearance.
-    Measured: 30 lanes, 0.787 of the collision-free cuttable volume planned (before: 2
-    lanes, 0.177). Every waypoint's configuration is clear of bone."""
+    Measured: 38 lanes, 0.833 of the collision-free cuttable volume planned (before: 2
+    lanes, 0.177; the rest is the column at the channel's end, behind a band where no
+    configuration is clear). Every waypoint's configuration is clear of bone."""
     from scipy.spatial import cKDTree
 
     from rcmsnake.planning.sweep import estimate_sweep, swept_volume
@@ -183,7 +184,7 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     assert first.axial or np.any(g.clear(first.points[[0, -1]]) < 0.0)  # inside the axis clearance
     plan = est.plan()
     bone = bone_of(plan)
-    assert plan.lanes >= 20
+    assert plan.lanes >= 25
     field = LesionField.of(lesion)
     swept = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
     cut = np.isfinite(swept)[field.mask]
@@ -191,7 +192,7 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
                                                     distance_upper_bound=plan.cutter_radius)[0]
     cuttable = np.isfinite(near)
     assert cuttable.sum() > 1000
-    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.7
+    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.75
     pts = bone.hole.to_hole(plan.points)
     rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
     assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)

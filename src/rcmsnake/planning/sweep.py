@@ -447,13 +447,18 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
              free: FreeSpace | None, bone=None, reach=None) -> SweepPlan:
     """The plan of an estimate's lanes: order, links, transits, configurations, timing
     (``bone``: the collision-aware sweep's bone model, ``reach`` the margin without it)."""
+    user_free = free
     if bone is not None:  # transits stay where a collision-free configuration exists
         free = bone.free if free is None else (lambda p, f=free: np.asarray(f(p), dtype=bool) & bone.free(p))
     info = {k: dict(c) for k, c in info.items()}  # an estimate may be executed more than once
     hole = setup.hole
     builder = PathBuilder(model, setup.q0)
-    linker = Linker(g, a)
-    transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach)
+    # About the axis, with bone: the reach and the cutter off bone; each waypoint's
+    # configuration is checked exactly by the builder (SweepBone.link_reach).
+    turn_reach = None if bone is None else bone.link_reach(reach)
+    linker = Linker(g, a, turn_reach=turn_reach)
+    transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach,
+                             turn=None if turn_reach is None else (turn_reach, user_free))
     order = order_and_link(_open_start(layered, g, linker, transit), g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1

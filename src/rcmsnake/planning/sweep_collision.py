@@ -311,6 +311,25 @@ class SweepBone:
             return out
         return restricted
 
+    def link_reach(self, reach):
+        """The reach term of a link about the axis: ``reach`` (the plan's margin without
+        bone) cut by the cutter's distance to bone only (unless ``allow_bone_cut``). The
+        configuration's clearance is left to the path builder, which checks every
+        waypoint's cables exactly (:meth:`cable_score`) and refuses the link if one has
+        none: the table of :meth:`margin` (every 16th cable, interpolated, less its
+        margin) splits a set about the axis narrower than a voxel into islands the
+        configurations themselves join."""
+        def link(points_hole: np.ndarray) -> np.ndarray:
+            p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+            out = np.asarray(reach(p), dtype=float).copy()
+            if not self.allow_bone_cut:
+                from .sweep import PLAN_MARGIN
+
+                ok = out >= 0.0
+                out[ok] = np.minimum(out[ok], self.bone_space.clearance(p[ok]) - self.cutter_radius - PLAN_MARGIN)
+            return out
+        return link
+
     def free(self, points_hole: np.ndarray) -> np.ndarray:
         """Where a transit's tip may go (hole frame (N, 3) -> bool): a collision-free
         configuration exists there (the table, with its margin)."""

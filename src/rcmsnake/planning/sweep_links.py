@@ -60,8 +60,13 @@ class Linker:
     """Links between lanes: straight where admissible and clear of the axis, else A* on
     a grid of admissible points, shortened; None if there is no admissible link."""
 
-    def __init__(self, g: Admissible, a: float, budget: int = ASTAR_BUDGET) -> None:
+    def __init__(self, g: Admissible, a: float, budget: int = ASTAR_BUDGET,
+                 turn_reach: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.g = g
+        # The reach term of a link about the axis (default g's): with bone, the reach and
+        # the cutter's distance to bone only; each waypoint's configuration is then
+        # checked by the path builder, exactly, instead of by the table of the set.
+        self.turn_reach = g.reach if turn_reach is None else turn_reach
         self.step = max(2.5e-4, min(5e-4, 0.2 * a))
         self.budget = budget
         self.budget_hits = 0  # searches that gave up (the caller then uses a transit)
@@ -103,7 +108,7 @@ class Linker:
         # sweep_cover's pieces may reach): the reach and bone terms keep their margins.
         g = self.g
         lesion = g.lesion_margin(pts) + (g.inner - g.bound)
-        if not np.all(np.minimum(lesion, g.reach(pts)) >= 0.0):
+        if not np.all(np.minimum(lesion, self.turn_reach(pts)) >= 0.0):
             return None
         return pts
 
@@ -213,14 +218,17 @@ class TransitPlanner:
     """
 
     def __init__(self, model: ThroughHoleModel, clearance: float, free: FreeSpace | None = None,
-                 step: float = 5e-4, reach: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 step: float = 5e-4, reach: Callable[[np.ndarray], np.ndarray] | None = None,
+                 turn: tuple[Callable[[np.ndarray], np.ndarray], FreeSpace | None] | None = None) -> None:
         self.model, self.clearance, self.free, self.step = model, clearance, free, step
         self.reach = model.reach_margin if reach is None else reach  # hole frame points -> margin
+        # A transit about the axis: its reach term and free space (default: the above).
+        # With bone (as for Linker.turn_reach): the reach, the cutter off bone and the
+        # user's free space, each waypoint's configuration checked by the path builder.
+        self.turn_reach, self.turn_free = (self.reach, free) if turn is None else turn
 
-    def _ok(self, pts: np.ndarray, axis: bool = True) -> bool:
-        ok = self.reach(pts) >= 0.0
-        if axis:
-            ok &= np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance
+    def _ok(self, pts: np.ndarray) -> bool:
+        ok = (self.reach(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
         if self.free is not None and ok.all():
             ok &= np.asarray(self.free(pts), dtype=bool)
         return bool(ok.all())
@@ -240,7 +248,8 @@ class TransitPlanner:
         # About the axis (never across it, the roll turning steadily): where the free
         # configurations lie near the axis (the channel's end), or inside the clearance.
         swept = about_axis(p, q, turn)
-        if swept is not None and self._ok(swept, axis=False):
+        if swept is not None and np.all(self.turn_reach(swept) >= 0.0) and (
+                self.turn_free is None or np.all(np.asarray(self.turn_free(swept), dtype=bool))):
             return swept
         rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
         if min(rp, rq) < 0.5 * self.clearance:
