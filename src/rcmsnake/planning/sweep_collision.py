@@ -326,7 +326,8 @@ class SweepBone:
                 from .sweep import PLAN_MARGIN
 
                 ok = out >= 0.0
-                out[ok] = np.minimum(out[ok], self.bone_space.clearance(p[ok]) - self.cutter_radius - PLAN_MARGIN)
+                cutter = self.bone_space.clearance(p[ok]) - self.cutter_radius - PLAN_MARGIN
+                out[ok] = np.minimum(out[ok], cutter)
             return out
         return link
 
