@@ -35,8 +35,8 @@ piece it can go on from (a probe link or transit to the nearest other piece: a s
 where no link or transit can leave would skip every later piece); in a layer the nearest
 lane next (closed lanes start where the wrist is at +-pi and run in the direction that
 unwinds the roll). A link between lanes is straight when that stays admissible and clear
-of the axis, else about the axis where that stays admissible, else the shortest
-admissible grid path (A*), shortened; corners are rounded by a fillet (``0.25 a``) where
+of the axis, else the shortest admissible grid path (A*), shortened, else about the axis
+where that stays admissible; corners are rounded by a fillet (``0.25 a``) where
 it stays admissible. Between components, and wherever no link exists or the wrist would
 wind past its range, a **transit** with the cutter off (inside the reach and a free
 space, turning about the axis the way that unwinds the wrist). Pieces that still cannot

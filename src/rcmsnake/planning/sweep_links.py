@@ -3,11 +3,11 @@
 This module's one job is connecting two tip positions (hole frame):
 
 * :class:`Linker`: a **link** that stays in the admissible set (the cutter may stay on):
-  straight where that holds and stays clear of the axis, else **about the axis**
-  (:func:`about_axis`: distance from the axis, azimuth and depth linear, so it never
-  crosses the axis and the roll turns steadily; it joins pieces inside the axis
-  clearance, where the set about the axis is narrower than the clearance), else A* on a
-  grid of admissible points, shortened;
+  straight where that holds and stays clear of the axis, else A* on a grid of admissible
+  points, shortened, else **about the axis** (:func:`about_axis`: distance from the axis,
+  azimuth and depth linear, so it never crosses the axis and the roll turns steadily; it
+  joins pieces inside the axis clearance, where the set about the axis is narrower than
+  the clearance and the grid, kept out of it, has no path);
 * :class:`TransitPlanner`: a **transit** with the cutter off, inside the tip's reach with
   the plan's margins and inside a free space (a parameter; default: everywhere, as the
   model has no bone): straight, else about the axis, else as follows. The reachable set
@@ -79,18 +79,16 @@ class Linker:
         return bool(np.all((self.g.clear(pts) if axis else self.g(pts)) >= 0.0))
 
     def link(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> np.ndarray | None:
-        """A link from p to q: straight, else about the axis (:meth:`turn`), else the grid
-        search; ``axis=False`` (to or from an axial dab): straight, even near the axis, or
-        about it; None if there is none."""
+        """A link from p to q: straight, else the grid search, else about the axis
+        (:meth:`turn`, which the grid, kept out of the axis clearance, cannot find);
+        ``axis=False`` (to or from an axial dab): straight, even near the axis, or about
+        it; None if there is none."""
         if self.clear(p, q, axis):
             return np.vstack((p, q))
-        turn = self.turn(p, q)
-        if turn is not None or not axis:
-            return turn
-        path = self._astar(p, q)
-        if path is None:
-            return None
-        return self._shorten(path)
+        path = self._astar(p, q) if axis else None
+        if path is not None:
+            return self._shorten(path)
+        return self.turn(p, q)
 
     def turn(self, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         """A link about the hole axis: distance from the axis, azimuth (the short way) and
