@@ -197,3 +197,34 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
     assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
     assert np.min(np.hypot(pts[:, 0], pts[:, 1])) >= 1e-4 - 1e-9  # never through the axis
+
+
+def test_a_thin_layer_the_channel_runs_into_is_planned_about_the_axis():
+    """The thin-layer class (3.0 mL, 0.5 mm voxels): the channel ends in the layer, the body
+    must stay nearly straight, and the admissible set is a few islands about the axis,
+    inside the links' axis clearance, that the table of the set splits. Links and transits
+    about the axis join them, each waypoint's configuration checked exactly. Measured: 17
+    lanes, the whole collision-free cuttable volume planned (before: 2 ticks executed,
+    achieved / collision-free cuttable 0.500)."""
+    from scipy.spatial import cKDTree
+
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import estimate_sweep, swept_volume
+    from rcmsnake.planning.sweep_field import LesionField
+
+    sc = load_scenario().with_overrides(collision={"enabled": True}, lesion={"voxel_mm": 0.5})
+    lesion = class_lesion("thin-layer", sc.hole(), seed=7, scale=1.67, voxel_mm=0.5)
+    plan = estimate_sweep(sc, lesion, hole_index=0).plan()
+    bone = bone_of(plan)
+    assert plan.lanes >= 12
+    field = LesionField.of(lesion)
+    swept = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
+    cut = np.isfinite(swept)[field.mask]
+    near = cKDTree(bone.admissible_points()).query(field.centres(field.mask),
+                                                    distance_upper_bound=plan.cutter_radius)[0]
+    cuttable = np.isfinite(near)
+    assert cuttable.sum() > 300
+    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.9
+    pts = bone.hole.to_hole(plan.points)
+    rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
+    assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
