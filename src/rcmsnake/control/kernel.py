@@ -1333,20 +1333,35 @@ class PostureKernel(TaskKernel):
 
     task: object
     w: cython.double[7]
+    tq: cython.double[7]
+    override: cython.bint
 
     def __init__(self, task: object, weights) -> None:
         self.args = (task, weights)
         self.task = task
         self.w = [float(v) for v in weights]
+        self.tq = [0.0] * 7
+        self.override = False
+
+    @property
+    def overridden(self) -> bool:
+        """True while the tick loop feeds the target (:meth:`Step.ticks`), not the task."""
+        return bool(self.override)
 
     @cython.ccall
     def residual(self, st: RobotState, R: cython.double[:, ::1], s: cython.double[::1]
                  ) -> cython.int:
+        i: cython.int
+        j: cython.int
+        if self.override:  # the tick loop's target of this tick (its task is set at the end)
+            for i in range(7):
+                for j in range(7):
+                    R[i, j] = self.w[i] if i == j else 0.0
+                s[i] = self.w[i] * (self.tq[i] - st.qv[i])
+            return 7
         target = self.task.target
         if target is None:
             return 0
-        i: cython.int
-        j: cython.int
         for i in range(7):
             for j in range(7):
                 R[i, j] = self.w[i] if i == j else 0.0
@@ -1463,6 +1478,9 @@ class Step:
     snapshot: object
     steps: cython.long
     busy: cython.int
+    c_backtracks: cython.int
+    c_t1: cython.double
+    c_solve: cython.double
 
     def __init__(self, robot_obj, kernels: list, tasks: list, fixtures: tuple, dt: float,
                  w2, max_step, pull_back: float, max_backtracks: int, exact_tol: float,
@@ -1505,6 +1523,9 @@ class Step:
         self.snapshot = snapshot
         self.steps = 0
         self.busy = 0
+        self.c_backtracks = 0
+        self.c_t1 = 0.0
+        self.c_solve = 0.0
 
     @property
     def fixture_kernels(self) -> tuple:
@@ -1574,6 +1595,48 @@ class Step:
         dx: cython.double[3] = [0.0, 0.0, 0.0]
         _tip_motion(tp, tg, self.max_step, dx)
 
+        dq: cython.double[7] = [0.0] * 7
+        new_obj = self._core(st, dx, dq)
+        if new_obj is None:
+            return None
+        new: RobotState = new_obj
+        backtracks: cython.int = self.c_backtracks
+        t1: cython.double = self.c_t1
+        solve_time: cython.double = self.c_solve
+        dq_arr = _vec(dq, 7)
+        q_arr = _vec(new.qv, 7)
+        err: cython.double = distance3(tg[0], tg[1], tg[2], tp[0], tp[1], tp[2])
+        result = self.result_type.__new__(self.result_type)
+        d = result.__dict__
+        d["dq"] = dq_arr
+        d["q"] = q_arr
+        if backtracks:
+            d["status"] = self.scaled
+            d["message"] = (self.messages[backtracks] if backtracks < len(self.messages) else
+                            f"step halved {backtracks} time(s) by the exact check")
+        else:
+            d["status"] = self.ok
+            d["message"] = ""
+        d["state"] = new
+        d["tip_error"] = err
+        d["violated"] = ()
+        d["conflicting"] = ()
+        d["backtracks"] = backtracks
+        d["build_time"] = t1 - t0
+        d["solve_time"] = solve_time
+        d["_lazy"] = (self.snapshot, st, _vec(tg, 3), None if tip is None else _vec(tp, 3))
+        d["step_time"] = _perf_counter() - t0
+        self.steps += 1
+        return result
+
+
+    @cython.cfunc
+    def _core(self, st: RobotState, dx: cython.double[3], dq: cython.double[7]) -> object:
+        """The step from ``st`` for the tip motion ``dx``: the new state (its margins
+        cached), ``dq`` written, ``c_backtracks`` / ``c_t1`` / ``c_solve`` set; or None: the
+        Python path. No Python object is made but the new state (the tick loop's step)."""
+        i: cython.int
+        j: cython.int
         # rows, boxes and margins
         G: cython.double[:, ::1] = self.Gv
         h: cython.double[::1] = self.hv
@@ -1649,7 +1712,7 @@ class Step:
                 h[i] = self.pull_back * h[i]  # a row the state is slightly outside
         if _objective(st, dx, self.w2, self.tasks, self.Pv, self.cv, self.Rv, self.sv) != 0:
             return None
-        t1: cython.double = _perf_counter()
+        self.c_t1 = _perf_counter()
 
         # one DAQP solve, as solvers._daqp_direct calls it
         bu: cython.double[::1] = self.buv
@@ -1669,10 +1732,9 @@ class Step:
             x, _, flag, _ = self.solve(*self.views, **self.solve_kwargs)
         except Exception:
             return None
-        solve_time: cython.double = _perf_counter() - ts
+        self.c_solve = _perf_counter() - ts
         if flag != 1 and flag != 2:
             return None  # the Python path retries, falls back to quadprog, or holds
-        dq: cython.double[7] = [0.0] * 7
         xs: cython.double[7] = [0.0] * 7
         if _read(x, 7, xs) != 0:
             return None
@@ -1720,31 +1782,195 @@ class Step:
             backtracks += 1
         new.mfix = self.fixtures
         new.margins = tuple([new_margins[f] for f in range(self.nf)])
-        dq_arr = _vec(dq, 7)
-        q_arr = _vec(new.qv, 7)
-        err: cython.double = distance3(tg[0], tg[1], tg[2], tp[0], tp[1], tp[2])
-        result = self.result_type.__new__(self.result_type)
-        d = result.__dict__
-        d["dq"] = dq_arr
-        d["q"] = q_arr
-        if backtracks:
-            d["status"] = self.scaled
-            d["message"] = (self.messages[backtracks] if backtracks < len(self.messages) else
-                            f"step halved {backtracks} time(s) by the exact check")
-        else:
-            d["status"] = self.ok
-            d["message"] = ""
-        d["state"] = new
-        d["tip_error"] = err
-        d["violated"] = ()
-        d["conflicting"] = ()
-        d["backtracks"] = backtracks
-        d["build_time"] = t1 - t0
-        d["solve_time"] = solve_time
-        d["_lazy"] = (self.snapshot, st, _vec(tg, 3), None if tip is None else _vec(tp, 3))
-        d["step_time"] = _perf_counter() - t0
-        self.steps += 1
-        return result
+        self.c_backtracks = backtracks
+        return new
+
+    def ticks(self, fallback, st0, k0: int, n: int, dt: float, targets, at, posture,
+              postures, plant_params, qp, box, half: float, cable: float, same_robot: bool,
+              true_state_fn, plan_state_fn, point, axis, codes: dict,
+              out_f, out_q, out_enc, out_code) -> tuple:
+        """``n`` ticks of the closed loop (:mod:`rcmsnake.simulation.tickloop`) from the
+        planning state ``st0``, ticks ``k0 .. k0 + n - 1``: per tick the target (row of
+        ``targets`` (n, 3), or ``at(t)``), the posture target (row of ``postures`` (n, 7)
+        into the :class:`PostureKernel` ``posture``), this step (or ``fallback(i, state,
+        target)``, the Python path, where it returns None), the kinematic plant (``qp``
+        (7,) its encoders, updated in place; ``box`` (4, 7): the speed box's low and high
+        per tick, the joint limits' low and high; ``half`` half the cable dead band,
+        ``cable`` the effective cable; ``plant_params`` its kinematics), the true state, the
+        next planning state, and the log: ``out_f`` (n, 12) t, true tip (3), target (3),
+        tip error, RCM distance, insertion depth, angle to ``axis`` (NaN: none), step time;
+        ``out_q`` (n, 7) the true q; ``out_enc`` (n, 7) the encoders; ``out_code`` (n,) the
+        status (0 ok, 1 scaled, else ``codes[result.status]``).
+
+        The same operations, in the same order, as ``run_loop`` with a
+        :class:`~rcmsnake.simulation.plants.KinematicPlant` (no lag, no noise), no sensor
+        and no fault. Returns (the planning state after the last tick, the effective cable).
+        """
+        if self.busy:
+            raise RuntimeError("the compiled step is in use by another thread")
+        self.busy = 1
+        try:
+            return self._ticks(fallback, st0, k0, n, dt, targets, at, posture, postures,
+                               plant_params, qp, box, half, cable, same_robot, true_state_fn,
+                               plan_state_fn, point, axis, codes, out_f, out_q, out_enc, out_code)
+        finally:
+            self.busy = 0
+
+    @cython.cfunc
+    def _ticks(self, fallback, st0, k0: cython.long, n: cython.long, dt: cython.double,
+               targets, at, posture, postures, plant_params, qp, box, half: cython.double,
+               cable: cython.double, same_robot: cython.bint, true_state_fn, plan_state_fn,
+               point, axis, codes: dict, out_f, out_q, out_enc, out_code) -> tuple:
+        st: RobotState = st0
+        pp: RobotParams = plant_params
+        pk: PostureKernel = None
+        if posture is not None:
+            pk = posture
+        F: cython.double[:, ::1] = out_f
+        Q: cython.double[:, ::1] = out_q
+        E: cython.double[:, ::1] = out_enc
+        C: cython.int[::1] = out_code
+        B: cython.double[:, ::1] = box
+        qv: cython.double[::1] = qp
+        T: cython.double[:, ::1]
+        PT: cython.double[:, ::1]
+        has_targets: cython.bint = targets is not None
+        has_postures: cython.bint = postures is not None and pk is not None
+        if has_targets:
+            T = targets
+        if has_postures:
+            PT = postures
+        p: cython.double[3] = [0.0, 0.0, 0.0]
+        u: cython.double[3] = [0.0, 0.0, 0.0]
+        _read3(point, p)
+        has_axis: cython.bint = axis is not None
+        if has_axis:
+            _read3(axis, u)
+        tg: cython.double[3] = [0.0, 0.0, 0.0]
+        dx: cython.double[3] = [0.0, 0.0, 0.0]
+        dq: cython.double[7] = [0.0] * 7
+        tq: cython.double[7] = [0.0] * 7
+        qs: cython.double[7] = [0.0] * 7  # the step's q
+        i: cython.long
+        j: cython.int
+        t: cython.double
+        t0: cython.double
+        code: cython.int
+        plant_tol: cython.double = self.tol
+        new: RobotState
+        ts: RobotState
+        same: cython.bint
+        step_time: cython.double
+        if pk is not None and has_postures:
+            pk.override = True
+        try:
+            for i in range(n):
+                t = (k0 + i + 1) * dt
+                # 1. the target (and the posture target) at the end of the tick
+                target_obj = None
+                if has_targets:
+                    for j in range(3):
+                        tg[j] = T[i, j]
+                else:
+                    target_obj = at(t)
+                    if _read(target_obj, 3, tg) != 0:
+                        tg[0] = tg[1] = tg[2] = math.nan  # not a float64 3-vector: in Python
+                if has_postures:
+                    for j in range(7):
+                        pk.tq[j] = PT[i, j]
+                # 2. the step: compiled, else the Python path (which validates the target)
+                t0 = _perf_counter()
+                new_obj = None
+                if (isfinite(tg[0]) and isfinite(tg[1]) and isfinite(tg[2]) and isfinite(st.tipv[0])
+                        and isfinite(st.tipv[1]) and isfinite(st.tipv[2])):
+                    _tip_motion(st.tipv, tg, self.max_step, dx)
+                    new_obj = self._core(st, dx, dq)
+                if new_obj is not None:
+                    new = new_obj
+                    code = 1 if self.c_backtracks else 0
+                    for j in range(7):
+                        qs[j] = new.qv[j]
+                    self.steps += 1
+                    step_time = _perf_counter() - t0
+                else:
+                    result = fallback(i, st, _vec(tg, 3) if target_obj is None else target_obj)
+                    if target_obj is not None:
+                        _read3(target_obj, tg)
+                    new = result.state
+                    if _read(result.dq, 7, dq) != 0:
+                        for j in range(7):
+                            dq[j] = float(result.dq[j])
+                    if _read(result.q, 7, qs) != 0:
+                        for j in range(7):
+                            qs[j] = float(result.q[j])
+                    code = codes[result.status]
+                    step_time = result.step_time
+                # 3. the kinematic plant (KinematicPlant.apply: the speed box, the joint limits)
+                for j in range(7):
+                    qv[j] = _clip1(qv[j] + _clip1(dq[j], B[0, j], B[1, j]), B[2, j], B[3, j])
+                motor: cython.double = qv[6]
+                if motor - cable > half:
+                    cable = motor - half
+                elif cable - motor > half:
+                    cable = motor + half
+                # 4. the true state (KinematicPlant.true_q / true_state)
+                for j in range(6):
+                    tq[j] = qv[j]
+                c: cython.double = cable
+                if pp.lo > c:
+                    c = pp.lo
+                if pp.hi < c:
+                    c = pp.hi
+                tq[6] = c
+                ts = None
+                if (isfinite(tq[0]) and isfinite(tq[1]) and isfinite(tq[2]) and isfinite(tq[3])
+                        and isfinite(tq[4]) and isfinite(tq[5]) and isfinite(tq[6])
+                        and pp.lo - plant_tol <= tq[6] <= pp.hi + plant_tol):
+                    ts = _new_state(RobotState)
+                    for j in range(7):
+                        ts.qv[j] = tq[j]
+                    pp._fill(ts)
+                else:
+                    ts = true_state_fn(_vec(tq, 7))
+                # 5. the next planning state: the step's when the plant did exactly as commanded
+                same = same_robot
+                if same:
+                    for j in range(7):
+                        if qv[j] != qs[j]:
+                            same = False
+                            break
+                if same:
+                    st = new
+                else:
+                    for j in range(7):
+                        tq[j] = qv[j]
+                    if (isfinite(tq[0]) and isfinite(tq[1]) and isfinite(tq[2]) and isfinite(tq[3])
+                            and isfinite(tq[4]) and isfinite(tq[5]) and isfinite(tq[6])
+                            and self.robot.lo - self.slack <= tq[6] <= self.robot.hi + self.slack):
+                        st = _new_state(RobotState)
+                        for j in range(7):
+                            st.qv[j] = tq[j]
+                        self.robot._fill(st)
+                    else:
+                        st = plan_state_fn(_vec(tq, 7))
+                # 6. the log
+                F[i, 0] = t
+                for j in range(3):
+                    F[i, 1 + j] = ts.tipv[j]
+                    F[i, 4 + j] = tg[j]
+                F[i, 7] = distance3(ts.tipv[0], ts.tipv[1], ts.tipv[2], tg[0], tg[1], tg[2])
+                F[i, 8] = rcm_distance(ts, p[0], p[1], p[2])
+                F[i, 9] = insertion_depth(ts, p[0], p[1], p[2])
+                F[i, 10] = axis_angle(ts, u[0], u[1], u[2]) if has_axis else math.nan
+                F[i, 11] = step_time
+                for j in range(7):
+                    Q[i, j] = ts.qv[j]
+                    E[i, j] = qv[j]
+                C[i] = code
+        finally:
+            if pk is not None:
+                pk.override = False
+        return st, cable
 
 
 # ---------------------------------------------------------------------- plant helpers

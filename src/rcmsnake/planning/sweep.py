@@ -236,6 +236,14 @@ class SweepReference:
         qs.setflags(write=False)
         return tips, qs
 
+    def tick_targets(self, first: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Tip targets (n, 3) and planned configurations (n, 7) of ticks ``first .. first +
+        n - 1`` (times ``(k + 1) * dt``): what :meth:`at` returns and sets on them, for the
+        compiled tick loop (which feeds the posture target itself)."""
+        if self.dt is None:
+            raise ValueError("tick_targets needs the reference's tick (dt)")
+        return self._interpolate((np.arange(first, first + n) + 1) * self.dt)
+
     def at(self, t: float) -> np.ndarray:
         """Tip target (3,) [m] at ``t`` [s] (clamped to the ends)."""
         t = float(t)

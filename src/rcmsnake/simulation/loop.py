@@ -50,9 +50,11 @@ from .result import RunSetup, SimulationResult
 from .run import Run, TipReference, with_parts
 from .sensing import Sensor
 from .summary import run_warnings, summary
+from . import tickloop
+from .tickloop import loop_path
 
 __all__ = ["COLUMNS", "MAX_TICKS", "Run", "RunSetup", "SimulationResult", "TipReference", "build_run",
-           "check_reachable", "controller_speed_limits", "make_plant", "run_loop", "run_metrics",
+           "check_reachable", "controller_speed_limits", "loop_path", "make_plant", "run_loop", "run_metrics",
            "run_simulation", "run_warnings", "standard_recorders", "summary", "with_parts"]
 
 _SAMPLE_LIMIT = 20000  # rows kept in memory (the result's log); a streamed CSV has every row
@@ -60,7 +62,16 @@ _SAMPLE_LIMIT = 20000  # rows kept in memory (the result's log); a streamed CSV 
 
 def run_loop(run: Run, recorders: Sequence[Recorder] = ()) -> None:
     """Run the tracking phase of ``run``; every recorder sees every tick, and is closed at
-    the end (also when a part raises)."""
+    the end (also when a part raises). The common set-up runs in the compiled tick loop
+    (:mod:`.tickloop`, its recorders fed in blocks; :func:`loop_path` says which loop a run
+    takes), anything else tick by tick here, with the same results."""
+    if tickloop.loop_path(run, recorders) == "compiled":  # the common set-up, in C (tickloop.py)
+        try:
+            tickloop.run_compiled(run, recorders)
+        finally:
+            for recorder in recorders:
+                recorder.close()
+        return
     controller, plant, reference, faults = run.controller, run.plant, run.reference, run.faults
     robot, dt, rcm = controller.robot, controller.dt, run.setup.hole.origin
     planning_state = state_function(robot, measured=True)  # robot.state(q, measured=True)

@@ -7,7 +7,10 @@
 - :class:`Progress` reports the run's progress to a reporter (the face draws the bar).
 
 A recorder is any object with ``record(rec)`` and ``close()``; the loop calls ``close()``
-once at the end of a run, also when it fails.
+once at the end of a run, also when it fails. A recorder that also has
+``record_block(block)`` takes a :class:`TickBlock` -- many ticks as arrays, what the
+compiled tick loop (:mod:`.tickloop`) hands over -- with the same effect as
+``record`` on each of its ticks; a run whose recorders all have it may take that loop.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from ..kinematics.robot import RobotState
 from ..reporting import Reporter
 from .metrics import RunningStats, TimeHistogram
 
-__all__ = ["COLUMNS", "FigureSamples", "Progress", "Recorder", "RunStatistics", "TickRecord",
+__all__ = ["COLUMNS", "FigureSamples", "Progress", "Recorder", "RunStatistics", "TickBlock", "TickRecord",
            "TrajectoryCsv"]
 
 COLUMNS = (
@@ -111,6 +114,68 @@ class TickRecord:
                 self.status)
 
 
+@dataclass(frozen=True, eq=False)
+class TickBlock:
+    """Consecutive ticks ``k0 .. k0 + n - 1`` of a run as arrays (world frame, SI units):
+    what the compiled tick loop hands its recorders instead of one :class:`TickRecord` a
+    tick. Row ``i`` holds what tick ``k0 + i``'s record holds; no tick of a block has tags
+    (the compiled loop runs without sensors and faults).
+
+    Attributes:
+        k0: The first tick's index.
+        t: Times at the end of the ticks (n,) [s].
+        tip: The true tips (n, 3) [m]; target: the targets (n, 3) [m].
+        tip_error, rcm_distance: As :class:`TickRecord`'s (n,) [m].
+        depth, angle: The true state's insertion depth past ``point`` [m] and its shaft's
+            angle to ``axis`` [rad] (NaN: ``axis`` None), as ``geometry`` gives them.
+        point, axis: What ``depth`` and ``angle`` were measured against.
+        step_time: The steps' times (n,) [s].
+        q: The true configurations (n, 7); encoders: the encoders after each tick (n, 7).
+        codes: Each tick's step status (n,), an index into ``statuses``.
+        statuses: The step statuses the codes index (:class:`StepStatus` members).
+    """
+
+    k0: int
+    t: np.ndarray
+    tip: np.ndarray
+    target: np.ndarray
+    tip_error: np.ndarray
+    rcm_distance: np.ndarray
+    depth: np.ndarray
+    angle: np.ndarray
+    point: np.ndarray
+    axis: np.ndarray | None
+    step_time: np.ndarray
+    q: np.ndarray
+    encoders: np.ndarray
+    codes: np.ndarray
+    statuses: tuple[StepStatus, ...]
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+    def status_names(self, sel: np.ndarray | None = None) -> list[str]:
+        """The log's status of each tick (or of ticks ``sel``): the step's status's value."""
+        names = [s.value for s in self.statuses]
+        codes = self.codes if sel is None else self.codes[sel]
+        return [names[c] for c in codes.tolist()]
+
+    def rows(self, sel: np.ndarray | None = None, offset: float = 0.0) -> list[tuple]:
+        """Log rows in :data:`COLUMNS` order (``TickRecord.row``'s values: the same
+        products), of every tick or of ticks ``sel``; ``offset`` [s] added to the times
+        before they are rounded (a sweep's later segments)."""
+        q, tip, target = self.q, self.tip, self.target
+        err, rcm, t = self.tip_error, self.rcm_distance, self.t
+        if sel is not None:
+            q, tip, target, err, rcm, t = q[sel], tip[sel], target[sel], err[sel], rcm[sel], t[sel]
+        body = np.column_stack((q[:, :6], q[:, 6:] * 1e3, tip * 1e3, target * 1e3, err[:, None] * 1e3,
+                                rcm[:, None] * 1e3)).tolist()
+        ts = t.tolist()
+        times = [round(x + offset, 9) for x in ts] if offset else [round(x, 9) for x in ts]
+        return [(tt, *b, st) for tt, b, st in zip(times, body, self.status_names(sel))]
+
+
 @runtime_checkable
 class Recorder(Protocol):
     def record(self, rec: TickRecord) -> None: ...
@@ -141,6 +206,11 @@ class TrajectoryCsv:
 
     def record(self, rec: TickRecord) -> None:
         self.add_row(rec.row)
+
+    def record_block(self, block: TickBlock) -> None:
+        self._rows.extend(block.rows())
+        if len(self._rows) >= self._block:
+            self._flush()
 
     def add_row(self, row: tuple) -> None:
         """One log row in :data:`COLUMNS` order (as ``TickRecord.row``)."""
@@ -225,6 +295,34 @@ class RunStatistics:
         if len(self._rows) >= self._BLOCK:
             self._fold()
 
+    def accepts_block(self, point: np.ndarray, axis: np.ndarray | None) -> bool:
+        """Whether blocks measured against ``point`` and ``axis`` give this recorder's
+        depth and angle (its RCM point; its cone's exact axis, or no cone)."""
+        if not np.array_equal(self.rcm, point):
+            return False
+        if self.cone is None:
+            return True
+        return self._exact_cone and axis is not None and np.array_equal(self.cone.hole_axis, axis)
+
+    def record_block(self, block: TickBlock) -> None:
+        """Many ticks at once (as :meth:`record` on each)."""
+        if not self.accepts_block(block.point, block.axis):
+            raise ValueError("RunStatistics: a block measured against another RCM point or hole axis")
+        self._fold()
+        n = block.n
+        if n == 0:
+            return
+        self.ticks += n
+        counts = self.status_counts
+        codes, first, count = np.unique(block.codes, return_index=True, return_counts=True)
+        for j in np.argsort(first, kind="stable").tolist():  # in order of appearance, as record()
+            status = block.statuses[int(codes[j])]
+            counts[status] = counts.get(status, 0) + int(count[j])
+            if status is StepStatus.INFEASIBLE or status is StepStatus.SOLVER_FAILED:
+                self.infeasible += int(count[j])
+        self._fold_arrays(block.t, block.tip_error, block.rcm_distance, block.q[:, 6], block.depth,
+                          block.angle, block.step_time, block.encoders)
+
     def _fold(self) -> None:
         """The buffered ticks into the running statistics, a block at a time."""
         if not self._rows:
@@ -232,6 +330,10 @@ class RunStatistics:
         t, err, rcm, cable, depth, angle, step_time = np.array(self._rows, dtype=float).T
         q = np.array(self._encoders, dtype=float)
         self._rows, self._encoders = [], []
+        self._fold_arrays(t, err, rcm, cable, depth, angle, step_time, q)
+
+    def _fold_arrays(self, t: np.ndarray, err: np.ndarray, rcm: np.ndarray, cable: np.ndarray,
+                     depth: np.ndarray, angle: np.ndarray, step_time: np.ndarray, q: np.ndarray) -> None:
         self.tip_error.add_many(err, t)
         self.rcm_distance.add_many(rcm, t)
         self.rcm_exceeded += int(np.count_nonzero(rcm > self.radius))
@@ -292,6 +394,31 @@ class FigureSamples:
             self.qs = self.qs[::2]
             self.stride *= 2
 
+    def record_block(self, block: TickBlock) -> None:
+        ks = block.k0 + np.arange(block.n)
+        self._keep(block, ks, 0.0)
+
+    def _keep(self, block: TickBlock, ks: np.ndarray, offset: float, *extra: tuple[list, list]) -> None:
+        """The block's ticks whose index in ``ks`` is a multiple of the stride, thinned as
+        :meth:`record` thins them (``extra``: more (kept list, the block's values) pairs)."""
+        sel = np.flatnonzero(ks % self.stride == 0)
+        while sel.size:
+            room = self.limit - len(self.rows)  # record() thins when the rows reach the limit
+            take = sel[:room]
+            self.rows.extend(block.rows(take, offset))
+            self.qs.extend(block.q[take].copy())
+            for kept, values in extra:
+                kept.extend(values[i] for i in take.tolist())
+            if len(self.rows) < self.limit:
+                break
+            self.rows = self.rows[::2]
+            self.qs = self.qs[::2]
+            for kept, _ in extra:
+                kept[:] = kept[::2]
+            self.stride *= 2
+            rest = sel[room:]
+            sel = rest[ks[rest] % self.stride == 0]
+
     def close(self) -> None:
         pass
 
@@ -320,6 +447,14 @@ class Progress:
         if pct != self.last:
             self.last = pct
             self.reporter.progress(done, self.total, "ticks")
+
+    def record_block(self, block: TickBlock) -> None:
+        done = block.k0 + 1 + np.arange(block.n)
+        pct = 100 * done // self.total
+        first = np.flatnonzero(np.diff(pct, prepend=self.last))  # each whole percent's first tick
+        for i in first.tolist():
+            self.last = int(pct[i])
+            self.reporter.progress(int(done[i]), self.total, "ticks")
 
     def close(self) -> None:
         pass

@@ -139,6 +139,12 @@ class _PhaseOf:
             i = self._i = min(max(bisect_right(times, t) - 1, 0), len(times) - 1)
         return not self.transit[i]
 
+    def cutting_many(self, ts: np.ndarray) -> np.ndarray:
+        """:meth:`cutting` at many times (bool array)."""
+        times = np.asarray(self.times)
+        i = np.clip(np.searchsorted(times, ts, side="right") - 1, 0, len(self.times) - 1)
+        return ~np.asarray(self.transit, dtype=bool)[i]
+
 
 class TipPath:
     """Recorder: the true tip of every tick, its error and its phase (for the swept volume)."""
@@ -157,6 +163,14 @@ class TipPath:
         # The tick's reference lay on a transit for part of the tick at most: the phase of
         # the interval's start decides (the cutter is switched at waypoints).
         self.cut.append(self._phase.cutting(rec.t - 0.5 * (rec.t - self.times[-2])))
+
+    def record_block(self, block) -> None:
+        t = block.t
+        prev = np.concatenate(([self.times[-1]], t[:-1]))
+        self.tips.extend(block.tip.copy())
+        self.times.extend(t.tolist())
+        self.errors.extend(block.tip_error.tolist())
+        self.cut.extend(self._phase.cutting_many(t - 0.5 * (t - prev)).tolist())
 
     def close(self) -> None:
         pass
@@ -193,6 +207,13 @@ class SweepLog(FigureSamples):
             self.rows, self.qs = self.rows[::2], self.qs[::2]
             self.holes, self.cuts = self.holes[::2], self.cuts[::2]
             self.stride *= 2
+
+    def record_block(self, block) -> None:
+        n = block.n
+        ks = self.k + np.arange(n)
+        self.k += n
+        cuts = _segment_tips(self).cut[-n:] if n else []
+        self._keep(block, ks, self.offset, (self.holes, [self.hole] * n), (self.cuts, cuts))
 
     def arrays(self) -> dict[str, Any]:
         out = super().arrays()
@@ -231,6 +252,14 @@ class SweepCsv:
         row = rec.row
         self.add_row((round(rec.t + self.offset, 9), *row[1:]) if self.offset else row,
                      _segment_tips(self).cut[-1])
+
+    def record_block(self, block) -> None:
+        n = block.n
+        cuts = _segment_tips(self).cut[-n:] if n else []
+        self._rows.extend(block.rows(None, self.offset))
+        self._tail.extend(f",{'cut' if c else 'transit'},{self.hole}" for c in cuts)
+        if len(self._rows) >= self._block:
+            self._flush()
 
     def add_row(self, row: tuple, cut: bool) -> None:
         """One row of :data:`~rcmsnake.simulation.recorders.COLUMNS` and its phase."""

@@ -62,6 +62,11 @@ class BodyTicks:
             self.segments.append((-1, []))
         self.segments[-1][1].append(np.array(rec.true_state.q, dtype=float))
 
+    def record_block(self, block: Any) -> None:  # the compiled tick loop's ticks (recorders.TickBlock)
+        if not self.segments:
+            self.segments.append((-1, []))
+        self.segments[-1][1].extend(np.array(block.q, dtype=float))
+
     def close(self) -> None:
         pass
 
