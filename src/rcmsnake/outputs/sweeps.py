@@ -24,6 +24,7 @@ from ..scenario import Scenario
 from ..simulation.plants import Plant
 from ..simulation.recorders import Recorder
 from ..simulation.sensing import Sensor
+from ..simulation.freespace_run import SweepBodyCsv
 from ..simulation.sweep import SweepCsv, SweepResult, run_sweep
 from .directory import OutputDirectory, write_json
 from .runs import _reporter, require_outputs
@@ -33,8 +34,9 @@ __all__ = ["KNOWN_FILES", "SWEEP_FILES", "sweep", "write_sweep", "write_sweep_fi
 
 SWEEP_FILES = ("path.csv", "trajectory.csv", "metrics.json", "coverage.json", "lesion.npz",
                "sweep_coverage.png", "sweep_tip_error.png")
-# What may be in an output directory a sweep replaces: its files and the viewer's page.
-KNOWN_FILES = (*SWEEP_FILES, "viewer.html")
+# What may be in an output directory a sweep replaces: its files, the viewer's page and,
+# with collisions on, body.csv (every tick's body samples, as simulate's).
+KNOWN_FILES = (*SWEEP_FILES, "viewer.html", "body.csv")
 
 
 def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed: float | None = None,
@@ -60,11 +62,18 @@ def sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto", speed
     require_outputs(plots=plots, viewer=viewer)  # before any work (silent: the CLI has said so)
     with outputs as tmp:
         log = SweepCsv(tmp / "trajectory.csv")  # every segment, with its phase and hole
+        # [collision]: body.csv, every tick's shaft and body samples (as simulate writes it)
+        body = SweepBodyCsv(tmp / "body.csv") if scenario.settings.collision.enabled else None
         try:
             result = run_sweep(scenario, lesion, hole=hole, speed=speed, plant=plant, sensors=sensors,
-                               recorders=(log, *recorders), reporter=reporter, free_space=free_space)
+                               recorders=(log, *recorders, *([body] if body is not None else [])),
+                               reporter=reporter, free_space=free_space)
         finally:
             log.finish()  # also when planning failed before the loop
+            if body is not None:
+                body.finish()
+        if body is not None:  # metrics.json: the least clearance body.csv logged
+            result.metrics["free_space"] = body.summary()
         write_sweep_files(result, tmp, plots=plots, viewer=viewer, name=Path(out_dir).resolve().name,
                           reporter=reporter, inputs=inputs)
     return replace(result, out_dir=Path(out_dir))

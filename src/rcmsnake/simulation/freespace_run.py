@@ -13,7 +13,8 @@ This module's one job is the collision plumbing of a closed-loop run:
   outside bone and the fixture keeps it there;
 * :class:`BodyCsv`: ``body.csv``, the tool's samples on every tick (the plant's true
   configuration through the controller's body model), so the guarantee can be checked from
-  outside the controller.
+  outside the controller; :class:`SweepBodyCsv` the same for every segment of a
+  collision-aware sweep (``tick`` runs on across segments, as its ``trajectory.csv``'s rows).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..scenario import Scenario, Setup
     from .recorders import TickRecord
 
-__all__ = ["BODY_COLUMNS", "BodyCsv", "body_recorders", "free_space_fixture", "free_space_fixture_of",
+__all__ = ["BODY_COLUMNS", "BodyCsv", "SweepBodyCsv", "body_recorders", "free_space_fixture", "free_space_fixture_of",
            "free_space_of", "with_free_space"]
 
 BODY_COLUMNS = ("tick", "sample", "part", "x_mm", "y_mm", "z_mm", "radius_mm", "clearance_mm")
@@ -45,6 +46,7 @@ ball), ``part`` 0 shaft / 1 body ball / 2 end sample (the tube's last radius and
 sample's world position, its required clearance (``BodyModel.clearances``) and its
 clearance to bone."""
 
+_ROW = "%d,%d,%d,%.6f,%.6f,%.6f,%.6f,%.6f"  # a body.csv row (np.savetxt's format of it)
 INSIDE_TOLERANCE = 1e-9  # [m] how far a set-up's start may lie outside F (rounding)
 
 
@@ -128,7 +130,7 @@ class BodyCsv:
     """``body.csv`` (:data:`BODY_COLUMNS`): the tool's samples on every tick, from the
     plant's true configuration and the fixture's body model, ``%.6f`` mm (1 nm)."""
 
-    def __init__(self, path: Path, fixture: FreeSpaceFixture) -> None:
+    def __init__(self, path: Path, fixture: FreeSpaceFixture | None) -> None:
         self.fixture = fixture
         self.min_clearance = np.inf
         self.ticks = self.samples = 0
@@ -136,17 +138,30 @@ class BodyCsv:
         self._fh.write(",".join(BODY_COLUMNS) + "\n")
 
     def record(self, rec: TickRecord) -> None:
+        self._write([rec.k], [rec.true_state.q])
+
+    def record_block(self, block) -> None:  # the compiled tick loop's ticks (recorders.TickBlock)
+        self._write(range(block.k0, block.k0 + block.n), block.q)
+
+    def _write(self, ticks, qs) -> None:
+        """The samples of the true configurations ``qs`` as the rows of ``ticks``."""
         f = self.fixture
-        state = f.robot.state(rec.true_state.q, measured=True)
-        smp = f.samples(state)
-        n = len(smp.radii)
-        clearance = smp.clearance
-        self.min_clearance = min(self.min_clearance, float(clearance.min()))
-        self.ticks += 1
-        self.samples = n
-        cols = np.column_stack((np.full(n, rec.k), np.arange(n), smp.parts, smp.points * 1e3,
-                                smp.radii * 1e3, clearance * 1e3))
-        np.savetxt(self._fh, cols, fmt=("%d", "%d", "%d") + ("%.6f",) * 5, delimiter=",")
+        if f is None:
+            raise RuntimeError("body.csv: no free-space fixture to sample the body with")
+        lines = []
+        for k, q in zip(ticks, qs):
+            smp = f.samples(f.robot.state(np.asarray(q, dtype=float), measured=True))
+            n = len(smp.radii)
+            clearance = smp.clearance
+            self.min_clearance = min(self.min_clearance, float(clearance.min()))
+            self.ticks += 1
+            self.samples = n
+            body = np.column_stack((smp.points * 1e3, smp.radii * 1e3, clearance * 1e3)).tolist()
+            parts = smp.parts.tolist()
+            # np.savetxt's "%d,%d,%d,%.6f,..." per row
+            lines.extend(_ROW % (k, i, p, *b) for i, (p, b) in enumerate(zip(parts, body)))
+        if lines:
+            self._fh.write("\n".join(lines) + "\n")
 
     def summary(self) -> dict[str, float | int | None]:
         """``metrics.json``'s ``free_space``: the least logged clearance [mm] (None before a
@@ -163,3 +178,39 @@ def body_recorders(controller: Controller, directory: Path) -> list[BodyCsv]:
     """``[BodyCsv(directory / "body.csv")]`` when the controller keeps a free space, else []."""
     fixture = free_space_fixture_of(controller)
     return [] if fixture is None else [BodyCsv(Path(directory) / "body.csv", fixture)]
+
+
+class SweepBodyCsv(BodyCsv):
+    """``body.csv`` of a collision-aware sweep: every segment's ticks (``tick`` the row of
+    the sweep's ``trajectory.csv``: it runs on across segments), each through its segment's
+    free-space fixture (a wave's F with ``body_in = "cleared"``; the clearance is to it).
+
+    A segment-aware recorder (as :class:`~rcmsnake.simulation.sweep.SweepCsv`): the sweep
+    calls ``segment(...)`` and ``use_controller(controller)`` before each segment, ``close``
+    ends a segment, :meth:`finish` closes the file."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path, None)
+        self._row0 = 0  # the sweep's rows before this segment
+
+    def segment(self, offset: float, hole: int, tips: object) -> SweepBodyCsv:
+        self._row0 = self.ticks
+        return self
+
+    def use_controller(self, controller: Controller) -> None:
+        """The segment's controller: its free-space fixture samples the body."""
+        self.fixture = free_space_fixture_of(controller)
+
+    def record(self, rec: TickRecord) -> None:
+        self._write([self._row0 + rec.k], [rec.true_state.q])
+
+    def record_block(self, block) -> None:
+        self._write(range(self._row0 + block.k0, self._row0 + block.k0 + block.n), block.q)
+
+    def close(self) -> None:
+        """Per segment: flush (the file stays open for the next segment)."""
+        if not self._fh.closed:
+            self._fh.flush()
+
+    def finish(self) -> None:
+        super().close()

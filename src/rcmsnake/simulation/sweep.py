@@ -455,6 +455,8 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
         for rec in (log, *recorders):
             if hasattr(rec, "segment"):
                 rec.segment(clock[0], plan.hole_index, tips)
+            if hasattr(rec, "use_controller"):  # e.g. SweepBodyCsv: the segment's body model
+                rec.use_controller(run.controller)
         reporter.phase("simulating", f"hole {plan.hole_index}: {run.ticks} ticks at "
                        f"{1.0 / run.controller.dt:g} Hz")
         stats, samples, standard = standard_recorders(run, reporter, tips, log, *recorders)
