@@ -148,7 +148,7 @@ class BodyCsv:
         f = self.fixture
         if f is None:
             raise RuntimeError("body.csv: no free-space fixture to sample the body with")
-        lines = []
+        lines: list[str] = []
         for k, q in zip(ticks, qs):
             smp = f.samples(f.robot.state(np.asarray(q, dtype=float), measured=True))
             n = len(smp.radii)

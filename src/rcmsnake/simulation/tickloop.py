@@ -131,7 +131,10 @@ def _posture(run: Run, step: Any) -> tuple[Any, Any]:
 def run_compiled(run: Run, recorders: Sequence[Recorder]) -> None:
     """The tracking phase of ``run`` in the compiled loop (:func:`loop_path` must say
     ``"compiled"``); every recorder sees every tick in blocks, and is closed by the caller."""
-    controller, plant, reference = run.controller, run.plant, run.reference
+    controller, reference = run.controller, run.reference
+    plant = run.plant
+    if not isinstance(plant, KinematicPlant):
+        raise TypeError(f"run_compiled: plant of type {type(plant).__name__} (see loop_path)")
     step = controller._kernel
     robot, dt = controller.robot, controller.dt
     planning_state = compiled.state_function(robot, measured=True)
@@ -145,8 +148,8 @@ def run_compiled(run: Run, recorders: Sequence[Recorder]) -> None:
     use_blocks = hasattr(reference, "tick_targets") and dt_ref == dt and (
         getattr(reference, "posture", None) is None or posture_kernel is not None)
     limit = plant.speed * plant.dt  # KinematicPlant.apply's box, as it computes it
-    box = np.ascontiguousarray(np.vstack((-limit, limit, plant._lo, plant._hi)), dtype=float)
-    qp = np.array(plant.q, dtype=float)
+    box = np.ascontiguousarray(np.vstack((-limit, limit, plant._lo, plant._hi)), dtype=np.float64)
+    qp = np.array(plant.q, dtype=np.float64)
     cable = float(plant.cable_effective)
     same_robot = plant.robot is robot
     targets: np.ndarray | None = None
@@ -163,7 +166,7 @@ def run_compiled(run: Run, recorders: Sequence[Recorder]) -> None:
             for k0 in range(0, run.ticks, BLOCK):
                 n = min(BLOCK, run.ticks - k0)
                 if use_blocks:
-                    tips, qs = reference.tick_targets(k0, n)
+                    tips, qs = reference.tick_targets(k0, n)  # type: ignore[attr-defined]
                     targets = np.array(tips, dtype=float, order="C")  # writable copies (memoryviews)
                     postures = np.array(qs, dtype=float, order="C") if posture is not None else None
                 out_f = np.empty((n, 12))
