@@ -1923,7 +1923,15 @@ class Step:
                     c = pp.hi
                 tq[6] = c
                 ts = None
-                if (isfinite(tq[0]) and isfinite(tq[1]) and isfinite(tq[2]) and isfinite(tq[3])
+                same = same_robot
+                if same:  # the plant is where the step's new state is: that state, not a copy
+                    for j in range(7):
+                        if tq[j] != new.qv[j]:
+                            same = False
+                            break
+                if same:
+                    ts = new
+                elif (isfinite(tq[0]) and isfinite(tq[1]) and isfinite(tq[2]) and isfinite(tq[3])
                         and isfinite(tq[4]) and isfinite(tq[5]) and isfinite(tq[6])
                         and pp.lo - plant_tol <= tq[6] <= pp.hi + plant_tol):
                     ts = _new_state(RobotState)
