@@ -226,3 +226,48 @@ def test_a_collision_sweep_writes_body_csv_every_tick_from_the_body_model(tmp_pa
     bone = bone_of(res.plans[0])
     space = bone.space
     assert np.all(space.contains(sc.hole().to_hole(body[:, 3:6] * 1e-3)))
+
+
+def test_the_polylines_tick_targets_are_its_at():
+    from rcmsnake.planning.paths import Reference
+
+    rng = np.random.default_rng(5)
+    for trial in range(12):
+        pts = np.cumsum(rng.normal(size=(int(rng.integers(2, 20)), 3)) * 1e-3, axis=0)
+        if len(pts) > 5:
+            pts[3:5] = pts[3]  # a repeated vertex
+        if trial == 1:
+            pts[:] = pts[0]  # length 0
+        ref = Reference(pts, 5e-3)
+        dt = 0.008
+        n = int(ref.duration / dt) + 20
+        tips, postures = ref.tick_targets(0, n, dt)
+        assert postures is None
+        np.testing.assert_allclose(tips, [ref.at((k + 1) * dt) for k in range(n)], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ref.tick_targets(3, 5, dt)[0], tips[3:8], rtol=0, atol=1e-15)
+
+
+def test_the_files_of_both_loops_agree(tmp_path):
+    """simulate's trajectory.csv and a sweep's (phase and hole columns), written by both loops
+    (the compiled loop formats a block at once): the same rows."""
+    from rcmsnake.outputs.runs import simulate
+    from rcmsnake.outputs.sweeps import sweep
+
+    sc = load_scenario().with_overrides(path={"speed_mm_s": 20.0}, lesion={"voxel_mm": 1.0})
+    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 6)], 1e-3, pad=5)
+    names = iter(("a", "b"))
+
+    def both():
+        name = next(names)
+        simulate(SCENARIO, out_dir=tmp_path / f"sim_{name}", plots=False, viewer=False)
+        sweep(sc, lesion, hole=0, out_dir=tmp_path / f"sweep_{name}", plots=False, viewer=False)
+
+    _both(both)
+    for kind in ("sim", "sweep"):
+        head_a, a = _read_csv(tmp_path / f"{kind}_a" / "trajectory.csv")
+        head_b, b = _read_csv(tmp_path / f"{kind}_b" / "trajectory.csv")
+        assert head_a == head_b and a.shape == b.shape and a.shape[0] > 100
+        text = [head_a.index("status")] + ([head_a.index("phase"), head_a.index("hole")] if kind == "sweep" else [])
+        num = [j for j in range(len(head_a)) if j not in text]
+        assert (a[:, text] == b[:, text]).all()
+        np.testing.assert_allclose(a[:, num].astype(float), b[:, num].astype(float), rtol=0, atol=TOL)

@@ -43,7 +43,7 @@ from .controller import EXACT_TOLERANCE, StepResult, StepStatus
 from .fixtures.base import Fixture
 from .tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 
-__all__ = ["CompiledStepResult", "available", "clip", "csv_block", "daqp_mode", "enabled",
+__all__ = ["CompiledStepResult", "available", "clip", "csv_block", "csv_matrix", "daqp_mode", "enabled",
            "geometry", "pack", "set_enabled", "state_function"]
 
 _enabled = os.environ.get("RCMSNAKE_FAST", "1").strip() != "0"
@@ -187,6 +187,14 @@ def clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, add: np.ndarray | None =
         except (TypeError, ValueError):
             pass
     return np.minimum(np.maximum(x if add is None else x + add, lo), hi)
+
+
+def csv_matrix(times: list[float], values: np.ndarray, statuses: list[str],
+               tails: list[str] | None = None) -> str | None:
+    """The rows ``(times[i], *values[i], statuses[i])`` (then ``tails[i]``) as
+    :func:`csv_block` writes them, from the columns, in one call where the kernel is
+    compiled; None elsewhere (the caller builds the rows)."""
+    return cast("str | None", _kernel.csv_matrix(times, values, statuses, tails))
 
 
 def csv_block(rows: list[tuple]) -> str | None:

@@ -2041,6 +2041,94 @@ def csv_block(rows) -> object:
     return _csv_c(rows)
 
 
+def csv_matrix(times: list, values, statuses: list, tails) -> object:
+    """Log rows given as columns -- ``times`` (n floats), ``values`` (n, m) float64, the
+    ``statuses`` (n str) and optional ``tails`` (n str appended to each line as they are,
+    or None) -- as :func:`csv_block` writes the rows ``(times[i], *values[i], statuses[i])``
+    (then ``tails[i]``): the same text, without the tuples. None where this file runs as
+    Python or a status ``csv`` would quote."""
+    if not cython.compiled:
+        return None
+    return _csv_m(times, values, statuses, tails)
+
+
+@cython.cfunc
+def _csv_m(times: list, values, statuses: list, tails) -> object:
+    V: cython.double[:, ::1] = np.ascontiguousarray(values, dtype=np.float64)
+    n: cython.Py_ssize_t = V.shape[0]
+    m: cython.Py_ssize_t = V.shape[1]
+    if len(times) != n or len(statuses) != n or (tails is not None and len(tails) != n):
+        raise ValueError("csv_matrix: columns of different lengths")
+    cap: cython.Py_ssize_t = 32 * (m + 2) * (n + 1) + 64
+    size: cython.Py_ssize_t = 0
+    buf: cython.p_char = cython.cast(cython.p_char, PyMem_Malloc(cap))
+    if buf == cython.NULL:
+        raise MemoryError()
+    r: cython.Py_ssize_t
+    j: cython.Py_ssize_t
+    i: cython.Py_ssize_t
+    tlen: cython.Py_ssize_t = 0
+    v: cython.double
+    text: cython.p_const_char
+    owned: cython.p_char
+    grown: cython.p_char
+    try:
+        for r in range(n):
+            for j in range(m + 3):
+                owned = cython.NULL
+                if j <= m:
+                    if j == 0:
+                        t = times[r]
+                        if not isinstance(t, float):
+                            return None
+                        v = cython.cast(cython.double, t)
+                    else:
+                        v = V[r, j - 1]
+                    owned = PyOS_double_to_string(v, 103, 9, 0, cython.NULL)  # 103: 'g'
+                    text = owned
+                    tlen = 0
+                    while text[tlen] != 0:
+                        tlen += 1
+                elif j == m + 1:
+                    st = statuses[r]
+                    if type(st) is not str:
+                        return None
+                    text = PyUnicode_AsUTF8AndSize(st, cython.address(tlen))
+                    for i in range(tlen):
+                        if text[i] == 44 or text[i] == 34 or text[i] == 13 or text[i] == 10:
+                            return None  # , " CR LF: csv quotes the field
+                else:
+                    if tails is None:
+                        tlen = 0
+                        text = cython.NULL
+                    else:
+                        tail = tails[r]
+                        if type(tail) is not str:
+                            return None
+                        text = PyUnicode_AsUTF8AndSize(tail, cython.address(tlen))
+                if size + tlen + 4 > cap:
+                    cap = 2 * cap + tlen + 4
+                    grown = cython.cast(cython.p_char, PyMem_Realloc(buf, cap))
+                    if grown == cython.NULL:
+                        PyMem_Free(owned)
+                        raise MemoryError()
+                    buf = grown
+                for i in range(tlen):
+                    buf[size + i] = text[i]
+                size += tlen
+                PyMem_Free(owned)
+                if j <= m:
+                    buf[size] = 44  # ,
+                    size += 1
+                elif j == m + 2:
+                    buf[size] = 13  # CR LF
+                    buf[size + 1] = 10
+                    size += 2
+        return PyUnicode_DecodeUTF8(buf, size, cython.NULL)
+    finally:
+        PyMem_Free(buf)
+
+
 @cython.cfunc
 def _csv_c(rows: list) -> object:
     n: cython.Py_ssize_t = len(rows)

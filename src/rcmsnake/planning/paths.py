@@ -377,6 +377,26 @@ class Reference:
         return np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
                          a[2] + f * (b[2] - a[2])])
 
+    def tick_targets(self, first: int, n: int, dt: float) -> tuple[np.ndarray, None]:
+        """Targets (n, 3) at the ticks ``first .. first + n - 1`` (times ``(k + 1) * dt``),
+        as :meth:`at` gives them one at a time (the same operations on each element), and
+        no posture (None): for the compiled tick loop."""
+        t = (np.arange(first, first + n) + 1) * dt
+        if not np.all(np.isfinite(t)):
+            raise InputError("time must be finite")
+        s = self._speed * t
+        cum = self._cum
+        end = s >= self._length
+        s = np.where(s <= 0.0, 0.0, s)
+        last = len(cum) - 1
+        i = np.where(end, last, np.clip(np.searchsorted(cum, s, side="right") - 1, 0, max(last - 1, 0)))
+        nxt = np.minimum(i + 1, last)
+        span = cum[nxt] - cum[i]
+        f = np.where(end, 0.0, (s - cum[i]) / np.where(span > 0, span, 1.0))
+        a, b = self._points[i], self._points[nxt]
+        moving = (f != 0.0)[:, None]
+        return np.where(moving, a + f[:, None] * (b - a), a), None
+
     def index_at(self, t: float) -> int:
         """Index of the last vertex at or before the position at time ``t`` (N-1 at the end)."""
         return self._locate(float(t))[0]

@@ -236,12 +236,12 @@ class SweepReference:
         qs.setflags(write=False)
         return tips, qs
 
-    def tick_targets(self, first: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def tick_targets(self, first: int, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Tip targets (n, 3) and planned configurations (n, 7) of ticks ``first .. first +
         n - 1`` (times ``(k + 1) * dt``): what :meth:`at` returns and sets on them, for the
         compiled tick loop (which feeds the posture target itself)."""
-        if self.dt is None:
-            raise ValueError("tick_targets needs the reference's tick (dt)")
+        if self.dt is None or dt != self.dt:
+            raise ValueError(f"tick_targets: the reference's tick is {self.dt}, not {dt}")
         return self._interpolate((np.arange(first, first + n) + 1) * self.dt)
 
     def at(self, t: float) -> np.ndarray:

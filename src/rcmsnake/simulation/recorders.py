@@ -24,7 +24,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..control.compiled import csv_block, geometry
+from ..control.compiled import csv_block, csv_matrix, geometry
 from ..control.controller import StepResult, StepStatus
 from ..control.fixtures import ShaftConeFixture
 from ..kinematics.robot import RobotState
@@ -161,19 +161,36 @@ class TickBlock:
         codes = self.codes if sel is None else self.codes[sel]
         return [names[c] for c in codes.tolist()]
 
-    def rows(self, sel: np.ndarray | None = None, offset: float = 0.0) -> list[tuple]:
-        """Log rows in :data:`COLUMNS` order (``TickRecord.row``'s values: the same
-        products), of every tick or of ticks ``sel``; ``offset`` [s] added to the times
-        before they are rounded (a sweep's later segments)."""
+    def _columns(self, sel: np.ndarray | None, offset: float) -> tuple[list[float], np.ndarray]:
+        """The log's times (rounded, ``offset`` [s] added first) and its other numbers (k, 15)."""
         q, tip, target = self.q, self.tip, self.target
         err, rcm, t = self.tip_error, self.rcm_distance, self.t
         if sel is not None:
             q, tip, target, err, rcm, t = q[sel], tip[sel], target[sel], err[sel], rcm[sel], t[sel]
         body = np.column_stack((q[:, :6], q[:, 6:] * 1e3, tip * 1e3, target * 1e3, err[:, None] * 1e3,
-                                rcm[:, None] * 1e3)).tolist()
+                                rcm[:, None] * 1e3))
         ts = t.tolist()
         times = [round(x + offset, 9) for x in ts] if offset else [round(x, 9) for x in ts]
-        return [(tt, *b, st) for tt, b, st in zip(times, body, self.status_names(sel))]
+        return times, body
+
+    def rows(self, sel: np.ndarray | None = None, offset: float = 0.0) -> list[tuple]:
+        """Log rows in :data:`COLUMNS` order (``TickRecord.row``'s values: the same
+        products), of every tick or of ticks ``sel``; ``offset`` [s] added to the times
+        before they are rounded (a sweep's later segments)."""
+        times, body = self._columns(sel, offset)
+        return [(tt, *b, st) for tt, b, st in zip(times, body.tolist(), self.status_names(sel))]
+
+    def csv(self, offset: float = 0.0, tails: list[str] | None = None) -> str:
+        """Every tick's log row as ``csv_rows`` writes :meth:`rows` (then ``tails[i]``
+        before each line's end): formatted in one compiled call where it can be."""
+        times, body = self._columns(None, offset)
+        text = csv_matrix(times, body, self.status_names(), tails)
+        if text is not None:
+            return text
+        lines = csv_rows(self.rows(None, offset))
+        if tails is None:
+            return lines
+        return "".join(f"{line}{tail}\r\n" for line, tail in zip(lines.splitlines(), tails))
 
 
 @runtime_checkable
@@ -208,9 +225,8 @@ class TrajectoryCsv:
         self.add_row(rec.row)
 
     def record_block(self, block: TickBlock) -> None:
-        self._rows.extend(block.rows())
-        if len(self._rows) >= self._block:
-            self._flush()
+        self._flush()  # rows of record() first
+        self._fh.write(block.csv())
 
     def add_row(self, row: tuple) -> None:
         """One log row in :data:`COLUMNS` order (as ``TickRecord.row``)."""

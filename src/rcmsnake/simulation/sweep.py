@@ -256,10 +256,8 @@ class SweepCsv:
     def record_block(self, block) -> None:
         n = block.n
         cuts = _segment_tips(self).cut[-n:] if n else []
-        self._rows.extend(block.rows(None, self.offset))
-        self._tail.extend(f",{'cut' if c else 'transit'},{self.hole}" for c in cuts)
-        if len(self._rows) >= self._block:
-            self._flush()
+        self._flush()  # rows of record() first
+        self._fh.write(block.csv(self.offset, [f",{'cut' if c else 'transit'},{self.hole}" for c in cuts]))
 
     def add_row(self, row: tuple, cut: bool) -> None:
         """One row of :data:`~rcmsnake.simulation.recorders.COLUMNS` and its phase."""

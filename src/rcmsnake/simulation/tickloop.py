@@ -144,9 +144,10 @@ def run_compiled(run: Run, recorders: Sequence[Recorder]) -> None:
     point = np.array(run.setup.hole.origin, dtype=float)
     axis = None if cone is None else np.array(cone.hole_axis, dtype=float)
     posture, posture_kernel = _posture(run, step)
-    dt_ref = getattr(reference, "dt", None)
-    use_blocks = hasattr(reference, "tick_targets") and dt_ref == dt and (
-        getattr(reference, "posture", None) is None or posture_kernel is not None)
+    # A reference that serves blocks of ticks (tick_targets(first, n, dt): the sweep's, on
+    # its own tick; the scenario's polyline): targets by the block, else at(t) a tick.
+    use_blocks = (hasattr(reference, "tick_targets") and getattr(reference, "dt", dt) == dt
+                  and (getattr(reference, "posture", None) is None or posture_kernel is not None))
     limit = plant.speed * plant.dt  # KinematicPlant.apply's box, as it computes it
     box = np.ascontiguousarray(np.vstack((-limit, limit, plant._lo, plant._hi)), dtype=np.float64)
     qp = np.array(plant.q, dtype=np.float64)
@@ -166,9 +167,10 @@ def run_compiled(run: Run, recorders: Sequence[Recorder]) -> None:
             for k0 in range(0, run.ticks, BLOCK):
                 n = min(BLOCK, run.ticks - k0)
                 if use_blocks:
-                    tips, qs = reference.tick_targets(k0, n)  # type: ignore[attr-defined]
+                    tips, qs = reference.tick_targets(k0, n, dt)  # type: ignore[attr-defined]
                     targets = np.array(tips, dtype=float, order="C")  # writable copies (memoryviews)
-                    postures = np.array(qs, dtype=float, order="C") if posture is not None else None
+                    postures = (np.array(qs, dtype=float, order="C") if posture is not None and qs is not None
+                                else None)
                 out_f = np.empty((n, 12))
                 out_q = np.empty((n, 7))
                 out_enc = np.empty((n, 7))
