@@ -88,8 +88,9 @@ def test_simulate_gives_the_same_run_on_both_loops(change):
 
 
 def test_held_and_halved_steps_in_the_compiled_loop_are_the_python_paths():
-    """A tip wall across the path: the tip is stopped at it (scaled, interior or held steps,
-    the Python path's from inside the compiled loop); both loops log the same ticks."""
+    """A tip wall across the path: the run's steps leave the compiled step's common case
+    (here recovery steps: the Python path's, called from inside the compiled loop); both
+    loops log the same ticks."""
 
     def walled():
         run = build_run(SCENARIO)
@@ -112,11 +113,17 @@ def test_held_and_halved_steps_in_the_compiled_loop_are_the_python_paths():
                 pass
 
         res = run_simulation(SCENARIO, run=run, recorders=[Statuses()])
-        return res, log
+        kern = ctl._kernel
+        return res, log, None if kern is None else kern.compiled_steps
 
-    (a, la), (b, lb) = _both(walled)
+    (a, la, compiled_a), (b, lb, _) = _both(walled)
     assert la == lb
-    assert len(set(la) - {StepStatus.OK.value}) >= 1  # the wall did stop the tip
+    python_only = {StepStatus.RECOVERY.value, StepStatus.INTERIOR.value, StepStatus.INFEASIBLE.value,
+                   StepStatus.SOLVER_FAILED.value}  # statuses the compiled step never gives
+    python_steps = [s for s in la if s in python_only]
+    assert python_steps  # the wall did change the steps
+    if COMPILED:  # and the compiled loop ran those on the Python path
+        assert compiled_a is not None and compiled_a <= len(la) - len(python_steps)
     _same_samples(a.samples, b.samples)
     _same_metrics(a.metrics, b.metrics)
 
