@@ -4,14 +4,18 @@ This module's one job is connecting two tip positions (hole frame):
 
 * :class:`Linker`: a **link** that stays in the admissible set (the cutter may stay on):
   straight where that holds and stays clear of the axis, else A* on a grid of admissible
-  points, shortened;
+  points, shortened, else **about the axis** (:func:`about_axis`: distance from the axis,
+  azimuth and depth linear, so it never crosses the axis and the roll turns steadily; it
+  joins pieces inside the axis clearance, where the set about the axis is narrower than
+  the clearance and the grid, kept out of it, has no path);
 * :class:`TransitPlanner`: a **transit** with the cutter off, inside the tip's reach with
   the plan's margins and inside a free space (a parameter; default: everywhere, as the
-  model has no bone). The reachable set is a solid of revolution about the hole axis, so a
-  transit is planned in its meridian half-plane (distance from the axis, depth: straight
-  where it stays reachable, else the shortest grid path) and turned about the axis by the
-  azimuth between its ends, the short way or a whole turn more either way: that is how a
-  transit unwinds the wrist (the roll follows the azimuth).
+  model has no bone): straight, else about the axis, else as follows. The reachable set
+  is a solid of revolution about the hole axis, so a transit is planned in its meridian
+  half-plane (distance from the axis, depth: straight where it stays reachable, else the
+  shortest grid path) and turned about the axis by the azimuth between its ends, the
+  short way or a whole turn more either way: that is how a transit unwinds the wrist
+  (the roll follows the azimuth).
 """
 
 from __future__ import annotations
@@ -26,18 +30,43 @@ from . import sweep_kernel
 from .sweep_lattice import _SAMPLE, Admissible
 from .throughhole import ThroughHoleModel
 
+_AXIS_MIN = 1e-4  # [m] a link about the axis keeps this far from it (the roll stays defined)
 ASTAR_BUDGET = 2_000_000  # expansions before a link search gives up (reported; a transit then)
 
 FreeSpace = Callable[[np.ndarray], np.ndarray]
 """Points (N, 3), hole frame [m] -> bool (N,): the tool may be there with the cutter off."""
 
 
+def about_axis(p: np.ndarray, q: np.ndarray, turn: int = 0) -> np.ndarray | None:
+    """Points from p to q (hole frame) with the distance from the axis, the azimuth (the
+    short way, plus ``turn`` whole turns) and the depth linear in one parameter, dense
+    (``_SAMPLE`` apart, <= 2 deg of azimuth); None if an end lies within ``_AXIS_MIN`` of
+    the axis (no azimuth there)."""
+    rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
+    if min(rp, rq) < _AXIS_MIN:
+        return None
+    phi0 = math.atan2(p[1], p[0])
+    dphi = math.remainder(math.atan2(q[1], q[0]) - phi0, 2 * math.pi) + 2 * math.pi * turn
+    arc = max(rp, rq) * abs(dphi) + abs(rq - rp) + abs(float(q[2] - p[2]))
+    n = max(3, int(math.ceil(max(arc / _SAMPLE, abs(dphi) / math.radians(2.0)))) + 1)
+    u = np.linspace(0.0, 1.0, n)
+    rho, phi, z = rp + u * (rq - rp), phi0 + u * dphi, p[2] + u * (q[2] - p[2])
+    pts = np.column_stack((rho * np.cos(phi), rho * np.sin(phi), z))
+    pts[0], pts[-1] = p, q
+    return pts
+
+
 class Linker:
     """Links between lanes: straight where admissible and clear of the axis, else A* on
     a grid of admissible points, shortened; None if there is no admissible link."""
 
-    def __init__(self, g: Admissible, a: float, budget: int = ASTAR_BUDGET) -> None:
+    def __init__(self, g: Admissible, a: float, budget: int = ASTAR_BUDGET,
+                 turn_reach: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.g = g
+        # The reach term of a link about the axis (default g's): with bone, the reach and
+        # the cutter's distance to bone only; each waypoint's configuration is then
+        # checked by the path builder, exactly, instead of by the table of the set.
+        self.turn_reach = g.reach if turn_reach is None else turn_reach
         self.step = max(2.5e-4, min(5e-4, 0.2 * a))
         self.budget = budget
         self.budget_hits = 0  # searches that gave up (the caller then uses a transit)
@@ -50,16 +79,36 @@ class Linker:
         return bool(np.all((self.g.clear(pts) if axis else self.g(pts)) >= 0.0))
 
     def link(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> np.ndarray | None:
-        """A link from p to q; ``axis=False``: a straight one that may come near the axis
-        (to an axial dab, along one azimuth), else None."""
+        """A link from p to q: straight, else the grid search, else about the axis
+        (:meth:`turn`, which the grid, kept out of the axis clearance, cannot find);
+        ``axis=False`` (to or from an axial dab): straight, even near the axis, or about
+        it; None if there is none."""
         if self.clear(p, q, axis):
             return np.vstack((p, q))
-        if not axis:
+        path = self._astar(p, q) if axis else None
+        if path is not None:
+            return self._shorten(path)
+        return self.turn(p, q)
+
+    def turn(self, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """A link about the hole axis: distance from the axis, azimuth (the short way) and
+        depth linear from p to q, where that stays admissible; None if it does not.
+
+        It never crosses the axis and turns the azimuth (the roll) steadily, so it joins
+        pieces the straight link and the grid search cannot: those inside the axis
+        clearance (where the set is only near the axis, e.g. where the body must stay
+        nearly straight in the channel: the straight link and the grid keep out of the
+        clearance) and pieces on either side of a bend of the set about the axis."""
+        pts = about_axis(p, q)
+        if pts is None:
             return None
-        path = self._astar(p, q)
-        if path is None:
+        # Admissible, the lesion term to the over-cut bound itself (the cuttable set's, which
+        # sweep_cover's pieces may reach): the reach and bone terms keep their margins.
+        g = self.g
+        lesion = g.lesion_margin(pts) + (g.inner - g.bound)
+        if not np.all(np.minimum(lesion, self.turn_reach(pts)) >= 0.0):
             return None
-        return self._shorten(path)
+        return pts
 
     def _build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._grid is None:
@@ -167,9 +216,14 @@ class TransitPlanner:
     """
 
     def __init__(self, model: ThroughHoleModel, clearance: float, free: FreeSpace | None = None,
-                 step: float = 5e-4, reach: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 step: float = 5e-4, reach: Callable[[np.ndarray], np.ndarray] | None = None,
+                 turn: tuple[Callable[[np.ndarray], np.ndarray], FreeSpace | None] | None = None) -> None:
         self.model, self.clearance, self.free, self.step = model, clearance, free, step
         self.reach = model.reach_margin if reach is None else reach  # hole frame points -> margin
+        # A transit about the axis: its reach term and free space (default: the above).
+        # With bone (as for Linker.turn_reach): the reach, the cutter off bone and the
+        # user's free space, each waypoint's configuration checked by the path builder.
+        self.turn_reach, self.turn_free = (self.reach, free) if turn is None else turn
 
     def _ok(self, pts: np.ndarray) -> bool:
         ok = (self.reach(pts) >= 0.0) & (np.hypot(pts[:, 0], pts[:, 1]) >= self.clearance)
@@ -189,6 +243,12 @@ class TransitPlanner:
             line = p + np.linspace(0.0, 1.0, n)[:, None] * (q - p)
             if self._ok(line):
                 return np.vstack((p, 0.5 * (p + q), q))
+        # About the axis (never across it, the roll turning steadily): where the free
+        # configurations lie near the axis (the channel's end), or inside the clearance.
+        swept = about_axis(p, q, turn)
+        if swept is not None and np.all(self.turn_reach(swept) >= 0.0) and (
+                self.turn_free is None or np.all(np.asarray(self.turn_free(swept), dtype=bool))):
+            return swept
         rp, rq = math.hypot(p[0], p[1]), math.hypot(q[0], q[1])
         if min(rp, rq) < 0.5 * self.clearance:
             return None
