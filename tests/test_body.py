@@ -54,7 +54,7 @@ def test_samples_are_balls_inside_the_tube_and_the_end_samples(body):
     assert pts.shape == (9, k + body.end_points, 3)
     assert np.all(clearance[: k - 1] == body.radius)
     assert clearance[k - 1] == pytest.approx(body.radius + body.overshoot)
-    assert np.all(clearance[k:] > 0.0) and np.all(clearance[k:] < body.radius)
+    assert np.all(clearance[k:] > 0.0) and np.all(clearance[k:] <= body.radius + body.overshoot)
     # Balls spaced at most `spacing` apart, the last one a radius (along the arc) before the tip.
     gaps = np.linalg.norm(np.diff(pts[:, :k], axis=1), axis=2)
     assert gaps.max() <= body.spacing + 1e-12
@@ -122,15 +122,15 @@ def _excess(points, samples, clearance):
     return out
 
 
-@pytest.mark.parametrize("ring", [12, 16])
-def test_the_samples_cover_the_tube_end_densely(ring):
+@pytest.mark.parametrize("target", [0.3e-3, 0.45e-3])
+def test_the_samples_cover_the_tube_end_densely(target):
     """The end's cover (module doc), checked on a dense exact surface (0.1 mm) for cables
     over the range and mirrored bending: every point of the last radius of wall and of the
     end face lies within some sample's required clearance, so a bone that keeps every
     sample's clearance touches none of them; the wall behind to within the balls' sagitta.
     And the documented conservatism: no end ball reaches further than ``overshoot`` beyond
     the (straight) tube."""
-    body = BodyModel(SDMModel.default(), 3e-3, end_ring=ring)
+    body = BodyModel(SDMModel.default(), 3e-3, end_overshoot=target)
     r, k = body.radius, body.balls
     sagitta = r - math.sqrt(r * r - (body.spacing / 2) ** 2)
     cables = np.linspace(*body.sdm.cable_range, 6)
@@ -150,7 +150,19 @@ def test_the_samples_cover_the_tube_end_densely(ring):
     assert np.all(depth > 0.0)
     assert np.all(body.clearances[k:] - depth <= body.overshoot + 1e-12)
     assert body.clearances[k - 1] - r == pytest.approx(body.overshoot)
-    assert body.overshoot <= {12: 0.6e-3, 16: 0.52e-3}[ring]
+    assert body.overshoot == pytest.approx(target, abs=1e-12)
+    # The rings' clearances are their patches' needs (EndRing.need: the corners), the
+    # offsets the rings' points, and a smaller overshoot takes more samples.
+    start = 0
+    for ring in body.end_rings:
+        assert ring.clearance == pytest.approx(ring.need(r), abs=1e-15)
+        pts_ring = off[start:start + ring.points]
+        assert np.allclose(np.hypot(pts_ring[:, 0], pts_ring[:, 1]), ring.rho, atol=1e-15)
+        assert np.allclose(pts_ring[:, 2], -ring.depth) and np.all(body.clearances[k + start:][:ring.points]
+                                                                     == ring.clearance)
+        start += ring.points
+    assert start == body.end_points
+    assert body.end_points > BodyModel(SDMModel.default(), 3e-3, end_overshoot=target + 0.1e-3).end_points
 
 
 def test_a_random_voxel_bone_that_keeps_the_samples_clear_misses_the_end():
@@ -202,5 +214,5 @@ def test_bad_body_inputs():
         BodyModel(sdm, float("nan"))
     with pytest.raises(InputError, match="longer than its diameter"):
         BodyModel(sdm, 0.02)
-    with pytest.raises(InputError, match="end_ring"):
-        BodyModel(sdm, 3e-3, end_ring=4)
+    with pytest.raises(InputError, match="end_overshoot"):
+        BodyModel(sdm, 3e-3, end_overshoot=0.0)

@@ -29,11 +29,12 @@ for a solid bone and the controller's steps, which move the tube by far less tha
   sagitta ``R - sqrt(R^2 - (spacing/2)^2)`` (0.04 mm for a 3 mm tube at 1 mm). The last one
   (arc length ``L - R``) requires ``R + b`` instead of R (below).
 * **End samples** (:attr:`BodyModel.end_offsets`, fixed in the tip's frame: offsets along
-  ``n1`` (in the bending plane), ``n2`` (normal to it) and the tip's tangent ``t``): a ring
-  of ``end_ring`` points at radius ``rho0`` about the axis, ``d`` behind the end face, each
-  requiring ``c_ring``. Together with the last ball they cover the tube's last R of wall
-  and its end face exactly (no sagitta), on every arc up to the calibration's largest
-  curvature ``kappa`` (:attr:`BodyModel.kappa_max`, 1 % over the largest of 201 cables):
+  ``n1`` (in the bending plane), ``n2`` (normal to it) and the tip's tangent ``t``): rings
+  (:attr:`BodyModel.end_rings`, :class:`EndRing`), each of ``N`` points evenly spaced at
+  radius ``rho_k`` about the axis, ``d_k`` behind the end face, each requiring ``c_k``.
+  Together with the last ball they cover the tube's last R of wall and its end face exactly
+  (no sagitta), on every arc up to the calibration's largest curvature ``kappa``
+  (:attr:`BodyModel.kappa_max`, 1 % over the largest of 201 cables). **The proof**:
 
   - the last ball (centre ``B`` at ``L - R``, clearance ``c_L = R + b``) covers the wall at
     arc offsets ``|v| <= v_L = sqrt((c_L^2 - R^2) / (1 + kappa R))`` from it (the distance
@@ -41,23 +42,37 @@ for a solid bone and the controller's steps, which move the tube by far less tha
     (1 + kappa R) v^2``, ``r = 1/kappa``, ``r' <= r + R``), and the end face's disc of radius
     ``rho_a = sqrt(c_L^2 - R^2) - off`` (``B`` lies ``R sinc(kappa R) <= R`` behind the face,
     ``off = (1 - cos kappa R) / kappa`` off its axis);
-  - the ring covers the rest: the wall from the tip back to arc length ``U = R - v_L``
-    and the face's annulus ``rho_a <= rho <= R``. In the tip's frame that wall lies in the
-    straight cylinder's band ``-U (1 + kappa R) <= w <= 0`` to within ``delta = (1 - cos kappa
-    U)(1/kappa + R)`` radially; the ring's straight cover is checked at the patches' corners
-    (the distance from a ring point to the wall ``(R, psi, w)`` grows with ``|psi - psi_k|``
-    and is convex in ``w``; to the face ``(rho, psi, 0)`` convex in ``rho``), so
-    ``c_ring = max over those corners + delta``.
+  - the rings cover the rest: the face's annulus ``rho_a <= rho <= R`` (exact: the face is
+    flat in the tip's frame) and the wall from the tip back to arc length ``U = R - v_L``.
+    In the tip's frame a wall point at arc length ``v`` from the tip and angle ``psi`` is
+    ``(R cos psi + D, R sin psi, -t)`` with ``t = (r - R cos psi) sin(kappa v)`` in
+    ``[0, T]``, ``T = U (1 + kappa R)``, and ``|D| = (1 - cos kappa v)(r - R cos psi) <=
+    delta(v) = (1 - cos kappa v)(r + R)``: the straight wall's point at depth ``t`` is within
+    ``delta`` of it, and ``t >= (r - R) sin(kappa v)`` bounds ``v`` by the depth
+    (:func:`_delta`). Each ring covers patches: a face band ``[rho_lo, rho_hi]`` and/or a
+    straight wall band ``[t_lo, t_hi]`` over every angle. The distance from ring point
+    ``(rho_k, psi_k, -d_k)`` to the face point ``(rho, psi, 0)`` is ``sqrt(rho^2 + rho_k^2 -
+    2 rho rho_k cos(psi - psi_k) + d_k^2)``, to the wall point ``(R, psi, -t)`` ``sqrt(R^2 +
+    rho_k^2 - 2 R rho_k cos(psi - psi_k) + (d_k - t)^2)``: both grow with ``|psi - psi_k|``
+    (at most ``pi / N`` to the nearest point of the ring) and are convex in ``rho``, resp.
+    ``t``, so their largest over a patch is at its corners; ``c_k`` is that largest (the
+    wall's plus ``delta`` of ``t_hi``, :meth:`EndRing.need`). The bands of the rings cover
+    ``[rho_a, R]`` and ``[0, T]`` without gap (checked by :func:`end_cover`). So every
+    point of the tube's end lies within ``c_k`` of some sample ``k``: a state whose
+    samples all keep their clearances has no bone on the end's surface.
 
-  ``b``, ``rho0`` and ``d`` are chosen (:func:`end_cover`, a bisection on ``b`` over a grid
-  of ``rho0, d``) so that every end ball reaches at most ``b`` beyond the straight tube's
-  surface (``c - depth``): **the cover's conservatism** -- near the tip, the checks keep
-  bone up to ``b`` away from the tube. For the published 3 mm tube and the shipped
-  calibration (``kappa`` = 63.3 /m) with 12 ring points: ``b`` = 0.57 mm (see
-  ``BodyModel.overshoot``). A ball covers at most ``2 sqrt(2) b`` of the end's sharp rim, so
-  ``b`` falls at best as ``1/end_ring``: 16 points give 0.51 mm, 24 give 0.47 mm (0.50 mm
-  for 12 on a straight tube: the curvature allowance adds the rest).
-  Checked against a dense exact tube surface in ``tests/test_body.py``.
+  The design (:func:`end_cover`, greedy: a rim ring, face rings inwards, wall rings
+  backwards, each of the ring size and ``(rho_k, d_k)`` on a grid that covers the most per
+  point) gives every end sample ``c_k - depth_k <= b``, ``depth_k = min(R - rho_k, d_k)``:
+  no end ball reaches more than ``b`` beyond the straight tube, the **cover's
+  conservatism** -- near the tip, the checks keep bone up to ``b`` away from the tube, never
+  nearer. ``b`` is ``end_overshoot`` (:data:`END_OVERSHOOT` = 0.3 mm: 56 end samples in 4
+  rings for the published 3 mm tube and the shipped calibration, ``kappa`` = 63.3 /m;
+  0.45 mm: 29; 0.25 mm: 80). A ball that covers the sharp rim and reaches ``b`` beyond the
+  tube covers at most ``2 sqrt(2) b`` of it, so the samples grow as ``1/b``. (The former
+  single ring of 12 points left ``b`` = 0.57 mm, which cost collision-aware reach 4 points
+  against the dense sampler.) Checked against a dense exact tube surface in
+  ``tests/test_body.py``.
 
 The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
 fixture): each sample is rigid to the snake base for the six arm joints
@@ -73,6 +88,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -84,57 +100,212 @@ from .sdm import SDM, SNAKE_LENGTH
 if TYPE_CHECKING:  # pragma: no cover
     from .robot import CoupledRobot, RobotState
 
-__all__ = ["TIP_STEP", "BodyModel", "arc_points", "end_cover", "rigid_point_jacobians"]
+__all__ = ["END_OVERSHOOT", "TIP_STEP", "BodyModel", "EndRing", "arc_points", "end_cover",
+           "rigid_point_jacobians"]
 
 TIP_STEP = 1e-7
 """[m] Step of the central difference of the body samples in the tip (see the module doc)."""
-
-_B_TOLERANCE = 0.001
-"""The end cover's overshoot ``b`` is found to this fraction of the tube's radius."""
-
 
 def _sinc(x: np.ndarray) -> np.ndarray:
     """sin(x) / x (1 at 0)."""
     return np.sinc(np.asarray(x) / math.pi)
 
 
-@functools.lru_cache(maxsize=32)
-def end_cover(radius: float, kappa: float, ring: int) -> tuple[float, float, float, float]:
-    """The end samples' design (module doc): ``(b, rho0, d, c_ring)`` [m] for a tube of
-    ``radius`` on arcs of curvature up to ``kappa`` [1/m], ``ring`` points: the least
-    overshoot ``b`` (to 1e-3 of the radius) over a grid of ring radii ``rho0`` and depths
-    ``d`` behind the face, and the ring's clearance."""
-    big_r, k = float(radius), max(0.0, float(kappa))
-    cs = math.cos(math.pi / ring)
-    grid = np.linspace(0.0, big_r, 121)
-    rho0, d = np.meshgrid(grid, grid, indexing="ij")
-    depth = np.minimum(big_r - rho0, d)
+END_OVERSHOOT = 0.3e-3
+"""[m] The end cover's default overshoot ``b`` (module doc): near the tip the checks keep
+bone at most this far from the tube."""
+
+_RING_SIZES = (1, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48)  # points per ring the design tries
+_GRID = 241  # ring radii and depths tried, per axis over [0, R]
+_MAX_END_POINTS = 256
+_MAX_RINGS = 16
+
+
+@dataclass(frozen=True)
+class EndRing:
+    """One ring of end samples (module doc), in the tip's frame: ``points`` evenly spaced at
+    radius ``rho`` about the axis (the first at angle ``phase``), ``depth`` behind the end
+    face, each requiring ``clearance``. It covers the face's annulus ``face = (rho_lo,
+    rho_hi)`` and the straight wall's band ``wall = (t_lo, t_hi)`` of depths behind the face
+    (None: none of it), the wall with the curvature allowance ``delta``."""
+
+    points: int
+    rho: float
+    depth: float
+    clearance: float
+    face: tuple[float, float] | None
+    wall: tuple[float, float] | None
+    delta: float
+    phase: float = 0.0
+
+    def need(self, radius: float) -> float:
+        """The least clearance with which the ring covers its patches: the largest distance
+        from a ring point to its patch's corners (module doc), the wall's plus ``delta``."""
+        a, d, cs = self.rho, self.depth, math.cos(math.pi / self.points)
+        need = 0.0
+        for rho in self.face or ():
+            need = max(need, math.sqrt(max(0.0, rho * rho + a * a - 2.0 * rho * a * cs + d * d)))
+        for t in self.wall or ():
+            need = max(need, math.sqrt(max(0.0, radius * radius + a * a - 2.0 * radius * a * cs + (d - t) ** 2))
+                       + self.delta)
+        return need
+
+
+def _end_geometry(radius: float, kappa: float, b: float) -> tuple[float, float, float]:
+    """With the last ball's clearance ``R + b``: the straight wall's band ``T = U (1 + kappa R)``
+    the rings must cover, the face's disc ``rho_a`` the last ball covers, and ``U``."""
+    big_r, k = radius, kappa
+    c_last = big_r + b
+    v_last = math.sqrt((c_last * c_last - big_r * big_r) / (1.0 + k * big_r))
+    u_end = max(0.0, big_r - v_last)
     off = 0.5 * k * big_r * big_r * float(_sinc(np.array(0.5 * k * big_r))) ** 2  # (1 - cos kR) / k
+    rho_a = min(big_r, max(0.0, math.sqrt(c_last * c_last - big_r * big_r) - off))
+    return u_end * (1.0 + k * big_r), rho_a, u_end
 
-    def ring_for(b: float) -> tuple[float, float, float, float]:
-        c_last = big_r + b
-        v_last = math.sqrt((c_last * c_last - big_r * big_r) / (1.0 + k * big_r))
-        u_end = max(0.0, big_r - v_last)
-        band = u_end * (1.0 + k * big_r)
-        delta = (1.0 - math.cos(k * u_end)) * (1.0 / k + big_r) if k > 0.0 else 0.0
-        rho_a = min(big_r, max(0.0, math.sqrt(c_last * c_last - big_r * big_r) - off))
-        base = big_r * big_r + rho0 * rho0 - 2.0 * big_r * rho0 * cs
-        need = np.maximum(np.maximum(base + d * d, base + (band - d) ** 2),
-                          rho_a * rho_a + rho0 * rho0 - 2.0 * rho_a * rho0 * cs + d * d)
-        c = np.sqrt(need) + delta
-        over = c - depth
-        i = int(np.argmin(over))
-        return float(over.flat[i]), float(rho0.flat[i]), float(d.flat[i]), float(c.flat[i])
 
-    lo, hi = 0.0, big_r
-    while hi - lo > big_r * _B_TOLERANCE:
-        mid = 0.5 * (lo + hi)
-        if ring_for(mid)[0] <= mid:
-            hi = mid
-        else:
-            lo = mid
-    _, r0, dd, c = ring_for(hi)
-    return hi, r0, dd, c
+def _delta(radius: float, kappa: float, u_end: float, t_hi: float) -> float:
+    """The curvature allowance of a ring covering the straight wall's depths up to ``t_hi``:
+    the curved wall there lies at arc lengths ``v <= asin(t_hi kappa / (1 - kappa R)) / kappa``
+    (and ``<= U``) from the tip, off the straight cylinder by ``(1 - cos kappa v)(1 / kappa + R)``
+    at most (module doc)."""
+    k, big_r = kappa, radius
+    if k <= 0.0:
+        return 0.0
+    den = 1.0 - k * big_r
+    v = u_end if den <= 0.0 or t_hi * k >= den else min(u_end, math.asin(max(0.0, t_hi) * k / den) / k)
+    return (1.0 - math.cos(k * v)) * (1.0 / k + big_r)
+
+
+def _depth_of_delta(radius: float, kappa: float, u_end: float, delta: float) -> float:
+    """The largest straight depth ``t_hi`` whose allowance (:func:`_delta`) is at most ``delta``."""
+    k, big_r = kappa, radius
+    if delta >= _delta(radius, kappa, u_end, math.inf):
+        return math.inf
+    if k <= 0.0 or 1.0 - k * big_r <= 0.0:
+        return math.inf if k <= 0.0 else 0.0
+    x = 1.0 - delta / (1.0 / k + big_r)
+    if x <= -1.0:
+        return math.inf
+    return (1.0 - k * big_r) / k * math.sin(min(0.5 * math.pi, math.acos(x)))
+
+
+def _design(radius: float, kappa: float, b: float) -> tuple[EndRing, ...] | None:
+    """Rings that cover the face's annulus ``rho_a..R`` and the wall's band ``0..T`` with
+    every sample reaching at most ``b`` beyond the tube: a rim ring (the rim, the outer face
+    and the first wall band), then face rings inwards and wall rings backwards, each of the
+    size and the (rho, depth) of the grid that covers the most per point (greedy). None if it
+    takes more than _MAX_RINGS rings or _MAX_END_POINTS points."""
+    big_r = radius
+    band, rho_a, u_end = _end_geometry(radius, kappa, b)
+    g = np.linspace(0.0, big_r, _GRID)
+    a, d = np.meshgrid(g, g, indexing="ij")
+    c = np.minimum(big_r - a, d) + b  # a candidate's clearance: b beyond the tube
+
+    def face_reach(cs: float, rho_hi: float) -> np.ndarray:
+        """Per candidate, the face's lowest radius covered from rho_hi inwards (inf: none)."""
+        q = c * c - d * d - a * a * (1.0 - cs * cs)
+        s = np.sqrt(np.maximum(q, 0.0))
+        return np.where((q >= 0.0) & (a * cs + s >= rho_hi), a * cs - s, np.inf)
+
+    def wall_reach(cs: float, t_lo: float) -> np.ndarray:
+        """Per candidate, the wall's deepest depth covered from t_lo back (-inf: none): the
+        best over allowance levels ``delta`` of the band covered with that allowance, cut to
+        the depths whose own allowance is at most ``delta`` (so the ring's exact need,
+        EndRing.need, stays within b beyond the tube)."""
+        top = _delta(radius, kappa, u_end, band)
+        best = np.full(a.shape, -np.inf)
+        for dl in top * np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.0]):
+            q = (c - dl) ** 2 - (big_r * big_r + a * a - 2.0 * big_r * a * cs)
+            s = np.sqrt(np.maximum(q, 0.0))
+            hi = np.minimum(np.where((q >= 0.0) & (d - s <= t_lo), d + s, -np.inf),
+                            _depth_of_delta(radius, kappa, u_end, dl))
+            best = np.maximum(best, np.where(hi > t_lo, hi, -np.inf))
+        return best
+
+    def ring(n: int, i: tuple[int, ...], face: tuple[float, float] | None,
+             wall: tuple[float, float] | None) -> EndRing:
+        dl = _delta(radius, kappa, u_end, wall[1]) if wall is not None else 0.0
+        r = EndRing(n, float(a[i]), float(d[i]), 0.0, face, wall, dl, phase=math.pi / n * (len(rings) % 2))
+        return EndRing(r.points, r.rho, r.depth, r.need(big_r), face, wall, dl, r.phase)
+
+    rings: list[EndRing] = []
+    best: tuple[float, EndRing] | None = None
+    for n in _RING_SIZES:  # the rim ring
+        cs = math.cos(math.pi / n)
+        lo, hi = face_reach(cs, big_r), wall_reach(cs, 0.0)
+        score = np.where(np.isfinite(lo) & np.isfinite(hi),
+                         np.minimum(big_r - lo, big_r - rho_a) + np.minimum(hi, band), -np.inf)
+        i = np.unravel_index(int(np.argmax(score)), score.shape)
+        if score[i] > 0.0 and (best is None or score[i] / n > best[0]):
+            best = (float(score[i]) / n, ring(n, i, (max(0.0, float(lo[i])), big_r),
+                                              (0.0, min(band, float(hi[i])))))
+    if best is None:
+        return None
+    rings.append(best[1])
+    cur = best[1].face[0] if best[1].face else 0.0
+    while cur > rho_a:  # face rings inwards
+        best = None
+        for n in _RING_SIZES:
+            lo = face_reach(math.cos(math.pi / n), cur)
+            i = np.unravel_index(int(np.argmin(lo)), lo.shape)
+            gain = cur - max(float(lo[i]), rho_a)
+            if np.isfinite(lo[i]) and gain > 1e-6 * big_r and (best is None or gain / n > best[0]):
+                best = (gain / n, ring(n, i, (max(0.0, float(lo[i])), cur), None))
+        if best is None or len(rings) >= _MAX_RINGS:
+            return None
+        rings.append(best[1])
+        cur = best[1].face[0] if best[1].face else 0.0
+    cur = rings[0].wall[1] if rings[0].wall else 0.0
+    while cur < band:  # wall rings backwards
+        best = None
+        for n in _RING_SIZES:
+            hi = wall_reach(math.cos(math.pi / n), cur)
+            i = np.unravel_index(int(np.argmax(hi)), hi.shape)
+            gain = min(float(hi[i]), band) - cur
+            if np.isfinite(hi[i]) and gain > 1e-6 * big_r and (best is None or gain / n > best[0]):
+                best = (gain / n, ring(n, i, None, (cur, min(band, float(hi[i])))))
+        if best is None or len(rings) >= _MAX_RINGS:
+            return None
+        rings.append(best[1])
+        cur = best[1].wall[1] if best[1].wall else band
+    if sum(r.points for r in rings) > _MAX_END_POINTS:
+        return None
+    return tuple(rings)
+
+
+@functools.lru_cache(maxsize=32)
+def end_cover(radius: float, kappa: float, overshoot: float) -> tuple[float, tuple[EndRing, ...]]:
+    """The end samples' design (module doc) for a tube of ``radius`` [m] on arcs of curvature
+    up to ``kappa`` [1/m] with every end sample reaching at most ``overshoot`` [m] beyond the
+    tube: ``(b, rings)``, ``b`` the overshoot used (the given one, or 25 % larger steps of it
+    until a design of at most 256 points exists) and the rings. Each ring's clearance is its
+    patches' need (:meth:`EndRing.need`) and the patches cover the face's annulus ``rho_a..R``
+    and the wall's band ``0..T`` (checked here: the proof's premises)."""
+    big_r, k = float(radius), max(0.0, float(kappa))
+    b = min(max(float(overshoot), 1e-3 * big_r), big_r)
+    while True:
+        rings = _design(big_r, k, b)
+        if rings is not None or b >= big_r:
+            break
+        b = min(big_r, 1.25 * b)
+    if rings is None:
+        raise InputError(f"no end cover of the SDM body ({2e3 * big_r:g} mm wide, curvature up to "
+                         f"{k:.1f} /m) was found")
+    band, rho_a, _ = _end_geometry(big_r, k, b)
+    face = sorted(r.face for r in rings if r.face is not None)
+    wall = sorted(r.wall for r in rings if r.wall is not None)
+    reach_face, reach_wall = big_r, 0.0
+    for lo, hi in reversed(face):
+        if hi < reach_face - 1e-15:
+            raise AssertionError("end cover: a gap in the face")  # pragma: no cover
+        reach_face = min(reach_face, lo)
+    for lo, hi in wall:
+        if lo > reach_wall + 1e-15:
+            raise AssertionError("end cover: a gap in the wall")  # pragma: no cover
+        reach_wall = max(reach_wall, hi)
+    if reach_face > rho_a + 1e-15 or reach_wall < band - 1e-15:
+        raise AssertionError("end cover: the face or the wall is not covered")  # pragma: no cover
+    return b, rings
 
 
 def arc_points(tip_x: np.ndarray, tip_z: np.ndarray, fractions: np.ndarray) -> np.ndarray:
@@ -164,28 +335,28 @@ class BodyModel:
         radius: Radius of the SDM tube [m] (3 mm for the published device).
         nominal_length: The SDM's length [m], the reference of :meth:`length_error`.
         spacing: Largest spacing of the backbone balls [m].
-        end_ring: Points of the end samples' ring (module doc; >= 8).
+        end_overshoot: The end cover's overshoot ``b`` [m] (module doc): how far beyond the
+            tube its samples may keep bone; smaller takes more end samples.
 
     Attributes:
         balls: Number of backbone balls.
-        end_points: Number of end samples (``end_ring``).
+        end_points: Number of end samples.
+        end_rings: The end samples' rings (:class:`EndRing`, module doc).
         end_offsets: (end_points, 3) [m] the end samples' offsets along ``n1``, ``n2`` and the
-            tangent in the tip's frame.
+            tangent in the tip's frame, ring by ring.
         kappa_max: The largest curvature of the arc over the cable range [1/m].
-        overshoot: ``b`` [m], how far the end's clearance balls reach beyond the tube.
+        overshoot: ``b`` [m], how far the end's clearance balls reach beyond the tube (at
+            most ``end_overshoot``).
         clearances: (balls + end_points,) [m] each sample's required clearance.
     """
 
     def __init__(self, sdm: SDM, radius: float, *, nominal_length: float = SNAKE_LENGTH,
-                 spacing: float = 1e-3, end_ring: int = 12) -> None:
+                 spacing: float = 1e-3, end_overshoot: float = END_OVERSHOOT) -> None:
         self.sdm = sdm
         self.radius = finite_scalar(radius, "SDM radius", lo=0.0, lo_open=True, hi=0.05, unit="m")
         self.nominal_length = finite_scalar(nominal_length, "SDM length", lo=0.0, lo_open=True, hi=1.0,
                                             unit="m")
         self.spacing = finite_scalar(spacing, "body sample spacing", lo=0.0, lo_open=True, hi=0.01, unit="m")
-        if isinstance(end_ring, bool) or not isinstance(end_ring, int) or not 8 <= end_ring <= 64:
-            raise InputError(f"end_ring must be an integer in [8, 64], got {end_ring!r}")
-        self.end_points = end_ring
         lo, hi = sdm.cable_range
         cables = np.linspace(lo, hi, 201)
         lengths = self.lengths(cables)
@@ -201,12 +372,22 @@ class BodyModel:
         self.balls = int(math.ceil((float(lengths.max()) - self.radius) / self.spacing)) + 1
         # The fixed parts of one body's samples (local_samples, the control step's hot path).
         self._fractions = np.linspace(0.0, 1.0, self.balls)
-        b, rho0, depth, c_ring = end_cover(self.radius, self.kappa_max, end_ring)
-        self.overshoot = b
-        a = 2.0 * math.pi * np.arange(end_ring) / end_ring
-        self.end_offsets = np.column_stack([rho0 * np.cos(a), rho0 * np.sin(a), np.full(end_ring, -depth)])
-        self._clearance = np.concatenate([np.full(self.balls, self.radius), np.full(end_ring, c_ring)])
+        target = finite_scalar(end_overshoot, "end_overshoot", lo=0.0, lo_open=True, hi=self.radius, unit="m")
+        b, rings = end_cover(self.radius, self.kappa_max, target)
+        self.end_rings = rings
+        offsets, need = [], []
+        for ring in rings:
+            a = ring.phase + 2.0 * math.pi * np.arange(ring.points) / ring.points
+            offsets.append(np.column_stack([ring.rho * np.cos(a), ring.rho * np.sin(a),
+                                            np.full(ring.points, -ring.depth)]))
+            need.append(np.full(ring.points, ring.clearance))
+        self.end_offsets = np.vstack(offsets)
+        self.end_points = len(self.end_offsets)
+        self._clearance = np.concatenate([np.full(self.balls, self.radius), *need])
         self._clearance[self.balls - 1] = self.radius + b  # the last ball (module doc)
+        depth = np.minimum(self.radius - np.hypot(self.end_offsets[:, 0], self.end_offsets[:, 1]),
+                           -self.end_offsets[:, 2])
+        self.overshoot = max(b, float(np.max(self._clearance[self.balls:] - depth)))
         self.clearances = self._clearance
         for arr in (self._fractions, self.end_offsets, self._clearance):
             arr.setflags(write=False)
