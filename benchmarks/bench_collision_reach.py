@@ -11,7 +11,8 @@ Run: ``python benchmarks/bench_collision_reach.py`` (``--quick``: timing only).
 2. Accuracy: tips near two overlapping balls (15 and 8 mm), at random: the library's
    verdict (some (cable, gamma) configuration is free) against tests/dense_collision.py,
    whose tube surface points are tested for membership in F (no distance field, the full
-   roll circle, cables over the whole range).
+   roll circle, cables over the whole range); and on a second lesion (balls of 14 and 9 mm
+   elsewhere) and seed, which the body's end cover was not tuned on.
 """
 
 from __future__ import annotations
@@ -75,21 +76,31 @@ def timing() -> None:
         print(f"  collision-free: {fr}")
 
 
+ACCURACY_CASES = (
+    ("two balls (15, 8 mm), seed 11", [((0, 0, 62), 15), ((9, 9, 70), 8)], 11),
+    ("two other balls (14, 9 mm), seed 23", [((0, 0, 60), 14), ((-8, 6, 72), 9)], 23),
+)
+
+
 def accuracy(n: int) -> None:
     sc = load_scenario().with_overrides(collision={"enabled": True})
-    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 15), ((9, 9, 70), 8)], 0.5e-3)
-    fs, sdm, limits, settings, q = dense_check_tips(sc, lesion, n, seed=11)
-    for rigid in (False, True):
-        t0 = time.perf_counter()
-        mine = CollisionSearch(fs, BodyModel(sdm, settings.sdm_radius), limits, rigid=rigid).free_tips(q)
-        t1 = time.perf_counter()
-        dense = DenseCollisionCheck(sdm, limits, settings, fs, rigid=rigid)
-        theirs = np.array([dense.tip_free(p) for p in q])
-        t2 = time.perf_counter()
-        print(f"{'rigid' if rigid else 'SDM'}: {len(q)} tips, library {mine.mean() * 100:.1f} % free "
-              f"({t1 - t0:.1f} s), dense {theirs.mean() * 100:.1f} % ({t2 - t1:.1f} s): difference "
-              f"{abs(mine.mean() - theirs.mean()) * 100:.1f} pp, "
-              f"{np.count_nonzero(mine != theirs)} tips differ")
+    for name, balls, seed in ACCURACY_CASES:
+        lesion = ball_lesion(sc.hole(), balls, 0.5e-3)
+        fs, sdm, limits, settings, q = dense_check_tips(sc, lesion, n, seed=seed)
+        print(f"{name}:")
+        for rigid in (False, True):
+            t0 = time.perf_counter()
+            body = BodyModel(sdm, settings.sdm_radius)
+            mine = CollisionSearch(fs, body, limits, rigid=rigid).free_tips(q)
+            t1 = time.perf_counter()
+            dense = DenseCollisionCheck(sdm, limits, settings, fs, rigid=rigid)
+            theirs = np.array([dense.tip_free(p) for p in q])
+            t2 = time.perf_counter()
+            print(f"  {'rigid' if rigid else 'SDM'}: {len(q)} tips, library {mine.mean() * 100:.1f} % free "
+                  f"({t1 - t0:.1f} s), dense {theirs.mean() * 100:.1f} % ({t2 - t1:.1f} s): difference "
+                  f"{(mine.mean() - theirs.mean()) * 100:+.1f} pp, {np.count_nonzero(mine != theirs)} tips "
+                  f"differ ({np.count_nonzero(theirs & ~mine)} free by the dense sampler only; body: "
+                  f"{body.end_points} end samples, overshoot {body.overshoot * 1e3:.2f} mm)")
 
 
 def main() -> None:

@@ -191,10 +191,13 @@ def test_collision_free_search_against_a_dense_sampler(scenario):
         dense = DenseCollisionCheck(sdm, limits, settings, fs, rigid=rigid)
         theirs = np.array([dense.tip_free(p) for p in q])
         assert 0.15 < theirs.mean() < 0.85 or rigid  # a test with both verdicts
-        # The fraction within 2 percentage points (one tip of 60); single tips on the free
-        # set's boundary may differ (the dense sampler's surface points against the balls).
+        # The fraction within 2 percentage points (issue 17; measured with the 0.3 mm end
+        # cover: 1.7 points, one tip of 60, and 0.5 points on 400 tips); single tips on the
+        # free set's boundary may differ (the dense sampler's surface points in the voxels
+        # against the balls in the distance field): 3 of 60 and 12 of 400 measured, so at
+        # most 7 %.
         assert abs(mine.mean() - theirs.mean()) <= 0.02, (rigid, mine.mean(), theirs.mean())
-        assert np.count_nonzero(mine != theirs) <= 0.1 * n, (rigid, mine.mean(), theirs.mean())
+        assert np.count_nonzero(mine != theirs) <= 0.07 * n, (rigid, mine.mean(), theirs.mean())
 
 
 @needs_compiled

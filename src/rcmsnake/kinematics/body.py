@@ -146,8 +146,8 @@ class EndRing:
         for rho in self.face or ():
             need = max(need, math.sqrt(max(0.0, rho * rho + a * a - 2.0 * rho * a * cs + d * d)))
         for t in self.wall or ():
-            need = max(need, math.sqrt(max(0.0, radius * radius + a * a - 2.0 * radius * a * cs + (d - t) ** 2))
-                       + self.delta)
+            wall = radius * radius + a * a - 2.0 * radius * a * cs + (d - t) ** 2
+            need = max(need, math.sqrt(max(0.0, wall)) + self.delta)
         return need
 
 
@@ -222,7 +222,7 @@ def _design(radius: float, kappa: float, b: float) -> tuple[EndRing, ...] | None
             best = np.maximum(best, np.where(hi > t_lo, hi, -np.inf))
         return best
 
-    def ring(n: int, i: tuple[int, ...], face: tuple[float, float] | None,
+    def ring(n: int, i: tuple[np.intp, ...], face: tuple[float, float] | None,
              wall: tuple[float, float] | None) -> EndRing:
         dl = _delta(radius, kappa, u_end, wall[1]) if wall is not None else 0.0
         r = EndRing(n, float(a[i]), float(d[i]), 0.0, face, wall, dl, phase=math.pi / n * (len(rings) % 2))
