@@ -459,3 +459,48 @@ def test_a_states_export_is_its_quantities(run):
     tool = _ToolKernel(*fixture._tool.__reduce__()[1])
     tool._reduce(st)
     assert np.array_equal(tool.S, out)
+
+
+def test_bounded_far_samples_keep_the_margin_and_the_rows_exact(run):
+    """Samples far from the wall are bounded from their last exact distance (module doc,
+    "Samples far from the wall"): along a random walk of states near the run's, the margin
+    is the exact least clearance of every sample, the rows are those of a fixture that
+    evaluates every distance, and the bound was used; the Lipschitz constant holds on
+    random pairs of points beyond the cup's face."""
+    from rcmsnake.control.fixtures.freespace import field_lipschitz
+
+    real = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    robot, ctx = real.robot, run.controller._ctx
+    fixture = FreeSpaceFixture(real.field, robot, real.body, shaft_radius=real.shaft_radius)
+    exact = FreeSpaceFixture(real.field, robot, real.body, shaft_radius=real.shaft_radius)
+    exact._tool.exact_all = 1
+    rng = np.random.default_rng(11)
+    q = run.plant.read()
+    for _ in range(40):
+        q = q + rng.normal(scale=[3e-4] * 6 + [0.0])
+        q[6] = float(np.clip(q[6] + rng.normal(scale=2e-4), *robot.sdm.cable_range))
+        state = robot.state(q, measured=True)
+        m = fixture.margin(state)
+        assert m == pytest.approx(float(fixture.samples(state).clearance.min()), abs=1e-15)
+        assert m == pytest.approx(independent_clearance(fixture, q), abs=1e-12)
+        a, b = fixture.constraint(state, ctx), exact.constraint(robot.state(q, measured=True), ctx)
+        assert a.G.shape == b.G.shape
+        assert np.allclose(a.G, b.G, rtol=0.0, atol=1e-12) and np.allclose(a.h, b.h, rtol=0.0, atol=1e-15)
+    assert fixture._tool.bounded > 0 and exact._tool.bounded == 0
+    # The constant: |d(p) - d(p')| <= lip |p - p'| for points beyond the face, in the grid.
+    field = real.field
+    lip = field_lipschitz(field.space.field, field.space.cell)
+    assert lip == pytest.approx(field._kernel.lip) and lip >= 1.0
+    p = field.hole.to_world(rng.uniform([-0.012, -0.012, 0.01], [0.012, 0.012, 0.09], (4000, 3)))
+    p2 = p + rng.normal(scale=3e-4, size=p.shape)
+    m, shape = field.space._to_index, np.array(field.space.field.shape)
+
+    def region(points):  # beyond the cup's face and in the field's grid (index in [-1, n))
+        h = field.to_hole(points)
+        idx = h @ m[:3, :3].T + m[:3, 3]
+        return (h[:, 2] > field.half) & np.all((idx >= -1.0) & (idx < shape), axis=1)
+
+    inside = region(p) & region(p2)
+    assert inside.mean() > 0.5
+    ratio = np.abs(field.distance(p) - field.distance(p2))[inside] / np.linalg.norm(p - p2, axis=1)[inside]
+    assert ratio.max() <= lip
