@@ -119,6 +119,7 @@ _RING_SIZES = (1, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48)  # points per ring the d
 _GRID = 241  # ring radii and depths tried, per axis over [0, R]
 _MAX_END_POINTS = 256
 _MAX_RINGS = 16
+_LEAST_OVERSHOOT = 0.001  # of the radius: the smallest overshoot designed for
 
 
 @dataclass(frozen=True)
@@ -282,7 +283,7 @@ def end_cover(radius: float, kappa: float, overshoot: float) -> tuple[float, tup
     patches' need (:meth:`EndRing.need`) and the patches cover the face's annulus ``rho_a..R``
     and the wall's band ``0..T`` (checked here: the proof's premises)."""
     big_r, k = float(radius), max(0.0, float(kappa))
-    b = min(max(float(overshoot), 1e-3 * big_r), big_r)
+    b = min(max(float(overshoot), _LEAST_OVERSHOOT * big_r), big_r)
     while True:
         rings = _design(big_r, k, b)
         if rings is not None or b >= big_r:
