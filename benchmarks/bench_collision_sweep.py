@@ -71,7 +71,7 @@ def main() -> int:
     if not args.no_example:
         lesions.append(("example", lambda: load_lesion(EXAMPLE, hole=sc.hole(), voxel=0.5e-3, margin=margin)))
     for name in names:
-        lesions.append((name, lambda n=name: class_lesion(n, sc.hole(), seed=args.seed, scale=SCALES[n],
+        lesions.append((name, lambda n=name: class_lesion(n, sc.hole(), seed=args.seed, scale=SCALES.get(n, 1.0),
                                                           voxel_mm=0.5)))
     if args.reach_only:
         print("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
