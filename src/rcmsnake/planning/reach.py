@@ -29,8 +29,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .collision_reach import CollisionReach
     from .sweep_field import LesionField
 
-__all__ = ["HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "reach", "reach_summary",
-           "straight_cable"]
+__all__ = ["HoleReach", "ReachLimits", "ReachReport", "TipWorkspace", "controller_limits", "reach",
+           "reach_summary", "straight_cable"]
 
 _ML = 1e6  # [mL per m^3]
 
@@ -50,8 +50,11 @@ class HoleReach:
         rigid_reachable: The same for a rigid tool (the SDM held straight).
         workspace_volume: Volume of the reachable tip set [m^3].
         cuttable: The voxel can be cut while the cutter cuts at most the over-cut tolerance
-            outside the lesion: within the cutter radius of a reachable tip position at
-            least ``radius - tolerance`` inside the lesion (a subset of ``reachable``).
+            outside the lesion and the controller keeps its safety margins to the limits:
+            within the cutter radius of a tip position at least ``radius - tolerance``
+            inside the lesion that the tip reaches with the shaft cone and the insertion
+            window narrowed by the controller's own margins (:func:`controller_limits`; a
+            subset of ``reachable``, which is the exact tip set's).
     """
 
     index: int
@@ -100,6 +103,26 @@ class HoleReach:
             "arm_reachable": self.arm_reachable,
             "arm_message": self.arm_message,
         }
+
+
+def controller_limits(scenario: Scenario) -> ReachLimits:
+    """The scenario's reach limits narrowed by the safety margins its controller keeps: the
+    shaft-cone fixture's linearised row stays ``safety_margin`` (0.1 deg) inside the cone and
+    the insertion fixture's rows 0.1 mm inside the window, so the true tip never settles in
+    the band between (only a step's linearisation error, microns, enters it); the cable box
+    is exact. The cuttable set is measured on these limits: what this controller can cut."""
+    from ..control.fixtures.cone import ShaftConeFixture
+    from ..control.fixtures.insertion import InsertionLimits
+
+    lim = ReachLimits.from_scenario(scenario)
+    cone = ins = 0.0
+    for f in scenario.fixtures(scenario.robot(), scenario.hole()):
+        if isinstance(f, ShaftConeFixture):
+            cone = max(cone, float(f.safety_margin))
+        elif isinstance(f, InsertionLimits):
+            ins = max(ins, float(f.safety_margin))
+    return ReachLimits(lim.min_depth + ins, lim.max_depth - ins, max(lim.cone - cone, 0.0),
+                       lim.cable_lo, lim.cable_hi)
 
 
 def _reaches_through(ws: TipWorkspace, hole: HoleFrame) -> Callable[[np.ndarray], np.ndarray]:
@@ -196,6 +219,8 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
     reporter.phase("reach", f"of {lesion.voxel_count} voxels through {len(holes)} hole(s)")
     ws = workspace or TipWorkspace.from_scenario(scenario)
     rigid = rigid_workspace or TipWorkspace.from_scenario(scenario, rigid=True)
+    # The cuttable set's tip set: the controller's margins to the cone and the insertion.
+    ws_cut = TipWorkspace(scenario.sdm(), controller_limits(scenario))
     points = lesion.points()
     tolerance = scenario.settings.lesion.overcut_tolerance
     from .sweep_field import LesionField, cuttable_voxels
@@ -221,8 +246,9 @@ def reach(scenario: Scenario, lesion: Lesion, *, cutter_radius: float | None = N
             message = f"hole {index}: {err}"
         local = hole.to_hole(points)
         within = ws.within(local, cutter_radius)
-        cuttable = within & cuttable_voxels(lesion_field, _reaches_through(ws, hole),
-                                            cutter_radius, min(tolerance, 0.999 * cutter_radius))[inside]
+        cuttable = ws_cut.within(local, cutter_radius) & cuttable_voxels(
+            lesion_field, _reaches_through(ws_cut, hole), cutter_radius,
+            min(tolerance, 0.999 * cutter_radius))[inside]
         results.append(HoleReach(
             index=index, hole=hole, radius=radius, arm_reachable=message is None, arm_message=message,
             tip_reachable=ws.contains(local), reachable=within,

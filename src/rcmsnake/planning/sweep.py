@@ -93,6 +93,10 @@ __all__ = [
 SPACING_FACTOR = 0.95
 """Derived lane spacing = ``SPACING_FACTOR * sqrt(3) * cutter radius``."""
 PLAN_MARGIN = 5e-5  # [m] the admissible set keeps this inside the over-cut bound
+# [m] Along the reach boundary the cutter cuts a full radius beyond its centres, so the
+# contours there are kept close enough that the scallop between two of them is at most this
+# deep (a fifth of a 0.5 mm voxel): ``2 sqrt(r^2 - (r - d)^2)`` apart (1.25 mm for r = 2 mm).
+REACH_SCALLOP = 1e-4
 
 
 def derived_spacing(cutter_radius: float) -> float:
@@ -393,6 +397,9 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
     sampler = _LayerSampler(g, centres_hole[:, :2].min(axis=0) - pad,
                             centres_hole[:, :2].max(axis=0) + pad, grid_step)
     skin = 2.2 * math.sqrt(r * r - (r - tol) ** 2)
+    # Boundary-following contour levels along the reach boundary (sweep_lattice); not in a
+    # collision-aware sweep, whose reach margin holds the body's clearance too.
+    reach_gap = 2.0 * math.sqrt(r * r - (r - min(REACH_SCALLOP, r)) ** 2)
     far = bone.far(voxel) if bone is not None else None  # bone bounds the set inside the lesion
     wanted = _Wanted(field_, hole, todo, r) if todo is not None else None
     layered: list[tuple[int, list[list[_Piece]]]] = []
@@ -404,7 +411,8 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
         if wanted is not None and not wanted.near_component(parts, label):
             info[label]["reason"] = "nothing of it is left to remove"
             continue
-        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin, far=far)
+        layers = component_layers(sampler, parts, label, hole, a=a, clearance=clearance, skin=skin, far=far,
+                                  reach_gap=reach_gap if bone is None else None)
         if not layers and bone is not None:  # a free island too small for a lane: one dab
             layers = bone.dab(g, parts, label)
         if wanted is not None:

@@ -254,21 +254,70 @@ def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.nd
 def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray], radius: float,
                     tolerance: float) -> np.ndarray:
     """The lesion voxels a cutter sphere of ``radius`` can cut while never cutting more than
-    ``tolerance`` outside the lesion: within ``radius`` of a voxel centre that is at least
-    ``radius - tolerance`` inside the lesion and that the tip can reach (``reachable``:
-    world points (N, 3) -> bool (N,)). Grid shape, bool."""
-    from scipy.ndimage import distance_transform_edt
+    ``tolerance`` outside the lesion: within ``radius`` of a cutter centre at least ``radius -
+    tolerance`` inside the lesion that the tip can reach (``reachable``: world points (N, 3)
+    -> bool (N,)). Grid shape, bool.
 
-    adm = field.sdf >= radius - tolerance
+    The centres are the voxel centres, and, where the reach boundary crosses that set,
+    points a quarter voxel apart in the voxels beside it: the set reaches up to a voxel past
+    its last voxel centre there, and the cutter a full radius beyond it (the voxel centres
+    alone count a lesion lying along the reach boundary 3-5 % low, below what a plan cuts)."""
+    from scipy.ndimage import binary_dilation, distance_transform_edt
+    from scipy.spatial import cKDTree
+
+    bound = radius - tolerance
+    lesion_ok = field.sdf >= bound
+    adm = lesion_ok.copy()
     if adm.any():
         idx = np.argwhere(adm)
         ok = np.asarray(reachable(field.centres(adm)), dtype=bool)
         adm[tuple(idx[~ok].T)] = False
-    if not adm.any():
+    fine = _reach_edge_centres(field, reachable, lesion_ok, adm, bound)
+    if not adm.any() and fine.shape[0] == 0:
         return np.zeros(field.mask.shape, dtype=bool)
-    dist, nearest = distance_transform_edt(~adm, sampling=field.spacing, return_indices=True)
-    # An admissible centre c with sdf(c) = radius - tolerance + e has every point within e
-    # of it admissible too (the signed distance is 1-Lipschitz): the set reaches about e
-    # beyond the voxel centres (up to a voxel), which the voxel centres alone would miss.
-    excess = np.clip(field.sdf - (radius - tolerance), 0.0, float(field.spacing.min()))
-    return field.mask & (dist <= radius + excess[tuple(nearest)] + 1e-12)
+    out = np.zeros(field.mask.shape, dtype=bool)
+    if adm.any():
+        dist, nearest = distance_transform_edt(~adm, sampling=field.spacing, return_indices=True)
+        # An admissible centre c with sdf(c) = radius - tolerance + e has every point within e
+        # of it admissible too (the signed distance is 1-Lipschitz): the set reaches about e
+        # beyond the voxel centres (up to a voxel), which the voxel centres alone would miss.
+        # Not next to a centre the reach refuses: there the reach may bound that ball (the
+        # sub-grid below stands for it).
+        excess = np.clip(field.sdf - bound, 0.0, float(field.spacing.min()))
+        beyond = lesion_ok & ~adm
+        if beyond.any():
+            excess[binary_dilation(beyond, np.ones((3, 3, 3), dtype=bool))] = 0.0
+        out = field.mask & (dist <= radius + excess[tuple(nearest)] + 1e-12)
+    if fine.shape[0]:
+        rest = field.mask & ~out
+        if rest.any():
+            d = cKDTree(fine).query(field.centres(rest), distance_upper_bound=radius + 1e-12)[0]
+            out[tuple(np.argwhere(rest)[np.isfinite(d)].T)] = True
+    return out
+
+
+def _reach_edge_centres(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray],
+                        lesion_ok: np.ndarray, adm: np.ndarray, bound: float) -> np.ndarray:
+    """Admissible cutter centres (world, (N, 3)) on a sub-grid a quarter of the smallest voxel
+    edge apart, in the voxels next to both an admissible centre and a centre the lesion
+    admits but the reach does not (where the reach boundary crosses the set)."""
+    from scipy.ndimage import binary_dilation
+
+    beyond = lesion_ok & ~adm
+    if not beyond.any() or not adm.any():
+        return np.zeros((0, 3))
+    cube = np.ones((3, 3, 3), dtype=bool)
+    h = float(field.spacing.max())
+    edge = binary_dilation(adm, cube) & binary_dilation(beyond, cube) & (field.sdf >= bound - h)
+    if not edge.any():
+        return np.zeros((0, 3))
+    step = 0.25 * float(field.spacing.min())
+    k = np.maximum(2, np.ceil(field.spacing / step - 1e-9)).astype(int)
+    axes = [((np.arange(n) + 0.5) / n - 0.5) for n in k]
+    sub = np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T  # in voxel units
+    offsets = (sub @ field.affine[:3, :3].T)  # to world offsets
+    pts = (field.centres(edge)[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+    pts = pts[field.distance(pts) >= bound]
+    if pts.shape[0] == 0:
+        return pts
+    return pts[np.asarray(reachable(pts), dtype=bool)]

@@ -217,15 +217,25 @@ class _ComponentSampler:
 
 
 def component_layers(base: _LayerSampler, parts: Components, label: int, hole: HoleFrame, *, a: float,
-                     clearance: float, skin: float, far: float | None = None) -> list[list[_Piece]]:
+                     clearance: float, skin: float, far: float | None = None,
+                     reach_gap: float | None = None) -> list[list[_Piece]]:
     """The layers of one component, shallow to deep, each a list of pieces (rings about
     the hole axis and contours). Layers ``a sqrt(3) / 2`` apart from the component's
     shallowest to its deepest depth; between two levels with no contour at all (a
     component thinner than the spacing, or a gap) a full layer is added; where
     neighbouring contours lie farther apart than ``skin`` allows, contour levels; where the
     level between bulges out beyond ``far`` (default half the largest gap) of both, its far
-    parts."""
+    parts.
+
+    ``reach_gap``: the largest gap along the stretches of contour where the reach, not the
+    lesion, bounds the set (default ``skin``). Beyond the lesion's skin the cutter may cut
+    only the tolerance, so contours there may lie ``skin`` apart; beyond the reach boundary
+    it cuts a full radius, and contours ``s`` apart leave a scallop ``r - sqrt(r^2 - s^2 / 4)``
+    deep between them (0.6 mm at the skin's 2.9 mm). So those stretches get contour levels
+    of their own, ``reach_gap`` apart (only their far parts are kept): boundary-following
+    passes along the reach boundary."""
     sampler = _ComponentSampler(base, parts, label)
+    reach_gap = skin if reach_gap is None else min(reach_gap, skin)
     vox = parts.voxels_hole(label, hole)
     h = float(parts.field.spacing.max())
     lateral = float(np.max(np.hypot(vox[:, 0], vox[:, 1]))) + a
@@ -240,6 +250,13 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
         offset = 0.25 if k % 2 == 0 else 0.75
         pieces[float(z)] = _rings(sampler, float(z), a, offset, lateral) + contours[float(z)]
     gap_max = max(1.02 * b, skin)
+    bounded: dict[float, list[np.ndarray]] = {}  # per contour piece: its points the reach bounds
+
+    def by_reach(z: float) -> list[np.ndarray]:
+        if z not in bounded:
+            bounded[z] = [_reach_bounded(base.g, p.points) for p in contours[z]]
+        return bounded[z]
+
     todo = list(zip(layers[:-1], layers[1:]))
     while todo:
         z0, z1 = (float(z) for z in todo.pop())
@@ -247,20 +264,25 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
             continue
         empty = not contours[z0] and not contours[z1]
         wide = empty or _gap(contours[z0], contours[z1]) > gap_max
+        wide_reach = not wide and reach_gap < gap_max and _gap(
+            contours[z0], contours[z1], (by_reach(z0), by_reach(z1))) > reach_gap
         zm = 0.5 * (z0 + z1)
         # Also where the contours of the two levels are close but the one between bulges
         # out (a small body between its caps): its far parts are swept.
-        if not wide and z1 - z0 < 2.5e-4:
+        if not wide and not wide_reach and z1 - z0 < 2.5e-4:
             continue
         contours[zm] = _contours(sampler, zm, clearance)
         if empty:  # a component thinner than the spacing here: a full layer
             pieces[zm] = _rings(sampler, zm, a, 0.5, lateral) + contours[zm]
         elif contours[z0] and contours[z1]:
-            pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]),
-                                    0.5 * gap_max if far is None else far)
+            apart = 0.5 * gap_max if far is None else far
+            limits = None
+            if reach_gap < gap_max:  # the reach-bounded points are far at half reach_gap
+                limits = [np.where(m, min(apart, 0.5 * reach_gap), apart) for m in by_reach(zm)]
+            pieces[zm] = _far_parts(contours[zm], (contours[z0], contours[z1]), apart, limits)
         else:  # towards a cap: nothing beyond covers its skin
             pieces[zm] = contours[zm]
-        if not wide and not pieces[zm]:
+        if not wide and not wide_reach and not pieces[zm]:
             del pieces[zm]
             continue
         if contours[zm] or not empty:
@@ -328,17 +350,19 @@ def _contours(sampler: _ComponentSampler, z: float, clearance: float) -> list[_P
 
 
 def _far_parts(pieces: list[_Piece], sides: tuple[list[_Piece], list[_Piece]],
-               distance: float) -> list[_Piece]:
-    """The runs of the pieces' points farther than ``distance`` from the contours of at
-    least one side (the points near both sides' contours add nothing to the skin)."""
+               distance: float, limits: list[np.ndarray] | None = None) -> list[_Piece]:
+    """The runs of the pieces' points farther than ``distance`` (or, per point, ``limits``:
+    one array per piece) from the contours of at least one side (the points near both
+    sides' contours add nothing to the skin)."""
     from scipy.spatial import cKDTree
 
     trees = [cKDTree(np.vstack([p.points for p in side])) for side in sides if side]
     out = []
-    for piece in pieces:
+    for k, piece in enumerate(pieces):
         far = np.zeros(piece.points.shape[0], dtype=bool)
+        limit = distance if limits is None else limits[k]
         for tree in trees:
-            far |= tree.query(piece.points)[0] > distance
+            far |= tree.query(piece.points)[0] > limit
         if len(trees) < 2 or far.all():
             out.append(piece)
             continue
@@ -356,9 +380,11 @@ def _import_contourpy():
     return contourpy
 
 
-def _gap(lower: list[_Piece], upper: list[_Piece]) -> float:
+def _gap(lower: list[_Piece], upper: list[_Piece],
+         only: tuple[list[np.ndarray], list[np.ndarray]] | None = None) -> float:
     """The largest distance from a contour point of one level to the other level's
-    contours (both ways) [m]; inf when only one level has any."""
+    contours (both ways) [m]; inf when only one level has any. ``only``: per level, one
+    bool array per piece: measure from those points only (to all of the other level's)."""
     from scipy.spatial import cKDTree
 
     a = [p.points for p in lower if p.kind == KIND_CONTOUR]
@@ -368,7 +394,24 @@ def _gap(lower: list[_Piece], upper: list[_Piece]) -> float:
     if not a or not b:
         return math.inf
     pa, pb = np.vstack(a), np.vstack(b)
-    return float(max(cKDTree(pb).query(pa)[0].max(), cKDTree(pa).query(pb)[0].max()))
+    if only is None:
+        return float(max(cKDTree(pb).query(pa)[0].max(), cKDTree(pa).query(pb)[0].max()))
+    sel = [np.concatenate([m for p, m in zip(level, masks) if p.kind == KIND_CONTOUR])
+           for level, masks in zip((lower, upper), only)]
+    gap = 0.0
+    for src, dst, m in ((pa, pb, sel[0]), (pb, pa, sel[1])):
+        if m.any():
+            gap = max(gap, float(cKDTree(dst).query(src[m])[0].max()))
+    return gap
+
+
+def _reach_bounded(g: Admissible, points: np.ndarray) -> np.ndarray:
+    """Bool per point (hole frame) on the admissible set's boundary: the reach, not the
+    lesion's over-cut bound, is the nearer limit there (beyond it the cutter may cut a
+    full radius of lesion, not the tolerance)."""
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    return np.asarray(g.reach(points) < g.lesion_margin(points))
 
 
 def _bilinear(values: np.ndarray, xs: np.ndarray, ys: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -38,8 +38,12 @@ __all__ = ["Margins", "ThroughHoleModel"]
 
 @dataclass(frozen=True)
 class Margins:
-    """How far inside each limit a plan keeps (the controller's own linearisation margins
-    are 0.1 mm and 0.1 deg; these leave room for one tick's tracking on top).
+    """How far inside each limit a plan keeps: the controller's own margins (its cone row
+    keeps 0.1 deg, its insertion rows 0.1 mm, inside the limits; the cable box none) plus a
+    tracking allowance, so the reference never sits on a row the controller holds: 0.02 deg
+    of shaft angle (22 um of tip at 64 mm; the sweeps' tip error is p95 <= 0.01 mm and
+    smaller still along the reach boundary, where the tip moves slowly across it), 0.05 mm
+    of insertion and of cable.
 
     Attributes:
         insertion: Insertion window margin [m].
@@ -48,7 +52,7 @@ class Margins:
     """
 
     insertion: float = 1.5e-4
-    cone: float = math.radians(0.15)
+    cone: float = math.radians(0.12)
     cable: float = 5e-5
 
 
