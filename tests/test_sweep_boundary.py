@@ -49,18 +49,20 @@ def test_ct_voxels_keep_the_overcut_tolerance():
 
 
 @pytest.mark.parametrize("seed", [1, 4])
-def test_a_lesion_straddling_the_reach_boundary_is_cut_up_to_the_plans_margins(seed):
+def test_a_lesion_straddling_the_reach_boundary_is_cut_up_to_the_controllers_margins(seed):
+    """Issue 16's target (achieved / cuttable >= 0.97) on a sphere across the tip set's
+    lateral boundary: the boundary-following contour levels cut the band beyond the reach
+    boundary, and the cuttable set (the controller's margins, a sub-voxel grid where the
+    reach boundary crosses the admissible set) holds what the plan cuts."""
     lesion = class_lesion("partly-out", HOLE, seed=seed, scale=0.7, voxel_mm=0.5)
     rep = reach(SCENARIO, lesion).holes[0]
     assert 0.1 < rep.cuttable_fraction < 0.9  # it straddles the boundary
+    assert np.all(rep.cuttable <= rep.reachable)
     res = run_sweep(SCENARIO, lesion, hole=0, speed=0.04)
     c = res.coverage
-    cuttable = c["cuttable_fraction"] * c["lesion_volume_ml"]
-    # Issue 16's target is 0.97; measured 0.961 (seed 1) and 0.958 (seed 4), with 2.5 % and
-    # 2.8 % of the cuttable volume left outside the margin band: the cover of the boundary
-    # band is not complete yet. These bounds catch a regression; the warning below is the
-    # rule that must hold.
-    assert c["missed_cuttable_ml"] - c["margin_band_ml"] <= 0.035 * cuttable
-    assert c["achieved_over_cuttable"] >= 0.95
-    if c["achieved_over_cuttable"] < 0.97:  # no silent drop: the band is named
-        assert any("margins to the limits" in w for w in c["warnings"])
+    # Measured 0.984 (seed 1); below 0.97 would be the issue's miss.
+    assert c["achieved_over_cuttable"] >= 0.97
+    # What the plan cuts lies in the cuttable set (before the sub-grid, 17 mm^3 of seed 7's
+    # 483 mm^3 removed lay outside it: a ratio above 1 on a lesion it cut 96 % of).
+    cut = np.isfinite(res.removed_at) & lesion.mask
+    assert np.count_nonzero(cut & ~res.cuttable) <= 0.005 * np.count_nonzero(res.cuttable)
