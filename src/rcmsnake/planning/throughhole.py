@@ -40,10 +40,10 @@ __all__ = ["Margins", "ThroughHoleModel"]
 class Margins:
     """How far inside each limit a plan keeps: the controller's own margins (its cone row
     keeps 0.1 deg, its insertion rows 0.1 mm, inside the limits; the cable box none) plus a
-    tracking allowance, so the reference never sits on a row the controller holds: 0.02 deg
-    of shaft angle (22 um of tip at 64 mm; the sweeps' tip error is p95 <= 0.01 mm and
-    smaller still along the reach boundary, where the tip moves slowly across it), 0.05 mm
-    of insertion and of cable.
+    tracking allowance, so the reference keeps off a row the controller holds: 0.02 deg of
+    shaft angle (12-22 um of tip at 35-64 mm; the sweeps of lesions along the reach boundary
+    track to p95 0.0001-0.006 mm), 0.05 mm of insertion and of cable. A tracking error beyond
+    it costs tracking, never a limit: the controller holds its rows either way.
 
     Attributes:
         insertion: Insertion window margin [m].
