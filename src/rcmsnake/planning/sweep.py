@@ -30,10 +30,13 @@ layer where it is thinner than the spacing; :mod:`.sweep_lattice`), and lanes at
 set's own depths wherever the layers leave cuttable voxels uncut (:mod:`.sweep_cover`).
 
 **Order, links and transits** (:mod:`.sweep_order`, :mod:`.sweep_links`). In a component,
-layers from shallow to deep; in a layer the nearest lane next (closed lanes start where
-the wrist is at +-pi and run in the direction that unwinds the roll). A link between
-lanes is straight when that stays admissible and clear of the axis, else the shortest
-admissible grid path (A*), shortened; corners are rounded by a fillet (``0.25 a``) where
+layers from shallow to deep (from the entry outward), the path starting on the first
+piece it can go on from (a probe link or transit to the nearest other piece: a start
+where no link or transit can leave would skip every later piece); in a layer the nearest
+lane next (closed lanes start where the wrist is at +-pi and run in the direction that
+unwinds the roll). A link between lanes is straight when that stays admissible and clear
+of the axis, else the shortest admissible grid path (A*), shortened, else about the axis
+where that stays admissible; corners are rounded by a fillet (``0.25 a``) where
 it stays admissible. Between components, and wherever no link exists or the wrist would
 wind past its range, a **transit** with the cutter off (inside the reach and a free
 space, turning about the axis the way that unwinds the wrist). Pieces that still cannot
@@ -239,6 +242,14 @@ class SweepReference:
         tips.setflags(write=False)
         qs.setflags(write=False)
         return tips, qs
+
+    def tick_targets(self, first: int, n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Tip targets (n, 3) and planned configurations (n, 7) of ticks ``first .. first +
+        n - 1`` (times ``(k + 1) * dt``): what :meth:`at` returns and sets on them, for the
+        compiled tick loop (which feeds the posture target itself)."""
+        if self.dt is None or dt != self.dt:
+            raise ValueError(f"tick_targets: the reference's tick is {self.dt}, not {dt}")
+        return self._interpolate((np.arange(first, first + n) + 1) * self.dt)
 
     def at(self, t: float) -> np.ndarray:
         """Tip target (3,) [m] at ``t`` [s] (clamped to the ends)."""
@@ -452,14 +463,19 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
              free: FreeSpace | None, bone=None, reach=None) -> SweepPlan:
     """The plan of an estimate's lanes: order, links, transits, configurations, timing
     (``bone``: the collision-aware sweep's bone model, ``reach`` the margin without it)."""
+    user_free = free
     if bone is not None:  # transits stay where a collision-free configuration exists
         free = bone.free if free is None else (lambda p, f=free: np.asarray(f(p), dtype=bool) & bone.free(p))
     info = {k: dict(c) for k, c in info.items()}  # an estimate may be executed more than once
     hole = setup.hole
     builder = PathBuilder(model, setup.q0)
-    linker = Linker(g, a)
-    transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach)
-    order = order_and_link(layered, g, a, builder, linker, transit)
+    # About the axis, with bone: the reach and the cutter off bone; each waypoint's
+    # configuration is checked exactly by the builder (SweepBone.link_reach).
+    turn_reach = None if bone is None else bone.link_reach(reach)
+    linker = Linker(g, a, turn_reach=turn_reach)
+    transit = TransitPlanner(model, clearance, free, reach=g.reach if reach is None else reach,
+                             turn=None if turn_reach is None else (turn_reach, user_free))
+    order = order_and_link(_open_start(layered, g, linker, transit), g, a, builder, linker, transit)
     for sk in order.skipped:
         info[sk.component]["skipped"] += 1
     for label, n in order.lanes_by_component.items():
@@ -482,6 +498,52 @@ def _execute(*, hole_index, r, tol, a, v, setup, model, g, parts, clearance, lay
     if bone is not None:
         register_bone(plan, bone, reach)
     return plan
+
+
+def _open_start(layered: list[tuple[int, list[list[_Piece]]]], g: Admissible, linker: Linker,
+                transit: TransitPlanner, probes: int = 40) -> list[tuple[int, list[list[_Piece]]]]:
+    """The pieces in their order (the entry outward: shallow layers first), but starting on
+    the first piece of the first component the path can go on from: one whose end some
+    link or transit joins to the nearest other piece. A path that starts where it cannot
+    go on (a piece ending where the set about the axis is too narrow for links, or where
+    no collision-free configuration lets a transit start) skips every later piece
+    (measured: one lane of 316 on a deep convex lesion the channel opens into). The
+    first ``probes`` pieces are tried; the order is unchanged when the first one can go
+    on or none can."""
+    from .sweep_order import _axial_dab
+
+    if not layered:
+        return layered
+    label, layers = layered[0]
+    flat = [(i, j, piece) for i, pieces in enumerate(layers) for j, piece in enumerate(pieces)]
+    if len(flat) < 2:
+        return layered
+    for n, (i, j, piece) in enumerate(flat[:probes]):
+        if piece.axial:
+            options = _axial_dab(piece, None, g)
+            ends = [options[0][-1]] if options else []
+        else:
+            ends = [piece.points[-1], piece.points[0]] if not piece.closed else [piece.points[0]]
+        rest = [p for k, (_, _, p) in enumerate(flat) if k != n]
+        if not any(_goes_on(end, rest, linker, transit) for end in ends):
+            continue
+        if n == 0:
+            return layered
+        first = [piece, *layers[i][:j], *layers[i][j + 1:]]
+        return [(label, [first, *layers[:i], *layers[i + 1:]]), *layered[1:]]
+    return layered
+
+
+def _goes_on(end: np.ndarray, rest: list[_Piece], linker: Linker, transit: TransitPlanner) -> bool:
+    """Some link or transit joins ``end`` to the nearest of ``rest`` (either end of it)."""
+    from .sweep_order import _nearest
+
+    piece = rest[_nearest(rest, end)]
+    targets = [piece.points[0]] if piece.closed or piece.axial else [piece.points[0], piece.points[-1]]
+    for q in targets:
+        if linker.link(end, q, axis=not piece.axial) is not None or transit.plan(end, q) is not None:
+            return True
+    return False
 
 
 class _Wanted:
