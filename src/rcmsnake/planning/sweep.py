@@ -395,7 +395,10 @@ def estimate_sweep(scenario, lesion, *, hole_index: int = 0, cutter_radius: floa
     # Components and what each can cut are the cuttable set's (the over-cut bound without
     # the plan's margin): a grid whose signed distances fall on the bound (1 mm voxels:
     # 1.5 mm exactly) is cuttable, and sweep_cover's lanes may go there.
-    parts = components(field_, g.reach, hole, r - tol, r)
+    # The margin table (the model's own sign) is kept for the coverage's plannable band,
+    # which is defined with the default margins.
+    parts = components(field_, g.reach, hole, r - tol, r,
+                       margin=reach if (margins or Margins()) == Margins() else None)
     if parts.count == 0:
         raise UnreachableError(
             f"no part of the lesion can be swept through hole {hole_index}: no point at least "

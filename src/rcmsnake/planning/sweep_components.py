@@ -11,6 +11,7 @@ component that removes much has few admissible voxels).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,9 @@ class Components:
             the cutter radius of the continuous admissible set, given to the component of
             the nearest admissible voxel centre.
         removable: Lesion voxels each component can cut (``owner`` counts; index 0 unused).
+        margin: The plan's reach margin without bone (hole frame points -> margin [m], the
+            model's own sign), if the planner gave it: the coverage's plannable band uses
+            it instead of evaluating the model again (None: not given).
     """
 
     labels: np.ndarray
@@ -42,6 +46,7 @@ class Components:
     field: LesionField
     owner: np.ndarray
     removable: np.ndarray
+    margin: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property
     def count(self) -> int:
@@ -60,10 +65,12 @@ class Components:
         return hole.to_hole(self.field.centres(self.labels == label))
 
 
-def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius: float) -> Components:
+def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius: float, *,
+               margin: Callable[[np.ndarray], np.ndarray] | None = None) -> Components:
     """The admissible voxel centres (at least ``inner`` inside the lesion, ``reach`` (hole
     frame points -> margin) >= 0) and their connected components (26-neighbours), the one
-    that can cut most of the lesion (a cutter of ``radius``) first."""
+    that can cut most of the lesion (a cutter of ``radius``) first (``margin``: kept as
+    :attr:`Components.margin`)."""
     from scipy import ndimage
 
     adm = field.sdf >= inner
@@ -75,7 +82,7 @@ def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius:
     lab, n = ndimage.label(adm, structure=np.ones((3, 3, 3), dtype=bool))
     if not n:
         zero = np.zeros(1, dtype=np.int64)
-        return Components(lab, lab, zero, field, np.zeros_like(lab), zero)
+        return Components(lab, lab, zero, field, np.zeros_like(lab), zero, margin)
     dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
     nearest = tuple(nearest)
     # An admissible centre with signed distance inner + e has all points within e of it
@@ -92,6 +99,6 @@ def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius:
     near = lab[nearest]
     near[dist > 2.0 * float(field.spacing.max())] = 0
     return Components(lab, near, np.concatenate(([0], sizes[order])), field, owner,
-                      np.concatenate(([0], removable[order])))
+                      np.concatenate(([0], removable[order])), margin)
 
 

@@ -10,6 +10,7 @@ volume and reason, so that nothing the planner dropped goes unmentioned.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -120,7 +121,7 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     achieved = cut & mask
     n_ach, n_reach, n_cut = (int(np.count_nonzero(x)) for x in (achieved, reachable, cuttable))
     overcut = cut & ~mask & (field.sdf < -tol)
-    band = cuttable & ~cut & ~_plannable(scenario, field, used, r, tol)  # left where no plan may go
+    band = cuttable & ~cut & ~_plannable(scenario, field, used, r, tol, segments)  # left where no plan may go
 
     # Components: of the union of the holes' admissible sets; lesion voxels go to the nearest.
     adm = np.zeros(mask.shape, dtype=bool)
@@ -308,11 +309,15 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     return Report(c, removed, planned, reachable, cuttable, component, segment)
 
 
-def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: float) -> np.ndarray:
+def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: float,
+               segments: Sequence[Segment] = ()) -> np.ndarray:
     """What the holes used can cut with the cutter centre kept inside the plan's margins to
     the limits (``Margins``: cone, insertion, cable; the controller needs them to track):
     the cuttable set's definition with the plan's reach instead of the tip set's. The
-    cuttable voxels outside it (a band along the reach boundary) no plan can remove."""
+    cuttable voxels outside it (a band along the reach boundary) no plan can remove.
+    A segment's plan of the hole on this field that kept its reach margin table
+    (:attr:`~rcmsnake.planning.sweep_components.Components.margin`: the model's sign, at
+    a fraction of the cost near the reach boundary) lends it; else the model is built."""
     from ..planning.sweep_field import cuttable_voxels
     from ..planning.throughhole import Margins, ThroughHoleModel
 
@@ -320,10 +325,15 @@ def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: flo
     for i in used:
         sc = scenario.through_hole(i)
         setup = sc.build()
-        model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
+        margin = next((s.plan.admissible.margin for s in segments if s.plan.hole_index == i
+                       and s.plan.admissible is not None and s.plan.admissible.margin is not None
+                       and s.plan.admissible.field is field), None)
+        if margin is None:
+            margin = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins()).reach_margin
 
-        def reachable(p: np.ndarray, m: ThroughHoleModel = model, h: Any = setup.hole) -> np.ndarray:
-            return np.asarray(m.reach_margin(h.to_hole(p)) >= 0.0)
+        def reachable(p: np.ndarray, m: Callable[[np.ndarray], np.ndarray] = margin,
+                      h: Any = setup.hole) -> np.ndarray:
+            return np.asarray(m(h.to_hole(p)) >= 0.0)
 
         out |= cuttable_voxels(field, reachable, r, min(tol, 0.999 * r))
     return out
