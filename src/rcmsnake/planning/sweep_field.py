@@ -272,9 +272,6 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
         idx = np.argwhere(adm)
         ok = np.asarray(reachable(field.centres(adm)), dtype=bool)
         adm[tuple(idx[~ok].T)] = False
-    fine = _reach_edge_centres(field, reachable, lesion_ok, adm, bound)
-    if not adm.any() and fine.shape[0] == 0:
-        return np.zeros(field.mask.shape, dtype=bool)
     out = np.zeros(field.mask.shape, dtype=bool)
     if adm.any():
         dist, nearest = distance_transform_edt(~adm, sampling=field.spacing, return_indices=True)
@@ -288,20 +285,28 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
         if beyond.any():
             excess[binary_dilation(beyond, np.ones((3, 3, 3), dtype=bool))] = 0.0
         out = field.mask & (dist <= radius + excess[tuple(nearest)] + 1e-12)
-    if fine.shape[0]:
-        rest = field.mask & ~out
-        if rest.any():
+    rest = field.mask & ~out
+    if rest.any():
+        # Sub-grid centres only where they can add a voxel: near one the centres left out.
+        fine = _reach_edge_centres(field, reachable, lesion_ok, adm, bound, near=rest, radius=radius)
+        if fine.shape[0]:
             d = cKDTree(fine).query(field.centres(rest), distance_upper_bound=radius + 1e-12)[0]
             out[tuple(np.argwhere(rest)[np.isfinite(d)].T)] = True
     return out
 
 
 def _reach_edge_centres(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray],
-                        lesion_ok: np.ndarray, adm: np.ndarray, bound: float) -> np.ndarray:
+                        lesion_ok: np.ndarray, adm: np.ndarray, bound: float,
+                        near: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
     """Admissible cutter centres (world, (N, 3)) on a sub-grid a quarter of the smallest voxel
     edge apart, in the voxels next to both an admissible centre and a centre the lesion
-    admits but the reach does not (where the reach boundary crosses the set)."""
+    admits but the reach does not (where the reach boundary crosses the set).
+
+    ``near`` (grid shape, bool), if given: only the voxels with a ``near`` voxel centre
+    within ``radius`` of one of their sub-grid points (the others' points cannot cut one of
+    those voxels; the reach, the costly test, is not asked about them)."""
     from scipy.ndimage import binary_dilation
+    from scipy.spatial import cKDTree
 
     beyond = lesion_ok & ~adm
     if not beyond.any() or not adm.any():
@@ -316,7 +321,15 @@ def _reach_edge_centres(field: LesionField, reachable: Callable[[np.ndarray], np
     axes = [((np.arange(n) + 0.5) / n - 0.5) for n in k]
     sub = np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T  # in voxel units
     offsets = (sub @ field.affine[:3, :3].T)  # to world offsets
-    pts = (field.centres(edge)[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+    centres = field.centres(edge)
+    if near is not None:
+        # A sub-grid point within radius of a near centre puts its voxel's centre within
+        # radius + the largest offset of it (the triangle inequality).
+        reach_ = radius + float(np.linalg.norm(offsets, axis=1).max()) + 1e-9
+        d = cKDTree(field.centres(near)).query(centres, distance_upper_bound=reach_)[0] \
+            if near.any() else np.full(centres.shape[0], np.inf)
+        centres = centres[np.isfinite(d)]
+    pts = (centres[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
     pts = pts[field.distance(pts) >= bound]
     if pts.shape[0] == 0:
         return pts
