@@ -324,15 +324,16 @@ def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: flo
     out = np.zeros(field.mask.shape, dtype=bool)
     for i in used:
         sc = scenario.through_hole(i)
-        setup = sc.build()
+        hole = sc.hole()  # the frame sc.build() gives its run
         margin = next((s.plan.admissible.margin for s in segments if s.plan.hole_index == i
                        and s.plan.admissible is not None and s.plan.admissible.margin is not None
                        and s.plan.admissible.field is field), None)
-        if margin is None:
+        if margin is None:  # the model (a build: the robot and the start configuration)
+            setup = sc.build()
             margin = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins()).reach_margin
 
         def reachable(p: np.ndarray, m: Callable[[np.ndarray], np.ndarray] = margin,
-                      h: Any = setup.hole) -> np.ndarray:
+                      h: Any = hole) -> np.ndarray:
             return np.asarray(m(h.to_hole(p)) >= 0.0)
 
         out |= cuttable_voxels(field, reachable, r, min(tol, 0.999 * r))
