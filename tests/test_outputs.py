@@ -157,9 +157,9 @@ def test_sigterm_during_a_run_leaves_nothing_behind(tmp_path):
     """A terminated run is cleaned up like an interrupted one: no .tmp-PID folder, no output."""
     out = tmp_path / "res"
     env = {k: v for k, v in os.environ.items() if k != "RCMSNAKE_FAST"}
-    # 0.02 mm/s: ~640 000 ticks, many seconds even on the compiled tick loop (0.5 mm/s ran
-    # whole in 0.5 s there, so the signal came after the outputs were in place)
-    argv = ["simulate", "--speed", "0.02", "--no-plots", "--no-viewer", "--out", str(out)]
+    # 0.02 mm/s (--force: below the plausible speeds): ~640 000 ticks, many seconds even on
+    # the compiled tick loop (0.5 mm/s ran whole in 0.5 s there: the signal came too late)
+    argv = ["simulate", "--speed", "0.02", "--force", "--no-plots", "--no-viewer", "--out", str(out)]
     proc = subprocess.Popen([sys.executable, "-m", "rcmsnake.cli", *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
     try:
