@@ -170,10 +170,7 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     Measured: 38 lanes, 0.833 of the collision-free cuttable volume planned (before: 2
     lanes, 0.177; the rest is the column at the channel's end, behind a band where no
     configuration is clear). Every waypoint's configuration is clear of bone."""
-    from scipy.spatial import cKDTree
-
-    from rcmsnake.planning.sweep import estimate_sweep, swept_volume
-    from rcmsnake.planning.sweep_field import LesionField
+    from rcmsnake.planning.sweep import estimate_sweep
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0},
                                         lesion={"voxel_mm": 0.5})
@@ -185,17 +182,7 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     plan = est.plan()
     bone = bone_of(plan)
     assert plan.lanes >= 25
-    field = LesionField.of(lesion)
-    swept = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
-    cut = np.isfinite(swept)[field.mask]
-    near = cKDTree(bone.admissible_points()).query(field.centres(field.mask),
-                                                    distance_upper_bound=plan.cutter_radius)[0]
-    cuttable = np.isfinite(near)
-    assert cuttable.sum() > 1000
-    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.75
-    pts = bone.hole.to_hole(plan.points)
-    rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
-    assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
+    pts = _assert_planned_and_clear(plan, bone, lesion, min_cuttable=1000, min_fraction=0.75)
     assert np.min(np.hypot(pts[:, 0], pts[:, 1])) >= 1e-4 - 1e-9  # never through the axis
 
 
@@ -206,25 +193,35 @@ def test_a_thin_layer_the_channel_runs_into_is_planned_about_the_axis():
     about the axis join them, each waypoint's configuration checked exactly. Measured: 17
     lanes, the whole collision-free cuttable volume planned (before: 2 ticks executed,
     achieved / collision-free cuttable 0.500)."""
-    from scipy.spatial import cKDTree
-
     from rcmsnake.planning.lesion_classes import class_lesion
-    from rcmsnake.planning.sweep import estimate_sweep, swept_volume
-    from rcmsnake.planning.sweep_field import LesionField
+    from rcmsnake.planning.sweep import estimate_sweep
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, lesion={"voxel_mm": 0.5})
     lesion = class_lesion("thin-layer", sc.hole(), seed=7, scale=1.67, voxel_mm=0.5)
     plan = estimate_sweep(sc, lesion, hole_index=0).plan()
     bone = bone_of(plan)
     assert plan.lanes >= 12
+    _assert_planned_and_clear(plan, bone, lesion, min_cuttable=300, min_fraction=0.9)
+
+
+def _assert_planned_and_clear(plan, bone, lesion, *, min_cuttable, min_fraction):
+    """The plan's swept volume covers ``min_fraction`` of the voxels within the cutter radius
+    of an admissible centre (more than ``min_cuttable`` of them), and every waypoint's
+    configuration keeps the body clear; returns the waypoints in the hole frame."""
+    from scipy.spatial import cKDTree
+
+    from rcmsnake.planning.sweep import swept_volume
+    from rcmsnake.planning.sweep_field import LesionField
+
     field = LesionField.of(lesion)
     swept = swept_volume(field, plan.points, plan.times, plan.cutter_radius, plan.cutting)
     cut = np.isfinite(swept)[field.mask]
     near = cKDTree(bone.admissible_points()).query(field.centres(field.mask),
                                                     distance_upper_bound=plan.cutter_radius)[0]
     cuttable = np.isfinite(near)
-    assert cuttable.sum() > 300
-    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= 0.9
+    assert cuttable.sum() > min_cuttable
+    assert np.count_nonzero(cut & cuttable) / np.count_nonzero(cuttable) >= min_fraction
     pts = bone.hole.to_hole(plan.points)
     rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
     assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
+    return pts
