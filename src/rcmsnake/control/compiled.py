@@ -20,8 +20,12 @@ own ``"daqp"``, a robot that is not a :class:`CoupledRobot`, or ``RCMSNAKE_FAST=
 (:attr:`Controller.fast_path` says why). A step that leaves the common case returns to the
 Python path, step by step.
 
-DAQP is called through its Python binding (``daqp.solve``), the interface daqp ships (its
-wheels ship no C header or ``.pxd``), with the controller's settings.
+DAQP is called through its C API (``daqp_quadprog``, declared by DAQP's own headers; see
+``control/daqp_c.h``), compiled into the kernel from the C sources of the installed daqp
+release (``setup.py`` fetches them: daqp's wheels ship no C header or ``.pxd``), with the
+Python path's settings, so both paths run the same DAQP code on the same arrays. Where the
+build had no DAQP sources, or the installed daqp is another release than the one compiled
+in, the step calls daqp's Python binding (``daqp.solve``) instead: :func:`daqp_mode`.
 
 ``RCMSNAKE_FAST=0`` in the environment (or :func:`set_enabled`) runs every step on the
 Python path.
@@ -41,13 +45,13 @@ from . import controller as _controller
 from . import kernel as _kernel
 from .controller import EXACT_TOLERANCE, StepResult, StepStatus
 from .fixtures.base import Fixture
+from .solvers import _DAQP_PRIMAL_TOL, daqp_c
 from .tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 
 __all__ = ["CompiledStepResult", "available", "clip", "csv_block", "csv_matrix", "daqp_mode", "enabled",
            "geometry", "pack", "set_enabled", "state_function"]
 
 _enabled = os.environ.get("RCMSNAKE_FAST", "1").strip() != "0"
-_PRIMAL_TOL = 1e-10  # solvers._DAQP_PRIMAL_TOL: the Python path's DAQP setting
 _MAX_HALVINGS_MESSAGES = 64
 
 
@@ -69,8 +73,10 @@ def set_enabled(flag: bool) -> None:
 
 
 def daqp_mode() -> str:
-    """How the step reaches DAQP: ``"python"`` (``daqp.solve``, daqp's shipped interface)."""
-    return "python"
+    """How the step (and the Python path's ``"daqp"`` backend) reaches DAQP: ``"C <version>"``
+    (DAQP's C API, compiled into the kernel from that daqp release's sources), or
+    ``"python (<why>)"`` (``daqp.solve``)."""
+    return daqp_c()[1]
 
 
 class CompiledStepResult(StepResult):
@@ -148,7 +154,8 @@ def pack(controller, snapshot=None) -> tuple[object | None, str]:
                         [_task_kernel(t) for t in controller.tasks], fixtures, controller.dt,
                         controller._w2, controller.task.max_step, float(controller.pull_back), mb,
                         EXACT_TOLERANCE, CABLE_READING_SLACK, CABLE_TOLERANCE, daqp.solve,
-                        {"primal_tol": _PRIMAL_TOL}, CompiledStepResult, RobotState,
+                        {"primal_tol": _DAQP_PRIMAL_TOL}, daqp_c()[0] is not None,
+                        CompiledStepResult, RobotState,
                         StepStatus.OK, StepStatus.SCALED, messages, snapshot)
     return step, "compiled"
 

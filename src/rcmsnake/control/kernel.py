@@ -39,6 +39,8 @@ if cython.compiled:  # libm's functions, called from C (Python's math module cal
     from cython.cimports.cpython.mem import PyMem_Free, PyMem_Malloc, PyMem_Realloc
     from cython.cimports.cpython.time import perf_counter as _perf_counter  # time.perf_counter's clock
     from cython.cimports.cpython.unicode import PyUnicode_AsUTF8AndSize, PyUnicode_DecodeUTF8
+    # DAQP's C API behind one call (daqp_c.h; a stub where setup.py had no DAQP sources)
+    from cython.cimports.rcmsnake.control.daqp_c import rcm_daqp_solve, rcm_daqp_version
 
     cnp.import_array()
 else:
@@ -47,6 +49,16 @@ else:
     from time import perf_counter as _perf_counter
 
 COMPILED = cython.compiled  # True in the extension built from this file
+
+
+def daqp_c_version() -> str:
+    """The daqp release whose C sources setup.py compiled into this extension (the step
+    calls DAQP's C API directly), or "" (not compiled, or built without DAQP's sources: the
+    step calls daqp.solve)."""
+    if cython.compiled:
+        return rcm_daqp_version.decode("ascii")
+    return ""
+
 INF = math.inf
 ROWS_OVERFLOW = -3  # constrain(): more rows than the buffer holds
 BOX = -1  # constrain(): a position (recoverable) box was written
@@ -1470,6 +1482,9 @@ class Step:
     s: object
     solve: object
     solve_kwargs: dict
+    direct: cython.bint
+    primal_tol: cython.double
+    sensev: cython.int[::1]
     result_type: object
     state_type: object
     ok: object
@@ -1484,8 +1499,8 @@ class Step:
 
     def __init__(self, robot_obj, kernels: list, tasks: list, fixtures: tuple, dt: float,
                  w2, max_step, pull_back: float, max_backtracks: int, exact_tol: float,
-                 slack: float, tol: float, solve, solve_kwargs: dict, result_type, state_type, ok, scaled,
-                 messages: tuple, snapshot) -> None:
+                 slack: float, tol: float, solve, solve_kwargs: dict, direct: bool, result_type,
+                 state_type, ok, scaled, messages: tuple, snapshot) -> None:
         self.robot = robot_obj._params
         self.robot_obj = robot_obj
         self.kernels = kernels
@@ -1515,6 +1530,12 @@ class Step:
         self.sv = self.s
         self.solve = solve
         self.solve_kwargs = solve_kwargs
+        # DAQP's C API with the Python path's settings (only primal_tol differs from
+        # DAQP's defaults), where this extension holds DAQP's C code; else ``solve``
+        self.direct = bool(direct) and daqp_c_version() != ""
+        self.primal_tol = solve_kwargs["primal_tol"] if self.direct else 0.0
+        if self.direct and set(solve_kwargs) != {"primal_tol"}:
+            raise ValueError(f"the direct DAQP call takes primal_tol only, not {sorted(solve_kwargs)}")
         self.result_type = result_type
         self.state_type = state_type
         self.ok = ok
@@ -1552,7 +1573,8 @@ class Step:
         self.h = np.zeros(cap)
         self.bu = np.zeros(cap + 7)
         self.bl = np.zeros(cap + 7)
-        self.sense = np.zeros(cap + 7, dtype=np.int32)
+        self.sense = np.zeros(cap + 7, dtype=np.intc)
+        self.sensev = self.sense
         self.Gv = self.G
         self.hv = self.h
         self.buv = self.bu
@@ -1723,21 +1745,31 @@ class Step:
         for i in range(m):
             bu[7 + i] = h[i]
             bl[7 + i] = -1e30
-        if m != self.mcache:  # the arguments DAQP is handed (views), for this many rows
-            self.views = (self.P, self.c, self.G[:m], self.bu[:7 + m], self.bl[:7 + m],
-                          self.sense[:7 + m])
-            self.mcache = m
-        ts: cython.double = _perf_counter()
-        try:
-            x, _, flag, _ = self.solve(*self.views, **self.solve_kwargs)
-        except Exception:
-            return None
-        self.c_solve = _perf_counter() - ts
+        xs: cython.double[7] = [0.0] * 7
+        flag: cython.int
+        ts: cython.double
+        if self.direct:  # daqp_quadprog on the same arrays as daqp.solve would get
+            ts = _perf_counter()
+            flag = rcm_daqp_solve(cython.address(self.Pv[0, 0]), cython.address(self.cv[0]),
+                                  cython.address(G[0, 0]), cython.address(bu[0]),
+                                  cython.address(bl[0]), cython.address(self.sensev[0]),
+                                  7, m, self.primal_tol, xs)
+            self.c_solve = _perf_counter() - ts
+        else:
+            if m != self.mcache:  # the arguments DAQP is handed (views), for this many rows
+                self.views = (self.P, self.c, self.G[:m], self.bu[:7 + m], self.bl[:7 + m],
+                              self.sense[:7 + m])
+                self.mcache = m
+            ts = _perf_counter()
+            try:
+                x, _, flag, _ = self.solve(*self.views, **self.solve_kwargs)
+            except Exception:
+                return None
+            self.c_solve = _perf_counter() - ts
+            if (flag == 1 or flag == 2) and _read(x, 7, xs) != 0:
+                return None
         if flag != 1 and flag != 2:
             return None  # the Python path retries, falls back to quadprog, or holds
-        xs: cython.double[7] = [0.0] * 7
-        if _read(x, 7, xs) != 0:
-            return None
         for j in range(7):
             v: cython.double = xs[j]
             if not isfinite(v):
@@ -1979,6 +2011,45 @@ class Step:
             if pk is not None:
                 pk.override = False
         return st, cable
+
+
+# ------------------------------------------------------------------------------ DAQP
+def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
+    """(x, exit flag) of DAQP's ``daqp_quadprog`` compiled into this extension (see
+    :func:`daqp_c_version`) for ``min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <= bu[:n],
+    bl[n:] <= A x <= bu[n:]``: the call the compiled step makes, with DAQP's default
+    settings but ``primal_tol``. The Python path's ``"daqp"`` backend calls this where the
+    extension holds DAQP, so both paths run the same DAQP code. ``sense`` (n + mA int32
+    zeros) may be written by DAQP, as by ``daqp.solve``."""
+    if not daqp_c_version():
+        raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
+    Hc = np.ascontiguousarray(H, dtype=np.float64)
+    fc = np.ascontiguousarray(f, dtype=np.float64)
+    Ac = np.ascontiguousarray(A, dtype=np.float64)
+    buc = np.ascontiguousarray(bu, dtype=np.float64)
+    blc = np.ascontiguousarray(bl, dtype=np.float64)
+    sc = np.ascontiguousarray(sense, dtype=np.intc)
+    n: cython.int = fc.shape[0] if fc.ndim == 1 else -1
+    if (n < 1 or Hc.shape != (n, n) or Ac.ndim != 2 or Ac.shape[1] != n
+            or buc.shape != (n + Ac.shape[0],) or blc.shape != buc.shape or sc.shape != buc.shape):
+        raise ValueError(f"daqp_solve: H {Hc.shape}, f {fc.shape}, A {Ac.shape}, bupper "
+                         f"{buc.shape}, blower {blc.shape}, sense {sc.shape} do not fit "
+                         "(n, n), (n,), (mA, n) and n + mA bounds")
+    x = np.empty(n)
+    Hv: cython.double[:, ::1] = Hc
+    fv: cython.double[::1] = fc
+    Av: cython.double[:, ::1] = Ac
+    buv: cython.double[::1] = buc
+    blv: cython.double[::1] = blc
+    sv: cython.int[::1] = sc
+    xv: cython.double[::1] = x
+    mA: cython.int = Av.shape[0]
+    flag: cython.int = rcm_daqp_solve(cython.address(Hv[0, 0]), cython.address(fv[0]),
+                                      cython.address(Av[0, 0]) if mA else cython.NULL,
+                                      cython.address(buv[0]), cython.address(blv[0]),
+                                      cython.address(sv[0]), n, mA, primal_tol,
+                                      cython.address(xv[0]))
+    return x, flag
 
 
 # ---------------------------------------------------------------------- plant helpers

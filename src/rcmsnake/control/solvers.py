@@ -1,6 +1,8 @@
 """QP backends for the per-step problem ``min 1/2 x'Px + c'x  s.t.  Gx <= h, lb <= x <= ub``.
 
-``"daqp"`` (the default) calls the DAQP dual active-set solver's own binding directly;
+``"daqp"`` (the default) calls the DAQP dual active-set solver directly: its C API compiled
+into :mod:`rcmsnake.control.kernel` where the build put it there (the code the compiled
+step calls, so both paths run one DAQP build), else daqp's own Python binding;
 every other name (``"quadprog"``, ``"osqp"``, ..., or ``"qpsolvers:daqp"`` to route DAQP
 through qpsolvers too) goes through :func:`qpsolvers.solve_qp`. The direct call solves the
 same problem with the same solver and skips qpsolvers' per-call conversions and checks,
@@ -9,6 +11,8 @@ about half of the solve time at this problem size (see ``benchmarks/``).
 
 from __future__ import annotations
 
+import functools
+import importlib.metadata
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,11 +56,32 @@ _DAQP_STATUS = {
 }
 
 
+@functools.cache
+def daqp_c() -> tuple[Callable[..., tuple] | None, str]:
+    """(the kernel's DAQP C call, ``"C <version>"``), or (None, ``"python (<why>)"``): the
+    daqp release compiled into the kernel must be the installed one (the Python binding's),
+    else the binding is called."""
+    from . import kernel
+
+    built = kernel.daqp_c_version()
+    if not built:
+        return None, ("python (the kernel is not compiled)" if not kernel.COMPILED
+                      else "python (built without DAQP's C sources)")
+    try:
+        installed = importlib.metadata.version("daqp")
+    except importlib.metadata.PackageNotFoundError:
+        installed = "(none)"
+    if installed != built:
+        return None, f"python (DAQP {built} compiled in, daqp {installed} installed)"
+    return kernel.daqp_solve, f"C {built}"
+
+
 def _daqp_direct() -> Backend:
     try:
         import daqp
     except ImportError as err:  # pragma: no cover - daqp is a core dependency
         raise SolverError("the daqp backend is not installed: run `pip install daqp`") from err
+    c_solve = daqp_c()[0]
 
     def solve(P, c, G, h, lb, ub) -> QPSolution:
         # DAQP takes simple bounds as the first n entries of bupper/blower.
@@ -66,8 +91,11 @@ def _daqp_direct() -> Backend:
         sense = np.zeros(n + h.shape[0], dtype=np.int32)
         t0 = time.perf_counter()
         try:
-            x, _, flag, _ = daqp.solve(P, c, G, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
-        except Exception as err:  # the binding raises on malformed input
+            if c_solve is not None:
+                x, flag = c_solve(P, c, G, bu, bl, sense, _DAQP_PRIMAL_TOL)
+            else:
+                x, _, flag, _ = daqp.solve(P, c, G, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+        except Exception as err:  # both raise on malformed input
             raise SolverError(f"daqp failed: {err}") from err
         dt = time.perf_counter() - t0
         found = flag in (1, 2)
