@@ -239,12 +239,23 @@ def test_a_failing_daqp_falls_back_to_quadprog(monkeypatch):
     (the exact check included), instead of reporting ``solver_failed`` on every tick."""
     import daqp
 
-    # The compiled step calls daqp.solve too (then fails and hands the step to the Python path).
-    monkeypatch.setattr(daqp, "solve", lambda *a, **k: (np.zeros(7), 0.0, -2, {}))
+    from rcmsnake.control import solvers
+
+    calls = []
+
+    def cycling(*args, **kwargs):
+        calls.append(1)
+        return np.zeros(7), 0.0, -2, {}
+
+    # Both paths call daqp.solve (not the DAQP C code compiled into the kernel, which a
+    # Python patch cannot reach); the compiled step fails and hands the step to the Python path.
+    monkeypatch.setattr(solvers, "daqp_c", lambda: (None, "python (test: DAQP cycles)"))
+    monkeypatch.setattr(daqp, "solve", cycling)
     weights = np.array([4e-6] * 6 + [2e-2])
     setup, ctl = _controller(weights=weights)
     st0 = setup.robot.state(setup.q0)
     res = ctl.step(st0, st0.tip + np.array([0.002, 0.0, 0.0]))
+    assert calls, "the injected DAQP failure was not reached"
     assert res.status is StepStatus.OK, res.message
     assert res.dq.any()
     longest, statuses, end = _drive(ctl, st0, st0.tip + np.array([0.01, 0.0, 0.0]), 30)

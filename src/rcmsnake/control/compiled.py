@@ -45,7 +45,7 @@ from . import controller as _controller
 from . import kernel as _kernel
 from .controller import EXACT_TOLERANCE, StepResult, StepStatus
 from .fixtures.base import Fixture
-from .solvers import _DAQP_PRIMAL_TOL, daqp_c
+from . import solvers as _solvers
 from .tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 
 __all__ = ["CompiledStepResult", "available", "clip", "csv_block", "csv_matrix", "daqp_mode", "enabled",
@@ -76,7 +76,7 @@ def daqp_mode() -> str:
     """How the step (and the Python path's ``"daqp"`` backend) reaches DAQP: ``"C <version>"``
     (DAQP's C API, compiled into the kernel from that daqp release's sources), or
     ``"python (<why>)"`` (``daqp.solve``)."""
-    return daqp_c()[1]
+    return _solvers.daqp_c()[1]
 
 
 class CompiledStepResult(StepResult):
@@ -154,7 +154,7 @@ def pack(controller, snapshot=None) -> tuple[object | None, str]:
                         [_task_kernel(t) for t in controller.tasks], fixtures, controller.dt,
                         controller._w2, controller.task.max_step, float(controller.pull_back), mb,
                         EXACT_TOLERANCE, CABLE_READING_SLACK, CABLE_TOLERANCE, daqp.solve,
-                        {"primal_tol": _DAQP_PRIMAL_TOL}, daqp_c()[0] is not None,
+                        {"primal_tol": _solvers._DAQP_PRIMAL_TOL}, _solvers.daqp_c()[0] is not None,
                         CompiledStepResult, RobotState,
                         StepStatus.OK, StepStatus.SCALED, messages, snapshot)
     return step, "compiled"
