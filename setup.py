@@ -127,6 +127,7 @@ class _BuildExt(build_ext):
 
     def _add_daqp(self, ext):
         """Compiles DAQP's C sources (with daqp's own flags) into the kernel extension."""
+        os.makedirs(self.build_temp, exist_ok=True)
         work = tempfile.mkdtemp(prefix="daqp-", dir=os.path.abspath(self.build_temp))
         tree, version = _daqp_sources(work)
         if tree is None:

@@ -1382,6 +1382,7 @@ class PostureKernel(TaskKernel):
 
 
 @cython.cfunc
+@cython.boundscheck(False)  # _objective checked the shapes: P (7, 7), c (7,), R (>= n, 7), s (>= n,)
 def _add_gram(P: cython.double[:, ::1], c: cython.double[::1], R: cython.double[:, ::1],
               s: cython.double[::1], n: cython.int) -> cython.int:
     """P += R' R, c -= R' s over the first n rows of R."""
@@ -1412,10 +1413,12 @@ def _objective(st: RobotState, dx: cython.double[3], w2: cython.double[:, ::1], 
             P[i, j] = (st.tj[i] * st.tj[j] + st.tj[7 + i] * st.tj[7 + j]
                        + st.tj[14 + i] * st.tj[14 + j]) + w2[i, j]
         c[i] = -(st.tj[i] * dx[0] + st.tj[7 + i] * dx[1] + st.tj[14 + i] * dx[2])
+    if R.shape[1] != 7 or s.shape[0] < R.shape[0]:
+        return -1
     task: TaskKernel
     for task in tasks:
         n: cython.int = task.residual(st, R, s)
-        if n < 0:
+        if n < 0 or n > R.shape[0]:
             return -1
         _add_gram(P, c, R, s, n)
     return 0
@@ -1629,7 +1632,7 @@ class Step:
         q_arr = _vec(new.qv, 7)
         err: cython.double = distance3(tg[0], tg[1], tg[2], tp[0], tp[1], tp[2])
         result = self.result_type.__new__(self.result_type)
-        d = result.__dict__
+        d: dict = result.__dict__  # (typed: plain dict stores)
         d["dq"] = dq_arr
         d["q"] = q_arr
         if backtracks:
