@@ -153,13 +153,14 @@ class _BuildExt(build_ext):
 ext_modules = []
 if cythonize is not None:
     ext_modules = cythonize(
-        [Extension(name, [path], include_dirs=[numpy.get_include(), "src/rcmsnake/control"],
-                   optional=True, depends=["src/rcmsnake/control/daqp_c.h"],
+        [Extension(name, [path], include_dirs=[numpy.get_include(), *extra], optional=True,
+                   depends=extra and ["src/rcmsnake/control/daqp_c.h"],
                    define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")])
-         for name, path in (("rcmsnake.control.kernel", "src/rcmsnake/control/kernel.py"),
-                            # the free-space fixture's arithmetic (its own Python fallback too)
-                            ("rcmsnake.control.fixtures.freespace",
-                             "src/rcmsnake/control/fixtures/freespace.py"))],
+         for name, path, extra in (
+             # the step (daqp_c.h: its DAQP call; _BuildExt adds DAQP's C code)
+             ("rcmsnake.control.kernel", "src/rcmsnake/control/kernel.py", ["src/rcmsnake/control"]),
+             # the free-space fixture's arithmetic (its own Python fallback too)
+             ("rcmsnake.control.fixtures.freespace", "src/rcmsnake/control/fixtures/freespace.py", []))],
         compiler_directives={"language_level": 3, "cpow": True, "wraparound": False,
                              "cdivision": False, "embedsignature": True},
         quiet=True,

@@ -1567,6 +1567,12 @@ class Step:
         return self.G.shape[0]
 
     @property
+    def calls_daqp_c(self) -> bool:
+        """True when the step calls DAQP's C API compiled into this extension, False when
+        it calls ``solve`` (daqp's Python binding)."""
+        return bool(self.direct)
+
+    @property
     def compiled_steps(self) -> int:
         """How many steps this kernel finished (not handed to the Python path)."""
         return self.steps

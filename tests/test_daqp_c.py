@@ -1,0 +1,140 @@
+"""DAQP's C code compiled into the kernel: which path a build takes, and that it solves the
+step's QPs as daqp's own extension does.
+
+``setup.py`` compiles the C sources of the installed daqp release into
+:mod:`rcmsnake.control.kernel`; the compiled step and the Python path's ``"daqp"`` backend
+then both call that one build (so they agree bit for bit: ``tests/test_fast_path.py``).
+Against daqp's wheel (another compiler, with daqp's ``-fassociative-math``) the solutions
+may differ by rounding: here they must agree to 1e-12 (rad, m), a picometre, a hundredth
+of DAQP's primal tolerance (1e-10, the 0.1 nm a constraint may be violated by) and far
+below any change of the active set (which moves ``dq`` by micrometres or more), with the
+same exit flag.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+
+import numpy as np
+import pytest
+
+from rcmsnake.control import compiled, kernel, solvers
+from rcmsnake.control.solvers import get_solver
+from rcmsnake.errors import SolverError
+from rcmsnake.planning.paths import Reference
+
+WITH_C = bool(kernel.daqp_c_version())
+needs_c = pytest.mark.skipif(not WITH_C, reason="the kernel holds no DAQP C code (not compiled, "
+                             "or built without DAQP's sources): the step calls daqp.solve")
+
+
+def test_the_mode_names_the_daqp_path():
+    mode = compiled.daqp_mode()
+    built = kernel.daqp_c_version()
+    if built and built == importlib.metadata.version("daqp"):
+        assert mode == f"C {built}"
+        assert solvers.daqp_c()[0] is kernel.daqp_solve
+    else:
+        assert mode.startswith("python (") and solvers.daqp_c()[0] is None, mode
+
+
+@needs_c
+def test_another_installed_release_is_called_through_its_binding(monkeypatch):
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version",
+                        lambda name: "0.0.1" if name == "daqp" else real(name))
+    fn, mode = solvers.daqp_c.__wrapped__()
+    assert fn is None
+    assert mode == f"python (DAQP {kernel.daqp_c_version()} compiled in, daqp 0.0.1 installed)"
+
+
+@needs_c
+def test_the_compiled_step_calls_the_c_code_not_the_binding(setup, make_controller, monkeypatch):
+    import daqp
+
+    calls = []
+    real = daqp.solve
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(daqp, "solve", counting)  # before the controller packs its step
+    ctl = make_controller()
+    state = setup.robot.state(setup.q0)
+    for _ in range(20):
+        result = ctl.step(state, setup.path_world[0])
+        assert isinstance(result, compiled.CompiledStepResult), result.message
+        state = result.state
+    assert ctl._kernel.calls_daqp_c and calls == []
+    ctl._step_python(state, setup.path_world[0])  # the Python path's backend: the same C code
+    assert calls == []
+
+
+def _step_problems(setup, make_controller, n=400):
+    """The QPs of n tracking steps along the default path (P, c, G, h, lb, ub)."""
+    ctl = make_controller()
+    ref = Reference(setup.path_world, setup.speed * 4)
+    state = setup.robot.state(setup.q0)
+    out = []
+    for k in range(n):
+        target = ref.at((k + 1) * ctl.dt) if k >= 100 else setup.path_world[0]
+        p = ctl.build(state, target)
+        out.append((p.P, p.c, p.G, p.h, p.lb, p.ub))
+        state = ctl.step(state, target).state
+    return out
+
+
+def _random_problems(n=300, seed=7):
+    """Step-shaped QPs: 7 variables, a 3-row tip task plus small weights, 4..32 rows of
+    unit-scale normals with slacks from 0 to a millimetre, a speed box."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        J = rng.normal(size=(3, 7)) * 0.3
+        P = J.T @ J + np.diag(rng.uniform(1e-4, 1e-2, size=7) ** 2)
+        c = -J.T @ rng.normal(size=3) * 1e-3
+        m = int(rng.integers(4, 33))
+        G = rng.normal(size=(m, 7))
+        h = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1e-6, 1e-3], size=m)
+        box = np.full(7, 0.02)
+        out.append((P, c, G, h, -box, box))
+    return out
+
+
+@needs_c
+@pytest.mark.parametrize("source", ["steps", "random"])
+def test_the_compiled_in_daqp_solves_as_the_wheel_does(setup, make_controller, source):
+    import daqp
+
+    problems = (_step_problems(setup, make_controller) if source == "steps"
+                else _random_problems())
+    identical = 0
+    for P, c, G, h, lb, ub in problems:
+        n = P.shape[0]
+        bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
+        bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
+        x_c, flag_c = kernel.daqp_solve(P, c, G, bu.copy(), bl.copy(),
+                                        np.zeros(n + h.shape[0], np.intc), 1e-10)
+        x_w, _, flag_w, _ = daqp.solve(P, c, G, bu.copy(), bl.copy(),
+                                       np.zeros(n + h.shape[0], np.intc), primal_tol=1e-10)
+        assert flag_c == flag_w
+        if flag_c in (1, 2):
+            np.testing.assert_allclose(x_c, x_w, rtol=0, atol=1e-12)
+            identical += x_c.tolist() == np.asarray(x_w).tolist()
+    print(f"\n{source}: {identical} of {len(problems)} solutions bit-identical to the wheel's")
+
+
+@needs_c
+def test_malformed_problems_raise():
+    P, c = np.eye(7), np.zeros(7)
+    G = np.ones((2, 7))
+    bu, bl, sense = np.ones(9), -np.ones(9), np.zeros(9, np.intc)
+    x, flag = kernel.daqp_solve(P, c, G, bu, bl, sense, 1e-10)
+    assert flag == 1 and np.allclose(x, 0.0)
+    for bad in ((np.eye(6), c, G, bu, bl, sense), (P, c, np.ones((2, 6)), bu, bl, sense),
+                (P, c, G, bu[:8], bl, sense), (P, c, G, bu, bl, sense[:8])):
+        with pytest.raises(ValueError, match="do not fit"):
+            kernel.daqp_solve(*bad, 1e-10)
+    with pytest.raises(SolverError, match="daqp failed"):
+        get_solver("daqp")(P, c, np.ones((2, 6)), np.ones(2), -np.ones(7), np.ones(7))
