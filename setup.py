@@ -27,8 +27,8 @@ import tempfile
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-# daqp's own build flags (its setup.py): the copy compiled here computes what daqp's
-# extension computes, so the compiled step and the Python path's daqp.solve agree.
+# The flags daqp's own extension is built with (its setup.py): the copy compiled here is
+# the program daqp's wheel runs, up to the compiler's rounding (tests/test_daqp_c.py).
 _DAQP_FLAGS = ["-O3", "-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math"]
 
 
@@ -79,8 +79,7 @@ def _daqp_sources(work):
         if wanted is None:
             return None, "daqp is not installed in the build environment"
         cmd = [sys.executable, "-m", "pip", "download", f"daqp=={wanted}", "--no-binary", ":all:",
-               "--no-deps", "--no-build-isolation", "--retries", "1", "--timeout", "30",
-               "--quiet", "-d", work]
+               "--no-deps", "--no-build-isolation", "--retries", "1", "--quiet", "-d", work]
         try:
             run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         except (OSError, subprocess.SubprocessError) as err:

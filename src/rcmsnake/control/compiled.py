@@ -43,9 +43,9 @@ from ..kinematics.robot import CABLE_READING_SLACK, CoupledRobot, RobotState
 from ..kinematics.sdm import CABLE_TOLERANCE
 from . import controller as _controller
 from . import kernel as _kernel
+from . import solvers as _solvers
 from .controller import EXACT_TOLERANCE, StepResult, StepStatus
 from .fixtures.base import Fixture
-from . import solvers as _solvers
 from .tasks import PostureTask, ShaftCenteringTask, TipPositionTask
 
 __all__ = ["CompiledStepResult", "available", "clip", "csv_block", "csv_matrix", "daqp_mode", "enabled",
@@ -155,8 +155,8 @@ def pack(controller, snapshot=None) -> tuple[object | None, str]:
                         controller._w2, controller.task.max_step, float(controller.pull_back), mb,
                         EXACT_TOLERANCE, CABLE_READING_SLACK, CABLE_TOLERANCE, daqp.solve,
                         {"primal_tol": _solvers._DAQP_PRIMAL_TOL}, _solvers.daqp_c()[0] is not None,
-                        CompiledStepResult, RobotState,
-                        StepStatus.OK, StepStatus.SCALED, messages, snapshot)
+                        CompiledStepResult, RobotState, StepStatus.OK, StepStatus.SCALED, messages,
+                        snapshot)
     return step, "compiled"
 
 
