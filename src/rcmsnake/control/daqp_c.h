@@ -11,6 +11,8 @@
 #define RCMSNAKE_DAQP_C_H
 
 #ifdef RCMSNAKE_DAQP_VERSION
+#include <string.h>
+
 #include "api.h"
 
 static const char *rcm_daqp_version = RCMSNAKE_DAQP_VERSION;
@@ -24,6 +26,9 @@ static int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *b
     DAQPProblem qp;
     DAQPSettings settings;
     DAQPResult res;
+    /* fields a later DAQP release may add start zeroed (NULL, 0), as its own binding leaves them */
+    memset(&qp, 0, sizeof qp);
+    memset(&res, 0, sizeof res);
     qp.n = n;
     qp.m = n + mA;
     qp.ms = n;
