@@ -124,7 +124,9 @@ def test_the_log_shows_the_plants_truth_and_the_bias(custom_run):
     rcm = run.setup.hole.origin
     for rec, cmd in zip(counter.records, plant.commands):
         assert rec.true_state.q[1] == pytest.approx(cmd.q_target[1] + BIAS, abs=1e-15)
-        assert rec.tip_error == pytest.approx(float(np.linalg.norm(rec.true_state.tip - rec.target)), abs=0)
+        # the loop sums the three squares in order (kernel.geometry), np.linalg.norm by BLAS:
+        # equal to a few ulps (1e-15 relative is ~5 of them), not bit for bit
+        assert rec.tip_error == pytest.approx(float(np.linalg.norm(rec.true_state.tip - rec.target)), rel=1e-15)
         assert rec.rcm_distance == rcm_distance(rec.true_state, rcm)
     # A 0.2 mrad joint-2 bias moves the tip by ~0.1 mm; the measured ticks pull it back.
     errors = np.array([r.tip_error for r in counter.records])

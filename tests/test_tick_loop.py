@@ -34,17 +34,31 @@ from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
 SCENARIO = load_scenario().with_overrides(path={"speed_mm_s": 40.0})
 TOL = 1e-9  # [mm] in the log (1e-12 m)
 COMPILED = compiled.available() and compiled.enabled()
+LOOP = COMPILED and tickloop.enabled()  # the compiled loop can run here
+
+
+def _common_path() -> str:
+    """What ``loop_path`` starts with for the common set-up on this install and switches."""
+    if not tickloop.enabled():
+        return "python: switched off"
+    if not compiled.available():
+        return "python: the kernel is not compiled"
+    if not compiled.enabled():
+        return "python: the step is not compiled (python: switched off"
+    return "compiled"
 
 
 def _both(make):
-    """make() run on the compiled loop and on the Python loop."""
+    """make() run on the compiled loop and on the Python loop (both on the Python loop
+    where the compiled one cannot run); the switch is left as it was."""
     out = []
+    before = tickloop.enabled()
     for flag in (True, False):
         tickloop.set_enabled(flag)
         try:
             out.append(make())
         finally:
-            tickloop.set_enabled(True)
+            tickloop.set_enabled(before)
     return out
 
 
@@ -71,8 +85,7 @@ def _same_metrics(a: dict, b: dict) -> None:
 
 def test_the_common_set_up_takes_the_compiled_loop():
     run = build_run(SCENARIO)
-    expected = "compiled" if COMPILED else "python: the kernel is not compiled"
-    assert loop_path(run, []).startswith(expected)
+    assert loop_path(run, []).startswith(_common_path())
 
 
 @pytest.mark.parametrize("change", [{}, {"plant": {"model": "data", "backlash_mm": 0.05}}])
@@ -80,7 +93,7 @@ def test_simulate_gives_the_same_run_on_both_loops(change):
     """The default set-up, and the data-driven SDM plant with a cable dead band (the plant's
     SDM differs from the controller's: the next planning state is the encoders')."""
     sc = SCENARIO.with_overrides(**change)
-    assert loop_path(build_run(sc), []) == ("compiled" if COMPILED else "python: the kernel is not compiled")
+    assert loop_path(build_run(sc), []).startswith(_common_path())
     a, b = _both(lambda: run_simulation(sc))
     _same_samples(a.samples, b.samples)
     _same_metrics(a.metrics, b.metrics)
@@ -149,7 +162,8 @@ def test_set_ups_the_compiled_loop_does_not_cover_take_the_python_loop(change, r
     sc = SCENARIO.with_overrides(**change)
     run = build_run(sc)
     path = loop_path(run, [])
-    assert path.startswith("python:") and reason in path, path
+    # the set-up's own reason where the compiled loop could run; else the install's or the switch's
+    assert path.startswith("python:") and (reason in path if LOOP else path.startswith(_common_path())), path
     res = run_simulation(sc, run=run)  # and it runs, tick by tick
     assert res.metrics["ticks"] == run.ticks
 
@@ -165,12 +179,14 @@ def test_a_recorder_without_record_block_takes_the_python_loop():
             pass
 
     run = build_run(SCENARIO)
-    assert "record_block" in loop_path(run, [PerTick()])
+    path = loop_path(run, [PerTick()])
+    assert ("record_block" in path) if LOOP else path.startswith(_common_path()), path
+    before = tickloop.enabled()
     tickloop.set_enabled(False)
     try:
         assert "switched off" in loop_path(run, [])
     finally:
-        tickloop.set_enabled(True)
+        tickloop.set_enabled(before)
     run_simulation(SCENARIO, run=run, recorders=[PerTick()])
     assert seen == list(range(run.ticks))
 
