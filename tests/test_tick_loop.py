@@ -35,6 +35,9 @@ SCENARIO = load_scenario().with_overrides(path={"speed_mm_s": 40.0})
 TOL = 1e-9  # [mm] in the log (1e-12 m)
 COMPILED = compiled.available() and compiled.enabled()
 LOOP = COMPILED and tickloop.enabled()  # the compiled loop can run here
+# Where the compiled loop cannot run, both loops are the Python loop: nothing to compare.
+needs_loop = pytest.mark.skipif(not LOOP, reason="no compiled tick loop here (not built, or switched off): "
+                                                 "both loops are the Python loop")
 
 
 def _common_path() -> str:
@@ -141,6 +144,7 @@ def test_held_and_halved_steps_in_the_compiled_loop_are_the_python_paths():
     _same_metrics(a.metrics, b.metrics)
 
 
+@needs_loop
 def test_a_sweep_gives_the_same_run_on_both_loops():
     sc = load_scenario().with_overrides(path={"speed_mm_s": 20.0}, lesion={"voxel_mm": 1.0})
     lesion = ball_lesion(sc.hole(), [((0, 0, 62), 8)], 1e-3, pad=5)
@@ -207,7 +211,9 @@ def test_a_collision_sweep_writes_body_csv_every_tick_from_the_body_model(tmp_pa
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 40.0},
                                         lesion={"voxel_mm": 1.0})
-    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 8)], 1e-3, pad=5)
+    # an 8 mm ball (2285 ticks); 6 mm (281 ticks) on the Python step, where the free-space
+    # fixture and the planner's distances run as Python: the same file, checked the same way
+    lesion = ball_lesion(sc.hole(), [((0, 0, 62), 8 if COMPILED else 6)], 1e-3, pad=5)
     res = sweep(sc, lesion, hole=0, out_dir=tmp_path / "out", plots=False, viewer=False)
     head, traj = _read_csv(tmp_path / "out" / "trajectory.csv")
     with open(tmp_path / "out" / "body.csv", encoding="utf-8") as fh:
@@ -270,6 +276,7 @@ def test_the_polylines_tick_targets_are_its_at():
         np.testing.assert_allclose(ref.tick_targets(3, 5, dt)[0], tips[3:8], rtol=0, atol=1e-15)
 
 
+@needs_loop
 def test_the_files_of_both_loops_agree(tmp_path):
     """simulate's trajectory.csv and a sweep's (phase and hole columns), written by both loops
     (the compiled loop formats a block at once): the same rows."""
