@@ -51,17 +51,21 @@ def test_executed_body_and_shaft_stay_in_free_space(swept):
     assert c["ticks_beyond_0.05mm"] == 0
     assert c["body_penetration_max_mm"] <= TOL * 1e3
     bone = bone_of(res.plans[0])
-    # Independent check from the logged configurations: the tube's surface (shrunk by the
-    # tolerance) around the body's arc and along the shaft, by membership in F.
-    from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
+    assert res.samples["q"].shape[0] == res.coverage["ticks"]  # every tick logged
+    assert _outside_free_space(sc, bone.space, res.samples["q"]) == (0, 0)
+
+
+def _outside_free_space(sc, space, qs):
+    """Independent check from logged configurations (M, 7): points on the tube's surface
+    (shrunk by the tolerance) around the body's arc and along the shaft, tested for
+    membership in F (``space``: voxels and primitives, no distance field); returns the
+    counts (body, shaft) outside F over up to ~1500 of the configurations."""
+    from rcmsnake.planning.freespace import CollisionSettings
 
     settings = CollisionSettings.from_scenario(sc)
     robot = sc.build().robot
     hole = sc.hole()
-    space = bone.space if bone is not None else FreeSpace(settings, 0, hole, swept[1])
     body = BodyModel(sc.sdm(), settings.sdm_radius)
-    qs = res.samples["q"]
-    assert qs.shape[0] == res.coverage["ticks"]  # every tick logged
     qs = qs[:: max(1, qs.shape[0] // 1500)]
     outside_body = outside_shaft = 0
     r = settings.sdm_radius - TOL
@@ -82,7 +86,7 @@ def test_executed_body_and_shaft_stay_in_free_space(swept):
         axis = base_h - np.linspace(0.0, span, 40)[:, None] * d
         shaft = tube_points(axis, np.broadcast_to(d, axis.shape), settings.shaft_radius - TOL).reshape(-1, 3)
         outside_shaft += int(np.count_nonzero(~space.contains(shaft)))
-    assert outside_body == 0 and outside_shaft == 0
+    return outside_body, outside_shaft
 
 
 def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
@@ -225,3 +229,29 @@ def _assert_planned_and_clear(plan, bone, lesion, *, min_cuttable, min_fraction)
     rows = np.clip(np.searchsorted(bone.model.cables, plan.q[:, 6] - 1e-12), 0, len(bone.model.cables) - 1)
     assert np.all(bone.clearance(pts, rows) >= WAYPOINT_MARGIN - 1e-9)
     return pts
+
+
+def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
+    """The open-pocket class (seed 4, scale 1.3: 4.3 mL, 0.5 mm voxels): the channel runs
+    through the pocket's mouth to its floor, and where it opens into the lesion the body
+    must stay nearly straight, so links and transits cross a narrow column about the axis.
+    They were admitted on the reach and the cutter alone and the path builder's exact check
+    of each waypoint then refused them (here 2 lanes 'blocked by bone: a waypoint has no
+    cable ...'; on an independent cohort's lesion of this class 19 lanes, 0.236 of its
+    collision-free cuttable volume achieved). Now they are planned with the builder's own
+    check: the builder refuses no piece. Measured: 28 lanes, achieved / collision-free
+    cuttable 0.99, the body 0.000 mm in bone."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+
+    sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0})
+    lesion = class_lesion("open-pocket", sc.hole(), seed=4, scale=1.3, voxel_mm=0.5)
+    res = run_sweep(sc, lesion, hole=0)
+    plan = res.plans[0]
+    assert not [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
+    c = res.coverage["collision"]
+    assert c["collision_free_cuttable_fraction"] > 0.03
+    assert c["achieved_over_collision_free_cuttable"] >= 0.95
+    assert c["ticks_checked"] == res.coverage["ticks"] and c["ticks_beyond_0.05mm"] == 0
+    assert c["body_penetration_max_mm"] <= TOL * 1e3
+    assert c["bone_cut_mm3"] == 0.0
+    assert _outside_free_space(sc, bone_of(plan).space, res.samples["q"]) == (0, 0)

@@ -15,6 +15,10 @@ failure causes of issue 16, not particular lesions:
 * ``blob``: a large irregular lobed body (20 mL by default);
 * ``deadzone-shell``: a body straddling the dead zone behind the cup (partly unreachable);
 * ``pocket``: a body with a concave pocket cut into it;
+* ``open-pocket``: the pocket's body centred on the hole axis, its pocket open towards the
+  hole on the axis: the drilled channel runs through the pocket's mouth to its floor, and
+  where it opens into the lesion the body must stay nearly straight (the admissible set
+  there is a narrow column about the axis, which links and transits cross);
 * ``finger``: a thin tilted finger (a capsule a little thicker than the cutter);
 * ``tilted-pancake``: a flat ellipsoid tilted to the hole axis;
 * ``small-offaxis``: a small sphere far off the axis;
@@ -51,7 +55,7 @@ from .paths import HoleFrame
 __all__ = ["LESION_CLASSES", "class_lesion"]
 
 LESION_CLASSES = ("ellipsoid", "dumbbell", "two-parts", "thin-layer", "torus", "crescent", "blob",
-                  "deadzone-shell", "pocket", "finger", "tilted-pancake", "small-offaxis", "tilted-disc",
+                  "deadzone-shell", "pocket", "open-pocket", "finger", "tilted-pancake", "small-offaxis", "tilted-disc",
                   "parallel-slab", "strips", "partly-out")
 
 _Sdf = Callable[[np.ndarray], np.ndarray]  # points (N, 3) [mm], local frame -> < 0 inside
@@ -232,6 +236,12 @@ def _c_pocket(s, rng):
     return _minus(body, cavity), 10.0 * s, 63.0, (2.0, -3.0)
 
 
+def _c_open_pocket(s, rng):
+    body = _ellipsoid((0, 0, 0), np.array([10.0, 8.0, 6.5]) * s)
+    cavity = _ellipsoid((0.0, 0.0, -6.0 * s), np.array([5.0, 4.5, 5.0]) * s)  # opens towards the hole
+    return _minus(body, cavity), 10.0 * s, 63.0, (0.0, 0.0)
+
+
 def _c_finger(s, rng):
     radius = 2.9  # [mm]: a little thicker than the cutter
     direction = _rot_x(math.radians(50.0)) @ np.array([0.0, 0.0, 1.0])
@@ -302,7 +312,7 @@ def _c_strips(s, rng):
 _CLASSES = {
     "ellipsoid": _c_ellipsoid, "dumbbell": _c_dumbbell, "two-parts": _c_two_parts,
     "thin-layer": _c_thin_layer, "torus": _c_torus, "crescent": _c_crescent, "blob": _c_blob,
-    "deadzone-shell": _c_deadzone, "pocket": _c_pocket, "finger": _c_finger,
+    "deadzone-shell": _c_deadzone, "pocket": _c_pocket, "open-pocket": _c_open_pocket, "finger": _c_finger,
     "tilted-pancake": _c_tilted_pancake, "small-offaxis": _c_small_offaxis, "tilted-disc": _c_tilted_disc,
     "parallel-slab": _c_parallel_slab, "strips": _c_strips, "partly-out": _c_partly_out,
 }

@@ -311,14 +311,27 @@ class SweepBone:
             return out
         return restricted
 
+    def configuration_clear(self, points_hole: np.ndarray) -> np.ndarray:
+        """Bool per hole-frame point (N, 3): the path builder's own check of a waypoint --
+        some checked cable (every ``_CABLE_STRIDE``-th, inside every margin) puts the tip
+        there with a configuration clear by ``WAYPOINT_MARGIN`` (:meth:`cable_score` through
+        ``model.choose_cables``, which gives NaN exactly where none is)."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        if p.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        return np.isfinite(self.model.choose_cables(p))
+
     def link_reach(self, reach):
-        """The reach term of a link about the axis: ``reach`` (the plan's margin without
-        bone) cut by the cutter's distance to bone only (unless ``allow_bone_cut``). The
-        configuration's clearance is left to the path builder, which checks every
-        waypoint's cables exactly (:meth:`cable_score`) and refuses the link if one has
-        none: the table of :meth:`margin` (every 16th cable, interpolated, less its
-        margin) splits a set about the axis narrower than a voxel into islands the
-        configurations themselves join."""
+        """The reach term of a link or transit about the axis: ``reach`` (the plan's margin
+        without bone) cut by the cutter's distance to bone (unless ``allow_bone_cut``) and
+        by the path builder's exact check of every point's configuration
+        (:meth:`configuration_clear`), not the table of :meth:`margin`: the table (every
+        16th cable, interpolated, less its margin) splits a set about the axis narrower than
+        a voxel into islands the configurations themselves join. The points of a path about
+        the axis are its waypoints (``about_axis`` samples them 0.25 mm and 2 deg apart,
+        inside the builder's 0.5 mm and 5 deg), so a path this admits is one the builder
+        executes: planned with the builder's check, not refused by it after. The callers
+        need every point; the exact check runs only when the other terms hold at all."""
         def link(points_hole: np.ndarray) -> np.ndarray:
             p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
             out = np.asarray(reach(p), dtype=float).copy()
@@ -328,6 +341,8 @@ class SweepBone:
                 ok = out >= 0.0
                 cutter = self.bone_space.clearance(p[ok]) - self.cutter_radius - PLAN_MARGIN
                 out[ok] = np.minimum(out[ok], cutter)
+            if out.size and bool(np.all(out >= 0.0)):
+                out[~self.configuration_clear(p)] = -WAYPOINT_MARGIN
             return out
         return link
 
