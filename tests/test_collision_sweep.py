@@ -239,7 +239,9 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     of each waypoint then refused them (here 2 lanes 'blocked by bone: a waypoint has no
     cable ...'; on an independent cohort's lesion of this class 19 lanes, 0.236 of its
     collision-free cuttable volume achieved). Now they are planned with the builder's own
-    check: the builder refuses no piece. Measured: 28 lanes, achieved / collision-free
+    check: the builder refuses no piece, and where the clearest checked cable (every 4th)
+    misses its margin by a little the cables beside it are tried. Measured: 30 lanes (28 with
+    every 4th cable only), achieved / collision-free
     cuttable 0.99, the body 0.000 mm in bone."""
     from rcmsnake.planning.lesion_classes import class_lesion
 

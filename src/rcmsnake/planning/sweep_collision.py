@@ -64,6 +64,7 @@ WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (t
 _SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
 _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
+_REFINE_BELOW = 2e-4  # [m] a waypoint whose clearest checked cable misses its margin by less tries the cables beside it
 _TABLE_STRIDE = 16  # every 16th for the table of the admissible set
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
 CAVITY_CELL = 2.5e-4
@@ -216,14 +217,31 @@ class SweepBone:
         ``_CABLE_STRIDE``-th) are tried in the order of their score, ``per_round`` per
         point at a time, until ``wanted`` are clear of bone (clearance >= WAYPOINT_MARGIN):
         those keep their score plus a log-barrier on the clearance, every other cable gets
-        -inf (a point with none: no cable)."""
+        -inf (a point with none: no cable). A point where none of them is clear, but the
+        clearest came within ``_REFINE_BELOW`` of it, also tries the cables between that
+        one and its checked neighbours (the clearance can change by more than its margin
+        between two checked cables where the body is nearly straight at the channel's end)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         out = np.full(score.shape, -np.inf)
         masked = np.where(self._sub[None, :], score, -np.inf)
         order = np.argsort(-masked, axis=1, kind="stable")
         n_cand = np.count_nonzero(np.isfinite(masked), axis=1)
         found = np.zeros(p.shape[0], dtype=np.intp)
+        best_c = np.full(p.shape[0], -np.inf)
+        best_k = np.zeros(p.shape[0], dtype=np.intp)
         scale = self.settings.channel_clearance or 1e-3
+
+        def accept(i: np.ndarray, k: np.ndarray) -> None:
+            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
+            good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
+            out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
+                np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
+            np.add.at(found, i[good], 1)
+            cv = np.where(np.isfinite(c), c, -np.inf)
+            for j in np.flatnonzero(cv > best_c[i]):  # few per call: the clearest cable per point
+                if cv[j] > best_c[i[j]]:
+                    best_c[i[j]], best_k[i[j]] = cv[j], k[j]
+
         for r0 in range(0, int(n_cand.max(initial=0)), per_round):
             act = np.flatnonzero((found < wanted) & (n_cand > r0))
             if act.size == 0:
@@ -233,12 +251,17 @@ class SweepBone:
             rk = np.tile(ranks, act.size)
             keep = rk < n_cand[i]
             i, rk = i[keep], rk[keep]
-            k = order[i, rk]
-            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
-            good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
-            out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
-                np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
-            np.add.at(found, i[good], 1)
+            accept(i, order[i, rk])
+        miss = np.flatnonzero((found == 0) & (best_c >= WAYPOINT_MARGIN - _REFINE_BELOW))
+        if miss.size:
+            offs = np.array([d for d in range(1 - _CABLE_STRIDE, _CABLE_STRIDE) if d])
+            k = (best_k[miss][:, None] + offs[None, :]).reshape(-1)
+            i = np.repeat(miss, offs.size)
+            ok = (k >= 0) & (k < score.shape[1])
+            i, k = i[ok], k[ok]
+            ok = np.isfinite(score[i, k])
+            if ok.any():
+                accept(i[ok], k[ok])
         return out
 
     def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
