@@ -106,6 +106,11 @@ def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
     assert c["collision_free_cuttable_fraction"] < cov["cuttable_fraction"]
     assert c["collision_free_cuttable_fraction"] <= c["collision_free_reachable_fraction"] + 0.02
     assert c["achieved_over_collision_free_cuttable"] > 0.9
+    # The whole 2-D family's bound holds the branch's and lies within collision-aware reach
+    # (the same search; its tips on the voxel centres the lesion rule admits).
+    assert c["collision_free_cuttable_fraction"] <= c["family_cuttable_fraction"]
+    assert c["family_cuttable_fraction"] <= c["collision_free_reachable_fraction"] + 0.02
+    assert 0.0 < c["achieved_over_family_cuttable"] <= 1.0
     assert c["epsilon_mm"] == pytest.approx(1.0)
 
 
@@ -237,8 +242,8 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     must stay nearly straight, so links and transits cross a narrow column about the axis.
     They were admitted on the reach and the cutter alone and the path builder's exact check
     of each waypoint then refused them (here 2 lanes 'blocked by bone: a waypoint has no
-    cable ...'; on an independent cohort's lesion of this class 19 lanes, 0.236 of its
-    collision-free cuttable volume achieved). Now they are planned with the builder's own
+    cable ...'; an independent cohort's lesion of this kind, not rerun, lost 19 lanes so,
+    0.236 of its collision-free cuttable volume achieved). Now they are planned with the builder's own
     check: the builder refuses no piece, and where the clearest checked cable (every 4th)
     misses its margin by a little the cables beside it are tried. Measured: 30 lanes (28 with
     every 4th cable only), achieved / collision-free
@@ -250,6 +255,7 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     res = run_sweep(sc, lesion, hole=0)
     plan = res.plans[0]
     assert not [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
+    assert plan.lanes >= 30 and not plan.skipped  # the cables beside the checked ones: none left
     c = res.coverage["collision"]
     assert c["collision_free_cuttable_fraction"] > 0.03
     assert c["achieved_over_collision_free_cuttable"] >= 0.95

@@ -20,8 +20,13 @@ executed tick (:class:`BodyTicks`, a recorder):
   bore's tilt limit), ``blocked_by_bone`` (not cuttable with the shaft and body in F, and
   the cutter off bone unless ``allow_bone_cut``), ``not_cut`` (collision-free cuttable but
   not removed); with ``collision_free_cuttable_fraction`` (within the cutter radius of the
-  plan's admissible set with bone, sampled at half the voxel edge) and
-  ``achieved_over_collision_free_cuttable``, the share of that volume removed.
+  plan's admissible set with bone, sampled at the voxel centres: the sweep's branch) and
+  ``achieved_over_collision_free_cuttable``, the share of that volume removed; and the
+  same on the whole 2-D family of collision-aware reach, ``family_cuttable_fraction`` (within
+  the cutter radius of a voxel centre of the plan's lesion rule, the cutter off bone, at
+  which some configuration (cable, gamma) keeps the shaft and the body in the static F:
+  reach's search, its distance and limits without the plan's margins, so a bound on what a
+  sweep on the family could cut) and ``achieved_over_family_cuttable``.
 
 With ``body_in = "cleared"`` (the growing cavity, :mod:`.sweep_cavity`) each segment is a
 wave whose bone model's F is the cavity cut before it: the body check is against that F
@@ -154,15 +159,41 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
             free = free[~np.isin(plan.admissible.label_at(free), blocked)]
         return within(free)
 
+    def family_of(b: Any) -> np.ndarray:
+        # The cutter centres of the plan's lesion rule (and off bone) at which some
+        # configuration of reach's 2-D family keeps shaft and body in the static F.
+        from ..planning.collision_search import CollisionSearch
+        from ..planning.reach import ReachLimits
+        from ..planning.sweep import PLAN_MARGIN
+
+        f = b.field
+        near = f.sdf >= b.inner
+        if not near.any():
+            return within(np.zeros((0, 3)))
+        world = f.centres(near)
+        p = b.hole.to_hole(world)
+        if not b.allow_bone_cut:
+            keep = b.bone_space.clearance(p) >= b.cutter_radius + PLAN_MARGIN
+            world, p = world[keep], p[keep]
+        m = b.model
+        limits = ReachLimits(m.min_depth, m.max_depth, b.tip_cone, m.cable_lo, m.cable_hi)
+        return within(world[CollisionSearch(b.bone_space, b.body, limits).free_tips(p)])
+
+    family_cut = np.zeros(mask.shape, dtype=bool)
+    done: set[int] = set()
     for s, b in zip(segments, bones):
         tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
         cup_cut |= within(b.admissible_points(with_bone=False))
         free_cut |= free_of(b, s.plan)
+        if b.index not in done:  # one static bound per hole (waves share it)
+            done.add(b.index)
+            family_cut |= family_of(b)
     cup_cut &= tip_cut
     free_cut &= cup_cut
+    family_cut |= free_cut
     # Bone is measured against the static F (lesion free) of each segment's hole.
-    out: dict[str, Any] = {"tip": tip_cut, "cup": cup_cut, "free": free_cut, "bones": bones,
-                           "bone_spaces": [b.space for b in bones]}
+    out: dict[str, Any] = {"tip": tip_cut, "cup": cup_cut, "free": free_cut, "family": family_cut,
+                           "bones": bones, "bone_spaces": [b.space for b in bones]}
     if bones[0].cavity is not None:  # the growing cavity: what the body through the lesion allows
         from ..planning.sweep_collision import SweepBone
 
@@ -244,6 +275,9 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
         reach_free, rigid_free = float(any_.mean()), float(rig.mean())
     n_free = int(np.count_nonzero(free_cut))
     n_ach = int(np.count_nonzero(achieved & free_cut))
+    family = masks["family"]
+    n_fam = int(np.count_nonzero(family))
+    n_ach_fam = int(np.count_nonzero(achieved & family))
     settings = bones[0].settings
 
     def mm(v: float) -> float | None:
@@ -259,6 +293,8 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
         "collision_free_rigid_reachable_fraction": rigid_free,
         "collision_free_cuttable_fraction": n_free / count,
         "achieved_over_collision_free_cuttable": n_ach / n_free if n_free else None,
+        "family_cuttable_fraction": n_fam / count,
+        "achieved_over_family_cuttable": n_ach_fam / n_fam if n_fam else None,
         "left": {k: {"ml": int(np.count_nonzero(m)) * vox * _ML, "fraction": int(np.count_nonzero(m)) / count}
                  for k, m in causes.items()},
         "body_penetration_max_mm": max(0.0, worst) * 1e3 if math.isfinite(worst) else None,
@@ -278,9 +314,12 @@ def collision_summary(coverage: dict[str, Any]) -> str | None:
     left = c["left"]
     ratio = c["achieved_over_collision_free_cuttable"]
     pen = c["body_penetration_max_mm"]
-    return (f"bone: collision-free cuttable {100 * c['collision_free_cuttable_fraction']:.1f} % "
+    fam = c["achieved_over_family_cuttable"]
+    return (f"bone: collision-free cuttable {100 * c['collision_free_cuttable_fraction']:.1f} % on the "
+            f"sweep's branch, {100 * c['family_cuttable_fraction']:.1f} % on the whole family "
             f"(collision-aware reach {100 * (c['collision_free_reachable_fraction'] or 0.0):.1f} %), "
-            f"removed {'—' if ratio is None else f'{100 * ratio:.1f} %'} of it; bone cut "
+            f"removed {'—' if ratio is None else f'{100 * ratio:.1f} %'} of the branch's, "
+            f"{'—' if fam is None else f'{100 * fam:.1f} %'} of the family's; bone cut "
             f"{c['bone_cut_mm3']:.1f} mm^3; body and shaft {'—' if pen is None else f'{pen:.3f}'} mm into "
             f"bone at most over {c['ticks_checked']} ticks\n"
             f"left: {100 * left['out_of_workspace']['fraction']:.1f} % out of the workspace, "
