@@ -13,7 +13,8 @@ those of ``benchmarks/bench_sweep.py`` at its sizes (seed 7, 0.5 mm voxels); the
 is ``examples/lesion_lobed.stl`` (10 mL). Per lesion: the tip-only reach (cutter), the
 collision-aware reach of the SDM and of the rigid tool (the 2-D family of
 configurations, planning/collision_reach.py), what the sweep's branch can cut with shaft
-and body in F (collision-free cuttable), what the true tip removed, their ratio, the bone
+and body in F (collision-free cuttable) and what the whole family could (family cuttable),
+what the true tip removed, its share of each, the bone
 cut and the body's largest penetration into bone over every executed tick. Targets (issue
 17): achieved / collision-free cuttable >= 0.95 median; bone_cut_mm3 = 0; no body sample
 beyond 0.05 mm into bone. Times are wall times of ``run_sweep`` on this shared machine.
@@ -87,7 +88,8 @@ def main() -> int:
                   f"{time.perf_counter() - t0:.1f} |", flush=True)
         return 0
     head = ("| lesion | mL | tip-only reach | collision-free reach SDM | collision-free reach rigid | "
-            "collision-free cuttable | achieved | achieved / collision-free cuttable | bone cut [mm³] | "
+            "collision-free cuttable (branch) | family cuttable | achieved | achieved / collision-free cuttable | "
+            "achieved / family cuttable | bone cut [mm³] | "
             "body penetration max [mm] | ticks | time [s] |"
             + (" cleared reach | waves | left: uncut lesion |" if cleared else ""))
     print(head)
@@ -118,13 +120,14 @@ def main() -> int:
             why = ch.message or str(err).split(": ", 1)[-1]
             print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
                   f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
-                  f"0 % | 0 % | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})",
+                  f"0 % | — | 0 % | — | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})",
                   flush=True)
             continue
         dt = time.perf_counter() - t0
         c = res.coverage
         b = c["collision"]
         r = b["achieved_over_collision_free_cuttable"]
+        rf = b["achieved_over_family_cuttable"]
         if r is not None:
             ratios.append(r)
         bone.append(b["bone_cut_mm3"])
@@ -132,8 +135,9 @@ def main() -> int:
         print(f"| {name} | {c['lesion_volume_ml']:.2f} | {pct(c['reachable_fraction'])} | "
               f"{pct(b['collision_free_reachable_fraction'])} | "
               f"{pct(b['collision_free_rigid_reachable_fraction'])} | "
-              f"{pct(b['collision_free_cuttable_fraction'])} | {pct(c['achieved_fraction'])} | "
-              f"{'—' if r is None else f'{r:.3f}'} | {b['bone_cut_mm3']:.1f} | "
+              f"{pct(b['collision_free_cuttable_fraction'])} | {pct(b['family_cuttable_fraction'])} | "
+              f"{pct(c['achieved_fraction'])} | {'—' if r is None else f'{r:.3f}'} | "
+              f"{'—' if rf is None else f'{rf:.3f}'} | {b['bone_cut_mm3']:.1f} | "
               f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |" + (
                   f"{extra} {b['waves']['count']} ({b['waves']['stopped'][:60]}) | "
                   f"{pct(b['left']['blocked_by_uncut_lesion']['fraction'])} |" if cleared else ""),
