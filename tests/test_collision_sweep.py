@@ -263,3 +263,30 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     assert c["body_penetration_max_mm"] <= TOL * 1e3
     assert c["bone_cut_mm3"] == 0.0
     assert _outside_free_space(sc, bone_of(plan).space, res.samples["q"]) == (0, 0)
+
+
+def test_a_link_about_the_axis_admits_only_points_the_path_builder_executes():
+    """The reach term of links and transits about the axis (``SweepBone.link_reach``) holds
+    the path builder's own check of each point's configuration: at points about the axis
+    where the open pocket's channel opens into the lesion, every point it admits has a
+    clear checked cable, and it refuses points that the reach and the cutter's distance to
+    bone alone would admit (the builder refused those after: the regression)."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import PLAN_MARGIN, estimate_sweep
+
+    sc = load_scenario().with_overrides(collision={"enabled": True})
+    lesion = class_lesion("open-pocket", sc.hole(), seed=4, scale=1.3, voxel_mm=0.5)
+    stage = estimate_sweep(sc, lesion, hole_index=0)._stage
+    bone, reach = stage["bone"], stage["reach"]
+    link = bone.link_reach(reach)
+    end = bone.space.channel_depth
+    rho, phi, dz = np.meshgrid([4e-4, 7e-4, 1.0e-3, 1.3e-3, 1.6e-3], np.linspace(0, 2 * np.pi, 8, endpoint=False),
+                               [-1.5e-3, -1e-3, -5e-4, 0.0, 5e-4], indexing="ij")
+    pts = np.column_stack((rho.ravel() * np.cos(phi.ravel()), rho.ravel() * np.sin(phi.ravel()),
+                           end + dz.ravel()))
+    admitted = np.array([link(p[None])[0] >= 0.0 for p in pts])  # one point at a time
+    clear = bone.configuration_clear(pts)
+    assert np.all(clear[admitted])
+    before = (reach(pts) >= 0.0) & (bone.bone_space.clearance(pts) - bone.cutter_radius - PLAN_MARGIN >= 0.0)
+    assert np.count_nonzero(before & ~clear) > 0  # not vacuous: the old terms admitted these
+    assert np.count_nonzero(admitted) > 0
