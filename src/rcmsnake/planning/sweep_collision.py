@@ -25,11 +25,14 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   :meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`): only cables
   whose configuration is collision-free (clearance >= ``WAYPOINT_MARGIN``, every 4th of
   the model's table) may be chosen, with a log-barrier on the clearance added to the
-  margins' score; a waypoint with none gets no cable, and its piece is refused (the plan
-  lists it with its reason).
+  margins' score; where none is clear but the clearest came within ``_REFINE_BELOW``, the
+  cables beside it are tried too; a waypoint with none gets no cable, and its piece is
+  refused (the plan lists it with its reason).
 * **Transits** stay where a collision-free configuration exists (:meth:`SweepBone.free`,
   the planner's ``free``); a component that no such transit reaches is left, blocked by
-  bone.
+  bone. **Links and transits about the axis** (:meth:`SweepBone.link_reach`) hold the
+  builder's own check at each of their points (:meth:`SweepBone.configuration_clear`),
+  which are the builder's waypoints: the plan admits only what the builder executes.
 * **The cutter and bone** are measured against ``bone_space``: F with the lesion free
   (with a cavity, the cutter still cuts uncut lesion; only the body may not pass it).
 
