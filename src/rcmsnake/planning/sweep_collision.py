@@ -25,11 +25,14 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   :meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`): only cables
   whose configuration is collision-free (clearance >= ``WAYPOINT_MARGIN``, every 4th of
   the model's table) may be chosen, with a log-barrier on the clearance added to the
-  margins' score; a waypoint with none gets no cable, and its piece is refused (the plan
-  lists it with its reason).
+  margins' score; where none is clear but the clearest came within ``_REFINE_BELOW``, the
+  cables beside it are tried too; a waypoint with none gets no cable, and its piece is
+  refused (the plan lists it with its reason).
 * **Transits** stay where a collision-free configuration exists (:meth:`SweepBone.free`,
   the planner's ``free``); a component that no such transit reaches is left, blocked by
-  bone.
+  bone. **Links and transits about the axis** (:meth:`SweepBone.link_reach`) hold the
+  builder's own check at each of their points (:meth:`SweepBone.configuration_clear`),
+  which are the builder's waypoints: the plan admits only what the builder executes.
 * **The cutter and bone** are measured against ``bone_space``: F with the lesion free
   (with a cavity, the cutter still cuts uncut lesion; only the body may not pass it).
 
@@ -64,6 +67,7 @@ WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (t
 _SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
 _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
+_REFINE_BELOW = 2e-4  # [m] a waypoint whose clearest checked cable misses its margin by less tries the cables beside it
 _TABLE_STRIDE = 16  # every 16th for the table of the admissible set
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
 CAVITY_CELL = 2.5e-4
@@ -216,14 +220,31 @@ class SweepBone:
         ``_CABLE_STRIDE``-th) are tried in the order of their score, ``per_round`` per
         point at a time, until ``wanted`` are clear of bone (clearance >= WAYPOINT_MARGIN):
         those keep their score plus a log-barrier on the clearance, every other cable gets
-        -inf (a point with none: no cable)."""
+        -inf (a point with none: no cable). A point where none of them is clear, but the
+        clearest came within ``_REFINE_BELOW`` of it, also tries the cables between that
+        one and its checked neighbours (the clearance can change by more than its margin
+        between two checked cables where the body is nearly straight at the channel's end)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         out = np.full(score.shape, -np.inf)
         masked = np.where(self._sub[None, :], score, -np.inf)
         order = np.argsort(-masked, axis=1, kind="stable")
         n_cand = np.count_nonzero(np.isfinite(masked), axis=1)
         found = np.zeros(p.shape[0], dtype=np.intp)
+        best_c = np.full(p.shape[0], -np.inf)
+        best_k = np.zeros(p.shape[0], dtype=np.intp)
         scale = self.settings.channel_clearance or 1e-3
+
+        def accept(i: np.ndarray, k: np.ndarray) -> None:
+            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
+            good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
+            out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
+                np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
+            np.add.at(found, i[good], 1)
+            cv = np.where(np.isfinite(c), c, -np.inf)
+            for j in np.flatnonzero(cv > best_c[i]):  # few per call: the clearest cable per point
+                if cv[j] > best_c[i[j]]:
+                    best_c[i[j]], best_k[i[j]] = cv[j], k[j]
+
         for r0 in range(0, int(n_cand.max(initial=0)), per_round):
             act = np.flatnonzero((found < wanted) & (n_cand > r0))
             if act.size == 0:
@@ -233,12 +254,17 @@ class SweepBone:
             rk = np.tile(ranks, act.size)
             keep = rk < n_cand[i]
             i, rk = i[keep], rk[keep]
-            k = order[i, rk]
-            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
-            good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
-            out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
-                np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
-            np.add.at(found, i[good], 1)
+            accept(i, order[i, rk])
+        miss = np.flatnonzero((found == 0) & (best_c >= WAYPOINT_MARGIN - _REFINE_BELOW))
+        if miss.size:
+            offs = np.array([d for d in range(1 - _CABLE_STRIDE, _CABLE_STRIDE) if d])
+            k = (best_k[miss][:, None] + offs[None, :]).reshape(-1)
+            i = np.repeat(miss, offs.size)
+            ok = (k >= 0) & (k < score.shape[1])
+            i, k = i[ok], k[ok]
+            ok = np.isfinite(score[i, k])
+            if ok.any():
+                accept(i[ok], k[ok])
         return out
 
     def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
@@ -311,14 +337,27 @@ class SweepBone:
             return out
         return restricted
 
+    def configuration_clear(self, points_hole: np.ndarray) -> np.ndarray:
+        """Bool per hole-frame point (N, 3): the path builder's own check of a waypoint --
+        some checked cable (every ``_CABLE_STRIDE``-th, inside every margin) puts the tip
+        there with a configuration clear by ``WAYPOINT_MARGIN`` (:meth:`cable_score` through
+        ``model.choose_cables``, which gives NaN exactly where none is)."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        if p.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        return np.isfinite(self.model.choose_cables(p))
+
     def link_reach(self, reach):
-        """The reach term of a link about the axis: ``reach`` (the plan's margin without
-        bone) cut by the cutter's distance to bone only (unless ``allow_bone_cut``). The
-        configuration's clearance is left to the path builder, which checks every
-        waypoint's cables exactly (:meth:`cable_score`) and refuses the link if one has
-        none: the table of :meth:`margin` (every 16th cable, interpolated, less its
-        margin) splits a set about the axis narrower than a voxel into islands the
-        configurations themselves join."""
+        """The reach term of a link or transit about the axis: ``reach`` (the plan's margin
+        without bone) cut by the cutter's distance to bone (unless ``allow_bone_cut``) and
+        by the path builder's exact check of every point's configuration
+        (:meth:`configuration_clear`), not the table of :meth:`margin`: the table (every
+        16th cable, interpolated, less its margin) splits a set about the axis narrower than
+        a voxel into islands the configurations themselves join. The points of a path about
+        the axis are its waypoints (``about_axis`` samples them 0.25 mm and 2 deg apart,
+        inside the builder's 0.5 mm and 5 deg), so a path this admits is one the builder
+        executes: planned with the builder's check, not refused by it after. The callers
+        need every point; the exact check runs only when the other terms hold at all."""
         def link(points_hole: np.ndarray) -> np.ndarray:
             p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
             out = np.asarray(reach(p), dtype=float).copy()
@@ -328,6 +367,8 @@ class SweepBone:
                 ok = out >= 0.0
                 cutter = self.bone_space.clearance(p[ok]) - self.cutter_radius - PLAN_MARGIN
                 out[ok] = np.minimum(out[ok], cutter)
+            if out.size and bool(np.all(out >= 0.0)):
+                out[~self.configuration_clear(p)] = -WAYPOINT_MARGIN
             return out
         return link
 
