@@ -325,8 +325,14 @@ def test_the_compiled_arm_path_raises_the_model_s_limit_error(monkeypatch):
 @needs_compiled
 def test_the_compiled_reach_margin_and_cable_scores_equal_the_numpy_path(monkeypatch):
     """The reach margin's maximum over the cables (which skips cables that cannot be the
-    maximum) and choose_cables' scores: bit for bit the numpy path's, at random points,
-    along a path, on the axis and at NaN / infinite points."""
+    maximum) and choose_cables' scores: the numpy path's at random points, along a path, on
+    the axis and at NaN / infinite points, to rounding; the cable row loop in C: bit for bit
+    the Python loop's on the same scores.
+
+    Rounding, not bits, for the margins and the scores: numpy's SIMD kernels of sin, cos and
+    atan2 (SVML on AVX-512 CPUs) round a few ulps from libm's, which the C path calls, so
+    on such a CPU the two differ in the last bits (3.5e-18 m seen). 1e-14 m and 1e-12 of a
+    log-barrier score are far below anything a plan can resolve (its grids are 0.1 mm)."""
     import math
 
     model, _, ring = _model_and_path()
@@ -334,16 +340,30 @@ def test_the_compiled_reach_margin_and_cable_scores_equal_the_numpy_path(monkeyp
     pts = np.vstack((rng.uniform([-0.03, -0.03, 0.0], [0.03, 0.03, 0.11], (4000, 3)), ring,
                      [[0.0, 0.0, 0.0], [0.0, 0.0, 0.06], [math.nan, 0.0, 0.06], [0.01, 0.0, math.nan],
                       [math.inf, 0.0, 0.06]]))
-    scores: list[np.ndarray] = []
-    model.cable_score = lambda p, s: (scores.append(s.copy()), s)[1]
+    fast_scores: list[np.ndarray] = []
+    slow_scores: list[np.ndarray] = []
+
+    def record(p, s):
+        fast_scores.append(s.copy())
+        return s
+
+    def replay(p, s):  # the numpy path's scores recorded, the C path's handed on
+        slow_scores.append(s.copy())
+        return fast_scores[len(slow_scores) - 1].copy()
+
+    model.cable_score = record
     fast, fast_cables = model.reach_margin(pts), model.choose_cables(pts)
     monkeypatch.setattr(sweep_kernel, "kernel", None)
+    model.cable_score = replay
     with np.errstate(invalid="ignore"):
         slow, slow_cables = model.reach_margin(pts), model.choose_cables(pts)
-    np.testing.assert_array_equal(fast, slow)
+    np.testing.assert_array_equal(np.isfinite(fast), np.isfinite(slow))
+    np.testing.assert_allclose(fast, slow, rtol=0.0, atol=1e-14)
     np.testing.assert_array_equal(fast_cables, slow_cables)
-    half = len(scores) // 2
-    assert half > 1 and all(np.array_equal(a, b) for a, b in zip(scores[:half], scores[half:]))
+    assert len(fast_scores) == len(slow_scores) > 1
+    for a, b in zip(fast_scores, slow_scores):
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b))
+        np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-12)
     assert 0.2 < np.mean(fast >= 0) < 0.8 and np.all(fast[-3:] == -math.inf)  # no reach at NaN, inf
 
 
