@@ -26,7 +26,10 @@ failure causes of issue 16, not particular lesions:
 * ``strips``: 2-4 thin bars (3.4-4.2 mm thick) at random depths and directions, apart;
 * ``partly-out``: a sphere (7-10 mm radius) 50-60 deg off the hole axis at a random
   azimuth, straddling the tip set's lateral boundary (only part of it reachable: the
-  band along the reach boundary).
+  band along the reach boundary);
+* ``partly-far``: a sphere (6-8 mm radius) within 5 mm of the hole axis, centred 86.5-93.5 mm
+  deep: across the tip set's far end, where the insertion limit (not the cone) bounds the
+  reach (the band along the depth-bounded face).
 
 ``voxel_mm`` may be three edges (x, y, z of the world-aligned grid), e.g. CT-like
 ``(0.6, 0.6, 1.25)``: anisotropic voxels.
@@ -52,7 +55,7 @@ __all__ = ["LESION_CLASSES", "class_lesion"]
 
 LESION_CLASSES = ("ellipsoid", "dumbbell", "two-parts", "thin-layer", "torus", "crescent", "blob",
                   "deadzone-shell", "pocket", "finger", "tilted-pancake", "small-offaxis", "tilted-disc",
-                  "parallel-slab", "strips", "partly-out")
+                  "parallel-slab", "strips", "partly-out", "partly-far")
 
 _Sdf = Callable[[np.ndarray], np.ndarray]  # points (N, 3) [mm], local frame -> < 0 inside
 
@@ -89,7 +92,7 @@ def class_lesion(kind: str, hole: HoleFrame, *, seed: int = 0, scale: float = 1.
     depth = default_depth if depth_mm is None else finite_scalar(depth_mm, "depth_mm", unit="mm")
     centre_local = np.array([offset[0], offset[1], depth]) + jitter
     rot = _rot_z(azimuth)
-    centre_hole = rot @ centre_local if kind in ("torus", "crescent", "partly-out") else centre_local
+    centre_hole = rot @ centre_local if kind in ("torus", "crescent", "partly-out", "partly-far") else centre_local
     # The body's bounding box in the hole frame -> a world-aligned grid around it.
     r = extent + pad_mm
     corners = np.array([[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)])
@@ -256,6 +259,13 @@ def _c_partly_out(s, rng):
             (dist * math.sin(theta), 0.0))
 
 
+def _c_partly_far(s, rng):
+    radius = rng.uniform(6.0, 8.0) * s
+    off = rng.uniform(0.0, 5.0)  # [mm] the centre's distance from the hole axis
+    depth = rng.uniform(88.0, 92.0)  # the default window's far end: ~89.1 mm on the axis
+    return _ellipsoid((0, 0, 0), np.array([radius] * 3)), radius, depth, (off, 0.0)
+
+
 def _slab(half: float, semi: np.ndarray, rot: np.ndarray | None = None) -> _Sdf:
     """A flat elliptic slab of half thickness ``half`` [mm] (normal: local z, turned by ``rot``)."""
     m = np.eye(3) if rot is None else rot
@@ -305,4 +315,5 @@ _CLASSES = {
     "deadzone-shell": _c_deadzone, "pocket": _c_pocket, "finger": _c_finger,
     "tilted-pancake": _c_tilted_pancake, "small-offaxis": _c_small_offaxis, "tilted-disc": _c_tilted_disc,
     "parallel-slab": _c_parallel_slab, "strips": _c_strips, "partly-out": _c_partly_out,
+    "partly-far": _c_partly_far,
 }
