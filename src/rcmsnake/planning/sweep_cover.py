@@ -56,12 +56,16 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
         left = ~np.isfinite(lattice.query(target, distance_upper_bound=rc)[0])
         target = target[left]
     min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
-    if target.shape[0] < min_gain:
+    # A voxel beyond the reach boundary (any face of the tip set: lateral, far, near) is
+    # worth a lane on its own: there the cutter cuts a full radius past its centres, and
+    # what the lattice leaves is a rim one voxel thick along the face, never a 0.3 mm^3 lump.
+    weight = np.where(g.reach(target) < 0.0, float(min_gain), 1.0) if to_boundary else np.ones(target.shape[0])
+    if weight.sum() < min_gain:
         return layers
     centres = _candidates(g, parts, label, hole, target, rc, to_boundary)
     if centres.shape[0] == 0:
         return layers
-    chosen = centres[_greedy_cover(centres, target, rc, min_gain)]
+    chosen = centres[_greedy_cover(centres, target, rc, min_gain, weight)]
     if not chosen.shape[0]:
         return layers
     axial = np.hypot(chosen[:, 0], chosen[:, 1]) < g.axis_clearance
@@ -176,9 +180,10 @@ def _directions() -> np.ndarray:
 _DIRECTIONS = _directions()
 
 
-def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int) -> np.ndarray:
+def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int,
+                  weight: np.ndarray | None = None) -> np.ndarray:
     """Indices of centres, picked greedily (most uncovered target voxels within ``rc``
-    first) until none adds ``min_gain``."""
+    first, each counted ``weight``, default 1) until none adds ``min_gain``."""
     from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
@@ -188,7 +193,7 @@ def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: 
     m = csr_matrix((np.ones(pairs.shape[0], dtype=np.float64), (pairs["i"], pairs["j"])),
                    shape=(centres.shape[0], target.shape[0]))
     mt = m.T.tocsr()
-    left = np.ones(target.shape[0], dtype=np.float64)
+    left = np.ones(target.shape[0], dtype=np.float64) if weight is None else np.asarray(weight, dtype=np.float64)
     gains = m @ left
     chosen = []
     while True:
@@ -198,10 +203,11 @@ def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: 
         chosen.append(best)
         newly = m.indices[m.indptr[best]:m.indptr[best + 1]]
         newly = newly[left[newly] > 0]
-        left[newly] = 0.0
         # The centres that covered the newly covered voxels lose them.
         sub = mt[newly]
-        gains -= np.bincount(sub.indices, minlength=centres.shape[0])
+        gains -= np.bincount(sub.indices, weights=np.repeat(left[newly], np.diff(sub.indptr)),
+                             minlength=centres.shape[0])
+        left[newly] = 0.0
     return np.array(chosen, dtype=np.intp)
 
 

@@ -25,6 +25,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 _SAMPLE = 2.5e-4  # [m] spacing of the samples that test lanes and links
 _LEVEL = 2e-5  # [m] contours are taken this far inside the admissible set's boundary
+_REACH_DZ = 1e-5  # [m] reach-bounded contour levels are refined down to this depth apart
 
 KIND_LANE, KIND_CONTOUR, KIND_LINK, KIND_TRANSIT = 0, 1, 2, 3
 KIND_NAMES = ("lane", "contour", "link", "transit")
@@ -260,12 +261,18 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
     todo = list(zip(layers[:-1], layers[1:]))
     while todo:
         z0, z1 = (float(z) for z in todo.pop())
-        if z1 - z0 < 2e-4:
+        if z1 - z0 < _REACH_DZ:
             continue
-        empty = not contours[z0] and not contours[z1]
-        wide = empty or _gap(contours[z0], contours[z1]) > gap_max
-        wide_reach = not wide and reach_gap < gap_max and _gap(
-            contours[z0], contours[z1], (by_reach(z0), by_reach(z1))) > reach_gap
+        # Below 0.2 mm apart only the reach-bounded stretches are refined: where the reach
+        # boundary is nearly normal to the axis (the far face, at the insertion limit),
+        # contours a few um apart in depth lie millimetres apart along it.
+        skin_level = z1 - z0 >= 2e-4
+        empty = skin_level and not contours[z0] and not contours[z1]
+        wide = empty or (skin_level and _gap(contours[z0], contours[z1]) > gap_max)
+        wide_reach = not wide and reach_gap < gap_max and (skin_level or bool(contours[z0] and contours[z1])) \
+            and _gap(contours[z0], contours[z1], (by_reach(z0), by_reach(z1))) > reach_gap
+        if not skin_level and not wide_reach:
+            continue
         zm = 0.5 * (z0 + z1)
         # Also where the contours of the two levels are close but the one between bulges
         # out (a small body between its caps): its far parts are swept.
