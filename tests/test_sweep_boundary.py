@@ -66,3 +66,23 @@ def test_a_lesion_straddling_the_reach_boundary_is_cut_up_to_the_controllers_mar
     # 483 mm^3 removed lay outside it: a ratio above 1 on a lesion it cut 96 % of).
     cut = np.isfinite(res.removed_at) & lesion.mask
     assert np.count_nonzero(cut & ~res.cuttable) <= 0.005 * np.count_nonzero(res.cuttable)
+
+
+def test_a_lesion_across_the_far_face_is_cut_up_to_the_controllers_margins():
+    """Issue 16's target on a sphere across the tip set's far end, where the insertion limit
+    (not the cone) bounds the reach: the face is nearly normal to the hole axis, so the
+    boundary-following contour levels lie micrometres apart in depth and millimetres apart
+    along it, and the cover takes the voxels beyond it one at a time (before, 0.969 of the
+    cuttable set was planned on this lesion, a rim one voxel thick left on the far face)."""
+    lesion = class_lesion("partly-far", HOLE, seed=2, scale=0.8, voxel_mm=0.5)
+    rep = reach(SCENARIO, lesion).holes[0]
+    assert 0.1 < rep.cuttable_fraction < 0.9  # it straddles the far end
+    res = run_sweep(SCENARIO, lesion, hole=0, speed=0.04)
+    c = res.coverage
+    assert c["achieved_over_cuttable"] >= 0.97
+    assert c["overcut_ml"] <= 0.01 * lesion.volume * 1e6
+    cut = np.isfinite(res.removed_at) & lesion.mask
+    assert np.count_nonzero(cut & ~res.cuttable) <= 0.005 * np.count_nonzero(res.cuttable)
+    # Most of what is left is the margin band (the plan's insertion margin over the
+    # controller's: 0.05 mm along the face), which no plan may enter.
+    assert c["margin_band_ml"] >= 0.5 * c["missed_cuttable_ml"]
