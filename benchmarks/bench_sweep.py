@@ -46,7 +46,7 @@ SCALES = {"ellipsoid": 2.06, "dumbbell": 1.8, "two-parts": 1.65, "thin-layer": 1
 
 # The classes' default depths [mm] (lesion_classes), around which --draw varies them.
 DEPTHS = {"torus": 64.0, "blob": 64.0, "deadzone-shell": 47.0, "pocket": 63.0, "small-offaxis": 60.0,
-          "partly-out": 35.0}
+          "partly-out": 35.0, "partly-far": 89.0}
 
 
 def main() -> int:
