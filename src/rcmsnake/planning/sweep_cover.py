@@ -22,7 +22,7 @@ import numpy as np
 
 from .paths import HoleFrame
 from .sweep_components import Components
-from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece
+from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece, far_face
 
 COVER_MARGIN = 2e-5  # [m] a lattice point covers a voxel centre within radius - this
 _AXIS_MIN = 1e-4  # [m] added lanes keep this far from the hole axis (an axial dab's)
@@ -56,10 +56,16 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
         left = ~np.isfinite(lattice.query(target, distance_upper_bound=rc)[0])
         target = target[left]
     min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
-    # A voxel beyond the reach boundary (any face of the tip set: lateral, far, near) is
-    # worth a lane on its own: there the cutter cuts a full radius past its centres, and
-    # what the lattice leaves is a rim one voxel thick along the face, never a 0.3 mm^3 lump.
-    weight = np.where(g.reach(target) < 0.0, float(min_gain), 1.0) if to_boundary else np.ones(target.shape[0])
+    # A voxel beyond the tip set's far face (the insertion limit: the reach margin falls with
+    # depth there) is worth a lane on its own: that face is nearly normal to the axis, parallel
+    # to the lattice's layers, so what the deepest layer leaves is a rim one voxel thick along
+    # it, never a 0.3 mm^3 lump. Elsewhere (the lateral face, the near, dead-zone face) the
+    # boundary-following contours hold the face, and a lone voxel is not worth a lane.
+    weight = np.ones(target.shape[0])
+    if to_boundary:
+        beyond = g.reach(target) < 0.0
+        beyond[beyond] = far_face(g, target[beyond])
+        weight[beyond] = float(min_gain)
     if weight.sum() < min_gain:
         return layers
     centres = _candidates(g, parts, label, hole, target, rc, to_boundary)
