@@ -22,7 +22,7 @@ import numpy as np
 
 from .paths import HoleFrame
 from .sweep_components import Components
-from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece, far_face
+from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece, outer_face
 
 COVER_MARGIN = 2e-5  # [m] a lattice point covers a voxel centre within radius - this
 _AXIS_MIN = 1e-4  # [m] added lanes keep this far from the hole axis (an axial dab's)
@@ -64,7 +64,7 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
     weight = np.ones(target.shape[0])
     if to_boundary:
         beyond = g.reach(target) < 0.0
-        beyond[beyond] = far_face(g, target[beyond])
+        beyond[beyond] = outer_face(g, target[beyond])
         weight[beyond] = float(min_gain)
     if weight.sum() < min_gain:
         return layers

@@ -25,8 +25,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 _SAMPLE = 2.5e-4  # [m] spacing of the samples that test lanes and links
 _LEVEL = 2e-5  # [m] contours are taken this far inside the admissible set's boundary
-_REACH_DZ = 1e-5  # [m] far-face contour levels are refined down to this depth apart
-_FACE_DZ = 1e-4  # [m] the depth step that tells the tip set's far face from its other faces
+_REACH_DZ = 1e-5  # [m] outer-face contour levels are refined down to this depth apart
+_FACE_DZ = 1e-4  # [m] the step that tells the tip set's outer faces from its near face
 
 KIND_LANE, KIND_CONTOUR, KIND_LINK, KIND_TRANSIT = 0, 1, 2, 3
 KIND_NAMES = ("lane", "contour", "link", "transit")
@@ -259,8 +259,8 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
             bounded[z] = [_reach_bounded(base.g, p.points) for p in contours[z]]
         return bounded[z]
 
-    def by_far_face(z: float) -> list[np.ndarray]:
-        return [m & far_face(base.g, p.points) for m, p in zip(by_reach(z), contours[z])]
+    def by_outer_face(z: float) -> list[np.ndarray]:
+        return [m & outer_face(base.g, p.points) for m, p in zip(by_reach(z), contours[z])]
 
     todo = list(zip(layers[:-1], layers[1:]))
     while todo:
@@ -275,7 +275,7 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
         wide = empty or (skin_level and _gap(contours[z0], contours[z1]) > gap_max)
         wide_reach = not wide and reach_gap < gap_max and (skin_level or bool(contours[z0] and contours[z1])) \
             and _gap(contours[z0], contours[z1], (by_reach(z0), by_reach(z1)) if skin_level
-                     else (by_far_face(z0), by_far_face(z1))) > reach_gap
+                     else (by_outer_face(z0), by_outer_face(z1))) > reach_gap
         if not skin_level and not wide_reach:
             continue
         zm = 0.5 * (z0 + z1)
@@ -426,15 +426,19 @@ def _reach_bounded(g: Admissible, points: np.ndarray) -> np.ndarray:
     return np.asarray(g.reach(points) < g.lesion_margin(points))
 
 
-def far_face(g: Admissible, points: np.ndarray) -> np.ndarray:
-    """Bool per point (hole frame) where the reach margin falls with depth (by a central
-    difference over ``_FACE_DZ``): near the tip set's far face, which the insertion limit
-    bounds, not its lateral (cone) or near (dead-zone) faces."""
+def outer_face(g: Admissible, points: np.ndarray) -> np.ndarray:
+    """Bool per point (hole frame) where the reach margin falls with depth or with the
+    distance from the hole axis (central differences over ``_FACE_DZ``): near the tip set's
+    far face (the insertion limit) or its lateral face (the shaft cone, the bending), not
+    its near face (the dead zone at the minimum insertion, where it grows both ways)."""
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     if p.shape[0] == 0:
         return np.zeros(0, dtype=bool)
     dz = np.array([0.0, 0.0, _FACE_DZ])
-    return np.asarray(g.reach(p + dz) < g.reach(p - dz))
+    rho = np.hypot(p[:, 0], p[:, 1])
+    out = np.where(rho[:, None] > 0, p[:, :2] / np.maximum(rho, 1e-12)[:, None], [1.0, 0.0])
+    dr = np.column_stack((out * _FACE_DZ, np.zeros(p.shape[0])))
+    return np.asarray((g.reach(p + dz) < g.reach(p - dz)) | (g.reach(p + dr) < g.reach(p - dr)))
 
 
 def _bilinear(values: np.ndarray, xs: np.ndarray, ys: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
