@@ -22,7 +22,7 @@ import numpy as np
 
 from .paths import HoleFrame
 from .sweep_components import Components
-from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece
+from .sweep_lattice import _SAMPLE, KIND_LANE, Admissible, _Piece, outer_face
 
 COVER_MARGIN = 2e-5  # [m] a lattice point covers a voxel centre within radius - this
 _AXIS_MIN = 1e-4  # [m] added lanes keep this far from the hole axis (an axial dab's)
@@ -56,12 +56,22 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
         left = ~np.isfinite(lattice.query(target, distance_upper_bound=rc)[0])
         target = target[left]
     min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
-    if target.shape[0] < min_gain:
+    # A voxel beyond the tip set's far face (the insertion limit: the reach margin falls with
+    # depth there) is worth a lane on its own: that face is nearly normal to the axis, parallel
+    # to the lattice's layers, so what the deepest layer leaves is a rim one voxel thick along
+    # it, never a 0.3 mm^3 lump. Elsewhere (the lateral face, the near, dead-zone face) the
+    # boundary-following contours hold the face, and a lone voxel is not worth a lane.
+    weight = np.ones(target.shape[0])
+    if to_boundary:
+        beyond = g.reach(target) < 0.0
+        beyond[beyond] = outer_face(g, target[beyond])
+        weight[beyond] = float(min_gain)
+    if weight.sum() < min_gain:
         return layers
     centres = _candidates(g, parts, label, hole, target, rc, to_boundary)
     if centres.shape[0] == 0:
         return layers
-    chosen = centres[_greedy_cover(centres, target, rc, min_gain)]
+    chosen = centres[_greedy_cover(centres, target, rc, min_gain, weight)]
     if not chosen.shape[0]:
         return layers
     axial = np.hypot(chosen[:, 0], chosen[:, 1]) < g.axis_clearance
@@ -176,9 +186,10 @@ def _directions() -> np.ndarray:
 _DIRECTIONS = _directions()
 
 
-def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int) -> np.ndarray:
+def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: int,
+                  weight: np.ndarray | None = None) -> np.ndarray:
     """Indices of centres, picked greedily (most uncovered target voxels within ``rc``
-    first) until none adds ``min_gain``."""
+    first, each counted ``weight``, default 1) until none adds ``min_gain``."""
     from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
@@ -188,7 +199,7 @@ def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: 
     m = csr_matrix((np.ones(pairs.shape[0], dtype=np.float64), (pairs["i"], pairs["j"])),
                    shape=(centres.shape[0], target.shape[0]))
     mt = m.T.tocsr()
-    left = np.ones(target.shape[0], dtype=np.float64)
+    left = np.ones(target.shape[0], dtype=np.float64) if weight is None else np.asarray(weight, dtype=np.float64)
     gains = m @ left
     chosen = []
     while True:
@@ -198,10 +209,11 @@ def _greedy_cover(centres: np.ndarray, target: np.ndarray, rc: float, min_gain: 
         chosen.append(best)
         newly = m.indices[m.indptr[best]:m.indptr[best + 1]]
         newly = newly[left[newly] > 0]
-        left[newly] = 0.0
         # The centres that covered the newly covered voxels lose them.
         sub = mt[newly]
-        gains -= np.bincount(sub.indices, minlength=centres.shape[0])
+        gains -= np.bincount(sub.indices, weights=np.repeat(left[newly], np.diff(sub.indptr)),
+                             minlength=centres.shape[0])
+        left[newly] = 0.0
     return np.array(chosen, dtype=np.intp)
 
 
