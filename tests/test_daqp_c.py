@@ -60,15 +60,20 @@ def test_the_compiled_step_calls_the_c_code_not_the_binding(setup, make_controll
         return real(*args, **kwargs)
 
     monkeypatch.setattr(daqp, "solve", counting)  # before the controller packs its step
-    ctl = make_controller()
-    state = setup.robot.state(setup.q0)
-    for _ in range(20):
-        result = ctl.step(state, setup.path_world[0])
-        assert isinstance(result, compiled.CompiledStepResult), result.message
-        state = result.state
-    assert ctl._kernel.calls_daqp_c and calls == []
-    ctl._step_python(state, setup.path_world[0])  # the Python path's backend: the same C code
-    assert calls == []
+    was = compiled.enabled()
+    compiled.set_enabled(True)  # also under RCMSNAKE_FAST=0: this test is about the compiled step
+    try:
+        ctl = make_controller()
+        state = setup.robot.state(setup.q0)
+        for _ in range(20):
+            result = ctl.step(state, setup.path_world[0])
+            assert isinstance(result, compiled.CompiledStepResult), result.message
+            state = result.state
+        assert ctl._kernel.calls_daqp_c and calls == []
+        ctl._step_python(state, setup.path_world[0])  # the Python path's backend: the same C code
+        assert calls == []
+    finally:
+        compiled.set_enabled(was)
 
 
 def _step_problems(setup, make_controller, n=400):
