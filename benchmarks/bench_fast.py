@@ -286,13 +286,18 @@ def _run(args: argparse.Namespace) -> None:
 
     best: dict[str, np.ndarray] = {}
     startups: dict[str, float] = {}
-    names = ("compiled", "python", "pink") + (("baseline",) if args.baseline else ())
+    # With a baseline, this code's compiled step is also timed in a fresh process, as the
+    # baseline's is: the in-process rounds follow the Python path's in the same process
+    # (its allocations, a re-packed step), which costs the compiled step 1-3 us here.
+    names = ("compiled", "python", "pink") + (("fresh", "baseline") if args.baseline else ())
     for _ in range(rounds):
         for name in names:
             if name == "pink":
                 if peer is None:
                     continue
                 times = peer.tick_times(n)
+            elif name == "fresh":
+                times = np.array(_child(None, n)["times"])
             elif name == "baseline":
                 child = _child(args.baseline, n)
                 times = np.array(child["times"])
@@ -314,7 +319,8 @@ def _run(args: argparse.Namespace) -> None:
     rows = [("Controller.step, compiled", "compiled"), ("Controller.step, Python path", "python"),
             ("pink peer tick (6-DoF RCM, DAQP)", "pink")]
     if args.baseline:
-        rows.append(("Controller.step, compiled, --baseline", "baseline"))
+        rows += [("Controller.step, compiled, fresh process", "fresh"),
+                 ("Controller.step, compiled, --baseline", "baseline")]
     for label, key in rows:
         if key in best:
             med, p95 = stats(key)
