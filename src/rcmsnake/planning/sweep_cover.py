@@ -56,11 +56,11 @@ def complete(layers: list[list[_Piece]], g: Admissible, parts: Components, label
         left = ~np.isfinite(lattice.query(target, distance_upper_bound=rc)[0])
         target = target[left]
     min_gain = max(1, int(math.ceil(MIN_GAIN_M3 / field.voxel_volume)))
-    # A voxel beyond the tip set's far face (the insertion limit: the reach margin falls with
-    # depth there) is worth a lane on its own: that face is nearly normal to the axis, parallel
-    # to the lattice's layers, so what the deepest layer leaves is a rim one voxel thick along
-    # it, never a 0.3 mm^3 lump. Elsewhere (the lateral face, the near, dead-zone face) the
-    # boundary-following contours hold the face, and a lone voxel is not worth a lane.
+    # A voxel beyond one of the tip set's outer faces (sweep_lattice.outer_face: the far face,
+    # the insertion limit, or the lateral face; the reach margin falls with depth or away
+    # from the axis there) is worth a lane on its own: what the lattice leaves along such a
+    # face is a rim one voxel thick (the far face is nearly parallel to the layers), never a
+    # 0.3 mm^3 lump. Beyond the near (dead-zone) face a lone voxel is not worth a lane.
     weight = np.ones(target.shape[0])
     if to_boundary:
         beyond = g.reach(target) < 0.0

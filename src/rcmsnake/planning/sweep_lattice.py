@@ -267,9 +267,10 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
         z0, z1 = (float(z) for z in todo.pop())
         if z1 - z0 < _REACH_DZ:
             continue
-        # Below 0.2 mm apart only the stretches on the far face are refined: there the
-        # insertion limit bounds the reach, the face is nearly normal to the axis, and
-        # contours a few um apart in depth lie millimetres apart along it.
+        # Below 0.2 mm apart only the reach-bounded stretches on an outer face (outer_face)
+        # are refined: on the far face the insertion limit bounds the reach, the face is
+        # nearly normal to the axis, and contours a few um apart in depth lie millimetres
+        # apart along it.
         skin_level = z1 - z0 >= 2e-4
         empty = skin_level and not contours[z0] and not contours[z1]
         wide = empty or (skin_level and _gap(contours[z0], contours[z1]) > gap_max)
