@@ -259,8 +259,12 @@ def component_layers(base: _LayerSampler, parts: Components, label: int, hole: H
             bounded[z] = [_reach_bounded(base.g, p.points) for p in contours[z]]
         return bounded[z]
 
+    faced: dict[float, list[np.ndarray]] = {}  # ... of those, the points on an outer face
+
     def by_outer_face(z: float) -> list[np.ndarray]:
-        return [m & outer_face(base.g, p.points) for m, p in zip(by_reach(z), contours[z])]
+        if z not in faced:  # a level is one pair's upper and the next one's lower
+            faced[z] = [m & outer_face(base.g, p.points) for m, p in zip(by_reach(z), contours[z])]
+        return faced[z]
 
     todo = list(zip(layers[:-1], layers[1:]))
     while todo:
