@@ -33,7 +33,7 @@ from ..errors import DataFileError, InputError, RcmSnakeError
 from ..fileio import atomic_file
 from ..validation import METRES_LOOK_MM, finite_scalar, rigid_transform
 from .itk_transform import read_itk_transform
-from .paths import HoleFrame
+from .paths import HoleFrame, rotate_points
 
 if TYPE_CHECKING:  # pragma: no cover
     import trimesh
@@ -131,7 +131,7 @@ class Lesion:
     def index_to_world(self, indices: np.ndarray) -> np.ndarray:
         """Voxel indices (N, 3) -> world centres [m] (N, 3)."""
         a = self.affine
-        return np.asarray(indices, dtype=float) @ a[:3, :3].T + a[:3, 3]
+        return rotate_points(np.asarray(indices, dtype=float), a[:3, :3]) + a[:3, 3]
 
     def world_to_index(self, points_world: object) -> np.ndarray:
         """World points (N, 3) [m] -> fractional voxel indices (N, 3)."""
@@ -139,7 +139,7 @@ class Lesion:
         if "inverse" not in self._cache:
             self._cache["inverse"] = np.linalg.inv(self.affine)
         inv = self._cache["inverse"]
-        return pts @ inv[:3, :3].T + inv[:3, 3]
+        return rotate_points(pts, inv[:3, :3]) + inv[:3, 3]
 
     def contains(self, points_world: object) -> np.ndarray:
         """Bool per world point [m] (N, 3) or (3,): it lies in an inside voxel (nearest voxel)."""

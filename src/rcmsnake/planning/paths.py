@@ -63,6 +63,13 @@ _X_REF_MIN_ANGLE = 10.0
 
 
 # --------------------------------------------------------------------------- hole frame
+def rotate_points(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``points @ matrix.T`` for points (..., 3) and a 3x3 ``matrix``, without BLAS: a
+    threaded BLAS product of a tall (N, 3) by a 3x3 matrix is slower than this loop, and
+    on a loaded 2-core machine several times slower (its threads wait for each other)."""
+    return np.einsum("...j,kj->...k", points, matrix)
+
+
 @dataclass(frozen=True, eq=False)
 class HoleFrame:
     """The frame of a screw hole: origin at the RCM point, +z along the hole axis into the body.
@@ -121,12 +128,12 @@ class HoleFrame:
     def to_world(self, points: object) -> np.ndarray:
         """Hole-frame points (N, 3) or (3,) [m] -> world coordinates, same shape."""
         pts = points_array(points, "hole-frame points")
-        return pts @ self._rotation.T + self.origin
+        return rotate_points(pts, self._rotation) + self.origin
 
     def to_hole(self, points: object) -> np.ndarray:
         """World points (N, 3) or (3,) [m] -> hole-frame coordinates, same shape."""
         pts = points_array(points, "world points")
-        return (pts - self.origin) @ self._rotation
+        return rotate_points(pts - self.origin, self._rotation.T)
 
 
 # --------------------------------------------------------------------------- generators

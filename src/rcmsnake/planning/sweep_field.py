@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import InputError
 from ..validation import finite_scalar
 from . import sweep_kernel
+from .paths import rotate_points
 
 __all__ = ["LesionField", "cuttable_voxels", "swept_volume"]
 
@@ -102,12 +103,12 @@ class LesionField:
     def index(self, points_world: np.ndarray) -> np.ndarray:
         """Fractional voxel indices (N, 3) of world points."""
         p = np.asarray(points_world, dtype=float).reshape(-1, 3)
-        return p @ self.inverse[:3, :3].T + self.inverse[:3, 3]
+        return rotate_points(p, self.inverse[:3, :3]) + self.inverse[:3, 3]
 
     def centres(self, where: np.ndarray | None = None) -> np.ndarray:
         """World coordinates (N, 3) of the voxel centres (all, or where ``where`` is True)."""
         idx = np.argwhere(np.ones(self.mask.shape, dtype=bool) if where is None else where)
-        return idx @ self.affine[:3, :3].T + self.affine[:3, 3]
+        return rotate_points(idx, self.affine[:3, :3]) + self.affine[:3, 3]
 
     def distance(self, points_world: np.ndarray) -> np.ndarray:
         """Signed distance [m] at world points (N,) (> 0 inside the lesion)."""
