@@ -432,3 +432,52 @@ def test_reach_takes_the_lesion_s_field_as_a_value_and_refuses_another():
     assert given.to_json() == own.to_json()
     with pytest.raises(InputError, match="not the lesion's"):
         reach(sc, lesion, lesion_field=LesionField.of(other))
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_compiled_tip_workspace_rows_equal_the_numpy_path(seed, monkeypatch):
+    """The tip workspace's phi intervals per row (the compiled loop takes asin once per run
+    of segments, of the extreme sin beta): the numpy path's, to rounding (1e-14 rad; asin
+    rounds a few ulps apart in numpy's SIMD and libm), the same rows and intervals, the
+    same volume. Seeded limits around the scenario's (the cone, the insertion window and the
+    cable range, the rigid tool and a coarse sampling among them)."""
+    from rcmsnake.planning.tip_workspace import ReachLimits, TipWorkspace
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    base = ReachLimits.from_scenario(sc)
+    rng = np.random.default_rng(seed)
+    span = base.cable_hi - base.cable_lo
+    lo = base.cable_lo + rng.uniform(0.0, 0.3) * span
+    limits = ReachLimits(base.min_depth * rng.uniform(0.5, 1.5), base.max_depth * rng.uniform(0.8, 1.2),
+                         base.cone * rng.uniform(0.3, 1.5), lo, lo + rng.uniform(0.2, 0.7) * span)
+    sdm = sc.sdm()
+    cases = [dict(), dict(rigid=True), dict(cables=int(rng.integers(5, 60)), row_step=1e-4)]
+    for options in cases:
+        fast = TipWorkspace(sdm, limits, **options)
+        monkeypatch.setattr(sweep_kernel, "kernel", None)
+        slow = TipWorkspace(sdm, limits, **options)
+        monkeypatch.setattr(sweep_kernel, "kernel", KERNEL)
+        assert fast.phi_lo.shape == slow.phi_lo.shape
+        for a, b in ((fast.phi_lo, slow.phi_lo), (fast.phi_hi, slow.phi_hi)):
+            np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+            np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-14, equal_nan=True)
+        assert fast.volume == pytest.approx(slow.volume, rel=1e-12)
+        assert np.isfinite(fast.phi_lo).sum() > 100
+
+
+@needs_compiled
+def test_the_compiled_tip_workspace_rows_refuse_bad_buffers():
+    r, x = np.linspace(0.05, 0.1, 5), np.linspace(0.0, 0.01, 4)
+    out = np.zeros(8)
+    with pytest.raises(ValueError, match="K >= 2"):
+        KERNEL.row_intervals(r, x[:1], x[:1], x[:1], 0.1, out, out.copy(), out.copy())
+    with pytest.raises(ValueError, match="cap"):
+        KERNEL.row_intervals(r, x, x, x, 0.1, out, out[:4].copy(), out.copy())
+    with pytest.raises(TypeError, match="float64"):
+        KERNEL.row_intervals(r.astype(np.float32), x, x, x, 0.1, out, out.copy(), out.copy())
+    # Fewer slots than intervals: the count tells, nothing is written past the slots.
+    few = np.zeros(1)
+    count = KERNEL.row_intervals(r, x, x + 0.04, x + 0.2, 0.1, few, few.copy(), few.copy())
+    assert count == 5

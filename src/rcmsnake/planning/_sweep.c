@@ -5,7 +5,8 @@
  *   loop and its scores);
  * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations);
  * - reach_margin: the largest margin over the cables (ThroughHoleModel.reach_margin);
- * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar).
+ * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar);
+ * - row_intervals: the tip workspace's phi intervals per row (tip_workspace._row_intervals).
  *
  * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
  * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
@@ -634,6 +635,108 @@ static PyObject *cable_scores(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ------------------------------------------------------------------ row_intervals
+ * row_intervals(r, x, r_lo, r_hi, cone, lo, hi, row) -> count: the phi intervals of the tip
+ * workspace's rows (rcmsnake/planning/tip_workspace.py, _row_intervals, which stays the
+ * reference), before merging: for every row radius r[b] and every segment k of the cable
+ * samples (x, r_lo, r_hi, K >= 2), the t-interval [t_a, t_b] where r_lo(t) <= r[b] <= r_hi(t)
+ * (both linear in t), the shaft angles beta = asin(x(t) / r[b]) at its ends, and one interval
+ * [max(min beta - cone, 0), min(max beta + cone, pi)] per run of joining segments (t_b = 1
+ * then t_a = 0), written to lo, hi, row (row index as a float) in the reference's order
+ * (row-major). The same operations as the numpy path, but asin is taken once per run, of
+ * the least and the largest clipped x(t) / r (asin is increasing: the same extremes). At most cap =
+ * len(lo) intervals are written; the count is returned (a caller with count > cap gives
+ * larger arrays and calls again). */
+static double nmax(double a, double b) { return (isnan(a) || isnan(b)) ? NAN : (a > b ? a : b); }
+
+static PyObject *row_intervals(PyObject *self, PyObject *args) {
+    PyObject *orr, *ox, *orlo, *orhi, *olo, *ohi, *orow;
+    double cone;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOdOOO", &orr, &ox, &orlo, &orhi, &cone, &olo, &ohi, &orow))
+        return NULL;
+    PyObject *objs[7] = {orr, ox, orlo, orhi, olo, ohi, orow};
+    const char *names[7] = {"r", "x", "r_lo", "r_hi", "lo", "hi", "row"};
+    Py_buffer v[7];
+    int got = 0;
+    for (; got < 7; got++)
+        if (get(objs[got], &v[got], got >= 4, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 7) {
+        Py_ssize_t nb = v[0].len / 8, k = v[1].len / 8, cap = v[4].len / 8;
+        if (k < 2 || v[2].len != 8 * k || v[3].len != 8 * k || v[5].len != 8 * cap || v[6].len != 8 * cap) {
+            PyErr_SetString(PyExc_ValueError, "row_intervals: x, r_lo, r_hi (K >= 2,) and lo, hi, row (cap,)");
+        } else {
+            const double *r = (const double *)v[0].buf, *x = (const double *)v[1].buf;
+            const double *rlo = (const double *)v[2].buf, *rhi = (const double *)v[3].buf;
+            double *lo = (double *)v[4].buf, *hi = (double *)v[5].buf, *row = (double *)v[6].buf;
+            const Py_ssize_t n = k - 1;
+            double *ta = malloc(sizeof(double) * 2 * (size_t)n);
+            char *feas = malloc((size_t)n);
+            if (ta == NULL || feas == NULL) {
+                free(ta);
+                free(feas);
+                PyErr_NoMemory();
+            } else {
+                double *tb = ta + n;
+                Py_ssize_t count = 0;
+                Py_BEGIN_ALLOW_THREADS
+                for (Py_ssize_t b = 0; b < nb; b++) {
+                    const double rb = r[b];
+                    for (Py_ssize_t s = 0; s < n; s++) {
+                        double t0 = 0.0, t1 = 1.0;
+                        double a = rlo[s], d = rlo[s + 1] - rlo[s];  /* need r_lo(t) <= r */
+                        if (d > 0.0) t1 = nmin(t1, (rb - a) / d);
+                        else if (d < 0.0) t0 = nmax(t0, (rb - a) / d);
+                        else if (a > rb) t1 = -1.0;
+                        a = rhi[s];
+                        d = rhi[s + 1] - rhi[s];  /* need r_hi(t) >= r */
+                        if (d < 0.0) t1 = nmin(t1, (rb - a) / d);
+                        else if (d > 0.0) t0 = nmax(t0, (rb - a) / d);
+                        else if (a < rb) t1 = -1.0;
+                        ta[s] = t0;
+                        tb[s] = t1;
+                        feas[s] = t0 <= t1;
+                    }
+                    int open = 0;
+                    double bmin = 0.0, bmax = 0.0;
+                    for (Py_ssize_t s = 0; s < n; s++) {
+                        if (!feas[s]) continue;
+                        const double dx = x[s + 1] - x[s];
+                        const double ba = clamp01((x[s] + ta[s] * dx) / rb);
+                        const double bb = clamp01((x[s] + tb[s] * dx) / rb);
+                        const double smin = nmin(ba, bb), smax = nmax(ba, bb);  /* sin beta */
+                        if (open) {
+                            bmin = nmin(bmin, smin);
+                            bmax = nmax(bmax, smax);
+                        } else {
+                            open = 1;
+                            bmin = smin;
+                            bmax = smax;
+                        }
+                        int join = s + 1 < n && feas[s + 1] && tb[s] >= 1.0 && ta[s + 1] <= 0.0;
+                        if (!join) {
+                            if (count < cap) {
+                                lo[count] = nmax(asin(bmin) - cone, 0.0);
+                                hi[count] = nmin(asin(bmax) + cone, Py_MATH_PI);
+                                row[count] = (double)b;
+                            }
+                            count++;
+                            open = 0;
+                        }
+                    }
+                }
+                Py_END_ALLOW_THREADS
+                free(ta);
+                free(feas);
+                result = PyLong_FromSsize_t(count);
+            }
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -651,6 +754,9 @@ static PyMethodDef methods[] = {
     {"grid_astar", grid_astar, METH_VARARGS,
      "grid_astar(ok, start, goal, budget) -> (status, cells): Linker._astar's search (0 found, 1 none, "
      "2 budget)."},
+    {"row_intervals", row_intervals, METH_VARARGS,
+     "row_intervals(r, x, r_lo, r_hi, cone, lo, hi, row) -> count: the tip workspace's phi intervals "
+     "of every row (before merging)."},
     {NULL, NULL, 0, NULL},
 };
 

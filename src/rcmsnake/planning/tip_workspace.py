@@ -164,16 +164,7 @@ class TipWorkspace:
         self.row_step = h
         self.r0 = r0
         r = np.linspace(r0, r1, n_rows)
-        los, his, rows = [], [], []
-        for start in range(0, n_rows, 512):  # rows in blocks: bounded memory
-            rb = r[start:start + 512, None]
-            lo, hi, row = _row_intervals(rb, x, z, r_lo, r_hi, lim)
-            los.append(lo)
-            his.append(hi)
-            rows.append(row + start)
-        lo = np.concatenate(los)
-        hi = np.concatenate(his)
-        row = np.concatenate(rows)
+        lo, hi, row = _all_row_intervals(r, x, z, r_lo, r_hi, lim)
         lo, hi, row = _merge_intervals(lo, hi, row)
         self.r = r
         # Per row, up to m disjoint intervals [phi_lo, phi_hi] (NaN padded), ascending.
@@ -321,6 +312,33 @@ def _meridian(points_hole: object) -> tuple[np.ndarray, np.ndarray]:
     if not np.all(np.isfinite(pts)):
         raise InputError("points must be finite")
     return np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2]
+
+
+def _all_row_intervals(r: np.ndarray, x: np.ndarray, z: np.ndarray, r_lo: np.ndarray, r_hi: np.ndarray,
+                       lim: ReachLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """phi intervals (lo, hi, row) of the rows ``r`` (R,), before merging: the compiled
+    loop (``sweep_kernel``, the same operations) or :func:`_row_intervals` in blocks."""
+    from . import sweep_kernel
+
+    kernel = sweep_kernel.kernel
+    if kernel is not None:
+        if len(x) == 1:  # one cable (the rigid tool): a segment of zero length
+            x, r_lo, r_hi = (np.repeat(v, 2) for v in (x, r_lo, r_hi))
+        args = [np.ascontiguousarray(v, dtype=float) for v in (r, x, r_lo, r_hi)]
+        cap = 4 * len(r)
+        while True:
+            lo, hi, row = np.empty(cap), np.empty(cap), np.empty(cap)
+            count = kernel.row_intervals(*args, float(lim.cone), lo, hi, row)
+            if count <= cap:
+                return lo[:count], hi[:count], row[:count].astype(np.intp)
+            cap = count
+    los, his, rows = [], [], []
+    for start in range(0, len(r), 512):  # rows in blocks: bounded memory
+        lo, hi, row = _row_intervals(r[start:start + 512, None], x, z, r_lo, r_hi, lim)
+        los.append(lo)
+        his.append(hi)
+        rows.append(row + start)
+    return np.concatenate(los), np.concatenate(his), np.concatenate(rows)
 
 
 def _row_intervals(r: np.ndarray, x: np.ndarray, z: np.ndarray, r_lo: np.ndarray, r_hi: np.ndarray,
