@@ -481,3 +481,24 @@ def test_the_compiled_tip_workspace_rows_refuse_bad_buffers():
     few = np.zeros(1)
     count = KERNEL.row_intervals(r, x, x + 0.04, x + 0.2, 0.1, few, few.copy(), few.copy())
     assert count == 5
+
+
+def test_the_initial_pose_s_memo_gives_the_solve_s_pose(monkeypatch):
+    """initial_configuration remembers solved poses by their inputs' values: a repeated call
+    gives the pose a fresh solve gives (bit for bit), as a copy the caller may change; another
+    depth is solved anew."""
+    from rcmsnake.scenario import pose
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    robot, hole, st = sc.robot(), sc.hole(), sc.settings
+    args = (robot, hole.origin, hole.axis, st.insertion.initial_depth, np.array(st.robot.seed_joints),
+            st.fixtures.cable_min)
+    monkeypatch.setattr(pose, "_SOLVED", {})
+    first = pose.initial_configuration(*args)
+    first[0] += 1.0  # the caller's copy
+    again = pose.initial_configuration(*args)
+    monkeypatch.setattr(pose, "_SOLVED", {})
+    np.testing.assert_array_equal(again, pose.initial_configuration(*args))
+    deeper = pose.initial_configuration(*args[:3], args[3] + 2e-3, *args[4:])
+    assert len(pose._SOLVED) == 2 and not np.array_equal(deeper, again)

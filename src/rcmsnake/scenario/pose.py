@@ -12,6 +12,11 @@ from .validate import _override
 
 __all__ = ["initial_configuration"]
 
+# Solved poses by their inputs' values (a sweep asks the same one of reach, the plan and
+# the run; the solve, by finite differences, is the same each time): a few, oldest out.
+_SOLVED: dict[tuple, np.ndarray] = {}
+_SOLVED_MAX = 32
+
 
 def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray, depth: float,
                           seed: np.ndarray, cable: float, *, allow_below_base: bool = False) -> np.ndarray:
@@ -22,6 +27,12 @@ def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray
     cannot reach the pose within its joint limits, or (unless ``allow_below_base``) if the
     pose puts a joint or the flange below the arm's base plane (z < 0 of the base frame).
     """
+    arm = robot.arm
+    key = (arm.name, arm._d, arm._a, arm._ca, arm._sa, arm.q_min.tobytes(), arm.q_max.tobytes(),
+           float(robot.tool_length), np.asarray(rcm, dtype=float).tobytes(), np.asarray(axis, dtype=float).tobytes(),
+           float(depth), np.asarray(seed, dtype=float).tobytes(), float(cable), bool(allow_below_base))
+    if key in _SOLVED:
+        return _SOLVED[key].copy()
     flange_target = rcm - (robot.tool_length - depth) * axis
 
     def residual(x: np.ndarray) -> np.ndarray:
@@ -39,7 +50,11 @@ def initial_configuration(robot: CoupledRobot, rcm: np.ndarray, axis: np.ndarray
         )
     if not allow_below_base:
         _check_above_base(robot, sol.x, rcm, axis, depth)
-    return np.append(sol.x, cable)
+    q0 = np.append(sol.x, cable)
+    if len(_SOLVED) >= _SOLVED_MAX:
+        _SOLVED.pop(next(iter(_SOLVED)))
+    _SOLVED[key] = q0.copy()
+    return q0
 
 
 def _check_above_base(robot: CoupledRobot, q_arm: np.ndarray, rcm: np.ndarray, axis: np.ndarray,
