@@ -64,10 +64,21 @@ _X_REF_MIN_ANGLE = 10.0
 
 # --------------------------------------------------------------------------- hole frame
 def rotate_points(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """``points @ matrix.T`` for points (..., 3) and a 3x3 ``matrix``, without BLAS: a
-    threaded BLAS product of a tall (N, 3) by a 3x3 matrix is slower than this loop, and
-    on a loaded 2-core machine several times slower (its threads wait for each other)."""
-    return np.einsum("...j,kj->...k", points, matrix)
+    """``points @ matrix.T`` for points (N, 3) or (3,) and a 3x3 ``matrix``, in blocks of
+    2048 rows: BLAS runs a larger product of a tall (N, 3) by a 3x3 matrix on two threads,
+    which on a loaded 2-core machine wait for each other (several times slower, and a second
+    core's time spent); a block stays on one thread, at the product's own speed."""
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[0] <= _BLOCK:
+        return p @ matrix.T
+    out = np.empty((p.shape[0], matrix.shape[0]))
+    mt = np.asarray(matrix, dtype=float).T
+    for i in range(0, p.shape[0], _BLOCK):
+        np.matmul(p[i:i + _BLOCK], mt, out=out[i:i + _BLOCK])
+    return out
+
+
+_BLOCK = 2048
 
 
 @dataclass(frozen=True, eq=False)
