@@ -502,3 +502,48 @@ def test_the_initial_pose_s_memo_gives_the_solve_s_pose(monkeypatch):
     np.testing.assert_array_equal(again, pose.initial_configuration(*args))
     deeper = pose.initial_configuration(*args[:3], args[3] + 2e-3, *args[4:])
     assert len(pose._SOLVED) == 2 and not np.array_equal(deeper, again)
+
+
+@pytest.mark.parametrize("kind", ["partly-out", "deadzone-shell", "partly-far"])
+def test_the_cuttable_voxels_decided_only_where_asked_are_those_of_the_whole_grid(kind):
+    """cuttable_voxels(where=W) (the coverage's margin band asks only about the uncut
+    cuttable voxels) is the whole grid's verdict on W, bit for bit, for W the whole lesion,
+    a seeded random subset and the voxels near the reach boundary; lesions that the reach
+    boundary crosses (the sub-voxel centres beside it decide there)."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.reach import controller_limits
+    from rcmsnake.planning.sweep_field import cuttable_voxels
+    from rcmsnake.planning.tip_workspace import TipWorkspace
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    hole = sc.hole()
+    lesion = class_lesion(kind, hole, seed=3, scale=0.6, voxel_mm=0.5)
+    field = LesionField.of(lesion)
+    ws = TipWorkspace(sc.sdm(), controller_limits(sc))
+    calls = []
+
+    def reachable(p):
+        calls.append(p.shape[0])
+        return ws.contains(hole.to_hole(p))
+
+    radius, tol = 1e-3, 5e-4
+    full = cuttable_voxels(field, reachable, radius, tol)
+    asked_full = sum(calls)
+    assert 0 < full.sum() < field.mask.sum()
+    rng = np.random.default_rng(5)
+    ok = np.zeros(field.mask.shape, dtype=bool)
+    ok[tuple(lesion.indices[ws.contains(hole.to_hole(lesion.points()))].T)] = True
+    from scipy.ndimage import binary_dilation
+
+    edge = binary_dilation(ok, iterations=2) & ~binary_dilation(~ok, iterations=2) | \
+        (binary_dilation(~ok, iterations=2) & ok)
+    for where in (field.mask, rng.uniform(size=field.mask.shape) < 0.02, edge & field.mask,
+                  np.zeros(field.mask.shape, dtype=bool)):
+        calls.clear()
+        got = cuttable_voxels(field, reachable, radius, tol, where)
+        np.testing.assert_array_equal(got, full & where)
+        if where.sum() < 0.05 * field.mask.sum():
+            assert sum(calls) < asked_full  # the reach was asked about the zone only
+    with pytest.raises(Exception, match="shape"):
+        cuttable_voxels(field, reachable, radius, tol, np.zeros((2, 2, 2), dtype=bool))

@@ -253,7 +253,7 @@ def _resample_timed(pts: np.ndarray, ts: np.ndarray, step: float) -> tuple[np.nd
 
 
 def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray], radius: float,
-                    tolerance: float) -> np.ndarray:
+                    tolerance: float, where: np.ndarray | None = None) -> np.ndarray:
     """The lesion voxels a cutter sphere of ``radius`` can cut while never cutting more than
     ``tolerance`` outside the lesion: within ``radius`` of a cutter centre at least ``radius -
     tolerance`` inside the lesion that the tip can reach (``reachable``: world points (N, 3)
@@ -262,13 +262,29 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
     The centres are the voxel centres, and, where the reach boundary crosses that set,
     points a quarter voxel apart in the voxels beside it: the set reaches up to a voxel past
     its last voxel centre there, and the cutter a full radius beyond it (the voxel centres
-    alone count a lesion lying along the reach boundary 3-5 % low, below what a plan cuts)."""
+    alone count a lesion lying along the reach boundary 3-5 % low, below what a plan cuts).
+
+    ``where`` (grid shape, bool), if given: only those voxels are decided (the others are
+    False), and the reach is asked only about centres within ``radius`` + 3 voxels of them:
+    a voxel's verdict depends on the admissible centres within ``radius`` + a voxel of it
+    and on their neighbours' (the ``excess`` below), all inside that zone."""
     from scipy.ndimage import binary_dilation, distance_transform_edt
     from scipy.spatial import cKDTree
 
     bound = radius - tolerance
     lesion_ok = field.sdf >= bound
-    adm = lesion_ok.copy()
+    if where is not None:
+        where = np.asarray(where, dtype=bool)
+        if where.shape != field.mask.shape:
+            raise InputError(f"where must have the grid's shape {field.mask.shape}, got {where.shape}")
+        where = where & field.mask
+        if not where.any():
+            return where.copy()
+        # Centres outside the zone are taken as refused by the reach: no verdict in `where`
+        # depends on them (their "beyond" marks reach only voxels too far to matter).
+        zone = distance_transform_edt(~where, sampling=field.spacing) <= radius + 3.0 * float(field.spacing.max())
+        lesion_ok_zone = lesion_ok & zone
+    adm = (lesion_ok if where is None else lesion_ok_zone).copy()
     if adm.any():
         idx = np.argwhere(adm)
         ok = np.asarray(reachable(field.centres(adm)), dtype=bool)
@@ -286,7 +302,9 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
         if beyond.any():
             excess[binary_dilation(beyond, np.ones((3, 3, 3), dtype=bool))] = 0.0
         out = field.mask & (dist <= radius + excess[tuple(nearest)] + 1e-12)
-    rest = field.mask & ~out
+    if where is not None:
+        out &= where
+    rest = field.mask & ~out if where is None else where & ~out
     if rest.any():
         # Sub-grid centres only where they can add a voxel: near one the centres left out.
         fine = _reach_edge_centres(field, reachable, lesion_ok, adm, bound, near=rest, radius=radius)

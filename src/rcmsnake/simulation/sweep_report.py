@@ -121,7 +121,8 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
     achieved = cut & mask
     n_ach, n_reach, n_cut = (int(np.count_nonzero(x)) for x in (achieved, reachable, cuttable))
     overcut = cut & ~mask & (field.sdf < -tol)
-    band = cuttable & ~cut & ~_plannable(scenario, field, used, r, tol, segments)  # left where no plan may go
+    uncut = cuttable & ~cut
+    band = uncut & ~_plannable(scenario, field, used, r, tol, segments, uncut)  # left where no plan may go
 
     # Components: of the union of the holes' admissible sets; lesion voxels go to the nearest.
     adm = np.zeros(mask.shape, dtype=bool)
@@ -310,14 +311,15 @@ def coverage_report(scenario, lesion: Lesion, field: LesionField, report, segmen
 
 
 def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: float,
-               segments: Sequence[Segment] = ()) -> np.ndarray:
+               segments: Sequence[Segment] = (), where: np.ndarray | None = None) -> np.ndarray:
     """What the holes used can cut with the cutter centre kept inside the plan's margins to
     the limits (``Margins``: cone, insertion, cable; the controller needs them to track):
     the cuttable set's definition with the plan's reach instead of the tip set's. The
     cuttable voxels outside it (a band along the reach boundary) no plan can remove.
     A segment's plan of the hole on this field that kept its reach margin table
     (:attr:`~rcmsnake.planning.sweep_components.Components.margin`: the model's sign, at
-    a fraction of the cost near the reach boundary) lends it; else the model is built."""
+    a fraction of the cost near the reach boundary) lends it; else the model is built.
+    ``where``: decide only those voxels (``cuttable_voxels``' argument; the others False)."""
     from ..planning.sweep_field import cuttable_voxels
     from ..planning.throughhole import Margins, ThroughHoleModel
 
@@ -336,7 +338,7 @@ def _plannable(scenario, field: LesionField, used: list[int], r: float, tol: flo
                       h: Any = hole) -> np.ndarray:
             return np.asarray(m(h.to_hole(p)) >= 0.0)
 
-        out |= cuttable_voxels(field, reachable, r, min(tol, 0.999 * r))
+        out |= cuttable_voxels(field, reachable, r, min(tol, 0.999 * r), where)
     return out
 
 
