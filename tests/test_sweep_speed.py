@@ -538,8 +538,12 @@ def test_the_cuttable_voxels_decided_only_where_asked_are_those_of_the_whole_gri
 
     edge = binary_dilation(ok, iterations=2) & ~binary_dilation(~ok, iterations=2) | \
         (binary_dilation(~ok, iterations=2) & ok)
+    near = np.argwhere(edge & field.mask)
+    corner = np.zeros(field.mask.shape, dtype=bool)  # the edge voxels of a small box (a cut-out grid)
+    c0 = near[len(near) // 2]
+    corner[tuple(slice(max(int(c) - 4, 0), int(c) + 5) for c in c0)] = True
     for where in (field.mask, rng.uniform(size=field.mask.shape) < 0.02, edge & field.mask,
-                  np.zeros(field.mask.shape, dtype=bool)):
+                  edge & corner, np.zeros(field.mask.shape, dtype=bool)):
         calls.clear()
         got = cuttable_voxels(field, reachable, radius, tol, where)
         np.testing.assert_array_equal(got, full & where)

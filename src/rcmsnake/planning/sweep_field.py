@@ -265,26 +265,60 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
     alone count a lesion lying along the reach boundary 3-5 % low, below what a plan cuts).
 
     ``where`` (grid shape, bool), if given: only those voxels are decided (the others are
-    False), and the reach is asked only about centres within ``radius`` + 3 voxels of them:
-    a voxel's verdict depends on the admissible centres within ``radius`` + a voxel of it
-    and on their neighbours' (the ``excess`` below), all inside that zone."""
+    False), on the box of the grid around them, and the reach is asked only about centres
+    within ``radius`` + 3 voxels of them: a voxel's verdict depends on the admissible
+    centres within ``radius`` + a voxel of it and on their neighbours' (the ``excess``
+    below), all inside that zone (the same verdicts as the whole grid's)."""
+    if where is None:
+        return _cuttable(field, reachable, radius, tolerance, None)
+    where = np.asarray(where, dtype=bool)
+    if where.shape != field.mask.shape:
+        raise InputError(f"where must have the grid's shape {field.mask.shape}, got {where.shape}")
+    where = where & field.mask
+    out = np.zeros(field.mask.shape, dtype=bool)
+    if not where.any():
+        return out
+    idx = np.argwhere(where)
+    pad = int(math.ceil((radius + 3.0 * float(field.spacing.max())) / float(field.spacing.min()))) + 2
+    lo = np.maximum(idx.min(axis=0) - pad, 0)
+    hi = np.minimum(idx.max(axis=0) + pad + 1, field.mask.shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    out[box] = _cuttable(_Box(field, lo, box), reachable, radius, tolerance, where[box])
+    return out
+
+
+class _Box:
+    """A box of a field's grid (voxels ``lo`` on): its mask and signed distance cut to the
+    box; voxel centres and distances the field's own (the same values)."""
+
+    def __init__(self, field: LesionField, lo: np.ndarray, box: tuple[slice, ...]) -> None:
+        self.field, self.lo = field, lo
+        self.mask, self.sdf = field.mask[box], field.sdf[box]
+        self.spacing, self.affine = field.spacing, field.affine
+
+    def centres(self, where: np.ndarray) -> np.ndarray:
+        idx = np.argwhere(where) + self.lo
+        return rotate_points(idx, self.affine[:3, :3]) + self.affine[:3, 3]
+
+    def distance(self, points_world: np.ndarray) -> np.ndarray:
+        return self.field.distance(points_world)
+
+
+def _cuttable(field: LesionField | _Box, reachable: Callable[[np.ndarray], np.ndarray], radius: float,
+              tolerance: float, where: np.ndarray | None) -> np.ndarray:
+    """:func:`cuttable_voxels` on a grid or a box of it (``where``: bool, the box's shape)."""
     from scipy.ndimage import binary_dilation, distance_transform_edt
     from scipy.spatial import cKDTree
 
     bound = radius - tolerance
     lesion_ok = field.sdf >= bound
-    if where is not None:
-        where = np.asarray(where, dtype=bool)
-        if where.shape != field.mask.shape:
-            raise InputError(f"where must have the grid's shape {field.mask.shape}, got {where.shape}")
-        where = where & field.mask
-        if not where.any():
-            return where.copy()
+    if where is None:
+        adm = lesion_ok.copy()
+    else:
         # Centres outside the zone are taken as refused by the reach: no verdict in `where`
         # depends on them (their "beyond" marks reach only voxels too far to matter).
         zone = distance_transform_edt(~where, sampling=field.spacing) <= radius + 3.0 * float(field.spacing.max())
-        lesion_ok_zone = lesion_ok & zone
-    adm = (lesion_ok if where is None else lesion_ok_zone).copy()
+        adm = lesion_ok & zone
     if adm.any():
         idx = np.argwhere(adm)
         ok = np.asarray(reachable(field.centres(adm)), dtype=bool)
@@ -314,7 +348,7 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
     return out
 
 
-def _reach_edge_centres(field: LesionField, reachable: Callable[[np.ndarray], np.ndarray],
+def _reach_edge_centres(field: LesionField | _Box, reachable: Callable[[np.ndarray], np.ndarray],
                         lesion_ok: np.ndarray, adm: np.ndarray, bound: float,
                         near: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
     """Admissible cutter centres (world, (N, 3)) on a sub-grid a quarter of the smallest voxel
