@@ -178,7 +178,7 @@ class TickBlock:
         products), of every tick or of ticks ``sel``; ``offset`` [s] added to the times
         before they are rounded (a sweep's later segments)."""
         times, body = self._columns(sel, offset)
-        return [(tt, *b, st) for tt, b, st in zip(times, body.tolist(), self.status_names(sel))]
+        return list(zip(times, *body.T.tolist(), self.status_names(sel)))  # the tuples built in C
 
     def csv(self, offset: float = 0.0, tails: list[str] | None = None) -> str:
         """Every tick's log row as ``csv_rows`` writes :meth:`rows` (then ``tails[i]``
@@ -441,9 +441,9 @@ class FigureSamples:
     def arrays(self) -> dict[str, Any]:
         """The kept rows by column: numeric columns as arrays, ``status`` as a list; ``q`` (K, 7)."""
         out: dict[str, Any] = {}
-        for j, name in enumerate(COLUMNS):
-            col = [r[j] for r in self.rows]
-            out[name] = col if name == "status" else np.array(col, dtype=float)
+        cols = list(zip(*self.rows)) if self.rows else [()] * len(COLUMNS)
+        for name, col in zip(COLUMNS, cols):
+            out[name] = list(col) if name == "status" else np.array(col, dtype=float)
         out["q"] = np.array(self.qs) if self.qs else np.zeros((0, 7))
         return out
 
