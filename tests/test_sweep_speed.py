@@ -551,3 +551,21 @@ def test_the_cuttable_voxels_decided_only_where_asked_are_those_of_the_whole_gri
             assert sum(calls) < asked_full  # the reach was asked about the zone only
     with pytest.raises(Exception, match="shape"):
         cuttable_voxels(field, reachable, radius, tol, np.zeros((2, 2, 2), dtype=bool))
+
+
+@pytest.mark.parametrize("kind", ["torus", "two-parts", "partly-out"])
+def test_the_signed_distance_s_inside_part_on_the_lesion_s_box_is_the_whole_grid_s(kind):
+    """LesionField's inside distances are taken on the mask's bounding box grown by a voxel:
+    bit for bit the whole grid's distance transform, also for a lesion at the grid's edge."""
+    from scipy.ndimage import distance_transform_edt
+
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep_field import _inside_distance
+    from rcmsnake.scenario.schema import load_scenario
+
+    lesion = class_lesion(kind, load_scenario().hole(), seed=2, scale=0.7, voxel_mm=0.5)
+    spacing = np.linalg.norm(lesion.affine[:3, :3], axis=0)
+    middle = int(np.argwhere(lesion.mask)[:, 2].mean())
+    for mask in (lesion.mask, lesion.mask[:, :, middle:]):  # the lesion whole, and cut at the grid's edge
+        np.testing.assert_array_equal(_inside_distance(mask, spacing), distance_transform_edt(mask, sampling=spacing))
+        assert mask.any()

@@ -52,7 +52,7 @@ class LesionField:
             raise InputError("a lesion grid's axes must be orthogonal")
         self.inverse = np.linalg.inv(self.affine)
         if np.ptp(self.spacing) <= 1e-9 * float(self.spacing.max()):  # isotropic: half the edge everywhere
-            inside = distance_transform_edt(self.mask, sampling=self.spacing)
+            inside = _inside_distance(self.mask, self.spacing)
             outside = distance_transform_edt(~self.mask, sampling=self.spacing)
             half = 0.5 * float(self.spacing.min())
             self.sdf = np.where(self.mask, inside - half, half - outside)
@@ -117,6 +117,22 @@ class LesionField:
         idx = self.index(points_world)
         far = -float(np.linalg.norm(self.spacing * np.array(self.mask.shape)))
         return map_coordinates(self.sdf, idx.T, order=1, mode="constant", cval=far)
+
+
+def _inside_distance(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """``distance_transform_edt(mask, sampling=spacing)`` on the mask's bounding box grown by
+    a voxel (0 elsewhere): an inside voxel's nearest outside voxel lies in that box (the
+    box's rim is outside, and clamping any outside voxel into the box brings it no farther
+    from a voxel inside), so the distances are the whole grid's."""
+    from scipy.ndimage import distance_transform_edt
+
+    idx = np.argwhere(mask)
+    lo = np.maximum(idx.min(axis=0) - 1, 0)
+    hi = np.minimum(idx.max(axis=0) + 2, mask.shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    out = np.zeros(mask.shape)
+    out[box] = distance_transform_edt(mask[box], sampling=spacing)
+    return out
 
 
 # ----------------------------------------------------------------------------- swept volume
