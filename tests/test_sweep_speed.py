@@ -569,3 +569,30 @@ def test_the_signed_distance_s_inside_part_on_the_lesion_s_box_is_the_whole_grid
     for mask in (lesion.mask, lesion.mask[:, :, middle:]):  # the lesion whole, and cut at the grid's edge
         np.testing.assert_array_equal(_inside_distance(mask, spacing), distance_transform_edt(mask, sampling=spacing))
         assert mask.any()
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_compiled_signed_distance_equals_map_coordinates(seed, monkeypatch):
+    """LesionField.distance's compiled interpolation: map_coordinates' (order 1, constant
+    beyond the grid) bit for bit, at random points in and around a rotated anisotropic grid,
+    on its faces (an index of exactly 0 or len - 1: the mirrored corner), just past them,
+    at voxel centres and at NaN."""
+    field = _rotated_field(seed)
+    rng = np.random.default_rng(seed)
+    shape = np.array(field.mask.shape)
+    idx = rng.uniform(-1.5, shape + 0.5, size=(20000, 3))
+    idx[:2000] = np.round(idx[:2000])
+    idx[2000:3000, 0] = shape[0] - 1
+    idx[3000:3100, 1] = np.nextafter(shape[1] - 1, np.inf)
+    idx[3100:3200, 2] = np.nextafter(0.0, -1.0)
+    idx[3200:3300, 2] = 0.0
+    pts = idx @ field.affine[:3, :3].T + field.affine[:3, 3]
+    pts[3300:3310, 1] = np.nan
+    fast = field.distance(pts)
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    slow = field.distance(pts)
+    np.testing.assert_array_equal(fast, slow)
+    assert np.isnan(fast[3300:3310]).sum() == 0 and (fast > 0).sum() > 100
+    with pytest.raises(ValueError, match="3-D"):
+        KERNEL.trilinear(np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), 0.0)

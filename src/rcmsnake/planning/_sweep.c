@@ -6,7 +6,8 @@
  * - arm_path: the arm joints of every waypoint by continuation (ThroughHoleModel.configurations);
  * - reach_margin: the largest margin over the cables (ThroughHoleModel.reach_margin);
  * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar);
- * - row_intervals: the tip workspace's phi intervals per row (tip_workspace._row_intervals).
+ * - row_intervals: the tip workspace's phi intervals per row (tip_workspace._row_intervals);
+ * - trilinear: the lesion's signed distance at points (LesionField.distance's map_coordinates).
  *
  * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
  * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
@@ -737,6 +738,76 @@ static PyObject *row_intervals(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ------------------------------------------------------------------ trilinear
+ * trilinear(values, idx, out, cval): out[n] = values (I, J, K) interpolated linearly at the
+ * fractional indices idx[n] (N, 3), cval where an index lies outside [0, len - 1] of its
+ * axis (or is NaN): what scipy.ndimage.map_coordinates(values, idx.T, order=1,
+ * mode="constant", cval=cval) gives (LesionField.distance, whose call stays the reference),
+ * the same arithmetic in the same order: per axis the weights 1 - f and 1 - (1 - f) of the
+ * fraction f, the eight corners summed from 0.0 with the last axis fastest, each value
+ * multiplied by its three weights in axis order; at index len - 1 exactly the second corner
+ * is the mirrored len - 2 (its weight 0). */
+static PyObject *trilinear(PyObject *self, PyObject *args) {
+    PyObject *oval, *oidx, *oout;
+    double cval;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOd", &oval, &oidx, &oout, &cval)) return NULL;
+    PyObject *objs[3] = {oval, oidx, oout};
+    const char *names[3] = {"values", "idx", "out"};
+    Py_buffer v[3];
+    int got = 0;
+    for (; got < 3; got++)
+        if (get(objs[got], &v[got], got == 2, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 3) {
+        Py_ssize_t n = v[2].len / 8;
+        if (v[0].ndim != 3 || v[1].len != 24 * n) {
+            PyErr_SetString(PyExc_ValueError, "trilinear: values must be 3-D, idx (N, 3) and out (N,)");
+        } else {
+            const double *val = (const double *)v[0].buf, *idx = (const double *)v[1].buf;
+            double *out = (double *)v[2].buf;
+            const Py_ssize_t len[3] = {v[0].shape[0], v[0].shape[1], v[0].shape[2]};
+            const Py_ssize_t stride[3] = {len[1] * len[2], len[2], 1};
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t i = 0; i < n; i++) {
+                double w[3][2];
+                Py_ssize_t off[3][2];
+                int inside = 1;
+                for (int d = 0; d < 3; d++) {
+                    const double c = idx[3 * i + d];
+                    if (!(c >= 0.0 && c <= (double)(len[d] - 1))) { inside = 0; break; }
+                    const double fl = floor(c);
+                    const Py_ssize_t start = (Py_ssize_t)fl;
+                    Py_ssize_t next = start + 1;
+                    if (next >= len[d]) next = len[d] > 1 ? len[d] - 2 : 0;  /* mirrored */
+                    const double f = c - fl;
+                    w[d][0] = 1.0 - f;
+                    w[d][1] = 1.0 - w[d][0];
+                    off[d][0] = start * stride[d];
+                    off[d][1] = next * stride[d];
+                }
+                if (!inside) { out[i] = cval; continue; }
+                double t = 0.0;
+                for (int a = 0; a < 2; a++)
+                    for (int b = 0; b < 2; b++)
+                        for (int c = 0; c < 2; c++) {
+                            double coeff = val[off[0][a] + off[1][b] + off[2][c]];
+                            coeff *= w[0][a];
+                            coeff *= w[1][b];
+                            coeff *= w[2][c];
+                            t += coeff;
+                        }
+                out[i] = t;
+            }
+            Py_END_ALLOW_THREADS
+            result = Py_None;
+            Py_INCREF(result);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -757,6 +828,8 @@ static PyMethodDef methods[] = {
     {"row_intervals", row_intervals, METH_VARARGS,
      "row_intervals(r, x, r_lo, r_hi, cone, lo, hi, row) -> count: the tip workspace's phi intervals "
      "of every row (before merging)."},
+    {"trilinear", trilinear, METH_VARARGS,
+     "trilinear(values, idx, out, cval): map_coordinates(values, idx.T, order=1, mode='constant', cval=cval)."},
     {NULL, NULL, 0, NULL},
 };
 

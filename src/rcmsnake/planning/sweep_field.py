@@ -116,6 +116,11 @@ class LesionField:
 
         idx = self.index(points_world)
         far = -float(np.linalg.norm(self.spacing * np.array(self.mask.shape)))
+        kernel = sweep_kernel.kernel
+        if kernel is not None:  # the same interpolation in C (the same arithmetic, in order)
+            out = np.empty(idx.shape[0])
+            kernel.trilinear(np.ascontiguousarray(self.sdf, dtype=float), np.ascontiguousarray(idx), out, far)
+            return out
         return map_coordinates(self.sdf, idx.T, order=1, mode="constant", cval=far)
 
 

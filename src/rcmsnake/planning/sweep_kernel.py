@@ -8,8 +8,9 @@ at each call and keep their Python path, which stays the reference: the swept vo
 (:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`), the reach margin
 (:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.reach_margin`), the link search
 (:class:`~rcmsnake.planning.sweep_links.Linker`) and the arm's joints along a path
-(:func:`~rcmsnake.planning.sweep_ik.configurations`) and the tip workspace's rows
-(:class:`~rcmsnake.planning.tip_workspace.TipWorkspace`).
+(:func:`~rcmsnake.planning.sweep_ik.configurations`), the tip workspace's rows
+(:class:`~rcmsnake.planning.tip_workspace.TipWorkspace`) and the lesion's signed distance
+at points (:meth:`~rcmsnake.planning.sweep_field.LesionField.distance`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from types import ModuleType
 # Every loop the callers use: an extension built from an older _sweep.c (an in-place build
 # not redone after an update) lacks some, and counts as not built.
 _LOOPS = ("first_contact", "cable_path", "cable_scores", "arm_path", "reach_margin", "grid_astar",
-          "row_intervals")
+          "row_intervals", "trilinear")
 
 _built: ModuleType | None
 try:
