@@ -596,3 +596,62 @@ def test_the_compiled_signed_distance_equals_map_coordinates(seed, monkeypatch):
     assert np.isnan(fast[3300:3310]).sum() == 0 and (fast > 0).sum() > 100
     with pytest.raises(ValueError, match="3-D"):
         KERNEL.trilinear(np.zeros((3, 3)), np.zeros((1, 3)), np.zeros(1), 0.0)
+
+
+def test_the_cuttable_voxels_on_the_lesion_s_box_are_those_of_the_whole_grid():
+    """cuttable_voxels works on the box around the centres deep enough in the lesion: the
+    verdicts of the whole grid (_cuttable on the field itself), bit for bit, for lesions the
+    reach boundary crosses and one at the grid's edge."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.reach import controller_limits
+    from rcmsnake.planning.sweep_field import _cuttable, cuttable_voxels
+    from rcmsnake.planning.tip_workspace import TipWorkspace
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    hole = sc.hole()
+    ws = TipWorkspace(sc.sdm(), controller_limits(sc))
+
+    def reachable(p):
+        return ws.contains(hole.to_hole(p))
+
+    for kind in ("partly-out", "deadzone-shell", "two-parts"):
+        lesion = class_lesion(kind, hole, seed=4, scale=0.6, voxel_mm=0.5)
+        middle = int(np.argwhere(lesion.mask)[:, 0].mean())
+        for mask in (lesion.mask, lesion.mask[middle:]):
+            affine = lesion.affine.copy()
+            affine[:3, 3] += affine[:3, :3] @ [lesion.mask.shape[0] - mask.shape[0], 0, 0]
+            field = LesionField(mask, affine)
+            got = cuttable_voxels(field, reachable, 1e-3, 5e-4)
+            np.testing.assert_array_equal(got, _cuttable(field, reachable, 1e-3, 5e-4, None))
+            assert got.any()
+
+
+@pytest.mark.parametrize("kind", ["two-parts", "partly-out"])
+def test_the_components_owners_and_near_labels_on_the_box_are_the_whole_grid_s(kind):
+    """components() measures the distances to the admissible centres on the box around them:
+    the owners and near labels of the whole grid's distance transform, bit for bit."""
+    from scipy import ndimage
+
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep_components import components
+    from rcmsnake.planning.throughhole import Margins, ThroughHoleModel
+    from rcmsnake.scenario.schema import load_scenario
+
+    sc = load_scenario()
+    setup = sc.build()
+    model = ThroughHoleModel.from_scenario(sc, setup.robot, setup.hole, Margins())
+    lesion = class_lesion(kind, setup.hole, seed=5, scale=0.6, voxel_mm=0.5)
+    field = LesionField.of(lesion)
+    radius, inner = 1e-3, 5e-4
+    parts = components(field, model.reach_margin, setup.hole, inner, radius)
+    assert parts.count >= 1
+    dist, nearest = ndimage.distance_transform_edt(parts.labels == 0, sampling=field.spacing, return_indices=True)
+    nearest = tuple(nearest)
+    excess = np.clip(field.sdf - inner, 0.0, float(field.spacing.min()))
+    owner = np.where(field.mask & (dist <= radius + excess[nearest] + 1e-12), parts.labels[nearest], 0)
+    near = parts.labels[nearest]
+    near[dist > 2.0 * float(field.spacing.max())] = 0
+    np.testing.assert_array_equal(parts.owner, owner)
+    np.testing.assert_array_equal(parts.near, near)
+    assert parts.owner.dtype == owner.dtype and (parts.owner > 0).sum() > 100

@@ -11,6 +11,8 @@ component that removes much has few admissible voxels).
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,12 +85,20 @@ def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius:
     if not n:
         zero = np.zeros(1, dtype=np.int64)
         return Components(lab, lab, zero, field, np.zeros_like(lab), zero, margin)
-    dist, nearest = ndimage.distance_transform_edt(lab == 0, sampling=field.spacing, return_indices=True)
-    nearest = tuple(nearest)
+    # The distances to the admissible centres on the box around them that holds every voxel
+    # within radius + 2 voxels of one (farther voxels get neither an owner nor a near label).
+    h = float(field.spacing.max())
+    pad = int(math.ceil((radius + 2.0 * h) / float(field.spacing.min()))) + 1
+    idx = np.argwhere(lab > 0)
+    lo = np.maximum(idx.min(axis=0) - pad, 0)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, np.minimum(idx.max(axis=0) + pad + 1, lab.shape)))
+    dist, nearest = ndimage.distance_transform_edt(lab[box] == 0, sampling=field.spacing, return_indices=True)
+    nearest = tuple(nearest[k] + lo[k] for k in range(3))  # the grid's indices
     # An admissible centre with signed distance inner + e has all points within e of it
     # admissible (the signed distance is 1-Lipschitz): the cutter reaches up to e farther.
     excess = np.clip(field.sdf - inner, 0.0, float(field.spacing.min()))
-    owner = np.where(field.mask & (dist <= radius + excess[nearest] + 1e-12), lab[nearest], 0)
+    owner = np.zeros_like(lab)
+    owner[box] = np.where(field.mask[box] & (dist <= radius + excess[nearest] + 1e-12), lab[nearest], 0)
     removable = np.bincount(owner.ravel(), minlength=n + 1)
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
     # Old labels by the volume they can remove, then by admissible voxels, largest first.
@@ -96,8 +106,10 @@ def components(field: LesionField, reach, hole: HoleFrame, inner: float, radius:
     relabel = np.zeros(n + 1, dtype=np.int32)
     relabel[order] = np.arange(1, n + 1, dtype=np.int32)
     lab, owner = relabel[lab], relabel[owner]
-    near = lab[nearest]
-    near[dist > 2.0 * float(field.spacing.max())] = 0
+    near = np.zeros_like(lab)
+    near_box = lab[nearest]
+    near_box[dist > 2.0 * h] = 0
+    near[box] = near_box
     return Components(lab, near, np.concatenate(([0], sizes[order])), field, owner,
                       np.concatenate(([0], removable[order])), margin)
 

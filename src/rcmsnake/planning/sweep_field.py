@@ -289,22 +289,29 @@ def cuttable_voxels(field: LesionField, reachable: Callable[[np.ndarray], np.nda
     False), on the box of the grid around them, and the reach is asked only about centres
     within ``radius`` + 3 voxels of them: a voxel's verdict depends on the admissible
     centres within ``radius`` + a voxel of it and on their neighbours' (the ``excess``
-    below), all inside that zone (the same verdicts as the whole grid's)."""
-    if where is None:
-        return _cuttable(field, reachable, radius, tolerance, None)
-    where = np.asarray(where, dtype=bool)
-    if where.shape != field.mask.shape:
-        raise InputError(f"where must have the grid's shape {field.mask.shape}, got {where.shape}")
-    where = where & field.mask
+    below), all inside that zone (the same verdicts as the whole grid's).
+
+    Either way the work is done on a box of the grid: around ``where``, or around the
+    centres deep enough in the lesion (no voxel farther than ``radius`` + 3 voxels from
+    those can be cut)."""
     out = np.zeros(field.mask.shape, dtype=bool)
-    if not where.any():
+    if where is not None:
+        where = np.asarray(where, dtype=bool)
+        if where.shape != field.mask.shape:
+            raise InputError(f"where must have the grid's shape {field.mask.shape}, got {where.shape}")
+        where = where & field.mask
+        around = where
+    else:
+        around = field.sdf >= radius - tolerance
+    if not around.any():
         return out
-    idx = np.argwhere(where)
+    idx = np.argwhere(around)
     pad = int(math.ceil((radius + 3.0 * float(field.spacing.max())) / float(field.spacing.min()))) + 2
     lo = np.maximum(idx.min(axis=0) - pad, 0)
     hi = np.minimum(idx.max(axis=0) + pad + 1, field.mask.shape)
     box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
-    out[box] = _cuttable(_Box(field, lo, box), reachable, radius, tolerance, where[box])
+    out[box] = _cuttable(_Box(field, lo, box), reachable, radius, tolerance,
+                         None if where is None else where[box])
     return out
 
 
