@@ -655,3 +655,27 @@ def test_the_components_owners_and_near_labels_on_the_box_are_the_whole_grid_s(k
     np.testing.assert_array_equal(parts.owner, owner)
     np.testing.assert_array_equal(parts.near, near)
     assert parts.owner.dtype == owner.dtype and (parts.owner > 0).sum() > 100
+
+
+@needs_compiled
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_compiled_waypoint_choice_equals_the_python_loop(seed, monkeypatch):
+    """sweep_path._waypoints' kept samples in C: the Python loop's, on seeded paths (rings
+    about the axis, whose azimuth decides, and zigzags, whose vertices and spacing decide),
+    and on a path of one repeated point."""
+    from rcmsnake.planning.sweep_path import _waypoints
+
+    rng = np.random.default_rng(seed)
+    phi = np.linspace(0.0, rng.uniform(1.0, 7.0), 40)
+    radius = rng.uniform(2e-4, 8e-3)
+    ring = np.column_stack((radius * np.cos(phi), radius * np.sin(phi), np.full(40, 0.06)))
+    zigzag = np.cumsum(rng.normal(scale=rng.uniform(1e-4, 2e-3), size=(30, 3)), axis=0) + [0.004, 0.0, 0.06]
+    for path in (ring, zigzag, np.vstack((ring, zigzag)), np.repeat(ring[:1], 3, axis=0)):
+        kinds = rng.integers(0, 3, size=path.shape[0])
+        fast = _waypoints(path, kinds)
+        monkeypatch.setattr(sweep_kernel, "kernel", None)
+        slow = _waypoints(path, kinds)
+        monkeypatch.setattr(sweep_kernel, "kernel", KERNEL)
+        np.testing.assert_array_equal(fast[0], slow[0])
+        np.testing.assert_array_equal(fast[1], slow[1])
+        assert fast[0].shape[0] >= 2

@@ -7,7 +7,8 @@
  * - reach_margin: the largest margin over the cables (ThroughHoleModel.reach_margin);
  * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar);
  * - row_intervals: the tip workspace's phi intervals per row (tip_workspace._row_intervals);
- * - trilinear: the lesion's signed distance at points (LesionField.distance's map_coordinates).
+ * - trilinear: the lesion's signed distance at points (LesionField.distance's map_coordinates);
+ * - waypoint_keep: the waypoints kept along a path (sweep_path._waypoints' loop).
  *
  * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
  * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
@@ -808,6 +809,51 @@ static PyObject *trilinear(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ------------------------------------------------------------------ waypoint_keep
+ * waypoint_keep(s, phi, vertex, step, azimuth, keep) -> count: sweep_path._waypoints' choice
+ * of the fine samples to keep (its Python loop stays the reference): the first, every
+ * sample i (0 < i < n - 1) that is a path vertex more than 1e-9 m of arc past the last kept
+ * one, or whose next sample lies more than `step` of arc or `azimuth` of unwrapped azimuth
+ * from the last kept one, and the last; their indices (as floats) in keep (n + 1,). */
+static PyObject *waypoint_keep(PyObject *self, PyObject *args) {
+    PyObject *os_, *ophi, *over, *okeep;
+    double step, azimuth;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOddO", &os_, &ophi, &over, &step, &azimuth, &okeep)) return NULL;
+    PyObject *objs[4] = {os_, ophi, over, okeep};
+    const char *names[4] = {"s", "phi", "vertex", "keep"};
+    Py_buffer v[4];
+    int got = 0;
+    for (; got < 4; got++)
+        if (get(objs[got], &v[got], got == 3, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 4) {
+        Py_ssize_t n = v[0].len / 8;
+        if (n < 1 || v[1].len != 8 * n || v[2].len != 8 * n || v[3].len != 8 * (n + 1)) {
+            PyErr_SetString(PyExc_ValueError, "waypoint_keep: s, phi, vertex (N >= 1,) and keep (N + 1,)");
+        } else {
+            const double *sv = (const double *)v[0].buf, *phi = (const double *)v[1].buf;
+            const double *vert = (const double *)v[2].buf;
+            double *keep = (double *)v[3].buf;
+            Py_ssize_t count = 0;
+            keep[count++] = 0.0;
+            double last_s = sv[0], last_phi = phi[0];
+            for (Py_ssize_t i = 1; i < n - 1; i++) {
+                if ((vert[i] != 0.0 && sv[i] - last_s > 1e-9) || sv[i + 1] - last_s > step ||
+                    fabs(phi[i + 1] - last_phi) > azimuth) {
+                    keep[count++] = (double)i;
+                    last_s = sv[i];
+                    last_phi = phi[i];
+                }
+            }
+            keep[count++] = (double)(n - 1);
+            result = PyLong_FromSsize_t(count);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -830,6 +876,8 @@ static PyMethodDef methods[] = {
      "of every row (before merging)."},
     {"trilinear", trilinear, METH_VARARGS,
      "trilinear(values, idx, out, cval): map_coordinates(values, idx.T, order=1, mode='constant', cval=cval)."},
+    {"waypoint_keep", waypoint_keep, METH_VARARGS,
+     "waypoint_keep(s, phi, vertex, step, azimuth, keep) -> count: sweep_path._waypoints' kept samples."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -7,10 +7,11 @@ at each call and keep their Python path, which stays the reference: the swept vo
 (:func:`~rcmsnake.planning.sweep_field.swept_volume`), the cable choice and its scores
 (:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.choose_cables`), the reach margin
 (:meth:`~rcmsnake.planning.throughhole.ThroughHoleModel.reach_margin`), the link search
-(:class:`~rcmsnake.planning.sweep_links.Linker`) and the arm's joints along a path
+(:class:`~rcmsnake.planning.sweep_links.Linker`), the arm's joints along a path
 (:func:`~rcmsnake.planning.sweep_ik.configurations`), the tip workspace's rows
-(:class:`~rcmsnake.planning.tip_workspace.TipWorkspace`) and the lesion's signed distance
-at points (:meth:`~rcmsnake.planning.sweep_field.LesionField.distance`).
+(:class:`~rcmsnake.planning.tip_workspace.TipWorkspace`), the lesion's signed distance at
+points (:meth:`~rcmsnake.planning.sweep_field.LesionField.distance`) and the waypoints kept
+along a path (``sweep_path._waypoints``).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from types import ModuleType
 # Every loop the callers use: an extension built from an older _sweep.c (an in-place build
 # not redone after an update) lacks some, and counts as not built.
 _LOOPS = ("first_contact", "cable_path", "cable_scores", "arm_path", "reach_margin", "grid_astar",
-          "row_intervals", "trilinear")
+          "row_intervals", "trilinear", "waypoint_keep")
 
 _built: ModuleType | None
 try:

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from ..errors import UnreachableError
+from . import sweep_kernel
 from .sweep_ik import configurations
 from .throughhole import ThroughHoleModel
 
@@ -143,6 +144,16 @@ def _waypoints(path: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndar
     idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(kinds) - 1)
     fine_kinds = kinds[idx]
     phi = np.unwrap(np.arctan2(fine[:, 1], fine[:, 0]))
+    kernel = sweep_kernel.kernel
+    if kernel is not None:  # the same loop in C
+        vertex_at = np.zeros(s.shape[0])
+        at = np.searchsorted(s, cum)
+        vertex_at[at[at < s.shape[0]]] = 1.0
+        kept = np.empty(s.shape[0] + 1)
+        count = kernel.waypoint_keep(np.ascontiguousarray(s), np.ascontiguousarray(phi), vertex_at,
+                                     _WAYPOINT, _WAYPOINT_AZIMUTH, kept)
+        keep_a = kept[:count].astype(np.intp)
+        return fine[keep_a], fine_kinds[keep_a]
     keep = [0]
     last_s, last_phi = s[0], phi[0]
     vertex = set(np.searchsorted(s, cum).tolist())  # keep the path's own corners
