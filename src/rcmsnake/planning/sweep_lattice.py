@@ -186,11 +186,17 @@ class _LayerSampler:
         return _bilinear(self.values(z), self.xs, self.ys, x, y)
 
     def labels(self, z: float, parts: Components) -> np.ndarray:
-        """The component of every grid point of the layer (0: none near)."""
+        """The component of the layer's grid points where g > -4 step (0 there when none is
+        near, and 0 elsewhere): a component's sampler keeps g where the label is its own
+        and caps it at -4 step elsewhere, which changes nothing where g is that low."""
         key = ("labels", z)
         if key not in self._cache:
-            pts = np.column_stack((self._xy, np.full(self._xy.shape[0], z)))
-            self._cache[key] = parts.label_at(self.g.hole.to_world(pts)).reshape(self.shape)
+            near = self.values(z).ravel() > -4 * self.step
+            out = np.zeros(self._xy.shape[0], dtype=parts.near.dtype)
+            if near.any():
+                pts = np.column_stack((self._xy[near], np.full(int(np.count_nonzero(near)), z)))
+                out[near] = parts.label_at(self.g.hole.to_world(pts))
+            self._cache[key] = out.reshape(self.shape)
         return self._cache[key]
 
 
