@@ -679,3 +679,37 @@ def test_the_compiled_waypoint_choice_equals_the_python_loop(seed, monkeypatch):
         np.testing.assert_array_equal(fast[0], slow[0])
         np.testing.assert_array_equal(fast[1], slow[1])
         assert fast[0].shape[0] >= 2
+
+
+@needs_compiled
+def test_the_compiled_margin_table_equals_its_numpy_interpolation(monkeypatch):
+    """MarginTable's bilinear values and its choice of the points computed exactly, in C:
+    the numpy expression's bit for bit (the exact values from the same compiled
+    reach_margin), at random points in and beyond the table, on the axis and at NaN."""
+    from rcmsnake.planning.sweep_lattice import MarginTable
+
+    model, _, ring = _model_and_path()
+    table = MarginTable(model, 0.03, 0.02, 0.12)
+    rng = np.random.default_rng(4)
+    pts = np.vstack((rng.uniform([-0.035, -0.035, 0.0], [0.035, 0.035, 0.13], (20000, 3)), ring,
+                     [[0.0, 0.0, 0.06], [np.nan, 0.0, 0.06], [0.01, 0.0, np.nan]]))
+    asked: list[int] = []
+    exact = model.reach_margin
+
+    def compiled_margin(p, *args, **kwargs):  # the compiled reach margin on both paths
+        asked.append(np.asarray(p).reshape(-1, 3).shape[0])
+        saved, sweep_kernel.kernel = sweep_kernel.kernel, KERNEL
+        try:
+            return exact(p, *args, **kwargs)
+        finally:
+            sweep_kernel.kernel = saved
+
+    monkeypatch.setattr(model, "reach_margin", compiled_margin)
+    fast = table(pts)
+    fast_asked = sum(asked)
+    asked.clear()
+    monkeypatch.setattr(sweep_kernel, "kernel", None)
+    with np.errstate(invalid="ignore"):
+        slow = table(pts)
+    np.testing.assert_array_equal(fast, slow)
+    assert fast_asked == sum(asked) > 0 and np.isfinite(fast[:20000]).all()

@@ -8,7 +8,8 @@
  * - grid_astar: the shortest 26-connected path on a grid of admissible cells (Linker._astar);
  * - row_intervals: the tip workspace's phi intervals per row (tip_workspace._row_intervals);
  * - trilinear: the lesion's signed distance at points (LesionField.distance's map_coordinates);
- * - waypoint_keep: the waypoints kept along a path (sweep_path._waypoints' loop).
+ * - waypoint_keep: the waypoints kept along a path (sweep_path._waypoints' loop);
+ * - margin_table: the tabulated reach margin's interpolation (sweep_lattice.MarginTable).
  *
  * first_contact(out, a, b, ta, tb, spacing, radius) lowers out[i, j, k] to the time at which
  * the piece a[m] -> b[m] (times ta[m] -> tb[m], linear along it) first comes within
@@ -854,6 +855,58 @@ static PyObject *waypoint_keep(PyObject *self, PyObject *args) {
     return result;
 }
 
+/* ------------------------------------------------------------------ margin_table
+ * margin_table(table, points, cell, z0, band, out, exact): sweep_lattice.MarginTable's
+ * bilinear interpolation (its numpy expression stays the reference, the same arithmetic in
+ * the same order): per hole-frame point (x, y, z), fi = hypot(x, y) / cell and fj = (z - z0)
+ * / cell; inside the table (fi < nr - 1, 0 <= fj < nz - 1) out is the bilinear value of
+ * table (nr, nz) at (fi, fj), and exact[n] = 1 where it is not inside or the value is not
+ * at least band from 0 (NaN included): the caller computes those exactly. */
+static PyObject *margin_table(PyObject *self, PyObject *args) {
+    PyObject *otab, *opts, *oout, *oexact;
+    double cell, z0, band;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOdddOO", &otab, &opts, &cell, &z0, &band, &oout, &oexact)) return NULL;
+    PyObject *objs[4] = {otab, opts, oout, oexact};
+    const char *names[4] = {"table", "points", "out", "exact"};
+    Py_buffer v[4];
+    int got = 0;
+    for (; got < 4; got++)
+        if (get(objs[got], &v[got], got >= 2, names[got]) < 0) break;
+    PyObject *result = NULL;
+    if (got == 4) {
+        Py_ssize_t n = v[2].len / 8;
+        if (v[0].ndim != 2 || v[1].len != 24 * n || v[3].len != 8 * n) {
+            PyErr_SetString(PyExc_ValueError, "margin_table: table (NR, NZ), points (N, 3), out and exact (N,)");
+        } else {
+            const double *tab = (const double *)v[0].buf, *p = (const double *)v[1].buf;
+            double *out = (double *)v[2].buf, *exact = (double *)v[3].buf;
+            const Py_ssize_t nr = v[0].shape[0], nz = v[0].shape[1];
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t k = 0; k < n; k++) {
+                const double fi = hypot(p[3 * k], p[3 * k + 1]) / cell;
+                const double fj = (p[3 * k + 2] - z0) / cell;
+                if (!(fi < (double)(nr - 1) && fj >= 0.0 && fj < (double)(nz - 1))) {
+                    exact[k] = 1.0;
+                    continue;
+                }
+                const Py_ssize_t i = (Py_ssize_t)fi, j = (Py_ssize_t)fj;
+                const double u = fi - (double)i, w = fj - (double)j;
+                const double *t0 = tab + i * nz + j, *t1 = t0 + nz;
+                const double val = (1 - u) * (1 - w) * t0[0] + u * (1 - w) * t1[0] + (1 - u) * w * t0[1]
+                                   + u * w * t1[1];
+                out[k] = val;
+                exact[k] = fabs(val) >= band ? 0.0 : 1.0;
+            }
+            Py_END_ALLOW_THREADS
+            result = Py_None;
+            Py_INCREF(result);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"first_contact", first_contact, METH_VARARGS,
      "first_contact(out, a, b, ta, tb, spacing, radius): lower out to each voxel centre's first "
@@ -878,6 +931,9 @@ static PyMethodDef methods[] = {
      "trilinear(values, idx, out, cval): map_coordinates(values, idx.T, order=1, mode='constant', cval=cval)."},
     {"waypoint_keep", waypoint_keep, METH_VARARGS,
      "waypoint_keep(s, phi, vertex, step, azimuth, keep) -> count: sweep_path._waypoints' kept samples."},
+    {"margin_table", margin_table, METH_VARARGS,
+     "margin_table(table, points, cell, z0, band, out, exact): MarginTable's bilinear values and where "
+     "they must be computed exactly."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -10,8 +10,9 @@ at each call and keep their Python path, which stays the reference: the swept vo
 (:class:`~rcmsnake.planning.sweep_links.Linker`), the arm's joints along a path
 (:func:`~rcmsnake.planning.sweep_ik.configurations`), the tip workspace's rows
 (:class:`~rcmsnake.planning.tip_workspace.TipWorkspace`), the lesion's signed distance at
-points (:meth:`~rcmsnake.planning.sweep_field.LesionField.distance`) and the waypoints kept
-along a path (``sweep_path._waypoints``).
+points (:meth:`~rcmsnake.planning.sweep_field.LesionField.distance`), the waypoints kept
+along a path (``sweep_path._waypoints``) and the tabulated reach margin's interpolation
+(:class:`~rcmsnake.planning.sweep_lattice.MarginTable`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from types import ModuleType
 # Every loop the callers use: an extension built from an older _sweep.c (an in-place build
 # not redone after an update) lacks some, and counts as not built.
 _LOOPS = ("first_contact", "cable_path", "cable_scores", "arm_path", "reach_margin", "grid_astar",
-          "row_intervals", "trilinear", "waypoint_keep")
+          "row_intervals", "trilinear", "waypoint_keep",
+          "margin_table")
 
 _built: ModuleType | None
 try:

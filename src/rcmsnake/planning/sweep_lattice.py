@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import RcmSnakeError
+from . import sweep_kernel
 from .paths import HoleFrame
 from .sweep_field import LesionField
 from .throughhole import ThroughHoleModel
@@ -79,6 +80,16 @@ class MarginTable:
 
     def __call__(self, points_hole: np.ndarray) -> np.ndarray:
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        kernel = sweep_kernel.kernel
+        if kernel is not None:  # the same interpolation in C
+            p = np.ascontiguousarray(p)
+            out = np.empty(p.shape[0])
+            flags = np.empty(p.shape[0])
+            kernel.margin_table(self.table, p, self.cell, self.z0, self.band, out, flags)
+            exact = flags != 0.0
+            if exact.any():
+                out[exact] = self.model.reach_margin(p[exact])
+            return out
         fi = np.hypot(p[:, 0], p[:, 1]) / self.cell
         fj = (p[:, 2] - self.z0) / self.cell
         inside = (fi < self.nr - 1) & (fj >= 0) & (fj < self.nz - 1)
