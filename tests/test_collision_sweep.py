@@ -132,6 +132,36 @@ def test_planned_configurations_are_the_collision_free_ones(swept):
     assert bone.model.cone <= bone.cup_limit + 1e-12
 
 
+def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
+    """The table of the admissible set searches every 16th cable and then refines about each
+    point's best (8, 4, 2, 1 rows to either side): its value is one some cable attains (never
+    above the search over every cable) and, where the clearance is unimodal between the tried
+    cables, that search's maximum. Checked on the lesion's voxel centres near the cutter-centre
+    region whose best lies within 1 mm of the admissible set, against the search over every
+    cable; without the refinement (every 16th only)
+    the values fall short of it on a good share of them (the check is not vacuous)."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import plan_sweep
+
+    sc = load_scenario().with_overrides(collision={"enabled": True})
+    bone = bone_of(plan_sweep(sc, class_lesion("tilted-pancake", sc.hole(), seed=7, voxel_mm=0.5), hole_index=0))
+    f = bone.field
+    near = f.sdf >= bone.inner
+    pts = bone.hole.to_hole(f.centres(near))[::3]
+    refined = bone.best_clearance(pts)
+    every = bone.best_clearance(pts, stride=1)
+    coarse = bone.best_clearance(pts, refine=False)
+    cap = 1e-3  # the search stops at a cable this clear (both are exact below it)
+    # The band that decides the admissible set (its threshold is BONE_MARGIN); deeper in
+    # bone, near the table's floor of -2 mm, the searches prune differently.
+    live = np.isfinite(every) & (every > -1e-3) & (every < cap)
+    assert live.sum() > 50
+    assert np.all(refined[live] <= every[live] + 1e-12)
+    assert np.mean(refined[live] >= every[live] - 1e-6) >= 0.98
+    coarse_short = np.mean(coarse[live] < every[live] - 1e-5)
+    assert coarse_short > 0.2
+
+
 def test_bad_collision_keys_get_one_line(tmp_path, capsys):
     mesh = Path(__file__).resolve().parents[1] / "examples" / "lesion_lobed.stl"
     bad = tmp_path / "bad.toml"
@@ -245,9 +275,10 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     cable ...'; an independent cohort's lesion of this kind, not rerun, lost 19 lanes so,
     0.236 of its collision-free cuttable volume achieved). Now they are planned with the builder's own
     check: the builder refuses no piece, and where the clearest checked cable (every 4th)
-    misses its margin by a little the cables beside it are tried. Measured: 30 lanes (28 with
-    every 4th cable only), achieved / collision-free
-    cuttable 0.99, the body 0.000 mm in bone."""
+    misses its margin by a little the cables beside it are tried. Measured: 33 lanes (28 with
+    every 4th cable only), achieved / collision-free cuttable 0.997, achieved / family
+    cuttable 0.83, the body 0.000 mm in bone. What is left out is a 3-point lane at the
+    admissible set's fringe that no transit reaches (1.4 mm^3), listed with its reason."""
     from rcmsnake.planning.lesion_classes import class_lesion
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0})
@@ -255,10 +286,14 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     res = run_sweep(sc, lesion, hole=0)
     plan = res.plans[0]
     assert not [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
-    assert plan.lanes >= 30 and not plan.skipped  # the cables beside the checked ones: none left
+    assert plan.lanes >= 30  # the cables beside the checked ones
+    left = res.coverage["skipped_lanes"]
+    assert all(s["reason"].startswith("blocked by bone: no transit") for s in left)
+    assert sum(s["volume_ml"] for s in left) <= 1e-3 * lesion.volume * 1e6  # listed, and small
     c = res.coverage["collision"]
     assert c["collision_free_cuttable_fraction"] > 0.03
     assert c["achieved_over_collision_free_cuttable"] >= 0.95
+    assert c["achieved_over_family_cuttable"] >= 0.75
     assert c["ticks_checked"] == res.coverage["ticks"] and c["ticks_beyond_0.05mm"] == 0
     assert c["body_penetration_max_mm"] <= TOL * 1e3
     assert c["bone_cut_mm3"] == 0.0

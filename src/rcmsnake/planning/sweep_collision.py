@@ -62,18 +62,21 @@ from .throughhole import ThroughHoleModel
 
 __all__ = ["BONE_MARGIN", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
 
-BONE_MARGIN = 1.5e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
+BONE_MARGIN = 1e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
 WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (tracking)
 _SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
 _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
-_REFINE_BELOW = 2e-4  # [m] a waypoint whose clearest checked cable misses its margin by less tries the cables beside it
-_TABLE_STRIDE = 16  # every 16th for the table of the admissible set
+_REFINE_BELOW = 1e-3  # [m] a waypoint whose clearest checked cable misses its margin by less tries the cables beside it
+_TABLE_STRIDE = 16  # every 16th for the table of the admissible set, then refined about the best
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
-CAVITY_CELL = 2.5e-4
-"""[m] The cell edge of F with a growing cavity: what the cavity's cells (whole cubes inside a
-cutter ball: half a diagonal, 0.22 mm) and the fixture's allowance (0.6 cell, 0.15 mm) take
-off the cutter's radius."""
+F_CELL = 2.5e-4
+"""[m] The cell edge of a sweep's F (half the lesion's 0.5 mm voxel): the controller's distance
+takes 0.6 cell (0.15 mm) off the field (``FIELD_ALLOWANCE``), so the body may come 0.15 mm
+nearer a lesion's wall than at 0.5 mm cells; on the example lesion's collision-free tips, the
+tips whose best configuration keeps the plan's clearance rise from 64 to 68 %. With a growing
+cavity, also what the cavity's cells (whole cubes inside a cutter ball: half a diagonal,
+0.22 mm) take off the cutter's radius."""
 _BONES: dict[int, SweepBone] = {}
 
 
@@ -119,7 +122,7 @@ class SweepBone:
 
     def __init__(self, settings: CollisionSettings, index: int, model: ThroughHoleModel, lesion: Lesion,
                  field: Any, *, cutter_radius: float, inner: float, allow_bone_cut: bool = False,
-                 cell: float = 0.5e-3, free_space: Lesion | None = None,
+                 cell: float = F_CELL, free_space: Lesion | None = None,
                  cavity: Cavity | None = None) -> None:
         from ..control.fixtures.freespace import FreeSpaceDistance
 
@@ -131,7 +134,7 @@ class SweepBone:
         lo, hi = sdm.cable_range
         far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
         if cavity is not None:
-            cell = min(cell, CAVITY_CELL)
+            cell = min(cell, F_CELL)
         self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far,
                                free_space=free_space, cavity=cavity)
         self.free_space, self.cavity = free_space, cavity
@@ -268,22 +271,39 @@ class SweepBone:
         return out
 
     def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
-                       chunk: int = 4096) -> np.ndarray:
-        """A lower bound of max over cables (every ``stride``-th) of
-        min(the cable's reach margin, its clearance) [m] per point (N,), exact below
-        ``_TABLE_CAP`` (the search stops at a cable that reaches it); -inf where no cable
-        reaches. Cables are tried in the order of their reach margin; one whose margin
-        cannot beat the best so far is skipped."""
+                       chunk: int = 4096, refine: bool = True) -> np.ndarray:
+        """A lower bound of max over the model's cables of min(the cable's reach margin, its
+        clearance) [m] per point (N,), exact below ``_TABLE_CAP`` (the search stops at a
+        cable that reaches it); -inf where no cable reaches.
+
+        Every ``stride``-th cable is tried, in the order of the reach margin (one whose
+        margin cannot beat the best so far is skipped); then the search **refines** about
+        each point's best: the cables ``stride/2, stride/4, .., 1`` rows to either side of
+        the best so far, which moves to the better one. Where the value is unimodal in the
+        cable between two tried cables (as on the lesions measured: on 400 collision-free
+        tips of the example lesion the refined search gives the full table's maximum at
+        every one), this is the maximum over every cable; elsewhere a lower bound (a value
+        any tried cable attains), so the admissible set it gives is never too large.
+        ``refine=False``: the tried cables only."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
-        rows = np.arange(len(self.model.cables))[::stride]
+        n_cab = len(self.model.cables)
+        rows = np.arange(n_cab)[::stride]
         out = np.full(p.shape[0], -np.inf)
         rho = np.linalg.norm(p, axis=1)
         theta = np.arccos(np.clip(p[:, 2] / np.maximum(rho, 1e-12), -1.0, 1.0))
+        steps = []
+        st = stride // 2 if refine else 0
+        while st >= 1:
+            steps.append(st)
+            st //= 2
         for a in range(0, p.shape[0], chunk):
             sl = slice(a, a + chunk)
-            reach = self.model._table(rho[sl], theta[sl], slice(None, None, stride))[2]  # (n, K) per cable
+            pts = p[sl]
+            full = self.model._table(rho[sl], theta[sl])[2]  # (n, every cable)
+            reach = full[:, ::stride]
             order = np.argsort(-reach, axis=1, kind="stable")
             best = np.full(reach.shape[0], -np.inf)
+            best_k = np.zeros(reach.shape[0], dtype=np.intp)
             ar = np.arange(reach.shape[0])
             for r in range(len(rows)):
                 k = order[:, r]
@@ -291,9 +311,26 @@ class SweepBone:
                 act = np.flatnonzero((rv > np.maximum(best, _FLOOR)) & (best < _TABLE_CAP))
                 if act.size == 0:
                     break
-                c = self.clearance(p[sl][act], rows[k[act]], floor=np.maximum(best[act], _FLOOR))
+                c = self.clearance(pts[act], rows[k[act]], floor=np.maximum(best[act], _FLOOR))
                 v = np.minimum(rv[act], np.where(np.isfinite(c), c, -np.inf))
-                best[act] = np.maximum(best[act], v)
+                up = v > best[act]
+                best[act[up]] = v[up]
+                best_k[act[up]] = rows[k[act[up]]]
+            for st in steps:  # the refinement about the best (module doc)
+                for sign in (-1, 1):
+                    k = best_k + sign * st
+                    act = np.flatnonzero((best > _FLOOR) & (best < _TABLE_CAP) & (k >= 0) & (k < n_cab))
+                    if act.size == 0:
+                        continue
+                    rv = full[act, k[act]]
+                    act, rv = act[rv > best[act]], rv[rv > best[act]]
+                    if act.size == 0:
+                        continue
+                    c = self.clearance(pts[act], k[act], floor=best[act])
+                    v = np.minimum(rv, np.where(np.isfinite(c), c, -np.inf))
+                    up = v > best[act]
+                    best[act[up]] = v[up]
+                    best_k[act[up]] = k[act[up]]
             out[sl] = best
         return out
 
