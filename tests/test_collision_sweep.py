@@ -111,6 +111,11 @@ def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
     assert c["collision_free_cuttable_fraction"] <= c["family_cuttable_fraction"]
     assert c["family_cuttable_fraction"] <= c["collision_free_reachable_fraction"] + 0.02
     assert 0.0 < c["achieved_over_family_cuttable"] <= 1.0
+    # What the family can cut within the controller's distance (the field less the fixture's
+    # allowance) lies between the branch's and the family's.
+    assert (c["collision_free_cuttable_fraction"] <= c["certified_family_cuttable_fraction"]
+            <= c["family_cuttable_fraction"])
+    assert c["achieved_over_family_cuttable"] <= c["achieved_over_certified_family_cuttable"] <= 1.0
     assert c["epsilon_mm"] == pytest.approx(1.0)
 
 

@@ -26,7 +26,11 @@ executed tick (:class:`BodyTicks`, a recorder):
   the cutter radius of a voxel centre of the plan's lesion rule, the cutter off bone, at
   which some configuration (cable, gamma) keeps the shaft and the body in the static F:
   reach's search, its distance and limits without the plan's margins, so a bound on what a
-  sweep on the family could cut) and ``achieved_over_family_cuttable``.
+  sweep on the family could cut) and ``achieved_over_family_cuttable``; and the same with the
+  controller's distance (F's field less the free-space fixture's allowance, 0.6 cell: what
+  the fixture certifies), ``certified_family_cuttable_fraction`` and
+  ``achieved_over_certified_family_cuttable``: the share a planner could reach under the
+  controller's guarantee, which separates the planner's losses from the distance's.
 
 With ``body_in = "cleared"`` (the growing cavity, :mod:`.sweep_cavity`) each segment is a
 wave whose bone model's F is the cavity cut before it: the body check is against that F
@@ -159,9 +163,12 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
             free = free[~np.isin(plan.admissible.label_at(free), blocked)]
         return within(free)
 
-    def family_of(b: Any) -> np.ndarray:
+    def family_of(b: Any) -> tuple[np.ndarray, np.ndarray]:
         # The cutter centres of the plan's lesion rule (and off bone) at which some
-        # configuration of reach's 2-D family keeps shaft and body in the static F.
+        # configuration of reach's 2-D family keeps shaft and body in the static F: by F's
+        # field, and by the controller's distance (the field less the fixture's allowance).
+        import copy
+
         from ..planning.collision_search import CollisionSearch
         from ..planning.reach import ReachLimits
         from ..planning.sweep import PLAN_MARGIN
@@ -169,7 +176,7 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
         f = b.field
         near = f.sdf >= b.inner
         if not near.any():
-            return within(np.zeros((0, 3)))
+            return within(np.zeros((0, 3))), within(np.zeros((0, 3)))
         world = f.centres(near)
         p = b.hole.to_hole(world)
         if not b.allow_bone_cut:
@@ -177,9 +184,16 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
             world, p = world[keep], p[keep]
         m = b.model
         limits = ReachLimits(m.min_depth, m.max_depth, b.tip_cone, m.cable_lo, m.cable_hi)
-        return within(world[CollisionSearch(b.bone_space, b.body, limits).free_tips(p)])
+        free = CollisionSearch(b.bone_space, b.body, limits).free_tips(p)
+        certified = copy.copy(b.bone_space)
+        certified.field = b.bone_space.field - b.distance.allowance
+        sure = np.zeros_like(free)
+        if free.any():
+            sure[free] = CollisionSearch(certified, b.body, limits).free_tips(p[free])
+        return within(world[free]), within(world[sure])
 
     family_cut = np.zeros(mask.shape, dtype=bool)
+    certified_cut = np.zeros(mask.shape, dtype=bool)
     done: set[int] = set()
     for s, b in zip(segments, bones):
         tip_cut[inside] |= report.holes[s.plan.hole_index].cuttable
@@ -187,12 +201,16 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
         free_cut |= free_of(b, s.plan)
         if b.index not in done:  # one static bound per hole (waves share it)
             done.add(b.index)
-            family_cut |= family_of(b)
+            fam, sure = family_of(b)
+            family_cut |= fam
+            certified_cut |= sure
     cup_cut &= tip_cut
     free_cut &= cup_cut
     family_cut |= free_cut
+    certified_cut = (certified_cut | free_cut) & family_cut
     # Bone is measured against the static F (lesion free) of each segment's hole.
     out: dict[str, Any] = {"tip": tip_cut, "cup": cup_cut, "free": free_cut, "family": family_cut,
+                           "certified": certified_cut,
                            "bones": bones, "bone_spaces": [b.space for b in bones]}
     if bones[0].cavity is not None:  # the growing cavity: what the body through the lesion allows
         from ..planning.sweep_collision import SweepBone
@@ -278,6 +296,9 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     family = masks["family"]
     n_fam = int(np.count_nonzero(family))
     n_ach_fam = int(np.count_nonzero(achieved & family))
+    certified = masks["certified"]
+    n_cert = int(np.count_nonzero(certified))
+    n_ach_cert = int(np.count_nonzero(achieved & certified))
     settings = bones[0].settings
 
     def mm(v: float) -> float | None:
@@ -295,6 +316,8 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
         "achieved_over_collision_free_cuttable": n_ach / n_free if n_free else None,
         "family_cuttable_fraction": n_fam / count,
         "achieved_over_family_cuttable": n_ach_fam / n_fam if n_fam else None,
+        "certified_family_cuttable_fraction": n_cert / count,
+        "achieved_over_certified_family_cuttable": n_ach_cert / n_cert if n_cert else None,
         "left": {k: {"ml": int(np.count_nonzero(m)) * vox * _ML, "fraction": int(np.count_nonzero(m)) / count}
                  for k, m in causes.items()},
         "body_penetration_max_mm": max(0.0, worst) * 1e3 if math.isfinite(worst) else None,
@@ -315,11 +338,14 @@ def collision_summary(coverage: dict[str, Any]) -> str | None:
     ratio = c["achieved_over_collision_free_cuttable"]
     pen = c["body_penetration_max_mm"]
     fam = c["achieved_over_family_cuttable"]
+    cert = c["achieved_over_certified_family_cuttable"]
     return (f"bone: collision-free cuttable {100 * c['collision_free_cuttable_fraction']:.1f} % on the "
             f"sweep's branch, {100 * c['family_cuttable_fraction']:.1f} % on the whole family "
             f"(collision-aware reach {100 * (c['collision_free_reachable_fraction'] or 0.0):.1f} %), "
             f"removed {'—' if ratio is None else f'{100 * ratio:.1f} %'} of the branch's, "
-            f"{'—' if fam is None else f'{100 * fam:.1f} %'} of the family's; bone cut "
+            f"{'—' if fam is None else f'{100 * fam:.1f} %'} of the family's "
+            f"({'—' if cert is None else f'{100 * cert:.1f} %'} of what the family can cut "
+            f"within the controller's distance, {100 * c['certified_family_cuttable_fraction']:.1f} %); bone cut "
             f"{c['bone_cut_mm3']:.1f} mm^3; body and shaft {'—' if pen is None else f'{pen:.3f}'} mm into "
             f"bone at most over {c['ticks_checked']} ticks\n"
             f"left: {100 * left['out_of_workspace']['fraction']:.1f} % out of the workspace, "
