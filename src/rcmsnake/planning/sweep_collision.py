@@ -60,10 +60,16 @@ from .freespace import Cavity, CollisionSettings, FreeSpace, _trilinear
 from .lesion import Lesion
 from .throughhole import ThroughHoleModel
 
-__all__ = ["BONE_MARGIN", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
+__all__ = ["BONE_MARGIN", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
 
 BONE_MARGIN = 1e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
 WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (tracking)
+FIXTURE_SAFETY = 2.5e-5
+"""[m] The safety margin of a sweep's free-space fixture (its linearised rows keep a sample this
+far inside; the fixture's default is 0.1 mm): half ``WAYPOINT_MARGIN``, so a planned
+configuration lies outside the band where the rows push the body off the wall, and tracking
+keeps it there. With the default, a waypoint clear by 0.05-0.1 mm was pushed off: a 21 mL
+blob's start (tip on it to 3e-12 mm) drifted 1.2 um away and its settling never converged."""
 _SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
 _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint

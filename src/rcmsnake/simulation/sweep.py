@@ -529,7 +529,7 @@ def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
     configuration; with the plan's bone model, its controller keeps the shaft and the body
     in the plan's F (the free-space fixture on the bone model's distance)."""
     from ..control.fixtures.freespace import FreeSpaceFixture
-    from ..planning.sweep_collision import bone_of
+    from ..planning.sweep_collision import FIXTURE_SAFETY, bone_of
 
     sc = scenario.through_hole(plan.hole_index)
     setup = sc.build()
@@ -542,7 +542,8 @@ def _segment_run(scenario: Scenario, plan: SweepPlan, plant=None, sensors=None):
     if bone is not None:  # the plan's F (a wave's: the cavity so far), handed by the documented call
         from ..control.controller import CABLE_GUARD
 
-        fixture = FreeSpaceFixture(bone.distance, setup.robot, bone.body, shaft_radius=bone.shaft_radius)
+        fixture = FreeSpaceFixture(bone.distance, setup.robot, bone.body, shaft_radius=bone.shaft_radius,
+                                   safety_margin=FIXTURE_SAFETY)
         controller.update(fixtures=[*(f for f in controller.fixtures if f.name != CABLE_GUARD), fixture])
     run = build_run(sc, reference=plan.reference(posture, base.dt),
                     setup=replace(setup, controller=controller, q0=plan.q[0].copy()))
