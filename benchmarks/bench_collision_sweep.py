@@ -104,7 +104,7 @@ def main() -> int:
             "collision-free cuttable (branch) | family cuttable | achieved | achieved / collision-free cuttable | "
             "achieved / family cuttable | certified family cuttable | achieved / certified family cuttable | "
             "bone cut [mm³] | "
-            "body penetration max [mm] | ticks | time [s] |"
+            "body penetration max [mm] | tip error p95 [mm] | infeasible ticks | ticks | time [s] |"
             + (" cleared reach | waves | left: uncut lesion |" if cleared else ""))
     print(head)
     print("|" + "---|" * (head.count("|") - 1), flush=True)
@@ -134,7 +134,7 @@ def main() -> int:
             why = ch.message or str(err).split(": ", 1)[-1]
             print(f"| {name} | {lesion.volume * 1e6:.2f} | {pct(float(h.reachable.mean()))} | "
                   f"{pct(float(ch.reachable.mean()))} | {pct(float(ch.rigid_reachable.mean()))} | "
-                  f"0 % | — | 0 % | — | — | — | — | 0 | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})",
+                  f"0 % | — | 0 % | — | — | — | — | 0 | — | — | — | 0 | {time.perf_counter() - t0:.1f} |{extra}  ({why[:150]})",
                   flush=True)
             continue
         dt = time.perf_counter() - t0
@@ -158,7 +158,8 @@ def main() -> int:
               f"{pct(c['achieved_fraction'])} | {'—' if r is None else f'{r:.3f}'} | "
               f"{'—' if rf is None else f'{rf:.3f}'} | {pct(b['certified_family_cuttable_fraction'])} | "
               f"{'—' if rc is None else f'{rc:.3f}'} | {b['bone_cut_mm3']:.1f} | "
-              f"{b['body_penetration_max_mm']:.3f} | {b['ticks_checked']} | {dt:.1f} |" + (
+              f"{b['body_penetration_max_mm']:.3f} | {c['tip_error_p95_mm']:.4f} | {c['infeasible_ticks']} | "
+              f"{b['ticks_checked']} | {dt:.1f} |" + (
                   f"{extra} {b['waves']['count']} ({b['waves']['stopped'][:60]}) | "
                   f"{pct(b['left']['blocked_by_uncut_lesion']['fraction'])} |" if cleared else ""),
               flush=True)

@@ -79,9 +79,8 @@ _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep in
 F_CELL = 2.5e-4
 """[m] The cell edge of a sweep's F (half the lesion's 0.5 mm voxel): the controller's distance
 takes 0.6 cell (0.15 mm) off the field (``FIELD_ALLOWANCE``), so the body may come 0.15 mm
-nearer a lesion's wall than at 0.5 mm cells; on the example lesion's collision-free tips, the
-tips whose best configuration keeps the plan's clearance rise from 64 to 68 %. With a growing
-cavity, also what the cavity's cells (whole cubes inside a cutter ball: half a diagonal,
+nearer a lesion's wall than at 0.5 mm cells (benchmarks/bench_collision_branch.py measures
+what the allowance still costs). With a growing cavity, also what the cavity's cells (whole cubes inside a cutter ball: half a diagonal,
 0.22 mm) take off the cutter's radius."""
 _BONES: dict[int, SweepBone] = {}
 
