@@ -101,6 +101,30 @@ def test_free_space_field_and_the_channel(scenario):
     assert np.allclose(fs.clearance(inner), wall, atol=0.8 * h)
 
 
+def test_the_channel_and_f_do_not_depend_on_the_grid_origin(scenario):
+    """A lesion voxel centre at exactly the channel's radius, and F's cells on the channel's
+    end plane (a plane of cell centres by construction), count as inside whatever rounding
+    their coordinates took: the same lesion with more zero padding (another grid origin, here
+    through the hole frame's rotation) gets the same derived channel depth and the same free
+    cells. Here the lowest voxels within the channel's radius lie at exactly 4 mm from the
+    axis: counted (depth 58 + 4 mm, capped at the lesion's last on-axis voxel, 62 mm). An
+    independent check found the depth 57.5 or 58.0 mm, and collision-aware reach 17.9 or
+    9.8 %, with the padding of one file, before the ties were included."""
+    settings = CollisionSettings.from_scenario(scenario)
+    depths, counts = set(), set()
+    for pad in (2, 3, 4, 5, 6, 7):
+        lesion = ball_lesion(scenario.hole(), [((8.0, 0.0, 60.0), 4.5)], 0.5e-3, pad=pad)
+        space = FreeSpace(settings, 0, scenario.hole(), lesion, cell=0.5e-3, reach=0.12)
+        depths.add(round(space.channel_depth, 12))
+        p = space._cell_centres()
+        # A region whose bounds lie between cell planes (no tie of its own).
+        near = ((np.hypot(p[:, 0], p[:, 1]) <= 5.1e-3) & (p[:, 2] >= space.half_thickness + 2.5e-4)
+                & (p[:, 2] <= space.channel_depth + 1.1e-3))
+        counts.add(int(np.count_nonzero(space.free.reshape(-1) & near)))
+    assert depths == {0.062}
+    assert len(counts) == 1
+
+
 def test_a_given_channel_that_misses_the_lesion_is_an_error(scenario):
     hole = scenario.hole()
     lesion = ball_lesion(hole, [((0, 0, 60), 8)], 1e-3)

@@ -66,6 +66,13 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["BODY_IN", "Cavity", "CollisionSettings", "FreeSpace", "check_same_grid"]
 
 BODY_IN = ("lesion", "cleared")
+_TIE = 1e-9
+"""[m] Membership of the bore, the channel and the axis's neighbourhood includes their
+boundary to this: a lesion voxel centre or a cell centre that lies on it (the channel's
+end plane is one by construction, a voxel at exactly the channel's radius another) is
+inside whatever rounding its coordinates took, so F and the derived channel depth do not
+change with the grid's origin (e.g. a mask's zero padding); float rounding of a grid
+coordinate is ~1e-17 m."""
 DEFAULT_BORE_MM = 8.0
 """Screw-hole bore diameter of the published cup [mm] (1 mm radial clearance to a 6 mm tube)."""
 
@@ -345,7 +352,7 @@ class FreeSpace:
                     f"the drilled channel of hole {self.index} ({s.channel_depth * 1e3:g} mm deep, "
                     f"{2e3 * r:g} mm wide) misses the lesion: {where}")
             return max(s.channel_depth, self.half_thickness)
-        on_axis = rho <= r
+        on_axis = rho <= r + _TIE
         if not on_axis.any():
             self.channel_message = (
                 f"hole {self.index}'s axis misses the lesion by {float(rho.min() - r) * 1e3:.1f} mm: "
@@ -374,9 +381,9 @@ class FreeSpace:
         rho = np.hypot(p[:, 0], p[:, 1])
         z = p[:, 2]
         t = self.half_thickness
-        out = (z < -t) | ((np.abs(z) <= t) & (rho <= self.bore_radius))
+        out = (z < -t) | ((np.abs(z) <= t + _TIE) & (rho <= self.bore_radius + _TIE))
         if self.channel_depth is not None:
-            out |= (z >= t) & (z <= self.channel_depth) & (rho <= self.channel_radius)
+            out |= (z >= t - _TIE) & (z <= self.channel_depth + _TIE) & (rho <= self.channel_radius + _TIE)
         return out
 
     # -- queries -------------------------------------------------------------------------
