@@ -125,6 +125,26 @@ def test_the_channel_and_f_do_not_depend_on_the_grid_origin(scenario):
     assert len(counts) == 1
 
 
+def test_a_fringe_in_front_of_the_lesion_does_not_end_the_channel_before_it(scenario):
+    """A small part of the lesion in front of the main one, on the axis (a fringe, or a
+    surface oblique to the axis), puts the first voxel on the axis 7 mm before the main
+    part; one channel radius past it would end the channel in bone, leaving a lip between
+    it and the main part that no body passes (an independent check's 10 mL lobed lesion:
+    reach 0 %, 42 % with the channel 1.5 mm deeper). The channel runs on to the first depth
+    at which the lesion holds its whole disc: just beyond its end, the tube's cross-section
+    is in F."""
+    settings = CollisionSettings.from_scenario(scenario)
+    lesion = ball_lesion(scenario.hole(), [((0.0, 0.0, 70.0), 8.0), ((0.0, 0.0, 57.0), 1.0)], 0.5e-3, pad=4)
+    space = FreeSpace(settings, 0, scenario.hole(), lesion, cell=0.5e-3, reach=0.12)
+    # The big ball holds the 4 mm disc from z = 70 - sqrt(64 - 16) = 63.07 mm on.
+    assert 63.07e-3 <= space.channel_depth <= 63.6e-3
+    ang = 0.1 + np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
+    for z in (space.channel_depth - 0.2e-3, space.channel_depth + 0.2e-3):
+        for rr in (0.0, 1.5e-3, 2.9e-3):
+            ring = np.column_stack((rr * np.cos(ang), rr * np.sin(ang), np.full(ang.size, z)))
+            assert space.contains(ring).all()
+
+
 def test_a_given_channel_that_misses_the_lesion_is_an_error(scenario):
     hole = scenario.hole()
     lesion = ball_lesion(hole, [((0, 0, 60), 8)], 1e-3)

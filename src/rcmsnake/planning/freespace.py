@@ -360,8 +360,30 @@ class FreeSpace:
             return None
         z = pts[on_axis, 2]
         # Into the lesion by one channel radius (the channel opens fully into a lesion surface
-        # curved no tighter than itself), but not beyond the lesion's last voxel on the axis.
-        return max(min(float(z.min()) + r, float(z.max())), self.half_thickness)
+        # curved no tighter than itself), and at least to the first depth at which the lesion
+        # holds the channel's whole disc (a surface oblique to the axis or a fringe in front
+        # of the lesion would leave a lip of bone at the channel's end), but not beyond the
+        # lesion's last voxel on the axis.
+        depth = float(z.min()) + r
+        opens = self._disc_opens(np.unique(z), r)
+        if opens is not None:
+            depth = max(depth, opens)
+        return max(min(depth, float(z.max())), self.half_thickness)
+
+    def _disc_opens(self, depths: np.ndarray, r: float) -> float | None:
+        """The first of ``depths`` (ascending, hole frame [m]) at which the disc of radius
+        ``r`` about the axis lies in lesion voxels (sampled: 81 points on 5 rings, off the
+        grid's axes so that none lies on a voxel's face), None if none."""
+        rings = ((0.0, 1), (0.25, 8), (0.5, 16), (0.75, 24), (0.999, 32))
+        disc = np.array([(f * r * math.cos(a), f * r * math.sin(a)) for f, n in rings
+                         for a in 0.1234 + 2 * math.pi * np.arange(n) / n])
+        for start in range(0, len(depths), 64):
+            d = depths[start:start + 64]
+            pts = np.column_stack((np.tile(disc, (len(d), 1)), np.repeat(d, len(disc))))
+            inside = self.lesion.contains(self.hole.to_world(pts)).reshape(len(d), len(disc)).all(axis=1)
+            if inside.any():
+                return float(d[int(np.argmax(inside))])
+        return None
 
     def _cell_centres(self) -> np.ndarray:
         idx = np.indices(self.shape).reshape(3, -1).T
