@@ -37,11 +37,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from rcmsnake.planning.collision_search import CollisionSearch  # noqa: E402
 from rcmsnake.planning.lesion import load_lesion  # noqa: E402
 from rcmsnake.planning.lesion_classes import class_lesion  # noqa: E402
-from rcmsnake.planning.reach import ReachLimits  # noqa: E402
-from rcmsnake.planning.sweep import PLAN_MARGIN, plan_sweep  # noqa: E402
+from rcmsnake.planning.sweep import plan_sweep  # noqa: E402
 from rcmsnake.planning.sweep_collision import BONE_MARGIN, WAYPOINT_MARGIN, bone_of  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 
@@ -64,12 +62,9 @@ def main() -> int:
         lesion = load_lesion(EXAMPLE, hole=sc.hole(), voxel=0.5e-3, margin=margin)
     t0 = time.perf_counter()
     b = bone_of(plan_sweep(sc, lesion, hole_index=0))
-    f = b.field
-    p = b.hole.to_hole(f.centres(f.sdf >= b.inner))
-    p = p[b.bone_space.clearance(p) >= b.cutter_radius + PLAN_MARGIN]
     m = b.model
-    limits = ReachLimits(m.min_depth, m.max_depth, b.tip_cone, m.cable_lo, m.cable_hi)
-    search = CollisionSearch(b.bone_space, b.body, limits)
+    p = b.hole.to_hole(b.cutter_centres())
+    search = b.family_search()
     family = search.free_tips(p)
     rng = np.random.default_rng(args.seed)
     pick = rng.choice(np.flatnonzero(family), size=min(args.tips, int(family.sum())), replace=False)

@@ -80,8 +80,8 @@ F_CELL = 2.5e-4
 """[m] The cell edge of a sweep's F (half the lesion's 0.5 mm voxel): the controller's distance
 takes 0.6 cell (0.15 mm) off the field (``FIELD_ALLOWANCE``), so the body may come 0.15 mm
 nearer a lesion's wall than at 0.5 mm cells (benchmarks/bench_collision_branch.py measures
-what the allowance still costs). With a growing cavity, also what the cavity's cells (whole cubes inside a cutter ball: half a diagonal,
-0.22 mm) take off the cutter's radius."""
+what the allowance still costs). With a growing cavity, also what the cavity's cells (whole
+cubes inside a cutter ball: half a diagonal, 0.22 mm) take off the cutter's radius."""
 _BONES: dict[int, SweepBone] = {}
 
 
@@ -389,13 +389,42 @@ class SweepBone:
             return np.zeros(0, dtype=bool)
         return np.isfinite(self.model.choose_cables(p))
 
+    def cutter_centres(self) -> np.ndarray:
+        """World voxel centres (M, 3) of the lesion field that the plan's lesion rule admits
+        as cutter centres (lesion margin >= ``inner``), the cutter sphere kept
+        ``r + PLAN_MARGIN`` off bone unless ``allow_bone_cut``: where a bound on what the
+        whole family could cut is searched (simulation/sweep_collision.py)."""
+        f = self.field
+        near = f.sdf >= self.inner
+        if not near.any():
+            return np.zeros((0, 3))
+        world = f.centres(near)
+        if not self.allow_bone_cut:
+            from .sweep import PLAN_MARGIN
+
+            keep = self.bone_space.clearance(self.hole.to_hole(world)) >= self.cutter_radius + PLAN_MARGIN
+            world = world[keep]
+        return world
+
+    def family_search(self, space: FreeSpace | None = None) -> Any:
+        """Collision-aware reach's search over the whole 2-D family (cable, gamma) through
+        this hole, with the plan's insertion window and cable range and the hole's cone
+        (the bore's tilt limit is the search's own), on ``space`` (default: the static F,
+        ``bone_space``)."""
+        from .collision_search import CollisionSearch
+        from .reach import ReachLimits
+
+        m = self.model
+        limits = ReachLimits(m.min_depth, m.max_depth, self.tip_cone, m.cable_lo, m.cable_hi)
+        return CollisionSearch(self.bone_space if space is None else space, self.body, limits)
+
     def link_reach(self, reach):
         """The reach term of a link or transit about the axis: ``reach`` (the plan's margin
         without bone) cut by the cutter's distance to bone (unless ``allow_bone_cut``) and
         by the path builder's exact check of every point's configuration
-        (:meth:`configuration_clear`), not the table of :meth:`margin`: the table (every
-        16th cable, interpolated, less its margin) splits a set about the axis narrower than
-        a voxel into islands the configurations themselves join. The points of a path about
+        (:meth:`configuration_clear`), not the table of :meth:`margin`: the table (on the
+        voxel centres, interpolated, less its margin) splits a set about the axis narrower
+        than a voxel into islands the configurations themselves join. The points of a path about
         the axis are its waypoints (``about_axis`` samples them 0.25 mm and 2 deg apart,
         inside the builder's 0.5 mm and 5 deg), so a path this admits is one the builder
         executes: planned with the builder's check, not refused by it after. The callers

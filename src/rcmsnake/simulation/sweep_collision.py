@@ -169,27 +169,16 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
         # field, and by the controller's distance (the field less the fixture's allowance).
         import copy
 
-        from ..planning.collision_search import CollisionSearch
-        from ..planning.reach import ReachLimits
-        from ..planning.sweep import PLAN_MARGIN
-
-        f = b.field
-        near = f.sdf >= b.inner
-        if not near.any():
-            return within(np.zeros((0, 3))), within(np.zeros((0, 3)))
-        world = f.centres(near)
+        world = b.cutter_centres()
+        if not world.shape[0]:
+            return within(world), within(world)
         p = b.hole.to_hole(world)
-        if not b.allow_bone_cut:
-            keep = b.bone_space.clearance(p) >= b.cutter_radius + PLAN_MARGIN
-            world, p = world[keep], p[keep]
-        m = b.model
-        limits = ReachLimits(m.min_depth, m.max_depth, b.tip_cone, m.cable_lo, m.cable_hi)
-        free = CollisionSearch(b.bone_space, b.body, limits).free_tips(p)
+        free = b.family_search().free_tips(p)
         certified = copy.copy(b.bone_space)
         certified.field = b.bone_space.field - b.distance.allowance
         sure = np.zeros_like(free)
         if free.any():
-            sure[free] = CollisionSearch(certified, b.body, limits).free_tips(p[free])
+            sure[free] = b.family_search(certified).free_tips(p[free])
         return within(world[free]), within(world[sure])
 
     family_cut = np.zeros(mask.shape, dtype=bool)
