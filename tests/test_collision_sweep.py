@@ -279,26 +279,28 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     of each waypoint then refused them (here 2 lanes 'blocked by bone: a waypoint has no
     cable ...'; an independent cohort's lesion of this kind, not rerun, lost 19 lanes so,
     0.236 of its collision-free cuttable volume achieved). Now they are planned with the builder's own
-    check: the builder refuses no piece, and where the clearest checked cable (every 4th)
-    misses its margin by a little the cables beside it are tried. Measured: 33 lanes (28 with
-    every 4th cable only), achieved / collision-free cuttable 0.997, achieved / family
-    cuttable 0.83, the body 0.000 mm in bone. What is left out is a 3-point lane at the
-    admissible set's fringe that no transit reaches (1.4 mm^3), listed with its reason."""
+    check, and where the clearest checked cable (every 4th) misses its margin by a little the
+    cables beside it are tried. The admissible set's margin (0.025 mm) lies within the table's
+    error, so the builder refuses a few waypoints at the set's fringe: their pieces are cut
+    there, and only those waypoints are left out (listed). Measured: achieved / collision-free
+    cuttable 0.997, achieved / family cuttable 0.91 (0.83 with the 0.1 mm margin and whole
+    pieces refused), the body 0.000 mm in bone."""
     from rcmsnake.planning.lesion_classes import class_lesion
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0})
     lesion = class_lesion("open-pocket", sc.hole(), seed=4, scale=1.3, voxel_mm=0.5)
     res = run_sweep(sc, lesion, hole=0)
     plan = res.plans[0]
-    assert not [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
+    refused = [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
+    assert sum(len(s["points"]) for s in refused) <= 12  # waypoints, not lanes
     assert plan.lanes >= 30  # the cables beside the checked ones
     left = res.coverage["skipped_lanes"]
-    assert all(s["reason"].startswith("blocked by bone: no transit") for s in left)
-    assert sum(s["volume_ml"] for s in left) <= 1e-3 * lesion.volume * 1e6  # listed, and small
+    assert all(s["reason"].startswith("blocked by bone: ") for s in left)
+    assert sum(s["volume_ml"] for s in left) <= 2e-3 * lesion.volume * 1e6  # listed, and small
     c = res.coverage["collision"]
     assert c["collision_free_cuttable_fraction"] > 0.03
     assert c["achieved_over_collision_free_cuttable"] >= 0.95
-    assert c["achieved_over_family_cuttable"] >= 0.75
+    assert c["achieved_over_family_cuttable"] >= 0.85
     assert c["ticks_checked"] == res.coverage["ticks"] and c["ticks_beyond_0.05mm"] == 0
     assert c["body_penetration_max_mm"] <= TOL * 1e3
     assert c["bone_cut_mm3"] == 0.0

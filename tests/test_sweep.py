@@ -344,3 +344,39 @@ def test_the_through_hole_model_agrees_with_the_robot():
         assert q is not None
         st = setup.robot.state(np.append(q, cable[0]))
         np.testing.assert_allclose(st.tip, HOLE.to_world(p), atol=1e-9)
+
+
+def test_a_piece_is_cut_where_its_own_waypoints_have_no_cable(small, monkeypatch):
+    """The builder's exact check refusing what the admissible set admits (with bone: a
+    configuration the interpolated table called clear) costs the waypoints it refuses, not
+    the whole lane: a ball of 0.5 mm at the admissible set's edge in the middle layer (where
+    the table's error lies) that no cable may reach, unknown to the planner's sets, cuts the
+    lanes and contours through it, the parts are executed, and only waypoints near the ball
+    are left out, each listed with the builder's reason."""
+    from rcmsnake.planning.sweep_path import OUT_OF_REACH
+
+    lesion, field, plain = small
+    ball = np.array([6.25e-3, -1.0e-3, 66e-3])  # hole frame: on the middle layer's contour
+    radius = 0.5e-3
+    choose = ThroughHoleModel.choose_cables
+
+    def blocked(self, points_hole, **kwargs):
+        out = choose(self, points_hole, **kwargs)
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        out[np.linalg.norm(p - ball, axis=1) < radius] = np.nan
+        return out
+
+    monkeypatch.setattr(ThroughHoleModel, "choose_cables", blocked)
+    plan = plan_sweep(SCENARIO, field, speed=0.04)
+    path = HOLE.to_hole(plan.points)
+    assert np.linalg.norm(path - ball, axis=1).min() >= radius  # the builder refused it
+    assert plan.skipped and all(s["reason"] == OUT_OF_REACH for s in plan.skipped)
+    left = np.vstack([HOLE.to_hole(s["points"]) for s in plan.skipped])
+    # Only the refused waypoints (and runs of one waypoint between them) are left out.
+    assert np.linalg.norm(left - ball, axis=1).max() < radius + 1.0e-3
+    # What the plan sweeps shrinks by about the ball and the cutter around it, not by lanes.
+    def cut(p):
+        return np.isfinite(swept_volume(field, p.points, p.times, p.cutter_radius, p.cutting)) & lesion.mask
+
+    lost = np.count_nonzero(cut(plain) & ~cut(plan)) * float(np.prod(field.spacing))
+    assert lost < 4.0 / 3.0 * math.pi * (radius + plan.cutter_radius) ** 3

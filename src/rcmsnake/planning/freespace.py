@@ -233,13 +233,16 @@ class FreeSpace:
         cavity: ``body_in = "cleared"``: the lesion is not free, only what the cutter has
             removed (the cells whose cube lies inside the cavity). None: the lesion is free.
         cell: Largest cell edge of the distance field [m].
+        cell_budget: If given, the most cells the grid may have: where ``cell`` would give
+            more, the cells are the finest coarser ones (fewer splits of the lesion's voxel)
+            that fit.
         reach: Farthest distance from the RCM any part of the tool gets [m]: the part of the
             mask beyond it is not needed.
     """
 
     def __init__(self, settings: CollisionSettings, index: int, hole: HoleFrame, lesion: Lesion, *,
                  free_space: Lesion | None = None, cell: float = 0.5e-3, reach: float = 0.2,
-                 cavity: Cavity | None = None) -> None:
+                 cavity: Cavity | None = None, cell_budget: int | None = None) -> None:
         from scipy import ndimage
 
         self.settings = settings
@@ -289,6 +292,10 @@ class FreeSpace:
         lo -= pad
         hi += pad
         shape = (hi - lo + 1) * k
+        while cell_budget is not None and int(np.prod(shape)) > cell_budget and int(k.max()) > 1:
+            k = np.maximum(1, k - 1)  # one split fewer per axis
+            shape = (hi - lo + 1) * k
+        self.cell = edges / k
         if int(np.prod(shape)) > MAX_VOXELS:
             raise InputError(
                 f"{lesion.source}: the free-space grid of hole {index} would have "

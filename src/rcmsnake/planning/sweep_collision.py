@@ -27,7 +27,8 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   the model's table) may be chosen, with a log-barrier on the clearance added to the
   margins' score; where none is clear but the clearest came within ``_REFINE_BELOW``, the
   cables beside it are tried too; a waypoint with none gets no cable, and its piece is
-  refused (the plan lists it with its reason).
+  cut there (:mod:`.sweep_order`: the parts with a cable are executed, the waypoints
+  without are listed with the reason).
 * **Transits** stay where a collision-free configuration exists (:meth:`SweepBone.free`,
   the planner's ``free``); a component that no such transit reaches is left, blocked by
   bone. **Links and transits about the axis** (:meth:`SweepBone.link_reach`) hold the
@@ -62,26 +63,42 @@ from .throughhole import ThroughHoleModel
 
 __all__ = ["BONE_MARGIN", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
 
-BONE_MARGIN = 1e-4  # [m] the admissible set keeps this clearance (interpolation of the table)
-WAYPOINT_MARGIN = 5e-5  # [m] a waypoint's configuration keeps this clearance (tracking)
-FIXTURE_SAFETY = 2.5e-5
+BONE_MARGIN = 2.5e-5
+"""[m] The admissible set keeps this clearance (the table is interpolated). The table
+overestimates the exact best clearance by up to 0.023 mm at the 99th percentile of points
+near the set's boundary (0.058 mm at most; the example lesion, 20 000 points): where the
+path builder's exact check then refuses a waypoint, its piece is cut there, not dropped
+(:mod:`.sweep_order`), so the margin trades a sliver of refused waypoints against the set's
+size (benchmarks/bench_collision_branch.py measures what each margin costs)."""
+WAYPOINT_MARGIN = 1e-5
+"""[m] A waypoint's configuration keeps this clearance: 6-25x the sweep's tracking error at
+p95 (0.0004-0.0017 mm on the cohort)."""
+FIXTURE_SAFETY = 5e-6
 """[m] The safety margin of a sweep's free-space fixture (its linearised rows keep a sample this
 far inside; the fixture's default is 0.1 mm): half ``WAYPOINT_MARGIN``, so a planned
 configuration lies outside the band where the rows push the body off the wall, and tracking
 keeps it there. With the default, a waypoint clear by 0.05-0.1 mm was pushed off: a 21 mL
-blob's start (tip on it to 3e-12 mm) drifted 1.2 um away and its settling never converged."""
+blob's start (tip on it to 3e-12 mm) drifted 1.2 um away and its settling never converged.
+The exact check with halvings, not this margin, holds the guarantee."""
 _SHAFT_SPACING = 1e-3  # [m] shaft balls (a 3 mm shaft's wall covered to 0.04 mm)
 _FLOOR = -2e-3  # [m] the table's value where it is not computed (blocked)
 _CABLE_STRIDE = 4  # every 4th cable of the model's table is checked per waypoint
 _REFINE_BELOW = 1e-3  # [m] a waypoint whose clearest checked cable misses its margin by less tries the cables beside it
 _TABLE_STRIDE = 16  # every 16th for the table of the admissible set, then refined about the best
 _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep inside the set)
-F_CELL = 2.5e-4
-"""[m] The cell edge of a sweep's F (half the lesion's 0.5 mm voxel): the controller's distance
-takes 0.6 cell (0.15 mm) off the field (``FIELD_ALLOWANCE``), so the body may come 0.15 mm
-nearer a lesion's wall than at 0.5 mm cells (benchmarks/bench_collision_branch.py measures
-what the allowance still costs). With a growing cavity, also what the cavity's cells (whole
-cubes inside a cutter ball: half a diagonal, 0.22 mm) take off the cutter's radius."""
+F_CELL = 0.5e-3 / 3
+"""[m] The cell edge of a sweep's F (a third of the lesion's 0.5 mm voxel) where the grid fits
+``F_CELL_BUDGET``, else the finest coarser split that does (a 21 mL blob's: half the voxel):
+the controller's distance takes 0.6 cell (0.1 mm here, 0.15 mm at 0.25 mm cells) off the
+field (``FIELD_ALLOWANCE``), so the finer the cells the nearer a lesion's wall the body may
+come (benchmarks/bench_collision_branch.py measures what the allowance still costs; on the
+example lesion a third of a voxel gave 0.928 of the family's cuttable against 0.903 at
+half a voxel, for 20 million cells and ~8 s more)."""
+F_CELL_BUDGET = 24_000_000  # cells (the lesion grid's limit is 33.5 million)
+CAVITY_CELL = 2.5e-4
+"""[m] The cell edge of a growing cavity's F (``body_in = "cleared"``, rebuilt every wave): half
+the lesion's 0.5 mm voxel; what the cavity's cells (whole cubes inside a cutter ball: half a
+diagonal, 0.22 mm) take off the cutter's radius."""
 _BONES: dict[int, SweepBone] = {}
 
 
@@ -139,9 +156,9 @@ class SweepBone:
         lo, hi = sdm.cable_range
         far = model.max_depth + float(self.body.lengths(np.linspace(lo, hi, 41)).max()) + 0.01
         if cavity is not None:
-            cell = min(cell, F_CELL)
+            cell = max(cell, CAVITY_CELL)
         self.space = FreeSpace(settings, index, self.hole, lesion, cell=cell, reach=far,
-                               free_space=free_space, cavity=cavity)
+                               free_space=free_space, cavity=cavity, cell_budget=F_CELL_BUDGET)
         self.free_space, self.cavity = free_space, cavity
         # Bone (for the cutter) is what is not free with the lesion free: the cavity's F.
         self.bone_space = self.space if cavity is None else FreeSpace(

@@ -5,8 +5,13 @@ This module's one job is putting the pieces of every component into one executab
 a layer the nearest piece next. A piece is reached by a link with the cutter on where one
 stays admissible (never between components), else by a transit with the cutter off; a
 piece whose configurations would wind the wrist past its range is reached by a transit
-that turns the other way about the hole axis (unwinding it by a turn). Every piece that
-still cannot be executed is returned with its reason, never dropped silently.
+that turns the other way about the hole axis (unwinding it by a turn). A piece refused
+because some of its own waypoints have no cable (the builder's exact check, e.g. with bone:
+no configuration there keeps the shaft and the body in free space, where the admissible
+set's interpolated table said one did) is cut there: its runs of waypoints that have one
+go back into the layer as pieces, and only the waypoints without are left out. Every piece
+(or part of one) that still cannot be executed is returned with its reason, never dropped
+silently.
 """
 
 from __future__ import annotations
@@ -18,7 +23,12 @@ import numpy as np
 
 from .sweep_lattice import _SAMPLE, KIND_LINK, KIND_TRANSIT, Admissible, _Piece
 from .sweep_links import Linker, TransitPlanner
-from .sweep_path import PathBuilder
+from .sweep_lattice import _circular_runs, _runs
+from .sweep_path import OUT_OF_REACH, PathBuilder, _waypoints
+
+_WINDS = 0.25  # an open piece turning this far about the axis [turns] is oriented by the wrist
+_WRIST_WINDOW = math.pi + math.radians(20.0)  # [rad] the wrist's range the order keeps to first
+_MAX_SPLITS = 4  # a piece's parts are cut again at most this often (each cut drops waypoints)
 
 
 @dataclass
@@ -50,6 +60,15 @@ class Order:
     lanes_by_component: dict[int, int] = field(default_factory=dict)
 
 
+@dataclass
+class _Split:
+    """A piece cut where its own waypoints have no cable: the parts that have one, and the
+    waypoints left out."""
+
+    parts: list[_Piece]
+    dropped: np.ndarray
+
+
 def order_and_link(parts: list[tuple[int, list[list[_Piece]]]], g: Admissible, a: float,
                    builder: PathBuilder, linker: Linker, transit: TransitPlanner) -> Order:
     """Every piece of every component (``parts``: (label, layers), largest first) into
@@ -59,24 +78,71 @@ def order_and_link(parts: list[tuple[int, list[list[_Piece]]]], g: Admissible, a
     for label, layers in parts:
         out.lanes_by_component[label] = 0
         for pieces in layers:
-            todo = list(pieces)
+            todo = [(p, 0) for p in pieces]
             while todo:
                 current = builder.end
-                piece = todo.pop(0 if current is None else _nearest(todo, current))
-                reason = _append(piece, builder, g, a, linker, transit, previous, label, out)
+                at = 0 if current is None else _nearest([p for p, _ in todo], current, builder.wrist,
+                                                        builder.roll_sense())
+                piece, cuts = todo.pop(at)
+                reason = _append(piece, builder, g, a, linker, transit, previous, label, out,
+                                 split=cuts < _MAX_SPLITS)
                 if reason is None:
                     out.lanes += 1
                     out.lanes_by_component[label] += 1
                     previous = label
+                elif isinstance(reason, _Split):
+                    out.skipped.append(Skipped(label, reason.dropped, OUT_OF_REACH))
+                    todo[:0] = [(p, cuts + 1) for p in reason.parts]
                 else:
                     out.skipped.append(Skipped(label, piece.points, reason))
     return out
 
 
+def _split(piece: _Piece, builder: PathBuilder) -> _Split | None:
+    """``piece`` cut where its own waypoints have no cable (the builder's check,
+    ``model.choose_cables``); None if every waypoint has one, or none has."""
+    if piece.axial or piece.points.shape[0] < 2:
+        return None
+    pts = np.vstack((piece.points, piece.points[:1])) if piece.closed else piece.points
+    wp, _ = _waypoints(pts, np.full(pts.shape[0], piece.kind, dtype=np.uint8))
+    if piece.closed:
+        wp = wp[:-1]  # the loop's first waypoint again
+    ok = np.isfinite(builder.model.choose_cables(wp))
+    if ok.all() or not ok.any():
+        return None
+    runs = _circular_runs(ok) if piece.closed else _runs(ok)
+    if piece.closed:  # the parts of a loop end at the seam, as a loop starts there
+        seam = builder.seam()
+        runs = [part for run in runs for part in _at_seam(wp, run, seam)]
+    parts = [_Piece(wp[run], False, piece.kind) for run in runs if len(run) >= 2]
+    lone = [run for run in runs if len(run) < 2]
+    dropped = np.vstack([wp[~ok], *(wp[run] for run in lone)])
+    return _Split(parts, dropped)
+
+
+def _at_seam(wp: np.ndarray, run: np.ndarray, seam: float | None) -> list[np.ndarray]:
+    """``run`` (indices into ``wp``, a part of a loop) cut where it crosses the ``seam``
+    azimuth, the parts sharing the waypoint there: a loop starts at the seam, where the
+    wrist is at +-pi, so that it winds a turn inside its range; a part that crossed it,
+    started wherever the loop was cut, would leave the wrist near its limit for the rest of
+    the sweep."""
+    if seam is None or len(run) < 3:
+        return [run]
+    rel = np.angle(np.exp(1j * (np.arctan2(wp[run, 1], wp[run, 0]) - seam - math.pi)))
+    cross = np.flatnonzero(np.abs(np.diff(rel)) > math.pi)  # rel jumps by 2 pi at the seam
+    if cross.size == 0:
+        return [run]
+    cuts = np.concatenate(([0], cross + 1, [len(run)]))
+    return [run[max(a - 1, 0):b] for a, b in zip(cuts[:-1], cuts[1:])]
+
+
 def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker: Linker,
-            transit: TransitPlanner, previous: int, label: int, out: Order) -> str | None:
+            transit: TransitPlanner, previous: int, label: int, out: Order, *,
+            split: bool = True) -> str | _Split | None:
     """Append one piece (its orientations, each by a link, else by transits); None if it
-    was appended, else the reason it could not be."""
+    was appended, a :class:`_Split` if it was refused for its own waypoints without a cable
+    (and ``split``), else the reason it could not be."""
+    checked = not split
     current = builder.end
     reason = "no orientation of it is admissible"
     if piece.axial:
@@ -84,7 +150,7 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
     elif piece.points.shape[0] == 1:
         options = [_dab(piece.points[0], g)]
     else:
-        options = _orientations(piece, current, builder.wrist, builder.seam())
+        options = _orientations(piece, current, builder.wrist, builder.seam(), builder.roll_sense())
     for pts in options:
         if current is None:
             solved = builder.solve(pts, np.full(pts.shape[0], piece.kind, dtype=np.uint8))
@@ -92,6 +158,11 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                 builder.commit(solved)
                 return None
             reason = builder.last_error
+            if not checked and reason == OUT_OF_REACH:
+                checked = True
+                cut = _split(piece, builder)
+                if cut is not None:
+                    return cut
             continue
         if previous == label:  # a link with the cutter on stays inside one component
             link = linker.link(current, pts[0], axis=not piece.axial)
@@ -105,6 +176,11 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                     builder.commit(solved)
                     return None
                 reason = builder.last_error
+                if not checked and reason == OUT_OF_REACH:
+                    checked = True
+                    cut = _split(piece, builder)
+                    if cut is not None:
+                        return cut
         # A transit, the short way round, then a turn more each way (the one that brings
         # the wrist back towards 0 first): the roll follows the azimuth.
         target = pts if not piece.axial else pts[::-1]
@@ -128,6 +204,11 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                 out.transits.append(Transit(previous, label, length, first - 1, first + n_transit))
                 return None
             reason = builder.last_error
+            if not checked and reason == OUT_OF_REACH:
+                checked = True
+                cut = _split(piece, builder)
+                if cut is not None:
+                    return cut
     return reason
 
 
@@ -169,9 +250,11 @@ def _winding(pts: np.ndarray) -> float:
 
 
 def _orientations(piece: _Piece, near: np.ndarray | None, wrist: float | None,
-                  seam: float | None) -> list[np.ndarray]:
+                  seam: float | None, sense: float = 0.0) -> list[np.ndarray]:
     """The piece's points in travel order, best first: an open piece from its end nearer
-    ``near`` (then the other end); a closed one closed, from its point nearest the
+    ``near`` (then the other end), or, if it turns a quarter turn or more about the hole
+    axis (a part of a loop) and the wrist's turning ``sense`` is known, first in the
+    direction that turns the wrist towards 0; a closed one closed, from its point nearest the
     ``seam`` azimuth (else nearest ``near``), first in the direction that turns the wrist
     towards 0 (turns about the hole axis move the wrist, the roll, in step; if the sign is
     wrong, the other direction is tried next)."""
@@ -180,6 +263,9 @@ def _orientations(piece: _Piece, near: np.ndarray | None, wrist: float | None,
         if pts.shape[0] == 1:
             return [pts]
         forward, backward = pts, pts[::-1]
+        turns = _winding(forward)
+        if wrist is not None and sense != 0.0 and abs(turns) >= _WINDS:  # towards 0 first
+            return [backward, forward] if wrist * sense * turns > 0 else [forward, backward]
         if near is not None and np.linalg.norm(pts[-1] - near) < np.linalg.norm(pts[0] - near):
             return [backward, forward]
         return [forward, backward]
@@ -227,13 +313,27 @@ def _dab(p: np.ndarray, g: Admissible, step: float = 3e-5) -> np.ndarray:
     return np.vstack((p, p + step * best, p))
 
 
-def _nearest(todo: list[_Piece], current: np.ndarray) -> int:
-    best, best_d = 0, math.inf
+def _nearest(todo: list[_Piece], current: np.ndarray, wrist: float | None = None,
+             sense: float = 0.0) -> int:
+    """The piece nearest ``current``; with the wrist and its turning sense known, the
+    nearest of those that an open piece reached the short way about the axis, and run from
+    that end, keeps inside ``_WRIST_WINDOW`` first (a layer's pieces all round the axis,
+    taken nearest first, would wind the wrist a turn a layer; a wrist near its limit then
+    needs transits that turn about the axis, which bone blocks)."""
+    best, best_key = 0, (True, math.inf)
+    phi0 = math.atan2(current[1], current[0])
     for i, piece in enumerate(todo):
         pts = piece.points
         cand = pts if piece.closed else pts[[0, -1]]
-        dist = float(np.min(np.linalg.norm(cand - current, axis=1)))
-        if dist < best_d:
-            best, best_d = i, dist
+        d = np.linalg.norm(cand - current, axis=1)
+        k = int(np.argmin(d))
+        out = False
+        if wrist is not None and sense != 0.0 and not piece.closed:  # a loop starts at the seam
+            w0 = wrist + sense * math.remainder(math.atan2(cand[k, 1], cand[k, 0]) - phi0, 2 * math.pi)
+            w1 = w0 + sense * 2 * math.pi * _winding(pts if k == 0 else pts[::-1])
+            out = max(abs(w0), abs(w1)) > _WRIST_WINDOW
+        key = (out, float(d[k]))
+        if key < best_key:
+            best, best_key = i, key
     return best
 

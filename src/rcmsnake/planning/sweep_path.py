@@ -22,6 +22,7 @@ SPEED_HEADROOM = 0.8  # a plan asks at most this fraction of any joint's speed l
 JOINT_LIMIT_MARGIN = 0.1  # [rad] a plan keeps the arm joints this far inside their limits
 _WAYPOINT = 5e-4  # [m] largest waypoint spacing
 _WAYPOINT_AZIMUTH = math.radians(5.0)  # largest roll (azimuth) change between waypoints
+OUT_OF_REACH = "a waypoint is out of reach"  # PathBuilder.last_error: a waypoint has no cable
 
 
 class PathBuilder:
@@ -97,7 +98,7 @@ class PathBuilder:
         start_cable = float(self.q[-1][-1, 6]) if self.q else None
         cables = self.model.choose_cables(wp, start=start_cable)
         if np.isnan(cables).any():
-            self.last_error = "a waypoint is out of reach"
+            self.last_error = OUT_OF_REACH
             return None
         seed = self.q[-1][-1] if self.q else self.seed
         try:

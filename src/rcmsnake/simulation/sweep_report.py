@@ -363,8 +363,8 @@ def _warnings(c: dict[str, Any], segments: list[Segment]) -> list[str]:
         by_reason.setdefault(f"hole {sk['hole_index']}: {sk['reason']}", []).append(sk["volume_ml"])
     for reason, vols in by_reason.items():
         out.append(
-            f"{len(vols)} lane(s) left out ({sum(vols) * 1e3:.1f} mm^3 of the lesion near them not "
-            f"removed): {reason}"
+            f"{len(vols)} lane(s) or part(s) of lanes left out ({sum(vols) * 1e3:.1f} mm^3 of the lesion "
+            f"near them not removed): {reason}"
         )
     for s in segments:
         if s.plan.link_budget_hits:
