@@ -116,8 +116,8 @@ def main() -> int:
             ("... within 3 deg of gamma = 0 (the branch)", near0.mean()),
             ("the branch, every cable: clear by F's field", np.mean(by_field >= 0.0)),
             ("... clear by the controller's distance", np.mean(by_ctrl >= 0.0)),
-            (f"... by the waypoint margin ({1e3 * WAYPOINT_MARGIN:.2f} mm)", np.mean(by_ctrl >= WAYPOINT_MARGIN)),
-            (f"... by the admissible set's margin ({1e3 * BONE_MARGIN:.2f} mm)", np.mean(by_ctrl >= BONE_MARGIN)),
+            (f"... by the waypoint margin ({1e3 * WAYPOINT_MARGIN:.3g} mm)", np.mean(by_ctrl >= WAYPOINT_MARGIN)),
+            (f"... by the admissible set's margin ({1e3 * BONE_MARGIN:.3g} mm)", np.mean(by_ctrl >= BONE_MARGIN)),
             ("the plan's admissible bone term (its table) admits it", plan_ok.mean())]
     for what, v in rows:
         print(f"| {what} | {100 * float(v):.1f} % |")
