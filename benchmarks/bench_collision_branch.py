@@ -18,7 +18,7 @@ them (seeded), and says for what share of them, rule after rule:
 3. ... clear by the controller's distance (the field less the free-space fixture's
    allowance, 0.6 cell), the one the guarantee holds;
 4. ... clear by the waypoint margin (``WAYPOINT_MARGIN``, the path builder's check);
-5. ... clear by the admissible set's margin (``BONE_MARGIN``), at the tip itself;
+5. ... clear by the admissible set's margin (``SweepBone.bone_margin``), at the tip itself;
 6. the plan's admissible bone term (the table, interpolated) admits it.
 
 The gap between 1 and 2 is what planning on the branch alone costs; 2 -> 3 the distance's
@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from rcmsnake.planning.lesion import load_lesion  # noqa: E402
 from rcmsnake.planning.lesion_classes import class_lesion  # noqa: E402
 from rcmsnake.planning.sweep import plan_sweep  # noqa: E402
-from rcmsnake.planning.sweep_collision import BONE_MARGIN, WAYPOINT_MARGIN, bone_of  # noqa: E402
+from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "lesion_lobed.stl"
@@ -116,8 +116,10 @@ def main() -> int:
             ("... within 3 deg of gamma = 0 (the branch)", near0.mean()),
             ("the branch, every cable: clear by F's field", np.mean(by_field >= 0.0)),
             ("... clear by the controller's distance", np.mean(by_ctrl >= 0.0)),
-            (f"... by the waypoint margin ({1e3 * WAYPOINT_MARGIN:.3g} mm)", np.mean(by_ctrl >= WAYPOINT_MARGIN)),
-            (f"... by the admissible set's margin ({1e3 * BONE_MARGIN:.3g} mm)", np.mean(by_ctrl >= BONE_MARGIN)),
+            (f"... by the waypoint margin ({1e3 * WAYPOINT_MARGIN:.3g} mm)",
+             np.mean(by_ctrl >= WAYPOINT_MARGIN)),
+            (f"... by the admissible set's margin ({1e3 * b.bone_margin:.3g} mm)",
+             np.mean(by_ctrl >= b.bone_margin)),
             ("the plan's admissible bone term (its table) admits it", plan_ok.mean())]
     for what, v in rows:
         print(f"| {what} | {100 * float(v):.1f} % |")

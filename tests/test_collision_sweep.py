@@ -22,7 +22,7 @@ from cli_helpers import assert_clean_error, run_cli  # noqa: E402
 from shared_helpers import ball_lesion, tube_points  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
-from rcmsnake.planning.sweep_collision import BONE_MARGIN, WAYPOINT_MARGIN, bone_of  # noqa: E402
+from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
 from rcmsnake.scenario.schema import load_scenario  # noqa: E402
 from rcmsnake.simulation.sweep import run_sweep  # noqa: E402
 
@@ -145,7 +145,7 @@ def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
     region whose best lies within 1 mm of the admissible set, against the search over every
     cable: equal at 95 % of them (measured at F's third-of-a-voxel cells: 136 of 140; the 4
     others, 0.2-0.7 mm in bone, fall short by 0.006-0.049 mm), short by under 0.1 mm at
-    every one, and the set's decision (>= BONE_MARGIN) the same at every one; without the
+    every one, and the set's decision (>= ``bone_margin``) the same at every one; without the
     refinement (every 16th only) the values fall short of it on a good share of them (the
     check is not vacuous)."""
     from rcmsnake.planning.lesion_classes import class_lesion
@@ -160,14 +160,14 @@ def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
     every = bone.best_clearance(pts, stride=1)
     coarse = bone.best_clearance(pts, refine=False)
     cap = 1e-3  # the search stops at a cable this clear (both are exact below it)
-    # The band that decides the admissible set (its threshold is BONE_MARGIN); deeper in
+    # The band that decides the admissible set (its threshold is BONE_MARGIN_VOXELS); deeper in
     # bone, near the table's floor of -2 mm, the searches prune differently.
     live = np.isfinite(every) & (every > -1e-3) & (every < cap)
     assert live.sum() > 50
     assert np.all(refined[live] <= every[live] + 1e-12)
     assert np.mean(refined[live] >= every[live] - 1e-6) >= 0.95
     assert np.all(refined[live] >= every[live] - 1e-4)
-    np.testing.assert_array_equal(refined[live] >= BONE_MARGIN, every[live] >= BONE_MARGIN)
+    np.testing.assert_array_equal(refined[live] >= bone.bone_margin, every[live] >= bone.bone_margin)
     coarse_short = np.mean(coarse[live] < every[live] - 1e-5)
     assert coarse_short > 0.2
 

@@ -17,7 +17,7 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   sample's required clearance. ``>= 0``: shaft and body in F.
 * **The admissible cutter centres** (:meth:`SweepBone.margin`): the reach margin of the
   plan is cut by ``max over cables min(reach margin of the cable, clearance) - margin``
-  (the planner's margin against the interpolation, ``BONE_MARGIN``), tabulated on the
+  (the planner's margin against the interpolation, ``BONE_MARGIN_VOXELS``), tabulated on the
   lesion's voxel grid near the cutter-centre region and interpolated trilinearly; and,
   unless ``[collision] allow_bone_cut``, by the cutter sphere's distance to bone: its
   centre keeps ``r + PLAN_MARGIN`` from bone, so the cutter never touches it.
@@ -61,15 +61,19 @@ from .freespace import Cavity, CollisionSettings, FreeSpace, _trilinear
 from .lesion import Lesion
 from .throughhole import ThroughHoleModel
 
-__all__ = ["BONE_MARGIN", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings", "sweep_bone"]
+__all__ = ["BONE_MARGIN_VOXELS", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings",
+           "sweep_bone"]
 
-BONE_MARGIN = 2.5e-5
-"""[m] The admissible set keeps this clearance (the table is interpolated). The table
-overestimates the exact best clearance by up to 0.023 mm at the 99th percentile of points
-near the set's boundary (0.058 mm at most; the example lesion, 20 000 points): where the
-path builder's exact check then refuses a waypoint, its piece is cut there, not dropped
-(:mod:`.sweep_order`), so the margin trades a sliver of refused waypoints against the set's
-size (benchmarks/bench_collision_branch.py measures what each margin costs)."""
+BONE_MARGIN_VOXELS = 0.05
+"""The admissible set keeps a clearance of this many lesion voxels (``SweepBone.bone_margin``:
+0.025 mm at 0.5 mm voxels): the table is interpolated on the voxel grid, and its error
+scales with the grid. At 0.5 mm voxels it overestimates the exact best clearance by up to
+0.023 mm at the 99th percentile of points near the set's boundary (0.058 mm at most; the
+example lesion, 20 000 points): where the path builder's exact check then refuses a
+waypoint, its piece is cut there, not dropped (:mod:`.sweep_order`), so the margin trades a
+sliver of refused waypoints against the set's size (benchmarks/bench_collision_branch.py
+measures what each margin costs). At 1 mm voxels a fixed 0.025 mm was too little: a growing
+cavity's waves (benchmarks/bench_cavity.py) removed 49 % of a ball against 74 % at 0.05 mm."""
 WAYPOINT_MARGIN = 1e-5
 """[m] A waypoint's configuration keeps this clearance: 6-25x the sweep's tracking error at
 p95 (0.0004-0.0017 mm on the cohort)."""
@@ -178,6 +182,7 @@ class SweepBone:
         self._sub[-1] = True
         # The table of the admissible margin, on the lesion field's grid.
         self.field = field
+        self.bone_margin = BONE_MARGIN_VOXELS * float(np.max(field.spacing))  # [m] the set's clearance
         self.reach_without_bone: Any = None  # the plan's reach margin before the bone term (register)
         self._table = self._tabulate()
         model.cable_score = self.cable_score
@@ -378,7 +383,7 @@ class SweepBone:
     def margin(self, points_hole: np.ndarray) -> np.ndarray:
         """The admissible set's bone term [m] (>= 0: a cutter centre the plan may use)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
-        out = self.tabulated(p) - BONE_MARGIN
+        out = self.tabulated(p) - self.bone_margin
         if not self.allow_bone_cut:
             from .sweep import PLAN_MARGIN
 
@@ -463,7 +468,7 @@ class SweepBone:
     def free(self, points_hole: np.ndarray) -> np.ndarray:
         """Where a transit's tip may go (hole frame (N, 3) -> bool): a collision-free
         configuration exists there (the table, with its margin)."""
-        return self.tabulated(points_hole) >= BONE_MARGIN
+        return self.tabulated(points_hole) >= self.bone_margin
 
     @staticmethod
     def far(voxel: float) -> float:
