@@ -73,7 +73,7 @@ example lesion, 20 000 points): where the path builder's exact check then refuse
 waypoint, its piece is cut there, not dropped (:mod:`.sweep_order`), so the margin trades a
 sliver of refused waypoints against the set's size (benchmarks/bench_collision_branch.py
 measures what each margin costs). At 1 mm voxels a fixed 0.025 mm was too little: a growing
-cavity's waves (benchmarks/bench_cavity.py) removed 49 % of a ball against 74 % at 0.05 mm."""
+cavity's waves (benchmarks/bench_cavity.py) removed 49 % of a ball against 73 % at 0.05 mm."""
 WAYPOINT_MARGIN = 1e-5
 """[m] A waypoint's configuration keeps this clearance: 6-25x the sweep's tracking error at
 p95 (0.0004-0.0017 mm on the cohort)."""

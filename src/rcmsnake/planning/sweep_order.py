@@ -21,9 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .sweep_lattice import _SAMPLE, KIND_LINK, KIND_TRANSIT, Admissible, _Piece
+from .sweep_lattice import _SAMPLE, KIND_LINK, KIND_TRANSIT, Admissible, _circular_runs, _Piece, _runs
 from .sweep_links import Linker, TransitPlanner
-from .sweep_lattice import _circular_runs, _runs
 from .sweep_path import OUT_OF_REACH, PathBuilder, _waypoints
 
 _WINDS = 0.25  # an open piece turning this far about the axis [turns] is oriented by the wrist
