@@ -380,3 +380,28 @@ def test_a_piece_is_cut_where_its_own_waypoints_have_no_cable(small, monkeypatch
 
     lost = np.count_nonzero(cut(plain) & ~cut(plan)) * float(np.prod(field.spacing))
     assert lost < 4.0 / 3.0 * math.pi * (radius + plan.cutter_radius) ** 3
+
+
+def test_the_order_takes_the_nearest_piece_that_keeps_the_wrist_within_its_window():
+    """With the wrist near +pi (turning with the azimuth), the nearest piece, which lies the
+    short way on past the seam and turns on further, would leave the wrist beyond pi + 20 deg:
+    a farther piece the wrist reaches inside the window goes first. Without a known wrist
+    (or turning sense) the nearest goes first, as before; a loop (it starts at the seam) is
+    never held back."""
+    from rcmsnake.planning.sweep_lattice import KIND_LANE, _Piece
+    from rcmsnake.planning.sweep_order import _nearest
+
+    def arc(a0, a1, r=5e-3, z=0.06):
+        a = np.radians(np.linspace(a0, a1, 30))
+        return np.column_stack((r * np.cos(a), r * np.sin(a), np.full(a.size, z)))
+
+    current = arc(170, 170)[0]
+    beyond = _Piece(arc(175, 260), False, KIND_LANE)  # nearest: the wrist would end at ~ +260 deg
+    back = _Piece(arc(150, 60), False, KIND_LANE)  # farther, but the wrist stays inside
+    wrist = math.radians(170.0)
+    assert _nearest([beyond, back], current) == 0
+    assert _nearest([beyond, back], current, wrist, 0.0) == 0
+    assert _nearest([beyond, back], current, wrist, 1.0) == 1
+    assert _nearest([beyond, back], current, -wrist, -1.0) == 1  # the same wrist, the other sense
+    loop = _Piece(arc(0, 354, r=8e-3), True, KIND_LANE)  # 3 mm away, `beyond` 0.4 mm
+    assert _nearest([beyond, loop], current, wrist, 1.0) == 1
