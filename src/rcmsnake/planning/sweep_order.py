@@ -142,6 +142,16 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
     was appended, a :class:`_Split` if it was refused for its own waypoints without a cable
     (and ``split``), else the reason it could not be."""
     checked = not split
+
+    def refused() -> _Split | None:
+        """The piece cut where its own waypoints have no cable, the first time an attempt
+        fails for a waypoint without one (None: not that, or already checked)."""
+        nonlocal checked
+        if checked or builder.last_error != OUT_OF_REACH:
+            return None
+        checked = True
+        return _split(piece, builder)
+
     current = builder.end
     reason = "no orientation of it is admissible"
     if piece.axial:
@@ -157,11 +167,9 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                 builder.commit(solved)
                 return None
             reason = builder.last_error
-            if not checked and reason == OUT_OF_REACH:
-                checked = True
-                cut = _split(piece, builder)
-                if cut is not None:
-                    return cut
+            cut = refused()
+            if cut is not None:
+                return cut
             continue
         if previous == label:  # a link with the cutter on stays inside one component
             link = linker.link(current, pts[0], axis=not piece.axial)
@@ -175,11 +183,9 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                     builder.commit(solved)
                     return None
                 reason = builder.last_error
-                if not checked and reason == OUT_OF_REACH:
-                    checked = True
-                    cut = _split(piece, builder)
-                    if cut is not None:
-                        return cut
+                cut = refused()
+                if cut is not None:
+                    return cut
         # A transit, the short way round, then a turn more each way (the one that brings
         # the wrist back towards 0 first): the roll follows the azimuth.
         target = pts if not piece.axial else pts[::-1]
@@ -203,11 +209,9 @@ def _append(piece: _Piece, builder: PathBuilder, g: Admissible, a: float, linker
                 out.transits.append(Transit(previous, label, length, first - 1, first + n_transit))
                 return None
             reason = builder.last_error
-            if not checked and reason == OUT_OF_REACH:
-                checked = True
-                cut = _split(piece, builder)
-                if cut is not None:
-                    return cut
+            cut = refused()
+            if cut is not None:
+                return cut
     return reason
 
 
