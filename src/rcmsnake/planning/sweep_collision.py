@@ -338,11 +338,7 @@ class SweepBone:
                 act = np.flatnonzero((rv > np.maximum(best, _FLOOR)) & (best < _TABLE_CAP))
                 if act.size == 0:
                     break
-                c = self.clearance(pts[act], rows[k[act]], floor=np.maximum(best[act], _FLOOR))
-                v = np.minimum(rv[act], np.where(np.isfinite(c), c, -np.inf))
-                up = v > best[act]
-                best[act[up]] = v[up]
-                best_k[act[up]] = rows[k[act[up]]]
+                self._raise_best(pts, best, best_k, act, rows[k[act]], rv[act])
             for st in steps:  # the refinement about the best (module doc)
                 for sign in (-1, 1):
                     k = best_k + sign * st
@@ -353,13 +349,20 @@ class SweepBone:
                     act, rv = act[rv > best[act]], rv[rv > best[act]]
                     if act.size == 0:
                         continue
-                    c = self.clearance(pts[act], k[act], floor=best[act])
-                    v = np.minimum(rv, np.where(np.isfinite(c), c, -np.inf))
-                    up = v > best[act]
-                    best[act[up]] = v[up]
-                    best_k[act[up]] = k[act[up]]
+                    self._raise_best(pts, best, best_k, act, k[act], rv)
             out[sl] = best
         return out
+
+    def _raise_best(self, pts: np.ndarray, best: np.ndarray, best_k: np.ndarray, act: np.ndarray,
+                    cables: np.ndarray, reach: np.ndarray) -> None:
+        """One step of :meth:`best_clearance`'s search: the points ``act`` with the cable rows
+        ``cables`` (their reach margins ``reach``) raise ``best`` (and ``best_k``, the cable)
+        where min(reach margin, clearance) beats it."""
+        c = self.clearance(pts[act], cables, floor=np.maximum(best[act], _FLOOR))
+        v = np.minimum(reach, np.where(np.isfinite(c), c, -np.inf))
+        up = v > best[act]
+        best[act[up]] = v[up]
+        best_k[act[up]] = cables[up]
 
     def _tabulate(self) -> np.ndarray:
         """The best clearance on the lesion field's voxel centres near the cutter-centre
