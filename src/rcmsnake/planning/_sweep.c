@@ -39,6 +39,21 @@ static int get(PyObject *obj, Py_buffer *view, int writable, const char *name) {
     return 0;
 }
 
+static void release_all(Py_buffer *v, int n) {
+    for (int i = 0; i < n; i++) PyBuffer_Release(&v[i]);
+}
+
+/* The buffers of objs[0..n) into v (bit i of writable: objs[i] is written): n if every one
+ * was got, else 0, with those got released and the error set. */
+static int get_all(PyObject *const *objs, const char *const *names, int n, unsigned writable, Py_buffer *v) {
+    for (int i = 0; i < n; i++)
+        if (get(objs[i], &v[i], (int)((writable >> i) & 1u), names[i]) < 0) {
+            release_all(v, i);
+            return 0;
+        }
+    return n;
+}
+
 static double clamp01(double x) { return x < 0.0 ? 0.0 : (x > 1.0 ? 1.0 : x); }
 
 static void sweep(double *out, const Py_ssize_t *shape, const double *a, const double *b,
@@ -288,9 +303,7 @@ static PyObject *arm_path(PyObject *self, PyObject *args) {
     PyObject *objs[9] = {op, os, oo, od, oa, oca, osa, olo, ohi};
     const char *names[9] = {"poses", "seed", "out", "d", "a", "ca", "sa", "q_min", "q_max"};
     Py_buffer v[9];
-    int got = 0;
-    for (; got < 9; got++)
-        if (get(objs[got], &v[got], got == 2, names[got]) < 0) break;
+    int got = get_all(objs, names, 9, 1u << 2, v);
     PyObject *result = NULL;
     if (got == 9) {
         Py_ssize_t n = v[0].len / 128;
@@ -340,7 +353,7 @@ static PyObject *arm_path(PyObject *self, PyObject *args) {
             result = Py_BuildValue("(lll)", status, index, joint);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -378,9 +391,7 @@ static PyObject *reach_margin(PyObject *self, PyObject *args) {
     PyObject *objs[5] = {orho, oth, oxb, ozb, oout};
     const char *names[5] = {"rho", "theta", "xb", "zb", "out"};
     Py_buffer v[5];
-    int got = 0;
-    for (; got < 5; got++)
-        if (get(objs[got], &v[got], got == 4, names[got]) < 0) break;
+    int got = get_all(objs, names, 5, 1u << 4, v);
     PyObject *result = NULL;
     if (got == 5) {
         Py_ssize_t n = v[0].len / 8, k = v[2].len / 8;
@@ -432,7 +443,7 @@ static PyObject *reach_margin(PyObject *self, PyObject *args) {
             Py_INCREF(result);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -596,9 +607,7 @@ static PyObject *cable_scores(PyObject *self, PyObject *args) {
     PyObject *objs[6] = {orho, oth, oxb, ozb, obias, oscore};
     const char *names[6] = {"rho", "theta", "xb", "zb", "bias", "score"};
     Py_buffer v[6];
-    int got = 0;
-    for (; got < 6; got++)
-        if (get(objs[got], &v[got], got == 5, names[got]) < 0) break;
+    int got = get_all(objs, names, 6, 1u << 5, v);
     PyObject *result = NULL;
     if (got == 6) {
         Py_ssize_t n = v[0].len / 8, k = v[2].len / 8;
@@ -634,7 +643,7 @@ static PyObject *cable_scores(PyObject *self, PyObject *args) {
             Py_INCREF(result);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -661,9 +670,7 @@ static PyObject *row_intervals(PyObject *self, PyObject *args) {
     PyObject *objs[7] = {orr, ox, orlo, orhi, olo, ohi, orow};
     const char *names[7] = {"r", "x", "r_lo", "r_hi", "lo", "hi", "row"};
     Py_buffer v[7];
-    int got = 0;
-    for (; got < 7; got++)
-        if (get(objs[got], &v[got], got >= 4, names[got]) < 0) break;
+    int got = get_all(objs, names, 7, 1u << 4 | 1u << 5 | 1u << 6, v);
     PyObject *result = NULL;
     if (got == 7) {
         Py_ssize_t nb = v[0].len / 8, k = v[1].len / 8, cap = v[4].len / 8;
@@ -736,7 +743,7 @@ static PyObject *row_intervals(PyObject *self, PyObject *args) {
             }
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -757,9 +764,7 @@ static PyObject *trilinear(PyObject *self, PyObject *args) {
     PyObject *objs[3] = {oval, oidx, oout};
     const char *names[3] = {"values", "idx", "out"};
     Py_buffer v[3];
-    int got = 0;
-    for (; got < 3; got++)
-        if (get(objs[got], &v[got], got == 2, names[got]) < 0) break;
+    int got = get_all(objs, names, 3, 1u << 2, v);
     PyObject *result = NULL;
     if (got == 3) {
         Py_ssize_t n = v[2].len / 8;
@@ -806,7 +811,7 @@ static PyObject *trilinear(PyObject *self, PyObject *args) {
             Py_INCREF(result);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -824,9 +829,7 @@ static PyObject *waypoint_keep(PyObject *self, PyObject *args) {
     PyObject *objs[4] = {os_, ophi, over, okeep};
     const char *names[4] = {"s", "phi", "vertex", "keep"};
     Py_buffer v[4];
-    int got = 0;
-    for (; got < 4; got++)
-        if (get(objs[got], &v[got], got == 3, names[got]) < 0) break;
+    int got = get_all(objs, names, 4, 1u << 3, v);
     PyObject *result = NULL;
     if (got == 4) {
         Py_ssize_t n = v[0].len / 8;
@@ -851,7 +854,7 @@ static PyObject *waypoint_keep(PyObject *self, PyObject *args) {
             result = PyLong_FromSsize_t(count);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
@@ -870,9 +873,7 @@ static PyObject *margin_table(PyObject *self, PyObject *args) {
     PyObject *objs[4] = {otab, opts, oout, oexact};
     const char *names[4] = {"table", "points", "out", "exact"};
     Py_buffer v[4];
-    int got = 0;
-    for (; got < 4; got++)
-        if (get(objs[got], &v[got], got >= 2, names[got]) < 0) break;
+    int got = get_all(objs, names, 4, 1u << 2 | 1u << 3, v);
     PyObject *result = NULL;
     if (got == 4) {
         Py_ssize_t n = v[2].len / 8;
@@ -903,7 +904,7 @@ static PyObject *margin_table(PyObject *self, PyObject *args) {
             Py_INCREF(result);
         }
     }
-    for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
+    release_all(v, got);
     return result;
 }
 
