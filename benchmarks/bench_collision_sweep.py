@@ -5,7 +5,7 @@ baselines table of the README.
     .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,blob --no-example
     .venv/bin/python benchmarks/bench_collision_sweep.py --body-in cleared   # the growing cavity
     .venv/bin/python benchmarks/bench_collision_sweep.py --reach-only    # the reach columns alone
-    .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,tilted-pancake,thin-layer \
+    .venv/bin/python benchmarks/bench_collision_sweep.py --classes ellipsoid,tilted-pancake,thin-layer,blob,pocket \
         --lesion open-pocket:4:1.3                                        # the README's table
 
 Every lesion goes through hole 0 of the default scenario with ``[collision] enabled``
