@@ -15,14 +15,14 @@ them (seeded), and says for what share of them, rule after rule:
    search: it must be all of them);
 2. the branch (gamma = 0, every cable of the model's table) has a configuration clear by F's
    field (what the family's bound uses);
-3. ... clear by the controller's distance (the field less the free-space fixture's
-   allowance, 0.6 cell), the one the guarantee holds;
+3. ... clear by the controller's distance (the free-space fixture's certified field, which
+   never lies above the exact distance to the voxelised bone), the one the guarantee holds;
 4. ... clear by the waypoint margin (``WAYPOINT_MARGIN``, the path builder's check);
 5. ... clear by the admissible set's margin (``SweepBone.bone_margin``), at the tip itself;
 6. the plan's admissible bone term (the table, interpolated) admits it.
 
 The gap between 1 and 2 is what planning on the branch alone costs; 2 -> 3 the distance's
-allowance; 3 -> 6 the plan's margins and its table.
+certification; 3 -> 6 the plan's margins and its table.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def main() -> int:
     plan_ok = b.margin(q) >= 0.0
     n = len(q)
     print(f"{n} collision-free tips of {int(family.sum())} (of {len(p)} cutter centres), "
-          f"F's cells {1e3 * float(b.space.cell.max()):.2f} mm, allowance {1e3 * b.distance.allowance:.2f} mm; "
+          f"F's cells {1e3 * float(b.space.cell.max()):.2f} mm, certified up to {1e3 * b.space.allowance:.3f} mm below; "
           f"{time.perf_counter() - t0:.0f} s")
     print("| rule | share of the family's collision-free tips |")
     print("|---|---|")

@@ -216,9 +216,10 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     links' axis clearance. The entry-outward order's first piece (an out-and-back inside
     the clearance) is one the path cannot go on from; the plan starts on the first piece
     it can go on from, and links about the axis join the pieces inside the clearance.
-    Measured: 38 lanes, 0.833 of the collision-free cuttable volume planned (before: 2
-    lanes, 0.177; the rest is the column at the channel's end, behind a band where no
-    configuration is clear). Every waypoint's configuration is clear of bone."""
+    Measured: 22 lanes, over 0.95 of the collision-free cuttable volume planned (F's field
+    exact at the cells' corners; with the former field between cell centres, 38 lanes and
+    0.833; before the plan started where it could go on, 2 lanes and 0.177). Every
+    waypoint's configuration is clear of bone."""
     from rcmsnake.planning.sweep import estimate_sweep
 
     sc = load_scenario().with_overrides(collision={"enabled": True}, path={"speed_mm_s": 20.0},
@@ -230,8 +231,8 @@ def test_a_deep_convex_lesion_the_channel_opens_into_is_planned_from_its_entry()
     assert first.axial or np.any(g.clear(first.points[[0, -1]]) < 0.0)  # inside the axis clearance
     plan = est.plan()
     bone = bone_of(plan)
-    assert plan.lanes >= 25
-    pts = _assert_planned_and_clear(plan, bone, lesion, min_cuttable=1000, min_fraction=0.75)
+    assert plan.lanes >= 15
+    pts = _assert_planned_and_clear(plan, bone, lesion, min_cuttable=1000, min_fraction=0.85)
     assert np.min(np.hypot(pts[:, 0], pts[:, 1])) >= 1e-4 - 1e-9  # never through the axis
 
 

@@ -389,7 +389,7 @@ def reference_distance(field, points: np.ndarray) -> np.ndarray:
     out[below] = np.minimum(ring, beyond)[below]
     above = ~below
     if above.any():
-        f = field.space.clearance(p[above]) - field.allowance
+        f = field.space.clearance(p[above], certified=True) - field.allowance
         if field.channel is not None:
             f = np.maximum(f, np.minimum(field.channel - rho[above], field.channel_depth - z[above]))
         out[above] = np.minimum(ring[above], f)
@@ -404,7 +404,9 @@ def test_halved_steps_stay_compiled_and_see_their_own_state(run):
 
     c = run.controller
     fixture = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
-    target = run.setup.hole.to_world(np.array([0.0, -0.03, 0.066]))  # 10 mm into bone
+    # 10 mm into bone, sideways: some steps are halved (a target along -y drives the body
+    # into a wall whose rows hold it without one)
+    target = run.setup.hole.to_world(np.array([0.03, 0.0, 0.066]))
     state = c.robot.state(run.plant.read(), measured=True)
     on = compiled.available() and compiled.enabled()
     before = c._kernel.compiled_steps if on else 0
@@ -489,11 +491,11 @@ def test_bounded_far_samples_keep_the_margin_and_the_rows_exact(run):
     assert fixture._tool.bounded > 0 and exact._tool.bounded == 0
     # The constant: |d(p) - d(p')| <= lip |p - p'| for points beyond the face, in the grid.
     field = real.field
-    lip = field_lipschitz(field.space.field, field.space.cell)
+    lip = field_lipschitz(field.space.certified, field.space.cell)
     assert lip == pytest.approx(field._kernel.lip) and lip >= 1.0
     p = field.hole.to_world(rng.uniform([-0.012, -0.012, 0.01], [0.012, 0.012, 0.09], (4000, 3)))
     p2 = p + rng.normal(scale=3e-4, size=p.shape)
-    m, shape = field.space._to_index, np.array(field.space.field.shape)
+    m, shape = field.space.field_to_index, np.array(field.space.certified.shape)
 
     def region(points):  # beyond the cup's face and in the field's grid (index in [-1, n))
         h = field.to_hole(points)

@@ -176,7 +176,7 @@ class CollisionSearch:
         self._stages = (first, spread, rest)
         self._order = np.array(first + spread + rest, dtype=np.int64)
         self._shaft_frac = np.linspace(1.0, 0.0, self.n_shaft)
-        self._to_index = np.ascontiguousarray(np.linalg.inv(space.affine_hole)[:3], dtype=float)
+        self._to_index = np.ascontiguousarray(space.field_to_index[:3], dtype=float)
 
     def _shaft_free_direction(self, u: np.ndarray) -> np.ndarray:
         """Bool per shaft direction (N, 3): near a direction whose shaft at the minimum depth is free."""

@@ -31,10 +31,17 @@ the hole axis into the bone):
 * an optional CT free-space mask (other voids), on the lesion's voxel grid.
 
 The distance field: on a grid aligned with the lesion's (its voxels split to at most
-``cell`` [m], 0.5 mm by default), the cells whose centres lie in F; the signed distance
-to bone (positive in F) is the Euclidean distance transform between cell centres less half
-a cell, interpolated trilinearly. Where the exact value matters most -- the narrow channel,
-where the shaft has 1 mm of slack -- the channel's analytic clearance
+``cell`` [m], 0.5 mm by default), the cells whose centres lie in F (the voxelised F); the
+signed distance to its bone (positive in F) is exact at the cells' corners
+(:func:`vertex_distance`: the nearest point of a grid-aligned cell to a grid corner is one of
+the cell's corners, so a Euclidean distance transform on the corner lattice gives it) and
+interpolated trilinearly between them. That interpolant lies at most 0.26 cell above the
+exact distance next to the wall and less farther off (:class:`InterpolationExcess`, one
+bone cell's excess bounds any union's). The **certified field** (:attr:`FreeSpace.certified`,
+the free-space fixture's) takes that excess off per corner (:func:`certified_field`), so
+its interpolant never lies above the exact distance to the voxelised bone in F. Where the
+exact value matters most -- the narrow channel, where the shaft has 1 mm of slack -- the
+channel's analytic clearance
 ``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
 inside the channel and off the wall is in F; the ring term matters where the bore is
 narrower than the channel: the wall then lies under the channel's rim). The
@@ -49,6 +56,7 @@ controller does not use it yet).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -243,8 +251,6 @@ class FreeSpace:
     def __init__(self, settings: CollisionSettings, index: int, hole: HoleFrame, lesion: Lesion, *,
                  free_space: Lesion | None = None, cell: float = 0.5e-3, reach: float = 0.2,
                  cavity: Cavity | None = None, cell_budget: int | None = None) -> None:
-        from scipy import ndimage
-
         self.settings = settings
         self.index = index
         self.hole = hole
@@ -333,16 +339,32 @@ class FreeSpace:
                 cut = cut.reshape(self.shape)
                 free |= cut if in_lesion is None else cut & in_lesion
         self.free = free
-        h = float(self.cell.min())
-        if free.all():
-            field = np.full(self.shape, 1.0)
-        else:
-            inside = ndimage.distance_transform_edt(free, sampling=self.cell)
-            outside = ndimage.distance_transform_edt(~free, sampling=self.cell)
-            field = np.where(free, inside - 0.5 * h, 0.5 * h - outside)
-        self.field = field.astype(np.float64)
-        for arr in (self.free, self.field):
+        # The field's nodes are the cells' corners (vertex v is the lower corner of cell v).
+        self.field_to_index = self._to_index.copy()
+        self.field_to_index[:3, 3] += 0.5
+        self.field = vertex_distance(free, self.cell)
+        self.excess = InterpolationExcess.of(self.cell)
+        self.certified = certified_field(self.field, self.cell, self.excess)
+        for arr in (self.free, self.field, self.certified, self.field_to_index):
             arr.setflags(write=False)
+
+    @property
+    def allowance(self) -> float:
+        """The most the certified field lies below the field [m]: the interpolation's largest
+        overestimate next to the wall (:class:`InterpolationExcess`, 0.26 cell)."""
+        return float(self.excess(np.zeros(1))[0])
+
+    @functools.cached_property
+    def cell_field(self) -> np.ndarray:
+        """The field at the cells' centres (shape ``self.shape``): the mean of each cell's
+        eight corners, i.e. :meth:`clearance`'s field at a cell centre without the channel."""
+        f = self.field
+        out = np.zeros(self.shape)
+        for a, b, c in np.ndindex(2, 2, 2):
+            out += f[a:a + self.shape[0], b:b + self.shape[1], c:c + self.shape[2]]
+        out *= 0.125
+        out.setflags(write=False)
+        return out
 
     # -- geometry ------------------------------------------------------------------------
     def _channel_depth(self, pts: np.ndarray, rho: np.ndarray, voxel: float) -> float | None:
@@ -427,23 +449,26 @@ class FreeSpace:
         out[ok] |= self.free[i[:, 0], i[:, 1], i[:, 2]]
         return out
 
-    def clearance(self, points_hole: np.ndarray) -> np.ndarray:
+    def clearance(self, points_hole: np.ndarray, *, certified: bool = False) -> np.ndarray:
         """Signed distance [m] of hole-frame points (..., 3) to bone: > 0 in F. Beyond the
-        field's box only the channel is free."""
+        field's box only the channel is free. The field's interpolant lies at most
+        :attr:`allowance` above the exact distance to the voxelised F; with ``certified``, the
+        certified field's (the free-space fixture's), which never lies above it."""
+        field = self.certified if certified else self.field
         from . import collision_kernel  # the compiled path (the same formulas, to rounding)
 
         # The compiled path has no ring term: it is the same only where the bore is at least
         # the channel (then the ring is never nearer than the channel's rim).
         if self.channel_depth is None or self.bore_radius >= self.channel_radius:
-            fast = collision_kernel.clearance(self.field, self._to_index, self.channel_depth,
+            fast = collision_kernel.clearance(field, self.field_to_index, self.channel_depth,
                                               self.channel_radius, points_hole)
             if fast is not None:
                 return fast
         p = np.asarray(points_hole, dtype=float)
         shape = p.shape[:-1]
         p = p.reshape(-1, 3)
-        m = self._to_index
-        out = _trilinear(self.field, p @ m[:3, :3].T + m[:3, 3])
+        m = self.field_to_index
+        out = _trilinear(field, p @ m[:3, :3].T + m[:3, 3])
         if self.channel_depth is not None:
             rho = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
             ch = np.minimum(self.channel_radius - rho, self.channel_depth - p[:, 2])
@@ -474,3 +499,170 @@ def _trilinear(field: np.ndarray, idx: np.ndarray, outside: float = -1.0) -> np.
     c11 = flat[base + s0 + s1] * (1 - fz) + flat[base + s0 + s1 + 1] * fz
     out = (c00 * (1 - fy) + c01 * fy) * (1 - fx) + (c10 * (1 - fy) + c11 * fy) * fx
     return np.where(inside, out, outside)
+
+
+# -- the distance field ---------------------------------------------------------------------
+def vertex_distance(free: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """The exact signed distance [m] from every cell corner to the voxelised bone: shape
+    ``free.shape + 1`` per axis, corner ``v`` the lower corner of cell ``v``; positive in
+    F, negative inside bone, 0 on corners that touch both. Cells beyond the grid are bone.
+
+    Exact because the nearest point of an axis-aligned cell to a grid corner is a corner of
+    that cell (the clamp of a lattice point into a lattice box lies on the lattice): the
+    distance from a corner to the union of bone cells is the Euclidean distance transform on
+    the corner lattice to the corners that touch a bone cell (anisotropic cells alike)."""
+    from scipy import ndimage
+
+    n = free.shape
+    padded = np.pad(free, 1, constant_values=False)
+    all_free = np.ones(tuple(s + 1 for s in n), dtype=bool)
+    any_free = np.zeros_like(all_free)
+    for a, b, c in np.ndindex(2, 2, 2):
+        view = padded[a:a + n[0] + 1, b:b + n[1] + 1, c:c + n[2] + 1]
+        all_free &= view
+        any_free |= view
+    del padded
+    field = ndimage.distance_transform_edt(all_free, sampling=cell)
+    if not any_free.all():
+        field -= ndimage.distance_transform_edt(~any_free, sampling=cell)
+    return np.asarray(field, dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class InterpolationExcess:
+    """How far the trilinear interpolation of :func:`vertex_distance` can lie above the exact
+    distance to the voxelised bone, as a non-increasing function ``E(D)`` of the exact
+    distance ``D`` [m].
+
+    **Why one cell suffices.** The exact distance ``f`` is ``min_b d_b`` over the bone cells
+    ``b`` (``d_b`` the distance to cell ``b``), and ``f <= d_b`` at every corner (at bone
+    corners ``f <= 0``). Trilinear weights are non-negative, so the interpolant ``I f <= I
+    d_b`` for every ``b``; for ``b`` the bone cell nearest to ``p``, ``I f(p) - f(p) <= I d_b(p)
+    - d_b(p)``: the excess of one isolated cell, at the distance ``f(p)`` from it. ``E(D)`` is
+    that single cell's largest excess over the points at least ``D`` from it.
+
+    **How it is found.** Over the cells of one octant within ``reach`` cells of the bone cell
+    (the cell's mirror symmetry gives the others), the excess is smooth inside each cell
+    (the trilinear polynomial less the distance, whose pieces change only on cell faces); its
+    largest value per cell is searched on 9^3 points and refined by a pattern search, plus
+    ``slack`` (0.005 cell) for what the search may miss. Beyond the octant box (distance at
+    least ``(reach - 1) h``) the bound of a convex function is used: ``d_b`` is convex with
+    every second derivative at most ``1 / d``, so the excess is at most ``sum_a h_a^2 / (8
+    (D - |diag|))``. For cubic cells: 0.26 cell at the wall (the cell diagonally off a bone
+    corner, at its centre), 0.08 cell 3 cells off, 0.02 cell 18 cells off.
+
+    Attributes:
+        reach_d: Per searched cell, the largest distance [m] of its points (sorted descending).
+        reach_e: The running largest excess [m] over the cells up to each (non-decreasing).
+        cell: The cell edges [m].
+    """
+
+    reach_d: np.ndarray
+    reach_e: np.ndarray
+    cell: tuple[float, float, float]
+
+    REACH = 10
+    SAMPLES = 9
+    SLACK = 0.005
+
+    @classmethod
+    def of(cls, cell: np.ndarray) -> InterpolationExcess:
+        return _excess(tuple(float(c) for c in cell))
+
+    def tail(self, d: np.ndarray) -> np.ndarray:
+        """The convex bound at distance ``d`` (inf where it does not apply)."""
+        h = np.asarray(self.cell)
+        diag = float(np.linalg.norm(h))
+        gap = np.asarray(d, dtype=float) - diag
+        with np.errstate(divide="ignore"):
+            return np.where(gap > 0.0, float(np.sum(h * h)) / (8.0 * np.where(gap > 0, gap, 1.0)), np.inf)
+
+    def __call__(self, d: np.ndarray) -> np.ndarray:
+        """``E(D)`` [m] at exact distances ``d`` [m] (any shape)."""
+        d = np.asarray(d, dtype=float)
+        h = np.asarray(self.cell)
+        box = (self.REACH - 1) * float(h.min())
+        # the searched cells whose farthest point lies at least d away
+        k = np.searchsorted(-self.reach_d, -d, side="right")
+        near = np.where(k > 0, self.reach_e[np.maximum(k - 1, 0)], 0.0)
+        return np.maximum(near, self.tail(np.maximum(d, box)))
+
+
+def _cube_distance(p: np.ndarray, h: np.ndarray) -> np.ndarray:
+    q = np.maximum(np.maximum(-p, p - h), 0.0)
+    return np.sqrt(np.sum(q * q, axis=-1))
+
+
+def _excess_at(p: np.ndarray, cell_lo: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The single bone cell [0, h]'s interpolation excess at points p (..., 3) in the
+    lattice cells with lower corners cell_lo (..., 3)."""
+    f = (p - cell_lo) / h
+    out = np.zeros(p.shape[:-1])
+    for corner in np.ndindex(2, 2, 2):
+        c = np.asarray(corner, dtype=float)
+        w = np.prod(np.where(c > 0, f, 1.0 - f), axis=-1)
+        out += w * _cube_distance(cell_lo + c * h, h)
+    return out - _cube_distance(p, h)
+
+
+@functools.lru_cache(maxsize=16)
+def _excess(cell: tuple[float, float, float]) -> InterpolationExcess:
+    h = np.asarray(cell, dtype=float)
+    reach, s = InterpolationExcess.REACH, InterpolationExcess.SAMPLES
+    lo = np.stack(np.meshgrid(*(np.arange(reach),) * 3, indexing="ij"), -1).reshape(-1, 3) * h
+    u = (np.arange(s) + 0.5) / s
+    g = np.stack(np.meshgrid(u, u, u, indexing="ij"), -1).reshape(-1, 3)
+    best_e = np.empty(len(lo))
+    best_p = np.empty((len(lo), 3))
+    for start in range(0, len(lo), 64):
+        c = lo[start:start + 64, None, :]
+        p = c + g[None] * h
+        e = _excess_at(p, np.broadcast_to(c, p.shape), h)
+        i = np.argmax(e, axis=1)
+        best_e[start:start + 64] = e[np.arange(len(i)), i]
+        best_p[start:start + 64] = p[np.arange(len(i)), i]
+    # pattern search from each cell's best sample, inside its cell
+    step = 0.5 / s
+    dirs = np.vstack((np.eye(3), -np.eye(3)))
+    for _ in range(12):
+        for dv in dirs:
+            trial = np.clip(best_p + dv * step * h, lo, lo + h)
+            e = _excess_at(trial, lo, h)
+            better = e > best_e
+            best_e[better], best_p[better] = e[better], trial[better]
+        step *= 0.6
+    far = _cube_distance(lo + h, h)  # the cell's corner farthest from the bone cell
+    order = np.argsort(-far, kind="stable")
+    e = np.maximum.accumulate(np.maximum(best_e[order], 0.0) + InterpolationExcess.SLACK * float(h.max()))
+    out = InterpolationExcess(far[order], e, cell)
+    for arr in (out.reach_d, out.reach_e):
+        arr.setflags(write=False)
+    return out
+
+
+def certified_field(field: np.ndarray, cell: np.ndarray, excess: InterpolationExcess) -> np.ndarray:
+    """``field`` (corner values, :func:`vertex_distance`) less, per corner, the largest
+    excess over its adjacent cells, so that the trilinear interpolant of the result never
+    exceeds the exact distance to the voxelised bone where that distance is >= 0.
+
+    Per cell ``C``: every point lies within ``|diag| / 2`` of a corner, so its exact
+    distance is at least ``m_C - |diag| / 2`` (``m_C`` the least corner value; the distance
+    is 1-Lipschitz), and its excess at most ``e_C = E(m_C - |diag| / 2)``. A corner takes off
+    the largest ``e_C`` of its (up to eight) cells, cells beyond the grid ``E(0)``; the
+    interpolant in ``C`` then lies at least ``e_C`` below ``I f``. Inside bone every corner of
+    the point's cell is <= 0, so the result stays < 0 there."""
+    n = tuple(s - 1 for s in field.shape)
+    least = field[:n[0], :n[1], :n[2]].copy()
+    for a, b, c in list(np.ndindex(2, 2, 2))[1:]:
+        np.minimum(least, field[a:a + n[0], b:b + n[1], c:c + n[2]], out=least)
+    least -= 0.5 * float(np.linalg.norm(cell))
+    cells = excess(least)
+    del least
+    padded = np.pad(cells, 1, constant_values=float(excess(np.zeros(1))[0]))
+    del cells
+    take = padded[:n[0] + 1, :n[1] + 1, :n[2] + 1].copy()
+    for a, b, c in list(np.ndindex(2, 2, 2))[1:]:
+        np.maximum(take, padded[a:a + n[0] + 1, b:b + n[1] + 1, c:c + n[2] + 1], out=take)
+    del padded
+    np.subtract(field, take, out=take)
+    return take

@@ -38,7 +38,7 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   (with a cavity, the cutter still cuts uncut lesion; only the body may not pass it).
 
 * **The distance** is the controller's (:class:`~rcmsnake.control.fixtures.freespace.FreeSpaceDistance`:
-  exact in the cup's wall and the channel, the field less its allowance elsewhere), so a
+  exact in the cup's wall and the channel, the certified field elsewhere), so a
   configuration the plan calls clear is one the sweep's free-space fixture admits.
 
 ``body_in = "cleared"`` (the growing cavity, :mod:`rcmsnake.simulation.sweep_cavity`): the
@@ -93,11 +93,11 @@ _TABLE_CAP = 1e-3  # [m] the table's search stops at a cable this clear (deep in
 F_CELL = 0.5e-3 / 3
 """[m] The cell edge of a sweep's F (a third of the lesion's 0.5 mm voxel) where the grid fits
 ``F_CELL_BUDGET``, else the finest coarser split that does (a 21 mL blob's: half the voxel):
-the controller's distance takes 0.6 cell (0.1 mm here, 0.15 mm at 0.25 mm cells) off the
-field (``FIELD_ALLOWANCE``), so the finer the cells the nearer a lesion's wall the body may
-come (benchmarks/bench_collision_branch.py measures what the allowance still costs; on the
-example lesion a third of a voxel gave 0.928 of the family's cuttable against 0.903 at
-half a voxel, for 20 million cells and ~8 s more)."""
+the controller's distance (the certified field) lies up to 0.26 cell below the exact
+distance next to a wall and less farther off (planning/freespace.py), so the finer the cells
+the nearer a lesion's wall the body may come (benchmarks/bench_collision_branch.py measures
+what that still costs); a third of a voxel is ~20 million cells and ~8 s more on the
+example than half a voxel."""
 F_CELL_BUDGET = 24_000_000  # cells (the lesion grid's limit is 33.5 million)
 CAVITY_CELL = 2.5e-4
 """[m] The cell edge of a growing cavity's F (``body_in = "cleared"``, rebuilt every wave): half
@@ -167,7 +167,7 @@ class SweepBone:
         # Bone (for the cutter) is what is not free with the lesion free: the cavity's F.
         self.bone_space = self.space if cavity is None else FreeSpace(
             settings, index, self.hole, lesion, reach=far, free_space=free_space)
-        # The controller's distance (exact cup and channel, the field less its allowance).
+        # The controller's distance (exact cup and channel, the certified field).
         self.distance = FreeSpaceDistance(self.space, settings.shaft_radius)
         self.cup_limit = settings.cup_tilt_limit(index)
         self.tip_cone = model.cone

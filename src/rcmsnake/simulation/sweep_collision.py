@@ -27,8 +27,8 @@ executed tick (:class:`BodyTicks`, a recorder):
   which some configuration (cable, gamma) keeps the shaft and the body in the static F:
   reach's search, its distance and limits without the plan's margins, so a bound on what a
   sweep on the family could cut) and ``achieved_over_family_cuttable``; and the same with the
-  controller's distance (F's field less the free-space fixture's allowance, 0.6 cell: what
-  the fixture certifies), ``certified_family_cuttable_fraction`` and
+  controller's distance (F's certified field, which never lies above the exact distance to
+  the voxelised bone: what the fixture certifies), ``certified_family_cuttable_fraction`` and
   ``achieved_over_certified_family_cuttable``: the share a planner could reach under the
   controller's guarantee, which separates the planner's losses from the distance's.
 
@@ -166,7 +166,7 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
     def family_of(b: Any) -> tuple[np.ndarray, np.ndarray]:
         # The cutter centres of the plan's lesion rule (and off bone) at which some
         # configuration of reach's 2-D family keeps shaft and body in the static F: by F's
-        # field, and by the controller's distance (the field less the fixture's allowance).
+        # field, and by the controller's distance (the certified field).
         import copy
 
         world = b.cutter_centres()
@@ -175,7 +175,7 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
         p = b.hole.to_hole(world)
         free = b.family_search().free_tips(p)
         certified = copy.copy(b.bone_space)
-        certified.field = b.bone_space.field - b.distance.allowance
+        certified.field = b.bone_space.certified
         sure = np.zeros_like(free)
         if free.any():
             sure[free] = b.family_search(certified).free_tips(p[free])
