@@ -7,22 +7,23 @@ Plans the sweep's bone model through hole 0 of the default scenario with ``[coll
 enabled`` (0.5 mm voxels, 2 mm cutter), takes the cutter centres the plan's lesion rule
 admits with the cutter off bone, keeps those at which some configuration of reach's whole
 2-D family (cable, gamma) has shaft and body in F (collision-aware reach's search,
-:class:`~rcmsnake.planning.collision_search.CollisionSearch`, F's field), draws ``--tips`` of
+:class:`~rcmsnake.planning.collision_search.CollisionSearch`, reach's field), draws ``--tips`` of
 them (seeded), and says for what share of them, rule after rule:
 
 1. the family, searched again densely (64 cables, up to 64 gammas each), finds a clear
    configuration within 3 degrees of gamma = 0 (the sweep's branch; a sanity check of the
    search: it must be all of them);
 2. the branch (gamma = 0, every cable of the model's table) has a configuration clear by F's
-   field (what the family's bound uses);
+   exact field (``FreeSpace.clearance``; the family's bound uses reach's);
 3. ... clear by the controller's distance (the free-space fixture's certified field, which
    never lies above the exact distance to the voxelised bone), the one the guarantee holds;
 4. ... clear by the waypoint margin (``WAYPOINT_MARGIN``, the path builder's check);
 5. ... clear by the admissible set's margin (``SweepBone.bone_margin``), at the tip itself;
 6. the plan's admissible bone term (the table, interpolated) admits it.
 
-The gap between 1 and 2 is what planning on the branch alone costs; 2 -> 3 the distance's
-certification; 3 -> 6 the plan's margins and its table.
+The gap between 1 and 2 is what planning on the branch alone costs and the balls'
+over-cover of a tube tilted in the channel (which reach's field offsets, F's exact field
+does not); 2 -> 3 the distance's certification; 3 -> 6 the plan's margins and its table.
 """
 
 from __future__ import annotations

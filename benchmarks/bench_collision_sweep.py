@@ -16,7 +16,7 @@ is ``examples/lesion_lobed.stl`` (10 mL). Per lesion: the tip-only reach (cutter
 collision-aware reach of the SDM and of the rigid tool (the 2-D family of
 configurations, planning/collision_reach.py), what the sweep's branch can cut with shaft
 and body in F (collision-free cuttable), what the whole family could (family cuttable:
-F's field; certified: the controller's distance, the field less the fixture's allowance),
+collision-aware reach's field; certified: the controller's distance, F's certified field),
 what the true tip removed, its share of each, the bone
 cut and the body's largest penetration into bone over every executed tick. Targets (issue
 17): achieved / collision-free cuttable >= 0.95 median; bone_cut_mm3 = 0; no body sample

@@ -138,14 +138,15 @@ class DenseCollisionCheck:
 def dense_check_tips(scenario, lesion, n: int, seed: int):
     """The set-up the dense check compares on: hole 0's free space around ``lesion`` and
     ``n`` tips drawn near its voxels (1 mm normal jitter) that the cup's tip set reaches
-    and that lie in free space. Returns ``(space, sdm, limits, settings, tips)``."""
+    and that lie in free space. Returns ``(space, sdm, limits, settings, tips)``; ``space``
+    as collision-aware reach searches it (``FreeSpace.reach_view``)."""
     from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
     from rcmsnake.planning.reach import ReachLimits, TipWorkspace
 
     hole = scenario.hole()
     settings = CollisionSettings.from_scenario(scenario)
     limits = ReachLimits.from_scenario(scenario)
-    space = FreeSpace(settings, 0, hole, lesion)
+    space = FreeSpace(settings, 0, hole, lesion).reach_view()
     sdm = scenario.sdm()
     cup = TipWorkspace(sdm, ReachLimits(limits.min_depth, limits.max_depth, settings.cup_tilt_limit(0),
                                         limits.cable_lo, limits.cable_hi))

@@ -173,11 +173,11 @@ def test_a_mask_on_another_grid_is_an_error(scenario):
 
 # ------------------------------------------------------------------ what collisions change
 
-def _report(scenario, lesion, cell=1e-3, **kw):
+def _report(scenario, lesion, **kw):
     rep = reach(scenario, lesion, collision=False)
     settings = CollisionSettings.from_scenario(scenario)
     return rep, collision_reach(settings, scenario.sdm(), ReachLimits.from_scenario(scenario), lesion,
-                                list(rep.holes), rep.cutter_radius, cell=cell, **kw)
+                                list(rep.holes), rep.cutter_radius, cell=1e-3, **kw)
 
 
 def test_a_lesion_behind_a_bone_wall_is_blocked_by_bone(scenario):
@@ -209,10 +209,7 @@ def test_a_tilt_the_bore_forbids_is_blocked_by_the_cup(scenario):
     hole = sc.hole()
     lesion = ball_lesion(hole, [((0, 0, 60), 6), ((0, 48, 40), 6)], 1e-3)  # B at 50 deg off the axis
     box = _box_mask(hole, (-60, -60, 6), (60, 60, 100), 1e-3, lesion)
-    # F's cells of 0.5 mm: the field is the exact distance to the voxelised F, whose cup wall
-    # is the cells with centres in it (1 mm cells leave it up to 0.5 mm thicker beyond the
-    # outer face, and the shaft 8.3 deg of tilt)
-    rep, cr = _report(sc, lesion, cell=0.5e-3, free_space=box)
+    rep, cr = _report(sc, lesion, free_space=box)
     h = cr.holes[0]
     settings = CollisionSettings.from_scenario(sc)
     assert math.degrees(settings.cup_tilt_limit(0)) == pytest.approx(9.1, abs=0.1)

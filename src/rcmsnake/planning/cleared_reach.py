@@ -125,7 +125,7 @@ def cleared_reach(settings: CollisionSettings, sdm, limits: ReachLimits, lesion:
         cavity = Cavity(hole.to_world(tips) if tips.shape[0] else np.zeros((0, 3)), cutter_radius,
                         within_lesion=True)
         space = FreeSpace(settings, index, hole, lesion, free_space=free_space, cell=cell, reach=far,
-                          cavity=cavity)
+                          cavity=cavity).reach_view()
         if space.channel_depth is None and free_space is None:  # the shaft cannot enter the bone
             converged = True
             rounds.append(0)

@@ -196,7 +196,8 @@ def collision_reach(settings: CollisionSettings, sdm: SDM, limits: ReachLimits, 
     workspaces: dict[tuple[float, bool], TipWorkspace] = {}  # per bore tilt limit (holes share it)
     for h in holes:
         local = h.hole.to_hole(points)
-        space = FreeSpace(settings, h.index, h.hole, lesion, free_space=free_space, cell=cell, reach=far)
+        space = FreeSpace(settings, h.index, h.hole, lesion, free_space=free_space, cell=cell,
+                          reach=far).reach_view()
         cup_lim = settings.cup_tilt_limit(h.index)
         cup_limits = ReachLimits(limits.min_depth, limits.max_depth, min(limits.cone, cup_lim),
                                  limits.cable_lo, limits.cable_hi)

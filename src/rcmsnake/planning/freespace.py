@@ -39,7 +39,12 @@ interpolated trilinearly between them. That interpolant lies at most 0.26 cell a
 exact distance next to the wall and less farther off (:class:`InterpolationExcess`, one
 bone cell's excess bounds any union's). The **certified field** (:attr:`FreeSpace.certified`,
 the free-space fixture's) takes that excess off per corner (:func:`certified_field`), so
-its interpolant never lies above the exact distance to the voxelised bone in F. Where the
+its interpolant never lies above the exact distance to the voxelised bone in F. A third,
+**reach's field** (:attr:`FreeSpace.centre_field`, searched through
+:meth:`FreeSpace.reach_view`), is the distance transform between cell centres less half a
+cell: collision-aware reach, cleared reach and a sweep's family bound search on it, since
+it agrees with a dense sampler of the tube's exact surface (the exact field does not, by 3
+points: the balls over-cover a tube tilted in the channel). Where the
 exact value matters most -- the narrow channel, where the shaft has 1 mm of slack -- the
 channel's analytic clearance
 ``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
@@ -347,6 +352,45 @@ class FreeSpace:
         self.certified = certified_field(self.field, self.cell, self.excess)
         for arr in (self.free, self.field, self.certified, self.field_to_index):
             arr.setflags(write=False)
+
+    @functools.cached_property
+    def centre_field(self) -> np.ndarray:
+        """Reach's field (shape ``self.shape``, nodes at the cells' centres): the Euclidean
+        distance transform between cell centres less half a cell (see :meth:`reach_view`)."""
+        from scipy import ndimage
+
+        free = self.free
+        if free.all():
+            out = np.full(self.shape, 1.0)
+        else:
+            h = 0.5 * float(self.cell.min())
+            out = ndimage.distance_transform_edt(free, sampling=self.cell)
+            out -= h
+            outside = ndimage.distance_transform_edt(~free, sampling=self.cell)
+            np.copyto(out, h - outside, where=~free)
+            del outside
+        out.setflags(write=False)
+        return out
+
+    def reach_view(self) -> FreeSpace:
+        """This free space with reach's field in place of the exact one: ``field`` is
+        :attr:`centre_field` (nodes at the cells' centres, ``field_to_index`` theirs), so
+        :meth:`clearance`, :class:`~.collision_search.CollisionSearch` and :attr:`cell_field`
+        read it. Collision-aware reach, cleared reach and a sweep's family bound search on
+        it; nothing that the controller must hold does. Reach's field lies up to ~0.6 cell
+        above the exact distance to the voxelised bone near a wall, which about offsets
+        what the body's balls over-cover where the tube is tilted in the drilled channel
+        (``r (1 - cos a)`` across it): reach on it agrees with a dense sampler of the tube's
+        exact surface within 1 point (benchmarks/bench_collision_reach.py), on the exact
+        field it was 3 points short."""
+        import copy
+
+        view = copy.copy(self)
+        view.field = self.centre_field
+        view.field_to_index = self._to_index
+        view.__dict__["cell_field"] = self.centre_field
+        view.__dict__["centre_field"] = self.centre_field
+        return view
 
     @property
     def allowance(self) -> float:

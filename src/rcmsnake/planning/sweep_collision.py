@@ -435,13 +435,13 @@ class SweepBone:
         """Collision-aware reach's search over the whole 2-D family (cable, gamma) through
         this hole, with the plan's insertion window and cable range and the hole's cone
         (the bore's tilt limit is the search's own), on ``space`` (default: the static F,
-        ``bone_space``)."""
+        ``bone_space``, with reach's field: the family bound is collision-aware reach's)."""
         from .collision_search import CollisionSearch
         from .reach import ReachLimits
 
         m = self.model
         limits = ReachLimits(m.min_depth, m.max_depth, self.tip_cone, m.cable_lo, m.cable_hi)
-        return CollisionSearch(self.bone_space if space is None else space, self.body, limits)
+        return CollisionSearch(self.bone_space.reach_view() if space is None else space, self.body, limits)
 
     def link_reach(self, reach):
         """The reach term of a link or transit about the axis: ``reach`` (the plan's margin
