@@ -495,7 +495,7 @@ def test_bounded_far_samples_keep_the_margin_and_the_rows_exact(run):
     assert lip == pytest.approx(field._kernel.lip) and lip >= 1.0
     p = field.hole.to_world(rng.uniform([-0.012, -0.012, 0.01], [0.012, 0.012, 0.09], (4000, 3)))
     p2 = p + rng.normal(scale=3e-4, size=p.shape)
-    m, shape = field.space.field_to_index, np.array(field.space.certified.shape)
+    m, shape = field.space.certified_to_index, np.array(field.space.certified.shape)
 
     def region(points):  # beyond the cup's face and in the field's grid (index in [-1, n))
         h = field.to_hole(points)

@@ -83,11 +83,11 @@ def _candidates(space: FreeSpace, r_tube: float, local: np.ndarray, radius: floa
 
     h = float(np.max(space.cell))
     slack = 0.5 * math.sqrt(3.0) * h
-    fits = space.cell_field >= r_tube - slack
+    fits = space.field >= r_tube - slack
     if not fits.any():
         return np.zeros((0, 3))
     near_fit = ndimage.distance_transform_edt(~fits, sampling=space.cell) <= r_tube + slack
-    idx = np.argwhere(near_fit & (space.cell_field >= -slack))
+    idx = np.argwhere(near_fit & (space.field >= -slack))
     centres = idx @ space.affine_hole[:3, :3].T + space.affine_hole[:3, 3]
     dist, _ = cKDTree(local).query(centres, distance_upper_bound=radius * (1 + 1e-9))
     centres = centres[np.isfinite(dist)]

@@ -261,7 +261,7 @@ class _TipCells:
         lo = np.maximum(np.floor(at.min(axis=0)).astype(np.intp) - pad, 0)
         hi = np.minimum(np.ceil(at.max(axis=0)).astype(np.intp) + pad + 1, np.array(space.shape))
         box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
-        field = space.cell_field[box]
+        field = space.field[box]
         fits = field >= tube_radius - slack
         near_fit = ndimage.distance_transform_edt(~fits, sampling=space.cell) <= tube_radius + slack
         idx = np.argwhere(near_fit & (field >= -slack)) + lo
@@ -269,7 +269,7 @@ class _TipCells:
         dist, _ = cKDTree(local).query(centres, distance_upper_bound=cutter_radius * (1 + 1e-9))
         near = np.isfinite(dist)
         idx, centres = idx[near], centres[near]
-        return cls(idx, centres, space.cell_field[tuple(idx.T)], h)
+        return cls(idx, centres, space.field[tuple(idx.T)], h)
 
 
 def _reach_mask(search: CollisionSearch, cells: _TipCells, ws: TipWorkspace, local: np.ndarray,

@@ -344,9 +344,11 @@ class FreeSpace:
                 cut = cut.reshape(self.shape)
                 free |= cut if in_lesion is None else cut & in_lesion
         self.free = free
-        # The field's nodes are the cells' corners (vertex v is the lower corner of cell v).
+        # The exact and the certified fields' nodes are the cells' corners (vertex v is the
+        # lower corner of cell v).
         self.field_to_index = self._to_index.copy()
         self.field_to_index[:3, 3] += 0.5
+        self.certified_to_index = self.field_to_index
         self.field = vertex_distance(free, self.cell)
         self.excess = InterpolationExcess.of(self.cell)
         self.certified = certified_field(self.field, self.cell, self.excess)
@@ -375,8 +377,8 @@ class FreeSpace:
     def reach_view(self) -> FreeSpace:
         """This free space with reach's field in place of the exact one: ``field`` is
         :attr:`centre_field` (nodes at the cells' centres, ``field_to_index`` theirs), so
-        :meth:`clearance`, :class:`~.collision_search.CollisionSearch` and :attr:`cell_field`
-        read it. Collision-aware reach, cleared reach and a sweep's family bound search on
+        :meth:`clearance` and :class:`~.collision_search.CollisionSearch` read it (the
+        certified field stays the certified one). Collision-aware reach, cleared reach and a sweep's family bound search on
         it; nothing that the controller must hold does. Reach's field lies up to ~0.6 cell
         above the exact distance to the voxelised bone near a wall, which about offsets
         what the body's balls over-cover where the tube is tilted in the drilled channel
@@ -388,7 +390,6 @@ class FreeSpace:
         view = copy.copy(self)
         view.field = self.centre_field
         view.field_to_index = self._to_index
-        view.__dict__["cell_field"] = self.centre_field
         view.__dict__["centre_field"] = self.centre_field
         return view
 
@@ -397,18 +398,6 @@ class FreeSpace:
         """The most the certified field lies below the field [m]: the interpolation's largest
         overestimate next to the wall (:class:`InterpolationExcess`, 0.26 cell)."""
         return float(self.excess(np.zeros(1))[0])
-
-    @functools.cached_property
-    def cell_field(self) -> np.ndarray:
-        """The field at the cells' centres (shape ``self.shape``): the mean of each cell's
-        eight corners, i.e. :meth:`clearance`'s field at a cell centre without the channel."""
-        f = self.field
-        out = np.zeros(self.shape)
-        for a, b, c in np.ndindex(2, 2, 2):
-            out += f[a:a + self.shape[0], b:b + self.shape[1], c:c + self.shape[2]]
-        out *= 0.125
-        out.setflags(write=False)
-        return out
 
     # -- geometry ------------------------------------------------------------------------
     def _channel_depth(self, pts: np.ndarray, rho: np.ndarray, voxel: float) -> float | None:
@@ -495,23 +484,25 @@ class FreeSpace:
 
     def clearance(self, points_hole: np.ndarray, *, certified: bool = False) -> np.ndarray:
         """Signed distance [m] of hole-frame points (..., 3) to bone: > 0 in F. Beyond the
-        field's box only the channel is free. The field's interpolant lies at most
-        :attr:`allowance` above the exact distance to the voxelised F; with ``certified``, the
-        certified field's (the free-space fixture's), which never lies above it."""
-        field = self.certified if certified else self.field
+        field's box only the channel is free. By :attr:`field` (F's exact field: its
+        interpolant lies at most :attr:`allowance` above the exact distance to the voxelised
+        bone; reach's field in a :meth:`reach_view`); with ``certified``, by the certified
+        field (the free-space fixture's), which never lies above it."""
+        field, to_index = ((self.certified, self.certified_to_index) if certified
+                           else (self.field, self.field_to_index))
         from . import collision_kernel  # the compiled path (the same formulas, to rounding)
 
         # The compiled path has no ring term: it is the same only where the bore is at least
         # the channel (then the ring is never nearer than the channel's rim).
         if self.channel_depth is None or self.bore_radius >= self.channel_radius:
-            fast = collision_kernel.clearance(field, self.field_to_index, self.channel_depth,
+            fast = collision_kernel.clearance(field, to_index, self.channel_depth,
                                               self.channel_radius, points_hole)
             if fast is not None:
                 return fast
         p = np.asarray(points_hole, dtype=float)
         shape = p.shape[:-1]
         p = p.reshape(-1, 3)
-        m = self.field_to_index
+        m = to_index
         out = _trilinear(field, p @ m[:3, :3].T + m[:3, 3])
         if self.channel_depth is not None:
             rho = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
