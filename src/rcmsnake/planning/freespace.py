@@ -44,10 +44,9 @@ its interpolant never lies above the exact distance to the voxelised bone in F. 
 :meth:`FreeSpace.reach_view`), is the distance transform between cell centres less half a
 cell: collision-aware reach, cleared reach and a sweep's family bound search on it, since
 it agrees with a dense sampler of the tube's exact surface (the exact field does not, by 3
-points: the balls over-cover a tube tilted in the channel). Where the
-exact value matters most -- the narrow channel, where the shaft has 1 mm of slack -- the
-channel's analytic clearance
-``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
+points: the balls over-cover a tube tilted in the channel). Where the exact value matters
+most -- the narrow channel, where the shaft has 1 mm of slack -- the channel's analytic
+clearance ``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
 inside the channel and off the wall is in F; the ring term matters where the bore is
 narrower than the channel: the wall then lies under the channel's rim). The
 field's box covers the lesion, the channel and the part of the mask near them, padded;
@@ -345,15 +344,38 @@ class FreeSpace:
                 free |= cut if in_lesion is None else cut & in_lesion
         self.free = free
         # The exact and the certified fields' nodes are the cells' corners (vertex v is the
-        # lower corner of cell v).
+        # lower corner of cell v). The fields are built when first read: reach reads only
+        # its own (reach_view), the controller the certified one.
         self.field_to_index = self._to_index.copy()
         self.field_to_index[:3, 3] += 0.5
         self.certified_to_index = self.field_to_index
-        self.field = vertex_distance(free, self.cell)
-        self.excess = InterpolationExcess.of(self.cell)
-        self.certified = certified_field(self.field, self.cell, self.excess)
-        for arr in (self.free, self.field, self.certified, self.field_to_index):
+        for arr in (self.free, self.field_to_index):
             arr.setflags(write=False)
+
+    @functools.cached_property
+    def exact_field(self) -> np.ndarray:
+        """F's exact field at the cells' corners (:func:`vertex_distance`)."""
+        out = vertex_distance(self.free, self.cell)
+        out.setflags(write=False)
+        return out
+
+    @functools.cached_property
+    def field(self) -> np.ndarray:
+        """The field :meth:`clearance` and :class:`~.collision_search.CollisionSearch` read
+        (nodes by ``field_to_index``): :attr:`exact_field`, or another in a view
+        (:meth:`reach_view`, :meth:`certified_view`)."""
+        return self.exact_field
+
+    @functools.cached_property
+    def excess(self) -> InterpolationExcess:
+        return InterpolationExcess.of(self.cell)
+
+    @functools.cached_property
+    def certified(self) -> np.ndarray:
+        """The certified field at the cells' corners (:func:`certified_field`)."""
+        out = certified_field(self.exact_field, self.cell, self.excess)
+        out.setflags(write=False)
+        return out
 
     @functools.cached_property
     def centre_field(self) -> np.ndarray:
@@ -378,26 +400,32 @@ class FreeSpace:
         """This free space with reach's field in place of the exact one: ``field`` is
         :attr:`centre_field` (nodes at the cells' centres, ``field_to_index`` theirs), so
         :meth:`clearance` and :class:`~.collision_search.CollisionSearch` read it (the
-        certified field stays the certified one). Collision-aware reach, cleared reach and a sweep's family bound search on
-        it; nothing that the controller must hold does. Reach's field lies up to ~0.6 cell
+        certified field stays the certified one). Collision-aware reach, cleared reach and a
+        sweep's family bound search on it; nothing that the controller must hold does. Reach's field lies up to ~0.6 cell
         above the exact distance to the voxelised bone near a wall, which about offsets
         what the body's balls over-cover where the tube is tilted in the drilled channel
         (``r (1 - cos a)`` across it): reach on it agrees with a dense sampler of the tube's
         exact surface within 1 point (benchmarks/bench_collision_reach.py), on the exact
         field it was 3 points short."""
+        return self._view(self.centre_field, self._to_index)
+
+    def certified_view(self) -> FreeSpace:
+        """This free space with the certified field as :attr:`field` (a sweep's certified
+        family bound searches on it)."""
+        return self._view(self.certified, self.certified_to_index)
+
+    def _view(self, field: np.ndarray, to_index: np.ndarray) -> FreeSpace:
         import copy
 
-        view = copy.copy(self)
-        view.field = self.centre_field
-        view.field_to_index = self._to_index
-        view.__dict__["centre_field"] = self.centre_field
+        view = copy.copy(self)  # the fields built so far come along (the instance's dict)
+        view.field, view.field_to_index = field, to_index
         return view
 
     @property
     def allowance(self) -> float:
-        """The most the certified field lies below the field [m]: the interpolation's largest
-        overestimate next to the wall (:class:`InterpolationExcess`, 0.26 cell)."""
-        return float(self.excess(np.zeros(1))[0])
+        """The most the certified field lies below the exact one [m]: the interpolation's
+        largest overestimate next to the wall (:class:`InterpolationExcess`, 0.26 cell)."""
+        return self.excess.at_wall
 
     # -- geometry ------------------------------------------------------------------------
     def _channel_depth(self, pts: np.ndarray, rho: np.ndarray, voxel: float) -> float | None:
@@ -486,8 +514,8 @@ class FreeSpace:
         """Signed distance [m] of hole-frame points (..., 3) to bone: > 0 in F. Beyond the
         field's box only the channel is free. By :attr:`field` (F's exact field: its
         interpolant lies at most :attr:`allowance` above the exact distance to the voxelised
-        bone; reach's field in a :meth:`reach_view`); with ``certified``, by the certified
-        field (the free-space fixture's), which never lies above it."""
+        bone; another in a view); with ``certified``, by the certified field (the free-space
+        fixture's), which never lies above it."""
         field, to_index = ((self.certified, self.certified_to_index) if certified
                            else (self.field, self.field_to_index))
         from . import collision_kernel  # the compiled path (the same formulas, to rounding)
@@ -584,7 +612,7 @@ class InterpolationExcess:
     least ``(reach - 1) h``) the bound of a convex function is used: ``d_b`` is convex with
     every second derivative at most ``1 / d``, so the excess is at most ``sum_a h_a^2 / (8
     (D - |diag|))``. For cubic cells: 0.26 cell at the wall (the cell diagonally off a bone
-    corner, at its centre), 0.08 cell 3 cells off, 0.02 cell 18 cells off.
+    corner, at its centre), 0.12 cell 3 cells off, 0.02 cell 18 cells off.
 
     Attributes:
         reach_d: Per searched cell, the largest distance [m] of its points (sorted descending).
@@ -603,6 +631,11 @@ class InterpolationExcess:
     @classmethod
     def of(cls, cell: np.ndarray) -> InterpolationExcess:
         return _excess(tuple(float(c) for c in cell))
+
+    @property
+    def at_wall(self) -> float:
+        """``E(0)``, the largest excess [m]."""
+        return float(self(np.zeros(1))[0])
 
     def tail(self, d: np.ndarray) -> np.ndarray:
         """The convex bound at distance ``d`` (inf where it does not apply)."""
@@ -693,7 +726,7 @@ def certified_field(field: np.ndarray, cell: np.ndarray, excess: InterpolationEx
     least -= 0.5 * float(np.linalg.norm(cell))
     cells = excess(least)
     del least
-    padded = np.pad(cells, 1, constant_values=float(excess(np.zeros(1))[0]))
+    padded = np.pad(cells, 1, constant_values=excess.at_wall)
     del cells
     take = padded[:n[0] + 1, :n[1] + 1, :n[2] + 1].copy()
     for a, b, c in list(np.ndindex(2, 2, 2))[1:]:

@@ -165,17 +165,14 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
 
     def family_of(b: Any) -> tuple[np.ndarray, np.ndarray]:
         # The cutter centres of the plan's lesion rule (and off bone) at which some
-        # configuration of reach's 2-D family keeps shaft and body in the static F: by F's
-        # field, and by the controller's distance (the certified field).
-        import copy
-
+        # configuration of reach's 2-D family keeps shaft and body in the static F: by
+        # reach's field, and by the controller's distance (the certified field).
         world = b.cutter_centres()
         if not world.shape[0]:
             return within(world), within(world)
         p = b.hole.to_hole(world)
         free = b.family_search().free_tips(p)
-        certified = copy.copy(b.bone_space)
-        certified.field = b.bone_space.certified
+        certified = b.bone_space.certified_view()
         sure = np.zeros_like(free)
         if free.any():
             sure[free] = b.family_search(certified).free_tips(p[free])
