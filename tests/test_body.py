@@ -122,7 +122,7 @@ def _excess(points, samples, clearance):
     return out
 
 
-@pytest.mark.parametrize("target", [0.3e-3, 0.45e-3])
+@pytest.mark.parametrize("target", [0.2e-3, 0.3e-3, 0.45e-3])
 def test_the_samples_cover_the_tube_end_densely(target):
     """The end's cover (module doc), checked on a dense exact surface (0.1 mm) for cables
     over the range and mirrored bending: every point of the last radius of wall and of the

@@ -240,9 +240,10 @@ def test_a_thin_layer_the_channel_runs_into_is_planned_about_the_axis():
     """The thin-layer class (3.0 mL, 0.5 mm voxels): the channel ends in the layer, the body
     must stay nearly straight, and the admissible set is a few islands about the axis,
     inside the links' axis clearance, that the table of the set splits. Links and transits
-    about the axis join them, each waypoint's configuration checked exactly. Measured: 17
-    lanes, the whole collision-free cuttable volume planned (before: 2 ticks executed,
-    achieved / collision-free cuttable 0.500)."""
+    about the axis join them, each waypoint's configuration checked exactly. Measured: 10
+    lanes, 0.999 of the collision-free cuttable volume (829 voxels) planned; with the
+    former 0.3 mm end cover 15 lanes over a smaller set (747 voxels), all of it (before the
+    links: 2 ticks executed, achieved / collision-free cuttable 0.500)."""
     from rcmsnake.planning.lesion_classes import class_lesion
     from rcmsnake.planning.sweep import estimate_sweep
 
@@ -250,8 +251,8 @@ def test_a_thin_layer_the_channel_runs_into_is_planned_about_the_axis():
     lesion = class_lesion("thin-layer", sc.hole(), seed=7, scale=1.67, voxel_mm=0.5)
     plan = estimate_sweep(sc, lesion, hole_index=0).plan()
     bone = bone_of(plan)
-    assert plan.lanes >= 12
-    _assert_planned_and_clear(plan, bone, lesion, min_cuttable=300, min_fraction=0.9)
+    assert plan.lanes >= 8
+    _assert_planned_and_clear(plan, bone, lesion, min_cuttable=600, min_fraction=0.95)
 
 
 def _assert_planned_and_clear(plan, bone, lesion, *, min_cuttable, min_fraction):

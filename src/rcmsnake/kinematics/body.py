@@ -66,13 +66,16 @@ for a solid bone and the controller's steps, which move the tube by far less tha
   point) gives every end sample ``c_k - depth_k <= b``, ``depth_k = min(R - rho_k, d_k)``:
   no end ball reaches more than ``b`` beyond the straight tube, the **cover's
   conservatism** -- near the tip, the checks keep bone up to ``b`` away from the tube, never
-  nearer. ``b`` is ``end_overshoot`` (:data:`END_OVERSHOOT` = 0.3 mm: 56 end samples in 4
+  nearer. ``b`` is ``end_overshoot`` (:data:`END_OVERSHOOT` = 0.2 mm: 125 end samples in 6
   rings for the published 3 mm tube and the shipped calibration, ``kappa`` = 63.3 /m;
-  0.45 mm: 29; 0.25 mm: 80). A ball that covers the sharp rim and reaches ``b`` beyond the
-  tube covers at most ``2 sqrt(2) b`` of it, so the samples grow as ``1/b``. (The former
-  single ring of 12 points left ``b`` = 0.57 mm, which cost collision-aware reach 4 points
-  against the dense sampler.) Checked against a dense exact tube surface in
-  ``tests/test_body.py``.
+  0.45 mm: 29; 0.3 mm: 56; 0.25 mm: 80; below ~0.19 mm the greedy design does not get
+  nearer). A ball that covers the sharp rim and reaches ``b`` beyond the tube covers at
+  most ``2 sqrt(2) b`` of it, so the samples grow as ``1/b``. (The former single ring of
+  12 points left ``b`` = 0.57 mm, which cost collision-aware reach 4 points against the
+  dense sampler; 0.3 mm, the default until 0.2 mm, held a body near the lesion's wall by
+  the tip 0.1 mm farther off: a sweep of the independent checker's tilted ellipsoid
+  removed 29.4 % of it against 30.1 % at 0.2 mm, for 1.6 us more per controller step.)
+  Checked against a dense exact tube surface in ``tests/test_body.py``.
 
 The body Jacobian (:meth:`BodyModel.world_samples`, for the controller's free-space
 fixture): each sample is rigid to the snake base for the six arm joints
@@ -111,7 +114,7 @@ def _sinc(x: np.ndarray) -> np.ndarray:
     return np.sinc(np.asarray(x) / math.pi)
 
 
-END_OVERSHOOT = 0.3e-3
+END_OVERSHOOT = 0.2e-3
 """[m] The end cover's default overshoot ``b`` (module doc): near the tip the checks keep
 bone at most this far from the tube."""
 

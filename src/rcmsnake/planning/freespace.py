@@ -44,7 +44,8 @@ its interpolant never lies above the exact distance to the voxelised bone in F. 
 :meth:`FreeSpace.reach_view`), is the distance transform between cell centres less half a
 cell: collision-aware reach, cleared reach and a sweep's family bound search on it, since
 it agrees with a dense sampler of the tube's exact surface (the exact field does not, by 3
-points: the balls over-cover a tube tilted in the channel). Where the exact value matters
+points: where the channel's wall opens into the lesion, the voxelised channel's bone cells
+reach up to ~0.7 cell into the cylinder, and body balls there are held short). Where the exact value matters
 most -- the narrow channel, where the shaft has 1 mm of slack -- the channel's analytic
 clearance ``min(R_ch - rho, z_ch - z, distance to the cup's wall ring)`` is used when larger (a ball
 inside the channel and off the wall is in F; the ring term matters where the bore is
@@ -403,8 +404,8 @@ class FreeSpace:
         certified field stays the certified one). Collision-aware reach, cleared reach and a
         sweep's family bound search on it; nothing that the controller must hold does. Reach's field lies up to ~0.6 cell
         above the exact distance to the voxelised bone near a wall, which about offsets
-        what the body's balls over-cover where the tube is tilted in the drilled channel
-        (``r (1 - cos a)`` across it): reach on it agrees with a dense sampler of the tube's
+        what the voxelised channel's bone cells take from the cylinder where its wall opens
+        into the lesion (up to ~0.7 cell; README, collision-aware reach): reach on it agrees with a dense sampler of the tube's
         exact surface within 1 point (benchmarks/bench_collision_reach.py), on the exact
         field it was 3 points short."""
         return self._view(self.centre_field, self._to_index)
