@@ -137,7 +137,17 @@ def test_planned_configurations_are_the_collision_free_ones(swept):
     assert bone.model.cone <= bone.cup_limit + 1e-12
 
 
-def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
+@pytest.fixture(scope="module")
+def pancake_bone():
+    """The bone model of the tilted pancake's plan (seed 7, 0.5 mm voxels, hole 0)."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import plan_sweep
+
+    sc = load_scenario().with_overrides(collision={"enabled": True})
+    return bone_of(plan_sweep(sc, class_lesion("tilted-pancake", sc.hole(), seed=7, voxel_mm=0.5), hole_index=0))
+
+
+def test_the_admissible_table_finds_the_best_cable_of_the_whole_table(pancake_bone):
     """The table of the admissible set searches every 16th cable and then refines about each
     point's best (8, 4, 2, 1 rows to either side): its value is one some cable attains (never
     above the search over every cable) and, where the clearance is unimodal between the tried
@@ -148,11 +158,7 @@ def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
     every one, and the set's decision (>= ``bone_margin``) the same at every one; without the
     refinement (every 16th only) the values fall short of it on a good share of them (the
     check is not vacuous)."""
-    from rcmsnake.planning.lesion_classes import class_lesion
-    from rcmsnake.planning.sweep import plan_sweep
-
-    sc = load_scenario().with_overrides(collision={"enabled": True})
-    bone = bone_of(plan_sweep(sc, class_lesion("tilted-pancake", sc.hole(), seed=7, voxel_mm=0.5), hole_index=0))
+    bone = pancake_bone
     f = bone.field
     near = f.sdf >= bone.inner
     pts = bone.hole.to_hole(f.centres(near))[::3]
@@ -170,6 +176,38 @@ def test_the_admissible_table_finds_the_best_cable_of_the_whole_table():
     np.testing.assert_array_equal(refined[live] >= bone.bone_margin, every[live] >= bone.bone_margin)
     coarse_short = np.mean(coarse[live] < every[live] - 1e-5)
     assert coarse_short > 0.2
+
+
+def test_the_admissible_set_has_the_exact_boundary(pancake_bone):
+    """Where the table's interpolant (less ``bone_margin``) lies near 0, the set's clearance
+    term is the best clearance searched at the point over the path builder's cables less
+    ``WAYPOINT_MARGIN`` (``EXACT_BAND_VOXELS``), so the set's boundary is the exact one: at
+    points drawn about the cutter-centre region (between the voxel centres), every point
+    whose searched best clearance lies within 0.05 voxel of ``WAYPOINT_MARGIN`` is on its
+    exact side, in the band the term is the searched one, and beyond it the interpolant's. The interpolant alone puts some of them on the wrong side
+    (the check is not vacuous: measured 24 of 346 admissible points of 20 000 draws kept
+    out)."""
+    from rcmsnake.planning.sweep_collision import _CABLE_STRIDE, _FLOOR, EXACT_BAND_VOXELS
+
+    bone = pancake_bone
+    f = bone.field
+    voxel = float(f.spacing.max())
+    rng = np.random.default_rng(11)
+    centres = bone.hole.to_hole(f.centres(f.sdf >= bone.inner))
+    p = centres[rng.integers(0, len(centres), 20000)] + rng.uniform(-0.5, 0.5, (20000, 3)) * voxel
+    interp = bone.tabulated(p) - bone.bone_margin
+    keep = np.abs(interp) < 0.6 * voxel  # the candidates: the exact search only on these
+    p, interp = p[keep], interp[keep]
+    exact = np.maximum(bone.best_clearance(p, finest=_CABLE_STRIDE), _FLOOR) - WAYPOINT_MARGIN
+    got = bone.clear_term(p)
+    near = np.abs(exact) < 0.05 * voxel
+    assert near.sum() > 30
+    np.testing.assert_array_equal(got[near] >= 0.0, exact[near] >= 0.0)
+    band = np.abs(interp) < EXACT_BAND_VOXELS * voxel
+    np.testing.assert_allclose(got[band], exact[band], rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(got[~band], interp[~band])
+    np.testing.assert_array_equal(bone.free(p), got >= 0.0)
+    assert np.any((interp[near] >= 0.0) != (exact[near] >= 0.0))
 
 
 def test_bad_collision_keys_get_one_line(tmp_path, capsys):

@@ -18,7 +18,10 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
 * **The admissible cutter centres** (:meth:`SweepBone.margin`): the reach margin of the
   plan is cut by ``max over cables min(reach margin of the cable, clearance) - margin``
   (the planner's margin against the interpolation, ``BONE_MARGIN_VOXELS``), tabulated on the
-  lesion's voxel grid near the cutter-centre region and interpolated trilinearly; and,
+  lesion's voxel grid near the cutter-centre region and interpolated trilinearly; where
+  that lies near the margin (``EXACT_BAND_VOXELS``), the best clearance searched at the
+  point over the builder's cables less its ``WAYPOINT_MARGIN`` (:meth:`SweepBone.clear_term`),
+  so the set's boundary is the exact one; and,
   unless ``[collision] allow_bone_cut``, by the cutter sphere's distance to bone: its
   centre keeps ``r + PLAN_MARGIN`` from bone, so the cutter never touches it.
 * **Each waypoint's cable** (:meth:`SweepBone.cable_score`, the hook of
@@ -61,7 +64,7 @@ from .freespace import Cavity, CollisionSettings, FreeSpace, _trilinear
 from .lesion import Lesion
 from .throughhole import ThroughHoleModel
 
-__all__ = ["BONE_MARGIN_VOXELS", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings",
+__all__ = ["BONE_MARGIN_VOXELS", "EXACT_BAND_VOXELS", "FIXTURE_SAFETY", "SweepBone", "bone_of", "check_sweep_settings",
            "sweep_bone"]
 
 BONE_MARGIN_VOXELS = 0.05
@@ -73,7 +76,26 @@ example lesion, 20 000 points): where the path builder's exact check then refuse
 waypoint, its piece is cut there, not dropped (:mod:`.sweep_order`), so the margin trades a
 sliver of refused waypoints against the set's size (benchmarks/bench_collision_branch.py
 measures what each margin costs). At 1 mm voxels a fixed 0.025 mm was too little: a growing
-cavity's waves (benchmarks/bench_cavity.py) removed 49 % of a ball against 73 % at 0.05 mm."""
+cavity's waves (benchmarks/bench_cavity.py) removed 49 % of a ball against 73 % at 0.05 mm.
+Near the set's boundary the exact value now decides (``EXACT_BAND_VOXELS``), so this margin
+only places the band about the interpolant."""
+EXACT_BAND_VOXELS = 0.5
+"""Where the table's interpolant, less ``BONE_MARGIN_VOXELS``, lies within this many lesion
+voxels of 0 (0.25 mm at 0.5 mm voxels), the admissible set's clearance term is the best
+clearance searched at the point over the cables the path builder checks
+(:meth:`SweepBone.best_clearance` refined to every ``_CABLE_STRIDE``-th cable) less
+``WAYPOINT_MARGIN`` (:meth:`SweepBone.clear_term`), so the set's boundary is the exact one
+and not the interpolant's, and it asks there what the path builder's own check asks. (With
+the refinement down to every cable the builder refused 28 waypoints of a pocket open to
+the hole at the set's fringe, where tests/test_collision_sweep.py allows 12.) Measured at 0.5 mm
+voxels, on points within 0.3 mm of the margin (20 000 drawn from the cutter-centre region
+of the cohort's tilted pancake, ellipsoid and pocket): the interpolant lay up to 0.088 mm
+above the exact value and up to 0.131 mm below it (0.197 mm at one point of the test's
+draws, tests/test_collision_sweep.py), so a band of 0.25 mm holds every point whose side of
+the margin the interpolant was seen to get wrong; the interpolated boundary kept 24-29 of
+346-1032 admissible points of those draws out and let 3-11 inadmissible ones in.
+The error scales with the grid, so the band is in voxels like ``BONE_MARGIN_VOXELS``. What
+it moves in the sweeps is in the README (collision-aware sweeps)."""
 WAYPOINT_MARGIN = 1e-5
 """[m] A waypoint's configuration keeps this clearance: 6-25x the sweep's tracking error at
 p95 (0.0004-0.0017 mm on the cohort)."""
@@ -183,6 +205,7 @@ class SweepBone:
         # The table of the admissible margin, on the lesion field's grid.
         self.field = field
         self.bone_margin = BONE_MARGIN_VOXELS * float(np.max(field.spacing))  # [m] the set's clearance
+        self.exact_band = EXACT_BAND_VOXELS * float(np.max(field.spacing))  # [m] clear_term's exact band
         self.reach_without_bone: Any = None  # the plan's reach margin before the bone term (register)
         self._table = self._tabulate()
         model.cable_score = self.cable_score
@@ -298,7 +321,7 @@ class SweepBone:
         return out
 
     def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
-                       chunk: int = 4096, refine: bool = True) -> np.ndarray:
+                       chunk: int = 4096, refine: bool = True, finest: int = 1) -> np.ndarray:
         """A lower bound of max over the model's cables of min(the cable's reach margin, its
         clearance) [m] per point (N,), exact below ``_TABLE_CAP`` (the search stops at a
         cable that reaches it); -inf where no cable reaches.
@@ -311,7 +334,9 @@ class SweepBone:
         tips of the example lesion the refined search gives the full table's maximum at
         every one), this is the maximum over every cable; elsewhere a lower bound (a value
         any tried cable attains), so the admissible set it gives is never too large.
-        ``refine=False``: the tried cables only."""
+        ``refine=False``: the tried cables only; ``finest``: the refinement's last step (with
+        ``_CABLE_STRIDE`` and a multiple of it as ``stride``, only the cables the path
+        builder checks are tried)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         n_cab = len(self.model.cables)
         rows = np.arange(n_cab)[::stride]
@@ -320,7 +345,7 @@ class SweepBone:
         theta = np.arccos(np.clip(p[:, 2] / np.maximum(rho, 1e-12), -1.0, 1.0))
         steps = []
         st = stride // 2 if refine else 0
-        while st >= 1:
+        while st >= max(1, finest):
             steps.append(st)
             st //= 2
         for a in range(0, p.shape[0], chunk):
@@ -383,10 +408,25 @@ class SweepBone:
         idx = self.field.index(self.hole.to_world(p))
         return _trilinear(self._table, idx, outside=_FLOOR)
 
+    def clear_term(self, points_hole: np.ndarray) -> np.ndarray:
+        """Whether some configuration keeps shaft and body clear [m] (>= 0: yes): the table's
+        interpolant less ``bone_margin`` (the margin against its error); where that lies
+        within ``EXACT_BAND_VOXELS`` of 0, the best clearance searched at the point over the
+        cables the path builder checks (:meth:`best_clearance`, refined to every
+        ``_CABLE_STRIDE``-th cable) less ``WAYPOINT_MARGIN``, what the builder's own check of
+        a waypoint asks. So the admissible set's boundary is the exact one (module doc), and
+        a centre it admits is one the builder's check accepts."""
+        p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
+        out = self.tabulated(p) - self.bone_margin
+        band = np.flatnonzero(np.abs(out) < self.exact_band)
+        if band.size:
+            out[band] = np.maximum(self.best_clearance(p[band], finest=_CABLE_STRIDE), _FLOOR) - WAYPOINT_MARGIN
+        return out
+
     def margin(self, points_hole: np.ndarray) -> np.ndarray:
         """The admissible set's bone term [m] (>= 0: a cutter centre the plan may use)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
-        out = self.tabulated(p) - self.bone_margin
+        out = self.clear_term(p)
         if not self.allow_bone_cut:
             from .sweep import PLAN_MARGIN
 
@@ -470,8 +510,8 @@ class SweepBone:
 
     def free(self, points_hole: np.ndarray) -> np.ndarray:
         """Where a transit's tip may go (hole frame (N, 3) -> bool): a collision-free
-        configuration exists there (the table, with its margin)."""
-        return self.tabulated(points_hole) >= self.bone_margin
+        configuration exists there (:meth:`clear_term`)."""
+        return self.clear_term(points_hole) >= 0.0
 
     @staticmethod
     def far(voxel: float) -> float:
