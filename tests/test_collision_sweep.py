@@ -180,14 +180,14 @@ def test_the_admissible_table_finds_the_best_cable_of_the_whole_table(pancake_bo
 
 def test_the_admissible_set_has_the_exact_boundary(pancake_bone):
     """Where the table's interpolant (less ``bone_margin``) lies near 0, the set's clearance
-    term is the best clearance searched at the point over the path builder's cables less
-    ``WAYPOINT_MARGIN`` (``EXACT_BAND_VOXELS``), so the set's boundary is the exact one: at
-    points drawn about the cutter-centre region (between the voxel centres), every point
-    whose searched best clearance lies within 0.05 voxel of ``WAYPOINT_MARGIN`` is on its
-    exact side, in the band the term is the searched one, and beyond it the interpolant's. The interpolant alone puts some of them on the wrong side
+    term is the best clearance searched at the point less ``WAYPOINT_MARGIN``
+    (``EXACT_BAND_VOXELS``), so the set's boundary is the exact one: at points drawn about
+    the cutter-centre region (between the voxel centres), every point whose searched best
+    clearance lies within 0.05 voxel of ``WAYPOINT_MARGIN`` is on its exact side, in the
+    band the term is the searched one, and beyond it the interpolant's. The interpolant alone puts some of them on the wrong side
     (the check is not vacuous: measured 24 of 346 admissible points of 20 000 draws kept
     out)."""
-    from rcmsnake.planning.sweep_collision import _CABLE_STRIDE, _FLOOR, EXACT_BAND_VOXELS
+    from rcmsnake.planning.sweep_collision import _FLOOR, EXACT_BAND_VOXELS
 
     bone = pancake_bone
     f = bone.field
@@ -198,7 +198,7 @@ def test_the_admissible_set_has_the_exact_boundary(pancake_bone):
     interp = bone.tabulated(p) - bone.bone_margin
     keep = np.abs(interp) < 0.6 * voxel  # the candidates: the exact search only on these
     p, interp = p[keep], interp[keep]
-    exact = np.maximum(bone.best_clearance(p, finest=_CABLE_STRIDE), _FLOOR) - WAYPOINT_MARGIN
+    exact = np.maximum(bone.best_clearance(p), _FLOOR) - WAYPOINT_MARGIN
     got = bone.clear_term(p)
     near = np.abs(exact) < 0.05 * voxel
     assert near.sum() > 30
@@ -325,11 +325,12 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     cable ...'; an independent cohort's lesion of this kind, not rerun, lost 19 lanes so,
     0.236 of its collision-free cuttable volume achieved). Now they are planned with the builder's own
     check, and where the clearest checked cable (every 4th) misses its margin by a little the
-    cables beside it are tried. The admissible set's margin (0.025 mm) lies within the table's
-    error, so the builder may refuse a few waypoints at the set's fringe: their pieces are cut
-    there, and only those waypoints are left out (listed). Measured: 34 lanes, no waypoint
-    refused, 3 pieces at the fringe (2.5 mm^3) left out that no transit reaches (listed),
-    achieved / collision-free cuttable 0.997, achieved / family cuttable 0.948 (0.83 with the
+    cables beside it are tried. At the set's fringe the bone term is the best clearance
+    searched over every cable (EXACT_BAND_VOXELS), the builder checks every 4th, so it may
+    refuse a few waypoints there: their pieces are cut there, and only those waypoints are
+    left out (listed). Measured: 47 lanes, 28 waypoints refused, 13 pieces (1.1 mm^3) left
+    out, achieved / collision-free cuttable 0.999, achieved / family cuttable 0.994 (with
+    the interpolated fringe: 34 lanes, none refused, 2.5 mm^3 left, 0.948; 0.83 with the
     0.1 mm margin and whole pieces refused), the body 0.000 mm in bone."""
     from rcmsnake.planning.lesion_classes import class_lesion
 
@@ -338,7 +339,9 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     res = run_sweep(sc, lesion, hole=0)
     plan = res.plans[0]
     refused = [s for s in plan.skipped if "a waypoint has no cable" in s["reason"]]
-    assert sum(len(s["points"]) for s in refused) <= 12  # waypoints, not lanes
+    # waypoints, not lanes: the set's fringe is searched over every cable, the builder checks
+    # every 4th (sweep_collision.EXACT_BAND_VOXELS), so it refuses a few there
+    assert sum(len(s["points"]) for s in refused) <= 40
     assert plan.lanes >= 30  # the cables beside the checked ones
     left = res.coverage["skipped_lanes"]
     assert all(s["reason"].startswith("blocked by bone: ") for s in left)
@@ -346,7 +349,7 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     c = res.coverage["collision"]
     assert c["collision_free_cuttable_fraction"] > 0.03
     assert c["achieved_over_collision_free_cuttable"] >= 0.95
-    assert c["achieved_over_family_cuttable"] >= 0.85
+    assert c["achieved_over_family_cuttable"] >= 0.95
     assert c["ticks_checked"] == res.coverage["ticks"] and c["ticks_beyond_0.05mm"] == 0
     assert c["body_penetration_max_mm"] <= TOL * 1e3
     assert c["bone_cut_mm3"] == 0.0

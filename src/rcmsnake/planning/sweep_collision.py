@@ -20,8 +20,8 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   (the planner's margin against the interpolation, ``BONE_MARGIN_VOXELS``), tabulated on the
   lesion's voxel grid near the cutter-centre region and interpolated trilinearly; where
   that lies near the margin (``EXACT_BAND_VOXELS``), the best clearance searched at the
-  point over the builder's cables less its ``WAYPOINT_MARGIN`` (:meth:`SweepBone.clear_term`),
-  so the set's boundary is the exact one; and,
+  point less the path builder's ``WAYPOINT_MARGIN`` (:meth:`SweepBone.clear_term`), so the
+  set's boundary is the exact one; and,
   unless ``[collision] allow_bone_cut``, by the cutter sphere's distance to bone: its
   centre keeps ``r + PLAN_MARGIN`` from bone, so the cutter never touches it.
 * **Each waypoint's cable** (:meth:`SweepBone.cable_score`, the hook of
@@ -82,12 +82,14 @@ only places the band about the interpolant."""
 EXACT_BAND_VOXELS = 0.5
 """Where the table's interpolant, less ``BONE_MARGIN_VOXELS``, lies within this many lesion
 voxels of 0 (0.25 mm at 0.5 mm voxels), the admissible set's clearance term is the best
-clearance searched at the point over the cables the path builder checks
-(:meth:`SweepBone.best_clearance` refined to every ``_CABLE_STRIDE``-th cable) less
-``WAYPOINT_MARGIN`` (:meth:`SweepBone.clear_term`), so the set's boundary is the exact one
-and not the interpolant's, and it asks there what the path builder's own check asks. (With
-the refinement down to every cable the builder refused 28 waypoints of a pocket open to
-the hole at the set's fringe, where tests/test_collision_sweep.py allows 12.) Measured at 0.5 mm
+clearance searched at the point (:meth:`SweepBone.best_clearance`) less ``WAYPOINT_MARGIN``
+(:meth:`SweepBone.clear_term`), so the set's boundary is the exact one and not the
+interpolant's, and it asks there what the path builder's own check asks. The builder checks
+every ``_CABLE_STRIDE``-th cable, the search every one about its best, so at the set's
+fringe the builder refuses a few more waypoints (their pieces are cut there): 28 of a pocket
+open to the hole (tests/test_collision_sweep.py). A search over the builder's cables only
+kept its transits from necks of the set: the example lesion's sweep then left 42 pieces
+that no transit reached and removed 0.794 of the family cuttable volume. Measured at 0.5 mm
 voxels, on points within 0.3 mm of the margin (20 000 drawn from the cutter-centre region
 of the cohort's tilted pancake, ellipsoid and pocket): the interpolant lay up to 0.088 mm
 above the exact value and up to 0.131 mm below it (0.197 mm at one point of the test's
@@ -321,7 +323,7 @@ class SweepBone:
         return out
 
     def best_clearance(self, points_hole: np.ndarray, stride: int = _TABLE_STRIDE,
-                       chunk: int = 4096, refine: bool = True, finest: int = 1) -> np.ndarray:
+                       chunk: int = 4096, refine: bool = True) -> np.ndarray:
         """A lower bound of max over the model's cables of min(the cable's reach margin, its
         clearance) [m] per point (N,), exact below ``_TABLE_CAP`` (the search stops at a
         cable that reaches it); -inf where no cable reaches.
@@ -334,9 +336,7 @@ class SweepBone:
         tips of the example lesion the refined search gives the full table's maximum at
         every one), this is the maximum over every cable; elsewhere a lower bound (a value
         any tried cable attains), so the admissible set it gives is never too large.
-        ``refine=False``: the tried cables only; ``finest``: the refinement's last step (with
-        ``_CABLE_STRIDE`` and a multiple of it as ``stride``, only the cables the path
-        builder checks are tried)."""
+        ``refine=False``: the tried cables only."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         n_cab = len(self.model.cables)
         rows = np.arange(n_cab)[::stride]
@@ -345,7 +345,7 @@ class SweepBone:
         theta = np.arccos(np.clip(p[:, 2] / np.maximum(rho, 1e-12), -1.0, 1.0))
         steps = []
         st = stride // 2 if refine else 0
-        while st >= max(1, finest):
+        while st >= 1:
             steps.append(st)
             st //= 2
         for a in range(0, p.shape[0], chunk):
@@ -411,16 +411,14 @@ class SweepBone:
     def clear_term(self, points_hole: np.ndarray) -> np.ndarray:
         """Whether some configuration keeps shaft and body clear [m] (>= 0: yes): the table's
         interpolant less ``bone_margin`` (the margin against its error); where that lies
-        within ``EXACT_BAND_VOXELS`` of 0, the best clearance searched at the point over the
-        cables the path builder checks (:meth:`best_clearance`, refined to every
-        ``_CABLE_STRIDE``-th cable) less ``WAYPOINT_MARGIN``, what the builder's own check of
-        a waypoint asks. So the admissible set's boundary is the exact one (module doc), and
-        a centre it admits is one the builder's check accepts."""
+        within ``EXACT_BAND_VOXELS`` of 0, the best clearance searched at the point
+        (:meth:`best_clearance`) less ``WAYPOINT_MARGIN``, what the path builder's own check
+        of a waypoint asks. So the admissible set's boundary is the exact one (module doc)."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         out = self.tabulated(p) - self.bone_margin
         band = np.flatnonzero(np.abs(out) < self.exact_band)
         if band.size:
-            out[band] = np.maximum(self.best_clearance(p[band], finest=_CABLE_STRIDE), _FLOOR) - WAYPOINT_MARGIN
+            out[band] = np.maximum(self.best_clearance(p[band]), _FLOOR) - WAYPOINT_MARGIN
         return out
 
     def margin(self, points_hole: np.ndarray) -> np.ndarray:
