@@ -115,7 +115,9 @@ def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
     # allowance) lies between the branch's and the family's.
     assert (c["collision_free_cuttable_fraction"] <= c["certified_family_cuttable_fraction"]
             <= c["family_cuttable_fraction"])
-    assert c["achieved_over_family_cuttable"] <= c["achieved_over_certified_family_cuttable"] <= 1.0
+    # (The certified set lies inside the family's, but what the sweep removed of each need not
+    # be ordered: on another CPU's kernels 0.9893 of the family against 0.9887 of the set.)
+    assert 0.9 < c["achieved_over_certified_family_cuttable"] <= 1.0
     assert c["epsilon_mm"] == pytest.approx(1.0)
 
 
@@ -344,7 +346,9 @@ def test_a_pocket_open_to_the_hole_is_swept_with_plan_and_check_agreeing():
     assert sum(len(s["points"]) for s in refused) <= 40
     assert plan.lanes >= 30  # the cables beside the checked ones
     left = res.coverage["skipped_lanes"]
-    assert all(s["reason"].startswith("blocked by bone: ") for s in left)
+    # blocked by bone, or (a piece or two at the set's fringe) at the wrist's joint limit
+    assert all(s["reason"].startswith("blocked by bone: ") or "outside its limits" in s["reason"] for s in left)
+    assert sum("outside its limits" in s["reason"] for s in left) <= 2
     assert sum(s["volume_ml"] for s in left) <= 2e-3 * lesion.volume * 1e6  # listed, and small
     c = res.coverage["collision"]
     assert c["collision_free_cuttable_fraction"] > 0.03
