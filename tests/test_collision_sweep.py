@@ -186,9 +186,9 @@ def test_the_admissible_set_has_the_exact_boundary(pancake_bone):
     (``EXACT_BAND_VOXELS``), so the set's boundary is the exact one: at points drawn about
     the cutter-centre region (between the voxel centres), every point whose searched best
     clearance lies within 0.05 voxel of ``WAYPOINT_MARGIN`` is on its exact side, in the
-    band the term is the searched one, and beyond it the interpolant's. The interpolant alone puts some of them on the wrong side
-    (the check is not vacuous: measured 24 of 346 admissible points of 20 000 draws kept
-    out)."""
+    band the term is the searched one, and beyond it the interpolant's. The interpolant
+    alone puts some of them on the wrong side (the check is not vacuous: measured 24 of 346
+    admissible points of 20 000 draws kept out)."""
     from rcmsnake.planning.sweep_collision import _FLOOR, EXACT_BAND_VOXELS
 
     bone = pancake_bone
