@@ -212,6 +212,51 @@ def test_the_admissible_set_has_the_exact_boundary(pancake_bone):
     assert np.any((interp[near] >= 0.0) != (exact[near] >= 0.0))
 
 
+def test_the_configuration_loop_is_the_numpy_path(pancake_bone, monkeypatch):
+    """``SweepBone.clearance`` runs its configurations through the free-space distance's loop
+    (``FreeSpaceDistance.configurations``, compiled with the fixture) where that is built;
+    its numpy path is the reference. On configurations about the cutter-centre region at
+    random cables and floors (some beyond the cable's reach: NaN), both give the exact least
+    clearance wherever it reaches the floor, and below it a value between the exact one and
+    the floor (the loop stops at the first sample below it, numpy after its first stage):
+    the contract the search relies on. The search's result (``best_clearance``, which clamps
+    what lies 2 mm deep in bone) is the same on both paths. The loop is called as it is
+    (compiled or, without a C compiler, as Python)."""
+    bone = pancake_bone
+    assert bone._fast == bone.distance.compiled
+    f = bone.field
+    rng = np.random.default_rng(5)
+    centres = bone.hole.to_hole(f.centres(f.sdf >= bone.inner - 1e-3))
+    n = 3000
+    p = centres[rng.integers(0, len(centres), n)] + rng.normal(0.0, 1e-3, (n, 3))
+    p[:50] *= 0.2  # closer to the hole than some cables reach
+    k = rng.integers(0, len(bone.model.cables), n)
+    floor = np.where(rng.random(n) < 0.3, -np.inf, rng.uniform(-2e-3, 2e-3, n))
+    monkeypatch.setattr(bone, "_fast", True)
+    loop = bone.clearance(p, k, floor)
+    exact = bone.clearance(p, k)
+    monkeypatch.setattr(bone, "_fast", False)
+    ref = bone.clearance(p, k, floor)
+    np.testing.assert_allclose(bone.clearance(p, k), exact, rtol=0.0, atol=1e-12)  # NaN alike
+    live = ~np.isnan(exact)
+    assert (~live).sum() > 0
+    np.testing.assert_array_equal(np.isnan(loop), ~live)
+    np.testing.assert_array_equal(np.isnan(ref), ~live)
+    above = live & (exact >= floor)
+    below = live & ~above
+    assert above.sum() > 300 and below.sum() > 300  # both sides exercised
+    np.testing.assert_allclose(loop[above], exact[above], rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(ref[above], exact[above], rtol=0.0, atol=1e-12)
+    for got in (loop, ref):
+        assert np.all(got[below] < floor[below])
+        assert np.all(got[below] >= exact[below] - 1e-12)
+    q = p[live][:200]
+    monkeypatch.setattr(bone, "_fast", True)
+    a = bone.best_clearance(q)
+    monkeypatch.setattr(bone, "_fast", False)
+    np.testing.assert_allclose(a, bone.best_clearance(q), rtol=0.0, atol=1e-12)
+
+
 def test_bad_collision_keys_get_one_line(tmp_path, capsys):
     mesh = Path(__file__).resolve().parents[1] / "examples" / "lesion_lobed.stl"
     bad = tmp_path / "bad.toml"

@@ -200,7 +200,17 @@ class SweepBone:
         self.shaft_radius = settings.shaft_radius
         self.n_shaft = int(math.ceil((model.max_depth - self.face) / _SHAFT_SPACING)) + 1
         pts, clear = self.body.samples_from_tips(model.xb, model.zb)
-        self._body_pts, self._body_clear = pts, clear  # (K, S, 3) snake-base frame, (S,)
+        self._body_pts = np.ascontiguousarray(pts, dtype=float)  # (K, S, 3) snake-base frame
+        self._body_clear = np.ascontiguousarray(clear, dtype=float)  # (S,)
+        # clearance()'s two stages: first the samples that fail most often (the snake base,
+        # the middle and last ball, every other end sample; three shaft balls), then the rest.
+        balls, n_body = self.body.balls, pts.shape[1]
+        first = np.array(sorted({0, balls // 2, balls - 1, *range(balls, n_body, 2)}), dtype=np.int64)
+        self._body_order = np.concatenate((first, np.setdiff1d(np.arange(n_body), first))).astype(np.int64)
+        self._n_first_body = int(first.size)
+        self._shaft_frac = np.concatenate(([0.3, 0.6, 0.9], np.linspace(0.0, 1.0, self.n_shaft)))
+        self._n_first_shaft = 3
+        self._fast = self.distance.compiled  # the compiled loop, else the numpy path (the reference)
         self._sub = np.zeros(len(model.cables), dtype=bool)
         self._sub[::_CABLE_STRIDE] = True
         self._sub[-1] = True
@@ -217,9 +227,12 @@ class SweepBone:
                   floor: object = -np.inf) -> np.ndarray:
         """Clearance [m] (>= 0: in F) of the outward-branch configurations putting the tip
         at ``points_hole`` (N, 3) with the model's cables ``cable_rows`` (N,) (indices into
-        ``model.cables``); NaN where the cable cannot reach the point. A configuration
-        whose first samples (snake base, last ball, rim, three shaft balls) already fall
-        below ``floor`` (scalar or (N,)) gets their value, an upper bound below ``floor``."""
+        ``model.cables``); NaN where the cable cannot reach the point. The value is exact
+        where it is at least ``floor`` (scalar or (N,)); below, it is some value between
+        the exact one and ``floor`` (the search stops early: the snake base, the middle and
+        last ball, every other end sample and three shaft balls are tried first). Where
+        it is built, the loop of ``FreeSpaceDistance.configurations`` runs (it stops at the
+        first sample below the floor); else numpy, in those two stages."""
         p = np.asarray(points_hole, dtype=float).reshape(-1, 3)
         j = np.asarray(cable_rows, dtype=np.intp).reshape(-1)
         floor = np.broadcast_to(np.asarray(floor, dtype=float), (p.shape[0],))
@@ -240,16 +253,20 @@ class SweepBone:
         d = np.sin(psi)[:, None] * az + np.cos(psi)[:, None] * zhat
         e = np.cos(psi)[:, None] * az - np.sin(psi)[:, None] * zhat
         y = np.cross(d, e)
+        live = np.flatnonzero(ok)
+        if live.size and self._fast:  # the compiled loop (FreeSpaceDistance.configurations)
+            frame = np.column_stack((s[live], d[live], e[live], y[live]))
+            out[live] = self.distance.configurations(
+                self._body_pts, self._body_clear, j[live], frame, self._body_order, self._n_first_body,
+                self._shaft_frac, self._n_first_shaft, self.face, self.shaft_radius, floor[live])
+            return out
         worst = np.full(p.shape[0], np.inf)
         bp = self._body_pts
-        balls, n_body = self.body.balls, bp.shape[1]
+        n_first, n_first_shaft = self._n_first_body, self._n_first_shaft
         # Stage 1: the samples that fail most often; stage 2: the rest, for the survivors.
-        first_body = np.array(sorted({0, balls // 2, balls - 1, *range(balls, n_body, 2)}))
-        rest_body = np.setdiff1d(np.arange(n_body), first_body)
-        first_shaft = np.array([0.3, 0.6, 0.9])
-        rest_shaft = np.linspace(0.0, 1.0, self.n_shaft)
-        live = np.flatnonzero(ok)
-        for gb, gs in ((first_body, first_shaft), (rest_body, rest_shaft)):
+        stages = ((self._body_order[:n_first], self._shaft_frac[:n_first_shaft]),
+                  (self._body_order[n_first:], self._shaft_frac[n_first_shaft:]))
+        for gb, gs in stages:
             if live.size == 0:
                 break
             b = bp[j[live]][:, gb]  # (n, G, 3)
@@ -290,7 +307,7 @@ class SweepBone:
         scale = self.settings.channel_clearance or 1e-3
 
         def accept(i: np.ndarray, k: np.ndarray) -> None:
-            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN)
+            c = self.clearance(p[i], k, floor=WAYPOINT_MARGIN - _REFINE_BELOW)  # exact where it decides
             good = np.isfinite(c) & (c >= WAYPOINT_MARGIN)
             out[i[good], k[good]] = score[i[good], k[good]] + 0.5 * np.log(
                 np.minimum(c[good] - WAYPOINT_MARGIN + 1e-6, scale) / scale)
@@ -326,7 +343,8 @@ class SweepBone:
                        chunk: int = 4096, refine: bool = True) -> np.ndarray:
         """A lower bound of max over the model's cables of min(the cable's reach margin, its
         clearance) [m] per point (N,), exact below ``_TABLE_CAP`` (the search stops at a
-        cable that reaches it); -inf where no cable reaches.
+        cable that reaches it) and above ``_FLOOR`` (-2 mm: deeper in bone, ``_FLOOR``);
+        -inf where no cable reaches.
 
         Every ``stride``-th cable is tried, in the order of the reach margin (one whose
         margin cannot beat the best so far is skipped); then the search **refines** about
@@ -375,7 +393,7 @@ class SweepBone:
                     if act.size == 0:
                         continue
                     self._raise_best(pts, best, best_k, act, k[act], rv)
-            out[sl] = best
+            out[sl] = np.where(np.isfinite(best), np.maximum(best, _FLOOR), best)
         return out
 
     def _raise_best(self, pts: np.ndarray, best: np.ndarray, best_k: np.ndarray, act: np.ndarray,
@@ -398,7 +416,7 @@ class SweepBone:
         if near.any():
             centres = self.hole.to_hole(f.centres(near))
             v = self.best_clearance(centres)
-            table[near] = np.maximum(v, _FLOOR)
+            table[near] = np.maximum(v, _FLOOR)  # -inf (no cable) too
         return table
 
     # -- the planner's sets ----------------------------------------------------------------
