@@ -14,7 +14,10 @@ used by :func:`rcmsnake.planning.sweep.plan_sweep` when ``[collision] enabled``:
   body's samples (kinematics/body.py: balls of the tube's radius on the constant-curvature
   backbone, the rim of its end) and the shaft's balls (every 1 mm from the cup's outer
   face to the snake base), of the distance to bone (the controller's, below) less the
-  sample's required clearance. ``>= 0``: shaft and body in F.
+  sample's required clearance. ``>= 0``: shaft and body in F. Its loop over the samples
+  is the free-space distance's (``FreeSpaceDistance.configurations``, compiled with the
+  fixture), which stops at the first sample below the caller's floor; numpy where that
+  is not built (the reference, tested to agree).
 * **The admissible cutter centres** (:meth:`SweepBone.margin`): the reach margin of the
   plan is cut by ``max over cables min(reach margin of the cable, clearance) - margin``
   (the planner's margin against the interpolation, ``BONE_MARGIN_VOXELS``), tabulated on the
