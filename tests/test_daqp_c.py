@@ -143,3 +143,90 @@ def test_malformed_problems_raise():
             kernel.daqp_solve(*bad, 1e-10)
     with pytest.raises(SolverError, match="daqp failed"):
         get_solver("daqp")(P, c, np.ones((2, 6)), np.ones(2), -np.ones(7), np.ones(7))
+
+
+# ------------------------------------------------------------------ the screened solve
+def _bounds(P, G, h, lb, ub):
+    n = P.shape[0]
+    bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
+    bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
+    return n, bu, bl
+
+
+def _screened_binding():
+    """The bindings the screened solve can call here: DAQP's C API (None), where compiled
+    in, and daqp's Python binding everywhere."""
+    import daqp
+
+    return ([None] if WITH_C else []) + [daqp.solve]
+
+
+def _far_problems(n=200, seed=11):
+    """Step-shaped QPs whose rows' slacks span 0 to 50 mm, so that the screen leaves many
+    out, and whose tip task pulls dq far enough that some rows left out are violated by the
+    first solve (its optimum): the re-solves run."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        J = rng.normal(size=(3, 7)) * 0.3
+        P = J.T @ J + np.diag(rng.uniform(1e-4, 1e-2, size=7) ** 2)
+        c = -J.T @ rng.normal(size=3) * 2e-2
+        m = int(rng.integers(8, 60))
+        G = rng.normal(size=(m, 7))
+        h = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1e-4, 1e-3, 1e-2, 5e-2], size=m)
+        box = np.full(7, 0.02)
+        out.append((P, c, G, h, -box, box))
+    return out
+
+
+@pytest.mark.parametrize("binding", _screened_binding(), ids=lambda b: "C" if b is None else "binding")
+def test_the_screened_solve_solves_the_whole_problem(setup, make_controller, binding):
+    """The rows left out of the first solve change nothing: the screened solve's solution
+    is the whole problem's (the same exit flag; x to 1e-9, below any change of the active
+    set), on the step's QPs, step-shaped random ones, and ones whose first solve violates
+    rows it left out (counted: the re-solve runs)."""
+    import daqp
+
+    problems = (_step_problems(setup, make_controller, n=150) + _random_problems(n=150)
+                + _far_problems())
+    resolved = screened_out = 0
+    for P, c, G, h, lb, ub in problems:
+        n, bu, bl = _bounds(P, G, h, lb, ub)
+        x_s, flag_s = kernel.daqp_solve_rows(P, c, G, bu.copy(), bl.copy(), 1e-10, binding)
+        x_w, _, flag_w, _ = daqp.solve(P, c, G, bu.copy(), bl.copy(),
+                                       np.zeros(n + h.shape[0], np.intc), primal_tol=1e-10)
+        assert flag_s == flag_w
+        if flag_s in (1, 2):
+            np.testing.assert_allclose(x_s, x_w, rtol=0, atol=1e-9)
+            assert np.all(G @ x_s <= h + 1e-9)
+        box = np.maximum(np.abs(bu[:n]), np.abs(bl[:n]))
+        left = h > kernel.SCREEN * (np.abs(G) @ box)
+        screened_out += int(left.sum())
+        if left.any() and flag_w in (1, 2):
+            x_r = daqp.solve(P, c, G[~left], np.concatenate([bu[:n], h[~left]]),
+                             np.concatenate([bl[:n], np.full(int((~left).sum()), -1e30)]),
+                             np.zeros(n + int((~left).sum()), np.intc), primal_tol=1e-10)[0]
+            resolved += bool(np.any(G[left] @ x_r > h[left]))
+    assert screened_out > 1000 and resolved >= 10, (screened_out, resolved)
+
+
+@pytest.mark.parametrize("binding", _screened_binding(), ids=lambda b: "C" if b is None else "binding")
+def test_the_screened_solve_finds_what_the_rows_left_out_forbid(binding):
+    """A row left out of the first solve that its optimum violates is added and holds; an
+    infeasible problem whose conflict needs a row left out is reported infeasible, as the
+    whole problem is."""
+    P, c = np.eye(2), np.array([-10.0, 0.0])  # the unconstrained optimum x = (10, 0)
+    lb, ub = np.full(2, -20.0), np.full(2, 20.0)
+    G, h = np.array([[1.0, 0.0]]), np.array([1.0])  # x0 <= 1: slack 1 > 0.005 * 20, left out
+    n, bu, bl = _bounds(P, G, h, lb, ub)
+    assert h[0] > kernel.SCREEN * 20.0
+    x, flag = kernel.daqp_solve_rows(P, c, G, bu, bl, 1e-10, binding)
+    assert flag == 1 and x[0] == pytest.approx(1.0, abs=1e-12) and x[1] == pytest.approx(0.0, abs=1e-12)
+    # x0 <= -0.9 (kept: a negative slack) and x0 >= -0.85 (slack 0.85 > 0.005: left out)
+    G = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    h = np.array([-0.9, 0.85])
+    n, bu, bl = _bounds(P, G, h, np.full(2, -1.0), np.full(2, 1.0))
+    x, flag = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
+    assert flag == -1  # DAQP's "infeasible"
+    with pytest.raises(ValueError, match="do not fit"):
+        kernel.daqp_solve_rows(P, c, np.ones((2, 3)), bu, bl, 1e-10, binding)

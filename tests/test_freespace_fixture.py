@@ -260,19 +260,26 @@ def test_a_path_into_the_bone_wall_holds_or_slides_and_never_enters(ball, tmp_pa
     assert tip[-1, 0] - tip[last, 0] > 1e-3  # along it in x
 
 
-def test_the_fixture_runs_in_the_compiled_step_through_python(run):
-    """A fixture written in Python: the compiled step calls its methods (where the kernel is
-    compiled and switched on); elsewhere every step runs on the Python path."""
+def test_the_fixture_runs_in_the_compiled_step_natively(run):
+    """The compiled step calls the fixture's kernel (a BufferFixture on its arithmetic), not
+    its Python methods (where the kernel is compiled and switched on); elsewhere every step
+    runs on the Python path. Both paths run that one kernel: the fixture's constraint() and
+    margin() are the base Fixture's."""
     from rcmsnake.control import compiled, kernel
+    from rcmsnake.control.fixtures.base import Fixture
+    from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
 
     ctl = run.controller
+    fx = next(f for f in ctl.fixtures if isinstance(f, FreeSpaceFixture))
+    assert type(fx).constraint is Fixture.constraint and type(fx).margin is Fixture.margin
+    assert isinstance(fx._kernel, kernel.BufferFixture) and fx._kernel.arith is fx._tool
     if not (compiled.available() and compiled.enabled()):
         assert ctl.fast_path.startswith("python:")
         return
     assert ctl.fast_path == "compiled"
     names = [f.name for f in ctl.fixtures]
     kinds = ctl._kernel.fixture_kernels
-    assert isinstance(kinds[names.index("free_space")], kernel.PythonFixture)
+    assert kinds[names.index("free_space")] is fx._kernel
 
 
 def test_bad_free_space_inputs_get_one_line_and_write_nothing(ball, tmp_path, capsys):

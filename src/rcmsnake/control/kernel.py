@@ -33,7 +33,7 @@ import numpy as np
 
 if cython.compiled:  # libm's functions, called from C (Python's math module calls the same)
     from cython.cimports import numpy as cnp
-    from cython.cimports.libc.math import acos, cos, isfinite, sin, sqrt
+    from cython.cimports.libc.math import acos, cos, fabs, isfinite, sin, sqrt
     from cython.cimports.libc.string import memcpy
     from cython.cimports.cpython.conversion import PyOS_double_to_string
     from cython.cimports.cpython.mem import PyMem_Free, PyMem_Malloc, PyMem_Realloc
@@ -44,7 +44,7 @@ if cython.compiled:  # libm's functions, called from C (Python's math module cal
 
     cnp.import_array()
 else:
-    from math import acos, cos, sin, sqrt
+    from math import acos, cos, fabs, sin, sqrt
     from math import isfinite as isfinite
     from time import perf_counter as _perf_counter
 
@@ -628,16 +628,7 @@ class RobotState:
         """q (7), the flange rotation (9, row-major), the flange position (3), the snake base
         (3) and the arm Jacobian's columns (36) into ``out`` (58 doubles, bit for bit): the
         state in one call for a fixture's own compiled arithmetic (fixtures/freespace.py)."""
-        i: cython.int
-        for i in range(7):
-            out[i] = self.qv[i]
-        for i in range(9):
-            out[7 + i] = self.rot[i]
-        for i in range(3):
-            out[16 + i] = self.fp[i]
-            out[19 + i] = self.sb[i]
-        for i in range(36):
-            out[22 + i] = self.cols[i]
+        _export(self, out)
 
     # -- margins of a step, kept for the next step's build --------------------------------
     def cache_margins(self, fixtures: tuple, margins: tuple) -> None:
@@ -884,6 +875,25 @@ def tip_motion(tip, target, max_step) -> np.ndarray:
     return np.array([out[0], out[1], out[2]])
 
 
+@cython.cfunc
+@cython.boundscheck(False)
+def _export(st: RobotState, out: cython.double[::1]) -> cython.int:
+    """RobotState.export: the state's 58 doubles into ``out`` (its doc)."""
+    i: cython.int
+    if out.shape[0] < 58:
+        raise ValueError("a state's export takes 58 doubles")
+    for i in range(7):
+        out[i] = st.qv[i]
+    for i in range(9):
+        out[7 + i] = st.rot[i]
+    for i in range(3):
+        out[16 + i] = st.fp[i]
+        out[19 + i] = st.sb[i]
+    for i in range(36):
+        out[22 + i] = st.cols[i]
+    return 0
+
+
 # ----------------------------------------------------------------------- fixtures
 @cython.cclass
 class FixtureKernel:
@@ -965,6 +975,61 @@ class PythonFixture(FixtureKernel):
     @cython.ccall
     def margin(self, st: RobotState) -> cython.double:
         return float(self.fixture.margin(st))
+
+
+@cython.cclass
+class BufferFixture(FixtureKernel):
+    """The kernel of a fixture whose arithmetic is compiled in a module of its own (the
+    free-space fixture's ``_ToolKernel``, fixtures/freespace.py), called without Python
+    objects in between: the state goes into its buffer ``S`` (:meth:`RobotState.export`'s
+    58 doubles, written here), its rows come back in its buffers ``Gb`` (``capacity`` x 7)
+    and ``Hb``. ``arith.rows_at(state)`` makes the rows of the state in ``S`` and returns
+    their number; ``arith.margin_at(state)`` returns its exact margin there."""
+
+    arith = cython.declare(object, visibility="readonly")
+    sbuf: cython.double[::1]
+    gbuf: cython.double[:, ::1]
+    hbuf: cython.double[::1]
+    rows_at: object
+    margin_at: object
+
+    def __init__(self, arith: object) -> None:
+        self.arith = arith
+        self.args = (arith,)
+        self.sbuf = arith.S
+        self.gbuf = arith.Gb
+        self.hbuf = arith.Hb
+        self.capacity = self.gbuf.shape[0]
+        self.rows_at = arith.rows_at
+        self.margin_at = arith.margin_at
+
+    @cython.ccall
+    @cython.boundscheck(False)
+    def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
+                  h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
+                  ub: cython.double[::1]) -> cython.int:
+        _export(st, self.sbuf)
+        n: cython.int = self.rows_at(st)
+        i: cython.int
+        j: cython.int
+        if n < 0 or n > self.gbuf.shape[0] or r0 + n > G.shape[0] or r0 + n > h.shape[0]:
+            return _ROWS_OVERFLOW
+        for i in range(n):
+            for j in range(7):
+                G[r0 + i, j] = self.gbuf[i, j]
+            h[r0 + i] = self.hbuf[i]
+        return n
+
+    @cython.ccall
+    def margin(self, st: RobotState) -> cython.double:
+        _export(st, self.sbuf)
+        return self.margin_at(st)
+
+    def block(self, st: RobotState) -> tuple:
+        """(row count, G, h) at ``st`` in new arrays (:func:`block`)."""
+        _export(st, self.sbuf)
+        n: int = self.rows_at(st)
+        return n, np.array(self.arith.Gb[:n]), np.array(self.arith.Hb[:n])
 
 
 @cython.cfunc
@@ -1259,6 +1324,8 @@ class PlaneKernel(FixtureKernel):
 def block(kernel: FixtureKernel, st: RobotState, dt: float):
     """(kind, G, h) or (kind, lb, ub) of one fixture's kernel at ``st``, in new arrays:
     the Python path's :meth:`Fixture.constraint`. kind: the row count, BOX or SPEED_BOX."""
+    if isinstance(kernel, BufferFixture):  # its rows from its own buffers (not capacity x 7 zeros)
+        return cython.cast(BufferFixture, kernel).block(st)
     n: cython.int = kernel.capacity
     G = np.zeros((n, 7))
     h = np.zeros(n)
@@ -1470,8 +1537,6 @@ class Step:
     cv: cython.double[::1]
     Rv: cython.double[:, ::1]
     sv: cython.double[::1]
-    mcache: cython.int
-    views: tuple
     G: object
     h: object
     bu: object
@@ -1488,6 +1553,11 @@ class Step:
     direct: cython.bint
     primal_tol: cython.double
     sensev: cython.int[::1]
+    Wv: cython.double[:, ::1]
+    wuv: cython.double[::1]
+    wlv: cython.double[::1]
+    keepv: cython.int[::1]
+    xv: cython.double[::1]
     result_type: object
     state_type: object
     ok: object
@@ -1536,9 +1606,10 @@ class Step:
         # DAQP's C API with the Python path's settings (only primal_tol differs from
         # DAQP's defaults), where this extension holds DAQP's C code; else ``solve``
         self.direct = bool(direct) and daqp_c_version() != ""
-        self.primal_tol = solve_kwargs["primal_tol"] if self.direct else 0.0
-        if self.direct and set(solve_kwargs) != {"primal_tol"}:
-            raise ValueError(f"the direct DAQP call takes primal_tol only, not {sorted(solve_kwargs)}")
+        self.primal_tol = solve_kwargs["primal_tol"]
+        if set(solve_kwargs) != {"primal_tol"}:
+            raise ValueError(f"the step's DAQP call takes primal_tol only, not {sorted(solve_kwargs)}")
+        self.xv = np.zeros(7)
         self.result_type = result_type
         self.state_type = state_type
         self.ok = ok
@@ -1584,12 +1655,14 @@ class Step:
         self.bl = np.zeros(cap + 7)
         self.sense = np.zeros(cap + 7, dtype=np.intc)
         self.sensev = self.sense
+        self.Wv = np.zeros((cap, 7))  # the screened solve's rows (_solve_screened)
+        self.wuv = np.zeros(cap + 7)
+        self.wlv = np.zeros(cap + 7)
+        self.keepv = np.zeros(cap, dtype=np.intc)
         self.Gv = self.G
         self.hv = self.h
         self.buv = self.bu
         self.blv = self.bl
-        self.mcache = -1
-        self.views = ()
 
     def step(self, q, target, tip):
         """The step's result, or None: run the Python path."""
@@ -1754,29 +1827,17 @@ class Step:
         for i in range(m):
             bu[7 + i] = h[i]
             bl[7 + i] = -1e30
-        xs: cython.double[7] = [0.0] * 7
+        xs: cython.double[::1] = self.xv
         flag: cython.int
-        ts: cython.double
-        if self.direct:  # daqp_quadprog on the same arrays as daqp.solve would get
-            ts = _perf_counter()
-            flag = rcm_daqp_solve(cython.address(self.Pv[0, 0]), cython.address(self.cv[0]),
-                                  cython.address(G[0, 0]), cython.address(bu[0]),
-                                  cython.address(bl[0]), cython.address(self.sensev[0]),
-                                  7, m, self.primal_tol, xs)
-            self.c_solve = _perf_counter() - ts
-        else:
-            if m != self.mcache:  # the arguments DAQP is handed (views), for this many rows
-                self.views = (self.P, self.c, self.G[:m], self.bu[:7 + m], self.bl[:7 + m],
-                              self.sense[:7 + m])
-                self.mcache = m
-            ts = _perf_counter()
-            try:
-                x, _, flag, _ = self.solve(*self.views, **self.solve_kwargs)
-            except Exception:
-                return None
-            self.c_solve = _perf_counter() - ts
-            if (flag == 1 or flag == 2) and _read(x, 7, xs) != 0:
-                return None
+        ts: cython.double = _perf_counter()
+        # DAQP as the Python path's "daqp" backend calls it (daqp_solve_rows), its rows screened
+        try:
+            flag = _solve_screened(self.Pv, self.cv, G, bu, bl, 7, m, self.Wv, self.wuv, self.wlv,
+                                   self.sensev, self.keepv, self.primal_tol,
+                                   None if self.direct else self.solve, xs)
+        except Exception:
+            return None
+        self.c_solve = _perf_counter() - ts
         if flag != 1 and flag != 2:
             return None  # the Python path retries, falls back to quadprog, or holds
         for j in range(7):
@@ -2058,6 +2119,123 @@ def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
                                       cython.address(buv[0]), cython.address(blv[0]),
                                       cython.address(sv[0]), n, mA, primal_tol,
                                       cython.address(xv[0]))
+    return x, flag
+
+
+SCREEN = 0.005
+_SCREEN = cython.declare(cython.double, 0.005)
+
+
+@cython.cfunc
+@cython.boundscheck(False)
+@cython.wraparound(False)
+def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.double[:, ::1],
+                    bu: cython.double[::1], bl: cython.double[::1], n: cython.int, m: cython.int,
+                    W: cython.double[:, ::1], wu: cython.double[::1], wl: cython.double[::1],
+                    sense: cython.int[::1], keep: cython.int[::1], primal_tol: cython.double,
+                    binding: object, x: cython.double[::1]) -> cython.int:
+    """DAQP on ``min 1/2 x'Px + c'x  s.t.  bl[:n] <= x <= bu[:n],  bl[n:] <= G x <= bu[n:]``
+    (m rows) with its rows screened (README, "The QP's rows"): a row whose slack
+    ``bu[n + i]`` exceeds ``SCREEN`` times the most the box ``bl[:n], bu[:n]`` lets its
+    left side move, ``sum_j |G_ij| max(|bl_j|, |bu_j|)``, is left out of the first solve,
+    and every row left out is checked at its solution: those it violates join the next
+    solve, until none does (the solution then solves the whole problem: a relaxation's
+    optimum that is feasible is the optimum). Where a solve with rows left out finds no
+    solution, the whole problem is solved. Rows go to DAQP in their order, through
+    ``W``, ``wu``, ``wl`` (as large as ``G``, ``bu``, ``bl``; ``sense`` and ``keep`` too).
+    DAQP's C API (``binding`` None) or ``binding`` (daqp.solve); x into ``x``, DAQP's exit
+    flag returned."""
+    i: cython.int
+    j: cython.int
+    k: cython.int
+    added: cython.int
+    flag: cython.int
+    reach: cython.double
+    v: cython.double
+    box: cython.double[16] = [0.0] * 16  # max(|bl_j|, |bu_j|); more than 16 variables: no screening
+    for j in range(n if n <= 16 else 0):
+        box[j] = fabs(bu[j]) if fabs(bu[j]) >= fabs(bl[j]) else fabs(bl[j])
+    for i in range(m):
+        reach = _INF
+        if n <= 16:
+            reach = 0.0
+            for j in range(n):
+                reach += fabs(G[i, j]) * box[j]
+        keep[i] = 0 if bu[n + i] > _SCREEN * reach else 1  # NaN: kept
+    for j in range(n):
+        wu[j] = bu[j]
+        wl[j] = bl[j]
+    while True:
+        k = 0
+        for i in range(m):
+            if keep[i]:
+                for j in range(n):
+                    W[k, j] = G[i, j]
+                wu[n + k] = bu[n + i]
+                wl[n + k] = bl[n + i]
+                k += 1
+        for i in range(n + k):
+            sense[i] = 0
+        if binding is None:
+            if cython.compiled:
+                flag = rcm_daqp_solve(cython.address(P[0, 0]), cython.address(c[0]),
+                                      cython.address(W[0, 0]) if k else cython.NULL,
+                                      cython.address(wu[0]), cython.address(wl[0]),
+                                      cython.address(sense[0]), n, k, primal_tol,
+                                      cython.address(x[0]))
+            else:
+                raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
+        else:
+            xb, _, flag, _ = binding(np.asarray(P), np.asarray(c), np.asarray(W)[:k],
+                                     np.asarray(wu)[:n + k], np.asarray(wl)[:n + k],
+                                     np.asarray(sense)[:n + k], primal_tol=primal_tol)
+            if flag == 1 or flag == 2:
+                for j in range(n):
+                    x[j] = float(xb[j])
+        if flag == 1 or flag == 2:
+            added = 0
+            for i in range(m):
+                if not keep[i]:
+                    v = 0.0
+                    for j in range(n):
+                        v += G[i, j] * x[j]
+                    if not v <= bu[n + i]:
+                        keep[i] = 1
+                        added += 1
+            if added == 0:
+                return flag
+        elif k < m:
+            for i in range(m):
+                keep[i] = 1
+        else:
+            return flag
+
+
+def daqp_solve_rows(H, f, A, bu, bl, primal_tol: float, binding=None) -> tuple:
+    """(x, exit flag) of DAQP on ``min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <= bu[:n],
+    bl[n:] <= A x <= bu[n:]`` with its rows screened (:func:`_solve_screened`, as the
+    compiled step solves): DAQP's C API compiled into this extension, or ``binding``
+    (daqp.solve) where given. The Python path's ``"daqp"`` backend."""
+    Hc = np.ascontiguousarray(H, dtype=np.float64)
+    fc = np.ascontiguousarray(f, dtype=np.float64)
+    Ac = np.ascontiguousarray(A, dtype=np.float64)
+    buc = np.ascontiguousarray(bu, dtype=np.float64)
+    blc = np.ascontiguousarray(bl, dtype=np.float64)
+    n: cython.int = fc.shape[0] if fc.ndim == 1 else -1
+    if (n < 1 or Hc.shape != (n, n) or Ac.ndim != 2 or Ac.shape[1] != n
+            or buc.shape != (n + Ac.shape[0],) or blc.shape != buc.shape):
+        raise ValueError(f"daqp_solve_rows: H {Hc.shape}, f {fc.shape}, A {Ac.shape}, bupper "
+                         f"{buc.shape}, blower {blc.shape} do not fit (n, n), (n,), (mA, n) "
+                         "and n + mA bounds")
+    if binding is None and not daqp_c_version():
+        raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
+    m: cython.int = Ac.shape[0]
+    x = np.zeros(n)
+    W = np.zeros((max(m, 1), n))
+    flag: cython.int = _solve_screened(Hc, fc, Ac if m else np.zeros((1, n)), buc, blc, n, m, W,
+                                       np.zeros(n + m), np.zeros(n + m),
+                                       np.zeros(n + m, dtype=np.intc), np.zeros(max(m, 1), dtype=np.intc),
+                                       primal_tol, binding, x)
     return x, flag
 
 

@@ -81,6 +81,8 @@ def _daqp_direct() -> Backend:
         import daqp
     except ImportError as err:  # pragma: no cover - daqp is a core dependency
         raise SolverError("the daqp backend is not installed: run `pip install daqp`") from err
+    from . import kernel
+
     c_solve = daqp_c()[0]
 
     def solve(P, c, G, h, lb, ub) -> QPSolution:
@@ -88,13 +90,10 @@ def _daqp_direct() -> Backend:
         n = P.shape[0]
         bu = np.concatenate([np.where(np.isfinite(ub), ub, _INF), h])
         bl = np.concatenate([np.where(np.isfinite(lb), lb, -_INF), np.full(h.shape[0], -_INF)])
-        sense = np.zeros(n + h.shape[0], dtype=np.int32)
         t0 = time.perf_counter()
-        try:
-            if c_solve is not None:
-                x, flag = c_solve(P, c, G, bu, bl, sense, _DAQP_PRIMAL_TOL)
-            else:
-                x, _, flag, _ = daqp.solve(P, c, G, bu, bl, sense, primal_tol=_DAQP_PRIMAL_TOL)
+        try:  # its rows screened, as the compiled step solves (kernel.daqp_solve_rows)
+            x, flag = kernel.daqp_solve_rows(P, c, G, bu, bl, _DAQP_PRIMAL_TOL,
+                                             None if c_solve is not None else daqp.solve)
         except Exception as err:  # both raise on malformed input
             raise SolverError(f"daqp failed: {err}") from err
         dt = time.perf_counter() - t0
