@@ -11,8 +11,9 @@ lesion's. Prints:
 
 1. the step time (``StepResult.step_time``, kinematics + fixtures + solve + exact check) per
    tick of that run, median and p95, and the path it ran on (``Controller.fast_path``:
-   "compiled" where the step is compiled -- it calls the fixture's methods -- and whether
-   the fixture's own arithmetic is compiled, ``freespace.COMPILED``), beside the same
+   "compiled" where the step is compiled -- it calls the fixture's kernel, a
+   ``kernel.BufferFixture``, from C -- and whether the fixture's own arithmetic is
+   compiled, ``freespace.COMPILED``), beside the same
    scenario without collisions on the Python path and compiled; best of three repetitions
    (lowest median), so a burst of load from another process on the shared machine does not
    decide it; the load average; the fixture's ``culled_misses`` (exact checks where a sample

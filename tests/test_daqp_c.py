@@ -90,18 +90,19 @@ def _step_problems(setup, make_controller, n=400):
     return out
 
 
-def _random_problems(n=300, seed=7):
-    """Step-shaped QPs: 7 variables, a 3-row tip task plus small weights, 4..32 rows of
-    unit-scale normals with slacks from 0 to a millimetre, a speed box."""
+def _random_problems(n=300, seed=7, pull=1e-3, rows=(4, 33), slacks=(0.0, 1e-6, 1e-3)):
+    """Step-shaped QPs: 7 variables, a 3-row tip task (its target ~``pull`` away) plus
+    small weights, ``rows`` (4..32) rows of unit-scale normals with slacks from ``slacks``
+    (0 to a millimetre) times |N(0, 1)|, a speed box."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
         J = rng.normal(size=(3, 7)) * 0.3
         P = J.T @ J + np.diag(rng.uniform(1e-4, 1e-2, size=7) ** 2)
-        c = -J.T @ rng.normal(size=3) * 1e-3
-        m = int(rng.integers(4, 33))
+        c = -J.T @ rng.normal(size=3) * pull
+        m = int(rng.integers(*rows))
         G = rng.normal(size=(m, 7))
-        h = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1e-6, 1e-3], size=m)
+        h = np.abs(rng.normal(size=m)) * rng.choice(list(slacks), size=m)
         box = np.full(7, 0.02)
         out.append((P, c, G, h, -box, box))
     return out
@@ -161,22 +162,11 @@ def _screened_binding():
     return ([None] if WITH_C else []) + [daqp.solve]
 
 
-def _far_problems(n=200, seed=11):
+def _far_problems():
     """Step-shaped QPs whose rows' slacks span 0 to 50 mm, so that the screen leaves many
     out, and whose tip task pulls dq far enough that some rows left out are violated by the
     first solve (its optimum): the re-solves run."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        J = rng.normal(size=(3, 7)) * 0.3
-        P = J.T @ J + np.diag(rng.uniform(1e-4, 1e-2, size=7) ** 2)
-        c = -J.T @ rng.normal(size=3) * 2e-2
-        m = int(rng.integers(8, 60))
-        G = rng.normal(size=(m, 7))
-        h = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1e-4, 1e-3, 1e-2, 5e-2], size=m)
-        box = np.full(7, 0.02)
-        out.append((P, c, G, h, -box, box))
-    return out
+    return _random_problems(200, 11, pull=2e-2, rows=(8, 60), slacks=(0.0, 1e-4, 1e-3, 1e-2, 5e-2))
 
 
 @pytest.mark.parametrize("binding", _screened_binding(), ids=lambda b: "C" if b is None else "binding")

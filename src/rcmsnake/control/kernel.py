@@ -16,7 +16,9 @@ written; ``setup.py`` turns off fused multiply-adds so the C compiler keeps that
 A fixture's kernel is a :class:`FixtureKernel`: ``constrain`` writes its rows (or its box)
 into the step's buffers, ``margin`` measures its exact margin. A fixture written in Python
 only (``constraint``/``margin`` methods) is wrapped by :class:`PythonFixture` and runs in
-the same step through Python calls. See the README, "How to add a fixture".
+the same step through Python calls; one whose arithmetic is compiled in a module of its
+own (the free-space fixture's) by :class:`BufferFixture`, C to C through that module's
+buffers. See the README, "How to add a fixture".
 """
 
 from __future__ import annotations
@@ -2084,6 +2086,23 @@ class Step:
 
 
 # ------------------------------------------------------------------------------ DAQP
+def _qp_arrays(who: str, H, f, A, bu, bl) -> tuple:
+    """H, f, A, bupper, blower as contiguous float64 arrays; a ValueError naming ``who``
+    where their shapes do not fit (n, n), (n,), (mA, n) and n + mA bounds."""
+    Hc = np.ascontiguousarray(H, dtype=np.float64)
+    fc = np.ascontiguousarray(f, dtype=np.float64)
+    Ac = np.ascontiguousarray(A, dtype=np.float64)
+    buc = np.ascontiguousarray(bu, dtype=np.float64)
+    blc = np.ascontiguousarray(bl, dtype=np.float64)
+    n = fc.shape[0] if fc.ndim == 1 else -1
+    if (n < 1 or Hc.shape != (n, n) or Ac.ndim != 2 or Ac.shape[1] != n
+            or buc.shape != (n + Ac.shape[0],) or blc.shape != buc.shape):
+        raise ValueError(f"{who}: H {Hc.shape}, f {fc.shape}, A {Ac.shape}, bupper "
+                         f"{buc.shape}, blower {blc.shape} do not fit (n, n), (n,), (mA, n) "
+                         "and n + mA bounds")
+    return Hc, fc, Ac, buc, blc
+
+
 def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
     """(x, exit flag) of DAQP's ``daqp_quadprog`` compiled into this extension (see
     :func:`daqp_c_version`) for ``min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <= bu[:n],
@@ -2093,18 +2112,11 @@ def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
     zeros) may be written by DAQP, as by ``daqp.solve``."""
     if not daqp_c_version():
         raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
-    Hc = np.ascontiguousarray(H, dtype=np.float64)
-    fc = np.ascontiguousarray(f, dtype=np.float64)
-    Ac = np.ascontiguousarray(A, dtype=np.float64)
-    buc = np.ascontiguousarray(bu, dtype=np.float64)
-    blc = np.ascontiguousarray(bl, dtype=np.float64)
+    Hc, fc, Ac, buc, blc = _qp_arrays("daqp_solve", H, f, A, bu, bl)
     sc = np.ascontiguousarray(sense, dtype=np.intc)
-    n: cython.int = fc.shape[0] if fc.ndim == 1 else -1
-    if (n < 1 or Hc.shape != (n, n) or Ac.ndim != 2 or Ac.shape[1] != n
-            or buc.shape != (n + Ac.shape[0],) or blc.shape != buc.shape or sc.shape != buc.shape):
-        raise ValueError(f"daqp_solve: H {Hc.shape}, f {fc.shape}, A {Ac.shape}, bupper "
-                         f"{buc.shape}, blower {blc.shape}, sense {sc.shape} do not fit "
-                         "(n, n), (n,), (mA, n) and n + mA bounds")
+    n: cython.int = fc.shape[0]
+    if sc.shape != buc.shape:
+        raise ValueError(f"daqp_solve: sense {sc.shape} and bupper {buc.shape} do not fit")
     x = np.empty(n)
     Hv: cython.double[:, ::1] = Hc
     fv: cython.double[::1] = fc
@@ -2135,9 +2147,10 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                     sense: cython.int[::1], keep: cython.int[::1], primal_tol: cython.double,
                     binding: object, x: cython.double[::1]) -> cython.int:
     """DAQP on ``min 1/2 x'Px + c'x  s.t.  bl[:n] <= x <= bu[:n],  bl[n:] <= G x <= bu[n:]``
-    (m rows) with its rows screened (README, "The QP's rows"): a row whose slack
-    ``bu[n + i]`` exceeds ``SCREEN`` times the most the box ``bl[:n], bu[:n]`` lets its
-    left side move, ``sum_j |G_ij| max(|bl_j|, |bu_j|)``, is left out of the first solve,
+    (m rows) with its rows screened (README, "Fast path", "The QP's rows are screened"): a
+    row whose slack ``bu[n + i]`` exceeds ``SCREEN`` times the most the box ``bl[:n],
+    bu[:n]`` lets its left side move, ``sum_j |G_ij| max(|bl_j|, |bu_j|)`` (with more than
+    16 variables: no row), is left out of the first solve,
     and every row left out is checked at its solution: those it violates join the next
     solve, until none does (the solution then solves the whole problem: a relaxation's
     optimum that is feasible is the optimum). Where a solve with rows left out finds no
@@ -2216,17 +2229,8 @@ def daqp_solve_rows(H, f, A, bu, bl, primal_tol: float, binding=None) -> tuple:
     bl[n:] <= A x <= bu[n:]`` with its rows screened (:func:`_solve_screened`, as the
     compiled step solves): DAQP's C API compiled into this extension, or ``binding``
     (daqp.solve) where given. The Python path's ``"daqp"`` backend."""
-    Hc = np.ascontiguousarray(H, dtype=np.float64)
-    fc = np.ascontiguousarray(f, dtype=np.float64)
-    Ac = np.ascontiguousarray(A, dtype=np.float64)
-    buc = np.ascontiguousarray(bu, dtype=np.float64)
-    blc = np.ascontiguousarray(bl, dtype=np.float64)
-    n: cython.int = fc.shape[0] if fc.ndim == 1 else -1
-    if (n < 1 or Hc.shape != (n, n) or Ac.ndim != 2 or Ac.shape[1] != n
-            or buc.shape != (n + Ac.shape[0],) or blc.shape != buc.shape):
-        raise ValueError(f"daqp_solve_rows: H {Hc.shape}, f {fc.shape}, A {Ac.shape}, bupper "
-                         f"{buc.shape}, blower {blc.shape} do not fit (n, n), (n,), (mA, n) "
-                         "and n + mA bounds")
+    Hc, fc, Ac, buc, blc = _qp_arrays("daqp_solve_rows", H, f, A, bu, bl)
+    n: cython.int = fc.shape[0]
     if binding is None and not daqp_c_version():
         raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
     m: cython.int = Ac.shape[0]
