@@ -513,3 +513,32 @@ def test_bounded_far_samples_keep_the_margin_and_the_rows_exact(run):
     assert inside.mean() > 0.5
     ratio = np.abs(field.distance(p) - field.distance(p2))[inside] / np.linalg.norm(p - p2, axis=1)[inside]
     assert ratio.max() <= lip
+
+
+def test_the_wall_qps_screened_solve_the_whole_problem(run):
+    """The QPs of steps that drive the body into the lesion's wall (near-parallel polygon
+    faces of several samples, many rows far from their limits): the screened solve the step
+    runs (kernel.daqp_solve_rows) gives the whole problem's exit flag and solution (to 1e-9,
+    below any change of the active set), with rows left out of its first solve."""
+    import daqp
+
+    from rcmsnake.control import kernel
+
+    c = run.controller
+    target = run.setup.hole.to_world(np.array([0.0, -0.03, 0.066]))  # 10 mm into bone
+    state = c.robot.state(run.plant.read(), measured=True)
+    left_out = 0
+    for _ in range(120):
+        p = c.build(state, target)
+        m = p.G.shape[0]
+        bu = np.concatenate([np.where(np.isfinite(p.ub), p.ub, 1e30), p.h])
+        bl = np.concatenate([np.where(np.isfinite(p.lb), p.lb, -1e30), np.full(m, -1e30)])
+        x_s, flag_s = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10)
+        x_w, _, flag_w, _ = daqp.solve(p.P, p.c, p.G, bu.copy(), bl.copy(), np.zeros(7 + m, np.intc),
+                                       primal_tol=1e-10)
+        assert flag_s == flag_w == 1
+        np.testing.assert_allclose(x_s, x_w, rtol=0, atol=1e-9)
+        box = np.maximum(np.abs(bu[:7]), np.abs(bl[:7]))
+        left_out += int((p.h > kernel.SCREEN * (np.abs(p.G) @ box)).sum())
+        state = c.step(state, target).state
+    assert left_out > 120 * 20  # most of the fixture's rows are far from their limits

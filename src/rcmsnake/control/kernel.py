@@ -17,7 +17,7 @@ A fixture's kernel is a :class:`FixtureKernel`: ``constrain`` writes its rows (o
 into the step's buffers, ``margin`` measures its exact margin. A fixture written in Python
 only (``constraint``/``margin`` methods) is wrapped by :class:`PythonFixture` and runs in
 the same step through Python calls; one whose arithmetic is compiled in a module of its
-own (the free-space fixture's) by :class:`BufferFixture`, C to C through that module's
+own (the free-space fixture's) by :class:`BufferFixture`, through that module's
 buffers. See the README, "How to add a fixture".
 """
 
@@ -982,18 +982,20 @@ class PythonFixture(FixtureKernel):
 @cython.cclass
 class BufferFixture(FixtureKernel):
     """The kernel of a fixture whose arithmetic is compiled in a module of its own (the
-    free-space fixture's ``_ToolKernel``, fixtures/freespace.py), called without Python
-    objects in between: the state goes into its buffer ``S`` (:meth:`RobotState.export`'s
-    58 doubles, written here), its rows come back in its buffers ``Gb`` (``capacity`` x 7)
-    and ``Hb``. ``arith.rows_at(state)`` makes the rows of the state in ``S`` and returns
-    their number; ``arith.margin_at(state)`` returns its exact margin there."""
+    free-space fixture's ``_ToolKernel``, fixtures/freespace.py): the state goes into its
+    buffer ``S`` (:meth:`RobotState.export`'s 58 doubles, written here), its rows come
+    back in its buffers ``Gb`` (``capacity`` x 7) and ``Hb``.
+    ``arith.rows_of_export(state)`` makes the rows of the state whose export is in ``S``
+    and returns their number; ``arith.margin_of_export(state)`` returns its exact margin
+    there: two Python calls of the compiled arithmetic (no ``Constraint`` made, no array
+    copied or converted)."""
 
     arith = cython.declare(object, visibility="readonly")
     sbuf: cython.double[::1]
     gbuf: cython.double[:, ::1]
     hbuf: cython.double[::1]
-    rows_at: object
-    margin_at: object
+    rows_of: object
+    margin_of: object
 
     def __init__(self, arith: object) -> None:
         self.arith = arith
@@ -1002,8 +1004,8 @@ class BufferFixture(FixtureKernel):
         self.gbuf = arith.Gb
         self.hbuf = arith.Hb
         self.capacity = self.gbuf.shape[0]
-        self.rows_at = arith.rows_at
-        self.margin_at = arith.margin_at
+        self.rows_of = arith.rows_of_export
+        self.margin_of = arith.margin_of_export
 
     @cython.ccall
     @cython.boundscheck(False)
@@ -1011,26 +1013,34 @@ class BufferFixture(FixtureKernel):
                   h: cython.double[::1], r0: cython.int, lb: cython.double[::1],
                   ub: cython.double[::1]) -> cython.int:
         _export(st, self.sbuf)
-        n: cython.int = self.rows_at(st)
+        n: cython.int = self._rows(st)
         i: cython.int
         j: cython.int
-        if n < 0 or n > self.gbuf.shape[0] or r0 + n > G.shape[0] or r0 + n > h.shape[0]:
-            return _ROWS_OVERFLOW
+        if r0 + n > G.shape[0] or r0 + n > h.shape[0]:
+            return _ROWS_OVERFLOW  # the step's buffers: larger ones from the next step
         for i in range(n):
             for j in range(7):
                 G[r0 + i, j] = self.gbuf[i, j]
             h[r0 + i] = self.hbuf[i]
         return n
 
+    @cython.cfunc
+    def _rows(self, st: RobotState) -> cython.int:
+        n: cython.int = self.rows_of(st)
+        if n < 0 or n > self.gbuf.shape[0]:  # its own buffers hold every row it can make
+            raise RuntimeError(f"{type(self.arith).__name__} made {n} rows for buffers of "
+                               f"{self.gbuf.shape[0]}")
+        return n
+
     @cython.ccall
     def margin(self, st: RobotState) -> cython.double:
         _export(st, self.sbuf)
-        return self.margin_at(st)
+        return self.margin_of(st)
 
     def block(self, st: RobotState) -> tuple:
         """(row count, G, h) at ``st`` in new arrays (:func:`block`)."""
         _export(st, self.sbuf)
-        n: int = self.rows_at(st)
+        n: int = self._rows(st)
         return n, np.array(self.arith.Gb[:n]), np.array(self.arith.Hb[:n])
 
 
@@ -2134,8 +2144,9 @@ def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
     return x, flag
 
 
-SCREEN = 0.005
-_SCREEN = cython.declare(cython.double, 0.005)
+SCREEN = 0.005  # the screen's threshold (_solve_screened)
+_SCREEN = cython.declare(cython.double, SCREEN)
+_SCREEN_ROUNDS = cython.declare(cython.int, 2)  # solves with rows left out, at most
 
 
 @cython.cfunc
@@ -2148,16 +2159,18 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                     binding: object, x: cython.double[::1]) -> cython.int:
     """DAQP on ``min 1/2 x'Px + c'x  s.t.  bl[:n] <= x <= bu[:n],  bl[n:] <= G x <= bu[n:]``
     (m rows) with its rows screened (README, "Fast path", "The QP's rows are screened"): a
-    row whose slack ``bu[n + i]`` exceeds ``SCREEN`` times the most the box ``bl[:n],
-    bu[:n]`` lets its left side move, ``sum_j |G_ij| max(|bl_j|, |bu_j|)`` (with more than
-    16 variables: no row), is left out of the first solve,
-    and every row left out is checked at its solution: those it violates join the next
-    solve, until none does (the solution then solves the whole problem: a relaxation's
-    optimum that is feasible is the optimum). Where a solve with rows left out finds no
-    solution, the whole problem is solved. Rows go to DAQP in their order, through
-    ``W``, ``wu``, ``wl`` (as large as ``G``, ``bu``, ``bl``; ``sense`` and ``keep`` too).
-    DAQP's C API (``binding`` None) or ``binding`` (daqp.solve); x into ``x``, DAQP's exit
-    flag returned."""
+    one-sided row (``bl[n + i] <= -1e30``) whose slack ``bu[n + i]`` exceeds ``SCREEN``
+    times the most the box ``bl[:n], bu[:n]`` lets its left side move, ``sum_j |G_ij|
+    max(|bl_j|, |bu_j|)`` (with more than 16 variables: no row), is left out of the first
+    solve, and every row left out is checked at its solution: those it violates join the
+    next solve, until none does (the solution then solves the whole problem: a
+    relaxation's optimum that is feasible is the optimum). After ``_SCREEN_ROUNDS`` solves
+    with rows left out, or where one finds no solution, the whole problem is solved; so
+    the exit flag is the whole problem's, or 1 where the whole problem's solve would have
+    failed but its relaxation's optimum satisfies every row. Rows go to DAQP in their
+    order, through ``W``, ``wu``, ``wl`` (as large as ``G``, ``bu``, ``bl``; ``sense`` and
+    ``keep`` too). DAQP's C API (``binding`` None) or ``binding`` (daqp.solve); x into
+    ``x`` (undefined where the flag is not 1 or 2), DAQP's exit flag returned."""
     i: cython.int
     j: cython.int
     k: cython.int
@@ -2174,10 +2187,11 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
             reach = 0.0
             for j in range(n):
                 reach += fabs(G[i, j]) * box[j]
-        keep[i] = 0 if bu[n + i] > _SCREEN * reach else 1  # NaN: kept
+        keep[i] = 0 if bu[n + i] > _SCREEN * reach and bl[n + i] <= -1e30 else 1  # NaN: kept
     for j in range(n):
         wu[j] = bu[j]
         wl[j] = bl[j]
+    rounds: cython.int = 0
     while True:
         k = 0
         for i in range(m):
@@ -2205,6 +2219,9 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
             if flag == 1 or flag == 2:
                 for j in range(n):
                     x[j] = float(xb[j])
+        if k == m:
+            return flag
+        rounds += 1
         if flag == 1 or flag == 2:
             added = 0
             for i in range(m):
@@ -2212,16 +2229,14 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                     v = 0.0
                     for j in range(n):
                         v += G[i, j] * x[j]
-                    if not v <= bu[n + i]:
+                    if not bl[n + i] <= v <= bu[n + i]:
                         keep[i] = 1
                         added += 1
             if added == 0:
                 return flag
-        elif k < m:
+        if rounds >= _SCREEN_ROUNDS or not (flag == 1 or flag == 2):
             for i in range(m):
                 keep[i] = 1
-        else:
-            return flag
 
 
 def daqp_solve_rows(H, f, A, bu, bl, primal_tol: float, binding=None) -> tuple:
