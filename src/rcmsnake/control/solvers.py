@@ -87,7 +87,6 @@ def _daqp_direct() -> Backend:
 
     def solve(P, c, G, h, lb, ub) -> QPSolution:
         # DAQP takes simple bounds as the first n entries of bupper/blower.
-        n = P.shape[0]
         bu = np.concatenate([np.where(np.isfinite(ub), ub, _INF), h])
         bl = np.concatenate([np.where(np.isfinite(lb), lb, -_INF), np.full(h.shape[0], -_INF)])
         t0 = time.perf_counter()
