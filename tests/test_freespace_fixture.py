@@ -542,3 +542,21 @@ def test_the_wall_qps_screened_solve_the_whole_problem(run):
         left_out += int((p.h > kernel.SCREEN * (np.abs(p.G) @ box)).sum())
         state = c.step(state, target).state
     assert left_out > 120 * 20  # most of the fixture's rows are far from their limits
+
+
+def test_a_pickled_or_copied_fixture_keeps_its_exact_probe_and_its_kernel(run):
+    """A pickled (or deep-copied) fixture: its samples() still evaluate every distance
+    exactly (body.csv's clearances), the same as the original's, and its step kernel runs
+    its own arithmetic."""
+    import copy
+    import pickle
+
+    fx = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    state = run.controller.robot.state(run.plant.read(), measured=True)
+    want = fx.samples(state)
+    for clone in (pickle.loads(pickle.dumps(fx)), copy.deepcopy(fx)):
+        assert clone._probe.exact_all == 1 and clone._tool.exact_all == 0
+        assert clone._kernel.arith is clone._tool
+        got = clone.samples(state)
+        np.testing.assert_allclose(got.distance, want.distance, rtol=0, atol=1e-15)
+        assert clone.margin(state) == pytest.approx(fx.margin(state), abs=1e-15)
