@@ -78,3 +78,11 @@ def tube_points(axis_pts: np.ndarray, tangents: np.ndarray, radius: float, aroun
     a = 2 * math.pi * np.arange(around) / around
     ring = np.cos(a)[:, None] * n1[..., None, :] + np.sin(a)[:, None] * n2[..., None, :]
     return axis_pts[..., None, :] + radius * ring
+
+
+def daqp_bounds(G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+    """DAQP's bupper, blower for ``G x <= h``, ``lb <= x <= ub`` (its "no bound": 1e30), as
+    the "daqp" backend and the compiled step hand them to it."""
+    bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
+    bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
+    return bu, bl

@@ -17,6 +17,7 @@ import importlib.metadata
 
 import numpy as np
 import pytest
+from shared_helpers import daqp_bounds
 
 from rcmsnake.control import compiled, kernel, solvers
 from rcmsnake.control.solvers import get_solver
@@ -118,8 +119,7 @@ def test_the_compiled_in_daqp_solves_as_the_wheel_does(setup, make_controller, s
     identical = 0
     for P, c, G, h, lb, ub in problems:
         n = P.shape[0]
-        bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
-        bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
+        bu, bl = daqp_bounds(G, h, lb, ub)
         x_c, flag_c = kernel.daqp_solve(P, c, G, bu.copy(), bl.copy(),
                                         np.zeros(n + h.shape[0], np.intc), 1e-10)
         x_w, _, flag_w, _ = daqp.solve(P, c, G, bu.copy(), bl.copy(),
@@ -148,10 +148,7 @@ def test_malformed_problems_raise():
 
 # ------------------------------------------------------------------ the screened solve
 def _bounds(P, G, h, lb, ub):
-    n = P.shape[0]
-    bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
-    bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
-    return n, bu, bl
+    return (P.shape[0], *daqp_bounds(G, h, lb, ub))
 
 
 def _screened_binding():

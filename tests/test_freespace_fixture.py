@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cli_helpers import assert_clean_error, run_cli
-from shared_helpers import write_ball, write_path
+from shared_helpers import daqp_bounds, write_ball, write_path
 
 from rcmsnake.control.controller import EXACT_TOLERANCE, StepStatus
 from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
@@ -531,8 +531,7 @@ def test_the_wall_qps_screened_solve_the_whole_problem(run):
     for _ in range(120):
         p = c.build(state, target)
         m = p.G.shape[0]
-        bu = np.concatenate([np.where(np.isfinite(p.ub), p.ub, 1e30), p.h])
-        bl = np.concatenate([np.where(np.isfinite(p.lb), p.lb, -1e30), np.full(m, -1e30)])
+        bu, bl = daqp_bounds(p.G, p.h, p.lb, p.ub)
         x_s, flag_s = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10)
         x_w, _, flag_w, _ = daqp.solve(p.P, p.c, p.G, bu.copy(), bl.copy(), np.zeros(7 + m, np.intc),
                                        primal_tol=1e-10)

@@ -931,6 +931,19 @@ class FixtureKernel:
     def margin(self, st: RobotState) -> cython.double:
         raise NotImplementedError
 
+    def block(self, st: RobotState, dt: float) -> tuple:
+        """(kind, G, h) or (kind, lb, ub) at ``st`` in new arrays (:func:`block`): its
+        ``constrain`` into buffers of its ``capacity``."""
+        n: cython.int = self.capacity
+        G = np.zeros((n, 7))
+        h = np.zeros(n)
+        lb = np.full(7, -_INF)
+        ub = np.full(7, _INF)
+        kind: cython.int = self.constrain(st, dt, G, h, 0, lb, ub)
+        if kind >= 0:
+            return kind, G[:kind], h[:kind]
+        return kind, lb, ub
+
 
 @cython.cclass
 class PythonFixture(FixtureKernel):
@@ -1037,8 +1050,9 @@ class BufferFixture(FixtureKernel):
         _export(st, self.sbuf)
         return self.margin_of(st)
 
-    def block(self, st: RobotState) -> tuple:
-        """(row count, G, h) at ``st`` in new arrays (:func:`block`)."""
+    def block(self, st: RobotState, dt: float) -> tuple:
+        """(row count, G, h) at ``st`` in new arrays (:func:`block`), copied from its
+        arithmetic's buffers (not through ``capacity`` x 7 zeros)."""
         _export(st, self.sbuf)
         n: int = self._rows(st)
         return n, np.array(self.arith.Gb[:n]), np.array(self.arith.Hb[:n])
@@ -1336,17 +1350,7 @@ class PlaneKernel(FixtureKernel):
 def block(kernel: FixtureKernel, st: RobotState, dt: float):
     """(kind, G, h) or (kind, lb, ub) of one fixture's kernel at ``st``, in new arrays:
     the Python path's :meth:`Fixture.constraint`. kind: the row count, BOX or SPEED_BOX."""
-    if isinstance(kernel, BufferFixture):  # its rows from its own buffers (not capacity x 7 zeros)
-        return cython.cast(BufferFixture, kernel).block(st)
-    n: cython.int = kernel.capacity
-    G = np.zeros((n, 7))
-    h = np.zeros(n)
-    lb = np.full(7, -_INF)
-    ub = np.full(7, _INF)
-    kind: cython.int = kernel.constrain(st, dt, G, h, 0, lb, ub)
-    if kind >= 0:
-        return kind, G[:kind], h[:kind]
-    return kind, lb, ub
+    return kernel.block(st, dt)
 
 
 # ----------------------------------------------------------------------- objective
