@@ -86,3 +86,14 @@ def daqp_bounds(G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray):
     bu = np.concatenate([np.where(np.isfinite(ub), ub, 1e30), h])
     bl = np.concatenate([np.where(np.isfinite(lb), lb, -1e30), np.full(h.shape[0], -1e30)])
     return bu, bl
+
+
+def screened_bindings() -> list:
+    """What :func:`rcmsnake.control.kernel.daqp_solve_rows` can call in this install: DAQP's
+    C API (``None``) where it is compiled into the kernel, and daqp's Python binding
+    everywhere (an install without a C compiler has only the binding)."""
+    import daqp
+
+    from rcmsnake.control import kernel
+
+    return ([None] if kernel.daqp_c_version() else []) + [daqp.solve]

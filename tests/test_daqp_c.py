@@ -17,7 +17,7 @@ import importlib.metadata
 
 import numpy as np
 import pytest
-from shared_helpers import daqp_bounds
+from shared_helpers import daqp_bounds, screened_bindings
 
 from rcmsnake.control import compiled, kernel, solvers
 from rcmsnake.control.solvers import get_solver
@@ -151,14 +151,6 @@ def _bounds(P, G, h, lb, ub):
     return (P.shape[0], *daqp_bounds(G, h, lb, ub))
 
 
-def _screened_binding():
-    """The bindings the screened solve can call here: DAQP's C API (None), where compiled
-    in, and daqp's Python binding everywhere."""
-    import daqp
-
-    return ([None] if WITH_C else []) + [daqp.solve]
-
-
 def _far_problems():
     """Step-shaped QPs whose rows' slacks span 0 to 50 mm, so that the screen leaves many
     out, and whose tip task pulls dq far enough that some rows left out are violated by the
@@ -166,7 +158,7 @@ def _far_problems():
     return _random_problems(200, 11, pull=2e-2, rows=(8, 60), slacks=(0.0, 1e-4, 1e-3, 1e-2, 5e-2))
 
 
-@pytest.mark.parametrize("binding", _screened_binding(), ids=lambda b: "C" if b is None else "binding")
+@pytest.mark.parametrize("binding", screened_bindings(), ids=lambda b: "C" if b is None else "binding")
 def test_the_screened_solve_solves_the_whole_problem(setup, make_controller, binding):
     """The rows left out of the first solve change nothing: the screened solve's solution
     is the whole problem's (the same exit flag; x to 1e-9, below any change of the active
@@ -197,7 +189,7 @@ def test_the_screened_solve_solves_the_whole_problem(setup, make_controller, bin
     assert screened_out > 1000 and resolved >= 10, (screened_out, resolved)
 
 
-@pytest.mark.parametrize("binding", _screened_binding(), ids=lambda b: "C" if b is None else "binding")
+@pytest.mark.parametrize("binding", screened_bindings(), ids=lambda b: "C" if b is None else "binding")
 def test_the_screened_solve_finds_what_the_rows_left_out_forbid(binding):
     """A row left out of the first solve that its optimum violates is added and holds; an
     infeasible problem whose conflict needs a row left out is reported infeasible, as the

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cli_helpers import assert_clean_error, run_cli
-from shared_helpers import daqp_bounds, write_ball, write_path
+from shared_helpers import daqp_bounds, screened_bindings, write_ball, write_path
 
 from rcmsnake.control.controller import EXACT_TOLERANCE, StepStatus
 from rcmsnake.control.fixtures.freespace import FreeSpaceFixture
@@ -532,11 +532,12 @@ def test_the_wall_qps_screened_solve_the_whole_problem(run):
         p = c.build(state, target)
         m = p.G.shape[0]
         bu, bl = daqp_bounds(p.G, p.h, p.lb, p.ub)
-        x_s, flag_s = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10)
         x_w, _, flag_w, _ = daqp.solve(p.P, p.c, p.G, bu.copy(), bl.copy(), np.zeros(7 + m, np.intc),
                                        primal_tol=1e-10)
-        assert flag_s == flag_w == 1
-        np.testing.assert_allclose(x_s, x_w, rtol=0, atol=1e-9)
+        for binding in screened_bindings():  # DAQP's C API where compiled in, and the binding
+            x_s, flag_s = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10, binding)
+            assert flag_s == flag_w == 1
+            np.testing.assert_allclose(x_s, x_w, rtol=0, atol=1e-9)
         box = np.maximum(np.abs(bu[:7]), np.abs(bl[:7]))
         left_out += int((p.h > kernel.SCREEN * (np.abs(p.G) @ box)).sum())
         state = c.step(state, target).state
