@@ -496,6 +496,7 @@ def test_bounded_far_samples_keep_the_margin_and_the_rows_exact(run):
         assert a.G.shape == b.G.shape
         assert np.allclose(a.G, b.G, rtol=0.0, atol=1e-12) and np.allclose(a.h, b.h, rtol=0.0, atol=1e-15)
     assert fixture._tool.bounded > 0 and exact._tool.bounded == 0
+    assert fixture._tool.unplaced > 0 and exact._tool.unplaced == 0  # some bounded with no point
     # The constant: |d(p) - d(p')| <= lip |p - p'| for points beyond the face, in the grid.
     field = real.field
     lip = field_lipschitz(field.space.certified, field.space.cell)
@@ -542,6 +543,90 @@ def test_the_wall_qps_screened_solve_the_whole_problem(run):
         left_out += int((p.h > kernel.SCREEN * (np.abs(p.G) @ box)).sum())
         state = c.step(state, target).state
     assert left_out > 120 * 20  # most of the fixture's rows are far from their limits
+
+
+@pytest.fixture(scope="module")
+def shallow_run(tmp_path_factory):
+    """A run whose lesion reaches back past the snake base (from 22 mm behind the cup), so that shaft
+    balls lie in it, far from the wall."""
+    d = tmp_path_factory.mktemp("shallow")
+    lesion = write_ball(d / "ball.npz", 28.0, (0.0, 0.0, 50.0))
+    return build_run(scenario_with(lesion, file=str(write_path(d / "p.csv", [(0, 0, 68), (6, 0, 66)])),
+                                   speed_mm_s=20.0))
+
+
+@pytest.mark.parametrize("which", ["run", "shallow_run"])
+def test_the_motion_bound_covers_every_samples_motion_since_its_reference(which, request):
+    """A far sample is bounded without its point from the motion bound ``acc`` (module doc,
+    "Samples far from the wall"): after every load along random walks -- small steps, large
+    ones, wrist turns about the tool's axis, cable sweeps, a jump back -- each reference's
+    ``acc`` is at least its sample's distance from it, and a reference inside the Lipschitz
+    region is deeper than ``acc`` only where the point lies in the region too; the margins
+    stay exact. In the shallow lesion the shaft's balls are bounded too."""
+    run = request.getfixturevalue(which)
+    real = next(f for f in run.controller.fixtures if isinstance(f, FreeSpaceFixture))
+    robot = real.robot
+    lo, hi = robot.sdm.cable_range
+    rng = np.random.default_rng(5)
+    field = real.field
+    m_idx, shape = field.space.certified_to_index, np.array(field.space.certified.shape)
+
+    def in_region(points):  # beyond the cup's face and in the field's grid (index in [-1, n))
+        h = field.to_hole(points)
+        idx = h @ m_idx[:3, :3].T + m_idx[:3, 3]
+        return (h[:, 2] > field.half) & np.all((idx >= -1.0) & (idx < shape), axis=1)
+
+    checked = skipped = deep = shaft_left = 0
+    for scale, cable, wrist in ((3e-4, 2e-4, 0.0), (3e-3, 2e-3, 0.0), (1e-4, 0.0, 2e-2), (1e-3, 0.3, 5e-3)):
+        fixture = FreeSpaceFixture(real.field, robot, real.body, shaft_radius=real.shaft_radius)
+        tool, cap = fixture._tool, fixture._tool.cap_shaft
+        q0 = q = run.plant.read()
+        for step in range(60 * (1 + HEAVY)):
+            q = q + rng.normal(scale=[scale] * 6 + [0.0])
+            q[5] += rng.normal(scale=wrist)
+            q[6] = float(np.clip(q[6] + rng.normal(scale=cable * (hi - lo)), lo, hi))
+            if step == 45:
+                q = q0.copy()  # back to the start: the references are far behind
+            state = robot.state(q, measured=True)
+            before = tool.unplaced
+            m = fixture.margin(state)
+            skipped += tool.unplaced - before
+            smp = fixture.samples(state)  # every point, exactly
+            shaft_left += int(((np.asarray(tool.Placed)[: len(smp.parts)] == 0) & (smp.parts == 0)).sum())
+            assert m == pytest.approx(float(smp.clearance.min()), abs=1e-15)
+            k = len(smp.parts)
+            nshaft = int((smp.parts == 0).sum())
+            sid = np.where(np.arange(k) < nshaft, np.arange(k), cap + np.arange(k) - nshaft)
+            ref = np.asarray(tool.Hasref)[sid]
+            has = ref >= 1  # a reference (in the grid; 2: and beyond the face)
+            moved = np.linalg.norm(smp.points - np.asarray(tool.Ref)[sid], axis=1)
+            acc = np.asarray(tool.Acc)[sid]
+            assert np.all(acc[has] >= moved[has]), (scale, step, float(np.max((moved - acc)[has])))
+            inside = (ref == 2) & (acc < np.asarray(tool.Regd)[sid])
+            assert np.all(in_region(smp.points[inside]))
+            # a sample left without its point: in the region, its bound below its distance
+            left = np.asarray(tool.Placed)[:k] == 0
+            assert np.all(in_region(smp.points[left]))
+            assert np.all(np.asarray(tool.D)[:k][left] <= smp.distance[left])
+            checked += int(has.sum())
+            deep += int(inside.sum())
+    assert checked > 5000 and deep > 2000 and skipped > 500
+    assert shaft_left > (500 if which == "shallow_run" else -1)
+    # The region's depth: a ball of that radius about a point stays in the region.
+    pts = field.hole.to_world(rng.uniform([-0.03, -0.03, -0.005], [0.03, 0.03, 0.1], (3000, 3)))
+    depth = field._kernel.region_margins(pts)
+    assert (depth > 1e-3).sum() > 300 and (depth <= 0.0).sum() > 300
+    assert not np.any(in_region(pts[depth <= -1e-9]) & (depth[depth <= -1e-9] < -1e-6))
+    u = rng.normal(size=pts.shape)
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    for frac in (0.5, 0.999):
+        ok = depth > 0.0
+        assert np.all(in_region(pts[ok] + frac * depth[ok, None] * u[ok]))
+    # ... and no deeper than the nearest plane: one step past it, towards the face, leaves
+    axis = field.hole.rotation[:, 2]
+    near_face = (depth > 0.0) & (np.abs(field.to_hole(pts)[:, 2] - field.half - depth) < 1e-9)
+    assert near_face.sum() > 10
+    assert not np.any(in_region(pts[near_face] - (depth[near_face, None] + 1e-6) * axis))
 
 
 def test_a_pickled_or_copied_fixture_keeps_its_exact_probe_and_its_kernel(run):
