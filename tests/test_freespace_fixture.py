@@ -611,12 +611,13 @@ def test_the_motion_bound_covers_every_samples_motion_since_its_reference(which,
             checked += int(has.sum())
             deep += int(inside.sum())
     assert checked > 5000 and deep > 2000 and skipped > 500
-    assert shaft_left > (500 if which == "shallow_run" else -1)
+    if which == "shallow_run":
+        assert shaft_left > 500
     # The region's depth: a ball of that radius about a point stays in the region.
     pts = field.hole.to_world(rng.uniform([-0.03, -0.03, -0.005], [0.03, 0.03, 0.1], (3000, 3)))
     depth = field._kernel.region_margins(pts)
     assert (depth > 1e-3).sum() > 300 and (depth <= 0.0).sum() > 300
-    assert not np.any(in_region(pts[depth <= -1e-9]) & (depth[depth <= -1e-9] < -1e-6))
+    assert not np.any(in_region(pts[depth < -1e-6]))  # outside (beyond rounding): not in the region
     u = rng.normal(size=pts.shape)
     u /= np.linalg.norm(u, axis=1)[:, None]
     for frac in (0.5, 0.999):
