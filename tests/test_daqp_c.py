@@ -171,7 +171,7 @@ def test_the_screened_solve_solves_the_whole_problem(setup, make_controller, bin
     resolved = screened_out = 0
     for P, c, G, h, lb, ub in problems:
         n, bu, bl = _bounds(P, G, h, lb, ub)
-        x_s, flag_s = kernel.daqp_solve_rows(P, c, G, bu.copy(), bl.copy(), 1e-10, binding)
+        x_s, flag_s, _, _ = kernel.daqp_solve_rows(P, c, G, bu.copy(), bl.copy(), 1e-10, binding)
         x_w, _, flag_w, _ = daqp.solve(P, c, G, bu.copy(), bl.copy(),
                                        np.zeros(n + h.shape[0], np.intc), primal_tol=1e-10)
         assert flag_s == flag_w
@@ -199,26 +199,26 @@ def test_the_screened_solve_finds_what_the_rows_left_out_forbid(binding):
     G, h = np.array([[1.0, 0.0]]), np.array([1.0])  # x0 <= 1: slack 1 > 0.005 * 20, left out
     n, bu, bl = _bounds(P, G, h, lb, ub)
     assert h[0] > kernel.SCREEN * 20.0
-    x, flag = kernel.daqp_solve_rows(P, c, G, bu, bl, 1e-10, binding)
+    x, flag, _, _ = kernel.daqp_solve_rows(P, c, G, bu, bl, 1e-10, binding)
     assert flag == 1 and x[0] == pytest.approx(1.0, abs=1e-12) and x[1] == pytest.approx(0.0, abs=1e-12)
     # x0 <= -0.9 (kept: a negative slack) and x0 >= -0.85 (slack 0.85 > 0.005: left out)
     G = np.array([[1.0, 0.0], [-1.0, 0.0]])
     h = np.array([-0.9, 0.85])
     n, bu, bl = _bounds(P, G, h, np.full(2, -1.0), np.full(2, 1.0))
-    x, flag = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
+    x, flag, _, _ = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
     assert flag == -1  # DAQP's "infeasible"
     # the kept rows alone infeasible (x0 <= -0.9, x0 >= 0.95), a row left out (x1 <= 0.9):
     # the failed first solve hands the whole problem to DAQP, which finds it infeasible
     G = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
     h = np.array([-0.9, -0.95, 0.9])
     n, bu, bl = _bounds(P, G, h, np.full(2, -1.0), np.full(2, 1.0))
-    x, flag = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
+    x, flag, _, _ = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
     assert flag == -1
     # a two-sided row (0.5 <= x0 <= 1, slack 1 > 0.005) is never left out
     G, h = np.array([[1.0, 0.0]]), np.array([1.0])
     n, bu, bl = _bounds(P, G, h, np.full(2, -1.0), np.full(2, 1.0))
     bl[n] = 0.5
-    x, flag = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
+    x, flag, _, _ = kernel.daqp_solve_rows(np.eye(2), np.zeros(2), G, bu, bl, 1e-10, binding)
     assert flag == 1 and x[0] == pytest.approx(0.5, abs=1e-12)
     with pytest.raises(ValueError, match="do not fit"):
         kernel.daqp_solve_rows(P, c, np.ones((2, 3)), bu, bl, 1e-10, binding)
@@ -241,13 +241,13 @@ def test_the_re_solves_are_bounded_and_end_in_the_whole_problem():
     # A: x0 <= 1; B: -x0 + x1 / 2 <= 1; both slacks above 0.005 of their reach (0.1, 0.15)
     G, h = np.array([[1.0, 0.0], [-1.0, 0.5]]), np.array([1.0, 1.0])
     _, bu, bl = _bounds(P, G, h, lb, ub)
-    x, flag = kernel.daqp_solve_rows(P, c, G, bu.copy(), bl.copy(), 1e-10, counting)
+    x, flag, _, _ = kernel.daqp_solve_rows(P, c, G, bu.copy(), bl.copy(), 1e-10, counting)
     # (10, 10) breaks A only; (1, 10) then breaks B: after two solves, the whole problem
     assert calls == [0, 1, 2] and flag == 1
     np.testing.assert_allclose(x, [1.0, 4.0], rtol=0, atol=1e-12)
     calls.clear()
     G, h = np.array([[1.0, 0.0]]), np.array([15.0])  # left out, and not violated at (10, 10)
     _, bu, bl = _bounds(P, G, h, lb, ub)
-    x, flag = kernel.daqp_solve_rows(P, c, G, bu, bl, 1e-10, counting)
+    x, flag, _, _ = kernel.daqp_solve_rows(P, c, G, bu, bl, 1e-10, counting)
     assert calls == [0] and flag == 1
     np.testing.assert_allclose(x, [10.0, 10.0], rtol=0, atol=1e-12)

@@ -85,6 +85,7 @@ def agree(ctl, state, target, tip=None, tally: Tally | None = None, *,
         assert getattr(fast.state, name).tolist() == getattr(ref.state, name).tolist(), name
     if not fast.held:
         assert fast.state.cached_margins(ctl.fixtures) == ref.state.cached_margins(ctl.fixtures)
+    assert fast.state.working_set == ref.state.working_set  # the next step's DAQP start
     if tally is not None:
         tally.compiled += isinstance(fast, CompiledStepResult)
         tally.statuses[fast.status.value] = tally.statuses.get(fast.status.value, 0) + 1
@@ -496,6 +497,8 @@ def test_the_kernel_file_as_python_gives_the_compiled_bits(setup, model):
         for k_c, k_p in twins:
             x, y = kernel.block(k_c, a, 0.008), py.block(k_p, b, 0.008)
             assert x[0] == y[0] and x[1].tolist() == y[1].tolist() and x[2].tolist() == y[2].tolist()
+            if x[0] > 0:
+                assert kernel.block_keys(k_c, x[0]).tolist() == py.block_keys(k_p, y[0]).tolist()
             assert k_c.margin(a) == k_p.margin(b)
         dx = rng.normal(size=3) * 1e-3
         P1, c1 = kernel.objective(a, dx, w2, [centre_c])

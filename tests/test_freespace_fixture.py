@@ -175,6 +175,42 @@ def test_the_bore_and_channel_rows_are_an_inscribed_polygon(run):
     assert worst >= -3e-5
 
 
+def test_row_keys_name_the_sample_and_the_faces_direction(run):
+    """Each row's key (the warm start, README "Each step starts DAQP where the last one
+    ended"): its sample's stable id times 64, plus 0 for a sample's one row, 1 + j for the
+    face whose normal is 2 pi j / 32 about the hole axis (so a face keeps its key while its
+    sample's direction turns), 33 for the channel's end plane. Unique within a step."""
+    c = run.controller
+    fixture = next(f for f in c.fixtures if isinstance(f, FreeSpaceFixture))
+    rot = fixture.field.hole.rotation
+    state = c.robot.state(run.plant.read(), measured=True)
+    faces = 0
+    for target_mm in ((0.012, 0.0, 0.068), (-0.006, 0.01, 0.068), (0.0, -0.012, 0.068)):
+        target = run.setup.hole.to_world(np.array(target_mm))
+        for _ in range(40):
+            state = c.step(state, target).state
+            rows = fixture.constraint(state, c._ctx)
+            keys = rows.keys.tolist()
+            assert len(set(keys)) == len(keys)
+            smp = fixture.samples(state, jacobians=True)
+            nshaft = int((smp.parts == 0).sum())
+            cap = fixture._tool.cap_shaft
+            for i, key in enumerate(keys):
+                sid, kind = divmod(key, 64)
+                k = sid if sid < cap else nshaft + (sid - cap)
+                assert 0 <= k < len(smp.points) and (sid < cap) == (k < nshaft)
+                if not 1 <= kind <= 32:
+                    assert kind in (0, 33)
+                    continue
+                jh = rot.T @ smp.jacobians[k]  # d(sample in the hole frame)/dq
+                coef, *_ = np.linalg.lstsq(jh[:2].T, rows.G[i], rcond=None)
+                np.testing.assert_allclose(jh[:2].T @ coef, rows.G[i], rtol=0, atol=1e-9)
+                gap = np.angle(np.exp(1j * (np.arctan2(coef[1], coef[0]) - 2 * np.pi * (kind - 1) / 32)))
+                assert abs(gap) <= np.pi / 32 + 1e-9, (key, gap)
+                faces += 1
+    assert faces >= 100
+
+
 def test_random_states_and_targets_keep_the_exact_guarantee(run):
     """Property: from random states in F (perturbed along the run) towards random targets,
     every ok / scaled step ends with every sample's clearance >= -EXACT_TOLERANCE,
@@ -372,6 +408,7 @@ def test_the_python_fallback_gives_the_compiled_results(run):
         ra, rb = real.constraint(state, ctx), pure.constraint(state, ctx)
         assert ra.G.shape == rb.G.shape and ra.G.shape[0] > 0
         assert np.allclose(ra.G, rb.G, rtol=0.0, atol=1e-12) and np.allclose(ra.h, rb.h, rtol=0.0, atol=1e-15)
+        assert ra.keys.tolist() == rb.keys.tolist()
         assert real.margin(state) == pytest.approx(pure.margin(state), abs=1e-15)
         # and the field's public distance against the reference formula of the module doc
         pts = a.points
@@ -536,7 +573,7 @@ def test_the_wall_qps_screened_solve_the_whole_problem(run):
         x_w, _, flag_w, _ = daqp.solve(p.P, p.c, p.G, bu.copy(), bl.copy(), np.zeros(7 + m, np.intc),
                                        primal_tol=1e-10)
         for binding in screened_bindings():  # DAQP's C API where compiled in, and the binding
-            x_s, flag_s = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10, binding)
+            x_s, flag_s, _, _ = kernel.daqp_solve_rows(p.P, p.c, p.G, bu.copy(), bl.copy(), 1e-10, binding)
             assert flag_s == flag_w == 1
             np.testing.assert_allclose(x_s, x_w, rtol=0, atol=1e-9)
         box = np.maximum(np.abs(bu[:7]), np.abs(bl[:7]))

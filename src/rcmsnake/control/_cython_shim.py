@@ -35,4 +35,4 @@ class _Type:
         return value
 
 
-double = int = bint = Py_ssize_t = p_double = _Type()
+double = int = longlong = bint = Py_ssize_t = p_double = _Type()

@@ -126,6 +126,9 @@ class QPProblem:
         h_hold: Row bounds of the fallback in which no row may get worse (dq = 0 feasible).
         recovery_G, recovery_h: Rows whose excess a recovery step reduces (``G dq <= h``
             with ``h < 0``); empty in track mode.
+        keys: Each row's key (int64, (m,)): the position of the fixture that made it times
+            ``kernel.KEY_FIXTURE``, plus the row's key in that fixture; the warm start
+            (README, "Each step starts DAQP where the last one ended"). None: no warm start.
     """
 
     mode: str
@@ -147,6 +150,7 @@ class QPProblem:
     h_hold: np.ndarray
     recovery_G: np.ndarray
     recovery_h: np.ndarray
+    keys: np.ndarray | None = None
 
     def block(self, label: str) -> Constraint | Bounds:
         """The constraint or bounds block made by the fixture named ``label``."""
@@ -362,20 +366,28 @@ class Controller(Frozen):
         dx = self.task.error(tip_v, target_v)
         rows: list[Constraint] = []
         boxes: list[Bounds] = []
-        for fixture in self.fixtures:
+        positions: list[int] = []
+        for position, fixture in enumerate(self.fixtures):
             block = fixture.constraint(state, self._ctx)
-            (rows if isinstance(block, Constraint) else boxes).append(block)
+            if isinstance(block, Constraint):
+                rows.append(block)
+                positions.append(position)
+            else:
+                boxes.append(block)
+        keys = _row_keys(rows, positions)
         margins = state.cached_margins(self.fixtures)
         if margins is None:
             margins = tuple(f.margin(state) for f in self.fixtures)
         # "not >=" also counts a NaN margin (a broken fixture) as violated
         violated = tuple(f.name for f, m in zip(self.fixtures, margins)
                          if not m >= -EXACT_TOLERANCE)
-        return self._assemble(state, target_v, dx, tuple(rows), tuple(boxes), violated, margins)
+        return self._assemble(state, target_v, dx, tuple(rows), tuple(boxes), violated, margins,
+                              keys)
 
     def _assemble(self, state: RobotState, target: np.ndarray, dx: np.ndarray,
                   rows: tuple[Constraint, ...], boxes: tuple[Bounds, ...],
-                  violated: tuple[str, ...], margins: tuple[float, ...]) -> QPProblem:
+                  violated: tuple[str, ...], margins: tuple[float, ...],
+                  keys: np.ndarray | None = None) -> QPProblem:
         lb, ub, box_G, box_h = _intersect(boxes, violated)
         G, h_raw = _stack(rows)
         if violated:
@@ -410,7 +422,7 @@ class Controller(Frozen):
             # the kernel's objective, the compiled step's own (tasks through their kernels)
             P, c = _kernel.objective(state, dx, self._w2, self._task_kernels)
         return QPProblem(mode, state, target, dx, R, self.weights, rows, boxes, violated,
-                         margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h)
+                         margins, P, c, G, h, lb, ub, h_hold, rec_G, rec_h, keys)
 
     # ------------------------------------------------------------------ step
     def _solve(self, problem: QPProblem, h: np.ndarray, P: np.ndarray | None = None,
@@ -427,8 +439,14 @@ class Controller(Frozen):
         fallback: its failure is the answer."""
         P = problem.P if P is None else P
         c = problem.c if c is None else c
-        sol = self._checked_solve(P, c, problem.G, h, problem.lb, problem.ub)
-        if sol.found or self.solver_name != "daqp" or self.backend is not self._native_backend:
+        native = self.solver_name == "daqp" and self.backend is self._native_backend
+        if native and problem.keys is not None:
+            # the controller's own DAQP starts from the working set the state carries
+            start = _kernel.start_flags(problem.state, problem.keys)
+            sol = _checked(self.backend, P, c, problem.G, h, problem.lb, problem.ub, start)
+        else:
+            sol = self._checked_solve(P, c, problem.G, h, problem.lb, problem.ub)
+        if sol.found or not native:
             return sol
         if sol.status == "infeasible" and not _zero_is_feasible(problem, h):
             return sol  # e.g. a pull-back ask more than one tick allows: may well be right
@@ -509,6 +527,7 @@ class Controller(Frozen):
         if not sol.found and problem.h is not problem.h_hold and (problem.h < problem.h_hold).any():
             sol = self._solve(problem, problem.h_hold)  # no pull-back: dq = 0 is feasible
             solve_time += sol.solve_time
+        working = sol.working if problem.keys is not None else None
         if not sol.found or sol.x is None:
             return self._hold(problem, StepStatus.SOLVER_FAILED, err, t0, t1, solve_time, (),
                               f"QP backend {self.solver_name!r} failed on a feasible problem: "
@@ -526,6 +545,7 @@ class Controller(Frozen):
             failing = self._exact_failures(problem.margins, q_new, state.q)
             if isinstance(failing, RobotState):
                 new_state = failing
+                _kernel.keep_working_set(new_state, problem.keys, working)  # the next start
                 break
             if backtracks == self.max_backtracks:
                 interior = self._interior_step(problem, failing)
@@ -755,10 +775,12 @@ def _zero_is_feasible(problem: QPProblem, h: np.ndarray) -> bool:
     return bool((h >= 0.0).all() and (problem.lb <= 0.0).all() and (problem.ub >= 0.0).all())
 
 
-def _checked(backend, P, c, G, h, lb, ub) -> QPSolution:
-    """``backend``'s answer to one QP, checked (see :meth:`Controller._checked_solve`)."""
+def _checked(backend, P, c, G, h, lb, ub, start=None) -> QPSolution:
+    """``backend``'s answer to one QP, checked (see :meth:`Controller._checked_solve`);
+    ``start``: the warm start, for the controller's own DAQP backend only."""
     try:
-        sol = backend(P, c, G, h, lb, ub)
+        sol = backend(P, c, G, h, lb, ub) if start is None else backend(P, c, G, h, lb, ub,
+                                                                         start=start)
     except Exception as err:  # a replaceable backend: whatever it raises, no solution
         return QPSolution(None, False, f"backend error: {type(err).__name__}: {err}", 0.0)
     if not isinstance(sol, QPSolution):
@@ -779,7 +801,12 @@ def _checked(backend, P, c, G, h, lb, ub) -> QPSolution:
         return QPSolution(None, False, status, t)
     if x is None or x.shape != (7,) or not np.isfinite(x).all():
         return QPSolution(None, False, "backend returned no finite 7-vector", t)
-    return QPSolution(x, True, status, t)
+    working = getattr(sol, "working", None)
+    if working is not None:
+        working = np.asarray(working, dtype=np.intc)
+        if working.shape != (7 + G.shape[0],):
+            working = None
+    return QPSolution(x, True, status, t, working)
 
 
 def _active(problem: QPProblem, dq: np.ndarray) -> tuple[str, ...]:
@@ -807,6 +834,16 @@ def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
     # Relative progress, so that an excess of a few 1e-12 m can finish (an absolute 1e-12
     # floor once stalled a recovery 4.9e-12 m outside); 1e-15 stays above rounding.
     return reduction > max(RECOVERY_PROGRESS * excess, 1e-15)
+
+
+def _row_keys(rows: Sequence[Constraint], positions: Sequence[int]) -> np.ndarray:
+    """The QP's row keys (:attr:`QPProblem.keys`) of ``rows`` made by the fixtures at
+    ``positions``: a block's ``keys``, else its rows' indices."""
+    if not rows:
+        return np.zeros(0, dtype=np.int64)
+    local = [np.arange(r.h.shape[0]) if r.keys is None else np.asarray(r.keys) for r in rows]
+    where = [np.full(r.h.shape[0], p) for r, p in zip(rows, positions)]
+    return _kernel.row_keys(np.concatenate(where), np.concatenate(local))
 
 
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:

@@ -4,8 +4,9 @@
  * with, never kept in this repository) into the kernel extension and defines
  * RCMSNAKE_DAQP_VERSION to that release; rcm_daqp_solve then runs daqp_quadprog exactly as
  * daqp's Python binding (daqp.solve) runs it for the Python path: the same problem, the
- * default settings but primal_tol, no warm start. Without DAQP's sources the kernel is built
- * with the stub below, rcm_daqp_version is "" and the step calls daqp.solve instead.
+ * default settings but primal_tol, the same start (the working set marked in sense: the
+ * step's warm start). Without DAQP's sources the kernel is built with the stub below,
+ * rcm_daqp_version is "" and the step calls daqp.solve instead.
  */
 #ifndef RCMSNAKE_DAQP_C_H
 #define RCMSNAKE_DAQP_C_H
@@ -18,10 +19,14 @@
 static const char *rcm_daqp_version = RCMSNAKE_DAQP_VERSION;
 
 /* min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <= bu[:n],  bl[n:] <= A x <= bu[n:]  (A: mA x n,
- * row-major; n + mA bounds; sense: n + mA zeros for plain inequalities). Writes x (n) and
- * returns DAQP's exit flag (1, 2: solved). */
+ * row-major; n + mA bounds; sense: n + mA of DAQP's sense bits, 0 for a plain inequality,
+ * DAQP_ACTIVE (1, + DAQP_LOWER: 3) for one DAQP's working set starts with). Writes x (n)
+ * and, unless lam is NULL, the multipliers (n + mA: DAQP's lam, 0 off its final working
+ * set), adds DAQP's iterations to *iter unless it is NULL, and returns DAQP's exit flag
+ * (1, 2: solved). */
 static int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *bl,
-                          int *sense, int n, int mA, double primal_tol, double *x)
+                          int *sense, int n, int mA, double primal_tol, double *x,
+                          double *lam, int *iter)
 {
     DAQPProblem qp;
     DAQPSettings settings;
@@ -44,7 +49,7 @@ static int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *b
     daqp_default_settings(&settings);
     settings.primal_tol = primal_tol;
     res.x = x;
-    res.lam = NULL; /* the step reads x only */
+    res.lam = lam; /* their signs: the working set the next step starts from */
     res.fval = 0;
     res.soft_slack = 0;
     res.exitflag = 0;
@@ -53,16 +58,19 @@ static int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *b
     res.solve_time = 0;
     res.setup_time = 0;
     daqp_quadprog(&res, &qp, &settings);
+    if (iter != NULL)
+        *iter += res.iter;
     return res.exitflag;
 }
 #else
 static const char *rcm_daqp_version = "";
 
 static int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *bl,
-                          int *sense, int n, int mA, double primal_tol, double *x)
+                          int *sense, int n, int mA, double primal_tol, double *x,
+                          double *lam, int *iter)
 {
     (void)H; (void)f; (void)A; (void)bu; (void)bl; (void)sense; (void)n; (void)mA;
-    (void)primal_tol; (void)x;
+    (void)primal_tol; (void)x; (void)lam; (void)iter;
     return -1000; /* never called: the step calls daqp.solve where rcm_daqp_version is "" */
 }
 #endif

@@ -2,4 +2,4 @@
 cdef extern from "daqp_c.h":
     const char *rcm_daqp_version
     int rcm_daqp_solve(double *H, double *f, double *A, double *bu, double *bl, int *sense,
-                       int n, int mA, double primal_tol, double *x) nogil
+                       int n, int mA, double primal_tol, double *x, double *lam, int *iter) nogil

@@ -372,6 +372,9 @@ def _lists(st) -> None:
     st.arrays = None
     st.mfix = None
     st.margins = None
+    st.wn = 0
+    st.wkey = [0] * 7
+    st.wbox = [0] * 7
 
 
 @cython.cfunc
@@ -465,6 +468,9 @@ class RobotState:
     arrays: dict
     mfix: object
     margins: object
+    wn: cython.int  # the working set of the step that made this state (working_set)
+    wkey: cython.longlong[7]
+    wbox: cython.int[7]
 
     def __init__(self, robot, q) -> None:
         if not cython.compiled:
@@ -612,6 +618,7 @@ class RobotState:
         self.closest_ok = 0
         self.mfix = None
         self.margins = None
+        _clear_working(self)
         return 0
 
     @property
@@ -637,6 +644,16 @@ class RobotState:
         """Remember the exact margins of ``fixtures`` (a tuple) at this state."""
         self.mfix = fixtures
         self.margins = margins
+
+    @property
+    def working_set(self) -> tuple:
+        """The QP's working set in the step that made this state, the next step's DAQP
+        start (README, "Fast path", "Each step starts DAQP where the last one ended"):
+        ``(row_keys, box)``, the keys of the active rows (see :func:`row_keys`) and per
+        joint 0 (free), 1 (at its upper step bound) or 3 (at its lower one). Empty for a
+        state made from a configuration; pickled and copied with the state."""
+        return (tuple([int(self.wkey[i]) for i in range(self.wn)]),
+                tuple([int(self.wbox[i]) for i in range(7)]))
 
     def cached_margins(self, fixtures: tuple):
         """The margins remembered for this very tuple of fixtures, else None."""
@@ -748,15 +765,15 @@ class RobotState:
         return np.array([out[i] for i in range(21)]).reshape(3, 7)
 
     def __reduce__(self):
-        # Pickled (and copied) as its quantities, bit for bit.
+        # Pickled (and copied) as its quantities, bit for bit, and its working set.
         return (_restore_state, (type(self), [self.qv[i] for i in range(7)],
                                  [self.rot[i] for i in range(9)], [self.fp[i] for i in range(3)],
                                  [self.tipv[i] for i in range(3)], [self.sb[i] for i in range(3)],
                                  [self.tj[i] for i in range(21)], [self.cols[i] for i in range(36)],
-                                 [self.rates[i] for i in range(18)]))
+                                 [self.rates[i] for i in range(18)], self.working_set))
 
 
-def _restore_state(kind, qv, rot, fp, tipv, sb, tj, cols, rates) -> RobotState:
+def _restore_state(kind, qv, rot, fp, tipv, sb, tj, cols, rates, working=((), (0,) * 7)) -> RobotState:
     st: RobotState = _new_state(kind)
     i: cython.int
     for i in range(7):
@@ -774,7 +791,23 @@ def _restore_state(kind, qv, rot, fp, tipv, sb, tj, cols, rates) -> RobotState:
     for i in range(18):
         st.rates[i] = rates[i]
     st.closest_ok = 0
+    keys, box = working
+    st.wn = min(len(keys), 7)
+    for i in range(st.wn):
+        st.wkey[i] = keys[i]
+    for i in range(7):
+        st.wbox[i] = box[i]
     return st
+
+
+@cython.cfunc
+def _clear_working(st: RobotState) -> cython.int:
+    """No working set: the next step from ``st`` starts DAQP cold."""
+    i: cython.int
+    st.wn = 0
+    for i in range(7):
+        st.wbox[i] = 0
+    return 0
 
 
 # ----------------------------------------------------------------------- geometry
@@ -931,6 +964,17 @@ class FixtureKernel:
     def margin(self, st: RobotState) -> cython.double:
         raise NotImplementedError
 
+    @cython.ccall
+    def row_keys(self, out: cython.longlong[::1], r0: cython.int, n: cython.int,
+                 base: cython.longlong) -> cython.int:
+        """``base`` plus the keys of the ``n`` rows its last ``constrain`` made, into
+        ``out[r0:r0 + n]``: a row's key names its constraint from one step to the next, for
+        the warm start (:func:`row_keys`). Here a row's index in the block."""
+        i: cython.int
+        for i in range(n):
+            out[r0 + i] = base + i
+        return 0
+
     def block(self, st: RobotState, dt: float) -> tuple:
         """(kind, G, h) or (kind, lb, ub) at ``st`` in new arrays (:func:`block`): its
         ``constrain`` into buffers of its ``capacity``."""
@@ -951,12 +995,14 @@ class PythonFixture(FixtureKernel):
 
     fixture: object
     ctx: object
+    keys: object
 
     def __init__(self, fixture: object, ctx: object) -> None:
         self.args = (fixture, ctx)
         self.capacity = 0
         self.fixture = fixture
         self.ctx = ctx
+        self.keys = None
 
     @cython.ccall
     def constrain(self, st: RobotState, dt: cython.double, G: cython.double[:, ::1],
@@ -965,6 +1011,7 @@ class PythonFixture(FixtureKernel):
         block = self.fixture.constraint(st, self.ctx)
         i: cython.int
         j: cython.int
+        self.keys = getattr(block, "keys", None)
         if hasattr(block, "G"):
             g = np.asarray(block.G, dtype=float)
             hv = np.asarray(block.h, dtype=float)
@@ -991,13 +1038,27 @@ class PythonFixture(FixtureKernel):
     def margin(self, st: RobotState) -> cython.double:
         return float(self.fixture.margin(st))
 
+    @cython.ccall
+    def row_keys(self, out: cython.longlong[::1], r0: cython.int, n: cython.int,
+                 base: cython.longlong) -> cython.int:
+        """Its last block's ``keys`` (:class:`Constraint`), else the rows' indices."""
+        i: cython.int
+        if self.keys is None:
+            for i in range(n):
+                out[r0 + i] = base + i
+            return 0
+        kv = np.asarray(self.keys, dtype=np.int64)
+        for i in range(n):
+            out[r0 + i] = base + int(kv[i])
+        return 0
+
 
 @cython.cclass
 class BufferFixture(FixtureKernel):
     """The kernel of a fixture whose arithmetic is compiled in a module of its own (the
     free-space fixture's ``_ToolKernel``, fixtures/freespace.py): the state goes into its
     buffer ``S`` (:meth:`RobotState.export`'s 58 doubles, written here), its rows come
-    back in its buffers ``Gb`` (``capacity`` x 7) and ``Hb``.
+    back in its buffers ``Gb`` (``capacity`` x 7) and ``Hb``, their keys in ``Kb``.
     ``arith.rows_of_export(state)`` makes the rows of the state whose export is in ``S``
     and returns their number; ``arith.margin_of_export(state)`` returns its exact margin
     there: two Python calls of the compiled arithmetic (no ``Constraint`` made, no array
@@ -1007,6 +1068,7 @@ class BufferFixture(FixtureKernel):
     sbuf: cython.double[::1]
     gbuf: cython.double[:, ::1]
     hbuf: cython.double[::1]
+    kbuf: cython.longlong[::1]
     rows_of: object
     margin_of: object
 
@@ -1016,6 +1078,7 @@ class BufferFixture(FixtureKernel):
         self.sbuf = arith.S
         self.gbuf = arith.Gb
         self.hbuf = arith.Hb
+        self.kbuf = arith.Kb
         self.capacity = self.gbuf.shape[0]
         self.rows_of = arith.rows_of_export
         self.margin_of = arith.margin_of_export
@@ -1049,6 +1112,16 @@ class BufferFixture(FixtureKernel):
     def margin(self, st: RobotState) -> cython.double:
         _export(st, self.sbuf)
         return self.margin_of(st)
+
+    @cython.ccall
+    @cython.boundscheck(False)
+    def row_keys(self, out: cython.longlong[::1], r0: cython.int, n: cython.int,
+                 base: cython.longlong) -> cython.int:
+        """Its arithmetic's keys of the rows it last made (``Kb``)."""
+        i: cython.int
+        for i in range(n):
+            out[r0 + i] = base + self.kbuf[i]
+        return 0
 
     def block(self, st: RobotState, dt: float) -> tuple:
         """(row count, G, h) at ``st`` in new arrays (:func:`block`), copied from its
@@ -1353,6 +1426,87 @@ def block(kernel: FixtureKernel, st: RobotState, dt: float):
     return kernel.block(st, dt)
 
 
+def block_keys(kernel: FixtureKernel, n: int) -> np.ndarray:
+    """The keys (int64, (n,)) of the ``n`` rows of the kernel's last block."""
+    out = np.zeros(n, dtype=np.int64)
+    if n:
+        kernel.row_keys(out, 0, n, 0)
+    return out
+
+
+# ----------------------------------------------------------------------- warm start
+KEY_FIXTURE = 1 << 32  # a row's key: its fixture's position times this, plus its key there
+_KEY_FIXTURE = cython.declare(cython.longlong, KEY_FIXTURE)
+
+
+def row_keys(positions, keys) -> np.ndarray:
+    """The QP's row keys (int64): ``positions[i] * KEY_FIXTURE + keys[i]``, the position of
+    the fixture that made row i and the row's key in that fixture (``row_keys`` of its
+    kernel, or its :class:`Constraint`'s ``keys``)."""
+    return (np.asarray(positions, dtype=np.int64) * np.int64(KEY_FIXTURE)
+            + np.asarray(keys, dtype=np.int64))
+
+
+@cython.cfunc
+@cython.boundscheck(False)
+@cython.wraparound(False)
+def _start_from(st: RobotState, keys: cython.longlong[::1], m: cython.int,
+                start: cython.int[::1]) -> cython.int:
+    """DAQP's start for the rows ``keys[:m]`` (and the 7 step bounds) from the working
+    set ``st`` carries: 7 + m sense bits into ``start``."""
+    i: cython.int
+    w: cython.int
+    for i in range(7):
+        start[i] = st.wbox[i]
+    for i in range(m):
+        start[7 + i] = 0
+        for w in range(st.wn):
+            if keys[i] == st.wkey[w]:
+                start[7 + i] = 1
+                break
+    return 0
+
+
+@cython.cfunc
+@cython.boundscheck(False)
+@cython.wraparound(False)
+def _keep_working(st: RobotState, keys: cython.longlong[::1], m: cython.int,
+                  working: cython.int[::1]) -> cython.int:
+    """The working set (7 + m bits, :func:`_solve_screened`) onto ``st``, by its rows' keys."""
+    i: cython.int
+    for i in range(7):
+        st.wbox[i] = working[i]
+    st.wn = 0
+    for i in range(m):
+        if working[7 + i] != 0 and st.wn < 7:
+            st.wkey[st.wn] = keys[i]
+            st.wn += 1
+    return 0
+
+
+def start_flags(st: RobotState, keys) -> np.ndarray:
+    """DAQP's start (7 + m sense bits, int32) for a QP whose rows have ``keys`` (m,), from
+    the working set the state carries (:attr:`RobotState.working_set`)."""
+    kv = np.ascontiguousarray(keys, dtype=np.int64)
+    m: cython.int = kv.shape[0]
+    out = np.zeros(7 + m, dtype=np.intc)
+    _start_from(st, kv, m, out)
+    return out
+
+
+def keep_working_set(st: RobotState, keys, working) -> None:
+    """Put the working set of a step's solve (``working``: 7 + m bits, the rows' ``keys``
+    (m,)) on the step's new state, for the next step; ``working`` None: none (cold)."""
+    if working is None:
+        _clear_working(st)
+        return
+    kv = np.ascontiguousarray(keys, dtype=np.int64)
+    wv = np.ascontiguousarray(working, dtype=np.intc)
+    if wv.shape[0] != 7 + kv.shape[0]:
+        raise ValueError(f"keep_working_set: {wv.shape[0]} bits for {kv.shape[0]} rows")
+    _keep_working(st, kv, kv.shape[0], wv)
+
+
 # ----------------------------------------------------------------------- objective
 @cython.cclass
 class TaskKernel:
@@ -1573,6 +1727,11 @@ class Step:
     wuv: cython.double[::1]
     wlv: cython.double[::1]
     keepv: cython.int[::1]
+    keyv: cython.longlong[::1]
+    startv: cython.int[::1]
+    workv: cython.int[::1]
+    lamv: cython.double[::1]
+    itv: cython.int[::1]
     xv: cython.double[::1]
     result_type: object
     state_type: object
@@ -1626,6 +1785,7 @@ class Step:
         if set(solve_kwargs) != {"primal_tol"}:
             raise ValueError(f"the step's DAQP call takes primal_tol only, not {sorted(solve_kwargs)}")
         self.xv = np.zeros(7)
+        self.itv = np.zeros(1, dtype=np.intc)  # DAQP's iterations in the last step
         self.result_type = result_type
         self.state_type = state_type
         self.ok = ok
@@ -1675,6 +1835,10 @@ class Step:
         self.wuv = np.zeros(cap + 7)
         self.wlv = np.zeros(cap + 7)
         self.keepv = np.zeros(cap, dtype=np.intc)
+        self.keyv = np.zeros(cap, dtype=np.int64)  # the rows' keys (the warm start)
+        self.startv = np.zeros(cap + 7, dtype=np.intc)
+        self.workv = np.zeros(cap + 7, dtype=np.intc)
+        self.lamv = np.zeros(cap + 7)
         self.Gv = self.G
         self.hv = self.h
         self.buv = self.bu
@@ -1773,9 +1937,13 @@ class Step:
         m: cython.int = 0
         k: cython.int
         kern: FixtureKernel
+        keys: cython.longlong[::1] = self.keyv
+        pos: cython.longlong = 0
         for kern in self.kernels:
             k = kern.constrain(st, self.dt, G, h, m, lbox, ubox)
             if k >= 0:
+                if k > 0:
+                    kern.row_keys(keys, m, k, pos * _KEY_FIXTURE)
                 m += k
             elif k == _BOX or k == _SPEED_BOX:
                 for j in range(7):
@@ -1794,6 +1962,7 @@ class Step:
             else:  # more rows than the buffers hold: larger ones from the next step on
                 self._grow(2 * G.shape[0])
                 return None
+            pos += 1
         margins = st.margins if st.mfix is not None and st.mfix is self.fixtures else None
         margin0: cython.double[64] = [0.0] * 64
         if self.nf > 64:
@@ -1847,10 +2016,13 @@ class Step:
         flag: cython.int
         ts: cython.double = _perf_counter()
         # DAQP as the Python path's "daqp" backend calls it (daqp_solve_rows), its rows screened
+        # from the working set the state carries (the warm start)
+        _start_from(st, keys, m, self.startv)
         try:
             flag = _solve_screened(self.Pv, self.cv, G, bu, bl, 7, m, self.Wv, self.wuv, self.wlv,
                                    self.sensev, self.keepv, self.primal_tol,
-                                   None if self.direct else self.solve, xs)
+                                   None if self.direct else self.solve, xs, self.startv,
+                                   self.workv, self.lamv, self.itv)
         except Exception:
             return None
         self.c_solve = _perf_counter() - ts
@@ -1900,6 +2072,7 @@ class Step:
             backtracks += 1
         new.mfix = self.fixtures
         new.margins = tuple([new_margins[f] for f in range(self.nf)])
+        _keep_working(new, keys, m, self.workv)
         self.c_backtracks = backtracks
         return new
 
@@ -2144,7 +2317,7 @@ def daqp_solve(H, f, A, bu, bl, sense, primal_tol: float) -> tuple:
                                       cython.address(Av[0, 0]) if mA else cython.NULL,
                                       cython.address(buv[0]), cython.address(blv[0]),
                                       cython.address(sv[0]), n, mA, primal_tol,
-                                      cython.address(xv[0]))
+                                      cython.address(xv[0]), cython.NULL, cython.NULL)
     return x, flag
 
 
@@ -2160,7 +2333,9 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                     bu: cython.double[::1], bl: cython.double[::1], n: cython.int, m: cython.int,
                     W: cython.double[:, ::1], wu: cython.double[::1], wl: cython.double[::1],
                     sense: cython.int[::1], keep: cython.int[::1], primal_tol: cython.double,
-                    binding: object, x: cython.double[::1]) -> cython.int:
+                    binding: object, x: cython.double[::1], start: cython.int[::1],
+                    working: cython.int[::1], lam: cython.double[::1],
+                    iters: cython.int[::1]) -> cython.int:
     """DAQP on ``min 1/2 x'Px + c'x  s.t.  bl[:n] <= x <= bu[:n],  bl[n:] <= G x <= bu[n:]``
     (m rows) with its rows screened (README, "Fast path", "The QP's rows are screened"): a
     one-sided row (``bl[n + i] <= -1e30``) whose slack ``bu[n + i]`` exceeds ``SCREEN``
@@ -2174,7 +2349,16 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
     failed but its relaxation's optimum satisfies every row. Rows go to DAQP in their
     order, through ``W``, ``wu``, ``wl`` (as large as ``G``, ``bu``, ``bl``; ``sense`` and
     ``keep`` too). DAQP's C API (``binding`` None) or ``binding`` (daqp.solve); x into
-    ``x`` (undefined where the flag is not 1 or 2), DAQP's exit flag returned."""
+    ``x`` (undefined where the flag is not 1 or 2), DAQP's exit flag returned.
+
+    The warm start (README, "Each step starts DAQP where the last one ended"): ``start``
+    (n + m) marks the bounds DAQP's working set starts with, in DAQP's sense bits (1 the
+    upper bound, 3 the lower; 0 none). A marked row is never screened out; a mark on an
+    infinite bound is ignored. Any start gives the same optimum (P is positive definite),
+    to DAQP's rounding: it changes how many iterations DAQP takes, not where it ends.
+    ``working`` (n + m) receives the final working set in the same bits (the sign of
+    DAQP's multipliers, ``lam``: n + m doubles of scratch), all 0 where no solution;
+    ``iters[0]`` the iterations of DAQP's solves, summed."""
     i: cython.int
     j: cython.int
     k: cython.int
@@ -2191,11 +2375,13 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
             reach = 0.0
             for j in range(n):
                 reach += fabs(G[i, j]) * box[j]
-        keep[i] = 0 if bu[n + i] > _SCREEN * reach and bl[n + i] <= -1e30 else 1  # NaN: kept
+        keep[i] = 0 if (bu[n + i] > _SCREEN * reach and bl[n + i] <= -1e30
+                        and start[n + i] == 0) else 1  # NaN: kept
     for j in range(n):
         wu[j] = bu[j]
         wl[j] = bl[j]
     rounds: cython.int = 0
+    iters[0] = 0
     while True:
         k = 0
         for i in range(m):
@@ -2204,27 +2390,33 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                     W[k, j] = G[i, j]
                 wu[n + k] = bu[n + i]
                 wl[n + k] = bl[n + i]
+                sense[n + k] = _start_bit(start[n + i], bu[n + i], bl[n + i])
                 k += 1
-        for i in range(n + k):
-            sense[i] = 0
+        for j in range(n):
+            sense[j] = _start_bit(start[j], bu[j], bl[j])
         if binding is None:
             if cython.compiled:
                 flag = rcm_daqp_solve(cython.address(P[0, 0]), cython.address(c[0]),
                                       cython.address(W[0, 0]) if k else cython.NULL,
                                       cython.address(wu[0]), cython.address(wl[0]),
                                       cython.address(sense[0]), n, k, primal_tol,
-                                      cython.address(x[0]))
+                                      cython.address(x[0]), cython.address(lam[0]),
+                                      cython.address(iters[0]))
             else:
                 raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
         else:
-            xb, _, flag, _ = binding(np.asarray(P), np.asarray(c), np.asarray(W)[:k],
-                                     np.asarray(wu)[:n + k], np.asarray(wl)[:n + k],
-                                     np.asarray(sense)[:n + k], primal_tol=primal_tol)
+            xb, _, flag, info = binding(np.asarray(P), np.asarray(c), np.asarray(W)[:k],
+                                        np.asarray(wu)[:n + k], np.asarray(wl)[:n + k],
+                                        np.asarray(sense)[:n + k], primal_tol=primal_tol)
+            iters[0] += int(info["iterations"])
             if flag == 1 or flag == 2:
                 for j in range(n):
                     x[j] = float(xb[j])
+                multipliers = info["lam"]
+                for i in range(n + k):
+                    lam[i] = float(multipliers[i])
         if k == m:
-            return flag
+            break
         rounds += 1
         if flag == 1 or flag == 2:
             added = 0
@@ -2237,29 +2429,63 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
                         keep[i] = 1
                         added += 1
             if added == 0:
-                return flag
+                break
         if rounds >= _SCREEN_ROUNDS or not (flag == 1 or flag == 2):
             for i in range(m):
                 keep[i] = 1
+    # the working set, by the sign of each kept bound's multiplier
+    for i in range(n + m):
+        working[i] = 0
+    if flag == 1 or flag == 2:
+        for j in range(n):
+            working[j] = 1 if lam[j] > 0.0 else (3 if lam[j] < 0.0 else 0)
+        k = 0
+        for i in range(m):
+            if keep[i]:
+                working[n + i] = 1 if lam[n + k] > 0.0 else (3 if lam[n + k] < 0.0 else 0)
+                k += 1
+    return flag
 
 
-def daqp_solve_rows(H, f, A, bu, bl, primal_tol: float, binding=None) -> tuple:
-    """(x, exit flag) of DAQP on ``min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <= bu[:n],
-    bl[n:] <= A x <= bu[n:]`` with its rows screened (:func:`_solve_screened`, as the
-    compiled step solves): DAQP's C API compiled into this extension, or ``binding``
-    (daqp.solve) where given. The Python path's ``"daqp"`` backend."""
+@cython.cfunc
+@cython.inline
+def _start_bit(mark: cython.int, bu: cython.double, bl: cython.double) -> cython.int:
+    """DAQP's sense for a bound marked ``mark`` (0, 1 upper, 3 lower): 0 where that side
+    is infinite (or NaN)."""
+    if mark == 1 and bu < 1e30:
+        return 1
+    if mark == 3 and bl > -1e30:
+        return 3
+    return 0
+
+
+def daqp_solve_rows(H, f, A, bu, bl, primal_tol: float, binding=None, start=None) -> tuple:
+    """(x, exit flag, working set, iterations) of DAQP on ``min 1/2 x'Hx + f'x  s.t.  bl[:n] <= x <=
+    bu[:n], bl[n:] <= A x <= bu[n:]`` with its rows screened and warm started from
+    ``start`` (n + m DAQP sense bits, None: cold; :func:`_solve_screened`, as the compiled
+    step solves): DAQP's C API compiled into this extension, or ``binding`` (daqp.solve)
+    where given. The working set: n + m int32 of the same bits; iterations: DAQP's, over
+    the screen's solves. The Python path's ``"daqp"`` backend."""
     Hc, fc, Ac, buc, blc = _qp_arrays("daqp_solve_rows", H, f, A, bu, bl)
     n: cython.int = fc.shape[0]
     if binding is None and not daqp_c_version():
         raise RuntimeError("this build of rcmsnake holds no DAQP C code (use daqp.solve)")
     m: cython.int = Ac.shape[0]
+    if start is None:
+        st = np.zeros(n + m, dtype=np.intc)
+    else:
+        st = np.ascontiguousarray(start, dtype=np.intc)
+        if st.shape != (n + m,):
+            raise ValueError(f"daqp_solve_rows: start {st.shape} for {n + m} bounds")
     x = np.zeros(n)
     W = np.zeros((max(m, 1), n))
+    working = np.zeros(n + m, dtype=np.intc)
+    its = np.zeros(1, dtype=np.intc)
     flag: cython.int = _solve_screened(Hc, fc, Ac if m else np.zeros((1, n)), buc, blc, n, m, W,
                                        np.zeros(n + m), np.zeros(n + m),
                                        np.zeros(n + m, dtype=np.intc), np.zeros(max(m, 1), dtype=np.intc),
-                                       primal_tol, binding, x)
-    return x, flag
+                                       primal_tol, binding, x, st, working, np.zeros(n + m), its)
+    return x, flag, working, int(its[0])
 
 
 # ---------------------------------------------------------------------- plant helpers

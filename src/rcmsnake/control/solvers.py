@@ -40,12 +40,16 @@ class QPSolution:
         found: True when the backend reports an optimal solution.
         status: Short backend status text ("optimal", "infeasible", ...).
         solve_time: Wall time of the backend call [s].
+        working: The final working set as DAQP's sense bits (7 + m: the step bounds, then
+            the rows; 1 upper, 3 lower, 0 inactive), where the backend tells it (the
+            controller's own "daqp"); None otherwise. The next step's warm start.
     """
 
     x: np.ndarray | None
     found: bool
     status: str
     solve_time: float
+    working: np.ndarray | None = None
 
 
 Backend = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], QPSolution]
@@ -85,20 +89,22 @@ def _daqp_direct() -> Backend:
 
     c_solve = daqp_c()[0]
 
-    def solve(P, c, G, h, lb, ub) -> QPSolution:
+    def solve(P, c, G, h, lb, ub, start=None) -> QPSolution:
         # DAQP takes simple bounds as the first n entries of bupper/blower.
         bu = np.concatenate([np.where(np.isfinite(ub), ub, _INF), h])
         bl = np.concatenate([np.where(np.isfinite(lb), lb, -_INF), np.full(h.shape[0], -_INF)])
         t0 = time.perf_counter()
-        try:  # its rows screened, as the compiled step solves (kernel.daqp_solve_rows)
-            x, flag = kernel.daqp_solve_rows(P, c, G, bu, bl, _DAQP_PRIMAL_TOL,
-                                             None if c_solve is not None else daqp.solve)
+        try:  # its rows screened and warm started, as the compiled step solves
+            x, flag, working, _ = kernel.daqp_solve_rows(P, c, G, bu, bl, _DAQP_PRIMAL_TOL,
+                                                         None if c_solve is not None else daqp.solve,
+                                                         start)
         except Exception as err:  # both raise on malformed input
             raise SolverError(f"daqp failed: {err}") from err
         dt = time.perf_counter() - t0
         found = flag in (1, 2)
         return QPSolution(np.asarray(x, dtype=float) if found else None, found,
-                          _DAQP_STATUS.get(flag, f"exitflag {flag}"), dt)
+                          _DAQP_STATUS.get(flag, f"exitflag {flag}"), dt,
+                          working if found else None)
 
     return solve
 
