@@ -143,8 +143,11 @@ def test_pickles_and_copies_keep_the_working_set_and_changes_drop_it(setup, make
 
 def test_row_keys_name_fixture_and_row():
     """A row's key: its fixture's position times KEY_FIXTURE plus its key there."""
-    keys = kernel.row_keys([0, 0, 2], [5, 6, 1])
-    assert keys.tolist() == [5, 6, 2 * kernel.KEY_FIXTURE + 1]
+    keys = kernel.row_keys([2, 3], [0, 2], [np.array([5, 6]), None])
+    assert keys.tolist() == [5, 6, 2 * kernel.KEY_FIXTURE, 2 * kernel.KEY_FIXTURE + 1,
+                             2 * kernel.KEY_FIXTURE + 2]
+    with pytest.raises(ValueError, match="keys for a block"):
+        kernel.row_keys([2], [0], [np.array([1])])
 
 
 class _Keyed(Fixture):

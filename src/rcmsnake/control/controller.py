@@ -839,11 +839,7 @@ def _reduces(problem: QPProblem, dq: np.ndarray) -> bool:
 def _row_keys(rows: Sequence[Constraint], positions: Sequence[int]) -> np.ndarray:
     """The QP's row keys (:attr:`QPProblem.keys`) of ``rows`` made by the fixtures at
     ``positions``: a block's ``keys``, else its rows' indices."""
-    if not rows:
-        return np.zeros(0, dtype=np.int64)
-    local = [np.arange(r.h.shape[0]) if r.keys is None else np.asarray(r.keys) for r in rows]
-    where = [np.full(r.h.shape[0], p) for r, p in zip(rows, positions)]
-    return _kernel.row_keys(np.concatenate(where), np.concatenate(local))
+    return _kernel.row_keys([r.h.shape[0] for r in rows], list(positions), [r.keys for r in rows])
 
 
 def _stack(rows: Sequence[Constraint]) -> tuple[np.ndarray, np.ndarray]:

@@ -942,10 +942,12 @@ class FixtureKernel:
 
     capacity: cython.int
     args: tuple
+    own_keys = cython.declare(cython.bint, visibility="readonly")  # keys other than the indices
 
     def __init__(self, capacity: int = 0) -> None:
         self.capacity = capacity
         self.args = (capacity,)
+        self.own_keys = False
 
     def __reduce__(self):  # pickled (and copied) as its constructor's arguments
         return (type(self), self.args)
@@ -1079,6 +1081,7 @@ class BufferFixture(FixtureKernel):
         self.gbuf = arith.Gb
         self.hbuf = arith.Hb
         self.kbuf = arith.Kb
+        self.own_keys = True
         self.capacity = self.gbuf.shape[0]
         self.rows_of = arith.rows_of_export
         self.margin_of = arith.margin_of_export
@@ -1439,12 +1442,36 @@ KEY_FIXTURE = 1 << 32  # a row's key: its fixture's position times this, plus it
 _KEY_FIXTURE = cython.declare(cython.longlong, KEY_FIXTURE)
 
 
-def row_keys(positions, keys) -> np.ndarray:
-    """The QP's row keys (int64): ``positions[i] * KEY_FIXTURE + keys[i]``, the position of
-    the fixture that made row i and the row's key in that fixture (``row_keys`` of its
-    kernel, or its :class:`Constraint`'s ``keys``)."""
-    return (np.asarray(positions, dtype=np.int64) * np.int64(KEY_FIXTURE)
-            + np.asarray(keys, dtype=np.int64))
+def row_keys(sizes: list, positions: list, keys: list) -> np.ndarray:
+    """The QP's row keys (int64): per block b of ``sizes[b]`` rows, made by the fixture at
+    position ``positions[b]``, ``positions[b] * KEY_FIXTURE`` plus the row's key in that
+    fixture: ``keys[b][i]`` (``row_keys`` of its kernel, or its :class:`Constraint`'s
+    ``keys``), or the row's index where ``keys[b]`` is None."""
+    total: cython.Py_ssize_t = 0
+    b: cython.Py_ssize_t
+    i: cython.Py_ssize_t
+    n: cython.Py_ssize_t
+    for b in range(len(sizes)):
+        total += sizes[b]
+    out = np.empty(total, dtype=np.int64)
+    ov: cython.longlong[::1] = out
+    kv: cython.longlong[::1]
+    r: cython.Py_ssize_t = 0
+    base: cython.longlong
+    for b in range(len(sizes)):
+        n = sizes[b]
+        base = positions[b] * _KEY_FIXTURE
+        if keys[b] is None:
+            for i in range(n):
+                ov[r + i] = base + i
+        else:
+            kv = np.ascontiguousarray(keys[b], dtype=np.int64)
+            if kv.shape[0] != n:
+                raise ValueError(f"row_keys: {kv.shape[0]} keys for a block of {n} rows")
+            for i in range(n):
+                ov[r + i] = base + kv[i]
+        r += n
+    return out
 
 
 @cython.cfunc
