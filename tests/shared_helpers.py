@@ -80,6 +80,24 @@ def tube_points(axis_pts: np.ndarray, tangents: np.ndarray, radius: float, aroun
     return axis_pts[..., None, :] + radius * ring
 
 
+def check_left_cause(res, tmp_path) -> None:
+    """The result's and lesion.npz's ``left_cause``: every lesion voxel left has the cause
+    whose volume ``collision.left`` gives (k: its k-th key), the rest 0."""
+    left = res.coverage["collision"]["left"]
+    mask = res.lesion.mask
+    cause = res.left_cause
+    assert cause is not None and cause.shape == mask.shape and cause.dtype == np.int8
+    assert np.array_equal(cause > 0, mask & ~np.isfinite(res.removed_at))
+    vox_ml = res.lesion.voxel_volume * 1e6
+    for k, (key, v) in enumerate(left.items(), start=1):
+        assert np.count_nonzero(cause == k) * vox_ml == pytest.approx(v["ml"], rel=1e-12, abs=1e-15), key
+    from rcmsnake.outputs.sweeps import write_sweep_lesion_npz
+
+    write_sweep_lesion_npz(tmp_path / "lesion.npz", res)
+    with np.load(tmp_path / "lesion.npz") as z:
+        assert np.array_equal(z["left_cause"], cause)
+
+
 def daqp_bounds(G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray):
     """DAQP's bupper, blower for ``G x <= h``, ``lb <= x <= ub`` (its "no bound": 1e30), as
     the "daqp" backend and the compiled step hand them to it."""

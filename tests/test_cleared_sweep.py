@@ -21,7 +21,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
-from shared_helpers import ball_lesion, tube_points  # noqa: E402
+from shared_helpers import ball_lesion, check_left_cause, tube_points  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.cleared_reach import cleared_reach  # noqa: E402
@@ -116,7 +116,7 @@ def test_every_tick_keeps_the_body_in_what_the_cutter_removed_before(grown):
     assert deep_ticks > 0  # not vacuous: the body went beyond the drilled channel
 
 
-def test_the_cavity_grows_wave_by_wave_and_the_rest_is_reported_by_cause(grown):
+def test_the_cavity_grows_wave_by_wave_and_the_rest_is_reported_by_cause(grown, tmp_path):
     sc, lesion, res = grown
     cov, c = res.coverage, res.coverage["collision"]
     bones = [bone_of(p) for p in res.plans]
@@ -129,6 +129,7 @@ def test_the_cavity_grows_wave_by_wave_and_the_rest_is_reported_by_cause(grown):
                          "not_cut"}
     total = cov["achieved_fraction"] + sum(v["fraction"] for v in left.values())
     assert total == pytest.approx(1.0, abs=1e-9)
+    check_left_cause(res, tmp_path)  # five causes, the uncut lesion's fourth
     assert cov["achieved_fraction"] > 0.3
     assert c["achieved_over_collision_free_cuttable"] > 0.9
     # Each wave's F lies inside the cavity its cuts leave: a grown cell is inside a cutter ball.

@@ -19,7 +19,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
-from shared_helpers import ball_lesion, tube_points  # noqa: E402
+from shared_helpers import ball_lesion, check_left_cause, tube_points  # noqa: E402
 
 from rcmsnake.kinematics.body import BodyModel  # noqa: E402
 from rcmsnake.planning.sweep_collision import WAYPOINT_MARGIN, bone_of  # noqa: E402
@@ -89,7 +89,7 @@ def _outside_free_space(sc, space, qs):
     return outside_body, outside_shaft
 
 
-def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
+def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept, tmp_path):
     _, _, res = swept
     cov = res.coverage
     c = cov["collision"]
@@ -100,6 +100,7 @@ def test_cutter_never_touches_bone_and_the_left_volume_is_split_by_cause(swept):
     assert set(left) == {"out_of_workspace", "blocked_by_cup", "blocked_by_bone", "not_cut"}
     total = cov["achieved_fraction"] + sum(v["fraction"] for v in left.values())
     assert total == pytest.approx(1.0, abs=1e-9)
+    check_left_cause(res, tmp_path)
     # Bone is the main cause here: the tip alone reaches all of the ball.
     assert cov["cuttable_fraction"] > 0.95
     assert left["blocked_by_bone"]["fraction"] > 0.5

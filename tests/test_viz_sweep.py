@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgb
 from shared_helpers import needs_three
 
 from rcmsnake.errors import DataFileError
 from rcmsnake.planning.freespace import CollisionSettings, FreeSpace
 from rcmsnake.planning.lesion import load_lesion
 from rcmsnake.viz import browser
-from rcmsnake.viz.sweep import SEGMENT_COLOURS, coverage_classes, sweep_coverage_figure
+from rcmsnake.viz.sweep import CAUSE_COLOURS, SEGMENT_COLOURS, coverage_classes, sweep_coverage_figure
 from rcmsnake.viz.viewer import load_results, read_viewer_data, write_viewer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
@@ -97,6 +98,7 @@ def test_figure_colours_by_segment_and_by_part_and_lists_them(swept):
         assert np.count_nonzero(part == 2 * k - 1) * vox_ml == pytest.approx(p["achieved_ml"], rel=1e-9)
         assert np.count_nonzero(np.isin(part, (2 * k - 1, 2 * k))) * vox_ml == pytest.approx(p["volume_ml"])
     left = mask & ~np.isfinite(result.removed_at)
+    assert "collision" not in c and result.left_cause is None  # a tip-only run: no causes
     assert np.array_equal(np.isin(seg, (1, 2, 3)), left)
     assert np.array_equal(seg == 1, left & ~result.reachable)
     fig = sweep_coverage_figure(result)
@@ -131,6 +133,55 @@ def test_figure_colours_by_segment_and_by_part_and_lists_them(swept):
               if ax.get_xlabel().startswith("left, by cause")]
     assert widths == pytest.approx(list(left_ml.values()))
     assert (out / "sweep_coverage.png").stat().st_size > 10_000
+
+
+def test_with_collisions_the_left_voxels_are_coloured_by_the_jobs_cause(swept):
+    """A collision-aware result's upper row colours each voxel left by its bone-aware cause
+    (``left_cause``), not by the tip-only sets, and its legend names the causes."""
+    result, _ = swept
+    c = result.coverage
+    mask = result.lesion.mask
+    left = mask & ~np.isfinite(result.removed_at)
+    assert left.sum() >= 10
+    keys = ("out_of_workspace", "blocked_by_cup", "blocked_by_bone", "blocked_by_uncut_lesion", "not_cut")
+    cause = np.zeros(mask.shape, dtype=np.int8)
+    cause[left] = 1 + np.arange(int(left.sum())) % len(keys)  # every cause on some voxels
+    vox_ml = result.lesion.voxel_volume * 1e6
+    bone = {"left": {k: {"ml": float(np.count_nonzero(cause == i + 1)) * vox_ml, "fraction": 0.0}
+                     for i, k in enumerate(keys)},
+            "collision_free_cuttable_fraction": 0.5, "achieved_over_collision_free_cuttable": 0.9}
+    res = dataclasses.replace(result, coverage={**c, "collision": bone}, left_cause=cause)
+    classes = coverage_classes(res)["segment"]
+    assert np.array_equal(classes[left], cause[left])  # 1..5: the job's causes
+    plain = coverage_classes(result)["segment"]
+    n = len(keys)
+    assert np.array_equal(classes == n + 1, plain == 4)  # the over-cut after the causes
+    for k in range(len(c["holes_used"])):  # then the segments, in the same voxels
+        assert np.array_equal(classes == n + 2 + k, plain == 5 + k)
+    fig = sweep_coverage_figure(res)
+    texts = "\n".join(_legend_texts(fig))
+    assert "tip only" not in texts
+    # the title's share is the bone-aware one
+    assert "collision-free cuttable 50.0 %, achieved/collision-free cuttable 0.900" in fig.texts[0].get_text()
+    for label in ("left: out of the workspace", "left: blocked by the cup", "left: blocked by bone",
+                  "left: blocked by uncut lesion", "left: collision-free cuttable, not cut"):
+        assert label in texts, label
+    widths = [p.get_width() for ax in _all_axes(fig) for p in ax.patches
+              if ax.get_xlabel().startswith("left, by cause")]
+    assert widths == pytest.approx([v["ml"] for v in bone["left"].values()])  # the bar: every cause
+    drawn = 0
+    for ax in fig.axes:  # the images hold the causes' codes, drawn in the causes' colours
+        name = ax.get_label().split()
+        if len(name) == 3 and name[0] == "segment":
+            (im,) = ax.get_images()
+            img = np.ma.getdata(im.get_array())
+            sl = classes[:, :, int(name[2])]
+            assert np.count_nonzero(img) == np.count_nonzero(sl)
+            assert sorted(np.unique(img).tolist()) == sorted(np.unique(sl[sl > 0]).tolist() + [0])
+            for i, key in enumerate(keys, start=1):
+                assert im.cmap(im.norm(i))[:3] == pytest.approx(to_rgb(CAUSE_COLOURS[key])), key
+            drawn += 1
+    assert drawn >= 3
 
 
 @needs_three

@@ -148,12 +148,15 @@ def write_sweep_files(result: SweepResult, directory: Path, *, plots: bool = Tru
 def write_sweep_lesion_npz(path: Path, result: SweepResult) -> None:
     """``lesion.npz``: the mask, its affine in mm (world frame), per-voxel ``removed_at_s``,
     ``reachable``, ``cuttable``, ``component`` (each lesion voxel's part, 1.. as
-    ``coverage.json``'s ``components``, 0 outside the lesion) and ``segment`` (the segment
-    that cut each voxel first, 1.. as ``holes_used``, 0 never cut)."""
+    ``coverage.json``'s ``components``, 0 outside the lesion), ``segment`` (the segment
+    that cut each voxel first, 1.. as ``holes_used``, 0 never cut) and, with collisions on,
+    ``left_cause`` (why a voxel was left, 1.. as the keys of ``coverage.json``'s
+    ``collision.left``, 0 removed or outside the lesion)."""
     affine_mm = np.array(result.lesion.affine, dtype=float)
     affine_mm[:3, :] *= 1e3
     extra: dict[str, Any] = {}
-    for key in ("component", "segment", "cuttable"):  # None on a result from an older rcmsnake
+    for key in ("component", "segment", "cuttable", "left_cause"):  # None: an older rcmsnake's
+        # result (left_cause: also a sweep without collisions)
         value = getattr(result, key, None)
         if value is not None:
             extra[key] = value

@@ -61,7 +61,7 @@ from .loop import build_run, run_loop, run_metrics, standard_recorders, with_par
 from .plants import Plant
 from .recorders import COLUMNS, FigureSamples, Recorder, TickRecord, csv_rows
 from .sensing import Sensor
-from .sweep_collision import BodyTicks, collision_coverage, collision_masks
+from .sweep_collision import BodyTicks, cause_grid, collision_coverage, collision_masks, left_causes
 from .sweep_report import COVERAGE_KEYS, Segment, coverage_report, sweep_summary
 
 __all__ = ["COVERAGE_KEYS", "SWEEP_COLUMNS", "Segment", "SweepCsv", "SweepLog", "SweepResult", "plan_holes",
@@ -105,6 +105,11 @@ class SweepResult:
             before parts were labelled).
         segment: The segment whose true tip cut each voxel first (grid shape, int8): ``k``
             is ``coverage["holes_used"][k - 1]``, 0 never cut (None: as ``component``).
+        left_cause: With collisions on, why each lesion voxel not removed was left (grid
+            shape, int8): ``k`` is the ``k``-th key of ``coverage["collision"]["left"]``
+            (``out_of_workspace``, ``blocked_by_cup``, ``blocked_by_bone``, with ``body_in =
+            "cleared"`` ``blocked_by_uncut_lesion``, then ``not_cut``), 0 removed or outside
+            the lesion (None: no collisions).
     """
 
     coverage: dict[str, Any]
@@ -123,6 +128,7 @@ class SweepResult:
     out_dir: Path | None = None
     component: np.ndarray | None = None
     segment: np.ndarray | None = None
+    left_cause: np.ndarray | None = None
 
 
 class _PhaseOf:
@@ -484,9 +490,11 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     bone_masks = collision_masks(lesion, field, report, segments) if body is not None else None
     rep = coverage_report(scenario, lesion, field, report, segments,
                           free_cuttable=None if bone_masks is None else bone_masks["free"])
+    left_cause = None
     if body is not None and bone_masks is not None:
         bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body, bone_masks)
         if bone is not None:
+            left_cause = cause_grid(left_causes(bone_masks, lesion.mask, rep.removed_at))
             if stop is not None:
                 bone["waves"] = {"count": len(plans), "stopped": stop}
             rep.coverage["collision"] = bone
@@ -512,7 +520,7 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
     return SweepResult(rep.coverage, metrics, plans[0], tuple(plans), tuple(segments), lesion,
                        rep.removed_at, rep.planned_removed_at, rep.reachable, rep.cuttable,
                        log.arrays(), errors, times, component=rep.component,
-                       segment=rep.segment)
+                       segment=rep.segment, left_cause=left_cause)
 
 
 def _first_usable(report) -> int:

@@ -50,7 +50,8 @@ import numpy as np
 
 from ..planning.sweep_collision import bone_of
 
-__all__ = ["BodyTicks", "body_penetration", "collision_coverage", "collision_masks", "collision_summary"]
+__all__ = ["BodyTicks", "body_penetration", "cause_grid", "collision_coverage", "collision_masks",
+           "collision_summary", "left_causes"]
 
 _ML = 1e6
 _SHAFT_SPACING = 1e-3  # [m]
@@ -221,6 +222,31 @@ def collision_masks(lesion: Any, field: Any, report: Any, segments: list) -> dic
     return out
 
 
+def left_causes(masks: dict[str, Any], mask: np.ndarray, removed: np.ndarray) -> dict[str, np.ndarray]:
+    """The lesion voxels ``mask`` not removed (``removed``: inf), by cause (grid-shaped
+    boolean masks, disjoint, in the order of ``coverage.json``'s ``collision.left``): the
+    module doc's successive rules on :func:`collision_masks`' ``masks``."""
+    tip_cut, cup_cut, free_cut = masks["tip"], masks["cup"], masks["free"]
+    left = mask & ~np.isfinite(removed)
+    if "lesion_free" in masks:  # cleared: bone, then the body's need for uncut lesion
+        lesion_free = masks["lesion_free"]
+        return {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
+                "blocked_by_bone": left & cup_cut & ~lesion_free,
+                "blocked_by_uncut_lesion": left & lesion_free & ~free_cut, "not_cut": left & free_cut}
+    return {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
+            "blocked_by_bone": left & cup_cut & ~free_cut, "not_cut": left & free_cut}
+
+
+def cause_grid(causes: dict[str, np.ndarray]) -> np.ndarray:
+    """:func:`left_causes` as one grid (int8): ``k`` for the ``k``-th cause (1..), 0 for a
+    voxel removed or outside the lesion (``SweepResult.left_cause``, ``lesion.npz``)."""
+    masks = list(causes.values())
+    out = np.zeros(masks[0].shape if masks else (0, 0, 0), dtype=np.int8)
+    for k, m in enumerate(masks, start=1):
+        out[m] = k
+    return out
+
+
 def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list,
                        removed: np.ndarray, ticks: BodyTicks | None,
                        masks: dict[str, Any] | None = None) -> dict[str, Any] | None:
@@ -235,17 +261,9 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     count = max(1, int(np.count_nonzero(mask)))
     vox = lesion.voxel_volume
     r = segments[0].plan.cutter_radius
-    tip_cut, cup_cut, free_cut = masks["tip"], masks["cup"], masks["free"]
+    free_cut = masks["free"]
     achieved = np.isfinite(removed) & mask
-    left = mask & ~achieved
-    if "lesion_free" in masks:  # cleared: bone, then the body's need for uncut lesion
-        lesion_free = masks["lesion_free"]
-        causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
-                  "blocked_by_bone": left & cup_cut & ~lesion_free,
-                  "blocked_by_uncut_lesion": left & lesion_free & ~free_cut, "not_cut": left & free_cut}
-    else:
-        causes = {"out_of_workspace": left & ~tip_cut, "blocked_by_cup": left & tip_cut & ~cup_cut,
-                  "blocked_by_bone": left & cup_cut & ~free_cut, "not_cut": left & free_cut}
+    causes = left_causes(masks, mask, removed)
     # The cutter and bone: swept voxels outside every used hole's F; the deepest contact.
     swept = np.isfinite(removed)
     world = field.centres(swept)

@@ -20,8 +20,8 @@ from .figures import _new_figure, _out_path, _save
 if TYPE_CHECKING:  # pragma: no cover
     from ..simulation.sweep import SweepResult
 
-__all__ = ["LEFT_COLOURS", "PART_COLOURS", "SEGMENT_COLOURS", "coverage_classes", "plot_sweep_coverage",
-           "plot_sweep_tip_error", "sweep_coverage_figure"]
+__all__ = ["CAUSE_COLOURS", "LEFT_COLOURS", "PART_COLOURS", "SEGMENT_COLOURS", "coverage_classes",
+           "left_classes", "plot_sweep_coverage", "plot_sweep_tip_error", "sweep_coverage_figure"]
 
 SEGMENT_COLOURS = ("#1a9641", "#2b83ba", "#e08214", "#35978f", "#8c510a", "#c51b7d")
 """Removed voxels, by the segment (hole) whose true tip removed them; cycled."""
@@ -29,13 +29,20 @@ PART_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2"
 """The parts (components), cycled: removed in the colour, left in its pale tint."""
 LEFT_COLOURS = {"out_of_reach": "#bdbdbd", "not_cuttable": "#fcbba1", "not_cut": "#d7301f",
                 "overcut": "#7b3294"}
-"""What was not removed (upper row), by the job's own voxel sets: out of reach of every hole
-used, reachable but not cuttable within the over-cut tolerance, cuttable but not removed;
-and the cutter's over-cut outside the lesion."""
-_CAUSE_COLOURS = {"out_of_workspace": "#bdbdbd", "blocked_by_cup": "#fdb863", "blocked_by_bone": "#8c6d31",
-                  "not_cut": "#d7301f"}
+"""What was not removed (upper row) without collisions, by the job's own voxel sets: out of
+reach of every hole used, reachable but not cuttable within the over-cut tolerance,
+cuttable but not removed; and the cutter's over-cut outside the lesion."""
+CAUSE_COLOURS = {"out_of_workspace": "#bdbdbd", "blocked_by_cup": "#fdb863", "blocked_by_bone": "#8c6d31",
+                 "blocked_by_uncut_lesion": "#fa9fb5", "not_cut": "#d7301f"}
+"""What was not removed (upper row and the bar) with collisions on, by the job's bone-aware
+cause (``SweepResult.left_cause``, ``coverage["collision"]["left"]``)."""
 _CAUSE_LABELS = {"out_of_workspace": "out of the workspace", "blocked_by_cup": "blocked by the cup",
-                 "blocked_by_bone": "blocked by bone", "not_cut": "collision-free cuttable, not cut"}
+                 "blocked_by_bone": "blocked by bone",
+                 "blocked_by_uncut_lesion": "blocked by uncut lesion (body in the cavity only)",
+                 "not_cut": "collision-free cuttable, not cut"}
+_TIP_LEFT = ("out_of_reach", "not_cuttable", "not_cut")
+_TIP_LABELS = {"out_of_reach": "out of reach", "not_cuttable": "reachable, not cuttable",
+               "not_cut": "cuttable, not removed"}
 _TINT = 0.62  # a left voxel of a part: its colour this far towards white
 _MAX_PARTS_LISTED = 10
 
@@ -55,13 +62,27 @@ def _segment_ends(result: SweepResult) -> np.ndarray:
     return np.array([float(s.times[-1]) for s in segs])
 
 
-def coverage_classes(result: SweepResult) -> dict[str, np.ndarray]:
-    """The voxel classes the coverage figure draws, grid shape (int16), from the job's arrays:
+def left_classes(result: SweepResult) -> tuple[str, ...]:
+    """What the coverage figure's left classes 1..L are (:func:`coverage_classes`): with
+    collisions on, the job's bone-aware causes (the keys of ``coverage["collision"]["left"]``,
+    :data:`CAUSE_COLOURS`); else, or for a result without ``left_cause``, the tip-only sets
+    (:data:`LEFT_COLOURS`)."""
+    bone = result.coverage.get("collision")
+    if getattr(result, "left_cause", None) is not None and bone and isinstance(bone.get("left"), dict):
+        return tuple(bone["left"])
+    return _TIP_LEFT
 
-    * ``segment``: 0 outside the lesion and not over-cut; 1 out of reach; 2 reachable, not
-      cuttable, not removed; 3 cuttable, not removed; 4 over-cut (outside the lesion,
-      beyond the tolerance); ``5 + s`` removed by segment ``s`` (its true tip, the first
-      segment to reach the voxel);
+
+def coverage_classes(result: SweepResult) -> dict[str, np.ndarray]:
+    """The voxel classes the coverage figure draws, grid shape (int16), from the job's arrays;
+    L = ``len(left_classes(result))``:
+
+    * ``segment``: 0 outside the lesion and not over-cut; 1..L left, as
+      :func:`left_classes` names them: without collisions 1 out of reach, 2 reachable, not
+      cuttable, 3 cuttable, not removed; with collisions the job's cause
+      (``result.left_cause``); L + 1 over-cut (outside the lesion, beyond the tolerance);
+      ``L + 2 + s`` removed by segment ``s`` (its true tip, the first segment to reach the
+      voxel);
     * ``part``: 0 outside; ``2p - 1`` removed, ``2p`` left, of part ``p`` (1.., as
       ``coverage["components"]``; all 0 when the result has no part labels).
     """
@@ -72,21 +93,27 @@ def coverage_classes(result: SweepResult) -> dict[str, np.ndarray]:
     removed = result.removed_at
     cut = np.isfinite(removed)
     seg = np.zeros(mask.shape, dtype=np.int16)
-    reachable = result.reachable
-    cuttable = getattr(result, "cuttable", None)
-    cuttable = reachable if cuttable is None else cuttable
-    seg[mask & ~cut & ~reachable] = 1
-    seg[mask & ~cut & reachable & ~cuttable] = 2
-    seg[mask & ~cut & cuttable] = 3
+    names = left_classes(result)
+    n_left = len(names)
+    if names is _TIP_LEFT:
+        reachable = result.reachable
+        cuttable = getattr(result, "cuttable", None)
+        cuttable = reachable if cuttable is None else cuttable
+        seg[mask & ~cut & ~reachable] = 1
+        seg[mask & ~cut & reachable & ~cuttable] = 2
+        seg[mask & ~cut & cuttable] = 3
+    else:  # the job's cause of every voxel left
+        left = mask & ~cut
+        seg[left] = np.asarray(result.left_cause)[left]
     field = LesionField(mask, lesion.affine)
-    seg[cut & ~mask & (field.sdf < -result.plan.overcut_tolerance)] = 4
+    seg[cut & ~mask & (field.sdf < -result.plan.overcut_tolerance)] = n_left + 1
     by = getattr(result, "segment", None)
     if by is not None:  # the job's record of the segment that cut each voxel first
-        seg[mask & cut] = 4 + by[mask & cut]
+        seg[mask & cut] = n_left + 1 + by[mask & cut]
     else:
         ends = _segment_ends(result)
         which = np.minimum(np.searchsorted(ends, removed[mask & cut], side="left"), len(ends) - 1)
-        seg[mask & cut] = 5 + which
+        seg[mask & cut] = n_left + 2 + which
     part = np.zeros(mask.shape, dtype=np.int16)
     labels = getattr(result, "component", None)
     if labels is not None:
@@ -112,8 +139,9 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     """Lesion slices along the grid's third axis, two rows, and a legend column:
 
     * upper row, **by segment**: each removed voxel in its segment's colour
-      (:data:`SEGMENT_COLOURS`), what was left by the job's sets (:data:`LEFT_COLOURS`),
-      the planned tip path near the slice (cutting: solid, in the segment's colour;
+      (:data:`SEGMENT_COLOURS`), what was left by the job's sets (:data:`LEFT_COLOURS`;
+      with collisions on, by its bone-aware cause, :data:`CAUSE_COLOURS`), the planned tip
+      path near the slice (cutting: solid, in the segment's colour;
       transit, cutter off: dashed black);
     * lower row, **by part** (component): removed in the part's colour, left in its tint
       (:data:`PART_COLOURS`), every transit between parts whole, projected on the slice, dashed;
@@ -138,8 +166,10 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     n_seg, n_part = len(holes), len(parts)
     seg_colours = [SEGMENT_COLOURS[k % len(SEGMENT_COLOURS)] for k in range(n_seg)]
     part_colours = [PART_COLOURS[k % len(PART_COLOURS)] for k in range(n_part)]
-    seg_cmap = ListedColormap(["white", LEFT_COLOURS["out_of_reach"], LEFT_COLOURS["not_cuttable"],
-                               LEFT_COLOURS["not_cut"], LEFT_COLOURS["overcut"], *seg_colours])
+    left_names = left_classes(result)
+    by_cause = left_names is not _TIP_LEFT
+    left_colours = [(CAUSE_COLOURS if by_cause else LEFT_COLOURS)[k] for k in left_names]
+    seg_cmap = ListedColormap(["white", *left_colours, LEFT_COLOURS["overcut"], *seg_colours])
     part_list: list[Any] = ["white"]
     for col in part_colours:
         part_list += [col, _tint(col)]
@@ -162,14 +192,22 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
 
     fig = _new_figure((2.35 * len(ks) + 4.3, 5.4))
     ratio = c.get("achieved_over_cuttable")
+    tip_cut = 100 * c.get("cuttable_fraction", c["reachable_fraction"])
+    bone_c = c.get("collision")
+    if bone_c and bone_c.get("collision_free_cuttable_fraction") is not None:  # the bone-aware share
+        ratio = bone_c.get("achieved_over_collision_free_cuttable")
+        of = (f"collision-free cuttable {100 * bone_c['collision_free_cuttable_fraction']:.1f} %, "
+              f"achieved/collision-free cuttable {'—' if ratio is None else f'{ratio:.3f}'}; tip only "
+              f"{tip_cut:.1f} %")
+    else:
+        of = f"cuttable {tip_cut:.1f} %, achieved/cuttable {'—' if ratio is None else f'{ratio:.3f}'}"
     fig.suptitle(f"Sweep through hole {'+'.join(str(h['hole_index']) for h in holes)}: removed "
-                 f"{100 * c['achieved_fraction']:.1f} % of {c['lesion_volume_ml']:.2f} mL (cuttable "
-                 f"{100 * c.get('cuttable_fraction', c['reachable_fraction']):.1f} %, achieved/cuttable "
-                 f"{'—' if ratio is None else f'{ratio:.3f}'}), {n_part} part(s), "
+                 f"{100 * c['achieved_fraction']:.1f} % of {c['lesion_volume_ml']:.2f} mL ({of}), "
+                 f"{n_part} part(s), "
                  f"{len(c.get('transits', []))} transit(s), over-cut {c['overcut_ml'] * 1e3:.1f} mm³",
                  fontsize=9.5, fontweight="bold")
     grid = fig.add_gridspec(2, len(ks) + 1, width_ratios=[1.0] * len(ks) + [1.9])
-    rows = (("segment", seg_cmap, 4 + n_seg), ("part", part_cmap, 2 * n_part))
+    rows = (("segment", seg_cmap, len(left_names) + 1 + n_seg), ("part", part_cmap, 2 * n_part))
     for row, (name, cmap, vmax) in enumerate(rows):
         img = classes[name]
         for column, k in enumerate(ks):
@@ -203,11 +241,14 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
     seg_handles: list[Any] = [Patch(color=col, label=_segment_label(k, h))
                    for k, (col, h) in enumerate(zip(seg_colours, holes))]
     bone = c.get("collision")
-    tip = " (tip only: bone below)" if bone else ""
-    seg_handles += [Patch(color=LEFT_COLOURS["out_of_reach"], label="left: out of reach" + tip),
-                    Patch(color=LEFT_COLOURS["not_cuttable"], label="left: reachable, not cuttable" + tip),
-                    Patch(color=LEFT_COLOURS["not_cut"], label="left: cuttable, not removed" + tip),
-                    Patch(color=LEFT_COLOURS["overcut"], label="over-cut"),
+    if by_cause:  # the job's bone-aware cause of each voxel left
+        seg_handles += [Patch(color=col, label="left: " + _CAUSE_LABELS.get(k, k))
+                        for k, col in zip(left_names, left_colours)]
+    else:  # the tip-only sets (a result with a collision block but no left_cause: say so)
+        tip = " (tip only: bone below)" if bone else ""
+        seg_handles += [Patch(color=col, label="left: " + _TIP_LABELS[k] + tip)
+                        for k, col in zip(left_names, left_colours)]
+    seg_handles += [Patch(color=LEFT_COLOURS["overcut"], label="over-cut"),
                     Line2D([], [], color="black", lw=0.6, label="planned path, cutting"),
                     Line2D([], [], color="black", lw=0.9, ls=(0, (2.5, 1.5)),
                            label="transit, cutter off (lower row: whole, projected)")]
@@ -233,9 +274,10 @@ def sweep_coverage_figure(result: SweepResult, *, slices: int = 4) -> Any:
         bar = side.inset_axes([0.02, 0.02, 0.96, 0.07])
         left = bone["left"]
         x = 0.0
-        for key, colour in _CAUSE_COLOURS.items():
-            v = float(left.get(key, {}).get("ml", 0.0))
-            bar.barh(0, v, left=x, color=colour, label=f"{_CAUSE_LABELS[key]} {v:.3f} mL")
+        for key, entry in left.items():  # every cause the job gives, in its order
+            v = float(entry.get("ml", 0.0)) if isinstance(entry, dict) else 0.0
+            bar.barh(0, v, left=x, color=CAUSE_COLOURS.get(key, "black"),
+                     label=f"{_CAUSE_LABELS.get(key, key)} {v:.3f} mL")
             x += v
         bar.set_yticks([])
         bar.set_xlim(0, max(x, 1e-9))
