@@ -161,6 +161,11 @@ def test_with_collisions_the_left_voxels_are_coloured_by_the_jobs_cause(swept):
     fig = sweep_coverage_figure(res)
     texts = "\n".join(_legend_texts(fig))
     assert "tip only" not in texts
+    assert "cuttable removed" in texts  # these parts carry no bone-aware volume
+    comps = [dict(p, collision_free_cuttable_ml=0.125) for p in c["components"]]
+    texts_free = "\n".join(_legend_texts(sweep_coverage_figure(dataclasses.replace(
+        res, coverage={**res.coverage, "components": comps}))))
+    assert f"part 1: {comps[0]['achieved_ml']:.3f} mL removed, 0.125 mL collision-free cuttable" in texts_free
     # the title's share is the bone-aware one
     assert "collision-free cuttable 50.0 %, achieved/collision-free cuttable 0.900" in fig.texts[0].get_text()
     for label in ("left: out of the workspace", "left: blocked by the cup", "left: blocked by bone",

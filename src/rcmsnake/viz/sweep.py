@@ -128,8 +128,14 @@ def _segment_label(k: int, h: dict[str, Any]) -> str:
 
 
 def _part_label(k: int, p: dict[str, Any]) -> str:
-    head = (f"part {k + 1}: {p['achieved_ml']:.3f} of {p['cuttable_ml']:.3f} mL cuttable removed "
-            f"({p['volume_ml']:.3f} mL)")
+    free = p.get("collision_free_cuttable_ml")
+    if free is not None:  # collisions on: the bone-aware volume (the removed may exceed it a
+        # little: it counts every voxel the cutter reached)
+        head = (f"part {k + 1}: {p['achieved_ml']:.3f} mL removed, {free:.3f} mL collision-free "
+                f"cuttable ({p['volume_ml']:.3f} mL)")
+    else:
+        head = (f"part {k + 1}: {p['achieved_ml']:.3f} of {p['cuttable_ml']:.3f} mL cuttable removed "
+                f"({p['volume_ml']:.3f} mL)")
     if p.get("reason"):
         return head + "\n" + textwrap.fill("LEFT: " + str(p["reason"]), 58)
     return head + f", hole {p['hole_index']}"
