@@ -341,6 +341,27 @@ def test_a_thin_layer_the_channel_runs_into_is_planned_about_the_axis():
     _assert_planned_and_clear(plan, bone, lesion, min_cuttable=600, min_fraction=0.95)
 
 
+def test_a_transit_goes_round_the_bone_its_meridian_path_would_cross():
+    """A partly-far lesion (seed 23, 1.7 mL across the far end of the reach, 0.5 mm voxels),
+    found by the cohort at an unseen seed: past the part next to the channel's end, its
+    lanes are reached only by transits that bend round bone. Planned as the reach's
+    meridian path turned about the axis (bone is no solid of revolution), 14 lanes were
+    left out "blocked by bone: no transit reaches it" and the sweep removed 0.369 of the
+    collision-free cuttable volume; with the 3-D search round the bone the plan leaves one
+    piece of 3 points (21 lanes, 4 transits) and the sweep removes 0.999 of it."""
+    from rcmsnake.planning.lesion_classes import class_lesion
+    from rcmsnake.planning.sweep import estimate_sweep
+
+    sc = load_scenario().with_overrides(collision={"enabled": True}, lesion={"voxel_mm": 0.5})
+    lesion = class_lesion("partly-far", sc.hole(), seed=23, voxel_mm=0.5)
+    plan = estimate_sweep(sc, lesion, hole_index=0).plan()
+    bone = bone_of(plan)
+    left = [sk for sk in plan.skipped if "transit" in sk["reason"]]
+    assert len(left) <= 2, [sk["points"].shape[0] for sk in left]  # 14 before; measured: one, of 3 points
+    assert len(plan.transits) >= 3
+    _assert_planned_and_clear(plan, bone, lesion, min_cuttable=1000, min_fraction=0.95)
+
+
 def _assert_planned_and_clear(plan, bone, lesion, *, min_cuttable, min_fraction):
     """The plan's swept volume covers ``min_fraction`` of the voxels within the cutter radius
     of an admissible centre (more than ``min_cuttable`` of them), and every waypoint's

@@ -162,6 +162,42 @@ def test_a_transit_keeps_the_reach_and_a_free_space_restricts_it():
     assert blocked.plan(p, q) is None
 
 
+def test_a_transit_goes_around_what_blocks_its_meridian_path():
+    """Bone is no solid of revolution: where the straight line, the arc about the axis and
+    the meridian's path, turned, all cross a blocked ball, the transit goes round it on the
+    3-D grid, every sample inside the reach, clear of the axis and outside the ball."""
+    from rcmsnake.planning.sweep_lattice import _SAMPLE
+    from rcmsnake.planning.sweep_links import TransitPlanner
+    from rcmsnake.planning.throughhole import ThroughHoleModel
+
+    setup = SCENARIO.build()
+    model = ThroughHoleModel.from_scenario(SCENARIO, setup.robot, HOLE)
+    p, q = np.array([0.012, 0.0, 0.062]), np.array([0.0, 0.012, 0.062])
+    centre, radius = np.array([0.012 * np.cos(np.pi / 4), 0.012 * np.sin(np.pi / 4), 0.062]), 0.004
+
+    def outside(pts: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(pts - centre, axis=1) > radius
+
+    planner = TransitPlanner(model, 8e-4, free=outside)
+    line = p + np.linspace(0, 1, 50)[:, None] * (q - p)
+    assert not outside(line).all()  # the straight line is blocked, and so is the arc:
+    phi = np.linspace(0, np.pi / 2, 50)
+    assert not outside(np.column_stack((0.012 * np.cos(phi), 0.012 * np.sin(phi), np.full(50, 0.062)))).all()
+    path = planner.plan(p, q)
+    assert path is not None and path.shape[0] >= 3
+    assert np.array_equal(path[0], p) and np.array_equal(path[-1], q)
+    assert outside(path).all()
+    assert np.all(model.reach_margin(path) >= 0.0)
+    assert np.hypot(path[:, 0], path[:, 1]).min() >= 8e-4 - 1e-12
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() <= _SAMPLE * (1 + 1e-9)
+    length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+    assert length < 2.0 * np.linalg.norm(q - p)  # round the ball, shortened, not a grid walk
+    # a whole turn more is still the meridian's (the roll's unwinding), or nothing
+    assert planner.plan(p, q, turn=1) is None
+    # without a free space the 3-D search adds nothing (the reach is a solid of revolution)
+    assert TransitPlanner(model, 8e-4).plan(p, q) is not None
+
+
 def test_min_hole_gain_is_validated():
     for bad in (-0.1, 1.5, float("nan"), "1%"):
         with pytest.raises(ScenarioError, match="min_hole_gain"):

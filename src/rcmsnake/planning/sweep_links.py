@@ -32,6 +32,12 @@ from .throughhole import ThroughHoleModel
 
 _AXIS_MIN = 1e-4  # [m] a link about the axis keeps this far from it (the roll stays defined)
 ASTAR_BUDGET = 2_000_000  # expansions before a link search gives up (reported; a transit then)
+_AROUND_PAD = 3e-3  # [m] the box of a transit's 3-D search about its ends (TransitPlanner._around)
+_AROUND_NODES = 400_000  # at most this many grid points in it: a coarser step beyond
+# the 13 of the 26 neighbour offsets with a positive first non-zero component (each edge once)
+_HALF_NEIGHBOURS = [np.array(d) for d in
+                    ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1),
+                     (0, 1, 1), (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1))]
 
 FreeSpace = Callable[[np.ndarray], np.ndarray]
 """Points (N, 3), hole frame [m] -> bool (N,): the tool may be there with the cutter off."""
@@ -255,7 +261,7 @@ class TransitPlanner:
         a, b = np.array([rp, p[2]]), np.array([rq, q[2]])
         section = self._meridian(a, b)
         if section is None:
-            return None
+            return self._around(p, q) if turn == 0 else None
         seg = np.linalg.norm(np.diff(section, axis=0), axis=1)
         s = np.concatenate(([0.0], np.cumsum(seg)))
         # Dense along the section, and <= 2 deg of azimuth apart: the turn is part of it.
@@ -270,6 +276,82 @@ class TransitPlanner:
         pts = np.column_stack((rho * np.cos(phi), rho * np.sin(phi), z))
         pts[0], pts[-1] = p, q
         if self.free is not None and not np.all(self.free(pts)):
+            # the meridian's path, turned, leaves the free space: around what blocks it
+            return self._around(p, q) if turn == 0 else None
+        return pts
+
+    def _around(self, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """A transit from p to q (M, 3) inside the free space where the meridian's is not
+        (the free space is no solid of revolution: bone): the shortest path on a 3-D grid
+        (``step``, 26 neighbours) of points inside the reach, clear of the axis and free, in
+        the box about p and q padded by :data:`_AROUND_PAD`, shortened, sampled every
+        ``_SAMPLE`` and checked whole (reach, axis, free); None without a free space (the
+        meridian's search is then the whole answer) or if there is no such path."""
+        if self.free is None:
+            return None
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        lo = np.minimum(p, q) - _AROUND_PAD
+        hi = np.maximum(p, q) + _AROUND_PAD
+        h = max(self.step, float(np.prod(hi - lo) / _AROUND_NODES) ** (1.0 / 3.0))
+        shape = np.ceil((hi - lo) / h).astype(int) + 1
+        axes = [lo[k] + h * np.arange(shape[k]) for k in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        ok = (self.reach(nodes) >= 0.0) & (np.hypot(nodes[:, 0], nodes[:, 1]) >= self.clearance)
+        if ok.any():
+            ok[ok] = np.asarray(self.free(nodes[ok]), dtype=bool)
+        ids = np.arange(nodes.shape[0]).reshape(shape)
+        okg = ok.reshape(shape)
+        rows, cols, w = [], [], []
+        for d in _HALF_NEIGHBOURS:
+            src = ids[tuple(slice(max(0, -d[k]), shape[k] - max(0, d[k])) for k in range(3))]
+            dst = ids[tuple(slice(max(0, d[k]), shape[k] - max(0, -d[k])) for k in range(3))]
+            both = okg.ravel()[src.ravel()] & okg.ravel()[dst.ravel()]
+            rows.append(src.ravel()[both])
+            cols.append(dst.ravel()[both])
+            w.append(np.full(int(both.sum()), h * math.sqrt(float(np.dot(d, d)))))
+        n = nodes.shape[0]
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+
+        def cell(x: np.ndarray) -> int | None:  # the nearest free node, within two steps
+            dist = np.linalg.norm(nodes - x, axis=1)
+            dist[~ok] = np.inf
+            k = int(np.argmin(dist))
+            return k if dist[k] <= 2 * h else None
+
+        ia, ib = cell(p), cell(q)
+        if ia is None or ib is None:
+            return None
+        dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
+        if not np.isfinite(dist[ib]):
+            return None
+        chain = [ib]
+        while chain[-1] != ia:
+            chain.append(int(pred[chain[-1]]))
+        path = np.vstack((p, nodes[chain[::-1]], q))
+
+        def dense(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            m = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / _SAMPLE)) + 1)
+            return a + np.linspace(0.0, 1.0, m)[:, None] * (b - a)
+
+        # Shortened: from each vertex, the farthest of 1, 2, 4, ... vertices ahead that a
+        # straight piece reaches inside the reach, clear of the axis and free.
+        out, i = [path[0]], 0
+        last = path.shape[0] - 1
+        while i < last:
+            j, step = i + 1, 1
+            while i + 2 * step <= last and self._ok(dense(path[i], path[i + 2 * step])):
+                step *= 2
+                j = i + step
+            if j < last and i + 2 * step > last and self._ok(dense(path[i], path[last])):
+                j = last
+            out.append(path[j])
+            i = j
+        pts = np.vstack([dense(a, b)[:-1] for a, b in zip(out[:-1], out[1:])] + [out[-1][None]])
+        if pts.shape[0] < 3:  # an interior vertex at least
+            pts = np.vstack((p, 0.5 * (p + q), q))
+        if not self._ok(pts):
             return None
         return pts
 
