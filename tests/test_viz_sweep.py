@@ -220,7 +220,8 @@ def test_viewer_embeds_the_segments_phases_and_parts(swept):
     per_part = np.bincount(arrays["removed_part"], minlength=len(c["components"]) + 1)[1:]
     assert per_part * les["voxel_ml"] == pytest.approx([p["achieved_ml"] for p in c["components"]])
     keys = ("volume_ml", "cuttable_ml", "achieved_ml", "hole_index", "reason")
-    assert meta["parts"] == [{k: p[k] for k in keys} for p in c["components"]]
+    assert meta["parts"] == [{**{k: p[k] for k in keys}, "collision_free_cuttable_ml": None}
+                             for p in c["components"]]  # a tip-only sweep: no bone-aware volume
     with np.load(out / "lesion.npz") as z:
         left = z["mask"] & ~np.isfinite(z["removed_at_s"])
         for entry in les["parts_left"]:
@@ -314,6 +315,18 @@ def test_the_page_shows_the_frame_segment_and_the_removed_volume_per_segment(swe
     for k, h in enumerate(result.coverage["holes_used"]):
         assert f"segment {k + 1}: hole {h['hole_index']}" in dom
     assert "part 2:" in dom
+    assert re.search(r"part 1: [0-9.]+ of [0-9.]+ mL cuttable removed", dom)
+    # with collisions on, a part's collision-free cuttable volume, as the figure's legend
+    d = tmp_path / "bone"
+    d.mkdir()
+    for name in ("trajectory.csv", "path.csv", "metrics.json", "lesion.npz"):
+        shutil.copy(out / name, d / name)
+    cov = json.loads((out / "coverage.json").read_text())
+    cov["components"] = [dict(p, collision_free_cuttable_ml=0.125) for p in cov["components"]]
+    (d / "coverage.json").write_text(json.dumps(cov))
+    dom = browser.headless(write_viewer(d).as_uri(), "--dump-dom", window=(1200, 800), budget_ms=5000)
+    assert browser.self_check(dom)[0] == "ok"
+    assert re.search(r"part 1: [0-9.]+ mL removed, 0\.125 mL collision-free cuttable \(", dom), dom[-3000:]
     # the time line under the slider: one band per run of frames of one segment and phase
     key = arrays["frame_seg"].astype(int) * 2 + arrays["frame_cut"].astype(int)
     bands = 1 + int(np.count_nonzero(np.diff(key)))

@@ -667,8 +667,8 @@ def _parts(coverage: dict[str, Any] | None) -> list[dict[str, Any]]:
         if not isinstance(p, dict):
             continue
         entry: dict[str, Any] = {}
-        for key in ("volume_ml", "cuttable_ml", "achieved_ml"):
-            v = p.get(key)
+        for key in ("volume_ml", "cuttable_ml", "achieved_ml", "collision_free_cuttable_ml"):
+            v = p.get(key)  # collision_free_cuttable_ml: a collision-aware sweep's only
             entry[key] = float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
         h = p.get("hole_index")
         entry["hole_index"] = h if isinstance(h, int) and not isinstance(h, bool) else None

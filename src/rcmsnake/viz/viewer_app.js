@@ -528,8 +528,10 @@ async function main() {
       g.t_end_s.toFixed(2) + " s", "seg"));
     if (meta.parts.length) {
       head("parts (components)");
-      meta.parts.forEach((p, k) => row(partColour(k), "part " + (k + 1) + ": " + fmtSig(p.achieved_ml) + " of " +
-        fmtSig(p.cuttable_ml) + " mL cuttable removed (" + fmtSig(p.volume_ml) + " mL)" +
+      // with collisions on, the part's collision-free cuttable volume (the figure's label), not the tip-only one
+      meta.parts.forEach((p, k) => row(partColour(k), "part " + (k + 1) + ": " + (p.collision_free_cuttable_ml != null
+        ? fmtSig(p.achieved_ml) + " mL removed, " + fmtSig(p.collision_free_cuttable_ml) + " mL collision-free cuttable ("
+        : fmtSig(p.achieved_ml) + " of " + fmtSig(p.cuttable_ml) + " mL cuttable removed (") + fmtSig(p.volume_ml) + " mL)" +
         (p.reason ? " — left: " + p.reason : p.hole_index !== null ? ", hole " + p.hole_index : ""),
         p.reason ? "left" : "part"));
     }
