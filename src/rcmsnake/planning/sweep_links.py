@@ -312,7 +312,8 @@ class TransitPlanner:
             cols.append(dst.ravel()[both])
             w.append(np.full(int(both.sum()), h * math.sqrt(float(np.dot(d, d)))))
         n = nodes.shape[0]
-        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n, n)).tocsr()
 
         def cell(x: np.ndarray) -> int | None:  # the nearest free node, within two steps
             dist = np.linalg.norm(nodes - x, axis=1)
