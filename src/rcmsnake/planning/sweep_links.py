@@ -35,9 +35,59 @@ ASTAR_BUDGET = 2_000_000  # expansions before a link search gives up (reported; 
 _AROUND_PAD = 3e-3  # [m] the box of a transit's 3-D search about its ends (TransitPlanner._around)
 _AROUND_NODES = 400_000  # at most this many grid points in it: a coarser step beyond
 # the 13 of the 26 neighbour offsets with a positive first non-zero component (each edge once)
-_HALF_NEIGHBOURS = [np.array(d) for d in
-                    ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1),
-                     (0, 1, 1), (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1))]
+_HALF_NEIGHBOURS = ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1),
+                    (0, 1, 1), (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1))
+_MERIDIAN_NEIGHBOURS = ((1, 0), (0, 1), (1, 1), (1, -1))  # the same in the (rho, z) half-plane
+
+def _samples(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The straight piece from a to b sampled at most ``_SAMPLE`` apart (2 points at least,
+    a and b included): what a piece is checked on."""
+    n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / _SAMPLE)) + 1)
+    return a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+
+
+def _grid_path(nodes: np.ndarray, ok: np.ndarray, shape: tuple[int, ...],
+               offsets: tuple[tuple[int, ...], ...], h: float, a: np.ndarray,
+               b: np.ndarray) -> np.ndarray | None:
+    """The shortest path ``(a, nodes..., b)`` on a regular grid of step ``h`` (``nodes``:
+    its points, C order over ``shape``) through the nodes where ``ok``, an edge to each
+    neighbour at one of ``offsets`` (each direction once: the edges are undirected), from
+    the ok node nearest ``a`` to the one nearest ``b`` (each within two steps); None if
+    there is none."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    n = nodes.shape[0]
+    ids = np.arange(n).reshape(shape)
+    flat = ok.ravel()
+    rows, cols, w = [], [], []
+    for d in offsets:
+        src = ids[tuple(slice(max(0, -d[k]), shape[k] - max(0, d[k])) for k in range(len(shape)))]
+        dst = ids[tuple(slice(max(0, d[k]), shape[k] - max(0, -d[k])) for k in range(len(shape)))]
+        both = flat[src.ravel()] & flat[dst.ravel()]
+        rows.append(src.ravel()[both])
+        cols.append(dst.ravel()[both])
+        w.append(np.full(int(both.sum()), h * math.hypot(*d)))
+    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(n, n)).tocsr()
+
+    def cell(x: np.ndarray) -> int | None:  # the nearest ok node, within two steps
+        dist = np.linalg.norm(nodes - x, axis=1)
+        dist[~flat] = np.inf
+        k = int(np.argmin(dist))
+        return k if dist[k] <= 2 * h else None
+
+    ia, ib = cell(a), cell(b)
+    if ia is None or ib is None:
+        return None
+    dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
+    if not np.isfinite(dist[ib]):
+        return None
+    chain = [ib]
+    while chain[-1] != ia:
+        chain.append(int(pred[chain[-1]]))
+    return np.vstack((a, nodes[chain[::-1]], b))
+
 
 FreeSpace = Callable[[np.ndarray], np.ndarray]
 """Points (N, 3), hole frame [m] -> bool (N,): the tool may be there with the cutter off."""
@@ -79,9 +129,7 @@ class Linker:
         self._grid: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def clear(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> bool:
-        n = max(2, int(math.ceil(np.linalg.norm(q - p) / _SAMPLE)) + 1)
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        pts = p + s * (q - p)
+        pts = _samples(p, q)
         return bool(np.all((self.g.clear(pts) if axis else self.g(pts)) >= 0.0))
 
     def link(self, p: np.ndarray, q: np.ndarray, axis: bool = True) -> np.ndarray | None:
@@ -289,67 +337,32 @@ class TransitPlanner:
         meridian's search is then the whole answer) or if there is no such path."""
         if self.free is None:
             return None
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import dijkstra
-
         lo = np.minimum(p, q) - _AROUND_PAD
         hi = np.maximum(p, q) + _AROUND_PAD
         h = max(self.step, float(np.prod(hi - lo) / _AROUND_NODES) ** (1.0 / 3.0))
-        shape = np.ceil((hi - lo) / h).astype(int) + 1
+        shape = tuple(int(k) for k in np.ceil((hi - lo) / h).astype(int) + 1)
         axes = [lo[k] + h * np.arange(shape[k]) for k in range(3)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         ok = (self.reach(nodes) >= 0.0) & (np.hypot(nodes[:, 0], nodes[:, 1]) >= self.clearance)
         if ok.any():
             ok[ok] = np.asarray(self.free(nodes[ok]), dtype=bool)
-        ids = np.arange(nodes.shape[0]).reshape(shape)
-        okg = ok.reshape(shape)
-        rows, cols, w = [], [], []
-        for d in _HALF_NEIGHBOURS:
-            src = ids[tuple(slice(max(0, -d[k]), shape[k] - max(0, d[k])) for k in range(3))]
-            dst = ids[tuple(slice(max(0, d[k]), shape[k] - max(0, -d[k])) for k in range(3))]
-            both = okg.ravel()[src.ravel()] & okg.ravel()[dst.ravel()]
-            rows.append(src.ravel()[both])
-            cols.append(dst.ravel()[both])
-            w.append(np.full(int(both.sum()), h * math.sqrt(float(np.dot(d, d)))))
-        n = nodes.shape[0]
-        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(n, n)).tocsr()
-
-        def cell(x: np.ndarray) -> int | None:  # the nearest free node, within two steps
-            dist = np.linalg.norm(nodes - x, axis=1)
-            dist[~ok] = np.inf
-            k = int(np.argmin(dist))
-            return k if dist[k] <= 2 * h else None
-
-        ia, ib = cell(p), cell(q)
-        if ia is None or ib is None:
+        path = _grid_path(nodes, ok, shape, _HALF_NEIGHBOURS, h, p, q)
+        if path is None:
             return None
-        dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
-        if not np.isfinite(dist[ib]):
-            return None
-        chain = [ib]
-        while chain[-1] != ia:
-            chain.append(int(pred[chain[-1]]))
-        path = np.vstack((p, nodes[chain[::-1]], q))
-
-        def dense(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            m = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / _SAMPLE)) + 1)
-            return a + np.linspace(0.0, 1.0, m)[:, None] * (b - a)
-
         # Shortened: from each vertex, the farthest of 1, 2, 4, ... vertices ahead that a
         # straight piece reaches inside the reach, clear of the axis and free.
         out, i = [path[0]], 0
         last = path.shape[0] - 1
         while i < last:
             j, step = i + 1, 1
-            while i + 2 * step <= last and self._ok(dense(path[i], path[i + 2 * step])):
+            while i + 2 * step <= last and self._ok(_samples(path[i], path[i + 2 * step])):
                 step *= 2
                 j = i + step
-            if j < last and i + 2 * step > last and self._ok(dense(path[i], path[last])):
+            if j < last and i + 2 * step > last and self._ok(_samples(path[i], path[last])):
                 j = last
             out.append(path[j])
             i = j
-        pts = np.vstack([dense(a, b)[:-1] for a, b in zip(out[:-1], out[1:])] + [out[-1][None]])
+        pts = np.vstack([_samples(a, b)[:-1] for a, b in zip(out[:-1], out[1:])] + [out[-1][None]])
         if pts.shape[0] < 3:  # an interior vertex at least
             pts = np.vstack((p, 0.5 * (p + q), q))
         if not self._ok(pts):
@@ -358,57 +371,24 @@ class TransitPlanner:
 
     def _meridian(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
         """A path (K, 2) from a to b in the meridian half-plane (rho, z) inside the reach."""
-        n = max(2, int(math.ceil(float(np.linalg.norm(b - a)) / _SAMPLE)) + 1)
-        line = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        if self._section_ok(line).all():
+        if self._section_ok(_samples(a, b)).all():
             return np.vstack((a, b))
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import dijkstra
-
         h = self.step
         pad = 0.015
         lo = np.array([self.clearance, min(a[1], b[1]) - pad])
         hi = np.array([max(a[0], b[0]) + pad, max(a[1], b[1]) + pad])
-        nr, nz = (np.ceil((hi - lo) / h).astype(int) + 1)
+        nr, nz = (int(k) for k in np.ceil((hi - lo) / h).astype(int) + 1)
         rr, zz = np.meshgrid(lo[0] + h * np.arange(nr), lo[1] + h * np.arange(nz), indexing="ij")
         nodes = np.column_stack((rr.ravel(), zz.ravel()))
-        ok = self._section_ok(nodes).reshape(nr, nz)
-        ids = np.arange(nr * nz).reshape(nr, nz)
-        rows, cols, w = [], [], []
-        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            src = ids[max(0, -di):nr - max(0, di), max(0, -dj):nz - max(0, dj)]
-            dst = ids[max(0, di):nr - max(0, -di) + (0 if di >= 0 else 0), max(0, dj):nz - max(0, -dj)]
-            both = ok.ravel()[src.ravel()] & ok.ravel()[dst.ravel()]
-            rows.append(src.ravel()[both])
-            cols.append(dst.ravel()[both])
-            w.append(np.full(int(both.sum()), h * math.hypot(di, dj)))
-        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(nr * nz, nr * nz)).tocsr()
-
-        def cell(x: np.ndarray) -> int | None:
-            d = np.linalg.norm(nodes - x, axis=1)
-            d[~ok.ravel()] = np.inf
-            k = int(np.argmin(d))
-            return k if d[k] <= 2 * h else None
-
-        ia, ib = cell(a), cell(b)
-        if ia is None or ib is None:
+        path = _grid_path(nodes, self._section_ok(nodes), (nr, nz), _MERIDIAN_NEIGHBOURS, h, a, b)
+        if path is None:
             return None
-        dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
-        if not np.isfinite(dist[ib]):
-            return None
-        chain = [ib]
-        while chain[-1] != ia:
-            chain.append(int(pred[chain[-1]]))
-        path = np.vstack((a, nodes[chain[::-1]], b))
         # Shortened: the farthest vertex a straight piece reaches, repeatedly.
         out, i = [path[0]], 0
         while i < path.shape[0] - 1:
             j = path.shape[0] - 1
             while j > i + 1:
-                m = max(2, int(math.ceil(float(np.linalg.norm(path[j] - path[i])) / _SAMPLE)) + 1)
-                seg = path[i] + np.linspace(0.0, 1.0, m)[:, None] * (path[j] - path[i])
-                if self._section_ok(seg).all():
+                if self._section_ok(_samples(path[i], path[j])).all():
                     break
                 j -= 1
             out.append(path[j])
