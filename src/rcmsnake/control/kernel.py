@@ -1046,9 +1046,7 @@ class PythonFixture(FixtureKernel):
         """Its last block's ``keys`` (:class:`Constraint`), else the rows' indices."""
         i: cython.int
         if self.keys is None:
-            for i in range(n):
-                out[r0 + i] = base + i
-            return 0
+            return FixtureKernel.row_keys(self, out, r0, n, base)
         kv = np.asarray(self.keys, dtype=np.int64)
         for i in range(n):
             out[r0 + i] = base + int(kv[i])
@@ -2465,13 +2463,21 @@ def _solve_screened(P: cython.double[:, ::1], c: cython.double[::1], G: cython.d
         working[i] = 0
     if flag == 1 or flag == 2:
         for j in range(n):
-            working[j] = 1 if lam[j] > 0.0 else (3 if lam[j] < 0.0 else 0)
+            working[j] = _lam_bit(lam[j])
         k = 0
         for i in range(m):
             if keep[i]:
-                working[n + i] = 1 if lam[n + k] > 0.0 else (3 if lam[n + k] < 0.0 else 0)
+                working[n + i] = _lam_bit(lam[n + k])
                 k += 1
     return flag
+
+
+@cython.cfunc
+@cython.inline
+def _lam_bit(lam: cython.double) -> cython.int:
+    """A bound's place in DAQP's final working set, in its sense bits, by the sign of its
+    multiplier: 1 the upper bound active, 3 the lower, 0 neither."""
+    return 1 if lam > 0.0 else (3 if lam < 0.0 else 0)
 
 
 @cython.cfunc
