@@ -492,9 +492,11 @@ def run_sweep(scenario: Scenario, lesion: Lesion, *, hole: int | str = "auto",
                           free_cuttable=None if bone_masks is None else bone_masks["free"])
     left_cause = None
     if body is not None and bone_masks is not None:
-        bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body, bone_masks)
+        causes = left_causes(bone_masks, lesion.mask, rep.removed_at)
+        bone = collision_coverage(scenario, lesion, field, report, segments, rep.removed_at, body, bone_masks,
+                                  causes)
         if bone is not None:
-            left_cause = cause_grid(left_causes(bone_masks, lesion.mask, rep.removed_at))
+            left_cause = cause_grid(causes)
             if stop is not None:
                 bone["waves"] = {"count": len(plans), "stopped": stop}
             rep.coverage["collision"] = bone

@@ -249,10 +249,11 @@ def cause_grid(causes: dict[str, np.ndarray]) -> np.ndarray:
 
 def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segments: list,
                        removed: np.ndarray, ticks: BodyTicks | None,
-                       masks: dict[str, Any] | None = None) -> dict[str, Any] | None:
+                       masks: dict[str, Any] | None = None,
+                       causes: dict[str, np.ndarray] | None = None) -> dict[str, Any] | None:
     """The ``collision`` block of ``coverage.json`` (see the module doc); None when the
-    plans were made without collisions. ``masks``: :func:`collision_masks` (computed if
-    not given)."""
+    plans were made without collisions. ``masks``: :func:`collision_masks`, ``causes``:
+    :func:`left_causes` of them (each computed if not given)."""
     masks = collision_masks(lesion, field, report, segments) if masks is None else masks
     if masks is None:
         return None
@@ -263,7 +264,7 @@ def collision_coverage(scenario: Any, lesion: Any, field: Any, report: Any, segm
     r = segments[0].plan.cutter_radius
     free_cut = masks["free"]
     achieved = np.isfinite(removed) & mask
-    causes = left_causes(masks, mask, removed)
+    causes = left_causes(masks, mask, removed) if causes is None else causes
     # The cutter and bone: swept voxels outside every used hole's F; the deepest contact.
     swept = np.isfinite(removed)
     world = field.centres(swept)
